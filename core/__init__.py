@@ -1,0 +1,1 @@
+"""Pure algorithms: formations, target assignment, DMPC. No I/O, no asyncio, no MAVLink."""

@@ -1,0 +1,245 @@
+"""Assignment metrics of paper §2.2: total distance, makespan, trajectory crossings, composite cost.
+
+Everything here is vectorised over a *population* of assignments: an ``(P, n)`` integer array
+whose row ``p`` maps vehicle ``i`` to target ``pop[p, i]``. Positions are ENU metres in the fleet
+frame; times are seconds at the constant speed ``speed_mps`` of eq. (3).
+
+Crossing test (eqs. (4)–(9)): segments AB (vehicle i: start → target) and CD (vehicle j) are
+solved in the least-squares sense for the parameters ``t1, t2`` of their closest points; they
+*cross* when ``a^T a`` is invertible (not parallel, both segments of non-zero length), both
+parameters lie in the **closed** interval [0, 1], and the two closest points differ by less than
+``eps`` on every axis (eq. (9)). Consequences, all as in the paper:
+
+- two segments that merely *touch at an endpoint* (t = 0 or 1) count as a crossing, since the
+  interval is closed;
+- parallel (and collinear) segments never count: the paper declares them non-intersecting;
+- a zero-length segment (a vehicle already on its target) never counts (``a^T a`` singular);
+- skew segments in 3-D count only when their closest approach is within ``eps`` per axis.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+#: ``a^T a`` is treated as singular (segments parallel) when its determinant, which equals
+#: ``|AB|^2 |CD|^2 sin^2(angle)``, is below this fraction of ``|AB|^2 |CD|^2``.
+PARALLEL_SIN2_TOL = 1e-12
+
+#: Largest n for which the crossing test is tabulated for every (pair, target, target) triple:
+#: the table has n(n-1)/2 * n^2 entries (n = 32: 508k), after which population crossing counts
+#: are table gathers. Above it the test is evaluated directly per population.
+CROSS_TABLE_MAX_N = 32
+
+
+def segments_cross(
+    a_m: np.ndarray, b_m: np.ndarray, c_m: np.ndarray, d_m: np.ndarray, eps_m: float
+) -> np.ndarray:
+    """Least-squares segment test, eqs. (4)–(9), broadcast over leading axes.
+
+    Parameters
+    ----------
+    a_m, b_m : array (..., 3)
+        Start and end of the first segment (AB) [m].
+    c_m, d_m : array (..., 3)
+        Start and end of the second segment (CD) [m].
+    eps_m : float
+        Per-axis tolerance of eq. (9) [m].
+
+    Returns
+    -------
+    bool array (...)
+        True where AB and CD cross in the sense of the module docstring.
+    """
+    a_m, b_m, c_m, d_m = (np.asarray(x, dtype=float) for x in (a_m, b_m, c_m, d_m))
+    # eq. (7): a = [B - A, C - D] (3x2), b = C - A.
+    col1 = b_m - a_m
+    col2 = c_m - d_m
+    rhs = c_m - a_m
+    # eq. (8): normal equations (a^T a) [t1 t2]^T = a^T b.
+    a11 = np.einsum("...k,...k->...", col1, col1)
+    a12 = np.einsum("...k,...k->...", col1, col2)
+    a22 = np.einsum("...k,...k->...", col2, col2)
+    b1 = np.einsum("...k,...k->...", col1, rhs)
+    b2 = np.einsum("...k,...k->...", col2, rhs)
+    det = a11 * a22 - a12 * a12
+    invertible = det > PARALLEL_SIN2_TOL * a11 * a22
+    safe = np.where(invertible, det, 1.0)
+    t1 = -(a12 * b2 - a22 * b1) / safe
+    t2 = (a11 * b2 - a12 * b1) / safe
+    in_range = (t1 >= 0.0) & (t1 <= 1.0) & (t2 >= 0.0) & (t2 <= 1.0)
+    # eq. (9): closest points agree within eps on every axis. P1 - P2 = A + t1 (B-A) - C - t2 (D-C)
+    #        = t1 col1 + t2 col2 - rhs.
+    gap = t1[..., None] * col1 + t2[..., None] * col2 - rhs
+    close = np.all(np.abs(gap) < eps_m, axis=-1)
+    return invertible & in_range & close
+
+
+def min_sync_separation_m(start_enu_m: np.ndarray, goal_enu_m: np.ndarray) -> float:
+    """Minimum pairwise distance when all vehicles fly straight, start together, arrive together.
+
+    Vehicle i is at ``p_i(s) = start_i + s (goal_i - start_i)``, ``s in [0, 1]``. For each pair
+    ``|w0 + s dv|^2`` is a quadratic in s, minimised in closed form and clipped to [0, 1].
+
+    Parameters
+    ----------
+    start_enu_m, goal_enu_m : array (n, 3)
+        Start and *assigned* goal of every vehicle [m, ENU].
+
+    Returns
+    -------
+    float
+        The minimum over pairs and s [m]; ``inf`` for fewer than two vehicles.
+    """
+    start = np.asarray(start_enu_m, dtype=float)
+    goal = np.asarray(goal_enu_m, dtype=float)
+    n = start.shape[0]
+    if n < 2:
+        return float("inf")
+    i, j = np.triu_indices(n, k=1)
+    w0 = start[i] - start[j]
+    dv = (goal[i] - start[i]) - (goal[j] - start[j])
+    dv2 = np.einsum("pk,pk->p", dv, dv)
+    s = np.where(dv2 > 0.0, -np.einsum("pk,pk->p", w0, dv) / np.where(dv2 > 0.0, dv2, 1.0), 0.0)
+    s = np.clip(s, 0.0, 1.0)
+    gap = w0 + s[:, None] * dv
+    return float(np.sqrt(np.min(np.einsum("pk,pk->p", gap, gap))))
+
+
+@dataclass(frozen=True)
+class Weights:
+    """Weights of the composite cost ``a1 d_sum/D + a2 t_max/T + a3 m_cross/n`` (eq. (10))."""
+
+    a1: float = 1.0
+    a2: float = 1.0
+    a3: float = 1.0
+
+    def as_dict(self) -> dict[str, float]:
+        return {"a1": self.a1, "a2": self.a2, "a3": self.a3}
+
+
+@dataclass(frozen=True, eq=False)
+class CostModel:
+    """The composite cost of one instance, vectorised over populations of assignments.
+
+    ``norm_d_m`` (D) and ``norm_t_s`` (T) are d_sum and t_max of the minimum-total-distance
+    (Hungarian) assignment of the same instance, so the Hungarian answer costs
+    ``a1 + a2 + a3 m_cross/n``. Build with :func:`build_cost_model`.
+    """
+
+    start_enu_m: np.ndarray
+    goal_enu_m: np.ndarray
+    dist_m: np.ndarray  #: (n, n) distance from start i to goal a [m]
+    norm_d_m: float
+    norm_t_s: float
+    weights: Weights
+    eps_m: float
+    speed_mps: float
+    pair_i: np.ndarray = field(repr=False)
+    pair_j: np.ndarray = field(repr=False)
+    #: flat bool table cross[(p*n + a)*n + b] for pair p=(i<j), targets a of i and b of j; or None
+    cross_table: np.ndarray | None = field(repr=False, default=None)
+
+    @property
+    def n(self) -> int:
+        return int(self.start_enu_m.shape[0])
+
+    def d_sum_m(self, pop: np.ndarray) -> np.ndarray:
+        """Total distance, eq. (2), per row of ``pop`` [m]."""
+        pop = np.atleast_2d(pop)
+        return self.dist_m[np.arange(self.n), pop].sum(axis=1)
+
+    def t_max_s(self, pop: np.ndarray) -> np.ndarray:
+        """Makespan at constant speed, eq. (3), per row [s]."""
+        pop = np.atleast_2d(pop)
+        return self.dist_m[np.arange(self.n), pop].max(axis=1) / self.speed_mps
+
+    def crossings(self, pop: np.ndarray, chunk: int = 64) -> np.ndarray:
+        """Number of crossing trajectory pairs (eqs. (4)–(9)) per row of ``pop``."""
+        pop = np.atleast_2d(pop)
+        n = self.n
+        if n < 2:
+            return np.zeros(pop.shape[0], dtype=np.int64)
+        ti = pop[:, self.pair_i]
+        tj = pop[:, self.pair_j]
+        if self.cross_table is not None:
+            pidx = np.arange(self.pair_i.size)
+            flat = (pidx * n + ti) * n + tj
+            return self.cross_table[flat].sum(axis=1)
+        out = np.empty(pop.shape[0], dtype=np.int64)
+        a = self.start_enu_m[self.pair_i]
+        c = self.start_enu_m[self.pair_j]
+        for k in range(0, pop.shape[0], chunk):
+            sl = slice(k, k + chunk)
+            hit = segments_cross(a, self.goal_enu_m[ti[sl]], c, self.goal_enu_m[tj[sl]], self.eps_m)
+            out[sl] = hit.sum(axis=1)
+        return out
+
+    def evaluate(
+        self, pop: np.ndarray, with_crossings: bool = True
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Return ``(d_sum_m, t_max_s, crossings, cost)`` per row of ``pop``.
+
+        With ``with_crossings=False`` the crossing term is left out of ``cost`` and ``crossings``
+        is zeros (the ordinary GA's fitness).
+        """
+        pop = np.atleast_2d(pop)
+        d = self.dist_m[np.arange(self.n), pop]
+        d_sum = d.sum(axis=1)
+        t_max = d.max(axis=1) / self.speed_mps
+        w = self.weights
+        cost = w.a1 * d_sum / self.norm_d_m + w.a2 * t_max / self.norm_t_s
+        if with_crossings and w.a3 != 0.0:
+            cross = self.crossings(pop)
+            cost = cost + w.a3 * cross / self.n
+        elif with_crossings:
+            cross = self.crossings(pop)
+        else:
+            cross = np.zeros(pop.shape[0], dtype=np.int64)
+        return d_sum, t_max, cross, cost
+
+    def cost(self, pop: np.ndarray) -> np.ndarray:
+        """Composite cost per row (full, with the crossing term)."""
+        return self.evaluate(pop)[3]
+
+
+def build_cost_model(
+    start_enu_m: np.ndarray,
+    goal_enu_m: np.ndarray,
+    norm_assignment: np.ndarray,
+    weights: Weights,
+    eps_m: float,
+    speed_mps: float,
+) -> CostModel:
+    """Precompute distances, the normalisers D and T from ``norm_assignment``, and (for small n)
+    the crossing table."""
+    start = np.ascontiguousarray(start_enu_m, dtype=float)
+    goal = np.ascontiguousarray(goal_enu_m, dtype=float)
+    n = start.shape[0]
+    dist = np.linalg.norm(start[:, None, :] - goal[None, :, :], axis=-1)
+    d_norm = dist[np.arange(n), np.asarray(norm_assignment)]
+    # Guard against a degenerate instance (every vehicle already on its target).
+    norm_d = max(float(d_norm.sum()), 1e-9)
+    norm_t = max(float(d_norm.max()) / speed_mps, 1e-9) if n else 1e-9
+    pi, pj = np.triu_indices(n, k=1)
+    table = None
+    if 2 <= n <= CROSS_TABLE_MAX_N:
+        a = start[pi][:, None, None, :]
+        c = start[pj][:, None, None, :]
+        b = goal[None, :, None, :]
+        d = goal[None, None, :, :]
+        table = segments_cross(a, b, c, d, eps_m).reshape(-1)
+    return CostModel(
+        start_enu_m=start,
+        goal_enu_m=goal,
+        dist_m=dist,
+        norm_d_m=norm_d,
+        norm_t_s=norm_t,
+        weights=weights,
+        eps_m=float(eps_m),
+        speed_mps=float(speed_mps),
+        pair_i=pi,
+        pair_j=pj,
+        cross_table=table,
+    )

@@ -1,0 +1,409 @@
+"""Prediction exchange between DMPC agents: datagram transports and the neighbour store.
+
+Layers, each small and swappable:
+
+* :class:`DatagramTransport` — moves opaque datagrams between vehicle ids. Implementations:
+  :class:`UdpTransport` (one UDP socket per agent; addresses from :class:`TransportConfig`,
+  loopback by default), :class:`MemoryNetwork`/:class:`MemoryTransport` (in-memory fake for
+  tests) and :class:`LossyTransport` (wraps any transport and injects loss, delay and duplication
+  from an injected, seeded random source, applied on the receiving side).
+* :class:`PredictionExchange` — encodes/authenticates predictions (:mod:`gcs.wire`), rejects
+  replays, keeps the latest prediction of each neighbour, counts drops by reason, measures ages,
+  and applies the stale-neighbour rule.
+
+Stale-neighbour rule
+--------------------
+A neighbour is *fresh* while its newest prediction arrived less than ``stale_after_s`` [s,
+mission clock] ago; it is handed to the planner unchanged (the planner shifts it onto its own time
+grid and extends the tail at constant velocity). When its predictions stop arriving it becomes
+*stale*: it is then an obstacle that moves **along its last prediction** and, once past the
+prediction's last sample, **stays at that last predicted position** (velocity zero, never
+extrapolated further). A stale neighbour is never forgotten during a run: a vehicle that fell
+silent may still be in the air. Additionally, :meth:`PredictionExchange.add_static_obstacle` lets
+the orchestrator pin an obstacle at a lost vehicle's last known (telemetry) position.
+"""
+
+from __future__ import annotations
+
+import heapq
+import random
+import socket
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Callable, Iterable, Protocol, Sequence
+
+import numpy as np
+
+from core.errors import ConfigError, TransportError
+from gcs import wire
+
+#: First UDP port of the prediction exchange; vehicle i listens on ``port_base + i``.
+DEFAULT_PORT_BASE = 14900
+#: Synthetic neighbour ids of static obstacles: ``STATIC_ID_BASE + vehicle_id``.
+STATIC_ID_BASE = 10000
+
+
+@dataclass(frozen=True)
+class TransportConfig:
+    """Where each agent listens for predictions.
+
+    ``addresses`` maps vehicle id → (host, UDP port); when empty, vehicle i uses
+    ``(host, port_base + i)``. ``stale_after_s`` [s, mission clock] is the silence after which a
+    neighbour counts as stale (default 1.0 s = 5 missed steps at h = 0.2 s).
+    """
+
+    host: str = "127.0.0.1"
+    port_base: int = DEFAULT_PORT_BASE
+    addresses: tuple[tuple[int, str, int], ...] = ()
+    stale_after_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.port_base <= 65535:
+            raise ConfigError(f"transport port_base {self.port_base} is not a UDP port")
+        if self.stale_after_s <= 0:
+            raise ConfigError(f"stale_after_s must be > 0, got {self.stale_after_s}")
+        for vid, _host, port in self.addresses:
+            if vid < 0 or not 1 <= port <= 65535:
+                raise ConfigError(f"bad transport address for vehicle {vid}: port {port}")
+
+    def address_map(self, vehicle_ids: Iterable[int]) -> dict[int, tuple[str, int]]:
+        """Address of every vehicle in ``vehicle_ids``."""
+        explicit = {vid: (host, port) for vid, host, port in self.addresses}
+        out = {}
+        for vid in vehicle_ids:
+            if vid in explicit:
+                out[vid] = explicit[vid]
+            else:
+                port = self.port_base + vid
+                if port > 65535:
+                    raise ConfigError(f"vehicle {vid}: UDP port {port} out of range")
+                out[vid] = (self.host, port)
+        return out
+
+
+class DatagramTransport(Protocol):
+    """Moves datagrams between agents identified by vehicle id."""
+
+    def peers(self) -> Sequence[int]:
+        """Vehicle ids this transport sends to (never its own)."""
+
+    def send_to(self, peer_id: int, data: bytes) -> None:
+        """Send one datagram to ``peer_id``; must not block or raise on a lost peer."""
+
+    def recv_all(self) -> list[bytes]:
+        """Return every datagram received since the last call, without blocking."""
+
+    def fileno(self) -> int | None:
+        """A file descriptor that becomes readable on arrival, or None."""
+
+    def close(self) -> None:
+        """Release resources."""
+
+
+class UdpTransport:
+    """One non-blocking UDP socket bound to this agent's address, unicasting to each peer."""
+
+    def __init__(self, own_id: int, addresses: dict[int, tuple[str, int]]) -> None:
+        if own_id not in addresses:
+            raise ConfigError(f"no transport address for vehicle {own_id}")
+        self.own_id = own_id
+        self._peers = {vid: addr for vid, addr in addresses.items() if vid != own_id}
+        self.send_errors = 0
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self._sock.bind(addresses[own_id])
+        except OSError as exc:
+            self._sock.close()
+            raise TransportError(f"vehicle {own_id}: cannot bind UDP {addresses[own_id][0]}:{addresses[own_id][1]}: {exc.strerror or exc}") from None
+        self._sock.setblocking(False)
+
+    @property
+    def address(self) -> tuple[str, int]:
+        """The bound (host, port)."""
+        return self._sock.getsockname()
+
+    def peers(self) -> Sequence[int]:
+        return tuple(self._peers)
+
+    def send_to(self, peer_id: int, data: bytes) -> None:
+        try:
+            self._sock.sendto(data, self._peers[peer_id])
+        except OSError:  # full buffer, ICMP refused from a dead peer: count, never raise
+            self.send_errors += 1
+
+    def recv_all(self) -> list[bytes]:
+        out = []
+        while True:
+            try:
+                data = self._sock.recv(65535)
+            except (BlockingIOError, InterruptedError):
+                return out
+            except OSError:  # ECONNREFUSED reported late by the kernel for an earlier send
+                self.send_errors += 1
+                continue
+            out.append(data)
+
+    def fileno(self) -> int | None:
+        return self._sock.fileno()
+
+    def close(self) -> None:
+        self._sock.close()
+
+
+class MemoryNetwork:
+    """In-memory fake network connecting :class:`MemoryTransport` endpoints (tests)."""
+
+    def __init__(self) -> None:
+        self.queues: dict[int, deque[bytes]] = {}
+
+    def endpoint(self, own_id: int) -> "MemoryTransport":
+        """Create the endpoint of ``own_id``."""
+        self.queues.setdefault(own_id, deque())
+        return MemoryTransport(self, own_id)
+
+    def inject(self, dest_id: int, data: bytes) -> None:
+        """Deliver raw bytes to ``dest_id`` (e.g. an attacker's datagram)."""
+        self.queues.setdefault(dest_id, deque()).append(bytes(data))
+
+
+class MemoryTransport:
+    """Endpoint of a :class:`MemoryNetwork`; peers are all other endpoints."""
+
+    def __init__(self, net: MemoryNetwork, own_id: int) -> None:
+        self.net = net
+        self.own_id = own_id
+
+    def peers(self) -> Sequence[int]:
+        return tuple(v for v in self.net.queues if v != self.own_id)
+
+    def send_to(self, peer_id: int, data: bytes) -> None:
+        self.net.inject(peer_id, data)
+
+    def recv_all(self) -> list[bytes]:
+        q = self.net.queues[self.own_id]
+        out = list(q)
+        q.clear()
+        return out
+
+    def fileno(self) -> int | None:
+        return None
+
+    def close(self) -> None:
+        pass
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """Injected faults per received datagram: loss probability, extra copies, delay [s]."""
+
+    loss_p: float = 0.0
+    dup_p: float = 0.0
+    delay_min_s: float = 0.0
+    delay_max_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (0.0 <= self.loss_p <= 1.0 and 0.0 <= self.dup_p <= 1.0):
+            raise ConfigError(f"loss and duplication probabilities must be in [0, 1], got {self.loss_p}, {self.dup_p}")
+        if not 0.0 <= self.delay_min_s <= self.delay_max_s:
+            raise ConfigError(f"bad delay range [{self.delay_min_s}, {self.delay_max_s}] s")
+
+    @property
+    def active(self) -> bool:
+        return self.loss_p > 0 or self.dup_p > 0 or self.delay_max_s > 0
+
+
+class LossyTransport:
+    """Wraps a transport; drops, delays and duplicates what it receives.
+
+    ``rng`` is the injected random source (``random.Random(seed)``) and ``clock`` the time source
+    [s] for delays, so tests are deterministic. ``injected`` counts what was done.
+    """
+
+    def __init__(self, inner: DatagramTransport, faults: LossConfig, rng: random.Random,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.inner = inner
+        self.faults = faults
+        self.rng = rng
+        self.clock = clock
+        self._held: list[tuple[float, int, bytes]] = []
+        self._seq = 0
+        self.injected = {"lost": 0, "duplicated": 0, "delayed": 0}
+
+    def peers(self) -> Sequence[int]:
+        return self.inner.peers()
+
+    def send_to(self, peer_id: int, data: bytes) -> None:
+        self.inner.send_to(peer_id, data)
+
+    def _hold(self, now: float, data: bytes) -> None:
+        f = self.faults
+        delay = self.rng.uniform(f.delay_min_s, f.delay_max_s) if f.delay_max_s > 0 else 0.0
+        if delay > 0:
+            self.injected["delayed"] += 1
+        self._seq += 1
+        heapq.heappush(self._held, (now + delay, self._seq, data))
+
+    def recv_all(self) -> list[bytes]:
+        now = self.clock()
+        f = self.faults
+        for data in self.inner.recv_all():
+            if self.rng.random() < f.loss_p:
+                self.injected["lost"] += 1
+                continue
+            self._hold(now, data)
+            if f.dup_p > 0 and self.rng.random() < f.dup_p:
+                self.injected["duplicated"] += 1
+                self._hold(now, data)
+        out = []
+        while self._held and self._held[0][0] <= now:
+            out.append(heapq.heappop(self._held)[2])
+        return out
+
+    def fileno(self) -> int | None:
+        return self.inner.fileno()
+
+    def close(self) -> None:
+        self.inner.close()
+
+
+@dataclass
+class _Neighbour:
+    pred: wire.WirePrediction
+    recv_s: float
+    received: int = 0
+
+
+@dataclass
+class NeighbourView:
+    """What the planner gets for one neighbour: the prediction (as fields of
+    ``core.dmpc.NeighbourPrediction``) and whether it is stale."""
+
+    vehicle_id: int
+    t0_s: float
+    pos_enu_m: np.ndarray
+    vel_enu_mps: np.ndarray
+    stale: bool
+    age_s: float
+
+
+def _sample_held(pred: wire.WirePrediction, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Positions/velocities of ``pred`` at times ``t_s``: linear between samples, the first sample
+    before ``t0``, and the **last sample held** (velocity zero) after the end (the stale rule)."""
+    k = pred.k
+    t_knots = pred.t0_s + pred.h_s * np.arange(k)
+    pos = np.column_stack([np.interp(t_s, t_knots, pred.pos_enu_m[:, j]) for j in range(3)])
+    vel = np.column_stack([np.interp(t_s, t_knots, pred.vel_enu_mps[:, j]) for j in range(3)])
+    vel[t_s >= t_knots[-1]] = 0.0
+    return pos, vel
+
+
+@dataclass
+class ExchangeStats:
+    """Counters of one agent's exchange (JSON-loggable via :meth:`to_dict`)."""
+
+    sent: int = 0
+    received: int = 0
+    dropped: dict[str, int] = field(default_factory=lambda: {r: 0 for r in wire.REASONS})
+    ages_s: deque = field(default_factory=lambda: deque(maxlen=500))
+
+    def to_dict(self) -> dict:
+        ages = np.asarray(self.ages_s, dtype=float)
+        return {
+            "sent": self.sent,
+            "received": self.received,
+            "dropped": dict(self.dropped),
+            "dropped_total": int(sum(self.dropped.values())),
+            "age_s_mean": float(ages.mean()) if ages.size else None,
+            "age_s_p95": float(np.percentile(ages, 95)) if ages.size else None,
+            "age_s_max": float(ages.max()) if ages.size else None,
+        }
+
+
+class PredictionExchange:
+    """One agent's side of the exchange: publish own predictions, keep neighbours' latest.
+
+    ``clock`` returns the mission-clock time [s] (same clock as the predictions' ``t0_s``); the
+    age of a prediction is ``arrival time − t0_s``.
+    """
+
+    def __init__(self, own_id: int, key: bytes, transport: DatagramTransport,
+                 clock: Callable[[], float], stale_after_s: float = 1.0) -> None:
+        self.own_id = own_id
+        self.key = key
+        self.transport = transport
+        self.clock = clock
+        self.stale_after_s = stale_after_s
+        self.guard = wire.ReplayGuard(own_id)
+        self.stats = ExchangeStats()
+        self._latest: dict[int, _Neighbour] = {}
+        self._static: dict[int, np.ndarray] = {}
+
+    def publish(self, pred: wire.WirePrediction) -> None:
+        """Encode ``pred`` once and send it to every peer."""
+        data = wire.encode(pred, self.key)
+        for peer in self.transport.peers():
+            self.transport.send_to(peer, data)
+        self.stats.sent += 1
+
+    def pump(self) -> int:
+        """Drain the transport; return how many predictions were accepted. Never raises on bad
+        datagrams: they are counted in ``stats.dropped`` by reason."""
+        accepted = 0
+        now = self.clock()
+        for data in self.transport.recv_all():
+            try:
+                pred = wire.decode(data, self.key)
+                self.guard.check(pred)
+            except wire.WireError as exc:
+                self.stats.dropped[exc.reason] += 1
+                continue
+            nb = self._latest.get(pred.vehicle_id)
+            count = nb.received + 1 if nb else 1
+            self._latest[pred.vehicle_id] = _Neighbour(pred, now, count)
+            self.stats.received += 1
+            self.stats.ages_s.append(now - pred.t0_s)
+            accepted += 1
+        return accepted
+
+    def add_static_obstacle(self, vehicle_id: int, pos_enu_m: Sequence[float]) -> None:
+        """Pin an obstacle at ``pos_enu_m`` [m, ENU] for the rest of the run (a lost vehicle's
+        last known position); it is reported with id ``STATIC_ID_BASE + vehicle_id``."""
+        self._static[vehicle_id] = np.asarray(pos_enu_m, dtype=float).reshape(3)
+
+    def known(self) -> tuple[int, ...]:
+        """Ids of neighbours heard from at least once."""
+        return tuple(sorted(self._latest))
+
+    def latest(self, vehicle_id: int) -> wire.WirePrediction | None:
+        """The newest accepted prediction of ``vehicle_id``."""
+        nb = self._latest.get(vehicle_id)
+        return nb.pred if nb else None
+
+    def views(self, t_s: float, horizon_k: int, h_s: float) -> list[NeighbourView]:
+        """Neighbours for a planner step at mission time ``t_s`` [s] with the stale rule applied.
+
+        Fresh neighbours are passed as received. Stale ones are re-sampled at
+        ``t_s + k*h_s, k = 0..horizon_k`` along their last prediction, holding its last sample.
+        """
+        out = []
+        grid = t_s + h_s * np.arange(horizon_k + 1)
+        for vid, nb in sorted(self._latest.items()):
+            silent_s = t_s - nb.recv_s
+            age_s = t_s - nb.pred.t0_s
+            if silent_s <= self.stale_after_s:
+                out.append(NeighbourView(vid, nb.pred.t0_s, nb.pred.pos_enu_m, nb.pred.vel_enu_mps, False, age_s))
+            else:
+                pos, vel = _sample_held(nb.pred, grid)
+                out.append(NeighbourView(vid, float(t_s), pos, vel, True, age_s))
+        for vid, p in sorted(self._static.items()):
+            pos = np.tile(p, (horizon_k + 1, 1))
+            out.append(NeighbourView(STATIC_ID_BASE + vid, float(t_s), pos, np.zeros_like(pos), True, 0.0))
+        return out
+
+    def stale_ids(self, t_s: float) -> tuple[int, ...]:
+        """Neighbours stale at mission time ``t_s``."""
+        return tuple(v for v, nb in sorted(self._latest.items()) if t_s - nb.recv_s > self.stale_after_s)
+
+    def close(self) -> None:
+        self.transport.close()

@@ -1,0 +1,1 @@
+"""Vehicle backends: the ArduPilot SITL launcher and the embedded ArduCopter-compatible simulator."""
