@@ -16,6 +16,14 @@
 Methods: ``improved-ga`` (§2), ``ga`` (ordinary GA of §4.1), ``hungarian`` (scipy
 ``linear_sum_assignment`` on distances), ``capt`` (on squared distances, Turpin et al.),
 ``bottleneck`` (minimum makespan, then minimum total distance among those).
+
+``improved-ga`` by default goes beyond the paper in two documented ways (``GaConfig``):
+``seed_with_baselines`` puts the three exact baselines' answers into the initial population, so
+the result is never worse than any of them; ``local_search`` polishes those seeds, every new
+best and the final answer by pairwise-swap descent. With both off it is the paper's GA alone.
+
+``solve_ms`` is the wall time of the method: the solver call alone for the exact methods; for
+the GAs everything they do (cost model and tables, seeds, generations, local search).
 """
 
 from __future__ import annotations
@@ -26,9 +34,6 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import maximum_bipartite_matching
 
 from core.assign_cost import CostModel, Weights, build_cost_model, min_sync_separation_m
 from core.assign_ga import GaConfig, run_ga, swap_descent
@@ -45,6 +50,7 @@ __all__ = [
     "hungarian",
     "capt",
     "bottleneck",
+    "score_assignment",
 ]
 
 #: Method names accepted by :func:`assign`, in the order the benchmark reports them.
@@ -104,6 +110,8 @@ def _dist(start: np.ndarray, goal: np.ndarray) -> np.ndarray:
 
 def hungarian(dist_m: np.ndarray) -> np.ndarray:
     """Minimum total distance assignment (scipy ``linear_sum_assignment``)."""
+    from scipy.optimize import linear_sum_assignment  # imported here: scipy costs 0.4 s of CLI start-up
+
     rows, cols = linear_sum_assignment(dist_m)
     out = np.empty(dist_m.shape[0], dtype=np.int64)
     out[rows] = cols
@@ -119,6 +127,9 @@ def bottleneck(dist_m: np.ndarray) -> np.ndarray:
     """Minimum makespan assignment: the smallest threshold admitting a perfect matching on edges
     ``d <= threshold`` (binary search over the sorted distinct distances), then the minimum
     total distance among the assignments using only those edges."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import maximum_bipartite_matching
+
     n = dist_m.shape[0]
     if n == 0:
         return np.empty(0, dtype=np.int64)
@@ -227,37 +238,59 @@ def assign(
     if method not in METHODS:
         raise ConfigError(f"unknown assignment method {method!r}; known: {', '.join(METHODS)}")
     config = config or GaConfig()
-    t0 = time.perf_counter()
     start, goal = _check_inputs(start_enu_m, goal_enu_m)
+    t0 = time.perf_counter()
     dist = _dist(start, goal)
+    exact = {"hungarian": hungarian, "capt": capt, "bottleneck": bottleneck}
+    if method in exact:
+        # solve_ms of an exact method is the solver alone; the metrics are computed after.
+        perm = exact[method](dist)
+        solve_ms = (time.perf_counter() - t0) * 1e3
+        model = build_cost_model(
+            start, goal, perm if method == "hungarian" else hungarian(dist),
+            Weights(config.a1, config.a2, config.a3), config.eps_m, config.speed_mps,
+        )
+        return _result(method, model, perm, solve_ms)
+    # A GA's solve time includes building its cost model (Hungarian normaliser, tables).
     ref = hungarian(dist)
     model = build_cost_model(
         start, goal, ref, Weights(config.a1, config.a2, config.a3), config.eps_m, config.speed_mps
     )
-    generations = 0
-    if method == "hungarian":
-        perm = ref
-    elif method == "capt":
-        perm = capt(dist)
-    elif method == "bottleneck":
-        perm = bottleneck(dist)
-    else:
-        rng = np.random.default_rng(seed)
-        improved = method == "improved-ga"
-        seeds = None
-        if improved and config.seed_with_baselines:
-            seeds = [ref, capt(dist), bottleneck(dist)]
-        run = run_ga(model, config, rng, improved=improved, seeds=seeds)
-        perm, generations = run.best, run.generations
-        if improved:
-            if config.local_search:
-                perm = swap_descent(model, perm)
-            if seeds:
-                # Never worse than a seed (the elites keep them, this is only a guard).
-                cand = np.stack([perm, *seeds])
-                perm = cand[int(np.argmin(model.cost(cand)))]
+    rng = np.random.default_rng(seed)
+    improved = method == "improved-ga"
+    seeds: list[np.ndarray] = []
+    if improved and config.seed_with_baselines:
+        seeds = [ref, capt(dist), bottleneck(dist)]
+        if config.local_search:
+            # Beyond the paper: start the GA from the swap-local optima of the baselines too.
+            seeds = seeds + [swap_descent(model, s) for s in seeds]
+    polish = (lambda p: swap_descent(model, p)) if improved and config.local_search else None
+    run = run_ga(model, config, rng, improved=improved, seeds=seeds or None, polish=polish)
+    perm, generations = run.best, run.generations
+    if improved:
+        if config.local_search:
+            perm = swap_descent(model, perm)
+        if seeds:
+            # Never worse than a seed (the elites keep them; this is only a guard).
+            cand = np.stack([perm, *seeds])
+            perm = cand[int(np.argmin(model.cost(cand)))]
     solve_ms = (time.perf_counter() - t0) * 1e3
     return _result(method, model, perm, solve_ms, generations)
+
+
+def score_assignment(
+    start_enu_m: np.ndarray,
+    goal_enu_m: np.ndarray,
+    assignment: np.ndarray,
+    config: GaConfig | None = None,
+    method: str = "fixed",
+) -> AssignmentResult:
+    """Metrics of a given assignment (e.g. vehicle i -> slot i) on the same cost as ``assign``."""
+    model = cost_model(start_enu_m, goal_enu_m, config)
+    perm = np.asarray(assignment, dtype=np.int64)
+    if perm.shape != (model.n,) or sorted(perm.tolist()) != list(range(model.n)):
+        raise InputError(f"assignment must be a permutation of 0..{model.n - 1}")
+    return _result(method, model, perm, 0.0)
 
 
 def assign_all(

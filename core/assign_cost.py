@@ -20,6 +20,7 @@ parameters lie in the **closed** interval [0, 1], and the two closest points dif
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -27,10 +28,17 @@ import numpy as np
 #: ``|AB|^2 |CD|^2 sin^2(angle)``, is below this fraction of ``|AB|^2 |CD|^2``.
 PARALLEL_SIN2_TOL = 1e-12
 
-#: Largest n for which the crossing test is tabulated for every (pair, target, target) triple:
-#: the table has n(n-1)/2 * n^2 entries (n = 32: 508k), after which population crossing counts
-#: are table gathers. Above it the test is evaluated directly per population.
-CROSS_TABLE_MAX_N = 32
+#: Largest n for which the crossing test is tabulated up front for every (pair, target, target)
+#: triple: n(n-1)/2 * n^2 entries (n = 16: 31k), so population crossing counts are gathers.
+CROSS_TABLE_MAX_N = 16
+
+#: Largest n for which a *lazy* table (a memo of the same shape, filled as (pair, target,
+#: target) triples are first met) is used: n(n-1)/2 * n^2 bytes of zero-initialised memory that
+#: the OS maps only as pages are touched (n = 160: 327 MB virtual). Above it the test is
+#: evaluated directly every time.
+CROSS_MEMO_MAX_N = 160
+
+_UNKNOWN, _NO, _YES = 0, 1, 2
 
 
 def segments_cross(
@@ -138,7 +146,8 @@ class CostModel:
     speed_mps: float
     pair_i: np.ndarray = field(repr=False)
     pair_j: np.ndarray = field(repr=False)
-    #: flat bool table cross[(p*n + a)*n + b] for pair p=(i<j), targets a of i and b of j; or None
+    #: flat uint8 table [(p*n + a)*n + b] for pair p = (i<j), target a of i and b of j:
+    #: 0 not yet tested, 1 no crossing, 2 crossing; or None (test evaluated every time)
     cross_table: np.ndarray | None = field(repr=False, default=None)
 
     @property
@@ -155,34 +164,170 @@ class CostModel:
         pop = np.atleast_2d(pop)
         return self.dist_m[np.arange(self.n), pop].max(axis=1) / self.speed_mps
 
-    def crossings(self, pop: np.ndarray, chunk: int = 64) -> np.ndarray:
-        """Number of crossing trajectory pairs (eqs. (4)–(9)) per row of ``pop``."""
+    def crossings(self, pop: np.ndarray, limit: np.ndarray | None = None) -> np.ndarray:
+        """Number of crossing trajectory pairs (eqs. (4)–(9)) per row of ``pop``.
+
+        With ``limit`` (one int per row), counting a row stops once it reaches its limit: the
+        result is then some value ``>= limit`` (pairs are visited in a fixed shuffled order, in
+        chunks, so a row far over its limit is dropped early). Without it the count is exact.
+        """
         pop = np.atleast_2d(pop)
+        rows = pop.shape[0]
+        m = self.pair_i.size
+        if self.n < 2 or rows == 0:
+            return np.zeros(rows, dtype=np.int64)
+        if limit is None:
+            return self._pair_hits(pop, None).sum(axis=1)
+        limit = np.broadcast_to(np.asarray(limit, dtype=np.int64), (rows,))
+        counts = np.zeros(rows, dtype=np.int64)
+        live = np.flatnonzero(limit > 0)
+        chunk = max(256, m // 8)
+        for c0 in range(0, m, chunk):
+            if live.size == 0:
+                break
+            pidx = self._pair_order[c0 : c0 + chunk]
+            counts[live] += self._pair_hits(pop[live], pidx).sum(axis=1)
+            live = live[counts[live] < limit[live]]
+        return counts
+
+    def _pair_hits(self, pop: np.ndarray, pidx: np.ndarray | None) -> np.ndarray:
+        """Bool (rows, pairs): crossing of each listed vehicle pair (all when ``pidx`` is None)."""
         n = self.n
-        if n < 2:
-            return np.zeros(pop.shape[0], dtype=np.int64)
-        ti = pop[:, self.pair_i]
-        tj = pop[:, self.pair_j]
+        pi = self.pair_i if pidx is None else self.pair_i[pidx]
+        pj = self.pair_j if pidx is None else self.pair_j[pidx]
+        ti = pop[:, pi]
+        tj = pop[:, pj]
+        if self.cross_table is None:
+            return segments_cross(
+                self.start_enu_m[pi][None], self.goal_enu_m[ti],
+                self.start_enu_m[pj][None], self.goal_enu_m[tj], self.eps_m,
+            )
+        base = self._pair_base if pidx is None else self._pair_base[pidx]
+        flat = base[None, :] + ti * n + tj
+        vals = self.cross_table[flat]
+        unknown = vals == _UNKNOWN
+        if unknown.any():
+            cols = np.nonzero(unknown)[1]
+            hit = segments_cross(
+                self.start_enu_m[pi[cols]], self.goal_enu_m[ti[unknown]],
+                self.start_enu_m[pj[cols]], self.goal_enu_m[tj[unknown]], self.eps_m,
+            )
+            code = np.where(hit, _YES, _NO).astype(np.uint8)
+            self.cross_table[flat[unknown]] = code
+            vals[unknown] = code
+        return vals == _YES
+
+    def cross_with(self, k: int, target: int) -> np.ndarray:
+        """Bool (n, n): does segment (vehicle i -> target b) cross (vehicle k -> ``target``)?
+
+        Row ``k`` is False. The local search's workhorse: uses and fills the table, and only
+        tests entries whose bounding boxes, grown by eps, overlap (a necessary condition of
+        eq. (9) with t1, t2 in [0, 1]).
+        """
+        n = self.n
+        veh = np.arange(n)
+        out = np.zeros((n, n), dtype=bool)
         if self.cross_table is not None:
-            pidx = np.arange(self.pair_i.size)
-            flat = (pidx * n + ti) * n + tj
-            return self.cross_table[flat].sum(axis=1)
-        out = np.empty(pop.shape[0], dtype=np.int64)
-        a = self.start_enu_m[self.pair_i]
-        c = self.start_enu_m[self.pair_j]
-        for k in range(0, pop.shape[0], chunk):
-            sl = slice(k, k + chunk)
-            hit = segments_cross(a, self.goal_enu_m[ti[sl]], c, self.goal_enu_m[tj[sl]], self.eps_m)
-            out[sl] = hit.sum(axis=1)
+            # Table key of pair (lo, hi) with targets (ta, tb): p n^2 + ta n + tb. Rows i < k
+            # have i as "lo" (target b first); rows i > k have k as "lo" (target first).
+            lo = np.minimum(veh, k)
+            hi = np.maximum(veh, k)
+            rowoff = (lo * n - lo * (lo + 1) // 2 + (hi - lo - 1)) * (n * n)
+            flat = np.empty((n, n), dtype=np.int64)
+            flat[:k] = rowoff[:k, None] + (veh * n + target)[None, :]
+            flat[k] = 0
+            flat[k + 1 :] = rowoff[k + 1 :, None] + (target * n + veh)[None, :]
+            vals = self.cross_table[flat]
+            vals[k] = _NO
+            unknown = vals == _UNKNOWN
+        else:
+            vals = None
+            unknown = np.ones((n, n), dtype=bool)
+            unknown[k] = False
+        if unknown.any():
+            ii, bb = np.nonzero(unknown)
+            seg_lo, seg_hi = self._seg_boxes
+            kb_lo = seg_lo[k, target] - self.eps_m
+            kb_hi = seg_hi[k, target] + self.eps_m
+            cand = np.all((seg_lo[ii, bb] < kb_hi) & (seg_hi[ii, bb] > kb_lo), axis=1)
+            hit = np.zeros(ii.size, dtype=bool)
+            if cand.any():
+                ic, bc = ii[cand], bb[cand]
+                hit[cand] = segments_cross(
+                    self.start_enu_m[ic], self.goal_enu_m[bc],
+                    self.start_enu_m[k][None], self.goal_enu_m[target][None], self.eps_m,
+                )
+            if vals is not None:
+                code = np.where(hit, _YES, _NO).astype(np.uint8)
+                self.cross_table[flat[unknown]] = code
+                vals[unknown] = code
+            else:
+                out[ii, bb] = hit
+                return out
+        return vals == _YES
+
+    @cached_property
+    def _seg_boxes(self) -> tuple[np.ndarray, np.ndarray]:
+        """Axis-aligned boxes (lo, hi) of every segment (vehicle i -> target a), (n, n, 3)."""
+        s = self.start_enu_m[:, None, :]
+        g = self.goal_enu_m[None, :, :]
+        return np.minimum(s, g), np.maximum(s, g)
+
+    def pair_cross(self, i: np.ndarray, a: np.ndarray, j: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Crossing test of segments (vehicle i -> target a) and (vehicle j -> target b),
+        broadcast over the index arrays; False where ``i == j``. Uses and fills the table."""
+        i, a, j, b = np.broadcast_arrays(*(np.asarray(x, dtype=np.int64) for x in (i, a, j, b)))
+        n = self.n
+        same = i == j
+        swap = i > j
+        lo = np.where(swap, j, i)
+        hi = np.where(swap, i, j)
+        ta = np.where(swap, b, a)
+        tb = np.where(swap, a, b)
+        out = np.zeros(i.shape, dtype=bool)
+        live = ~same
+        lo, hi, ta, tb = lo[live], hi[live], ta[live], tb[live]
+        if self.cross_table is None:
+            out[live] = segments_cross(
+                self.start_enu_m[lo], self.goal_enu_m[ta], self.start_enu_m[hi],
+                self.goal_enu_m[tb], self.eps_m,
+            )
+            return out
+        p = lo * n - lo * (lo + 1) // 2 + (hi - lo - 1)  # index of (lo, hi) in triu order
+        flat = (p * n + ta) * n + tb
+        vals = self.cross_table[flat]
+        unknown = vals == _UNKNOWN
+        if unknown.any():
+            hit = segments_cross(
+                self.start_enu_m[lo[unknown]], self.goal_enu_m[ta[unknown]],
+                self.start_enu_m[hi[unknown]], self.goal_enu_m[tb[unknown]], self.eps_m,
+            )
+            code = np.where(hit, _YES, _NO).astype(np.uint8)
+            self.cross_table[flat[unknown]] = code
+            vals[unknown] = code
+        out[live] = vals == _YES
         return out
 
+    @cached_property
+    def _pair_base(self) -> np.ndarray:
+        return np.arange(self.pair_i.size, dtype=np.int64) * (self.n * self.n)
+
+    @cached_property
+    def _pair_order(self) -> np.ndarray:
+        # Fixed shuffle: consecutive triu pairs share a vehicle, so a shuffled order reaches a
+        # limit sooner on average. Deterministic, so runs stay reproducible.
+        return np.random.default_rng(0).permutation(self.pair_i.size)
+
     def evaluate(
-        self, pop: np.ndarray, with_crossings: bool = True
+        self, pop: np.ndarray, with_crossings: bool = True, cap: float | None = None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Return ``(d_sum_m, t_max_s, crossings, cost)`` per row of ``pop``.
 
         With ``with_crossings=False`` the crossing term is left out of ``cost`` and ``crossings``
-        is zeros (the ordinary GA's fitness).
+        is zeros (the ordinary GA's fitness). With ``cap``, rows whose distance and time terms
+        alone reach ``cap`` skip the crossing count, and the others stop counting once the cost
+        reaches ``cap``: their cost (and count) is then only a lower bound that is ``>= cap``.
+        The GA passes ``cap = k``, where fitness ``k - cost`` is at its floor anyway.
         """
         pop = np.atleast_2d(pop)
         d = self.dist_m[np.arange(self.n), pop]
@@ -190,13 +335,20 @@ class CostModel:
         t_max = d.max(axis=1) / self.speed_mps
         w = self.weights
         cost = w.a1 * d_sum / self.norm_d_m + w.a2 * t_max / self.norm_t_s
-        if with_crossings and w.a3 != 0.0:
+        if not with_crossings:
+            return d_sum, t_max, np.zeros(pop.shape[0], dtype=np.int64), cost
+        if cap is None:
             cross = self.crossings(pop)
-            cost = cost + w.a3 * cross / self.n
-        elif with_crossings:
-            cross = self.crossings(pop)
+        elif w.a3 == 0.0:
+            cross = np.zeros(pop.shape[0], dtype=np.int64)  # not part of the cost: not counted
         else:
+            # Stop counting once the crossing term alone lifts the cost to the cap.
             cross = np.zeros(pop.shape[0], dtype=np.int64)
+            live = cost < cap
+            if live.any():
+                need = np.ceil((cap - cost[live]) * self.n / w.a3 - 1e-9).astype(np.int64)
+                cross[live] = self.crossings(pop[live], limit=np.maximum(need, 1))
+        cost = cost + w.a3 * cross / self.n
         return d_sum, t_max, cross, cost
 
     def cost(self, pop: np.ndarray) -> np.ndarray:
@@ -229,7 +381,10 @@ def build_cost_model(
         c = start[pj][:, None, None, :]
         b = goal[None, :, None, :]
         d = goal[None, None, :, :]
-        table = segments_cross(a, b, c, d, eps_m).reshape(-1)
+        hit = segments_cross(a, b, c, d, eps_m).reshape(-1)
+        table = np.where(hit, _YES, _NO).astype(np.uint8)
+    elif CROSS_TABLE_MAX_N < n <= CROSS_MEMO_MAX_N:
+        table = np.zeros(pi.size * n * n, dtype=np.uint8)  # lazily filled memo
     return CostModel(
         start_enu_m=start,
         goal_enu_m=goal,

@@ -10,13 +10,19 @@ Improved GA, one generation (Fig. 6):
 1. fitness ``f = k - cost`` (eq. (10)), cost the composite cost of :mod:`core.assign_cost`;
 2. the top ``elite_fraction`` (5 %) are kept as they are; the rest are drawn by roulette with
    ``P_i = f_i / sum f`` (eq. (11));
-3. duplicates are removed by Rabin–Karp hashing (eqs. (12)–(13)) and replaced by random
-   permutations (§2.3);
-4. non-elite individuals are paired and crossed with two-point PMX (§2.4) with the adaptive
-   probability of eq. (14), then mutated by reversal with the adaptive probability of eq. (15).
+3. non-elite individuals are paired and crossed with two-point PMX (§2.4) with the adaptive
+   probability of eq. (14), then mutated by reversal with the adaptive probability of eq. (15);
+4. duplicates are removed by Rabin–Karp hashing (eqs. (12)–(13)) and replaced by random
+   permutations (§2.3), so the population never holds two equal chromosomes. By default this
+   runs on the new generation (``dedup_stage="offspring"``); ``"selection"`` runs it between
+   steps 2 and 3 instead (see :class:`GaConfig`).
 
 The ordinary GA uses the same selection, PMX and reversal, but fixed ``P_c``/``P_m``, no
 de-duplication, and a fitness without the crossing term.
+
+Beyond the paper (both on by default in :func:`core.assign.assign`, both can be turned off):
+the initial population holds the Hungarian, CAPT and bottleneck answers, and a pairwise-swap
+local search (:func:`swap_descent`) polishes those seeds, every new best and the final answer.
 """
 
 from __future__ import annotations
@@ -33,6 +39,12 @@ from core.errors import ConfigError
 #: Default modulus of eq. (13): the Mersenne prime 2^31 - 1 ("mapped to the int range"). Powers
 #: are kept below it, so ``value * power`` sums fit in int64 for n up to ~10^6.
 DEFAULT_HASH_PRIME = 2_147_483_647
+
+#: Stages at which the hash de-duplication can run (see GaConfig.dedup_stage).
+DEDUP_STAGES = ("offspring", "selection")
+
+#: Default k of eq. (10): this multiple of the lowest cost in the initial population.
+K_FACTOR = 1.5
 
 
 @dataclass(frozen=True)
@@ -59,20 +71,34 @@ class GaConfig:
     speed_mps : float
         Constant flight speed used for t_max, eq. (3) [m/s].
     fitness_k : float or None
-        The bounding constant k of eq. (10). None: ``2 x`` the lowest cost in the initial
-        population, fixed for the run; individuals costlier than k get a tiny fitness.
+        The bounding constant k of eq. (10). None: ``K_FACTOR`` (1.5) times the lowest cost in
+        the initial population, fixed for the run; individuals costlier than k get a tiny
+        fitness (roulette needs f > 0).
     seed_with_baselines : bool
         Put the Hungarian, CAPT and bottleneck answers into the initial population (beyond the
         paper), so the result is never worse than any of them. Default on.
-    stall_generations : int
+    stall_generations : int or None
         Stop early when the best cost has not improved for this many generations (0: never).
+        None (default): 100 for 15 < n <= 50, else 50. Measured on ``gcs bench assign``: below
+        n = 16 the search converges well within 50; at n = 20 a longer window still finds
+        improvements; from n = 50 on no run improved after its seeds, so a long window only
+        costs time.
     local_search : bool
-        Beyond the paper: polish the final best with pairwise-swap (2-opt) descent on the
-        composite cost. Default off.
+        Beyond the paper: pairwise-swap (2-opt) descent on the composite cost, applied to the
+        baseline seeds (added to the initial population) and to the final best. Default on;
+        off gives the paper's GA alone.
     hash_prime : int
         The modulus P of eq. (13) (a prime; small values force collisions in tests).
     ga_pc, ga_pm : float
         Fixed crossover/mutation probability of the ordinary GA baseline.
+    dedup_stage : {"offspring", "selection"}
+        Where the hash de-duplication of §2.3 runs. "offspring" (default): on each new
+        generation after selection, crossover and mutation, so the population is "propagated
+        without duplicates" (abstract) and the copies that roulette made and variation left
+        unchanged are replaced by random permutations. "selection": right after the roulette
+        draw, before variation (the most literal reading of §2.3); this removes every repeated
+        draw, so near-copies of good individuals never form and the GA degrades to little more
+        than random search (measured: worse than the ordinary GA from n = 13 on).
     """
 
     population: int = 60
@@ -89,11 +115,12 @@ class GaConfig:
     speed_mps: float = 5.0
     fitness_k: float | None = None
     seed_with_baselines: bool = True
-    stall_generations: int = 60
-    local_search: bool = False
+    stall_generations: int | None = None
+    local_search: bool = True
     hash_prime: int = DEFAULT_HASH_PRIME
     ga_pc: float = 0.8
     ga_pm: float = 0.1
+    dedup_stage: str = "offspring"
 
     def __post_init__(self) -> None:
         def bad(msg: str) -> None:
@@ -125,10 +152,20 @@ class GaConfig:
             bad(f"speed_mps must be > 0 m/s, got {self.speed_mps!r}")
         if self.fitness_k is not None and not (math.isfinite(self.fitness_k) and self.fitness_k > 0):
             bad(f"fitness_k must be > 0 or None, got {self.fitness_k!r}")
-        if not isinstance(self.stall_generations, int) or self.stall_generations < 0:
-            bad(f"stall_generations must be an integer >= 0, got {self.stall_generations!r}")
+        if self.stall_generations is not None and (
+            not isinstance(self.stall_generations, int) or self.stall_generations < 0
+        ):
+            bad(f"stall_generations must be None or an integer >= 0, got {self.stall_generations!r}")
+        if self.dedup_stage not in DEDUP_STAGES:
+            bad(f"dedup_stage must be one of {', '.join(DEDUP_STAGES)}, got {self.dedup_stage!r}")
         if not isinstance(self.hash_prime, int) or self.hash_prime < 2:
             bad(f"hash_prime must be an integer >= 2, got {self.hash_prime!r}")
+
+    def stall_limit(self, n: int) -> int:
+        """The early-stop window for an instance of ``n`` vehicles."""
+        if self.stall_generations is not None:
+            return self.stall_generations
+        return 100 if 15 < n <= 50 else 50
 
     @property
     def n_elite(self) -> int:
@@ -171,25 +208,23 @@ def rabin_karp_hash(pop: np.ndarray, prime: int = DEFAULT_HASH_PRIME) -> np.ndar
 def duplicate_mask(pop: np.ndarray, hashes: np.ndarray) -> np.ndarray:
     """True for every row that repeats an earlier row (the first occurrence is kept).
 
-    Rows are grouped by hash; within a group the actual arrays are compared, so a hash
-    collision between two *different* chromosomes never removes either of them.
+    Rows are sorted by hash, then by content, then by index, so equal rows sit next to each
+    other; a row is a duplicate only if its hash *and its actual array* equal its predecessor's.
+    A hash collision between two different chromosomes therefore never removes either.
     """
+    pop = np.atleast_2d(pop)
+    m = pop.shape[0]
+    if m < 2:
+        return np.zeros(m, dtype=bool)
     hashes = np.asarray(hashes)
-    dup = np.zeros(pop.shape[0], dtype=bool)
-    order = np.argsort(hashes, kind="stable")  # stable: earlier rows first within a group
+    # lexsort: last key is primary -> hash, then the genes, then the row index.
+    keys = (np.arange(m),) + tuple(pop[:, c] for c in range(pop.shape[1] - 1, -1, -1)) + (hashes,)
+    order = np.lexsort(keys)
+    sp = pop[order]
     sh = hashes[order]
-    starts = np.flatnonzero(np.r_[True, sh[1:] != sh[:-1]])
-    ends = np.r_[starts[1:], sh.size]
-    for s, e in zip(starts, ends):
-        if e - s < 2:
-            continue
-        kept: list[np.ndarray] = []
-        for r in order[s:e]:
-            row = pop[r]
-            if any(np.array_equal(row, k) for k in kept):
-                dup[r] = True
-            else:
-                kept.append(row)
+    same = (sh[1:] == sh[:-1]) & np.all(sp[1:] == sp[:-1], axis=1)
+    dup = np.zeros(m, dtype=bool)
+    dup[order[1:][same]] = True
     return dup
 
 
@@ -215,17 +250,21 @@ def pmx_crossover(
     pos = np.arange(n)
     seg = (pos[None, :] >= cut_lo[:, None]) & (pos[None, :] < cut_hi[:, None])
     child = np.where(seg, p2, p1)
-    rows = np.repeat(np.arange(m), n).reshape(m, n)
-    # in_seg[k, v]: value v was inserted from p2's segment; match[k, v] = p1 value it displaced.
-    in_seg = np.zeros((m, n), dtype=bool)
-    in_seg[rows[seg], p2[seg]] = True
-    match = np.arange(n)[None, :].repeat(m, axis=0)
-    match[rows[seg], p2[seg]] = p1[seg]
+    # Flat "hash table" per row, key k*n + v: in_seg marks values v inserted from p2's segment,
+    # match[k*n + v] is the p1 value that v displaced (the PMX mapping).
+    base = (np.arange(m) * n)[:, None]
+    seg_keys = (base + p2)[seg]
+    in_seg = np.zeros(m * n, dtype=bool)
+    in_seg[seg_keys] = True
+    match = np.zeros(m * n, dtype=p1.dtype)
+    match[seg_keys] = p1[seg]
+    outside = ~seg
     for _ in range(n):
-        bad = ~seg & in_seg[rows, child]
+        keys = base + child
+        bad = outside & in_seg[keys]
         if not bad.any():
             break
-        child[bad] = match[rows[bad], child[bad]]
+        child[bad] = match[keys[bad]]
     return child
 
 
@@ -272,7 +311,10 @@ def roulette_select(rng: np.random.Generator, fitness: np.ndarray, count: int) -
         return np.empty(0, dtype=np.int64)
     if not np.isfinite(total) or total <= 0.0:
         return rng.integers(0, fit.size, size=count)
-    return rng.choice(fit.size, size=count, p=fit / total)
+    # Inverse-CDF sampling of the wheel (same law as rng.choice with p, less overhead).
+    cdf = np.cumsum(fit)
+    idx = np.searchsorted(cdf, rng.random(count) * cdf[-1], side="right")
+    return np.minimum(idx, fit.size - 1)
 
 
 def two_cuts(rng: np.random.Generator, m: int, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -305,10 +347,12 @@ def run_ga(
     *,
     improved: bool = True,
     seeds: list[np.ndarray] | None = None,
+    polish: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> GaRun:
     """Run the improved (``improved=True``) or the ordinary GA on ``model``.
 
     ``seeds`` are permutations put into the initial population (the rest are random).
+    ``polish``, if given, maps every new best individual to an improved one (local search).
     The ordinary GA's fitness leaves out the crossing term; its reported cost is then the full
     composite cost, computed by the caller.
     """
@@ -316,8 +360,13 @@ def run_ga(
     size = config.population
     with_cross = improved
 
+    cap: list[float | None] = [None]
+
     def cost_of(pop: np.ndarray) -> np.ndarray:
-        return model.evaluate(pop, with_crossings=with_cross)[3]
+        # Fitness k - cost is at its floor once cost >= k, so counting crossings stops there:
+        # rows whose distance+time terms reach k skip the O(n^2) count, others stop early.
+        # Selection, elites and the best are unchanged by this (their costs are below k).
+        return model.evaluate(pop, with_crossings=with_cross, cap=cap[0])[3]
 
     if n <= 1:
         ident = np.arange(n, dtype=np.int64)
@@ -328,10 +377,13 @@ def run_ga(
         uniq = [np.asarray(s, dtype=np.int64) for s in seeds][:size]
         pop[: len(uniq)] = np.stack(uniq)
     cost = cost_of(pop)
-    k = config.fitness_k if config.fitness_k is not None else 2.0 * float(cost.min())
+    k = config.fitness_k if config.fitness_k is not None else K_FACTOR * float(cost.min())
     tiny = 1e-9 * k
+    if k > float(cost.min()):
+        cap[0] = k
     n_elite = config.n_elite
     n_rest = size - n_elite
+    stall_limit = config.stall_limit(n)
 
     best_i = int(np.argmin(cost))
     best, best_cost = pop[best_i].copy(), float(cost[best_i])
@@ -346,7 +398,7 @@ def run_ga(
         idx = np.concatenate([elite_idx, sel_idx])
         sel = pop[idx]
         sel_cost = cost[idx]
-        if improved:
+        if improved and config.dedup_stage == "selection":
             # Hash de-duplication (eqs. (12)-(13)); replacements are fresh random permutations.
             dup = duplicate_mask(sel, rabin_karp_hash(sel, config.hash_prime))
             nd = int(dup.sum())
@@ -373,10 +425,16 @@ def run_ga(
                 pc = np.full(n_pairs, config.ga_pc)
             do = rng.random(n_pairs) < pc
             if do.any():
-                pa, pb = rest[a[do]], rest[b[do]]
-                lo, hi = two_cuts(rng, int(do.sum()), n)
-                rest[a[do]] = pmx_crossover(pa, pb, lo, hi)
-                rest[b[do]] = pmx_crossover(pb, pa, lo, hi)
+                ia, ib = a[do], b[do]
+                pa, pb = rest[ia], rest[ib]
+                lo, hi = two_cuts(rng, ia.size, n)
+                # Both children of every pair in one vectorised call (same cut points).
+                kids = pmx_crossover(
+                    np.concatenate([pa, pb]), np.concatenate([pb, pa]),
+                    np.concatenate([lo, lo]), np.concatenate([hi, hi]),
+                )
+                rest[ia] = kids[: ia.size]
+                rest[ib] = kids[ia.size :]
         # Reversal mutation, eq. (15) with f the individual's fitness before crossover.
         if improved:
             pm = adaptive_probability(rest_fit, f_max, f_avg, config.pm1, config.pm2)
@@ -388,43 +446,96 @@ def run_ga(
             rest[mut] = reversal_mutation(rest[mut], lo, hi)
 
         pop = np.concatenate([elites, rest])
-        cost = np.concatenate([sel_cost[:n_elite], cost_of(rest)])
+        if improved and config.dedup_stage == "offspring":
+            dup = duplicate_mask(pop, rabin_karp_hash(pop, config.hash_prime))
+            nd = int(dup.sum())
+            if nd:
+                pop[dup] = random_population(rng, nd, n)
+        cost = np.concatenate([sel_cost[:n_elite], cost_of(pop[n_elite:])])
         i = int(np.argmin(cost))
         if cost[i] < best_cost - 1e-12:
             best, best_cost = pop[i].copy(), float(cost[i])
+            if polish is not None:
+                # Memetic step (beyond the paper): the polished best replaces it in place, so it
+                # becomes next generation's elite.
+                best = polish(best)
+                best_cost = float(cost_of(best[None, :])[0])
+                pop[i], cost[i] = best, best_cost
             stall = 0
         else:
             stall += 1
         history.append(best_cost)
-        if config.stall_generations and stall >= config.stall_generations:
+        if stall_limit and stall >= stall_limit:
             break
     return GaRun(best, best_cost, gen, tuple(history))
 
 
-def swap_descent(
-    model: CostModel, perm: np.ndarray, cost_fn: Callable[[np.ndarray], np.ndarray] | None = None,
-    max_rounds: int = 50,
-) -> np.ndarray:
-    """Beyond the paper: pairwise-swap (2-opt) descent on the composite cost.
+def swap_descent(model: CostModel, perm: np.ndarray, max_rounds: int | None = None) -> np.ndarray:
+    """Beyond the paper: best-improvement pairwise-swap (2-opt) descent on the composite cost.
 
-    Each round evaluates every swap of two vehicles' targets at once (vectorised) and applies
-    the best improving one; stops at a local optimum or after ``max_rounds``.
+    Every round scores *all* n(n-1)/2 swaps of two vehicles' targets at once from incremental
+    terms, applies the best improving one, and stops at a swap-local optimum (or after
+    ``max_rounds``, default 4n). With ``S[i, b]`` = crossings of segment (i -> b) with the other
+    vehicles' current segments, swapping i and j changes the crossing count by
+    ``-S[i,pi_i] - S[j,pi_j] + X(i,pi_i; j,pi_j) + S[i,pi_j] - X(i,pi_j; j,pi_j)
+    + S[j,pi_i] - X(j,pi_i; i,pi_i) + X(i,pi_j; j,pi_i)``; S is updated in O(n^2) per swap.
     """
-    cost_fn = cost_fn or model.cost
     n = model.n
     perm = np.asarray(perm, dtype=np.int64).copy()
     if n < 2:
         return perm
+    max_rounds = 4 * n if max_rounds is None else max_rounds
+    w = model.weights
+    dist = model.dist_m
     si, sj = np.triu_indices(n, k=1)
-    cur = float(cost_fn(perm[None, :])[0])
+    veh = np.arange(n)
+    use_cross = w.a3 != 0.0
+
+    def s_matrix(p: np.ndarray) -> np.ndarray:
+        # S[i, b] = sum_k X(i, b; k, p_k), k != i (X is False for k == i).
+        out = np.zeros((n, n), dtype=np.int64)
+        for k in range(n):
+            out += model.cross_with(k, int(p[k]))
+        return out
+
+    S = s_matrix(perm) if use_cross else np.zeros((n, n), dtype=np.int64)
+
+    x = model.pair_cross
     for _ in range(max_rounds):
-        cand = np.repeat(perm[None, :], si.size, axis=0)
-        rows = np.arange(si.size)
-        cand[rows, si] = perm[sj]
-        cand[rows, sj] = perm[si]
-        c = cost_fn(cand)
-        b = int(np.argmin(c))
-        if c[b] >= cur - 1e-12:
+        d = dist[veh, perm]
+        pi_i, pi_j = perm[si], perm[sj]
+        d_i_new = dist[si, pi_j]
+        d_j_new = dist[sj, pi_i]
+        delta_d = d_i_new + d_j_new - d[si] - d[sj]
+        # t_max after the swap: the new pair, or the largest of the others (top-3 suffice).
+        top = np.argsort(d)[::-1][:3]
+        rest = np.full(si.shape, 0.0)
+        found = np.zeros(si.shape, dtype=bool)
+        for t in top:
+            take = ~found & (si != t) & (sj != t)
+            rest = np.where(take, d[t], rest)
+            found |= take
+        t_new = np.maximum(np.maximum(d_i_new, d_j_new), rest) / model.speed_mps
+        t_cur = d.max() / model.speed_mps
+        delta = w.a1 * delta_d / model.norm_d_m + w.a2 * (t_new - t_cur) / model.norm_t_s
+        if use_cross:
+            dm = (
+                -S[si, pi_i] - S[sj, pi_j] + x(si, pi_i, sj, pi_j)
+                + S[si, pi_j] - x(si, pi_j, sj, pi_j)
+                + S[sj, pi_i] - x(sj, pi_i, si, pi_i)
+                + x(si, pi_j, sj, pi_i)
+            )
+            delta = delta + w.a3 * dm / n
+        b = int(np.argmin(delta))
+        if not delta[b] < -1e-12:
             break
-        perm, cur = cand[b], float(c[b])
+        i, j = int(si[b]), int(sj[b])
+        old_i, old_j = perm[i], perm[j]
+        perm[i], perm[j] = old_j, old_i
+        if use_cross:
+            cw = model.cross_with
+            S += (
+                cw(i, int(perm[i])).astype(np.int64) - cw(i, int(old_i))
+                + cw(j, int(perm[j])) - cw(j, int(old_j))
+            )
     return perm

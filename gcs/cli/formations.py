@@ -37,11 +37,11 @@ def formations_show(
     json_out: bool = typer.Option(False, "--json", help='Print {"name", "points_enu_m"} as JSON.'),
     plot: Optional[Path] = typer.Option(None, "--plot", help="Draw the formation to this PNG file."),
     k_tight: float = typer.Option(10.0, "--k-tight", help="Compactness factor of paper-N / paper-A (Table 1)."),
-    spacing_m: Optional[float] = typer.Option(None, "--spacing", help="Neighbour spacing of generated formations [m]."),
-    altitude_m: Optional[float] = typer.Option(None, "--altitude", help="Altitude of generated formations [m]."),
+    spacing_m: Optional[float] = typer.Option(None, "--spacing", help="Neighbour spacing of generated formations (m)."),
+    altitude_m: Optional[float] = typer.Option(None, "--altitude", help="Altitude of generated formations (m)."),
     plane: str = typer.Option("horizontal", "--plane", help="Plane of generated letters: horizontal or vertical."),
-    origin: str = typer.Option("0,0,0", "--origin", help="Offset of generated formations, X,Y,Z [m, ENU]."),
-    min_spacing_m: float = typer.Option(DEFAULT_MIN_SPACING_M, "--min-spacing", help="Reject slots closer than this [m]."),
+    origin: str = typer.Option("0,0,0", "--origin", help="Offset of generated formations, X,Y,Z (m, ENU)."),
+    min_spacing_m: float = typer.Option(DEFAULT_MIN_SPACING_M, "--min-spacing", help="Reject slots closer than this (m)."),
 ) -> None:
     """Print a formation's coordinates (ENU metres), or plot it."""
     formation = resolve_formation(
