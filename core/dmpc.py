@@ -1,0 +1,898 @@
+"""Distributed MPC trajectory planner, one QP per vehicle per step (paper §3).
+
+Each :class:`DmpcPlanner` owns one vehicle's state only (its last plan and last applied input),
+so a step can run in any process. A step, every ``h_s`` seconds:
+
+1. resample the neighbours' latest predictions onto this vehicle's time grid
+   ``t_s + (k+1)·h_s, k = 0..K-1`` using each prediction's ``t0_s`` (linear interpolation; before
+   the first / after the last sample: constant-velocity extension); a prediction older than
+   ``stale_after_s`` is held still at its last extrapolated position (reported as stale);
+2. compare them with the vehicle's own previous prediction (same grid) in the ellipsoid n-norm
+   ``ϑ = ||M⁻¹(d_i − d_j)||_n``, M = diag(1, 1, c), eq. (34); neighbour j conflicts when
+   ``ϑ < r_min + collision_margin + detect_margin`` at some horizon step, eq. (36);
+3. for each conflicting neighbour add one relaxed linear constraint at one horizon step: the
+   first-order Taylor expansion of ϑ about the own previous prediction, eqs. (37)–(45), written in
+   its homogeneous form ``g·(d_i[k] − d_j[k]) ≥ r_plan + ε_ij`` (for any n-norm
+   ``∇f(w)·w = f(w)``, so this equals ``ϑ + g·(d − d̄)``; f is convex, so it is conservative);
+   ``ε_ij ≤ 0`` is penalised ``τ ε² − ς ε``, eqs. (48)–(50). Which step (``conflict_steps``):
+
+   * ``"first"`` — the paper: the first horizon step k_C with a predicted conflict, all
+     conflicting neighbours at k_C only;
+   * ``"urgent"`` (default) — each conflicting neighbour at one step: the first step where the
+     predictions are closer than r_plan (a real predicted violation), else — only inside the
+     detection margin — the step of predicted closest approach (a pre-emptive, usually inactive
+     row that stops this step's plan from jumping into the neighbour);
+   * ``"closest"`` — each conflicting neighbour at its predicted closest approach;
+   * ``"each"`` (each neighbour at its own first step), ``"first+closest"``, ``"all"`` (every
+     conflicting step; slowest) for comparison.
+
+   Measured on the random 100-vehicle transitions of ``gcs bench dmpc`` (20 seeds): "first"
+   puts the row where ϑ just crosses the detection radius, where it is already satisfied, and the
+   real conflict a few steps later is only constrained once it is too late at 2.5 m/s²
+   (collisions); "closest" failed 3/20 when a neighbour had two conflict episodes in one horizon
+   (the early one went unconstrained); "urgent" passed 20/20. The paper's scenarios pass with
+   any of them.
+
+   The detection margin (1 m) is wide on purpose: a neighbour just outside r_plan whose plan
+   changes this step (pushed by a third vehicle) must already be constrained, else both plans
+   can jump into each other in one step. When more neighbours conflict than there are
+   ``max_neighbour_slots``, the closest ones get the slots;
+4. solve the QP in ``Y = [U; E]`` with PIQP: tracking of the goal over the last κ steps, effort R,
+   input change S against the last applied input, eqs. (28)–(33); acceleration bounds (variable
+   box) and position box, eq. (46)–(47); velocity bounds (beyond the paper, see below).
+
+Separation is measured in the scaled (ellipsoid) metric: ``||M⁻¹ Δ||_n`` with M = diag(1, 1, c),
+so ``r_min_m`` is the horizontal clearance and ``c·r_min_m`` the vertical one (paper eq. (35)).
+The planner plans to ``r_plan = r_min_m + collision_margin_m``: the QP only sees the sample
+instants, the margin covers the chord between them (the offline simulator checks the continuous
+trajectory at 0.01 s against ``r_min_m`` itself).
+
+Velocity bounds (linear): horizontally an inscribed regular polygon with ``vel_polygon_sides``
+faces (default 8), so the speed never exceeds ``vel_max_xy_mps`` (at a face centre it is
+``cos(π/P)`` of it, 92 % for P = 8); vertically ``−vel_max_down_mps ≤ v_z ≤ vel_max_up_mps``.
+When the measured velocity is already beyond a bound (live vehicles overshoot), that bound is
+relaxed for the first steps by what the acceleration limit can remove, so the QP stays feasible.
+
+Symmetry breaker (right-hand rule): the constraint normal is rotated about the up axis by
+``right_hand_rad`` (default 0.3 rad, counter-clockwise in the direction *from the neighbour to
+this vehicle*), which makes each of two head-on vehicles veer to its own right; four vehicles
+meeting in the middle turn it into a roundabout. For the 2-norm the rotated constraint is still a
+tangent half-space of the scaled ball, so it stays conservative. Set 0 to disable: symmetric
+encounters are then broken only by solver round-off (a head-on pair still passed in our runs,
+but later and by chance, not by design).
+
+PIQP with fixed dimensions (``qp_mode="update"``, default): the dense solver is set up once per
+layout and re-used through ``update()`` (PIQP has no warm start; ``update`` only needs the
+dimensions fixed). Three layouts per set of boxed axes: without collision rows (most steps:
+measured ~0.3 ms, 11 iterations), with 3 and with ``max_neighbour_slots`` rows and slacks (the
+smallest that fits this step's conflicts), the unused ones inert
+(``0·U − ε ≥ −1000``; finite, because a row infinite on both sides makes PIQP print a warning on
+every update; a zero-cost slack instead of the linear ς term costs 5 more iterations).
+Carrying the slots when nothing conflicts was measured 2× slower (16 vs 11 iterations), which is
+why the no-slot layout exists. Position-box rows are only included for axes the vehicle can reach
+within the horizon (45 extra rows doubled the solve time). ``gcs bench dmpc`` measures
+dense/sparse × update/rebuild (quiet machine, 4764 vehicle steps, build + solve): dense update
+p50 0.64 / p99 1.37 ms, dense rebuild 0.64 / 1.11 ms (a tie: setup() is cheap at this size and
+an exact-size QP needs one iteration fewer), sparse update 0.87 / 1.35, sparse rebuild
+0.98 / 1.44. Dense update is the default: no per-step allocation, same median.
+A failed or infeasible solve never raises: the step falls back to the previous plan shifted by
+one step (or a braking plan when there is none) and says so in ``MpcStep.status``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, fields
+from typing import Any, Sequence
+
+import numpy as np
+
+from core.dmpc_model import PredictionMatrices, build_prediction
+from core.errors import ConfigError
+
+#: Where the collision constraints go, see DmpcConfig.conflict_steps.
+CONFLICT_STEP_MODES = ("first", "each", "closest", "urgent", "first+closest", "all")
+_INF = 1e30  # PIQP treats |bound| >= 1e30 as infinite
+#: lower bound of an unused collision slot row (0·U − ε ≥ −1000: never binds). Finite on purpose:
+#: a row infinite on both sides makes PIQP print a warning on every update.
+_UNUSED_SLOT_LO = -1e3
+#: a third layout with this many collision slots serves the common case of a few conflicts
+_SMALL_SLOTS = 3
+
+
+@dataclass(frozen=True)
+class DmpcConfig:
+    """Configuration of one vehicle's DMPC planner (defaults suit full-size SITL copters).
+
+    Units in the names: [s], [m], [m/s], [m/s²]; frame ENU (x east, y north, z up).
+    """
+
+    h_s: float = 0.2  #: discretisation step s of eq. (24) [s]
+    horizon_k: int = 15  #: prediction horizon K [steps]
+    kappa: int = 3  #: goal tracked over the last κ steps of the horizon, eq. (28)
+    q_weight: float = 10.0  #: Q = q·I₃, tracking weight of eq. (29)
+    r_weight: float = 0.05  #: R = r·I₃, input effort weight of eq. (30)
+    s_weight: float = 0.5  #: S = s·I₃, input change weight of eq. (32)
+    track_clip_m: float = 40.0  #: the tracked goal is clipped to this distance from the vehicle [m]
+    r_min_m: float = 1.5  #: minimum separation l_min in the scaled metric, eq. (34) [m]
+    collision_margin_m: float = 0.35  #: r_plan = r_min + margin, covers between-sample chords [m]
+    detect_margin_m: float = 1.0  #: conflict when ϑ < r_plan + this, eq. (36) [m]
+    norm_n: int = 2  #: the n of the n-norm of eq. (34)
+    scale_z_c: float = 2.0  #: c of M = diag(1, 1, c), eq. (35)
+    slack_quad_tau: float = 1e5  #: τ of H_ε, eq. (50)
+    slack_lin_sigma: float = 1e4  #: ς of f_ε, eq. (50)
+    accel_max_mps2: float = 2.5  #: |a| per axis, eq. (46) [m/s²]
+    vel_max_xy_mps: float = 5.0  #: horizontal speed bound [m/s]
+    vel_max_up_mps: float = 2.5  #: climb rate bound [m/s]
+    vel_max_down_mps: float = 1.5  #: descent rate bound [m/s]
+    vel_polygon_sides: int = 8  #: faces of the inscribed horizontal-velocity polygon (even)
+    workspace_min_enu_m: tuple[float, float, float] = (-5000.0, -5000.0, 0.0)  #: eq. (46) [m]
+    workspace_max_enu_m: tuple[float, float, float] = (5000.0, 5000.0, 1000.0)  #: eq. (46) [m]
+    max_neighbour_slots: int = 10  #: fixed number of collision rows (closest conflicts kept)
+    stale_after_s: float = 1.0  #: a neighbour prediction older than this is held still [s]
+    right_hand_rad: float = 0.3  #: symmetry breaker: rotation of the constraint normal [rad]
+    #: "first": all constraints at the first conflict step k_C (paper eqs. (36)–(37));
+    #: "urgent" (default): each conflicting neighbour at its first real violation, else at its
+    #: predicted closest approach (see the module docstring); "closest", "each",
+    #: "first+closest", "all": variants for comparison
+    conflict_steps: str = "urgent"
+    solver: str = "dense"  #: PIQP backend: "dense" or "sparse"
+    qp_mode: str = "update"  #: "update" (fixed slots, setup once) or "rebuild" (setup each step)
+    max_iter: int = 60  #: PIQP iteration limit
+
+    def __post_init__(self) -> None:
+        def need(cond: bool, msg: str) -> None:
+            if not cond:
+                raise ConfigError(f"DmpcConfig: {msg}")
+
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, float):
+                need(math.isfinite(v), f"{f.name} must be finite, got {v}")
+        need(self.h_s > 0, f"h_s must be > 0 s, got {self.h_s}")
+        need(self.horizon_k >= 2, f"horizon_k must be >= 2, got {self.horizon_k}")
+        need(1 <= self.kappa <= self.horizon_k, f"kappa must be in 1..horizon_k, got {self.kappa}")
+        need(self.q_weight > 0, "q_weight must be > 0")
+        need(self.r_weight > 0, "r_weight must be > 0")
+        need(self.s_weight >= 0, "s_weight must be >= 0")
+        need(self.track_clip_m > 0, "track_clip_m must be > 0 m")
+        need(self.r_min_m > 0, f"r_min_m must be > 0 m, got {self.r_min_m}")
+        need(self.collision_margin_m >= 0, "collision_margin_m must be >= 0 m")
+        need(self.detect_margin_m >= 0, "detect_margin_m must be >= 0 m")
+        need(self.norm_n >= 1, "norm_n must be >= 1")
+        need(self.scale_z_c > 0, "scale_z_c must be > 0")
+        need(self.slack_quad_tau > 0 and self.slack_lin_sigma >= 0, "slack weights must be positive")
+        need(self.accel_max_mps2 > 0, "accel_max_mps2 must be > 0")
+        need(self.vel_max_xy_mps > 0, "vel_max_xy_mps must be > 0")
+        need(self.vel_max_up_mps > 0 and self.vel_max_down_mps > 0, "vertical speed bounds must be > 0")
+        need(
+            self.vel_polygon_sides >= 4 and self.vel_polygon_sides % 2 == 0,
+            "vel_polygon_sides must be an even number >= 4",
+        )
+        need(len(self.workspace_min_enu_m) == 3 and len(self.workspace_max_enu_m) == 3, "workspace bounds are 3-vectors")
+        need(
+            all(lo < hi for lo, hi in zip(self.workspace_min_enu_m, self.workspace_max_enu_m)),
+            "workspace_min_enu_m must be below workspace_max_enu_m on every axis",
+        )
+        need(self.max_neighbour_slots >= 1, "max_neighbour_slots must be >= 1")
+        need(self.stale_after_s > 0, "stale_after_s must be > 0 s")
+        need(abs(self.right_hand_rad) < math.pi / 2, "right_hand_rad must be within ±π/2")
+        need(self.solver in ("dense", "sparse"), f"solver must be 'dense' or 'sparse', got {self.solver!r}")
+        need(self.qp_mode in ("update", "rebuild"), f"qp_mode must be 'update' or 'rebuild', got {self.qp_mode!r}")
+        need(self.max_iter >= 5, "max_iter must be >= 5")
+        need(
+            self.conflict_steps in CONFLICT_STEP_MODES,
+            f"conflict_steps must be one of {', '.join(CONFLICT_STEP_MODES)}, got {self.conflict_steps!r}",
+        )
+
+    @property
+    def r_plan_m(self) -> float:
+        """Separation the QP plans to: r_min + collision margin [m, scaled metric]."""
+        return self.r_min_m + self.collision_margin_m
+
+    @property
+    def scale_m(self) -> np.ndarray:
+        """Diagonal of M, eq. (35)."""
+        return np.array([1.0, 1.0, self.scale_z_c])
+
+    @property
+    def horizon_s(self) -> float:
+        """Horizon length K·h [s]."""
+        return self.horizon_k * self.h_s
+
+    def neighbour_range_m(self) -> float:
+        """Distance beyond which another vehicle cannot conflict within one horizon [m]
+        (two vehicles closing at full speed plus the planning radius, z scaled by c)."""
+        v = max(self.vel_max_xy_mps, self.vel_max_up_mps, self.vel_max_down_mps)
+        return 2.0 * v * self.horizon_s + self.r_plan_m + self.detect_margin_m
+
+
+@dataclass(frozen=True)
+class NeighbourPrediction:
+    """Another vehicle's predicted trajectory.
+
+    ``pos_enu_m[k]`` [m; ENU] is the position at ``t0_s + k·h_s`` (k = 0..K-1) [s], ``h_s`` that of
+    the sender's planner (the receiver's is assumed when None); ``vel_enu_mps`` optional.
+    """
+
+    vehicle_id: int
+    t0_s: float
+    pos_enu_m: np.ndarray
+    vel_enu_mps: np.ndarray | None = None
+    h_s: float | None = None
+
+    def __post_init__(self) -> None:
+        pos = np.asarray(self.pos_enu_m, dtype=float)
+        if pos.ndim != 2 or pos.shape[1] != 3 or pos.shape[0] < 1:
+            raise ConfigError(f"NeighbourPrediction {self.vehicle_id}: pos_enu_m must be (K, 3), got {pos.shape}")
+        object.__setattr__(self, "pos_enu_m", pos)
+        if self.vel_enu_mps is not None:
+            vel = np.asarray(self.vel_enu_mps, dtype=float)
+            if vel.shape != pos.shape:
+                raise ConfigError(f"NeighbourPrediction {self.vehicle_id}: vel_enu_mps shape {vel.shape} != {pos.shape}")
+            object.__setattr__(self, "vel_enu_mps", vel)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict (lists of floats)."""
+        return {
+            "vehicle_id": int(self.vehicle_id),
+            "t0_s": float(self.t0_s),
+            "h_s": None if self.h_s is None else float(self.h_s),
+            "pos_enu_m": self.pos_enu_m.tolist(),
+            "vel_enu_mps": None if self.vel_enu_mps is None else self.vel_enu_mps.tolist(),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "NeighbourPrediction":
+        """Inverse of :meth:`to_dict`."""
+        vel = d.get("vel_enu_mps")
+        return cls(
+            vehicle_id=int(d["vehicle_id"]),
+            t0_s=float(d["t0_s"]),
+            pos_enu_m=np.asarray(d["pos_enu_m"], dtype=float),
+            vel_enu_mps=None if vel is None else np.asarray(vel, dtype=float),
+            h_s=None if d.get("h_s") is None else float(d["h_s"]),
+        )
+
+
+@dataclass(frozen=True)
+class MpcStep:
+    """Result of one planner step.
+
+    ``accel_enu_mps2[0]`` [m/s²; ENU] is the input to apply now (at ``t_s``); ``pred_pos_enu_m[k]``
+    / ``pred_vel_enu_mps[k]`` [m; m/s; ENU] are the predicted state at ``t0_s + k·h_s``,
+    ``t0_s = t_s + h_s`` [s]. ``status`` is "solved", "fallback-shift" or "fallback-brake".
+    Times in [ms]. ``active_constraints`` are the neighbour ids constrained at ``conflict_step``
+    (0-based horizon index, -1 when none), ``slack`` their ε_ij [m] (≤ 0).
+    """
+
+    vehicle_id: int
+    status: str
+    t_s: float
+    t0_s: float
+    h_s: float
+    accel_enu_mps2: np.ndarray
+    pred_pos_enu_m: np.ndarray
+    pred_vel_enu_mps: np.ndarray
+    solve_ms: float
+    build_ms: float
+    iterations: int
+    active_constraints: tuple[int, ...] = ()
+    slack: tuple[float, ...] = ()
+    conflict_step: int = -1
+    constraint_steps: tuple[int, ...] = ()  #: horizon index of each active constraint
+    min_pred_sep_m: float = math.inf  #: smallest scaled distance to a neighbour's (resampled) prediction
+    stale_neighbours: tuple[int, ...] = ()
+    solver_status: str = ""
+    fallback_count: int = 0  #: fallbacks so far on this planner
+
+    @property
+    def solved(self) -> bool:
+        """True when the QP solved (no fallback)."""
+        return self.status == "solved"
+
+    @property
+    def total_ms(self) -> float:
+        """Build + solve time [ms]."""
+        return self.build_ms + self.solve_ms
+
+    def prediction(self) -> NeighbourPrediction:
+        """This step's plan as a prediction to share with the neighbours."""
+        return NeighbourPrediction(self.vehicle_id, self.t0_s, self.pred_pos_enu_m, self.pred_vel_enu_mps, self.h_s)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict (arrays as nested lists, inf as None)."""
+        out: dict[str, Any] = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, np.ndarray):
+                v = v.tolist()
+            elif isinstance(v, tuple):
+                v = list(v)
+            elif isinstance(v, float) and not math.isfinite(v):
+                v = None
+            out[f.name] = v
+        return out
+
+
+def resample_prediction(
+    pred: NeighbourPrediction, times_s: np.ndarray, h_default_s: float, stale_after_s: float, now_s: float
+) -> tuple[np.ndarray, bool]:
+    """Positions ``(len(times_s), 3)`` [m; ENU] of ``pred`` at ``times_s`` [s] (see
+    :func:`resample_batch`); returns the positions and whether the prediction was stale."""
+    vel = None if pred.vel_enu_mps is None else pred.vel_enu_mps[None]
+    out, stale = resample_batch(
+        pred.t0_s, pred.h_s or h_default_s, pred.pos_enu_m[None], vel, times_s, stale_after_s, now_s
+    )
+    return out[0], stale
+
+
+def resample_batch(
+    t0_s: float,
+    h_s: float,
+    pos_enu_m: np.ndarray,
+    vel_enu_mps: np.ndarray | None,
+    times_s: np.ndarray,
+    stale_after_s: float,
+    now_s: float,
+) -> tuple[np.ndarray, bool]:
+    """Resample J predictions sharing one time grid (``pos_enu_m`` (J, K, 3), sample k at
+    ``t0_s + k·h_s``) at ``times_s`` (T,) [s] → (J, T, 3) [m; ENU].
+
+    Linear interpolation between samples; before the first / after the last sample,
+    constant-velocity extension (the given velocity, else the finite difference). Predictions whose
+    last sample is older than ``now_s − stale_after_s`` are *stale*: held at the position
+    extrapolated to ``now_s − stale_after_s`` (extrapolating old data far ahead is worse than
+    assuming the vehicle stopped)."""
+    pos = pos_enu_m
+    n = pos.shape[1]
+    if vel_enu_mps is not None:
+        v_first, v_last = vel_enu_mps[:, 0], vel_enu_mps[:, -1]
+    elif n >= 2:
+        v_first = (pos[:, 1] - pos[:, 0]) / h_s
+        v_last = (pos[:, -1] - pos[:, -2]) / h_s
+    else:
+        v_first = v_last = np.zeros((pos.shape[0], 3))
+    t_end = t0_s + (n - 1) * h_s
+    stale = t_end < now_s - stale_after_s
+    tt = np.asarray(times_s, dtype=float)
+    if stale:
+        tt = np.full_like(tt, now_s - stale_after_s)
+    u = (tt - t0_s) / h_s
+    if len(u) and np.all(np.abs(u - np.round(u)) < 1e-9):
+        # fast path (the offline simulator, and any receiver on the sender's grid): whole-sample
+        # shift, no interpolation
+        idx = np.round(u).astype(int)
+        inside = (idx >= 0) & (idx <= n - 1)
+        out = np.empty((pos.shape[0], len(tt), 3))
+        if inside.all():
+            return pos[:, idx], bool(stale)
+        if inside.any():
+            out[:, inside] = pos[:, idx[inside]]
+        after = idx > n - 1
+        if after.any():
+            out[:, after] = pos[:, -1:] + ((idx[after] - (n - 1)) * h_s)[None, :, None] * v_last[:, None, :]
+        before = idx < 0
+        if before.any():
+            out[:, before] = pos[:, :1] + (idx[before] * h_s)[None, :, None] * v_first[:, None, :]
+        return out, bool(stale)
+    out = np.empty((pos.shape[0], len(tt), 3))
+    lo = u <= 0.0
+    hi = u >= n - 1
+    mid = ~(lo | hi)
+    if lo.any():
+        out[:, lo] = pos[:, :1] + (tt[lo] - t0_s)[None, :, None] * v_first[:, None, :]
+    if hi.any():
+        out[:, hi] = pos[:, -1:] + (tt[hi] - t_end)[None, :, None] * v_last[:, None, :]
+    if mid.any():
+        um = u[mid]
+        i0 = np.floor(um).astype(int)
+        fr = (um - i0)[None, :, None]
+        out[:, mid] = pos[:, i0] * (1.0 - fr) + pos[:, i0 + 1] * fr
+    return out, bool(stale)
+
+
+def scaled_norm(delta: np.ndarray, scale: np.ndarray, n: int) -> np.ndarray:
+    """``||M⁻¹ Δ||_n`` over the last axis (eq. 34) [m, scaled metric]."""
+    w = np.abs(delta / scale)
+    if n == 2:
+        return np.sqrt(np.sum(w * w, axis=-1))
+    return np.sum(w**n, axis=-1) ** (1.0 / n)
+
+
+def constraint_normal(rel_enu_m: np.ndarray, scale: np.ndarray, n: int, right_hand_rad: float) -> np.ndarray:
+    """Gradient g of ``f(d) = ||M⁻¹(d − d_j)||_n`` at ``d − d_j = rel_enu_m`` (eq. 38), its
+    horizontal part rotated counter-clockwise by ``right_hand_rad`` (symmetry breaker).
+
+    ``g·rel`` = f(rel) for the unrotated gradient (Euler, f is 1-homogeneous)."""
+    w = rel_enu_m / scale
+    f = float(scaled_norm(rel_enu_m, scale, n))
+    if f <= 1e-9:
+        raise ValueError("zero relative position")
+    g = (f ** (1 - n)) * np.sign(w) * np.abs(w) ** (n - 1) / scale
+    if right_hand_rad:
+        c, s = math.cos(right_hand_rad), math.sin(right_hand_rad)
+        gx, gy = g[0], g[1]
+        g = np.array([c * gx - s * gy, s * gx + c * gy, g[2]])
+    return g
+
+
+def constraint_normals(rel_enu_m: np.ndarray, scale: np.ndarray, n: int, right_hand_rad: float) -> np.ndarray:
+    """:func:`constraint_normal` for a stack of relative positions (C, 3) → (C, 3)."""
+    w = rel_enu_m / scale
+    f = scaled_norm(rel_enu_m, scale, n)[:, None]
+    if n == 2:
+        g = w / f / scale
+    else:
+        g = (f ** (1 - n)) * np.sign(w) * np.abs(w) ** (n - 1) / scale
+    if right_hand_rad:
+        c, s = math.cos(right_hand_rad), math.sin(right_hand_rad)
+        g = np.column_stack([c * g[:, 0] - s * g[:, 1], s * g[:, 0] + c * g[:, 1], g[:, 2]])
+    return g
+
+
+class DmpcPlanner:
+    """One vehicle's DMPC planner (holds only its own state).
+
+    Call :meth:`step` every ``config.h_s``; apply ``result.accel_enu_mps2[0]`` (or track
+    ``pred_pos_enu_m[0]``/``pred_vel_enu_mps[0]`` as setpoints) and share ``result.prediction()``.
+    """
+
+    def __init__(self, vehicle_id: int, config: DmpcConfig | None = None) -> None:
+        self.vehicle_id = int(vehicle_id)
+        self.config = config or DmpcConfig()
+        self._pm: PredictionMatrices = _cached_prediction(self.config.h_s, self.config.horizon_k)
+        self._qp = _QpTemplate.get(self.config)
+        self._solvers: dict[Any, Any] = {}  # one PIQP instance per layout (update mode)
+        self._last: MpcStep | None = None
+        self._u_last = np.zeros(3)
+        self.fallback_count = 0
+        self.steps = 0
+
+    @property
+    def last_step(self) -> MpcStep | None:
+        """The previous step's result (None before the first step)."""
+        return self._last
+
+    def reset(self) -> None:
+        """Forget the previous plan and input (e.g. after a vehicle was repositioned)."""
+        self._last = None
+        self._u_last = np.zeros(3)
+
+    def step(
+        self,
+        t_s: float,
+        pos_enu_m: Sequence[float] | np.ndarray,
+        vel_enu_mps: Sequence[float] | np.ndarray,
+        goal_enu_m: Sequence[float] | np.ndarray,
+        neighbours: Sequence[NeighbourPrediction] = (),
+    ) -> MpcStep:
+        """Plan from the measured state at time ``t_s`` [s] towards ``goal_enu_m`` [m; ENU].
+
+        Never raises on solver trouble (falls back); raises ConfigError on malformed input
+        (non-finite state or goal)."""
+        t_start = time.perf_counter()
+        cfg, pm, qp = self.config, self._pm, self._qp
+        kn = cfg.horizon_k
+        p0 = np.asarray(pos_enu_m, dtype=float).reshape(3)
+        v0 = np.asarray(vel_enu_mps, dtype=float).reshape(3)
+        goal = np.asarray(goal_enu_m, dtype=float).reshape(3)
+        if not (np.all(np.isfinite(p0)) and np.all(np.isfinite(v0)) and np.all(np.isfinite(goal))):
+            raise ConfigError(f"vehicle {self.vehicle_id}: non-finite state or goal")
+        x0 = np.concatenate([p0, v0])
+        times = t_s + cfg.h_s * np.arange(1, kn + 1)
+
+        # own previous prediction on this grid (eq. (34) uses d_i[k | k_t - 1])
+        prev = self._last
+        if prev is not None and abs(prev.t0_s - t_s) < 1e-9:  # stepped on time: shift by one
+            own_prev = np.empty((kn, 3))
+            own_prev[:-1] = prev.pred_pos_enu_m[1:]
+            own_prev[-1] = prev.pred_pos_enu_m[-1] + cfg.h_s * prev.pred_vel_enu_mps[-1]
+        elif prev is not None:
+            own_prev, _ = resample_prediction(prev.prediction(), times, cfg.h_s, math.inf, t_s)
+        else:
+            own_prev = p0 + np.outer(times - t_s, v0)
+
+        # neighbours on this grid; conflicts, eq. (36)
+        scale = cfg.scale_m
+        stale_ids: list[int] = []
+        nb_ids: list[int] = []
+        nb_pos: list[np.ndarray] = []
+        # batch the neighbours that share a time grid (offline: all of them) into one resample
+        groups: dict[tuple[float, float, int, bool], list[NeighbourPrediction]] = {}
+        for nb in neighbours:
+            if nb.vehicle_id == self.vehicle_id:
+                continue
+            key = (float(nb.t0_s), float(nb.h_s or cfg.h_s), nb.pos_enu_m.shape[0], nb.vel_enu_mps is not None)
+            groups.setdefault(key, []).append(nb)
+        for (g_t0, g_h, _, has_vel), members in groups.items():
+            pos_b = np.stack([m.pos_enu_m for m in members])
+            vel_b = np.stack([m.vel_enu_mps for m in members]) if has_vel else None  # type: ignore[misc]
+            pj, stale = resample_batch(g_t0, g_h, pos_b, vel_b, times, cfg.stale_after_s, t_s)
+            ids = [m.vehicle_id for m in members]
+            if stale:
+                stale_ids.extend(ids)
+            nb_ids.extend(ids)
+            nb_pos.append(pj)
+        act_ids: list[int] = []
+        act_steps: list[int] = []
+        rows_g: list[np.ndarray] = []
+        rows_lo: list[float] = []
+        k_c = -1
+        min_sep = math.inf
+        if nb_pos:
+            nbp = np.concatenate(nb_pos) if len(nb_pos) > 1 else nb_pos[0]  # (J, K, 3)
+            theta = scaled_norm(own_prev[None, :, :] - nbp, scale, cfg.norm_n)  # (J, K)
+            min_sep = float(theta.min())
+            conflict = theta < cfg.r_plan_m + cfg.detect_margin_m
+            if conflict.any():
+                k_c = int(np.argmax(conflict.any(axis=0)))
+                if cfg.conflict_steps == "first":  # paper: all constraints at the first conflict step
+                    cands = np.nonzero(conflict[:, k_c])[0]
+                    ks = np.full(len(cands), k_c)
+                    order = np.argsort(theta[cands, k_c], kind="stable")
+                elif cfg.conflict_steps == "each":  # every conflicting neighbour at its own first step
+                    cands = np.nonzero(conflict.any(axis=1))[0]
+                    ks = np.argmax(conflict[cands], axis=1)
+                    order = np.lexsort((theta[cands, ks], ks))
+                elif cfg.conflict_steps == "closest":  # ... at its predicted closest approach
+                    cands = np.nonzero(conflict.any(axis=1))[0]
+                    ks = np.argmin(theta[cands], axis=1)
+                    order = np.argsort(theta[cands, ks], kind="stable")  # slots to the closest first
+                elif cfg.conflict_steps == "urgent":  # first real violation, else closest approach
+                    cands = np.nonzero(conflict.any(axis=1))[0]
+                    viol = theta[cands] < cfg.r_plan_m
+                    ks = np.where(viol.any(axis=1), np.argmax(viol, axis=1), np.argmin(theta[cands], axis=1))
+                    order = np.argsort(theta[cands, ks], kind="stable")
+                elif cfg.conflict_steps == "all":  # every conflicting (neighbour, step) pair
+                    cands, ks = np.nonzero(conflict)
+                    order = np.lexsort((theta[cands, ks], ks))
+                else:  # "first+closest": both (two rows when they differ)
+                    c1 = np.nonzero(conflict.any(axis=1))[0]
+                    k1 = np.argmax(conflict[c1], axis=1)
+                    k2 = np.argmin(theta[c1], axis=1)
+                    two = k2 != k1
+                    cands = np.concatenate([c1, c1[two]])
+                    ks = np.concatenate([k1, k2[two]])
+                    order = np.lexsort((theta[cands, ks], ks))
+                keep = order[: cfg.max_neighbour_slots]
+                jj, kk = cands[keep], ks[keep]
+                rel = own_prev[kk] - nbp[jj, kk]  # (C, 3) own − neighbour at the constraint step
+                for c in np.nonzero(theta[jj, kk] <= 1e-6)[0]:  # own plan on top of theirs
+                    rel[c] = p0 - nbp[jj[c], 0]  # use the current offset
+                    if scaled_norm(rel[c], scale, cfg.norm_n) <= 1e-6:
+                        ang = 2.399963 * (self.vehicle_id + 1)  # golden angle: distinct per id
+                        rel[c] = np.array([math.cos(ang), math.sin(ang), 0.0])
+                g = constraint_normals(rel, scale, cfg.norm_n, cfg.right_hand_rad)  # (C, 3)
+                # g·(Λ_k U + A0_k x0 − d_j) − ε ≥ r_plan   (eq. (45), homogeneous form)
+                lam_k = pm.lam.reshape(kn, 3, -1)[kk]  # (C, 3, 3K)
+                free_k = (pm.a0 @ x0).reshape(kn, 3)[kk]  # (C, 3)
+                rows_g = list(np.einsum("cd,cdn->cn", g, lam_k))
+                rows_lo = list(cfg.r_plan_m + np.einsum("cd,cd->c", g, nbp[jj, kk] - free_k))
+                act_ids = [int(nb_ids[j]) for j in jj]
+                act_steps = [int(k) for k in kk]
+
+        # tracking goal, clipped for conditioning (the plan is speed-limited anyway)
+        dgoal = goal - p0
+        dist = float(np.linalg.norm(dgoal))
+        goal_t = goal if dist <= cfg.track_clip_m else p0 + dgoal * (cfg.track_clip_m / dist)
+
+        c_u = qp.linear_cost(pm, x0, goal_t, self._u_last)
+        h_l, h_u, box_axes = qp.bounds(pm, x0)
+        build_ms = (time.perf_counter() - t_start) * 1e3
+
+        status, u, slack, iters, solver_status, solve_ms = self._solve(c_u, h_l, h_u, box_axes, rows_g, rows_lo)
+        t_after = time.perf_counter()
+        if status != "solved":
+            u = self._fallback_inputs(v0)
+            status = "fallback-shift" if self._last is not None else "fallback-brake"
+            self.fallback_count += 1
+            slack = np.zeros(len(act_ids))
+        pos_pred = (pm.a0 @ x0 + pm.lam @ u).reshape(kn, 3)
+        vel_pred = (pm.b0 @ x0 + pm.lam_v @ u).reshape(kn, 3)
+        acc = u.reshape(kn, 3)
+        build_ms += (time.perf_counter() - t_after) * 1e3
+        res = MpcStep(
+            vehicle_id=self.vehicle_id,
+            status=status,
+            t_s=float(t_s),
+            t0_s=float(t_s + cfg.h_s),
+            h_s=cfg.h_s,
+            accel_enu_mps2=acc,
+            pred_pos_enu_m=pos_pred,
+            pred_vel_enu_mps=vel_pred,
+            solve_ms=solve_ms,
+            build_ms=build_ms,
+            iterations=iters,
+            active_constraints=tuple(act_ids),
+            slack=tuple(float(s) for s in slack[: len(act_ids)]),
+            conflict_step=k_c,
+            constraint_steps=tuple(act_steps),
+            min_pred_sep_m=min_sep,
+            stale_neighbours=tuple(stale_ids),
+            solver_status=solver_status,
+            fallback_count=self.fallback_count,
+        )
+        self._last = res
+        self._u_last = acc[0].copy()
+        self.steps += 1
+        return res
+
+    # -- solving -------------------------------------------------------------------------------
+
+    def _solve(
+        self,
+        c_u: np.ndarray,
+        h_l: np.ndarray,
+        h_u: np.ndarray,
+        box_axes: tuple[bool, bool, bool],
+        rows_g: list[np.ndarray],
+        rows_lo: list[float],
+    ) -> tuple[str, np.ndarray, np.ndarray, int, str, float]:
+        """Solve the QP; return (status, U, slacks, iterations, solver status name, solve_ms)."""
+        cfg, qp = self.config, self._qp
+        n_u = qp.n_u
+        n_c = len(rows_g)
+        t0 = time.perf_counter()
+        try:
+            import piqp
+        except ImportError as exc:  # pragma: no cover - piqp is a hard dependency
+            from core.errors import SolverError
+
+            raise SolverError(f"PIQP not installed: {exc}") from exc
+        try:
+            if cfg.qp_mode == "update":
+                # fixed layouts per set of boxed axes: without collision rows (most steps), with
+                # _SMALL_SLOTS and with max_neighbour_slots rows; unused slots are inert
+                # (0·U − ε ≥ −1000)
+                slots = 0 if n_c == 0 else (_SMALL_SLOTS if n_c <= _SMALL_SLOTS < cfg.max_neighbour_slots else cfg.max_neighbour_slots)
+                key = (box_axes, slots)
+                layout = qp.layout(box_axes, slots)
+                m0 = layout.m_base
+                hl = np.concatenate([h_l, np.full(slots, _UNUSED_SLOT_LO)])
+                hu = np.concatenate([h_u, np.full(slots, _INF)])
+                g_arg = None
+                if n_c:
+                    g_full = layout.g_fixed.copy(order="F")
+                    g_full[m0 : m0 + n_c, :n_u] = np.asarray(rows_g)
+                    hl[m0 : m0 + n_c] = rows_lo
+                    g_arg = g_full
+                c = np.concatenate([c_u, np.full(slots, -cfg.slack_lin_sigma)])
+                # an unused slot's slack is a free variable with cost τε² (optimum 0, no active
+                # bound): pinning it at its bound ε ≤ 0 by the linear term cost ~5 iterations
+                c[n_u + n_c :] = 0.0
+                x_u = layout.x_u_fixed.copy()
+                x_u[n_u + n_c :] = _INF
+                solver = self._solvers.get(key)
+                if solver is None:
+                    solver = qp.new_solver(cfg)
+                    g0 = g_arg if g_arg is not None else layout.g_fixed
+                    g0m = qp.as_solver_matrix(g0, layout.g_pattern)
+                    solver.setup(layout.p_fixed, c, None, None, g0m, hl, hu, layout.x_l_fixed, x_u)
+                    self._solvers[key] = solver
+                else:
+                    g_m = None if g_arg is None else qp.as_solver_matrix(g_arg, layout.g_pattern)
+                    solver.update(c=c, G=g_m, h_l=hl, h_u=hu, x_u=x_u if slots else None)
+                n_s = slots
+            else:
+                key = (box_axes, -1)
+                layout = qp.layout(box_axes, 0)
+                p_mat, g_mat, x_l, x_u = qp.exact(layout, rows_g)
+                c = np.concatenate([c_u, np.full(n_c, -cfg.slack_lin_sigma)])
+                hl = np.concatenate([h_l, np.asarray(rows_lo, dtype=float)])
+                hu = np.concatenate([h_u, np.full(n_c, _INF)])
+                solver = qp.new_solver(cfg)
+                solver.setup(qp.as_solver_matrix(p_mat), c, None, None, qp.as_solver_matrix(g_mat), hl, hu, x_l, x_u)
+                n_s = n_c
+            st = solver.solve()
+            iters = int(solver.result.info.iter)
+            name = str(getattr(st, "name", st))
+            ok = st == piqp.PIQP_SOLVED
+            x = np.array(solver.result.x) if ok else None
+        except Exception as exc:  # noqa: BLE001 - any solver error becomes a fallback, never a crash
+            self._solvers.pop(key, None)
+            return "failed", np.zeros(n_u), np.zeros(0), 0, f"error: {exc}", (time.perf_counter() - t0) * 1e3
+        solve_ms = (time.perf_counter() - t0) * 1e3
+        if not ok or x is None or not np.all(np.isfinite(x)):
+            return "failed", np.zeros(n_u), np.zeros(0), iters, name, solve_ms
+        u = np.clip(x[:n_u], -cfg.accel_max_mps2, cfg.accel_max_mps2)
+        slack = np.minimum(x[n_u : n_u + n_c], 0.0)
+        return "solved", u, slack, iters, name, solve_ms
+
+
+    def _fallback_inputs(self, v0: np.ndarray) -> np.ndarray:
+        """Previous plan shifted by one step (last input: brake), else a braking plan [m/s²]."""
+        cfg = self.config
+        kn, h, amax = cfg.horizon_k, cfg.h_s, cfg.accel_max_mps2
+        acc = np.zeros((kn, 3))
+        start = 0
+        if self._last is not None:
+            prev = self._last.accel_enu_mps2
+            acc[: kn - 1] = prev[1:]
+            start = kn - 1
+        v = v0 + h * acc[:start].sum(axis=0)
+        for k in range(start, kn):
+            acc[k] = np.clip(-v / h, -amax, amax)
+            v = v + h * acc[k]
+        return acc.reshape(-1)
+
+
+_PRED_CACHE: dict[tuple[float, int], PredictionMatrices] = {}
+
+
+def _cached_prediction(h_s: float, horizon_k: int) -> PredictionMatrices:
+    """A0, Λ, ... built once per (h, K) (read-only, safe to share within a process)."""
+    key = (float(h_s), int(horizon_k))
+    pm = _PRED_CACHE.get(key)
+    if pm is None:
+        pm = build_prediction(h_s, horizon_k)
+        _PRED_CACHE[key] = pm
+    return pm
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """Row layout of the QP for one set of boxed axes: [position rows of those axes | velocity
+    polygon | v_z | collision slots]; columns [U | ε slots]."""
+
+    box_axes: tuple[bool, bool, bool]
+    m_base: int
+    g_base: np.ndarray  # (m_base, 3K)
+    p_fixed: Any
+    g_fixed: np.ndarray  # (m_base + slots, 3K + slots), Fortran order
+    x_l_fixed: np.ndarray
+    x_u_fixed: np.ndarray
+    g_pattern: np.ndarray  # structural non-zeros of G (sparse solver): base rows + full slot rows
+
+
+class _QpTemplate:
+    """The constant parts of the QP for one configuration (built once, shared read-only)."""
+
+    def __init__(self, cfg: DmpcConfig) -> None:
+        pm = _cached_prediction(cfg.h_s, cfg.horizon_k)
+        kn = cfg.horizon_k
+        n_u = 3 * kn
+        self.cfg = cfg
+        self.n_u = n_u
+        qd = np.zeros(n_u)
+        qd[3 * (kn - cfg.kappa) :] = cfg.q_weight  # Q̃ = diag(0, ..., Q), eq. (29)
+        q_t = np.diag(qd)
+        s_t = cfg.s_weight * np.eye(n_u)
+        # J = UᵀΛᵀQ̃ΛU + UᵀR̃U + (ΓU − U_ii)ᵀS̃(ΓU − U_ii) + linear terms, eqs. (29)–(33);
+        # PIQP minimises ½xᵀPx + cᵀx, hence the factors 2.
+        self.p_u = 2.0 * (pm.lam.T @ q_t @ pm.lam + cfg.r_weight * np.eye(n_u) + pm.gamma.T @ s_t @ pm.gamma)
+        self.lam_q = 2.0 * pm.lam.T @ q_t
+        self.gs_first = 2.0 * (pm.gamma.T @ s_t)[:, :3]  # U_ii = [u_last; 0; ...], eq. (32)
+        half = cfg.vel_polygon_sides // 2
+        ang = np.pi * np.arange(half) / half
+        self.poly_n = np.stack([np.cos(ang), np.sin(ang)], axis=1)
+        vx, vy, vz = pm.lam_v[0::3], pm.lam_v[1::3], pm.lam_v[2::3]
+        self.dv_k = cfg.accel_max_mps2 * cfg.h_s * np.arange(1, kn + 1)
+        self.apothem_mps = cfg.vel_max_xy_mps * math.cos(math.pi / cfg.vel_polygon_sides)
+        self.goal_tile = np.tile(np.eye(3), (kn, 1))  # (3K, 3): D_goal = goal_tile @ goal
+        self.g_vel = np.vstack([nx * vx + ny * vy for nx, ny in self.poly_n] + [vz])
+        self._layouts: dict[tuple[tuple[bool, bool, bool], int], _Layout] = {}
+
+    @classmethod
+    def get(cls, cfg: DmpcConfig) -> "_QpTemplate":
+        t = _TEMPLATE_CACHE.get(cfg)
+        if t is None:
+            t = cls(cfg)
+            _TEMPLATE_CACHE[cfg] = t
+        return t
+
+    def layout(self, box_axes: tuple[bool, bool, bool], slots: int) -> _Layout:
+        """The (cached) layout with position-box rows for ``box_axes`` (x, y, z) and ``slots``
+        collision rows."""
+        lay = self._layouts.get((box_axes, slots))
+        if lay is not None:
+            return lay
+        cfg, n_u = self.cfg, self.n_u
+        pm = _cached_prediction(cfg.h_s, cfg.horizon_k)
+        rows = [pm.lam[ax::3] for ax in range(3) if box_axes[ax]]  # positions, eq. (46)
+        g_base = np.vstack(rows + [self.g_vel])
+        m_base = g_base.shape[0]
+        n = n_u + slots
+        p_fixed = np.zeros((n, n))
+        p_fixed[:n_u, :n_u] = self.p_u
+        p_fixed[n_u:, n_u:] = 2.0 * cfg.slack_quad_tau * np.eye(slots)  # H_ε, eq. (50)
+        g_fixed = np.zeros((m_base + slots, n), order="F")
+        g_fixed[:m_base, :n_u] = g_base
+        g_fixed[m_base:, n_u:] = -np.eye(slots)  # g·d − ε ≥ ..., eq. (49)
+        x_l = np.concatenate([np.full(n_u, -cfg.accel_max_mps2), np.full(slots, -_INF)])
+        x_u = np.concatenate([np.full(n_u, cfg.accel_max_mps2), np.zeros(slots)])
+        pattern = g_fixed != 0
+        pattern[m_base:, :n_u] = True
+        lay = _Layout(box_axes, m_base, g_base, self.as_solver_matrix(p_fixed), g_fixed, x_l, x_u, pattern)
+        self._layouts[(box_axes, slots)] = lay
+        return lay
+
+    def as_solver_matrix(self, m: np.ndarray, pattern: np.ndarray | None = None) -> Any:
+        """Dense: Fortran-ordered array; sparse: CSC (PIQP's input formats).
+
+        For the sparse solver ``pattern`` (bool, same shape) fixes the structural non-zeros:
+        PIQP's sparse ``update()`` requires the same pattern every time (else it reports "G
+        nonzeros mismatch" and can crash), so collision rows are stored densely, zeros included."""
+        if self.cfg.solver == "sparse":
+            import scipy.sparse as sp
+
+            if pattern is None:
+                return sp.csc_matrix(m)
+            rows, cols = np.nonzero(pattern)
+            return sp.coo_matrix((m[rows, cols], (rows, cols)), shape=m.shape).tocsc()
+        return np.asfortranarray(m)
+
+    def new_solver(self, cfg: DmpcConfig) -> Any:
+        import piqp
+
+        s = piqp.SparseSolver() if cfg.solver == "sparse" else piqp.DenseSolver()
+        s.settings.verbose = False
+        s.settings.max_iter = cfg.max_iter
+        s.settings.compute_timings = False
+        s.settings.num_threads = 1  # one planner per process; threads only contend at this size
+        return s
+
+    def exact(self, layout: _Layout, rows_g: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """P, G, x_l, x_u sized for exactly ``len(rows_g)`` collision rows (``qp_mode="rebuild"``)."""
+        cfg, n_u, n_c = self.cfg, self.n_u, len(rows_g)
+        n = n_u + n_c
+        p = np.zeros((n, n))
+        p[:n_u, :n_u] = self.p_u
+        p[n_u:, n_u:] = 2.0 * cfg.slack_quad_tau * np.eye(n_c)
+        g = np.zeros((layout.m_base + n_c, n))
+        g[: layout.m_base, :n_u] = layout.g_base
+        for s, row in enumerate(rows_g):
+            g[layout.m_base + s, :n_u] = row
+            g[layout.m_base + s, n_u + s] = -1.0
+        x_l = np.concatenate([np.full(n_u, -cfg.accel_max_mps2), np.full(n_c, -_INF)])
+        x_u = np.concatenate([np.full(n_u, cfg.accel_max_mps2), np.zeros(n_c)])
+        return p, g, x_l, x_u
+
+    def linear_cost(self, pm: PredictionMatrices, x0: np.ndarray, goal: np.ndarray, u_last: np.ndarray) -> np.ndarray:
+        """c of ½UᵀPU + cᵀU: 2ΛᵀQ̃(A0x0 − D_goal) − 2ΓᵀS̃U_ii, eqs. (29), (32)."""
+        err = pm.a0 @ x0 - self.goal_tile @ goal
+        return self.lam_q @ err - self.gs_first @ u_last
+
+    def bounds(self, pm: PredictionMatrices, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray, tuple[bool, bool, bool]]:
+        """h_l, h_u of the base rows for initial state x0, and which axes get position-box rows.
+
+        A box axis is included only when the box is within reach during the horizon (speed
+        bounded by the velocity limits, or the current speed if higher); an axis the vehicle is
+        already outside of is left out (live overshoot) rather than making the QP infeasible.
+        Rows that cannot bind cost solve time (measured: 45 box rows double it)."""
+        cfg = self.cfg
+        kn = cfg.horizon_k
+        p0, v0 = x0[:3], x0[3:]
+        t_h = cfg.horizon_s
+        lo_w = cfg.workspace_min_enu_m
+        hi_w = cfg.workspace_max_enu_m
+        reach_lo = [max(cfg.vel_max_xy_mps, abs(v0[0])), max(cfg.vel_max_xy_mps, abs(v0[1])), max(cfg.vel_max_down_mps, -v0[2])]
+        reach_hi = [reach_lo[0], reach_lo[1], max(cfg.vel_max_up_mps, v0[2])]
+        axes = []
+        for ax in range(3):
+            inside = lo_w[ax] <= p0[ax] <= hi_w[ax]
+            near = p0[ax] - reach_lo[ax] * t_h - 0.5 <= lo_w[ax] or p0[ax] + reach_hi[ax] * t_h + 0.5 >= hi_w[ax]
+            axes.append(bool(inside and near))
+        box_axes = (axes[0], axes[1], axes[2])
+        free_p = pm.a0 @ x0
+        parts_l: list[np.ndarray] = []
+        parts_u: list[np.ndarray] = []
+        for ax in range(3):
+            if box_axes[ax]:
+                parts_l.append(lo_w[ax] - free_p[ax::3])
+                parts_u.append(hi_w[ax] - free_p[ax::3])
+        # velocity rows: bound relaxed by what braking can remove when v0 is already beyond it
+        dv_k = self.dv_k
+        proj = self.poly_n @ v0[:2]  # (P/2,)
+        lim = np.maximum(self.apothem_mps, np.abs(proj)[:, None] - dv_k[None, :] + 1e-6)  # (P/2, K)
+        parts_l.append((-lim - proj[:, None]).ravel())
+        parts_u.append((lim - proj[:, None]).ravel())
+        up = np.maximum(cfg.vel_max_up_mps, v0[2] - dv_k + 1e-6)
+        down = np.maximum(cfg.vel_max_down_mps, -v0[2] - dv_k + 1e-6)
+        parts_l.append(-down - v0[2])
+        parts_u.append(up - v0[2])
+        return np.concatenate(parts_l), np.concatenate(parts_u), box_axes
+
+
+_TEMPLATE_CACHE: dict[DmpcConfig, _QpTemplate] = {}

@@ -1,0 +1,163 @@
+"""``gcs bench dmpc``: per-vehicle QP speed and multi-vehicle scale (library half).
+
+* :func:`bench_speed` — build + solve time of one vehicle's step (Python overhead included), over
+  every vehicle step of the given scenarios, for each PIQP backend × QP mode (dense/sparse ×
+  update/rebuild). Target: p50 ≤ 1 ms, p99 ≤ 5 ms at K = 15.
+* :func:`bench_scale` — random transitions (Luis & Schoellig, RA-L 2019 style) of 13, 25, 50, 100
+  vehicles at constant density, fixed seeds: success rate (collision-free in the scaled metric and
+  all arrived within the time limit), mean transition time, computation time of the whole
+  transition (all vehicles' steps run one after another in one thread: CPU time of the process,
+  plus wall time). Targets: 100 % at 13 and 25, ≥ 95 % at 100, 100 vehicles < 7.7 s.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import numpy as np
+
+from core.dmpc import DmpcConfig
+from core.offline import OfflineConfig, simulate
+from core.scenarios import cube_side_m, get_scenario, random_transition
+
+#: Progress callback: (what is running, done, total).
+BenchProgress = Callable[[str, int, int], None]
+
+
+@dataclass(frozen=True)
+class SpeedRow:
+    """Step timing of one solver variant [ms]."""
+
+    solver: str
+    qp_mode: str
+    vehicle_steps: int
+    total_ms_p50: float
+    total_ms_p99: float
+    total_ms_max: float
+    solve_ms_p50: float
+    build_ms_p50: float
+    iterations_p50: float
+    fallbacks: int
+
+
+@dataclass(frozen=True)
+class ScaleRow:
+    """Scale result for one vehicle count."""
+
+    n: int
+    trials: int
+    cube_side_m: float
+    success: int
+    success_rate: float
+    collision_free: int
+    arrived: int
+    mean_transition_s: float | None
+    mean_cpu_s: float
+    max_cpu_s: float
+    mean_wall_s: float
+    min_scaled_separation_m: float
+    fallback_steps: int
+    solve_ms_p50: float
+    solve_ms_p99: float
+
+
+def bench_speed(
+    config: DmpcConfig | None = None,
+    scenarios: Sequence[str] = ("swap4", "m-to-a", "n-to-a@2"),
+    variants: Sequence[tuple[str, str]] = (("dense", "update"), ("dense", "rebuild"), ("sparse", "update"), ("sparse", "rebuild")),
+    progress: BenchProgress | None = None,
+) -> list[SpeedRow]:
+    """Time every vehicle step of ``scenarios`` ("name" or "name@k_tight") per variant."""
+    base = config or DmpcConfig()
+    rows = []
+    total = len(variants) * len(scenarios)
+    done = 0
+    for solver, mode in variants:
+        cfg = dataclasses.replace(base, solver=solver, qp_mode=mode)
+        tot: list[np.ndarray] = []
+        sol: list[float] = []
+        bld: list[float] = []
+        its: list[np.ndarray] = []
+        fb = 0
+
+        for spec in scenarios:
+            name, _, kt = spec.partition("@")
+            sc = get_scenario(name, k_tight=float(kt) if kt else 10.0)
+            solve_acc: list[float] = []
+            build_acc: list[float] = []
+
+            def on_step(t, pos, vel, results, solve_acc=solve_acc, build_acc=build_acc):  # noqa: ANN001
+                for r in results:
+                    solve_acc.append(r.solve_ms)
+                    build_acc.append(r.build_ms)
+
+            res = simulate(sc, cfg, on_step=on_step)
+            tot.append(res.solve_ms)
+            its.append(res.iterations)
+            sol.extend(solve_acc)
+            bld.extend(build_acc)
+            fb += res.infeasible_steps
+            done += 1
+            if progress:
+                progress(f"speed {solver}/{mode} {spec}", done, total)
+        t_all = np.concatenate(tot)
+        rows.append(
+            SpeedRow(
+                solver, mode, int(t_all.size), float(np.percentile(t_all, 50)), float(np.percentile(t_all, 99)),
+                float(t_all.max()), float(np.percentile(sol, 50)), float(np.percentile(bld, 50)),
+                float(np.percentile(np.concatenate(its), 50)), fb,
+            )
+        )
+    return rows
+
+
+def bench_scale(
+    sizes: Sequence[int] = (13, 25, 50, 100),
+    trials: int = 20,
+    config: DmpcConfig | None = None,
+    *,
+    seed0: int = 0,
+    time_limit_s: float = 60.0,
+    progress: BenchProgress | None = None,
+) -> list[ScaleRow]:
+    """Random transitions: ``trials`` seeds (``seed0 + t``) per size; see the module docstring."""
+    cfg = config or DmpcConfig()
+    sim = OfflineConfig(max_time_s=time_limit_s)
+    rows = []
+    total = len(sizes) * trials
+    done = 0
+    for n in sizes:
+        ok = cf = arr = fb = 0
+        t_tr: list[float] = []
+        cpu: list[float] = []
+        wall: list[float] = []
+        min_sep = float("inf")
+        ms: list[np.ndarray] = []
+        for t in range(trials):
+            sc = random_transition(n, seed0 + t, r_min_m=cfg.r_min_m, scale_z_c=cfg.scale_z_c)
+            res = simulate(sc, cfg, sim)
+            cf += res.collision_free
+            arr += res.all_arrived and res.arrival_time_s is not None
+            success = res.collision_free and res.all_arrived and res.arrival_time_s is not None
+            ok += success
+            if success:
+                t_tr.append(float(res.arrival_time_s))  # type: ignore[arg-type]
+            cpu.append(res.cpu_s)
+            wall.append(res.wall_s)
+            min_sep = min(min_sep, res.min_scaled_separation_m)
+            fb += res.infeasible_steps
+            ms.append(res.solve_ms)
+            done += 1
+            if progress:
+                progress(f"scale n={n} trial {t + 1}/{trials}", done, total)
+        all_ms = np.concatenate(ms)
+        rows.append(
+            ScaleRow(
+                n, trials, cube_side_m(n, cfg.r_min_m), ok, ok / trials, cf, arr,
+                float(np.mean(t_tr)) if t_tr else None, float(np.mean(cpu)), float(np.max(cpu)), float(np.mean(wall)),
+                min_sep, fb, float(np.percentile(all_ms, 50)), float(np.percentile(all_ms, 99)),
+            )
+        )
+    return rows

@@ -1,0 +1,352 @@
+"""DMPC planner (core/dmpc*.py), offline simulation and scenarios (issue 3)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import numpy as np
+import pytest
+
+from core.dmpc import (
+    DmpcConfig,
+    DmpcPlanner,
+    MpcStep,
+    NeighbourPrediction,
+    _QpTemplate,
+    _cached_prediction,
+    constraint_normal,
+    resample_prediction,
+    scaled_norm,
+)
+from core.dmpc_model import build_prediction, rollout
+from core.errors import ConfigError
+from core.offline import OfflineConfig, simulate
+from core.scenarios import Scenario, get_scenario, random_transition, swap4
+
+RNG = np.random.default_rng(1234)
+
+
+# -- model and QP matrices ---------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("h_s,k", [(0.2, 15), (0.1, 7)])
+def test_prediction_matrices_match_direct_rollout(h_s: float, k: int) -> None:
+    pm = build_prediction(h_s, k)
+    for _ in range(5):
+        p0, v0 = RNG.normal(size=3) * 10, RNG.normal(size=3)
+        acc = RNG.uniform(-2.5, 2.5, size=(k, 3))
+        d_ref, v_ref = rollout(h_s, p0, v0, acc)
+        x0 = np.concatenate([p0, v0])
+        np.testing.assert_allclose((pm.a0 @ x0 + pm.lam @ acc.ravel()).reshape(k, 3), d_ref, atol=1e-10)
+        np.testing.assert_allclose((pm.b0 @ x0 + pm.lam_v @ acc.ravel()).reshape(k, 3), v_ref, atol=1e-10)
+
+
+def _direct_cost(cfg: DmpcConfig, x0: np.ndarray, goal: np.ndarray, u_last: np.ndarray, acc: np.ndarray) -> float:
+    """Eqs. (28)-(33) summed term by term from a rollout (squared norms)."""
+    d, _ = rollout(cfg.h_s, x0[:3], x0[3:], acc)
+    k = cfg.horizon_k
+    j_e = cfg.q_weight * sum(float(np.sum((d[i] - goal) ** 2)) for i in range(k - cfg.kappa, k))
+    j_c = cfg.r_weight * float(np.sum(acc**2))
+    prev = np.vstack([u_last, acc[:-1]])
+    j_d = cfg.s_weight * float(np.sum((acc - prev) ** 2))
+    return j_e + j_c + j_d
+
+
+def test_qp_cost_equals_direct_cost_up_to_a_constant() -> None:
+    cfg = DmpcConfig()
+    qp = _QpTemplate.get(cfg)
+    pm = _cached_prediction(cfg.h_s, cfg.horizon_k)
+    x0 = np.array([1.0, -2.0, 10.0, 0.5, 0.2, -0.1])
+    goal = np.array([20.0, 5.0, 12.0])
+    u_last = np.array([0.3, -0.2, 0.1])
+    c = qp.linear_cost(pm, x0, goal, u_last)
+
+    def qp_cost(u: np.ndarray) -> float:
+        return 0.5 * float(u @ qp.p_u @ u) + float(c @ u)
+
+    u0 = np.zeros(3 * cfg.horizon_k)
+    offset = _direct_cost(cfg, x0, goal, u_last, u0.reshape(-1, 3)) - qp_cost(u0)
+    for _ in range(5):
+        acc = RNG.uniform(-2.5, 2.5, size=(cfg.horizon_k, 3))
+        assert qp_cost(acc.ravel()) + offset == pytest.approx(_direct_cost(cfg, x0, goal, u_last, acc), rel=1e-9)
+
+
+# -- single vehicle ---------------------------------------------------------------------------------
+
+
+def _fly(planner: DmpcPlanner, pos, vel, goal, steps: int, neighbours=()):
+    cfg = planner.config
+    pos, vel = np.asarray(pos, float), np.asarray(vel, float)
+    hist = []
+    for s in range(steps):
+        r = planner.step(s * cfg.h_s, pos, vel, goal, neighbours)
+        a = r.accel_enu_mps2[0]
+        pos = pos + cfg.h_s * vel + 0.5 * cfg.h_s**2 * a
+        vel = vel + cfg.h_s * a
+        hist.append((r, pos.copy(), vel.copy()))
+    return hist
+
+
+def test_single_vehicle_arrives_within_all_limits() -> None:
+    cfg = DmpcConfig()
+    hist = _fly(DmpcPlanner(0, cfg), [0, 0, 10], [0, 0, 0], [60.0, 40.0, 25.0], 250)
+    vel = np.array([v for _, _, v in hist])
+    acc = np.array([r.accel_enu_mps2[0] for r, _, _ in hist])
+    assert all(r.status == "solved" for r, _, _ in hist)
+    assert np.linalg.norm(vel[:, :2], axis=1).max() <= cfg.vel_max_xy_mps + 1e-6
+    assert vel[:, 2].max() <= cfg.vel_max_up_mps + 1e-6
+    assert np.abs(acc).max() <= cfg.accel_max_mps2 + 1e-9
+    assert np.linalg.norm(hist[-1][1] - [60.0, 40.0, 25.0]) < 0.1
+    # the horizontal speed limit is actually reached (the polygon is not overly conservative)
+    assert np.linalg.norm(vel[:, :2], axis=1).max() > 0.9 * cfg.vel_max_xy_mps
+    # descent limit
+    hist = _fly(DmpcPlanner(1, cfg), [0, 0, 30], [0, 0, 0], [0, 0, 10.0], 120)
+    assert min(v[2] for _, _, v in hist) >= -cfg.vel_max_down_mps - 1e-6
+
+
+def test_measured_velocity_beyond_limits_stays_feasible() -> None:
+    """A live vehicle overshooting its speed limits must not make the QP infeasible."""
+    p = DmpcPlanner(0, DmpcConfig())
+    r = p.step(0.0, [0, 0, 20], [7.0, 0.0, -3.0], [100, 0, 20], [])
+    assert r.status == "solved"
+    assert r.pred_vel_enu_mps[-1, 0] <= 5.0 + 1e-6 and r.pred_vel_enu_mps[-1, 2] >= -1.5 - 1e-6
+
+
+def test_infeasible_qp_falls_back_and_is_reported() -> None:
+    # 0.5 m from the workspace wall at 5 m/s: cannot stop (needs 5 m at 2.5 m/s²) -> infeasible
+    cfg = DmpcConfig(workspace_max_enu_m=(100.0, 100.0, 100.0))
+    p = DmpcPlanner(0, cfg)
+    r1 = p.step(0.0, [99.5, 0, 10], [5.0, 0, 0], [50, 0, 10], [])
+    assert r1.status == "fallback-brake" and "INFEASIBLE" in r1.solver_status and r1.fallback_count == 1
+    np.testing.assert_allclose(r1.accel_enu_mps2[0], [-2.5, 0, 0])  # braking plan
+    r2 = p.step(0.2, [99.9, 0, 10], [4.5, 0, 0], [50, 0, 10], [])
+    assert r2.status == "fallback-shift" and r2.fallback_count == 2
+    np.testing.assert_allclose(r2.accel_enu_mps2[:-1], r1.accel_enu_mps2[1:])  # previous plan, shifted
+    assert not r2.solved
+    # back inside a reachable situation, it solves again
+    r3 = p.step(0.4, [90.0, 0, 10], [0.0, 0, 0], [50, 0, 10], [])
+    assert r3.solved
+
+
+def test_solver_failure_never_raises(monkeypatch: pytest.MonkeyPatch) -> None:
+    p = DmpcPlanner(0, DmpcConfig())
+    p.step(0.0, [0, 0, 10], [0, 0, 0], [10, 0, 10], [])
+
+    class Broken:
+        def update(self, **kw):  # noqa: ANN003
+            raise RuntimeError("boom")
+
+    p._solvers = {k: Broken() for k in p._solvers}  # noqa: SLF001 - inject a failing solver
+    r = p.step(0.2, [0.1, 0, 10], [0.5, 0, 0], [10, 0, 10], [])
+    assert r.status == "fallback-shift" and "boom" in r.solver_status
+
+
+def test_malformed_state_is_an_input_error() -> None:
+    with pytest.raises(ConfigError):
+        DmpcPlanner(0).step(0.0, [math.nan, 0, 0], [0, 0, 0], [1, 1, 1], [])
+
+
+# -- collision avoidance -------------------------------------------------------------------------
+
+
+def test_constraint_normal_sign_and_homogeneity() -> None:
+    scale = np.array([1.0, 1.0, 2.0])
+    rel = np.array([1.0, 0.5, 1.2])  # own - neighbour
+    g = constraint_normal(rel, scale, 2, 0.0)
+    # Euler: g·rel = f(rel) (eq. (41) evaluated at the expansion point)
+    assert g @ rel == pytest.approx(float(scaled_norm(rel, scale, 2)))
+    # moving away from the neighbour increases the linearised distance, towards decreases it
+    assert g @ (rel * 1.1) > g @ rel > g @ (rel * 0.9)
+    # matches the numerical gradient of ||M^-1 d|| (eq. (38)), z scaled by c^-n
+    eps = 1e-6
+    num = np.array([(scaled_norm(rel + eps * e, scale, 2) - scaled_norm(rel - eps * e, scale, 2)) / (2 * eps) for e in np.eye(3)])
+    np.testing.assert_allclose(g, num, rtol=1e-6)
+    # conservative: any point on the safe side of the tangent plane is outside the scaled ball
+    pts = RNG.normal(size=(2000, 3)) * 3
+    r_plan = 1.85
+    safe = pts @ g >= r_plan
+    assert np.all(scaled_norm(pts[safe], scale, 2) >= r_plan - 1e-9)
+    # rotated normal (right-hand rule) stays a tangent half-space for n = 2
+    g_r = constraint_normal(rel, scale, 2, 0.3)
+    safe = pts @ g_r >= r_plan
+    assert np.all(scaled_norm(pts[safe], scale, 2) >= r_plan - 1e-9)
+    # n = 4: still matches the numerical gradient
+    g4 = constraint_normal(rel, scale, 4, 0.0)
+    num4 = np.array([(scaled_norm(rel + eps * e, scale, 4) - scaled_norm(rel - eps * e, scale, 4)) / (2 * eps) for e in np.eye(3)])
+    np.testing.assert_allclose(g4, num4, rtol=1e-5)
+
+
+def test_planned_position_satisfies_the_collision_constraint() -> None:
+    """A neighbour hovering on the straight path: the step adds a constraint at the first
+    conflict step and the new plan is at least r_plan away there (right sign in the QP)."""
+    cfg = DmpcConfig(right_hand_rad=0.0, conflict_steps="first")
+    p = DmpcPlanner(0, cfg)
+    p.step(0.0, [0, 0.3, 10], [4.0, 0, 0], [40, 0.3, 10], [])  # no neighbour yet: straight plan
+    nb = NeighbourPrediction(7, 0.2, np.tile([8.0, 0.0, 10.0], (cfg.horizon_k, 1)), None, cfg.h_s)
+    r = p.step(0.2, [0.8, 0.3, 10], [4.0, 0, 0], [40, 0.3, 10], [nb])
+    assert r.solved and r.active_constraints == (7,)
+    k = r.constraint_steps[0]
+    assert k == r.conflict_step >= 0
+    d = float(scaled_norm(r.pred_pos_enu_m[k] - np.array([8.0, 0.0, 10.0]), cfg.scale_m, 2))
+    assert d >= cfg.r_plan_m - 1e-4
+    assert all(s <= 0 for s in r.slack)
+    # it dodges sideways (+y: the side it already was on), not through the neighbour
+    assert r.pred_pos_enu_m[k, 1] > 0.3
+
+
+def test_head_on_pair_passes_no_closer_than_r_min() -> None:
+    sc = Scenario("head-on", [[0, 0, 10], [30, 0, 10]], [[30, 0, 10], [0, 0, 10]])
+    res = simulate(sc, DmpcConfig(), OfflineConfig(max_time_s=40.0))
+    assert res.collision_free and res.min_scaled_separation_m >= 1.5
+    assert res.all_arrived and res.max_final_error_m <= 0.1
+    assert res.infeasible_steps == 0
+    # the check is on the continuous trajectory (0.01 s), not only at the 0.2 s steps
+    assert np.diff(res.dense_times_s[:25]).max() <= 0.01 + 1e-9
+
+
+def test_vertical_separation_uses_c_times_r_min() -> None:
+    """Two vehicles stacked 2.5 m apart vertically violate r_min = 1.5 with c = 2 (needs 3 m)."""
+    sc = Scenario("stack", [[0, 0, 10], [0, 0, 12.5]], [[0, 0, 10], [0, 0, 12.5]])
+    res = simulate(sc, DmpcConfig(), OfflineConfig(max_time_s=2.0))
+    assert res.start_min_scaled_separation_m == pytest.approx(1.25)
+    assert not res.collision_free
+
+
+# -- neighbour predictions -------------------------------------------------------------------------
+
+
+def test_resampling_shifts_interpolates_extends_and_holds_stale() -> None:
+    h = 0.2
+    pos = np.array([[k * h * 2.0, 0.0, 10.0] for k in range(15)])  # 2 m/s east
+    vel = np.tile([2.0, 0.0, 0.0], (15, 1))
+    pred = NeighbourPrediction(3, 10.0, pos, vel, h)
+    times = 10.1 + h * np.arange(1, 16)  # half a step off the sender's grid
+    out, stale = resample_prediction(pred, times, h, 1.0, 10.1)
+    assert not stale
+    np.testing.assert_allclose(out[:, 0], 2.0 * (times - 10.0), atol=1e-12)  # interpolated + extended
+    # before the first sample: extended backwards at constant velocity
+    out, _ = resample_prediction(pred, np.array([9.9]), h, 1.0, 9.9)
+    assert out[0, 0] == pytest.approx(-0.2)
+    # stale: last sample at 12.8 s, now 20 s -> held still at its 19 s extrapolation
+    out, stale = resample_prediction(pred, 20.0 + h * np.arange(1, 16), h, 1.0, 20.0)
+    assert stale and np.allclose(out[:, 0], 2.0 * 9.0)
+    # no velocity given: finite differences
+    out, _ = resample_prediction(NeighbourPrediction(3, 10.0, pos), np.array([13.2]), h, 1.0, 13.2)
+    assert out[0, 0] == pytest.approx(6.4)
+
+
+def test_stale_neighbour_is_reported() -> None:
+    cfg = DmpcConfig()
+    nb = NeighbourPrediction(5, 0.0, np.tile([50.0, 50.0, 10.0], (cfg.horizon_k, 1)))
+    r = DmpcPlanner(0, cfg).step(30.0, [0, 0, 10], [0, 0, 0], [1, 0, 10], [nb])
+    assert r.stale_neighbours == (5,)
+
+
+def test_neighbour_prediction_round_trip_and_validation() -> None:
+    nb = NeighbourPrediction(2, 1.5, np.zeros((15, 3)), np.ones((15, 3)), 0.2)
+    back = NeighbourPrediction.from_dict(json.loads(json.dumps(nb.to_dict())))
+    assert back.vehicle_id == 2 and back.t0_s == 1.5 and np.array_equal(back.vel_enu_mps, nb.vel_enu_mps)
+    with pytest.raises(ConfigError):
+        NeighbourPrediction(1, 0.0, np.zeros((15, 2)))
+
+
+def test_mpc_step_is_frozen_and_json_loggable() -> None:
+    r = DmpcPlanner(0).step(0.0, [0, 0, 10], [0, 0, 0], [5, 5, 10], [])
+    d = json.loads(json.dumps(r.to_dict()))
+    assert d["status"] == "solved" and len(d["pred_pos_enu_m"]) == 15 and d["min_pred_sep_m"] is None
+    assert d["t0_s"] == pytest.approx(0.2)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        r.status = "x"  # type: ignore[misc]
+    assert isinstance(r, MpcStep) and r.prediction().t0_s == r.t0_s
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [
+        {"h_s": 0.0}, {"horizon_k": 1}, {"kappa": 16}, {"r_min_m": -1.0}, {"vel_polygon_sides": 5},
+        {"solver": "osqp"}, {"qp_mode": "warm"}, {"conflict_steps": "everywhere"}, {"accel_max_mps2": math.inf},
+        {"workspace_min_enu_m": (0.0, 0.0, 10.0), "workspace_max_enu_m": (10.0, 10.0, 5.0)},
+    ],
+)
+def test_config_validation(kw: dict) -> None:
+    with pytest.raises(ConfigError):
+        DmpcConfig(**kw)
+
+
+def test_solver_variants_agree() -> None:
+    """dense/sparse × update/rebuild give the same plan, with and without a constraint."""
+    nb = NeighbourPrediction(1, 0.2, np.tile([6.0, 0.0, 10.0], (15, 1)), None, 0.2)
+    plans = []
+    for solver in ("dense", "sparse"):
+        for mode in ("update", "rebuild"):
+            p = DmpcPlanner(0, DmpcConfig(solver=solver, qp_mode=mode))
+            r0 = p.step(0.0, [0, 0.2, 10], [3, 0, 0], [30, 0, 10], [])
+            r1 = p.step(0.2, [0.6, 0.2, 10], [3, 0, 0], [30, 0, 10], [nb])
+            assert r0.solved and r1.solved and r1.active_constraints == (1,)
+            plans.append(np.concatenate([r0.accel_enu_mps2.ravel(), r1.accel_enu_mps2.ravel()]))
+    for other in plans[1:]:
+        np.testing.assert_allclose(other, plans[0], atol=2e-3)
+
+
+# -- paper scenarios (reduced where long) -----------------------------------------------------------
+
+
+def _assert_target(res) -> None:
+    assert res.collision_free, f"min scaled separation {res.min_scaled_separation_m:.3f} m at {res.min_pair}"
+    assert res.all_arrived and res.max_final_error_m <= 0.1
+    assert res.arrival_time_s is not None
+    assert res.infeasible_steps == 0
+
+
+def test_swap4_paper_4_2() -> None:
+    sc = swap4()
+    assert sc.goal_enu_m[0].tolist() == [50.0, 50.0, 10.0]
+    res = simulate(sc)
+    _assert_target(res)
+    # the diagonal vehicles actually deviate from the straight line (avoidance acts), as Fig. 9
+    straight = np.linspace(sc.start_enu_m[0], sc.goal_enu_m[0], 50)
+    dev = np.min(np.linalg.norm(res.pos_enu_m[:, 0, None, :] - straight[None], axis=2), axis=1).max()
+    assert dev > 1.0
+
+
+def test_m_to_a_paper_4_4() -> None:
+    _assert_target(simulate(get_scenario("m-to-a")))
+
+
+def test_n_to_a_compact_k_tight_2() -> None:
+    # k_tight 2 is the paper's compact case (and the short one: ~40 s flown, ~2 s computed);
+    # k_tight 10 (~190 s flown) is run by `gcs plan --scenario n-to-a` and the bench.
+    _assert_target(simulate(get_scenario("n-to-a", k_tight=2.0)))
+
+
+def test_random_transition_13_vehicles() -> None:
+    sc = random_transition(13, seed=3)
+    d = np.linalg.norm((sc.start_enu_m[:, None] - sc.start_enu_m[None]) / [1, 1, 2], axis=2) + np.eye(13) * 99
+    assert d.min() >= 3.0  # starts >= 2 r_min apart (scaled metric)
+    _assert_target(simulate(sc, sim=OfflineConfig(max_time_s=60.0)))
+
+
+def test_sparse_update_keeps_a_fixed_pattern(capfd: pytest.CaptureFixture[str]) -> None:
+    """PIQP's sparse update() needs a fixed sparsity pattern while collision rows come and go
+    (it used to print "G nonzeros mismatch" and could crash)."""
+    res = simulate(swap4(), DmpcConfig(solver="sparse", qp_mode="update"))
+    out = capfd.readouterr()
+    assert "mismatch" not in out.out + out.err
+    _assert_target(res)
+
+
+@pytest.mark.parametrize("mode,expected", [("urgent", 2), ("closest", 10), ("first", 2)])
+def test_conflict_step_choice(mode: str, expected: int) -> None:
+    """Two conflict episodes with one neighbour: a real violation at step 2 and the closest
+    approach at step 10. "urgent" (default) must constrain the early one."""
+    cfg = DmpcConfig(conflict_steps=mode, right_hand_rad=0.0)
+    p = DmpcPlanner(0, cfg)
+    r0 = p.step(0.0, [0, 0, 10], [3.0, 0, 0], [100, 0, 10], [])
+    own_prev = np.vstack([r0.pred_pos_enu_m[1:], r0.pred_pos_enu_m[-1] + cfg.h_s * r0.pred_vel_enu_mps[-1]])
+    gap = np.full(cfg.horizon_k, 6.0)
+    gap[2], gap[10] = 1.6, 0.5  # scaled distances; r_plan = 1.85
+    nb = NeighbourPrediction(9, 0.4, own_prev + np.outer(gap, [0.0, 1.0, 0.0]), None, cfg.h_s)
+    r1 = p.step(0.2, r0.pred_pos_enu_m[0], r0.pred_vel_enu_mps[0], [100, 0, 10], [nb])
+    assert r1.active_constraints == (9,) and r1.constraint_steps == (expected,)

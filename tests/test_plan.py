@@ -1,0 +1,137 @@
+"""``gcs plan`` and ``gcs bench dmpc`` through the CLI (issue 3)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from gcs.cli.main import app
+
+runner = CliRunner()
+
+_KEYS = (
+    "collision_free", "min_separation_m", "min_scaled_separation_m", "all_arrived", "arrival_time_s",
+    "max_final_error_m", "steps", "infeasible_steps", "solve_ms_p50", "solve_ms_p99",
+)
+
+
+def _run(*args: str):
+    return runner.invoke(app, list(args))
+
+
+def test_plan_swap4_json_log_and_plots(tmp_path: Path) -> None:
+    log = tmp_path / "logs" / "swap4.mcap"
+    plots = tmp_path / "plots"
+    res = _run("plan", "--scenario", "swap4", "--json", "--log", str(log), "--plots", str(plots))
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.stdout)
+    for key in _KEYS:
+        assert key in out
+    assert out["collision_free"] is True and out["all_arrived"] is True
+    assert out["min_scaled_separation_m"] >= 1.5 and out["max_final_error_m"] <= 0.1
+    assert out["infeasible_steps"] == 0 and out["steps"] > 50
+    assert out["solve_ms_p50"] > 0
+    # plots: every figure written, non-trivial PNGs
+    names = sorted(p.name for p in plots.iterdir())
+    assert names == sorted(
+        ["trajectories_3d.png", "distances.png", "velocity_x.png", "velocity_y.png",
+         "displacement_x.png", "displacement_y.png", "displacement_z.png"]
+    )
+    assert all((plots / n).read_bytes()[:4] == b"\x89PNG" and (plots / n).stat().st_size > 5000 for n in names)
+    # the MCAP log holds every vehicle step with the planner's own result
+    from mcap.reader import make_reader
+
+    with open(log, "rb") as f:
+        reader = make_reader(f)
+        counts: dict[str, int] = {}
+        first_dmpc = None
+        for _schema, channel, message in reader.iter_messages():
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+            if channel.topic == "/vehicle/0/dmpc" and first_dmpc is None:
+                first_dmpc = json.loads(message.data)
+    assert counts["/vehicle/0/dmpc"] == out["steps"]
+    assert counts["/vehicle/3/pose"] == out["steps"] + 1
+    assert first_dmpc["status"] == "solved" and len(first_dmpc["pred_pos_enu_m"]) == 15
+
+
+def test_plan_from_to_uses_the_ga_assignment() -> None:
+    res = _run("plan", "--from", "M", "--to", "A", "--json")
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.stdout)
+    assert out["n"] == 13 and out["collision_free"] and out["all_arrived"]
+
+
+def test_plan_human_output() -> None:
+    res = _run("plan", "--from", "line", "--to", "circle", "-n", "5")
+    assert res.exit_code == 0, res.output
+    assert "collision_free" in res.stdout and "OK" in res.stdout
+
+
+def test_plan_reports_an_impossible_spacing_instead_of_hiding_it() -> None:
+    """n-to-a at k_tight 1: the start formation itself is closer than r_min in the scaled metric."""
+    res = _run("plan", "--scenario", "n-to-a", "--k-tight", "1", "--json", "--max-time", "4")
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.stdout)
+    assert out["start_min_scaled_separation_m"] == pytest.approx(1.0)
+    assert out["collision_free"] is False
+
+
+@pytest.mark.parametrize(
+    "args,needle",
+    [
+        ((), "--scenario"),
+        (("--scenario", "swap4", "--from", "M"), "not both"),
+        (("--scenario", "nope"), "unknown scenario"),
+        (("--from", "M"), "--to"),
+        (("--scenario", "swap4", "-n", "4"), "-n"),
+        (("--scenario", "n-to-a", "--k-tight", "-1"), "k-tight"),
+        (("--scenario", "swap4", "--log", "run.txt"), ".mcap"),
+        (("--from", "nosuchformation", "--to", "A"), "nosuchformation"),
+        (("--scenario", "swap4", "--conflict-steps", "bogus"), "conflict-steps"),
+        (("--scenario", "swap4", "--r-min", "0"), "r-min"),
+        (("--scenario", "swap4", "--max-time", "-3"), "max-time"),
+        (("--scenario", "swap4", "--solver", "osqp"), "solver"),
+    ],
+)
+def test_plan_bad_input_exits_2_with_one_line(args: tuple[str, ...], needle: str) -> None:
+    res = _run("plan", *args)
+    assert res.exit_code == 2, res.output
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error:") and needle in lines[0], res.stderr
+    assert "Traceback" not in res.output
+
+
+def test_plan_log_into_a_directory_is_refused(tmp_path: Path) -> None:
+    d = tmp_path / "x.mcap"
+    d.mkdir()
+    res = _run("plan", "--scenario", "swap4", "--log", str(d))
+    assert res.exit_code == 2 and "directory" in res.stderr
+
+
+def test_bench_dmpc_small_json() -> None:
+    res = _run(
+        "bench", "dmpc", "--trials", "2", "--sizes", "6", "--no-variants", "--speed-scenarios", "swap4",
+        "--json", "--time-limit", "40",
+    )
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.stdout)
+    (speed,) = out["speed"]
+    assert speed["solver"] == "dense" and speed["qp_mode"] == "update" and speed["vehicle_steps"] > 300
+    assert 0 < speed["total_ms_p50"] <= speed["total_ms_p99"] <= speed["total_ms_max"]
+    (scale,) = out["scale"]
+    assert scale["n"] == 6 and scale["trials"] == 2 and 0 <= scale["success"] <= 2
+    assert scale["mean_cpu_s"] > 0 and np.isfinite(scale["min_scaled_separation_m"])
+
+
+@pytest.mark.parametrize(
+    "args",
+    [("--trials", "0"), ("--sizes", "a,b"), ("--sizes", "1"), ("--time-limit", "0"), ("--speed-scenarios", "zz"),
+     ("--speed-scenarios", "n-to-a@x")],
+)
+def test_bench_dmpc_bad_input(args: tuple[str, ...]) -> None:
+    res = _run("bench", "dmpc", *args)
+    assert res.exit_code == 2 and res.stderr.startswith("error:")
