@@ -1,0 +1,203 @@
+"""``gcs sitl up|status|down|smoke`` and ``gcs bench sitl``: simulated fleets."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.markup import escape
+from rich.table import Table
+
+from core.errors import ConfigError
+from gcs.cli.common import console, err_console, fail, handle_errors, print_json
+from gcs.frames import GeoPoint
+
+sitl_app = typer.Typer(help="Simulated fleets: ArduPilot SITL or the embedded simulator.", no_args_is_help=True)
+
+_BACKEND_HELP = "auto (ArduPilot if found, else builtin), builtin, or ardupilot."
+_ARDUPILOT_HELP = "arducopter binary (or its source tree); default $ARDUPILOT_SITL, then arducopter on PATH."
+
+
+def _origin(text: Optional[str]) -> Optional[GeoPoint]:
+    return None if text is None else GeoPoint.parse(text)
+
+
+def _state_dir(path: Optional[Path]) -> Path:
+    from gcs.supervisor import state_dir_default
+
+    return path if path is not None else state_dir_default()
+
+
+def _progress(msg: str) -> None:
+    err_console.print(f"[dim]·[/] {msg}", highlight=False)
+
+
+@sitl_app.command("up")
+@handle_errors
+def sitl_up(
+    n: int = typer.Option(..., "-n", "--count", help="Number of vehicles."),
+    formation: Optional[str] = typer.Option(None, "--formation", help="Start formation (default: M for 13, else a 5 m line/grid)."),
+    backend: str = typer.Option("auto", "--backend", help=_BACKEND_HELP),
+    speedup: float = typer.Option(1.0, "--speedup", help="Simulated time / wall time."),
+    origin: Optional[str] = typer.Option(None, "--origin", help="Fleet origin LAT,LON[,ALT] (deg, deg, m AMSL); default CMAC."),
+    ardupilot: Optional[str] = typer.Option(None, "--ardupilot", help=_ARDUPILOT_HELP),
+    first_instance: int = typer.Option(0, "--first-instance", help="SITL instance of vehicle 0 (ports 5760+10*I)."),
+    state_dir: Optional[Path] = typer.Option(None, "--state-dir", help="Where the fleet state lives (default logs/sitl or $GCS_SITL_DIR)."),
+    json_out: bool = typer.Option(False, "--json", help="Print the fleet state as JSON."),
+) -> None:
+    """Start a fleet in the background and return (stop it with `gcs sitl down`)."""
+    from gcs import supervisor
+
+    plan, be, message = supervisor.plan_fleet(n, formation=formation, backend=backend, speedup=speedup,
+                                              origin=_origin(origin), ardupilot_path=ardupilot,
+                                              first_instance=first_instance)
+    _progress(message)
+    if plan.homes_note and plan.homes_note != "under the formation":
+        _progress(f"homes: {plan.homes_note}")
+    with err_console.status(f"starting {n} vehicles ..."):
+        st = supervisor.up(plan, be, _state_dir(state_dir), on_progress=_progress)
+    if json_out:
+        print_json(st)
+        return
+    v = st["vehicles"]
+    console.print(f"fleet up: {len(v)} {st['backend']} vehicles, formation {escape(st['formation'])}, "
+                  f"ports {v[0]['port']}..{v[-1]['port']}, sysids {v[0]['sysid']}..{v[-1]['sysid']}, "
+                  f"supervisor pid {st['supervisor_pid']}", highlight=False)
+    console.print(f"run folder: {st['run_dir']}", highlight=False)
+
+
+@sitl_app.command("status")
+@handle_errors
+def sitl_status(
+    json_out: bool = typer.Option(False, "--json", help="Print the fleet state as JSON."),
+    timeout_s: float = typer.Option(3.0, "--timeout", help="Seconds to wait for each vehicle's answer."),
+    state_dir: Optional[Path] = typer.Option(None, "--state-dir", help="Fleet state folder (default logs/sitl)."),
+) -> None:
+    """Show the fleet that `up` started: index, sysid, port, mode, armed, ENU position, health."""
+    from gcs import supervisor
+
+    st = supervisor.status(_state_dir(state_dir), timeout_s)
+    if st is None:
+        if json_out:
+            print_json({"status": "down", "vehicles": []})
+        else:
+            console.print("no fleet is up (start one with `gcs sitl up -n N`)")
+        return
+    if json_out:
+        print_json(st)
+        return
+    o = st["origin"]
+    table = Table(title=f"{st['backend']} fleet, formation {escape(st['formation'])}, speedup "
+                        f"{st.get('speedup', 1.0):g}, origin {o['lat_deg']:.6f},{o['lon_deg']:.6f},{o['alt_m']:.1f}")
+    for col in ("#", "sysid", "port", "mode", "armed", "E,N,U [m]", "health"):
+        table.add_column(col, no_wrap=True)
+    table.add_column("last STATUSTEXT / output")
+    for v in st["vehicles"]:
+        pos = v.get("pos_enu_m")
+        table.add_row(str(v["index"]), str(v["sysid"]), str(v["port"]), v.get("mode") or "-",
+                      {True: "yes", False: "no"}.get(v.get("armed"), "-"),
+                      "-" if not pos else f"{pos[0]:.1f},{pos[1]:.1f},{pos[2]:.1f}",
+                      v.get("health", "-"), escape(v.get("statustext") or v.get("tail", "")[-80:]))
+    console.print(table)
+    console.print(f"run folder: {st['run_dir']} (supervisor pid {st['supervisor_pid']})", highlight=False)
+
+
+@sitl_app.command("down")
+@handle_errors
+def sitl_down(
+    state_dir: Optional[Path] = typer.Option(None, "--state-dir", help="Fleet state folder (default logs/sitl)."),
+) -> None:
+    """Stop everything `gcs sitl up` started (within 5 s)."""
+    from gcs import supervisor
+
+    st = supervisor.down(_state_dir(state_dir))
+    if st is None:
+        console.print("no fleet is up: nothing to stop")
+        return
+    console.print(f"fleet down: {len(st.get('vehicles', []))} vehicles stopped (run folder {st['run_dir']})",
+                  highlight=False)
+
+
+@sitl_app.command("smoke")
+@handle_errors
+def sitl_smoke(
+    n: int = typer.Option(3, "-n", "--count", help="Number of vehicles."),
+    backend: str = typer.Option("auto", "--backend", help=_BACKEND_HELP),
+    speedup: float = typer.Option(1.0, "--speedup", help="Simulated time / wall time."),
+    origin: Optional[str] = typer.Option(None, "--origin", help="Fleet origin LAT,LON[,ALT]."),
+    ardupilot: Optional[str] = typer.Option(None, "--ardupilot", help=_ARDUPILOT_HELP),
+    formation: Optional[str] = typer.Option(None, "--formation", help="Start formation (default: M for 13, else a 5 m line/grid)."),
+    first_instance: int = typer.Option(0, "--first-instance", help="SITL instance of vehicle 0 (ports 5760+10*I)."),
+    json_out: bool = typer.Option(False, "--json", help="Print the result as JSON."),
+) -> None:
+    """Up, connect, arm, take off to 10 m, fly each vehicle 10 m east, check, land, down."""
+    from gcs.smoke import run_smoke
+
+    try:
+        res = run_smoke(n, backend=backend, speedup=speedup, origin=_origin(origin), ardupilot_path=ardupilot,
+                        first_instance=first_instance, formation=formation, progress=_progress)
+    except KeyboardInterrupt:
+        raise fail("interrupted: every vehicle process stopped", 130) from None
+    if json_out:
+        print_json(res.to_dict())
+    else:
+        table = Table(title=f"smoke: {res.n} {res.backend} vehicles at speedup {res.speedup:g}")
+        for col in ("index", "sysid", "port", "result", "arrival error [m]", "reason"):
+            table.add_column(col)
+        for v in res.vehicles:
+            table.add_row(str(v.index), str(v.sysid), str(v.port),
+                          "[green]pass[/]" if v.passed else "[red]FAIL[/]",
+                          "-" if v.arrival_error_m is None else f"{v.arrival_error_m:.2f}", escape(v.reason))
+        console.print(table)
+        phases = ", ".join(f"{k} {t:.1f} s" for k, t in res.phases_s.items())
+        console.print(f"times: {phases}; total {res.total_s:.1f} s", highlight=False)
+        console.print(f"run folder: {res.run_dir}", highlight=False)
+    if not res.passed:
+        failed = sum(1 for v in res.vehicles if not v.passed)
+        raise fail(f"smoke failed on {failed} of {res.n} vehicles", 1)
+
+
+def bench_sitl(
+    n: int = typer.Option(13, "-n", "--count", help="Number of vehicles."),
+    backend: str = typer.Option("builtin", "--backend", help=_BACKEND_HELP),
+    speedup: float = typer.Option(1.0, "--speedup", help="Simulated time / wall time."),
+    window_s: float = typer.Option(20.0, "--window", help="CPU measurement window (s)."),
+    ardupilot: Optional[str] = typer.Option(None, "--ardupilot", help=_ARDUPILOT_HELP),
+    first_instance: int = typer.Option(0, "--first-instance", help="SITL instance of vehicle 0."),
+    json_out: bool = typer.Option(False, "--json", help="Print the figures as JSON."),
+) -> None:
+    """Time to ready-to-arm and CPU of N vehicles streaming telemetry (targets: ≤ 10 s, ≤ 50 %)."""
+    from gcs.smoke import run_bench
+
+    if not 1.0 <= window_s <= 600.0:
+        raise ConfigError(f"--window must be in 1..600 s, got {window_s}")
+    try:
+        res = run_bench(n, backend=backend, speedup=speedup, window_s=window_s, ardupilot_path=ardupilot,
+                        first_instance=first_instance, progress=_progress)
+    except KeyboardInterrupt:
+        raise fail("interrupted: every vehicle process stopped", 130) from None
+    d = res.to_dict()
+    if json_out:
+        print_json(d)
+        return
+    ok_ready = res.ready_max_s <= 10.0
+    ok_cpu = res.cpu_total_pct <= 50.0
+    table = Table(title=f"bench sitl: {res.n} {res.backend} vehicles, speedup {res.speedup:g}")
+    for col in ("figure", "value", "target"):
+        table.add_column(col)
+    table.add_row("processes listening", f"{res.listen_s:.2f} s", "")
+    table.add_row("all connected (MAVSDK)", f"{res.connect_s:.2f} s", "")
+    table.add_row("ready to arm (slowest)", f"{res.ready_max_s:.2f} s",
+                  ("[green]" if ok_ready else "[red]") + "≤ 10 s[/]")
+    table.add_row(f"vehicle CPU over {res.window_s:.1f} s (total)", f"{res.cpu_total_pct:.1f} % of one core",
+                  ("[green]" if ok_cpu else "[red]") + "≤ 50 %[/]")
+    table.add_row("vehicle CPU (per vehicle, max)", f"{max(res.cpu_pct_per_vehicle):.2f} %", "")
+    table.add_row("gcs process CPU (MAVSDK side)", f"{res.gcs_cpu_pct:.1f} %", "")
+    table.add_row("LOCAL_POSITION_NED per vehicle", f"{res.telemetry_hz:.1f} Hz", "")
+    console.print(table)
+
+
+def register(app: typer.Typer, bench_app: typer.Typer) -> None:
+    app.add_typer(sitl_app, name="sitl")
+    bench_app.command("sitl")(handle_errors(bench_sitl))
