@@ -10,7 +10,8 @@ Usage (``gcs plan --log``, ``gcs transform``)::
         "backend": {"name": "builtin", "speedup": 1},
         # "versions" is filled in automatically (python, numpy, piqp, mavsdk, mcap, gcs)
     }) as log:
-        log.log_event("info", "phase takeoff", t_ns)
+        log.log_phase("takeoff", t_ns)       # event "phase takeoff" (foxglove.Log on /fleet/events)
+        log.log_event("warning", "vehicle 3 lost", t_ns)
         log.log_assignment(t_ns, result, start_enu_m=start, goal_enu_m=goal)  # result: AssignmentResult or dict
         # every telemetry sample of vehicle i (t_ns = the vehicle's telemetry time [ns]):
         log.log_pose(i, t_ns, pos_enu_m)                      # foxglove.PoseInFrame, frame "fleet_enu"
@@ -23,6 +24,9 @@ Usage (``gcs plan --log``, ``gcs transform``)::
         log.log_udp_stats(i, t_ns, received=..., dropped={"stale": 2}, age_ms={peer: [ms, ...]})
         log.log_scene(t_ns, {i: pos}, r_min_m, pred_pos_enu_m={i: (K,3)})   # e.g. at 2 Hz
         log.log_tf(t_ns, {i: pos})
+        log.log_phase("transform", t_ns)     # the analysis window runs from here to the next
+        log.log_phase("landing", t_ns)       #   phase event: arrival / final error are measured in it
+        log.add_metadata("summary", {...})   # e.g. the run's own closing figures
     # close() (or leaving the with-block) writes the summary and footer.
 
 Guarantees:
@@ -31,11 +35,16 @@ Guarantees:
   ``flush_every`` messages, so a killed writer leaves a file readable up to the last flush
   (``gcs log recover`` makes it whole). ``close()`` is idempotent and installs nothing global:
   the caller's Ctrl-C/SIGTERM handler just calls it. After close, log calls are ignored.
-* Thread-safe: one internal lock; call it from any one or several threads of one process.
-  Not for several processes (agents send their results to the orchestrator, which logs).
+* Thread-safe: one internal (re-entrant) lock; call it from one or several threads of one
+  process. Not for several processes (agents send their results to the orchestrator, which
+  logs). Prefer calling ``close()`` from normal code (e.g. an asyncio signal callback or a
+  ``finally``) rather than from inside a raw signal handler.
 * Message ``log_time`` = the ``t_ns`` passed in (vehicle telemetry time, ns); Foxglove
   ``timestamp`` fields carry the same time as ``{sec, nsec}``.
-* Cheap: one ``json.dumps`` + one buffered append per message (~10 µs).
+* Cheap: one ``json.dumps`` + one buffered append per message (~15–40 µs; a 13-vehicle
+  fleet at ~50 messages/s per vehicle costs ~2 % of a core).
+* NaN/inf (not JSON) are written as null; numpy arrays/scalars, tuples and dataclasses are
+  converted.
 
 Topic names (``TOPIC_*``) are a stable contract: :mod:`gcs.analyze` reads them.
 """
@@ -91,6 +100,9 @@ FLEET_TOPICS: dict[str, str] = {
     TOPIC_SCENE: "foxglove.SceneUpdate",
 }
 
+#: events ``"phase <name>"`` mark the run's phases; the analysis takes the transform window
+#: from ``phase transform`` to the next phase event (e.g. ``phase landing``)
+PHASE_PREFIX = "phase "
 FLEET_FRAME = "fleet_enu"  #: frame_id of every position (x east, y north, z up, metres)
 #: name of the MCAP metadata record that marks a log of this tool
 FORMAT_METADATA = "formation-gcs"
@@ -203,10 +215,24 @@ def metadata_record(value: Any) -> dict[str, str]:
     return out
 
 
-def _finite(x: Any) -> float | None:
-    """JSON has no NaN/inf: log them as null."""
-    f = float(x)
-    return f if math.isfinite(f) else None
+def _dumps(msg: Any) -> bytes:
+    """Compact JSON; NaN/inf (not JSON) become null rather than failing a live run."""
+    try:
+        return json.dumps(msg, separators=(",", ":"), default=_jsonable,
+                          allow_nan=False).encode()
+    except ValueError:
+        return json.dumps(_finite(json.loads(json.dumps(msg, default=_jsonable))),
+                          separators=(",", ":"), allow_nan=False).encode()
+
+
+def _finite(o: Any) -> Any:
+    if isinstance(o, float):
+        return o if math.isfinite(o) else None
+    if isinstance(o, dict):
+        return {k: _finite(v) for k, v in o.items()}
+    if isinstance(o, list):
+        return [_finite(v) for v in o]
+    return o
 
 
 class RunLogger:
@@ -245,7 +271,7 @@ class RunLogger:
         if comp is None:
             raise LogError(f"unknown compression {compression!r} (lz4, zstd, none)")
         self._writer = Writer(self._file, chunk_size=chunk_size, compression=comp)
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()  # re-entrant: close() from a signal handler must not deadlock
         self._schema_ids: dict[str, int] = {}
         self._channel_ids: dict[str, int] = {}
         self._flush_interval_s = float(flush_interval_s)
@@ -303,7 +329,7 @@ class RunLogger:
         if schema_name is None:
             schema_name = _schema_for(topic)
         try:
-            data = json.dumps(msg, separators=(",", ":"), default=_jsonable).encode()
+            data = _dumps(msg)
         except (TypeError, ValueError) as exc:
             raise LogError(f"cannot log message on {topic}: {exc}") from None
         t = max(int(t_ns), 0)
@@ -440,6 +466,11 @@ class RunLogger:
         self.log(TOPIC_EVENTS, {"timestamp": stamp(t_ns), "level": int(lvl),
                                 "message": str(text), "name": str(name), "file": "", "line": 0},
                  t_ns, "foxglove.Log")
+
+    def log_phase(self, name: str, t_ns: int) -> None:
+        """Phase change of the run (``takeoff``, ``assign``, ``transform``, ``landing`` ...), as
+        the event ``"phase <name>"``: :mod:`gcs.analyze` takes the transform window from it."""
+        self.log_event("info", f"{PHASE_PREFIX}{name}", t_ns)
 
     def log_assignment(self, t_ns: int, result: Any, start_enu_m: Any = None,
                        goal_enu_m: Any = None, **extra: Any) -> None:
