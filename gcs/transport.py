@@ -16,11 +16,18 @@ Stale-neighbour rule
 A neighbour is *fresh* while its newest prediction arrived less than ``stale_after_s`` [s,
 mission clock] ago; it is handed to the planner unchanged (the planner shifts it onto its own time
 grid and extends the tail at constant velocity). When its predictions stop arriving it becomes
-*stale*: it is then an obstacle that moves **along its last prediction** and, once past the
-prediction's last sample, **stays at that last predicted position** (velocity zero, never
-extrapolated further). A stale neighbour is never forgotten during a run: a vehicle that fell
-silent may still be in the air. Additionally, :meth:`PredictionExchange.add_static_obstacle` lets
-the orchestrator pin an obstacle at a lost vehicle's last known (telemetry) position.
+*stale* and is then two obstacles:
+
+1. one that moves **along its last prediction** and, past the prediction's last sample, **stays
+   at that last predicted position** (velocity zero, never extrapolated further): where it was
+   going if it is still flying its plan;
+2. one that stays at its **last known position** (the first sample of its last datagram, which
+   agents fill with their measured state): where it is if it stopped, fell or its autopilot
+   holds its last setpoint. This obstacle has the id ``STATIC_ID_BASE + vehicle_id``.
+
+A stale neighbour is never forgotten during a run: a vehicle that fell silent may still be in
+the air. :meth:`PredictionExchange.add_static_obstacle` lets the orchestrator replace obstacle 2
+by a lost vehicle's last telemetry position (fresher than its last datagram).
 """
 
 from __future__ import annotations
@@ -125,6 +132,11 @@ class UdpTransport:
 
     def peers(self) -> Sequence[int]:
         return tuple(self._peers)
+
+    def set_peer_address(self, peer_id: int, address: tuple[str, int]) -> None:
+        """Add or change where ``peer_id`` is reached."""
+        if peer_id != self.own_id:
+            self._peers[peer_id] = address
 
     def send_to(self, peer_id: int, data: bytes) -> None:
         try:
@@ -306,6 +318,13 @@ class ExchangeStats:
     received: int = 0
     dropped: dict[str, int] = field(default_factory=lambda: {r: 0 for r in wire.REASONS})
     ages_s: deque = field(default_factory=lambda: deque(maxlen=500))
+    #: ages [s] per sending peer since the last :meth:`take_peer_ages`
+    peer_ages_s: dict = field(default_factory=dict)
+
+    def take_peer_ages(self) -> dict[int, list[float]]:
+        """Ages per peer received since the previous call (and forget them)."""
+        out, self.peer_ages_s = self.peer_ages_s, {}
+        return out
 
     def to_dict(self) -> dict:
         ages = np.asarray(self.ages_s, dtype=float)
@@ -363,6 +382,7 @@ class PredictionExchange:
             self._latest[pred.vehicle_id] = _Neighbour(pred, now, count)
             self.stats.received += 1
             self.stats.ages_s.append(now - pred.t0_s)
+            self.stats.peer_ages_s.setdefault(pred.vehicle_id, []).append(now - pred.t0_s)
             accepted += 1
         return accepted
 
@@ -384,9 +404,11 @@ class PredictionExchange:
         """Neighbours for a planner step at mission time ``t_s`` [s] with the stale rule applied.
 
         Fresh neighbours are passed as received. Stale ones are re-sampled at
-        ``t_s + k*h_s, k = 0..horizon_k`` along their last prediction, holding its last sample.
+        ``t_s + k*h_s, k = 0..horizon_k`` along their last prediction, holding its last sample,
+        plus a static obstacle at their last known position (see the module doc).
         """
         out = []
+        static = dict(self._static)
         grid = t_s + h_s * np.arange(horizon_k + 1)
         for vid, nb in sorted(self._latest.items()):
             silent_s = t_s - nb.recv_s
@@ -396,7 +418,8 @@ class PredictionExchange:
             else:
                 pos, vel = _sample_held(nb.pred, grid)
                 out.append(NeighbourView(vid, float(t_s), pos, vel, True, age_s))
-        for vid, p in sorted(self._static.items()):
+                static.setdefault(vid, nb.pred.pos_enu_m[0])
+        for vid, p in sorted(static.items()):
             pos = np.tile(p, (horizon_k + 1, 1))
             out.append(NeighbourView(STATIC_ID_BASE + vid, float(t_s), pos, np.zeros_like(pos), True, 0.0))
         return out

@@ -11,15 +11,16 @@ little-endian; the layout of version 1 is::
     8       4        step             u32, the sender's DMPC step index (0, 1, 2, ... per run)
     12      8        t0_s             f64, time of the first sample in [s] on the run's shared
                                       mission clock (see ``gcs.agent``: scaled wall clock)
-    20      4        h_s              f32, sample spacing in [s] (the sender's DMPC step h)
-    24      2        k                u16, number of samples K (1..MAX_K)
-    26      2        reserved         0
-    28      12·K     pos_enu_m        K×3 f32, positions in the fleet ENU frame [m], sample k at
+    20      8        h_s              f64, sample spacing in [s] (the sender's DMPC step h)
+    28      2        k                u16, number of samples K (1..MAX_K)
+    30      2        reserved         0
+    32      12·K     pos_enu_m        K×3 f32, positions in the fleet ENU frame [m], sample k at
                                       t0_s + k·h_s, row-major (x0 y0 z0 x1 ...)
-    28+12K  12·K     vel_enu_mps      K×3 f32, velocities in the fleet ENU frame [m/s]
-    28+24K  32       tag              HMAC-SHA256 under the run key over bytes [0, 28+24K)
+    32+12K  12·K     vel_enu_mps      K×3 f32, velocities in the fleet ENU frame [m/s]
+    32+24K  32       tag              HMAC-SHA256 under the run key over bytes [0, 32+24K)
 
-Total length is ``28 + 24·K + 32`` bytes (488 B for K = 16). The key is a random per-run secret
+Total length is ``32 + 24·K + 32`` bytes (424 B for K = 15). Positions are float32: 1 mm
+resolution out to ~16 km from the fleet origin, plenty for collision checks. The key is a random per-run secret
 that the orchestrator hands to each agent at start; a datagram from another run, a forged one or a
 corrupted one fails the tag check (``bad-mac``).
 
@@ -45,8 +46,8 @@ MAGIC = b"GCSP"
 VERSION = 1
 MAX_K = 256
 #: Header: magic, version, flags, vehicle_id, step, t0_s, h_s, k, reserved.
-_HEADER = struct.Struct("<4sBBHIdfHH")
-HEADER_LEN = _HEADER.size  # 28
+_HEADER = struct.Struct("<4sBBHIddHH")
+HEADER_LEN = _HEADER.size  # 32
 TAG_LEN = 32
 MIN_LEN = HEADER_LEN + TAG_LEN
 

@@ -22,17 +22,17 @@ def _pred(vid=3, step=7, k=16, t0=12.5):
 def test_round_trip_keeps_fields_and_float32_values():
     p = _pred()
     data = wire.encode(p, KEY)
-    assert len(data) == wire.encoded_length(16) == 28 + 24 * 16 + 32
+    assert len(data) == wire.encoded_length(16) == 32 + 24 * 16 + 32
     q = wire.decode(data, KEY)
     assert (q.vehicle_id, q.step, q.t0_s, q.k) == (3, 7, 12.5, 16)
-    assert q.h_s == pytest.approx(0.2)
+    assert q.h_s == 0.2
     np.testing.assert_array_equal(q.pos_enu_m, p.pos_enu_m.astype(np.float32))
     np.testing.assert_array_equal(q.vel_enu_mps, p.vel_enu_mps.astype(np.float32))
 
 
 def test_layout_matches_docstring():
     data = wire.encode(_pred(vid=5, step=9, k=2, t0=1.0), KEY)
-    magic, ver, flags, vid, step, t0, h, k, res = struct.unpack_from("<4sBBHIdfHH", data)
+    magic, ver, flags, vid, step, t0, h, k, res = struct.unpack_from("<4sBBHIddHH", data)
     assert (magic, ver, flags, vid, step, t0, k, res) == (b"GCSP", 1, 0, 5, 9, 1.0, 2, 0)
 
 
@@ -46,7 +46,7 @@ def test_layout_matches_docstring():
         (lambda d: d[:4] + b"\x02" + d[5:], "bad-version"),
         (lambda d: d[:40] + bytes([d[40] ^ 1]) + d[41:], "bad-mac"),
         (lambda d: d[:-1] + bytes([d[-1] ^ 0x80]), "bad-mac"),
-        (lambda d: d[:24] + struct.pack("<H", 0) + d[26:], "malformed"),
+        (lambda d: d[:28] + struct.pack("<H", 0) + d[30:], "malformed"),
         (lambda d: d[:5] + b"\x01" + d[6:], "malformed"),
         (lambda d: b"", "truncated"),
     ],
@@ -67,7 +67,7 @@ def test_wrong_key_is_bad_mac():
 def test_authenticated_nan_is_malformed():
     p = _pred(k=2)
     body = bytearray(wire.encode(p, KEY)[: -wire.TAG_LEN])
-    body[28:32] = struct.pack("<f", float("nan"))
+    body[32:36] = struct.pack("<f", float("nan"))
     import hashlib, hmac
 
     data = bytes(body) + hmac.new(KEY, bytes(body), hashlib.sha256).digest()

@@ -1,0 +1,628 @@
+"""One DMPC agent per vehicle, each its own OS process: ``python -m gcs.agent --control HOST:PORT --vehicle I``.
+
+The agent owns its vehicle's MAVSDK link (``gcs.fleet``), so it could run on another host: it
+needs only the vehicle's MAVLink address, the other agents' UDP addresses and the orchestrator's
+control address, all from configuration (loopback by default).
+
+Control channel (TCP, one JSON object per line, to the orchestrator ``gcs.transform``)
+  orchestrator → agent: ``config`` (first; carries the run key, so it never appears in argv),
+  ``takeoff`` (slot), ``goal``, ``obstacle`` (a lost vehicle's last position), ``hold``, ``land``,
+  ``stop``. agent → orchestrator: ``hello``, ``phase``, ``telemetry`` (with the last setpoint
+  sent), ``step`` (every DMPC step: the MpcStep fields plus loop timing), ``udp`` (exchange
+  statistics), ``event``. The agent exits when the channel closes (the orchestrator died): no
+  orphans even after ``kill -9`` of the orchestrator.
+
+Mission clock
+  All agents and the orchestrator share one clock ``t = (time.time() − epoch) · speedup`` [s]
+  (``epoch`` chosen by the orchestrator). At speedup X the simulators run X times faster, so this
+  is simulated time, and predictions' ``t0_s`` from different agents are comparable. Across hosts
+  this needs NTP-synchronised wall clocks (an error δ shifts neighbours by δ·v). Telemetry samples
+  are stamped with the mission time of their arrival (loopback latency ≪ 1 ms); MCAP times are
+  these stamps.
+
+Control loop (paper §3, step h = 0.2 s of mission time)
+  every h: take the latest own telemetry, extrapolated to now with its velocity; the initial
+  state of the QP is the current plan's state at t while the vehicle tracks the plan (within
+  ``replan_reset_m`` / ``replan_reset_mps``), else the measurement (a *reset*, counted); drain the
+  exchange and apply the stale-neighbour rule (:mod:`gcs.transport`); ``DmpcPlanner.step``;
+  broadcast ``[measured state; prediction]`` (K+1 samples starting at t); report the step. A
+  step whose own telemetry is older than ``telemetry_timeout_s`` publishes nothing, so that the
+  neighbours see a vehicle whose link died go stale instead of trusting plans made from old data.
+  Between steps a setpoint task streams position+velocity setpoints at ``setpoint_hz`` (mission
+  time, ≥ 10 Hz; capped at ``setpoint_wall_max_hz`` of wall time, so at speedup > 5 the mission
+  rate drops below 10 Hz) sampled exactly, ``setpoint_lead_s`` ahead, from the current plan (double integrator with the planned
+  piecewise-constant acceleration, eq. (24)); the link converts fleet ENU → the vehicle's local
+  NED. Loop lateness = start of a step − its scheduled time; a step is *late* when it finishes
+  after the next step's scheduled start (its plan arrived a whole period late).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import dataclasses
+import json
+import math
+import os
+import random
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Protocol
+
+import numpy as np
+
+from core.errors import ConfigError, GcsError
+
+#: Agent phases, in the order a normal run goes through them.
+PHASES = ("connecting", "ready", "takeoff", "forming", "transform", "arrived", "holding", "landing",
+          "landed", "lost", "failed", "stopped")
+
+
+class MissionClock:
+    """``(time.time() − epoch_wall_s) · speedup`` [s]: the run's shared clock (see module doc)."""
+
+    def __init__(self, epoch_wall_s: float, speedup: float) -> None:
+        self.epoch_wall_s = float(epoch_wall_s)
+        self.speedup = float(speedup)
+
+    def __call__(self) -> float:
+        return (time.time() - self.epoch_wall_s) * self.speedup
+
+    def wall_period(self, mission_s: float) -> float:
+        """Wall-clock seconds of a mission-time interval [s]."""
+        return mission_s / self.speedup
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """Everything one agent needs (sent by the orchestrator in the ``config`` message).
+
+    Times in mission seconds unless the name says ``wall``.
+    """
+
+    vehicle_id: int
+    vehicle_ids: tuple[int, ...]
+    link_url: str  #: MAVSDK connection URL, e.g. ``tcpout://127.0.0.1:5760``
+    origin: tuple[float, float, float]  #: fleet ENU origin (lat_deg, lon_deg, alt_m AMSL)
+    key_hex: str  #: per-run HMAC key
+    epoch_wall_s: float
+    speedup: float = 1.0
+    dmpc: dict = field(default_factory=dict)  #: DmpcConfig fields
+    transport: dict = field(default_factory=dict)  #: TransportConfig fields
+    loss: dict = field(default_factory=dict)  #: LossConfig fields (fault injection)
+    seed: int = 0
+    setpoint_hz: float = 10.0  #: setpoint stream rate [Hz, mission time], ≥ 10
+    setpoint_wall_max_hz: float = 50.0  #: cap on the wall-clock setpoint rate [Hz]
+    setpoint_lead_s: float = 0.0  #: setpoints sample the plan this far ahead [s, mission]
+    report_hz: float = 10.0  #: telemetry reports to the orchestrator [Hz, mission time]
+    report_wall_max_hz: float = 25.0
+    udp_report_s: float = 1.0  #: period of exchange statistics reports [s]
+    arrive_tol_m: float = 0.3  #: within this of the goal ...
+    arrive_speed_mps: float = 0.3  #: ... and slower than this counts as arrived
+    replan_reset_m: float = 1.5  #: plan from the measured state when it is this far from the plan ...
+    replan_reset_mps: float = 1.5  #: ... or its velocity this far from the plan's
+    telemetry_timeout_s: float = 0.6  #: own telemetry older than this [s, mission] ...
+    telemetry_timeout_wall_s: float = 0.1  #: ... and than this [s wall]: skip the step
+    link_lost_wall_s: float = 2.0  #: no telemetry for this long [s wall] → vehicle lost
+    takeoff_timeout_s: float = 60.0  #: takeoff to the slot altitude [s, mission time]
+    healthy_timeout_wall_s: float = 120.0
+
+    def __post_init__(self) -> None:
+        if self.vehicle_id not in self.vehicle_ids:
+            raise ConfigError(f"agent vehicle {self.vehicle_id} not among {self.vehicle_ids}")
+        if not self.speedup > 0:
+            raise ConfigError(f"speedup must be > 0, got {self.speedup}")
+        if self.setpoint_hz < 10:
+            raise ConfigError(f"setpoint_hz must be >= 10 Hz, got {self.setpoint_hz}")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "AgentConfig":
+        d = dict(d)
+        d["vehicle_ids"] = tuple(d["vehicle_ids"])
+        d["origin"] = tuple(d["origin"])
+        return cls(**d)
+
+
+# -- the plan → setpoint interpolation ------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A plan to follow: state ``(pos0, vel0)`` at ``t_s`` and piecewise-constant accelerations
+    ``accel_enu_mps2[k]`` over ``[t_s + k·h, t_s + (k+1)·h)`` (eq. (24)). ENU, [m], [m/s], [m/s²]."""
+
+    t_s: float
+    h_s: float
+    pos0_enu_m: np.ndarray
+    vel0_enu_mps: np.ndarray
+    accel_enu_mps2: np.ndarray
+    knots_pos_enu_m: np.ndarray  #: (K+1, 3) positions at t_s + k·h
+    knots_vel_enu_mps: np.ndarray
+
+    @classmethod
+    def from_step(cls, step: Any, pos0_enu_m: np.ndarray, vel0_enu_mps: np.ndarray) -> "Plan":
+        pos0 = np.asarray(pos0_enu_m, float)
+        vel0 = np.asarray(vel0_enu_mps, float)
+        kp = np.vstack([pos0, step.pred_pos_enu_m])
+        kv = np.vstack([vel0, step.pred_vel_enu_mps])
+        return cls(step.t_s, step.h_s, pos0, vel0, np.asarray(step.accel_enu_mps2, float), kp, kv)
+
+    @classmethod
+    def hold(cls, t_s: float, pos_enu_m: np.ndarray, h_s: float = 0.2) -> "Plan":
+        """Hold still at ``pos_enu_m``."""
+        p = np.asarray(pos_enu_m, float).reshape(3)
+        z = np.zeros(3)
+        return cls(t_s, h_s, p, z, np.zeros((1, 3)), np.vstack([p, p]), np.vstack([z, z]))
+
+    def sample(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """Position [m] and velocity [m/s] (ENU) at mission time ``t_s``; before the plan: its
+        start; after its end: its last position, velocity zero (never extrapolated)."""
+        k_n = len(self.accel_enu_mps2)
+        tau = t_s - self.t_s
+        if tau <= 0:
+            return self.knots_pos_enu_m[0].copy(), self.knots_vel_enu_mps[0].copy()
+        k = int(tau // self.h_s)
+        if k >= k_n:
+            return self.knots_pos_enu_m[-1].copy(), np.zeros(3)
+        dt = tau - k * self.h_s
+        p, v, a = self.knots_pos_enu_m[k], self.knots_vel_enu_mps[k], self.accel_enu_mps2[k]
+        return p + v * dt + 0.5 * a * dt * dt, v + a * dt
+
+
+# -- the vehicle link the agent needs -------------------------------------------------------------
+
+
+@dataclass
+class Telemetry:
+    """Latest own telemetry in the fleet frame, stamped with the mission clock [s]."""
+
+    t_s: float
+    pos_enu_m: np.ndarray
+    vel_enu_mps: np.ndarray
+    mode: str = ""
+    armed: bool = False
+    lat_deg: float = math.nan
+    lon_deg: float = math.nan
+    alt_m: float = math.nan
+    time_boot_ms: int | None = None
+
+
+class AgentLink(Protocol):
+    """What the agent needs from a vehicle link (``gcs.fleet.VehicleLink`` adapted by
+    :func:`make_link`)."""
+
+    async def start(self, timeout_wall_s: float) -> None: ...
+    async def takeoff(self, alt_m: float) -> None: ...
+    async def start_offboard(self, pos_enu_m: np.ndarray) -> None: ...
+    async def setpoint(self, pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray) -> None: ...
+    async def hold(self) -> None: ...
+    async def land(self) -> None: ...
+    def telemetry(self) -> Telemetry | None: ...
+    def last_wall_s(self) -> float: ...
+    async def close(self) -> None: ...
+
+
+# -- the agent ----------------------------------------------------------------------------------
+
+
+class Agent:
+    """One vehicle's DMPC agent. ``send`` delivers a dict to the orchestrator."""
+
+    def __init__(self, cfg: AgentConfig, link: AgentLink, exchange: Any, send: Callable[[dict], None],
+                 clock: MissionClock | None = None) -> None:
+        from core.dmpc import DmpcConfig, DmpcPlanner
+
+        self.cfg = cfg
+        self.vid = cfg.vehicle_id
+        self.link = link
+        self.exchange = exchange
+        self.send = send
+        self.clock = clock or MissionClock(cfg.epoch_wall_s, cfg.speedup)
+        self.dmpc_cfg = DmpcConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.dmpc.items()})
+        self.planner = DmpcPlanner(self.vid, self.dmpc_cfg)
+        self.phase = "connecting"
+        self.plan: Plan | None = None
+        self.goal_enu_m: np.ndarray | None = None
+        self.slot_enu_m: np.ndarray | None = None
+        self.last_sp: tuple[np.ndarray, np.ndarray] | None = None
+        self.step_index = 0
+        self.late_steps = 0
+        self.fallbacks = 0
+        self.lateness_s: list[float] = []
+        self.resets = 0
+        self.skipped_steps = 0
+        self._plan_is_dmpc = False
+        self._tasks: list[asyncio.Task] = []
+        self._dmpc_task: asyncio.Task | None = None
+        self._stop = asyncio.Event()
+        self._op_lock = asyncio.Lock()
+
+    # reporting
+    def set_phase(self, phase: str, detail: str = "") -> None:
+        if phase != self.phase:
+            self.phase = phase
+            self.send({"type": "phase", "vehicle": self.vid, "phase": phase, "t_s": self.clock(), "detail": detail})
+
+    def event(self, level: str, text: str) -> None:
+        self.send({"type": "event", "vehicle": self.vid, "level": level, "text": text, "t_s": self.clock()})
+
+    # telemetry, extrapolated to mission time t
+    def state_at(self, t_s: float) -> tuple[np.ndarray, np.ndarray] | None:
+        tel = self.link.telemetry()
+        if tel is None:
+            return None
+        dt = min(max(t_s - tel.t_s, 0.0), 0.5)
+        return tel.pos_enu_m + tel.vel_enu_mps * dt, tel.vel_enu_mps.copy()
+
+    async def _sleep_wall(self, wall_s: float) -> None:
+        try:
+            await asyncio.wait_for(self._stop.wait(), timeout=max(wall_s, 0.0))
+        except asyncio.TimeoutError:
+            pass
+
+    # periodic tasks
+    async def _report_loop(self) -> None:
+        period = max(self.clock.wall_period(1.0 / self.cfg.report_hz), 1.0 / self.cfg.report_wall_max_hz)
+        last_udp = -math.inf
+        last_seen = None
+        while not self._stop.is_set():
+            tel = self.link.telemetry()
+            now_wall = time.time()
+            if tel is not None and tel.t_s != last_seen:
+                last_seen = tel.t_s
+                sp = self.last_sp
+                self.send({"type": "telemetry", "vehicle": self.vid, "t_s": tel.t_s,
+                           "pos_enu_m": tel.pos_enu_m.tolist(), "vel_enu_mps": tel.vel_enu_mps.tolist(),
+                           "mode": tel.mode, "armed": tel.armed, "lat_deg": tel.lat_deg, "lon_deg": tel.lon_deg,
+                           "alt_m": tel.alt_m, "phase": self.phase,
+                           "sp_pos_enu_m": None if sp is None else sp[0].tolist(),
+                           "sp_vel_enu_mps": None if sp is None else sp[1].tolist()})
+            if self.phase not in ("lost", "stopped", "connecting", "failed") and \
+                    now_wall - self.link.last_wall_s() > self.cfg.link_lost_wall_s:
+                self.set_phase("lost", f"no telemetry for {now_wall - self.link.last_wall_s():.1f} s")
+                self.event("error", f"vehicle {self.vid}: link lost (no telemetry for {self.cfg.link_lost_wall_s:.1f} s)")
+                if self._dmpc_task:
+                    self._dmpc_task.cancel()
+            t = self.clock()
+            if self.exchange is not None and t - last_udp >= self.cfg.udp_report_s:
+                last_udp = t
+                st = self.exchange.stats.to_dict()
+                st.update(type="udp", vehicle=self.vid, t_s=t, late_steps=self.late_steps,
+                          age_s_by_peer={str(k): v for k, v in self.exchange.stats.take_peer_ages().items()},
+                          steps=self.step_index, stale=list(self.exchange.stale_ids(t)),
+                          injected=getattr(self.exchange.transport, "injected", None))
+                self.send(st)
+            await self._sleep_wall(period)
+
+    async def _setpoint_loop(self) -> None:
+        period = max(self.clock.wall_period(1.0 / self.cfg.setpoint_hz), 1.0 / self.cfg.setpoint_wall_max_hz)
+        while not self._stop.is_set():
+            plan = self.plan
+            if plan is not None and self.phase in ("forming", "transform", "arrived", "holding"):
+                p, v = plan.sample(self.clock() + self.cfg.setpoint_lead_s)
+                self.last_sp = (p, v)
+                try:
+                    await self.link.setpoint(p, v)
+                except GcsError as exc:
+                    self.event("warning", f"vehicle {self.vid}: setpoint refused: {exc}")
+            await self._sleep_wall(period)
+
+    async def _dmpc_loop(self) -> None:
+        from core.dmpc import NeighbourPrediction
+        from gcs import wire
+
+        h = self.dmpc_cfg.h_s
+        period_wall = self.clock.wall_period(h)
+        t_next = time.monotonic()
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if now < t_next:
+                await asyncio.sleep(t_next - now)
+            started = time.monotonic()
+            lateness_wall = started - t_next
+            t = self.clock()
+            state = self.state_at(t)
+            tel = self.link.telemetry()
+            tel_age_s = math.inf if tel is None else t - tel.t_s
+            if state is None or self.goal_enu_m is None or tel_age_s > max(
+                    self.cfg.telemetry_timeout_s, self.cfg.telemetry_timeout_wall_s * self.cfg.speedup):
+                # no fresh own state: publish nothing (neighbours see this vehicle go stale
+                # rather than a plan made from old data)
+                self.skipped_steps += int(state is not None and self.goal_enu_m is not None)
+                t_next += period_wall
+                continue
+            pos, vel = state
+            # Plan from the current plan's state at t while the vehicle tracks it, else from the
+            # measurement. Re-planning from the measurement each step would command the
+            # vehicle's own current state (position error ~0, velocity feed-forward = its
+            # current velocity): the autopilot's lag then never gets corrected and a vehicle can
+            # coast past its goal. Tracking the plan makes the setpoints one smooth trajectory
+            # that ArduCopter's position controller follows.
+            x_pos, x_vel, source = pos, vel, "measured"
+            if self.plan is not None and self._plan_is_dmpc:
+                p_ref, v_ref = self.plan.sample(t)
+                if (np.linalg.norm(pos - p_ref) <= self.cfg.replan_reset_m
+                        and np.linalg.norm(vel - v_ref) <= self.cfg.replan_reset_mps):
+                    x_pos, x_vel, source = p_ref, v_ref, "plan"
+                else:
+                    self.resets += 1
+            track_err = float(np.linalg.norm(pos - self.plan.sample(t)[0])) if self.plan is not None else 0.0
+            self.exchange.pump()
+            views = self.exchange.views(t, self.dmpc_cfg.horizon_k, h)
+            nbs = [NeighbourPrediction(v.vehicle_id, v.t0_s, v.pos_enu_m, v.vel_enu_mps, h) for v in views]
+            step = self.planner.step(t, x_pos, x_vel, self.goal_enu_m, nbs)
+            self.plan = Plan.from_step(step, x_pos, x_vel)
+            self._plan_is_dmpc = True
+            # sample 0 = the measured state (where the vehicle is), then the plan: a neighbour that
+            # loses this vehicle keeps an obstacle at sample 0 (stale rule, gcs.transport)
+            wp = wire.WirePrediction(self.vid, self.step_index, t, h,
+                                     np.vstack([pos, self.plan.knots_pos_enu_m[1:]]),
+                                     np.vstack([vel, self.plan.knots_vel_enu_mps[1:]]))
+            self.exchange.publish(wp)
+            finished = time.monotonic()
+            late = (finished - t_next) > period_wall
+            self.late_steps += int(late)
+            self.fallbacks += int(not step.solved)
+            # arrival: close to the goal and slow (the agent keeps planning, holding the goal)
+            dist = float(np.linalg.norm(pos - self.goal_enu_m))
+            speed = float(np.linalg.norm(vel))
+            arrived = dist <= self.cfg.arrive_tol_m and speed <= self.cfg.arrive_speed_mps
+            if self.phase == "transform" and arrived:
+                self.set_phase("arrived")
+            elif self.phase == "arrived" and dist > 2 * self.cfg.arrive_tol_m:
+                self.set_phase("transform", "left the goal")
+            d = step.to_dict()
+            d.pop("accel_enu_mps2", None)
+            d.update(type="step", vehicle=self.vid, step=self.step_index, pos_enu_m=pos.tolist(),
+                     x0_source=source, tracking_error_m=track_err, resets=self.resets, skipped_steps=self.skipped_steps,
+                     vel_enu_mps=vel.tolist(), goal_dist_m=dist, lateness_s=lateness_wall * self.cfg.speedup,
+                     lateness_wall_s=lateness_wall, cycle_wall_ms=(finished - started) * 1e3, late=late,
+                     neighbours=len(nbs), stale_neighbours=[v.vehicle_id for v in views if v.stale])
+            self.send(d)
+            self.step_index += 1
+            t_next += period_wall
+            if time.monotonic() - t_next > period_wall:  # more than a whole period behind: skip ahead
+                missed = int((time.monotonic() - t_next) // period_wall)
+                t_next += missed * period_wall
+
+    # commands
+    async def cmd_takeoff(self, slot_enu_m: list[float]) -> None:
+        async with self._op_lock:
+            self.slot_enu_m = np.asarray(slot_enu_m, float)
+            self.set_phase("takeoff")
+            try:
+                await self.link.takeoff(float(self.slot_enu_m[2]))
+                # climb until the altitude is reached (ArduCopter's takeoff ends ~0.1–0.5 m short)
+                deadline = time.monotonic() + self.clock.wall_period(self.cfg.takeoff_timeout_s)
+                while True:
+                    tel = self.link.telemetry()
+                    if tel is not None and tel.pos_enu_m[2] >= self.slot_enu_m[2] - 1.0:
+                        break
+                    if time.monotonic() > deadline:
+                        raise GcsError(f"vehicle {self.vid}: takeoff to {self.slot_enu_m[2]:.1f} m timed out")
+                    await self._sleep_wall(self.clock.wall_period(0.1))
+                # facts: first setpoint after reaching altitude, then start offboard (GUIDED)
+                self.plan = Plan.hold(self.clock(), self.slot_enu_m, self.dmpc_cfg.h_s)
+                await self.link.start_offboard(self.slot_enu_m)
+                self.set_phase("forming")
+            except GcsError as exc:
+                self.set_phase("failed", str(exc))
+                self.event("error", str(exc))
+
+    def cmd_goal(self, goal_enu_m: list[float]) -> None:
+        self.goal_enu_m = np.asarray(goal_enu_m, float)
+        if self.phase in ("forming", "arrived", "transform", "holding"):
+            self.set_phase("transform")
+        if self._dmpc_task is None:
+            self._dmpc_task = asyncio.create_task(self._dmpc_loop())
+
+    async def _stop_dmpc(self) -> None:
+        if self._dmpc_task is not None:
+            self._dmpc_task.cancel()
+            try:
+                await self._dmpc_task
+            except (asyncio.CancelledError, Exception):  # noqa: BLE001
+                pass
+            self._dmpc_task = None
+
+    async def cmd_hold(self) -> None:
+        await self._stop_dmpc()
+        st = self.state_at(self.clock())
+        if st is not None:
+            self.plan = Plan.hold(self.clock(), st[0], self.dmpc_cfg.h_s)
+            self._plan_is_dmpc = False
+        if self.phase not in ("lost", "failed", "connecting", "ready"):
+            self.set_phase("holding")
+
+    async def cmd_land(self) -> None:
+        await self._stop_dmpc()
+        if self.phase in ("lost", "connecting", "landed"):
+            return
+        self.set_phase("landing")
+
+        async def land() -> None:
+            try:
+                await self.link.land()
+                self.set_phase("landed")
+            except GcsError as exc:
+                self.event("warning", f"vehicle {self.vid}: landing: {exc}")
+
+        # in the background: the command loop must stay responsive (stop) while descending
+        self._tasks.append(asyncio.create_task(land()))
+
+    async def run(self, commands: "asyncio.Queue[dict]") -> None:
+        """Connect, then serve orchestrator commands until ``stop`` or the channel closes."""
+        try:
+            await self.link.start(self.cfg.healthy_timeout_wall_s)
+        except GcsError as exc:
+            self.set_phase("failed", str(exc))
+            self.event("error", str(exc))
+        else:
+            self.set_phase("ready")
+        self._tasks = [asyncio.create_task(self._report_loop()), asyncio.create_task(self._setpoint_loop())]
+        try:
+            while True:
+                msg = await commands.get()
+                kind = msg.get("type")
+                if kind == "stop" or kind is None:
+                    break
+                if self.phase in ("failed", "lost") and kind in ("takeoff", "goal"):
+                    continue
+                if kind == "takeoff":
+                    self._tasks.append(asyncio.create_task(self.cmd_takeoff(msg["slot_enu_m"])))
+                elif kind == "goal":
+                    self.cmd_goal(msg["goal_enu_m"])
+                elif kind == "obstacle":
+                    self.exchange.add_static_obstacle(int(msg["vehicle"]), msg["pos_enu_m"])
+                elif kind == "hold":
+                    await self.cmd_hold()
+                elif kind == "land":
+                    await self.cmd_land()
+        finally:
+            self._stop.set()
+            await self._stop_dmpc()
+            for t in self._tasks:
+                t.cancel()
+            await asyncio.gather(*self._tasks, return_exceptions=True)
+            self.set_phase("stopped")
+            try:
+                await asyncio.wait_for(self.link.close(), timeout=2.0)
+            except Exception:  # noqa: BLE001 - closing a dead link must not hang the exit
+                pass
+
+
+# -- process entry point -------------------------------------------------------------------------
+
+
+def build_exchange(cfg: AgentConfig, clock: MissionClock):
+    """The agent's prediction exchange: UDP on the configured addresses, lossy if asked."""
+    from gcs.transport import LossConfig, LossyTransport, PredictionExchange, TransportConfig, UdpTransport
+
+    tcfg = TransportConfig(**{k: (tuple(tuple(a) for a in v) if k == "addresses" else v) for k, v in cfg.transport.items()})
+    tr = UdpTransport(cfg.vehicle_id, tcfg.address_map(cfg.vehicle_ids))
+    loss = LossConfig(**cfg.loss)
+    if loss.active:
+        # the wall clock drives delays: the transport knows nothing of the mission clock
+        tr = LossyTransport(tr, loss, random.Random(cfg.seed * 1000 + cfg.vehicle_id), time.monotonic)
+    return PredictionExchange(cfg.vehicle_id, bytes.fromhex(cfg.key_hex), tr, clock, tcfg.stale_after_s)
+
+
+async def _main_async(control: str, vehicle_id: int) -> int:
+    host, port = control.rsplit(":", 1)
+    reader, writer = await asyncio.open_connection(host, int(port))
+
+    def send(msg: dict) -> None:
+        if not writer.is_closing():
+            writer.write((json.dumps(msg, default=_json_default) + "\n").encode())
+
+    send({"type": "hello", "vehicle": vehicle_id, "pid": os.getpid()})
+    line = await reader.readline()
+    if not line:
+        return 1
+    first = json.loads(line)
+    if first.get("type") != "config":
+        return 1
+    cfg = AgentConfig.from_dict(first["config"])
+    clock = MissionClock(cfg.epoch_wall_s, cfg.speedup)
+    commands: asyncio.Queue[dict] = asyncio.Queue()
+    try:
+        exchange = build_exchange(cfg, clock)
+        from gcs.agentlink import make_link
+
+        link = make_link(cfg, clock)
+    except GcsError as exc:
+        send({"type": "event", "vehicle": vehicle_id, "level": "error", "text": str(exc), "t_s": clock()})
+        send({"type": "phase", "vehicle": vehicle_id, "phase": "failed", "t_s": clock(), "detail": str(exc)})
+        await writer.drain()
+        writer.close()
+        return 2
+    agent = Agent(cfg, link, exchange, send, clock)
+
+    async def read_commands() -> None:
+        try:
+            while True:
+                line = await reader.readline()
+                if not line:
+                    break
+                try:
+                    commands.put_nowait(json.loads(line))
+                except json.JSONDecodeError:
+                    continue
+        finally:
+            commands.put_nowait({"type": "stop"})  # channel closed: the orchestrator is gone
+
+    async def drain_loop() -> None:
+        while True:
+            try:
+                await writer.drain()
+            except (ConnectionError, RuntimeError):
+                commands.put_nowait({"type": "stop"})
+                return
+            await asyncio.sleep(0.02)
+
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(sig, lambda: commands.put_nowait({"type": "stop"}))
+    rtask = asyncio.create_task(read_commands())
+    dtask = asyncio.create_task(drain_loop())
+    try:
+        await agent.run(commands)
+    finally:
+        send({"type": "bye", "vehicle": vehicle_id, "steps": agent.step_index, "late_steps": agent.late_steps})
+        try:
+            await asyncio.wait_for(writer.drain(), 1.0)
+        except Exception:  # noqa: BLE001
+            pass
+        rtask.cancel()
+        dtask.cancel()
+        writer.close()
+        exchange.close()
+    return 0
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    raise TypeError(type(o).__name__)
+
+
+def _set_parent_death_signal() -> None:
+    """Linux: get SIGTERM when the parent dies (belt and braces with the control channel)."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m gcs.agent --control HOST:PORT --vehicle I``."""
+    ap = argparse.ArgumentParser(prog="python -m gcs.agent", description="formation-gcs DMPC agent (one per vehicle)")
+    ap.add_argument("--control", required=True, help="orchestrator control address HOST:PORT")
+    ap.add_argument("--vehicle", type=int, required=True, help="vehicle index")
+    ap.add_argument("--no-pdeathsig", action="store_true", help="keep running if the parent process dies")
+    args = ap.parse_args(argv)
+    if not args.no_pdeathsig:
+        _set_parent_death_signal()
+    try:
+        return asyncio.run(_main_async(args.control, args.vehicle))
+    except (ConnectionError, OSError) as exc:
+        print(f"agent {args.vehicle}: control channel: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,194 @@
+"""The agent's vehicle link: :class:`MavsdkAgentLink` over ``gcs.fleet`` (MAVSDK), and
+:class:`FakeAgentLink`, a point-mass vehicle for tests (``fake://x,y,z`` URLs).
+
+Both implement :class:`gcs.agent.AgentLink`. Positions and velocities are in the fleet ENU frame
+([m], [m/s]); the MAVSDK link converts to the vehicle's own local NED in ``gcs.frames`` (through
+``gcs.fleet``). Telemetry is stamped with the mission clock on arrival.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from typing import Any
+
+import numpy as np
+
+from gcs.agent import AgentConfig, MissionClock, Telemetry
+
+
+def make_link(cfg: AgentConfig, clock: MissionClock):
+    """The link for ``cfg.link_url``: ``fake://X,Y`` → :class:`FakeAgentLink` at ENU (X, Y, 0),
+    anything else → :class:`MavsdkAgentLink`."""
+    if cfg.link_url.startswith("fake://"):
+        x, y = (float(v) for v in cfg.link_url[len("fake://"):].split(",")[:2])
+        return FakeAgentLink(np.array([x, y, 0.0]), clock, origin=cfg.origin)
+    return MavsdkAgentLink(cfg, clock)
+
+
+class FakeAgentLink:
+    """A point mass that behaves like ArduCopter in GUIDED on the subset the agent uses:
+    takeoff climbs vertically at 2.5 m/s; position+velocity setpoints are tracked with velocity
+    feed-forward and a P gain, speed and acceleration limited; landing descends at 1 m/s.
+    ``kill()`` makes it fall silent (telemetry stops), like a dead simulator."""
+
+    def __init__(self, pos_enu_m: np.ndarray, clock: MissionClock, rate_hz: float = 20.0,
+                 origin: tuple[float, float, float] | None = None) -> None:
+        from gcs.frames import FleetFrame, GeoPoint
+
+        self.frame = FleetFrame(GeoPoint(*origin)) if origin else None
+        self.clock = clock
+        self.pos = np.asarray(pos_enu_m, float).copy()
+        self.vel = np.zeros(3)
+        self.mode = "STABILIZE"
+        self.armed = False
+        self.rate_hz = rate_hz
+        self.sp: tuple[np.ndarray, np.ndarray] | None = None
+        self.takeoff_alt: float | None = None
+        self.dead = False
+        self._tel: Telemetry | None = None
+        self._last_wall = time.time()
+        self._task: asyncio.Task | None = None
+        self.setpoints = 0
+
+    async def start(self, timeout_wall_s: float) -> None:
+        self._task = asyncio.create_task(self._sim())
+        await asyncio.sleep(0)
+
+    async def _sim(self) -> None:
+        t_prev = self.clock()
+        while not self.dead:
+            await asyncio.sleep(self.clock.wall_period(1.0 / self.rate_hz))
+            t = self.clock()
+            dt = max(t - t_prev, 1e-4)
+            t_prev = t
+            self._step(dt)
+            geo = self.frame.geodetic_from_enu(self.pos) if self.frame else None
+            self._tel = Telemetry(t, self.pos.copy(), self.vel.copy(), self.mode, self.armed,
+                                  *(geo.as_tuple() if geo else (math.nan,) * 3))
+            self._last_wall = time.time()
+
+    def _step(self, dt: float) -> None:
+        if not self.armed:
+            self.vel[:] = 0
+            return
+        if self.mode == "LAND":
+            v_des = np.array([0.0, 0.0, -1.0])
+        elif self.sp is not None and self.mode == "GUIDED":
+            p_sp, v_sp = self.sp
+            v_des = v_sp + 1.0 * (p_sp - self.pos)
+        elif self.takeoff_alt is not None:
+            v_des = np.array([0.0, 0.0, float(np.clip(self.takeoff_alt - self.pos[2], -2.5, 2.5))])
+        else:
+            v_des = np.zeros(3)
+        sp = np.linalg.norm(v_des[:2])
+        if sp > 5.0:
+            v_des[:2] *= 5.0 / sp
+        v_des[2] = np.clip(v_des[2], -1.5, 2.5)
+        dv = np.clip(v_des - self.vel, -3.0 * dt, 3.0 * dt)
+        self.vel = self.vel + dv
+        self.pos = self.pos + self.vel * dt
+        if self.pos[2] <= 0.0:
+            self.pos[2] = 0.0
+            self.vel[2] = max(self.vel[2], 0.0)
+            if self.mode == "LAND":
+                self.armed = False
+
+    async def takeoff(self, alt_m: float) -> None:
+        self.mode, self.armed, self.takeoff_alt = "GUIDED", True, float(alt_m)
+
+    async def start_offboard(self, pos_enu_m: np.ndarray) -> None:
+        self.sp = (np.asarray(pos_enu_m, float), np.zeros(3))
+
+    async def setpoint(self, pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray) -> None:
+        if self.dead:
+            return
+        self.sp = (np.asarray(pos_enu_m, float).copy(), np.asarray(vel_enu_mps, float).copy())
+        self.setpoints += 1
+
+    async def hold(self) -> None:
+        self.sp = (self.pos.copy(), np.zeros(3))
+
+    async def land(self) -> None:
+        self.mode = "LAND"
+
+    def telemetry(self) -> Telemetry | None:
+        return self._tel
+
+    def last_wall_s(self) -> float:
+        return self._last_wall
+
+    def kill(self) -> None:
+        self.dead = True
+
+    async def close(self) -> None:
+        self.dead = True
+        if self._task:
+            self._task.cancel()
+
+
+class MavsdkAgentLink:
+    """The agent's link over ``gcs.fleet.MavsdkLink`` (see that module for the ArduPilot/MAVSDK
+    quirks it handles: telemetry rates, GUIDED, arm → takeoff → first setpoint → offboard start).
+
+    Telemetry is read on demand from the link's cache; its ``time.monotonic()`` stamp is mapped to
+    the mission clock, so no polling task is needed."""
+
+    def __init__(self, cfg: AgentConfig, clock: MissionClock) -> None:
+        self.cfg = cfg
+        self.clock = clock
+        self.link: Any = None
+        self._started_wall = time.time()
+        host_port = cfg.link_url.split("://", 1)[-1]
+        self.host, port = host_port.rsplit(":", 1)
+        self.port = int(port)
+
+    async def start(self, timeout_wall_s: float) -> None:
+        from gcs.fleet import MavsdkLink
+        from gcs.frames import GeoPoint
+
+        self._started_wall = time.time()
+        self.link = await MavsdkLink.connect(self.port, GeoPoint(*self.cfg.origin), name=f"vehicle {self.cfg.vehicle_id}",
+                                             timeout_s=min(30.0, timeout_wall_s), host=self.host)
+        await self.link.wait_healthy(timeout_wall_s)
+
+    def _tel(self):
+        return None if self.link is None else self.link.telemetry()
+
+    def telemetry(self) -> Telemetry | None:
+        tel = self._tel()
+        if tel is None or not tel.t_s or not np.all(np.isfinite(tel.pos_enu_m)):
+            return None
+        age_wall = max(time.monotonic() - tel.t_s, 0.0)
+        return Telemetry(self.clock() - age_wall * self.clock.speedup, np.asarray(tel.pos_enu_m, float),
+                         np.nan_to_num(np.asarray(tel.vel_enu_mps, float)), tel.mode, tel.armed,
+                         tel.lat_deg, tel.lon_deg, tel.alt_amsl_m)
+
+    def last_wall_s(self) -> float:
+        tel = self._tel()
+        if tel is None or not tel.t_s:
+            return self._started_wall
+        return time.time() - max(time.monotonic() - tel.t_s, 0.0)
+
+    async def takeoff(self, alt_m: float) -> None:
+        link = self.link
+        await link.set_guided(timeout_s=10.0)
+        await link.arm(timeout_s=max(30.0, self.cfg.healthy_timeout_wall_s))
+        await link.takeoff(float(alt_m), timeout_s=self.clock.wall_period(self.cfg.takeoff_timeout_s) + 5.0)
+
+    async def start_offboard(self, pos_enu_m: np.ndarray) -> None:
+        await self.link.set_position_velocity_enu(pos_enu_m, (0.0, 0.0, 0.0))
+
+    async def setpoint(self, pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray) -> None:
+        await self.link.set_position_velocity_enu(pos_enu_m, vel_enu_mps)
+
+    async def hold(self) -> None:
+        await self.link.hold()
+
+    async def land(self) -> None:
+        await self.link.land(timeout_s=self.clock.wall_period(120.0) + 5.0)
+
+    async def close(self) -> None:
+        if self.link is not None:
+            await self.link.close()

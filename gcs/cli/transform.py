@@ -1,0 +1,136 @@
+"""``gcs transform --from M --to A``: live formation transform on the SITL fleet."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from typing import Optional
+
+import numpy as np
+import typer
+from rich.live import Live
+from rich.table import Table
+
+from gcs.cli.common import console, err_console, handle_errors, print_json
+
+
+def _table(orch) -> Table:
+    t = Table(title=f"transform {orch.plan.start_name} → {orch.plan.goal_name}: phase {orch.phase}, "
+                    f"t = {orch.clock():.1f} s", title_justify="left", expand=False)
+    for col in ("veh", "phase", "mode", "alt m", "to goal m", "closest", "steps", "late", "drop"):
+        t.add_column(col, justify="right" if col not in ("phase", "mode") else "left")
+    pos = {v.vid: v.pos_enu_m for v in orch.vehicles if v.pos_enu_m is not None and not v.lost}
+    for v in orch.vehicles:
+        target = v.goal_enu_m if v.goal_enu_m is not None else v.slot_enu_m
+        dist = "" if v.pos_enu_m is None or target is None else f"{np.linalg.norm(v.pos_enu_m - target):.2f}"
+        closest = ""
+        if v.vid in pos and len(pos) > 1:
+            d = {j: float(np.linalg.norm(p - pos[v.vid])) for j, p in pos.items() if j != v.vid}
+            j = min(d, key=d.get)
+            closest = f"{j} @ {d[j]:.1f}"
+        drops = v.udp.get("dropped_total", "") if v.udp else ""
+        phase = f"[red]{v.phase}[/]" if v.lost else v.phase
+        t.add_row(str(v.vid), phase, v.mode, "" if v.pos_enu_m is None else f"{v.pos_enu_m[2]:.1f}", dist,
+                  closest, str(v.steps), str(v.late), str(drops))
+    return t
+
+
+def _print_summary(s: dict) -> None:
+    def f(x, fmt="{:.2f}"):
+        return "n/a" if x is None or (isinstance(x, float) and not math.isfinite(x)) else fmt.format(x)
+
+    ok = "[green]PASS[/]" if s["ok"] else "[red]FAIL[/]"
+    c = console
+    c.print(f"transform {s['start']} → {s['goal']}, {s['n']} vehicles, backend {s['backend']}, "
+            f"speedup {s['speedup']:g}: {ok}")
+    pair = s.get("min_separation_pair")
+    c.print(f"  min separation      {f(s['min_separation_m'])} m (r_min {s['r_min_m']:.2f} m"
+            + (f", vehicles {pair[0]}–{pair[1]}" if pair else "") + f"): "
+            + ("collision-free" if s["collision_free"] else "[red]TOO CLOSE[/]"))
+    c.print(f"  final formation err max {f(s['max_final_error_m'])} m (target ≤ {s['final_tol_m']:.2f} m)")
+    c.print(f"  DMPC steps          {s['dmpc_steps']}, late {s['late_steps']} ({s['late_pct']:.2f} %), "
+            f"fallbacks {s['fallback_steps']}")
+    c.print(f"  solve+build ms      p50 {f(s['solve_ms_p50'])}, p99 {f(s['solve_ms_p99'])}, "
+            f"max {f(s['solve_ms_max'])}; iterations mean {f(s['iterations_mean'], '{:.1f}')}")
+    c.print(f"  loop lateness ms    p50 {f(s['lateness_ms_p50'])}, p99 {f(s['lateness_ms_p99'])}")
+    u = s["udp"]
+    drops = ", ".join(f"{k} {v}" for k, v in u["dropped"].items() if v) or "none"
+    c.print(f"  predictions         sent {u['sent']}, received {u['received']}, dropped: {drops}"
+            + (f"; injected loss {u['loss_injected_p']:.0%} ({u.get('injected_lost', 0)} datagrams dropped)"
+               if u["loss_injected_p"] else ""))
+    c.print(f"  transform time      {f(s['transform_s'], '{:.1f}')} s (mission clock); "
+            f"whole run {s['duration_wall_s']:.1f} s wall")
+    cpu = s.get("cpu_s") or {}
+    if cpu:
+        c.print(f"  CPU                 agents {cpu.get('agents_s', 0):.1f} s "
+                f"({cpu.get('agent_mean_pct_of_core', 0):.1f} % of a core each), simulators "
+                f"{cpu.get('simulators_s', 0):.1f} s ({cpu.get('simulator_mean_pct_of_core', 0):.1f} % each), "
+                f"orchestrator {cpu.get('orchestrator_s', 0):.1f} s ({cpu.get('orchestrator_pct_of_core', 0):.1f} %)")
+    for lv in s["lost_vehicles"]:
+        c.print(f"  [red]lost vehicle {lv['vehicle']}[/]: {lv['reason']}")
+    if s.get("error"):
+        c.print(f"  [red]error[/]: {s['error']}")
+    c.print(f"  log                 {s['log']}")
+
+
+def transform_cmd(
+    from_: str = typer.Option("M", "--from", help="start formation (name or JSON/TOML file)"),
+    to: str = typer.Option("A", "--to", help="target formation (name or JSON/TOML file)"),
+    n: Optional[int] = typer.Option(None, "-n", "--count", help="vehicle count (default: the formation's)"),
+    backend: str = typer.Option("auto", "--backend", help="auto | builtin | ardupilot"),
+    ardupilot: Optional[str] = typer.Option(None, "--ardupilot", help="path of the arducopter SITL binary"),
+    speedup: float = typer.Option(1.0, "--speedup", help="simulation speed-up (SITL --speedup)"),
+    log: Optional[str] = typer.Option(None, "--log", help="MCAP log file (default logs/transform-<time>.mcap)"),
+    land: bool = typer.Option(True, "--land/--no-land", help="land at the end, or hold position"),
+    seed: int = typer.Option(0, "--seed", help="seed of the GA and of injected faults"),
+    assign_method: str = typer.Option("improved-ga", "--assign", help="improved-ga (paper §2), ga, hungarian, capt, "
+                                      "bottleneck, or fixed (vehicle i → slot i of --to)"),
+    loss: float = typer.Option(0.0, "--loss", help="inject this prediction-packet loss probability (0..1)"),
+    first_instance: int = typer.Option(0, "--instance", help="SITL instance of vehicle 0 (ports 5760+10·i)"),
+    kill_vehicle: Optional[str] = typer.Option(None, "--fault-kill", help="fault injection: I@T kills vehicle I's "
+                                               "simulator T s (mission time) after the goals were sent"),
+    as_json: bool = typer.Option(False, "--json", help="print the summary as JSON on stdout"),
+    quiet: bool = typer.Option(False, "--quiet", help="no live table"),
+) -> None:
+    """Fly the fleet from formation FROM to formation TO: GA assignment on live positions, one DMPC
+    agent process per vehicle exchanging predictions over UDP, everything logged to one MCAP."""
+    from core.errors import ConfigError
+    from gcs.transform import TransformConfig, run_transform
+
+    kv, ka = None, 5.0
+    if kill_vehicle:
+        try:
+            a, _, b = kill_vehicle.partition("@")
+            kv, ka = int(a), float(b or 5.0)
+        except ValueError:
+            raise ConfigError(f"--fault-kill wants I@T (vehicle index @ seconds), got {kill_vehicle!r}") from None
+    cfg = TransformConfig(start=from_, goal=to, n=n, backend=backend, ardupilot_path=ardupilot, speedup=speedup,
+                          log_path=log, land=land, seed=seed, assign_method=assign_method, loss_p=loss, first_instance=first_instance,
+                          kill_vehicle=kv, kill_after_s=ka)
+    show = not quiet and err_console.is_terminal
+    live = Live(console=err_console, refresh_per_second=4, transient=False) if show else None
+
+    def progress(orch) -> None:
+        if live is not None:
+            live.update(_table(orch))
+
+    def echo(text: str) -> None:
+        err_console.print(text, markup=False, highlight=False)
+
+    if live is not None:
+        live.start()
+    try:
+        summary = asyncio.run(run_transform(cfg, progress=progress, echo=echo))
+    finally:
+        if live is not None:
+            live.stop()
+    if as_json:
+        print_json(summary)
+    else:
+        _print_summary(summary)
+    if summary["exit_code"]:
+        raise typer.Exit(summary["exit_code"])
+
+
+def register(app: typer.Typer, bench_app: typer.Typer) -> None:
+    app.command("transform")(handle_errors(transform_cmd))

@@ -1,0 +1,863 @@
+"""``gcs transform``: fly the fleet from one formation to another with live distributed DMPC.
+
+The orchestrator (this module, one process) does:
+
+1. **preflight** (before anything starts, one-line errors): both formations resolve to the same
+   count, the backend exists, every MAVLink TCP port and prediction UDP port is free;
+2. starts the fleet with the backend (:mod:`sitl.backend`), each vehicle's home straight below its
+   start slot, so that it takes off vertically into the start formation;
+3. starts one agent process per vehicle (``python -m gcs.agent``, :mod:`gcs.agent`), each owning
+   its vehicle's MAVSDK link, and talks to them over a local TCP control channel (JSON lines);
+4. agents connect, wait for health, arm, take off to their slot's altitude and hold the slot;
+   the orchestrator waits until every vehicle is within ``form_tol_m`` of its slot;
+5. runs the improved GA (``core.assign``) on the **live** positions against the target formation
+   and hands each agent its goal; agents then plan with DMPC and exchange predictions over UDP;
+6. when every vehicle has been within ``arrive_tol_m`` of its goal for ``hold_s``: lands (or
+   holds), stops agents and fleet, and returns a summary.
+
+It is the single MCAP writer (agents report to it); one file per run in ``logs/``. A vehicle that
+is lost (its simulator died, or its agent) is logged, pinned as a static obstacle at its last
+known position for the others, named in the summary, and makes the exit code non-zero. Ctrl-C or
+SIGTERM at any phase: every agent is told to land (``--land``) or hold (``--no-land``), then
+agents and fleet are stopped (all gone within 5 s) and the log is closed.
+
+Exit codes (``summary["exit_code"]``): 0 all targets met; 3 a vehicle was lost; 4 the run
+completed but missed a target (separation or final error); 130 / 143 SIGINT / SIGTERM; the
+error's own code (1 run failure, 2 bad input) otherwise.
+
+Times: ``*_s`` without qualifier are mission-clock seconds (simulated time, see
+:class:`gcs.agent.MissionClock`); ``*_wall_s`` are wall-clock seconds. MCAP log times are the
+mission-clock stamps the agents give each telemetry sample on arrival (loopback: < 1 ms after the
+vehicle sent it), so all vehicles' messages share one time axis; the summary's separation check
+interpolates each vehicle's track at every pose sample of every other vehicle.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import json
+import math
+import os
+import secrets
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from core.errors import ConfigError, GcsError, InputError, SitlError, VehicleError
+
+#: Default fleet origin: ArduPilot's CMAC test field (lat, lon, alt AMSL).
+DEFAULT_ORIGIN = (-35.363261, 149.165230, 584.0)
+#: DMPC settings for live flight, over ``core.dmpc.DmpcConfig``'s defaults. The planner's
+#: collision margin (r_plan = r_min + margin) must also cover the autopilot's tracking error
+#: of the plan, which the offline model does not have: measured on the embedded simulator,
+#: p95 ≈ 0.8–1.2 m during swaps (ArduCopter's position controller lags an accelerating target).
+#: 0.6 m (r_plan 2.1 m) kept every measured run ≥ r_min; 0.35 m (offline default) did not
+#: (swap4 at speedup 8: 1.06–1.32 m in 2 of 5 runs).
+LIVE_DMPC_DEFAULTS = {"collision_margin_m": 0.6}
+#: Agent settings for live flight: setpoints lead the plan by 0.2 s to offset that lag.
+LIVE_AGENT_DEFAULTS = {"setpoint_lead_s": 0.2}
+#: First UDP port of the prediction exchange for instance 0; instance offset is added.
+UDP_PORT_BASE = 15600
+
+
+class Interrupted(GcsError):
+    """The run was interrupted by a signal."""
+
+    def __init__(self, signame: str) -> None:
+        self.signame = signame
+        self.exit_code = 130 if signame == "SIGINT" else 143
+        super().__init__(f"interrupted by {signame}")
+
+
+@dataclass(frozen=True)
+class TransformConfig:
+    """A transform run. Distances [m], times mission [s] unless ``_wall_s``."""
+
+    start: str = "M"
+    goal: str = "A"
+    n: int | None = None
+    backend: str = "auto"
+    ardupilot_path: str | None = None
+    speedup: float = 1.0
+    log_path: str | None = None
+    land: bool = True
+    seed: int = 0
+    assign_method: str = "improved-ga"  #: a core.assign method, or "fixed" (vehicle i → slot i)
+    loss_p: float = 0.0  #: injected prediction-datagram loss probability (per receiver)
+    dup_p: float = 0.0  #: injected duplication probability
+    delay_max_s: float = 0.0  #: injected delay, uniform in [0, delay_max_s] [s wall]
+    origin: tuple[float, float, float] = DEFAULT_ORIGIN
+    first_instance: int = 0  #: SITL instance of vehicle 0 (ports 5760+10·instance)
+    udp_port_base: int | None = None  #: default UDP_PORT_BASE + first_instance
+    form_tol_m: float = 0.6  #: start formation reached when every vehicle is this close
+    arrive_tol_m: float = 0.3  #: a vehicle has arrived within this of its goal ...
+    hold_s: float = 3.0  #: ... and the run ends when all held that for this long [s]
+    final_tol_m: float = 0.5  #: target for the final formation error (reported)
+    form_timeout_s: float = 90.0
+    transform_timeout_s: float = 150.0
+    ready_timeout_wall_s: float = 120.0
+    land_timeout_s: float = 60.0
+    kill_vehicle: int | None = None  #: fault injection: SIGKILL this vehicle's simulator ...
+    kill_after_s: float = 5.0  #: ... this long after the goals were sent [s]
+    dmpc: dict = field(default_factory=dict)  #: DmpcConfig overrides
+    agent: dict = field(default_factory=dict)  #: AgentConfig overrides (e.g. setpoint_lead_s)
+    stale_after_s: float = 1.0
+    run_dir: str | None = None  #: vehicle working dirs; default next to the log
+
+    def __post_init__(self) -> None:
+        if not 0 < self.speedup <= 100:
+            raise ConfigError(f"--speedup must be in (0, 100], got {self.speedup}")
+        if not 0.0 <= self.loss_p < 1.0:
+            raise ConfigError(f"--loss must be in [0, 1), got {self.loss_p}")
+        if self.n is not None and self.n < 1:
+            raise ConfigError(f"-n must be >= 1, got {self.n}")
+        if self.first_instance < 0:
+            raise ConfigError(f"first instance must be >= 0, got {self.first_instance}")
+
+    @property
+    def udp_base(self) -> int:
+        return self.udp_port_base if self.udp_port_base is not None else UDP_PORT_BASE + self.first_instance
+
+
+# -- preflight -------------------------------------------------------------------------------------
+
+
+@dataclass
+class Plan:
+    """What preflight decided: formations, DMPC config, backend, vehicle specs."""
+
+    start_enu_m: np.ndarray
+    goal_enu_m: np.ndarray
+    start_name: str
+    goal_name: str
+    dmpc_cfg: Any
+    backend: Any
+    backend_note: str
+    specs: list
+    frame: Any
+
+
+def preflight(cfg: TransformConfig) -> Plan:
+    """Check everything before anything starts; raise InputError/SitlError with one line."""
+    from core.dmpc import DmpcConfig
+    from core.formation import resolve_formation
+    from gcs.frames import FleetFrame, GeoPoint
+    from sitl.backend import make_specs, port_free, select_backend
+
+    try:
+        dmpc_cfg = DmpcConfig(**{**LIVE_DMPC_DEFAULTS, **cfg.dmpc})
+    except TypeError as exc:
+        raise ConfigError(f"bad DMPC option: {exc}") from None
+    start = resolve_formation(cfg.start, cfg.n)
+    goal = resolve_formation(cfg.goal, cfg.n)
+    if start.n != goal.n:
+        raise InputError(f"count mismatch: start formation {cfg.start!r} has {start.n} slots, "
+                         f"goal {cfg.goal!r} has {goal.n} (pass -n to resample generated letters)")
+    n = start.n
+    from core.assign import METHODS
+
+    if cfg.assign_method not in (*METHODS, "fixed"):
+        raise ConfigError(f"unknown assignment method {cfg.assign_method!r}; known: {', '.join((*METHODS, 'fixed'))}")
+    if cfg.kill_vehicle is not None and not 0 <= cfg.kill_vehicle < n:
+        raise ConfigError(f"--fault-kill vehicle {cfg.kill_vehicle} is not in the fleet of {n}")
+    if np.min(start.points_enu_m[:, 2]) < 2.0 or np.min(goal.points_enu_m[:, 2]) < 2.0:
+        raise InputError("every formation slot must be at least 2 m above the ground (z >= 2)")
+    origin = GeoPoint(*cfg.origin)
+    frame = FleetFrame(origin)
+    homes = []
+    for p in start.points_enu_m:
+        g = frame.geodetic_from_enu((float(p[0]), float(p[1]), 0.0))
+        homes.append((GeoPoint(g.lat_deg, g.lon_deg, origin.alt_m), 0.0))
+    specs = make_specs(homes, speedup=cfg.speedup, first_instance=cfg.first_instance)
+    if cfg.backend == "fake":
+        backend, note = FakeBackend(), "backend: fake (in-agent point masses, for tests)"
+    else:
+        backend, note = select_backend(cfg.backend, cfg.ardupilot_path)
+    backend.preflight(specs)
+    for i in range(n):
+        port = cfg.udp_base + i
+        if port > 65535 or not port_free(port, socket.SOCK_DGRAM):
+            raise SitlError(f"UDP port {port} for vehicle {i}'s predictions is already in use "
+                            f"(another transform running?)")
+    return Plan(start.points_enu_m.copy(), goal.points_enu_m.copy(), start.name, goal.name, dmpc_cfg,
+                backend, note, specs, frame)
+
+
+class FakeBackend:
+    """No vehicle processes: each agent simulates a point mass (``fake://`` links). For tests of
+    the orchestration, agents, UDP exchange and log without a simulator."""
+
+    kind = "fake"
+
+    def __init__(self) -> None:
+        self.procs: list = []
+
+    def preflight(self, specs) -> None:
+        pass
+
+    def start(self, specs, run_dir, wait: bool = True) -> list:
+        return []
+
+    def poll(self) -> list:
+        return []
+
+    def stop(self, timeout_s: float = 4.0) -> None:
+        pass
+
+
+# -- per-vehicle state the orchestrator keeps ---------------------------------------------------------
+
+
+@dataclass
+class VehicleState:
+    vid: int
+    phase: str = "starting"
+    pos_enu_m: np.ndarray | None = None
+    vel_enu_mps: np.ndarray | None = None
+    t_s: float = math.nan
+    mode: str = ""
+    armed: bool = False
+    goal_enu_m: np.ndarray | None = None
+    slot_enu_m: np.ndarray | None = None
+    lost: bool = False
+    lost_reason: str = ""
+    arrived_since_s: float | None = None
+    steps: int = 0
+    late: int = 0
+    fallbacks: int = 0
+    solve_ms: list = field(default_factory=list)
+    iterations: list = field(default_factory=list)
+    lateness_s: list = field(default_factory=list)
+    udp: dict = field(default_factory=dict)
+    pred: np.ndarray | None = None
+    track_t: list = field(default_factory=list)
+    track_p: list = field(default_factory=list)
+    final_pos_enu_m: np.ndarray | None = None
+
+
+class _AgentConn:
+    def __init__(self, vid: int, writer: asyncio.StreamWriter) -> None:
+        self.vid = vid
+        self.writer = writer
+
+    def send(self, msg: dict) -> None:
+        if not self.writer.is_closing():
+            self.writer.write((json.dumps(msg) + "\n").encode())
+
+
+class Orchestrator:
+    """Runs one transform (see module docstring). ``progress`` is called with ``self`` ~4×/s."""
+
+    def __init__(self, cfg: TransformConfig, plan: Plan, progress: Callable[["Orchestrator"], None] | None = None,
+                 echo: Callable[[str], None] | None = None) -> None:
+        from gcs.agent import MissionClock
+        from gcs.mcaplog import default_log_path
+
+        self.cfg = cfg
+        self.plan = plan
+        self.n = len(plan.specs)
+        self.progress = progress
+        self.echo = echo or (lambda s: None)
+        self.key = secrets.token_bytes(32)
+        self.epoch_wall_s = time.time()
+        self.clock = MissionClock(self.epoch_wall_s, cfg.speedup)
+        self.log_path = Path(cfg.log_path) if cfg.log_path else default_log_path("transform")
+        self.run_dir = Path(cfg.run_dir) if cfg.run_dir else self.log_path.with_suffix("")
+        self.vehicles = [VehicleState(i, slot_enu_m=plan.start_enu_m[i].copy()) for i in range(self.n)]
+        self.phase = "preflight"
+        self.conns: dict[int, _AgentConn] = {}
+        self.agent_procs: dict[int, subprocess.Popen] = {}
+        self.events: list[tuple[float, str, str]] = []
+        self.interrupt: asyncio.Event | None = None
+        self.signame = ""
+        self.assignment: Any = None
+        self.t_goals_s: float | None = None
+        self.t_arrived_s: float | None = None
+        self.t_start_wall = time.monotonic()
+        self.logger: Any = None
+        self._server: asyncio.base_events.Server | None = None
+        self._vehicle_exits: list = []
+        self._killed = False
+        self._last_scene_wall = 0.0
+        self.cpu: dict[str, float] = {}
+
+    # -- helpers --------------------------------------------------------------------------------
+    def t_ns(self, t_s: float | None = None) -> int:
+        return int(max(self.clock() if t_s is None else t_s, 0.0) * 1e9)
+
+    def event(self, level: str, text: str, t_s: float | None = None, show: bool = True) -> None:
+        t = self.clock() if t_s is None else t_s
+        self.events.append((t, level, text))
+        if self.logger is not None:
+            self.logger.log_event(level, text, self.t_ns(t))
+        if show and level in ("warning", "error"):
+            self.echo(f"{level}: {text}")
+
+    def set_phase(self, phase: str) -> None:
+        self.phase = phase
+        self.event("info", f"phase {phase}")
+
+    def alive(self) -> list[VehicleState]:
+        return [v for v in self.vehicles if not v.lost]
+
+    def broadcast(self, msg: dict, only: list[int] | None = None) -> None:
+        for vid, c in list(self.conns.items()):
+            if only is None or vid in only:
+                c.send(msg)
+
+    async def wait_for(self, cond: Callable[[], bool], timeout_wall_s: float, what: str) -> None:
+        """Wait until ``cond()``; raise Interrupted on a signal, VehicleError on timeout."""
+        deadline = time.monotonic() + timeout_wall_s
+        while not cond():
+            if self.interrupt.is_set():
+                raise Interrupted(self.signame)
+            if time.monotonic() > deadline:
+                raise VehicleError(f"timed out after {timeout_wall_s:.0f} s waiting for {what}")
+            self._check_vehicles()
+            await asyncio.sleep(0.05)
+
+    # -- vehicle loss -------------------------------------------------------------------------
+    def mark_lost(self, vid: int, reason: str) -> None:
+        v = self.vehicles[vid]
+        if v.lost:
+            return
+        v.lost = True
+        v.lost_reason = reason
+        v.phase = "lost"
+        self.event("error", f"vehicle {vid} lost: {reason}")
+        if v.pos_enu_m is not None:
+            others = [u.vid for u in self.alive()]
+            self.broadcast({"type": "obstacle", "vehicle": vid, "pos_enu_m": v.pos_enu_m.tolist()}, only=others)
+            self.event("warning", f"vehicle {vid}: others avoid its last known position "
+                       f"({v.pos_enu_m[0]:.1f}, {v.pos_enu_m[1]:.1f}, {v.pos_enu_m[2]:.1f}) m", show=False)
+
+    def _check_vehicles(self) -> None:
+        for ex in self.plan.backend.poll():
+            self.mark_lost(ex.spec.index, ex.message().splitlines()[0])
+        for vid, p in self.agent_procs.items():
+            if p.poll() is not None and not self.vehicles[vid].lost and self.phase not in ("stopping", "done"):
+                self.mark_lost(vid, f"agent process exited with code {p.returncode}")
+
+    # -- control channel ----------------------------------------------------------------------
+    async def _serve_agent(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        vid = None
+        try:
+            while True:
+                line = await reader.readline()
+                if not line:
+                    break
+                try:
+                    msg = json.loads(line)
+                except json.JSONDecodeError:
+                    continue
+                if msg.get("type") == "hello":
+                    vid = int(msg["vehicle"])
+                    if not 0 <= vid < self.n or vid in self.conns:
+                        writer.close()
+                        return
+                    conn = _AgentConn(vid, writer)
+                    self.conns[vid] = conn
+                    conn.send({"type": "config", "config": self.agent_config(vid).to_dict()})
+                    continue
+                self.on_message(msg)
+        except (ConnectionError, asyncio.IncompleteReadError, ValueError, asyncio.CancelledError):
+            pass  # CancelledError: the server is shutting down (returning keeps asyncio quiet)
+        finally:
+            if vid is not None and self.phase not in ("stopping", "done") and not self.vehicles[vid].lost:
+                self.mark_lost(vid, "agent control channel closed")
+
+    def agent_config(self, vid: int):
+        from gcs.agent import AgentConfig
+
+        spec = self.plan.specs[vid]
+        if self.plan.backend.kind == "fake":
+            p = self.plan.start_enu_m[vid]
+            link_url = f"fake://{p[0]:.6f},{p[1]:.6f}"
+        else:
+            link_url = f"tcpout://127.0.0.1:{spec.port}"
+        loss = {}
+        if self.cfg.loss_p or self.cfg.dup_p or self.cfg.delay_max_s:
+            loss = {"loss_p": self.cfg.loss_p, "dup_p": self.cfg.dup_p, "delay_min_s": 0.0,
+                    "delay_max_s": self.cfg.delay_max_s}
+        return AgentConfig(
+            vehicle_id=vid, vehicle_ids=tuple(range(self.n)), link_url=link_url,
+            origin=tuple(self.cfg.origin), key_hex=self.key.hex(), epoch_wall_s=self.epoch_wall_s,
+            speedup=self.cfg.speedup, dmpc=dataclasses.asdict(self.plan.dmpc_cfg),
+            transport={"host": "127.0.0.1", "port_base": self.cfg.udp_base, "stale_after_s": self.cfg.stale_after_s},
+            loss=loss, seed=self.cfg.seed, arrive_tol_m=self.cfg.arrive_tol_m,
+            healthy_timeout_wall_s=self.cfg.ready_timeout_wall_s,
+            **{**LIVE_AGENT_DEFAULTS, **self.cfg.agent},
+        )
+
+    def on_message(self, msg: dict) -> None:
+        kind = msg.get("type")
+        vid = msg.get("vehicle")
+        if not isinstance(vid, int) or not 0 <= vid < self.n:
+            return
+        v = self.vehicles[vid]
+        t_s = float(msg.get("t_s") or self.clock())
+        lg = self.logger
+        t_ns = self.t_ns(t_s)
+        if kind == "telemetry":
+            v.pos_enu_m = np.asarray(msg["pos_enu_m"], float)
+            v.vel_enu_mps = np.asarray(msg["vel_enu_mps"], float)
+            v.t_s, v.mode, v.armed = t_s, msg.get("mode", ""), bool(msg.get("armed"))
+            if v.phase not in ("lost",):
+                v.track_t.append(t_s)
+                v.track_p.append(v.pos_enu_m)
+            lg.log_pose(vid, t_ns, v.pos_enu_m)
+            if msg.get("lat_deg") is not None and math.isfinite(msg["lat_deg"]):
+                lg.log_location(vid, t_ns, msg["lat_deg"], msg["lon_deg"], msg["alt_m"], v.vel_enu_mps)
+            lg.log_state(vid, t_ns, v.vel_enu_mps, v.mode, v.armed, phase=msg.get("phase", ""))
+            if msg.get("sp_pos_enu_m") is not None:
+                lg.log_setpoint(vid, t_ns, msg["sp_pos_enu_m"], msg["sp_vel_enu_mps"])
+        elif kind == "step":
+            v.steps += 1
+            v.late += int(bool(msg.get("late")))
+            v.fallbacks += int(msg.get("status") != "solved")
+            v.solve_ms.append(float(msg.get("solve_ms", 0.0)) + float(msg.get("build_ms", 0.0)))
+            v.iterations.append(int(msg.get("iterations", 0)))
+            v.lateness_s.append(float(msg.get("lateness_s", 0.0)))
+            pred = msg.pop("pred_pos_enu_m", None)
+            pvel = msg.pop("pred_vel_enu_mps", None)
+            for k in ("type", "vehicle"):
+                msg.pop(k, None)
+            lg.log_dmpc_step(vid, t_ns, msg, lateness_ms=float(msg.get("lateness_s", 0.0)) * 1e3)
+            if pred is not None:
+                v.pred = np.asarray(pred, float)
+                lg.log_prediction(vid, t_ns, float(msg.get("t0_s", t_s)), float(msg.get("h_s", 0.2)), pred, pvel)
+        elif kind == "udp":
+            v.udp = msg
+            lg.log_udp_stats(vid, t_ns, int(msg.get("received", 0)), msg.get("dropped"),
+                             age_ms={int(k): [a * 1e3 for a in v] for k, v in (msg.get("age_s_by_peer") or {}).items()},
+                             sent=msg.get("sent"), age_s_mean=msg.get("age_s_mean"), age_s_p95=msg.get("age_s_p95"),
+                             age_s_max=msg.get("age_s_max"), stale=msg.get("stale"), injected=msg.get("injected"),
+                             late_steps=msg.get("late_steps"), steps=msg.get("steps"))
+        elif kind == "phase":
+            if not v.lost:
+                v.phase = msg.get("phase", v.phase)
+            detail = msg.get("detail") or ""
+            self.event("info", f"vehicle {vid}: {msg.get('phase')}" + (f" ({detail})" if detail else ""), t_s, show=False)
+            if msg.get("phase") in ("lost", "failed") and self.phase not in ("stopping", "done"):
+                self.mark_lost(vid, detail or msg.get("phase"))
+        elif kind == "event":
+            self.event(msg.get("level", "info"), str(msg.get("text", "")), t_s)
+
+    # -- scene ----------------------------------------------------------------------------------
+    def _log_scene(self) -> None:
+        now = time.monotonic()
+        if now - self._last_scene_wall < 0.5:
+            return
+        self._last_scene_wall = now
+        pos = {v.vid: v.pos_enu_m for v in self.vehicles if v.pos_enu_m is not None}
+        if not pos:
+            return
+        t_ns = self.t_ns()
+        preds = {v.vid: v.pred for v in self.vehicles if v.pred is not None and not v.lost}
+        self.logger.log_scene(t_ns, pos, self.plan.dmpc_cfg.r_min_m, preds, ellipsoid_c=self.plan.dmpc_cfg.scale_z_c)
+        self.logger.log_tf(t_ns, pos)
+
+    async def _ticker(self) -> None:
+        while True:
+            try:
+                self._log_scene()
+                self._check_vehicles()
+                self._maybe_kill()
+                if self.progress:
+                    self.progress(self)
+            except Exception as exc:  # noqa: BLE001 - the display must never stop the run
+                self.event("warning", f"progress: {exc}", show=False)
+            await asyncio.sleep(0.25)
+
+    def _maybe_kill(self) -> None:
+        c = self.cfg
+        if c.kill_vehicle is None or self._killed or self.t_goals_s is None:
+            return
+        if self.clock() - self.t_goals_s >= c.kill_after_s:
+            self._killed = True
+            proc = self.plan.backend.procs[c.kill_vehicle]
+            self.event("warning", f"fault injection: killing vehicle {c.kill_vehicle}'s simulator (pid {proc.pid})")
+            try:
+                os.killpg(proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+
+    # -- the run ----------------------------------------------------------------------------------
+    async def run(self) -> dict:
+        from gcs.mcaplog import RunLogger
+
+        loop = asyncio.get_running_loop()
+        self.interrupt = asyncio.Event()
+
+        def on_signal(name: str) -> None:
+            if not self.interrupt.is_set():
+                self.signame = name
+                self.interrupt.set()
+
+        loop.add_signal_handler(signal.SIGINT, on_signal, "SIGINT")
+        loop.add_signal_handler(signal.SIGTERM, on_signal, "SIGTERM")
+        self.logger = RunLogger(self.log_path, self.metadata())
+        error: BaseException | None = None
+        ticker = None
+        try:
+            self.set_phase("starting")
+            self._server = await asyncio.start_server(self._serve_agent, "127.0.0.1", 0)
+            ctl_port = self._server.sockets[0].getsockname()[1]
+            self.spawn_agents(ctl_port)
+            self.echo(f"starting {self.n} vehicles ({self.plan.backend_note}), log {self.log_path}")
+            # Called from the main thread: the vehicles' parent-death signal is tied to it. The
+            # wait for their ports is ours (async), so that Ctrl-C is served at once.
+            self.plan.backend.start(self.plan.specs, self.run_dir, wait=False)
+            await self._wait_listening(getattr(self.plan.backend, "start_timeout_s", 20.0))
+            self.event("info", f"fleet started: {self.plan.backend_note}")
+            ticker = asyncio.create_task(self._ticker())
+            self.set_phase("connecting")
+            await self.wait_for(lambda: all(v.phase not in ("starting", "connecting") for v in self.vehicles),
+                                self.cfg.ready_timeout_wall_s, "every vehicle ready (healthy)")
+            self._raise_if_lost_before_transform()
+            self.set_phase("takeoff")
+            for v in self.vehicles:
+                self.conns[v.vid].send({"type": "takeoff", "slot_enu_m": v.slot_enu_m.tolist()})
+            await self.wait_for(self._formed, self.clock.wall_period(self.cfg.form_timeout_s),
+                                f"the start formation (every vehicle within {self.cfg.form_tol_m} m of its slot)")
+            self._raise_if_lost_before_transform()
+            self.set_phase("assign")
+            self.assign()
+            self.set_phase("transform")
+            await self.wait_for(self._all_held, self.clock.wall_period(self.cfg.transform_timeout_s),
+                                "every vehicle at its goal")
+            self.t_arrived_s = self.clock()
+            for v in self.alive():
+                v.final_pos_enu_m = v.pos_enu_m.copy()
+            self.event("info", f"all vehicles arrived and held {self.cfg.hold_s:.0f} s")
+            await self.finish_flight(self.cfg.land)
+        except Interrupted as exc:
+            error = exc
+            self.event("warning", f"{exc} during phase {self.phase}: telling vehicles to "
+                       f"{'land' if self.cfg.land else 'hold'}")
+            self._snapshot_final()
+            self.broadcast({"type": "land" if self.cfg.land else "hold"})
+            await asyncio.sleep(0.3)
+        except GcsError as exc:
+            error = exc
+            self.event("error", str(exc))
+            self._snapshot_final()
+            self.broadcast({"type": "land" if self.cfg.land else "hold"})
+            await asyncio.sleep(0.3)
+        except Exception as exc:  # noqa: BLE001 - a bug: still land, stop everything, keep the log
+            import traceback
+
+            error = GcsError(f"internal error: {type(exc).__name__}: {exc} (traceback in {self.run_dir}/error.txt)")
+            self.event("error", str(error))
+            try:
+                self.run_dir.mkdir(parents=True, exist_ok=True)
+                (self.run_dir / "error.txt").write_text(traceback.format_exc())
+            except OSError:
+                pass
+            self.broadcast({"type": "land" if self.cfg.land else "hold"})
+            await asyncio.sleep(0.3)
+        finally:
+            self.phase = "stopping"
+            self.event("info", "phase stopping")
+            if ticker:
+                ticker.cancel()
+            await self.stop_all()
+            summary = self.summary(error)
+            self.logger.add_metadata("summary", summary)
+            self.logger.close()
+            self.phase = "done"
+            loop.remove_signal_handler(signal.SIGINT)
+            loop.remove_signal_handler(signal.SIGTERM)
+        return summary
+
+    async def _wait_listening(self, timeout_wall_s: float) -> None:
+        """Until every vehicle's MAVLink TCP port listens; SitlError naming a vehicle that died."""
+        from sitl.backend import listening_tcp_ports
+
+        pending = {p.spec.port for p in self.plan.backend.procs}
+        deadline = time.monotonic() + timeout_wall_s
+        while pending:
+            pending -= listening_tcp_ports()
+            for ex in self.plan.backend.poll():
+                raise SitlError(f"{ex.message()} (before its port listened)")
+            if self.interrupt.is_set():
+                raise Interrupted(self.signame)
+            if pending and time.monotonic() > deadline:
+                raise SitlError(f"no MAVLink port listening after {timeout_wall_s:.0f} s: ports {sorted(pending)[:3]}")
+            await asyncio.sleep(0.05)
+
+    def _snapshot_final(self) -> None:
+        for v in self.alive():
+            if v.final_pos_enu_m is None and v.pos_enu_m is not None:
+                v.final_pos_enu_m = v.pos_enu_m.copy()
+
+    def _raise_if_lost_before_transform(self) -> None:
+        lost = [v for v in self.vehicles if v.lost]
+        if lost:
+            raise VehicleError("; ".join(f"vehicle {v.vid}: {v.lost_reason}" for v in lost))
+
+    def _formed(self) -> bool:
+        self._raise_if_lost_before_transform()
+        return all(v.phase == "forming" and v.pos_enu_m is not None
+                   and np.linalg.norm(v.pos_enu_m - v.slot_enu_m) <= self.cfg.form_tol_m for v in self.vehicles)
+
+    def _all_held(self) -> bool:
+        now = self.clock()
+        alive = self.alive()
+        if not alive:
+            raise VehicleError("every vehicle was lost")
+        ok = True
+        for v in alive:
+            inside = v.pos_enu_m is not None and np.linalg.norm(v.pos_enu_m - v.goal_enu_m) <= self.cfg.arrive_tol_m
+            if inside:
+                if v.arrived_since_s is None:
+                    v.arrived_since_s = now
+                ok &= now - v.arrived_since_s >= self.cfg.hold_s
+            else:
+                v.arrived_since_s = None
+                ok = False
+        return ok
+
+    def assign(self) -> None:
+        from core.assign import assign
+
+        live = np.stack([v.pos_enu_m for v in self.vehicles])
+        if self.cfg.assign_method == "fixed":  # the file's order: vehicle i → slot i (paper §4.2 swap)
+            res = _fixed_assignment(live, self.plan.goal_enu_m)
+        else:
+            res = assign(live, self.plan.goal_enu_m, method=self.cfg.assign_method, seed=self.cfg.seed)
+        self.assignment = res
+        t = self.clock()
+        self.logger.log_assignment(self.t_ns(t), res, start_enu_m=live, goal_enu_m=self.plan.goal_enu_m)
+        self.event("info", f"assignment ({res.method}): {list(res.assignment)} d_sum {res.d_sum_m:.1f} m, "
+                   f"t_max {res.t_max_s:.1f} s, crossings {res.crossings}, cost {res.cost:.3f}")
+        self.t_goals_s = t
+        for v in self.vehicles:
+            v.goal_enu_m = self.plan.goal_enu_m[res.assignment[v.vid]].copy()
+            self.conns[v.vid].send({"type": "goal", "goal_enu_m": v.goal_enu_m.tolist()})
+
+    async def finish_flight(self, land: bool) -> None:
+        alive_ids = [v.vid for v in self.alive()]
+        if land:
+            self.set_phase("landing")
+            self.broadcast({"type": "land"}, only=alive_ids)
+
+            def landed() -> bool:
+                # The agent's land() returns once disarmed (ArduCopter disarms on touchdown); wait
+                # for its disarmed state report too, so the log's last state says so.
+                return all(not v.armed and (v.phase == "landed" or (v.pos_enu_m is not None
+                                                                   and v.pos_enu_m[2] < 0.5))
+                           for v in self.alive())
+
+            try:
+                await self.wait_for(landed, self.clock.wall_period(self.cfg.land_timeout_s), "landing")
+                self.event("info", "landed")
+            except VehicleError as exc:
+                self.event("warning", str(exc))
+        else:
+            self.set_phase("holding")
+            self.broadcast({"type": "hold"}, only=alive_ids)
+            await asyncio.sleep(0.2)
+
+    def spawn_agents(self, ctl_port: int) -> None:
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        env = dict(os.environ)
+        root = str(Path(__file__).resolve().parent.parent)
+        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        env.setdefault("OMP_NUM_THREADS", "1")
+        for i in range(self.n):
+            out = open(self.run_dir / f"agent-{i}.log", "wb")
+            try:
+                # Own session: a terminal Ctrl-C reaches only the orchestrator, which then lands
+                # the vehicles through the agents. PR_SET_PDEATHSIG + the control channel end an
+                # agent whose orchestrator died.
+                self.agent_procs[i] = subprocess.Popen(
+                    [sys.executable, "-m", "gcs.agent", "--control", f"127.0.0.1:{ctl_port}", "--vehicle", str(i)],
+                    stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT, start_new_session=True,
+                    env=env, close_fds=True)
+            finally:
+                out.close()
+
+    async def stop_all(self) -> None:
+        """Stop agents (stop command, then SIGTERM, then SIGKILL) and the fleet: ≤ ~4 s."""
+        self._record_cpu()
+        self.broadcast({"type": "stop"})
+        for vid, p in self.agent_procs.items():
+            if vid not in self.conns and p.poll() is None:
+                p.terminate()  # not connected yet: nothing to tell it
+        deadline = time.monotonic() + 1.2
+        while time.monotonic() < deadline and any(p.poll() is None for p in self.agent_procs.values()):
+            await asyncio.sleep(0.05)
+        for p in self.agent_procs.values():
+            if p.poll() is None:
+                p.terminate()
+        deadline = time.monotonic() + 0.5
+        while time.monotonic() < deadline and any(p.poll() is None for p in self.agent_procs.values()):
+            await asyncio.sleep(0.05)
+        for p in self.agent_procs.values():
+            if p.poll() is None:
+                p.kill()
+            try:
+                p.wait(timeout=0.5)
+            except subprocess.TimeoutExpired:
+                pass
+        for c in self.conns.values():
+            c.writer.close()
+        if self._server is not None:
+            self._server.close()
+        self.plan.backend.stop(timeout_s=2.0)
+
+    def _record_cpu(self) -> None:
+        from sitl.backend import proc_cpu_s
+
+        agents = [proc_cpu_s(p.pid) for p in self.agent_procs.values()]
+        sims = [proc_cpu_s(p.pid) for p in self.plan.backend.procs]
+        try:
+            ru = os.times()
+            self.cpu["orchestrator_s"] = ru.user + ru.system
+        except OSError:
+            pass
+        wall = max(time.monotonic() - self.t_start_wall, 1e-3)
+        self.cpu["agents_s"] = float(sum(a for a in agents if a))
+        self.cpu["simulators_s"] = float(sum(s for s in sims if s))
+        self.cpu["agent_mean_pct_of_core"] = 100.0 * self.cpu["agents_s"] / max(len(agents), 1) / wall
+        self.cpu["simulator_mean_pct_of_core"] = 100.0 * self.cpu["simulators_s"] / max(len(sims), 1) / wall
+        self.cpu["orchestrator_pct_of_core"] = 100.0 * self.cpu.get("orchestrator_s", 0.0) / wall
+
+    # -- metadata and summary ---------------------------------------------------------------------
+    def metadata(self) -> dict:
+        cfg = dataclasses.asdict(self.cfg)
+        return {
+            "mission": {"kind": "transform", "start": self.plan.start_name, "goal": self.plan.goal_name, "n": self.n,
+                        "start_enu_m": self.plan.start_enu_m.tolist(), "goal_enu_m": self.plan.goal_enu_m.tolist()},
+            "config": {"transform": cfg, "dmpc": dataclasses.asdict(self.plan.dmpc_cfg),
+                       "clock": {"epoch_wall_s": self.epoch_wall_s, "speedup": self.cfg.speedup}},
+            "backend": {"name": self.plan.backend.kind, "description": self.plan.backend_note,
+                        "speedup": self.cfg.speedup,
+                        "vehicles": [{"index": s.index, "instance": s.instance, "sysid": s.sysid, "port": s.port,
+                                      "home": list(s.home.as_tuple())} for s in self.plan.specs]},
+        }
+
+    def summary(self, error: BaseException | None) -> dict:
+        r_min = self.plan.dmpc_cfg.r_min_m
+        min_sep, pair = min_separation([np.asarray(v.track_t) for v in self.vehicles],
+                                       [np.asarray(v.track_p).reshape(-1, 3) for v in self.vehicles],
+                                       t_from=None)
+        errs = {}
+        for v in self.vehicles:
+            if v.goal_enu_m is not None and v.final_pos_enu_m is not None and not v.lost:
+                errs[v.vid] = float(np.linalg.norm(v.final_pos_enu_m - v.goal_enu_m))
+        steps = sum(v.steps for v in self.vehicles)
+        late = sum(v.late for v in self.vehicles)
+        solve = np.concatenate([np.asarray(v.solve_ms, float) for v in self.vehicles]) if steps else np.zeros(0)
+        iters = np.concatenate([np.asarray(v.iterations, float) for v in self.vehicles]) if steps else np.zeros(0)
+        lat = np.concatenate([np.asarray(v.lateness_s, float) for v in self.vehicles]) if steps else np.zeros(0)
+        dropped: dict[str, int] = {}
+        received = sent = injected_lost = 0
+        for v in self.vehicles:
+            injected_lost += int((v.udp.get("injected") or {}).get("lost", 0) or 0)
+            received += int(v.udp.get("received", 0) or 0)
+            sent += int(v.udp.get("sent", 0) or 0)
+            for k, c in (v.udp.get("dropped") or {}).items():
+                dropped[k] = dropped.get(k, 0) + int(c)
+        lost = [{"vehicle": v.vid, "reason": v.lost_reason} for v in self.vehicles if v.lost]
+        completed = error is None and not lost
+        wall = time.monotonic() - self.t_start_wall
+        s = {
+            "ok": False,
+            "completed": completed,
+            "start": self.plan.start_name, "goal": self.plan.goal_name, "n": self.n,
+            "backend": self.plan.backend.kind, "speedup": self.cfg.speedup,
+            "r_min_m": r_min,
+            "min_separation_m": min_sep, "min_separation_pair": pair,
+            "collision_free": bool(min_sep >= r_min) if math.isfinite(min_sep) else True,
+            "final_error_m": {str(k): v for k, v in sorted(errs.items())},
+            "max_final_error_m": max(errs.values()) if errs else None,
+            "final_tol_m": self.cfg.final_tol_m,
+            "dmpc_steps": steps, "late_steps": late, "late_pct": (100.0 * late / steps) if steps else 0.0,
+            "fallback_steps": sum(v.fallbacks for v in self.vehicles),
+            "solve_ms_p50": float(np.percentile(solve, 50)) if solve.size else None,
+            "solve_ms_p99": float(np.percentile(solve, 99)) if solve.size else None,
+            "solve_ms_max": float(solve.max()) if solve.size else None,
+            "iterations_mean": float(iters.mean()) if iters.size else None,
+            "lateness_ms_p50": float(np.percentile(lat, 50) * 1e3) if lat.size else None,
+            "lateness_ms_p99": float(np.percentile(lat, 99) * 1e3) if lat.size else None,
+            "transform_s": (self.t_arrived_s - self.t_goals_s) if self.t_arrived_s and self.t_goals_s else None,
+            "duration_wall_s": wall,
+            "udp": {"sent": sent, "received": received, "dropped": dropped,
+                    "loss_injected_p": self.cfg.loss_p, "injected_lost": injected_lost},
+            "assignment": None if self.assignment is None else self.assignment.to_dict(),
+            "lost_vehicles": lost,
+            "error": None if error is None else str(error),
+            "cpu_s": dict(self.cpu),
+            "log": str(self.log_path),
+        }
+        s["ok"] = bool(completed and s["collision_free"] and s["max_final_error_m"] is not None
+                       and s["max_final_error_m"] <= self.cfg.final_tol_m)
+        s["exit_code"] = exit_code_for(s, error)
+        return s
+
+
+def _fixed_assignment(live_enu_m: np.ndarray, goal_enu_m: np.ndarray):
+    """Vehicle i → slot i, with the same metrics as the GA's result (core.assign's cost model)."""
+    from core.assign import score_assignment
+
+    return score_assignment(live_enu_m, goal_enu_m, np.arange(len(live_enu_m)))
+
+
+def exit_code_for(summary: dict, error: BaseException | None) -> int:
+    """0 on success; 130/143 on Ctrl-C/SIGTERM; 3 when a vehicle was lost; 4 when the run
+    completed but missed a target (collision, final error); the error's own code otherwise."""
+    if isinstance(error, Interrupted):
+        return error.exit_code
+    if summary["lost_vehicles"]:
+        return 3
+    if isinstance(error, GcsError):
+        return error.exit_code
+    if error is not None:
+        return 1
+    return 0 if summary["ok"] else 4
+
+
+def min_separation(track_t: list[np.ndarray], track_p: list[np.ndarray], t_from: float | None = None
+                   ) -> tuple[float, list[int] | None]:
+    """Smallest Euclidean distance [m] between any two vehicles at every pose sample: each
+    sample of vehicle i against vehicle j's track linearly interpolated at the same time (only
+    where j has samples on both sides). Returns (distance, [i, j])."""
+    best, pair = math.inf, None
+    n = len(track_t)
+    for i in range(n):
+        ti, pi = track_t[i], track_p[i]
+        if len(ti) == 0:
+            continue
+        for j in range(n):
+            if j == i or len(track_t[j]) < 2:
+                continue
+            tj, pj = track_t[j], track_p[j]
+            m = (ti >= tj[0]) & (ti <= tj[-1])
+            if t_from is not None:
+                m &= ti >= t_from
+            if not m.any():
+                continue
+            q = np.column_stack([np.interp(ti[m], tj, pj[:, k]) for k in range(3)])
+            d = np.linalg.norm(pi[m] - q, axis=1)
+            k = int(np.argmin(d))
+            if d[k] < best:
+                best, pair = float(d[k]), sorted([i, j])
+    return best, pair
+
+
+async def run_transform(cfg: TransformConfig, progress: Callable[[Orchestrator], None] | None = None,
+                        echo: Callable[[str], None] | None = None) -> dict:
+    """Preflight, then run the whole transform; returns the summary (``exit_code`` inside)."""
+    plan = preflight(cfg)
+    orch = Orchestrator(cfg, plan, progress, echo)
+    return await orch.run()

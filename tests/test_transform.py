@@ -1,0 +1,476 @@
+"""`gcs transform`: agents, orchestration, the CLI, and end-to-end runs on the embedded simulator.
+
+Fast tests run agents in-process on fake vehicles; end-to-end tests start real processes (one
+simulator + one agent per vehicle) at speedup. Their SITL instances start at
+``$GCS_TEST_INSTANCE`` (default 70) so that they do not clash with other suites' fleets.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import random
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from core.dmpc_model import rollout
+from gcs.agent import Agent, AgentConfig, MissionClock, Plan
+from gcs.agentlink import FakeAgentLink
+from gcs.cli.main import app
+from gcs.transform import min_separation
+from gcs.transport import LossConfig, LossyTransport, MemoryNetwork, PredictionExchange
+
+ROOT = Path(__file__).resolve().parent.parent
+BASE_INSTANCE = int(os.environ.get("GCS_TEST_INSTANCE", "70"))
+GCS = [sys.executable, "-m", "gcs"]
+SCHEMAS = Path(os.environ.get("FOXGLOVE_SCHEMAS", ROOT.parent / "shared" / "foxglove-schemas"))
+runner = CliRunner()
+
+
+# -- units -------------------------------------------------------------------------------------
+
+
+def test_plan_sample_is_exact_double_integrator_between_knots():
+    rng = np.random.default_rng(1)
+    acc = rng.uniform(-2, 2, (5, 3))
+    p0, v0 = np.array([1.0, 2.0, 10.0]), np.array([0.5, -1.0, 0.0])
+    pos, vel = rollout(0.2, p0, v0, acc)
+
+    class Step:
+        t_s, h_s, accel_enu_mps2, pred_pos_enu_m, pred_vel_enu_mps = 3.0, 0.2, acc, pos, vel
+
+    plan = Plan.from_step(Step, p0, v0)
+    for k in range(5):  # knots
+        p, v = plan.sample(3.0 + 0.2 * (k + 1) - 1e-12)
+        np.testing.assert_allclose(p, pos[k], atol=1e-9)
+        np.testing.assert_allclose(v, vel[k], atol=1e-9)
+    p_mid, v_mid = plan.sample(3.1)  # half a step: p0 + v0 τ + a τ²/2
+    np.testing.assert_allclose(p_mid, p0 + v0 * 0.1 + 0.5 * acc[0] * 0.01)
+    np.testing.assert_allclose(v_mid, v0 + acc[0] * 0.1)
+    p_end, v_end = plan.sample(100.0)  # after the plan: hold its end, never extrapolate
+    np.testing.assert_allclose(p_end, pos[-1])
+    np.testing.assert_allclose(v_end, 0.0)
+    np.testing.assert_allclose(plan.sample(0.0)[0], p0)
+
+
+def test_min_separation_interpolates_the_other_track():
+    t = np.array([0.0, 1.0, 2.0])
+    a = np.array([[0.0, 0, 10], [1.0, 0, 10], [2.0, 0, 10]])
+    b = np.array([[4.0, 0, 10], [2.0, 0, 10], [0.0, 0, 10]])  # passes a between samples
+    c_t = np.array([0.5, 1.5])
+    c = np.array([[100.0, 0, 0], [100.0, 0, 0]])
+    d, pair = min_separation([t, t, c_t], [a, b, c])
+    assert d == pytest.approx(1.0) and pair == [0, 1]
+    d, pair = min_separation([t, c_t], [a, c])  # c sampled inside a's span only
+    assert d == pytest.approx(np.hypot(98.5, 10.0))  # c at t=1.5 against a interpolated there
+
+
+def _fleet(n_start, n_goal, speedup, loss=None, seed=0):
+    clock = MissionClock(time.time(), speedup)
+    net = MemoryNetwork()
+    eps = [net.endpoint(i) for i in range(len(n_start))]
+    agents, queues, msgs = [], [], []
+    ids = tuple(range(len(n_start)))
+    for i, s in enumerate(n_start):
+        cfg = AgentConfig(i, ids, f"fake://{s[0]},{s[1]}", (0.0, 0.0, 0.0), "00" * 32, clock.epoch_wall_s, speedup)
+        tr = eps[i] if loss is None else LossyTransport(eps[i], loss, random.Random(seed * 100 + i), time.monotonic)
+        ex = PredictionExchange(i, b"k" * 32, tr, clock, stale_after_s=1.0)
+        link = FakeAgentLink(np.array([s[0], s[1], 0.0]), clock)
+        agents.append(Agent(cfg, link, ex, msgs.append, clock))
+        queues.append(asyncio.Queue())
+    return clock, agents, queues, msgs
+
+
+async def _fly(clock, agents, queues, starts, goals, timeout_s=60.0, on_tick=None):
+    tasks = [asyncio.create_task(a.run(q)) for a, q in zip(agents, queues)]
+    await asyncio.sleep(0.05)
+    for q, s in zip(queues, starts):
+        q.put_nowait({"type": "takeoff", "slot_enu_m": list(s)})
+    while not all(a.phase == "forming" for a in agents):
+        await asyncio.sleep(0.02)
+    for q, g in zip(queues, goals):
+        q.put_nowait({"type": "goal", "goal_enu_m": list(g)})
+    t0, min_sep = clock(), np.inf
+    while clock() - t0 < timeout_s:
+        live = [a for a in agents if not a.link.dead]
+        pos = np.array([a.link.pos for a in live])
+        d = np.linalg.norm(pos[:, None] - pos[None], axis=2) + np.eye(len(live)) * 1e9
+        min_sep = min(min_sep, float(d.min()))
+        if on_tick:
+            on_tick(clock() - t0, agents, queues)
+        if all(a.phase == "arrived" for a in live):
+            break
+        await asyncio.sleep(0.005)
+    for q in queues:
+        q.put_nowait({"type": "stop"})
+    await asyncio.gather(*tasks)
+    return min_sep
+
+
+def test_four_agents_swap_diagonals_collision_free_under_loss_delay_duplication():
+    """Paper §4.2-style symmetric exchange (scaled to a 16 m square), predictions through a
+    lossy channel: 20 % loss, 10 % duplicates, up to 30 ms delay (reordering)."""
+    starts = [(0, 0, 10), (16, 16, 10), (16, 0, 10), (0, 16, 10)]
+    goals = [starts[1], starts[0], starts[3], starts[2]]
+    loss = LossConfig(loss_p=0.2, dup_p=0.1, delay_min_s=0.0, delay_max_s=0.03)
+    clock, agents, queues, msgs = _fleet(starts, goals, speedup=6.0, loss=loss)
+    min_sep = asyncio.run(_fly(clock, agents, queues, starts, goals))
+    assert all(a.phase == "stopped" for a in agents)
+    assert min_sep >= agents[0].dmpc_cfg.r_min_m, min_sep
+    for a, g in zip(agents, goals):
+        assert np.linalg.norm(a.link.pos - np.array(g)) < 0.5
+    inj = agents[0].exchange.transport.injected
+    assert inj["lost"] > 0 and inj["duplicated"] > 0
+    drops = agents[0].exchange.stats.dropped
+    assert drops["replayed"] + drops["out-of-order"] > 0  # duplicates/reordering were caught
+    steps = [m for m in msgs if m["type"] == "step"]
+    assert steps and all(m["status"] == "solved" for m in steps)
+    assert {m["x0_source"] for m in steps} <= {"plan", "measured"}
+
+
+def test_silent_neighbour_goes_stale_and_is_avoided_at_its_last_position():
+    """Vehicle 1 dies just after leaving its slot on vehicle 0's straight path: vehicle 0 goes
+    around where 1 stopped (never closer than r_min) and still arrives; 1's agent reports lost."""
+    starts = [(0, 0, 10), (20, 0, 10)]  # far enough to see it go stale (~1.5 s) and go around
+    goals = [(40, 0, 10), (20, 8, 10)]
+    clock, agents, queues, msgs = _fleet(starts, goals, speedup=6.0)
+    agents[1].cfg = AgentConfig(**{**agents[1].cfg.to_dict(), "vehicle_ids": (0, 1), "origin": (0.0, 0.0, 0.0),
+                                   "link_lost_wall_s": 0.3})
+    state = {}
+
+    def on_tick(t, agents, queues):
+        a1 = agents[1]
+        if not state and t >= 0.3:
+            a1.link.kill()
+            state["dead_at"] = a1.link.pos.copy()
+        if state:
+            state["min"] = min(state.get("min", np.inf), float(np.linalg.norm(agents[0].link.pos - state["dead_at"])))
+            state["stale"] = state.get("stale") or 1 in agents[0].exchange.stale_ids(clock())
+
+    asyncio.run(_fly(clock, agents, queues, starts, goals, timeout_s=40.0, on_tick=on_tick))
+    assert np.linalg.norm(state["dead_at"][:2] - [20, 0]) < 1.0, state  # died on 0's path
+    assert state["stale"]
+    assert state["min"] >= agents[0].dmpc_cfg.r_min_m, state
+    assert np.linalg.norm(agents[0].link.pos - np.array(goals[0])) < 0.5
+    assert any(m["type"] == "phase" and m["vehicle"] == 1 and m["phase"] == "lost" for m in msgs)
+
+
+# -- CLI: bad input gets one line before anything starts -------------------------------------------
+
+
+def _one_line_error(result, *needles):
+    err = result.stderr if hasattr(result, "stderr") else result.output
+    lines = [ln for ln in err.strip().splitlines() if ln.strip()]
+    assert lines and lines[-1].startswith("error:"), err
+    assert "Traceback" not in err
+    for n in needles:
+        assert n in err, err
+
+
+def test_bad_input_is_one_line_before_anything_starts(tmp_path):
+    log = tmp_path / "x.mcap"
+    base = ["transform", "--backend", "builtin", "--instance", str(BASE_INSTANCE), "--log", str(log), "--quiet"]
+    r = runner.invoke(app, [*base, "--from", "nonsense-formation", "--to", "A"])
+    assert r.exit_code == 2
+    _one_line_error(r, "nonsense-formation")
+    four = tmp_path / "four.json"
+    four.write_text(json.dumps({"points_enu_m": [[0, 0, 10], [5, 0, 10], [0, 5, 10], [5, 5, 10]]}))
+    r = runner.invoke(app, [*base, "--from", str(four), "--to", "A"])
+    assert r.exit_code == 2
+    _one_line_error(r, "count mismatch", "4", "13")
+    r = runner.invoke(app, [*base, "--loss", "1.5"])
+    assert r.exit_code == 2
+    _one_line_error(r, "--loss")
+    r = runner.invoke(app, [*base, "--fault-kill", "99@3"])
+    assert r.exit_code == 2
+    _one_line_error(r, "fault-kill")
+    r = runner.invoke(app, [*base, "--assign", "magic"])
+    assert r.exit_code == 2
+    _one_line_error(r, "magic")
+    assert not log.exists(), "nothing may start (no log) on bad input"
+
+
+def test_second_run_on_the_same_ports_is_refused(tmp_path):
+    """A fleet (here: a listener on vehicle 2's MAVLink port, or on a prediction UDP port)
+    already uses the ports: one line naming the port, nothing started."""
+    inst = BASE_INSTANCE + 20
+    log = tmp_path / "x.mcap"
+    base = ["transform", "--from", "M", "--to", "A", "--backend", "builtin", "--instance", str(inst), "--log", str(log)]
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 5760 + 10 * (inst + 2)))
+        s.listen()
+        r = runner.invoke(app, base)
+    assert r.exit_code != 0
+    _one_line_error(r, str(5760 + 10 * (inst + 2)), "in use")
+    from gcs.transform import UDP_PORT_BASE
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", UDP_PORT_BASE + inst + 5))
+        r = runner.invoke(app, base)
+    assert r.exit_code != 0
+    _one_line_error(r, "UDP port", str(UDP_PORT_BASE + inst + 5))
+    assert not log.exists()
+
+
+# -- end to end -----------------------------------------------------------------------------------
+
+
+def _run(args, timeout=120, **kw):
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    return subprocess.run([*GCS, *args], capture_output=True, text=True, timeout=timeout, env=env, cwd=ROOT, **kw)
+
+
+def _read(path):
+    from gcs.mcapread import decode, read_log
+
+    log = read_log(path)
+    return log, (lambda topic: decode(log, topic))
+
+
+def _validate_foxglove(log, decode):
+    import jsonschema
+
+    checked = 0
+    for ch in log.channels.values():
+        if not ch.schema_name.startswith("foxglove."):
+            continue
+        schema = json.loads((SCHEMAS / f"{ch.schema_name.split('.', 1)[1]}.json").read_text())
+        msgs = decode(ch.topic)
+        for _, m in msgs[:: max(1, len(msgs) // 5)]:
+            jsonschema.validate(m, schema)
+            checked += 1
+    return checked
+
+
+def _poses(decode, n):
+    tt, pp = [], []
+    for i in range(n):
+        ms = decode(f"/vehicle/{i}/pose")
+        tt.append(np.array([t / 1e9 for t, _ in ms]))
+        pp.append(np.array([[m["pose"]["position"][k] for k in "xyz"] for _, m in ms]).reshape(-1, 3))
+    return tt, pp
+
+
+def test_fake_backend_run_logs_everything_and_validates(tmp_path):
+    """Orchestrator + 5 agent processes + UDP + MCAP, vehicles simulated inside the agents."""
+    log_path = tmp_path / "fake.mcap"
+    r = _run(["transform", "--from", "line", "--to", "V", "-n", "5", "--backend", "fake", "--speedup", "6",
+              "--log", str(log_path), "--no-land", "--json", "--instance", str(BASE_INSTANCE + 40)])
+    assert r.returncode == 0, r.stderr[-2000:]
+    s = json.loads(r.stdout)
+    assert s["ok"] and s["collision_free"] and s["max_final_error_m"] <= 0.5
+    log, decode = _read(log_path)
+    assert log.complete
+    assert log.meta("mission")["n"] == 5 and log.meta("config")["dmpc"]["r_min_m"] == s["r_min_m"]
+    assert log.meta("summary")["ok"] is True
+    for i in range(5):
+        for topic in ("pose", "gps", "state", "setpoint", "dmpc", "prediction", "udp"):
+            assert decode(f"/vehicle/{i}/{topic}"), f"/vehicle/{i}/{topic} empty"
+    step = decode("/vehicle/0/dmpc")[-1][1]
+    for key in ("status", "solve_ms", "build_ms", "iterations", "active_constraints", "slack", "lateness_ms"):
+        assert key in step
+    udp = decode("/vehicle/0/udp")[-1][1]
+    assert udp["received"] > 0 and set(udp["dropped"]) >= {"bad-mac", "replayed", "malformed"}
+    assert any(udp_m["age_ms"] for _, udp_m in decode("/vehicle/0/udp"))
+    assert decode("/fleet/assignment")[0][1]["method"] == "improved-ga"
+    assert decode("/fleet/scene") and decode("/tf")
+    texts = [m["message"] for _, m in decode("/fleet/events")]
+    assert any("phase transform" in t for t in texts) and any("phase holding" in t for t in texts)
+    assert _validate_foxglove(log, decode) > 10
+
+
+@pytest.mark.timeout(120)
+def test_swap4_style_exchange_on_embedded_simulator(tmp_path):
+    """Four vehicles exchange diagonal corners of a 16 m square (fixed assignment, all meet in
+    the middle), flown by the embedded simulator at speedup 5."""
+    start = [[0, 0, 10], [16, 16, 10], [16, 0, 10], [0, 16, 10]]
+    goal = [start[1], start[0], start[3], start[2]]
+    (tmp_path / "s.json").write_text(json.dumps({"points_enu_m": start}))
+    (tmp_path / "g.json").write_text(json.dumps({"points_enu_m": goal}))
+    log_path = tmp_path / "swap.mcap"
+    r = _run(["transform", "--from", str(tmp_path / "s.json"), "--to", str(tmp_path / "g.json"), "--assign", "fixed",
+              "--backend", "builtin", "--speedup", "5", "--instance", str(BASE_INSTANCE), "--log", str(log_path),
+              "--json", "--no-land"])
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    s = json.loads(r.stdout)
+    assert s["collision_free"] and s["max_final_error_m"] <= 0.5
+    assert s["assignment"]["assignment"] == [0, 1, 2, 3]
+    log, decode = _read(log_path)
+    assert log.complete
+    tt, pp = _poses(decode, 4)
+    d, _ = min_separation(tt, pp)
+    assert d >= s["r_min_m"]  # recomputed from the log itself
+    for i in range(4):
+        assert np.linalg.norm(pp[i][-1] - np.array(goal[i])) < 0.6
+        assert decode(f"/vehicle/{i}/dmpc") and decode(f"/vehicle/{i}/udp")
+    assert any(m.get("active_constraints") for i in range(4) for _, m in decode(f"/vehicle/{i}/dmpc")), \
+        "the exchange must have needed collision constraints"
+
+
+@pytest.mark.timeout(150)
+def test_letter_transform_with_20pct_loss_lands(tmp_path):
+    """Six vehicles, letter I → letter V with 20 % of prediction datagrams dropped, then land."""
+    log_path = tmp_path / "letters.mcap"
+    r = _run(["transform", "--from", "I", "--to", "V", "-n", "6", "--backend", "builtin", "--speedup", "6",
+              "--instance", str(BASE_INSTANCE + 5), "--log", str(log_path), "--loss", "0.2", "--json", "--seed", "3"],
+             timeout=140)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    s = json.loads(r.stdout)
+    assert s["collision_free"] and s["max_final_error_m"] <= 0.5 and s["ok"]
+    log, decode = _read(log_path)
+    assert log.complete
+    tt, pp = _poses(decode, 6)
+    assert min_separation(tt, pp)[0] >= s["r_min_m"]
+    inj = [m.get("injected") for i in range(6) for _, m in decode(f"/vehicle/{i}/udp")[-1:]]
+    assert all(x and x["lost"] > 0 for x in inj), inj
+    lost = sum(x["lost"] for x in inj)
+    received = sum(decode(f"/vehicle/{i}/udp")[-1][1]["received"] for i in range(6))
+    assert 0.12 < lost / (lost + received) < 0.28
+    states = [decode(f"/vehicle/{i}/state")[-1][1] for i in range(6)]
+    assert all(not st["armed"] for st in states), "every vehicle landed and disarmed"
+
+
+@pytest.mark.timeout(120)
+def test_killed_simulator_is_named_and_avoided(tmp_path):
+    log_path = tmp_path / "kill.mcap"
+    start = [[0, 0, 10], [16, 16, 10], [16, 0, 10], [0, 16, 10]]
+    goal = [start[1], start[0], start[3], start[2]]
+    (tmp_path / "s.json").write_text(json.dumps({"points_enu_m": start}))
+    (tmp_path / "g.json").write_text(json.dumps({"points_enu_m": goal}))
+    r = _run(["transform", "--from", str(tmp_path / "s.json"), "--to", str(tmp_path / "g.json"), "--assign", "fixed",
+              "--backend", "builtin", "--speedup", "8", "--instance", str(BASE_INSTANCE + 10), "--log", str(log_path),
+              "--json", "--no-land", "--fault-kill", "2@3"])
+    assert r.returncode == 3, r.stdout[-3000:] + r.stderr[-3000:]
+    s = json.loads(r.stdout)
+    assert [lv["vehicle"] for lv in s["lost_vehicles"]] == [2]
+    assert s["collision_free"]
+    assert set(s["final_error_m"]) == {"0", "1", "3"} and s["max_final_error_m"] <= 0.5
+    log, decode = _read(log_path)
+    assert log.complete
+    texts = [m["message"] for _, m in decode("/fleet/events")]
+    assert any("vehicle 2 lost" in t for t in texts)
+    assert any("avoid its last known position" in t for t in texts)
+    p2 = decode("/vehicle/2/pose")
+    t_lost, last = p2[-1][0], np.array([p2[-1][1]["pose"]["position"][k] for k in "xyz"])
+    after = [np.array([m["pose"]["position"][k] for k in "xyz"]) for i in (0, 1, 3)
+             for t, m in decode(f"/vehicle/{i}/pose") if t > t_lost]
+    assert after and min(np.linalg.norm(p - last) for p in after) >= s["r_min_m"]
+
+
+def _children_of(pid):
+    out = subprocess.run(["ps", "-eo", "pid,ppid,pgid,args"], capture_output=True, text=True).stdout
+    return [ln for ln in out.splitlines()[1:] if str(pid) in ln.split()[1:3] and "ps -eo" not in ln]
+
+
+def _alive(pids):
+    alive = []
+    for p in pids:
+        try:
+            os.kill(p, 0)
+            with open(f"/proc/{p}/stat") as f:
+                if f.read().split()[2] != "Z":
+                    alive.append(p)
+        except (ProcessLookupError, FileNotFoundError):
+            pass
+    return alive
+
+
+def _descendants(pid):
+    out = subprocess.run(["ps", "-eo", "pid,ppid"], capture_output=True, text=True).stdout
+    kids = {}
+    for ln in out.splitlines()[1:]:
+        a, b = (int(x) for x in ln.split())
+        kids.setdefault(b, []).append(a)
+    res, todo = [], [pid]
+    while todo:
+        for c in kids.get(todo.pop(), []):
+            res.append(c)
+            todo.append(c)
+    return res
+
+
+@pytest.mark.timeout(90)
+@pytest.mark.parametrize("sig, wait_for, code", [(signal.SIGINT, "phase transform", 130),
+                                                  (signal.SIGTERM, "phase connecting", 143)])
+def test_signal_stops_everything_within_5s_and_log_is_complete(tmp_path, sig, wait_for, code):
+    log_path = tmp_path / "sig.mcap"
+    inst = BASE_INSTANCE + (15 if sig == signal.SIGINT else 30)
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    p = subprocess.Popen([*GCS, "transform", "--from", "I", "--to", "V", "-n", "4", "--backend", "builtin",
+                          "--speedup", "8", "--instance", str(inst), "--log", str(log_path), "--quiet"],
+                         cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    from gcs.mcapread import decode, read_log
+
+    deadline = time.monotonic() + 60
+    kids: set[int] = set()
+    while time.monotonic() < deadline:
+        kids |= set(_descendants(p.pid))
+        if log_path.exists():
+            try:
+                log = read_log(log_path)
+                if any(wait_for in m["message"] for _, m in decode(log, "/fleet/events")):
+                    break
+            except Exception:  # noqa: BLE001 - file being written
+                pass
+        time.sleep(0.2)
+    else:
+        p.kill()
+        pytest.fail("the run never reached " + wait_for)
+    kids |= set(_descendants(p.pid))
+    assert len(kids) >= 8, kids  # 4 simulators + 4 agents
+    t0 = time.monotonic()
+    p.send_signal(sig)
+    out, err = p.communicate(timeout=10)
+    while _alive(kids) and time.monotonic() - t0 < 6:
+        time.sleep(0.1)
+    elapsed = time.monotonic() - t0
+    assert not _alive(kids), f"left running: {_alive(kids)}"
+    assert elapsed <= 5.0, elapsed
+    assert p.returncode == code, err[-2000:]
+    log = read_log(log_path)
+    assert log.complete
+    texts = [m["message"] for _, m in decode(log, "/fleet/events")]
+    assert any("interrupted by" in t and "telling vehicles to land" in t for t in texts), texts[-5:]
+    assert log.meta("summary")["exit_code"] == code
+
+
+@pytest.mark.timeout(90)
+def test_kill9_of_gcs_leaves_readable_log_and_no_orphans(tmp_path):
+    log_path = tmp_path / "k9.mcap"
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    p = subprocess.Popen([*GCS, "transform", "--from", "I", "--to", "V", "-n", "3", "--backend", "builtin",
+                          "--speedup", "8", "--instance", str(BASE_INSTANCE + 45), "--log", str(log_path), "--quiet"],
+                         cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    from gcs.mcapread import decode, read_log
+
+    kids: set[int] = set()
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        kids |= set(_descendants(p.pid))
+        try:
+            if log_path.exists() and any("phase transform" in m["message"]
+                                         for _, m in decode(read_log(log_path), "/fleet/events")):
+                break
+        except Exception:  # noqa: BLE001
+            pass
+        time.sleep(0.2)
+    kids |= set(_descendants(p.pid))
+    time.sleep(1.0)
+    p.kill()
+    p.wait()
+    t0 = time.monotonic()
+    while _alive(kids) and time.monotonic() - t0 < 5:
+        time.sleep(0.1)
+    assert not _alive(kids)
+    log = read_log(log_path)
+    assert not log.complete and log.message_count > 100
+    assert decode(log, "/vehicle/0/pose") and decode(log, "/fleet/assignment")
