@@ -294,7 +294,9 @@ class VehicleBackend(ABC):
         times out first, everything is stopped and SitlError names the vehicle.
         """
         self.preflight(specs)
-        run_dir = Path(run_dir)
+        # Absolute: each vehicle runs with its own working directory as cwd, so a relative run
+        # folder (logs/...) would not resolve from inside it.
+        run_dir = Path(run_dir).resolve()
         run_dir.mkdir(parents=True, exist_ok=True)
         setup = _make_child_setup()
         try:

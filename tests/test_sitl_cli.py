@@ -152,6 +152,23 @@ def test_port_in_use_one_line_error():
         assert not sim_pids(first, first + 1)
 
 
+def test_relative_run_folder_works_from_inside_each_vehicle_workdir(tmp_path, monkeypatch):
+    """Vehicles run with their own folder as cwd: a relative run folder such as the default
+    logs/... must still reach their parameter files (a fresh clone's first run failed so)."""
+    monkeypatch.chdir(tmp_path)
+    with lease(1) as first:
+        frame = FleetFrame(GeoPoint(47.0, 8.0, 400.0))
+        specs = make_specs(homes_for_formation(frame, [[0, 0, 10]]), first_instance=first)
+        backend = BuiltinBackend()
+        try:
+            backend.start(specs, "logs/run-relative")
+            assert backend.procs[0].returncode is None
+            assert serial0_port(first) in listening_tcp_ports()
+        finally:
+            backend.stop()
+    assert (tmp_path / "logs/run-relative/vehicle-0/vehicle.parm").is_file()
+
+
 def test_dead_vehicle_reported_within_a_second_others_keep_running(tmp_path):
     with lease(2) as first:
         _dead_vehicle(tmp_path, first)
