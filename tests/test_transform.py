@@ -237,17 +237,24 @@ def _read(path):
 
 
 def _validate_foxglove(log, decode):
+    """Validate samples of every channel against the schema the file declares for it, and the
+    Foxglove ones also against Foxglove's official schemas (../shared/foxglove-schemas, which CI
+    has beside the clone; without it only the declared schemas are checked)."""
     import jsonschema
 
+    from gcs.logschemas import SCHEMAS as DECLARED
+
+    official = SCHEMAS.is_dir()
     checked = 0
     for ch in log.channels.values():
-        if not ch.schema_name.startswith("foxglove."):
-            continue
-        schema = json.loads((SCHEMAS / f"{ch.schema_name.split('.', 1)[1]}.json").read_text())
+        schemas = [DECLARED[ch.schema_name]]
+        if ch.schema_name.startswith("foxglove.") and official:
+            schemas.append(json.loads((SCHEMAS / f"{ch.schema_name.split('.', 1)[1]}.json").read_text()))
         msgs = decode(ch.topic)
         for _, m in msgs[:: max(1, len(msgs) // 5)]:
-            jsonschema.validate(m, schema)
-            checked += 1
+            for schema in schemas:
+                jsonschema.validate(m, schema)
+                checked += 1
     return checked
 
 
