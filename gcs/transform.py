@@ -59,9 +59,12 @@ DEFAULT_ORIGIN = (-35.363261, 149.165230, 584.0)
 #: collision margin (r_plan = r_min + margin) must also cover the autopilot's tracking error
 #: of the plan, which the offline model does not have: measured on the embedded simulator,
 #: p95 ≈ 0.8–1.2 m during swaps (ArduCopter's position controller lags an accelerating target).
-#: 0.6 m (r_plan 2.1 m) kept every measured run ≥ r_min; 0.35 m (offline default) did not
-#: (swap4 at speedup 8: 1.06–1.32 m in 2 of 5 runs).
-LIVE_DMPC_DEFAULTS = {"collision_margin_m": 0.6}
+#: 0.35 m (offline default) did not keep runs ≥ r_min (swap4 at speedup 8: 1.06–1.32 m in 2 of
+#: 5 runs). 0.6 m held on the embedded simulator, but real ArduPilot SITL tracks worse (RMS
+#: setpoint-to-pose 0.58–0.68 m vs 0.42–0.61 m embedded, both overshooting the planned 5 m/s to
+#: ~6.5 m/s while catching up): M→A went to 1.28 m in one of two real runs. 1.0 m (r_plan 2.5 m):
+#: real M→A min 2.01 m (the start formation's own 2 m pair), embedded likewise.
+LIVE_DMPC_DEFAULTS = {"collision_margin_m": 1.0}
 #: Agent settings for live flight: setpoints lead the plan by 0.2 s to offset that lag.
 LIVE_AGENT_DEFAULTS = {"setpoint_lead_s": 0.2}
 #: First UDP port of the prediction exchange for instance 0; instance offset is added.
@@ -152,15 +155,18 @@ def preflight(cfg: TransformConfig) -> Plan:
     from gcs.frames import FleetFrame, GeoPoint
     from sitl.backend import make_specs, port_free, select_backend
 
-    try:
-        dmpc_cfg = DmpcConfig(**{**LIVE_DMPC_DEFAULTS, **cfg.dmpc})
-    except TypeError as exc:
-        raise ConfigError(f"bad DMPC option: {exc}") from None
     start = resolve_formation(cfg.start, cfg.n)
     goal = resolve_formation(cfg.goal, cfg.n)
     if start.n != goal.n:
         raise InputError(f"count mismatch: start formation {cfg.start!r} has {start.n} slots, "
                          f"goal {cfg.goal!r} has {goal.n} (pass -n to resample generated letters)")
+    try:
+        base = DmpcConfig(**cfg.dmpc)
+        live = {} if "collision_margin_m" in cfg.dmpc else {
+            "collision_margin_m": live_collision_margin_m(goal.points_enu_m, base)}
+        dmpc_cfg = DmpcConfig(**{**cfg.dmpc, **live})
+    except TypeError as exc:
+        raise ConfigError(f"bad DMPC option: {exc}") from None
     n = start.n
     from core.assign import METHODS
 
@@ -189,6 +195,22 @@ def preflight(cfg: TransformConfig) -> Plan:
                             f"(another transform running?)")
     return Plan(start.points_enu_m.copy(), goal.points_enu_m.copy(), start.name, goal.name, dmpc_cfg,
                 backend, note, specs, frame)
+
+
+def live_collision_margin_m(goal_enu_m: np.ndarray, base) -> float:
+    """The live planning margin [m]: ``LIVE_DMPC_DEFAULTS``'s, but never so wide that two goal
+    slots sit inside each other's planning radius (they could not both arrive): at most the goal
+    formation's tightest pair, in the DMPC's scaled metric, minus r_min and 0.1 m, and never
+    below the offline default (which covers the chords between samples)."""
+    from core.dmpc import scaled_norm
+
+    want = LIVE_DMPC_DEFAULTS["collision_margin_m"]
+    if len(goal_enu_m) < 2:
+        return want
+    scale = np.array([1.0, 1.0, base.scale_z_c])
+    d = scaled_norm(goal_enu_m[:, None, :] - goal_enu_m[None, :, :], scale, base.norm_n)
+    d[np.diag_indices_from(d)] = np.inf
+    return float(np.clip(d.min() - base.r_min_m - 0.1, base.collision_margin_m, want))
 
 
 class FakeBackend:

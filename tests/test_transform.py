@@ -456,7 +456,7 @@ def test_kill9_of_gcs_leaves_readable_log_and_no_orphans(tmp_path):
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     p = subprocess.Popen([*GCS, "transform", "--from", "I", "--to", "V", "-n", "3", "--backend", "builtin",
                           "--speedup", "8", "--instance", str(BASE_INSTANCE + 45), "--log", str(log_path), "--quiet"],
-                         cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                         cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=open(tmp_path / "stderr.txt", "w"))
     from gcs.mcapread import decode, read_log
 
     kids: set[int] = set()
@@ -478,6 +478,21 @@ def test_kill9_of_gcs_leaves_readable_log_and_no_orphans(tmp_path):
     while _alive(kids) and time.monotonic() - t0 < 5:
         time.sleep(0.1)
     assert not _alive(kids)
+    assert log_path.exists(), (tmp_path / "stderr.txt").read_text()[-2000:]
     log = read_log(log_path)
     assert not log.complete and log.message_count > 100
     assert decode(log, "/vehicle/0/pose") and decode(log, "/fleet/assignment")
+
+
+def test_live_margin_never_puts_two_goal_slots_inside_each_others_planning_radius():
+    from core.dmpc import DmpcConfig
+    from gcs.transform import LIVE_DMPC_DEFAULTS, live_collision_margin_m
+
+    base = DmpcConfig()
+    wide = np.array([[0, 0, 10], [10, 0, 10], [0, 10, 10]], dtype=float)
+    assert live_collision_margin_m(wide, base) == LIVE_DMPC_DEFAULTS["collision_margin_m"]
+    tight = np.array([[0, 0, 10], [2.0, 0, 10], [0, 10, 10]], dtype=float)  # the M formation's 2 m pair
+    m = live_collision_margin_m(tight, base)
+    assert base.r_min_m + m == pytest.approx(1.9) and m >= base.collision_margin_m
+    stacked = np.array([[0, 0, 10], [0, 0, 14]], dtype=float)  # 4 m vertically = 2 m scaled (c = 2)
+    assert base.r_min_m + live_collision_margin_m(stacked, base) == pytest.approx(1.9)
