@@ -132,37 +132,33 @@ def fig_velocity(
     times_s: np.ndarray, vel_enu_mps: np.ndarray, axis: str, *, labels: Sequence[str] | None = None, title: str | None = None
 ) -> Figure:
     """Velocity along ``axis`` ("x", "y" or "z") per vehicle over time (Figs. 11–12)."""
-    k = _AXES[axis]
-    v = np.asarray(vel_enu_mps, dtype=float)
-    names = _labels(v.shape[1], labels)
-    fig = _figure()
-    ax = fig.add_subplot()
-    for i in range(v.shape[1]):
-        ax.plot(times_s, v[:, i, k], lw=1.0, label=names[i])
-    ax.set_xlabel("time [s]")
-    ax.set_ylabel(f"{axis} velocity [m/s]")
-    ax.set_title(title or f"{axis}-direction velocity")
-    ax.grid(True, alpha=0.3)
-    _legend(ax, v.shape[1])
-    return fig
+    return _fig_axis_series(times_s, vel_enu_mps, axis, labels, f"{axis} velocity [m/s]",
+                            title or f"{axis}-direction velocity")
 
 
 def fig_displacement(
     times_s: np.ndarray, pos_enu_m: np.ndarray, axis: str, *, labels: Sequence[str] | None = None, title: str | None = None
 ) -> Figure:
     """Position along ``axis`` ("x", "y" or "z") per vehicle over time (Figs. 16–18)."""
+    return _fig_axis_series(times_s, pos_enu_m, axis, labels, f"{axis} [m]", title or f"{axis}-direction displacement")
+
+
+def _fig_axis_series(
+    times_s: np.ndarray, series: np.ndarray, axis: str, labels: Sequence[str] | None, ylabel: str, title: str
+) -> Figure:
+    """One line per vehicle of ``series[:, i, axis]`` (shape (T, n, 3)) over time."""
     k = _AXES[axis]
-    p = np.asarray(pos_enu_m, dtype=float)
-    names = _labels(p.shape[1], labels)
+    a = np.asarray(series, dtype=float)
+    names = _labels(a.shape[1], labels)
     fig = _figure()
     ax = fig.add_subplot()
-    for i in range(p.shape[1]):
-        ax.plot(times_s, p[:, i, k], lw=1.0, label=names[i])
+    for i in range(a.shape[1]):
+        ax.plot(times_s, a[:, i, k], lw=1.0, label=names[i])
     ax.set_xlabel("time [s]")
-    ax.set_ylabel(f"{axis} [m]")
-    ax.set_title(title or f"{axis}-direction displacement")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
     ax.grid(True, alpha=0.3)
-    _legend(ax, p.shape[1])
+    _legend(ax, a.shape[1])
     return fig
 
 
