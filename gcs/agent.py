@@ -217,6 +217,9 @@ class Agent:
                  clock: MissionClock | None = None) -> None:
         from core.dmpc import DmpcConfig, DmpcPlanner
 
+        #: Called once when the agent starts stopping (the process entry point arms a watchdog).
+        self.on_stop: Callable[[], None] | None = None
+
         self.cfg = cfg
         self.vid = cfg.vehicle_id
         self.link = link
@@ -484,6 +487,8 @@ class Agent:
                 elif kind == "land":
                     await self.cmd_land()
         finally:
+            if self.on_stop is not None:
+                self.on_stop()
             self._stop.set()
             await self._stop_dmpc()
             for t in self._tasks:
@@ -542,6 +547,10 @@ async def _main_async(control: str, vehicle_id: int) -> int:
         writer.close()
         return 2
     agent = Agent(cfg, link, exchange, send, clock)
+    # The orchestrator may be gone (kill -9) and the vehicle with it: MAVSDK calls on a dead link
+    # block in executor threads that asyncio.run() would then wait for. Bound the whole shutdown
+    # so no agent process outlives its run by more than a few seconds.
+    agent.on_stop = lambda: _exit_after(SHUTDOWN_DEADLINE_S)
 
     async def read_commands() -> None:
         try:
@@ -595,6 +604,24 @@ def _json_default(o: Any) -> Any:
     raise TypeError(type(o).__name__)
 
 
+#: Longest an agent may take to shut down once told to stop [s, wall].
+SHUTDOWN_DEADLINE_S = 3.0
+
+
+def _exit_after(delay_s: float) -> None:
+    """Hard-exit the process ``delay_s`` from now unless it has exited by then (daemon timer)."""
+    import threading
+
+    def _bail() -> None:
+        sys.stderr.flush()
+        sys.stdout.flush()
+        os._exit(0)
+
+    t = threading.Timer(delay_s, _bail)
+    t.daemon = True
+    t.start()
+
+
 def _set_parent_death_signal() -> None:
     """Linux: get SIGTERM when the parent dies (belt and braces with the control channel)."""
     try:
@@ -625,4 +652,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    _code = main()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(_code)  # don't wait at interpreter exit for MAVSDK's threads on a dead link
