@@ -554,14 +554,8 @@ async def _main_async(control: str, vehicle_id: int) -> int:
 
     async def read_commands() -> None:
         try:
-            while True:
-                line = await reader.readline()
-                if not line:
-                    break
-                try:
-                    commands.put_nowait(json.loads(line))
-                except json.JSONDecodeError:
-                    continue
+            async for msg in read_json_lines(reader):
+                commands.put_nowait(msg)
         finally:
             commands.put_nowait({"type": "stop"})  # channel closed: the orchestrator is gone
 
@@ -602,6 +596,19 @@ def _json_default(o: Any) -> Any:
     if isinstance(o, float) and not math.isfinite(o):
         return None
     raise TypeError(type(o).__name__)
+
+
+async def read_json_lines(reader: asyncio.StreamReader):
+    """The control channel's framing, both directions: one JSON object a line; a line that is
+    not JSON is skipped. Ends at EOF."""
+    while True:
+        line = await reader.readline()
+        if not line:
+            return
+        try:
+            yield json.loads(line)
+        except json.JSONDecodeError:
+            continue
 
 
 #: Longest an agent may take to shut down once told to stop [s, wall].

@@ -370,16 +370,11 @@ class Orchestrator:
 
     # -- control channel ----------------------------------------------------------------------
     async def _serve_agent(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        from gcs.agent import read_json_lines
+
         vid = None
         try:
-            while True:
-                line = await reader.readline()
-                if not line:
-                    break
-                try:
-                    msg = json.loads(line)
-                except json.JSONDecodeError:
-                    continue
+            async for msg in read_json_lines(reader):
                 if msg.get("type") == "hello":
                     vid = int(msg["vehicle"])
                     if not 0 <= vid < self.n or vid in self.conns:

@@ -314,12 +314,7 @@ class Vehicle:
             self._reset_desired_to_estimate()
         if self.mode == GUIDED:
             # ModeGuided::init: hold the current position (stopping point).
-            self.sub = SUB_POS
-            self.tp_n, self.tp_e, self.tp_d = self._stopping_point()
-            self.tv_n = self.tv_e = self.tv_d = 0.0
-            self.ta_n = self.ta_e = self.ta_d = 0.0
-            self.target_mask = 0x0DF8
-            self.guided_update_t = self.t_s
+            self._hold_stopping_point()
         elif self.mode in (BRAKE, LOITER, POSHOLD, AUTO, ALT_HOLD, LAND):
             self.tp_n, self.tp_e, self.tp_d = self._stopping_point()
         elif self.mode == RTL:
@@ -451,8 +446,11 @@ class Vehicle:
 
     def stop_guided(self) -> None:
         """ModeGuided::init(true): stop at the stopping point and hold."""
-        if self.mode != GUIDED:
-            return
+        if self.mode == GUIDED:
+            self._hold_stopping_point()
+
+    def _hold_stopping_point(self) -> None:
+        """GUIDED position sub-mode targeting the stopping point, zero velocity and acceleration."""
         self.sub = SUB_POS
         self.tp_n, self.tp_e, self.tp_d = self._stopping_point()
         self.tv_n = self.tv_e = self.tv_d = 0.0
