@@ -42,7 +42,7 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 from core.errors import ConfigError, SitlError
-from gcs.frames import GeoPoint
+from core.frames import GeoPoint
 from sitl import ardupilot as ap
 
 #: prctl(2) option number (linux/prctl.h).

@@ -1,6 +1,6 @@
 """Hand-made run logs with known answers (for the analysis tests).
 
-Each factory writes a log with :class:`gcs.mcaplog.RunLogger` and returns the answers the
+Each factory writes a log with :class:`gcs.runlog.writer.RunLogger` and returns the answers the
 analysis must find, worked out by hand in the docstring.
 """
 
@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gcs.mcaplog import RunLogger
+from gcs.runlog.writer import RunLogger
 
 NS = 1_000_000_000
 T0_NS = 5_000 * NS  # telemetry clock at the first sample (not zero: times are relative)
@@ -135,7 +135,7 @@ def arrival_and_solver(path: Path) -> Known:
 
 
 def datagram_counts_agent_summaries(path: Path) -> Known:
-    """UDP reports in the shape the live agents send (gcs.transport.ExchangeStats.to_dict plus
+    """UDP reports in the shape the live agents send (gcs.live.exchange.ExchangeStats.to_dict plus
     the lossy wrapper's ``injected``): per-agent age summaries [s], no per-link samples.
     Vehicle 0: dropped_total 2 (bad-mac 2), injected lost 7; vehicle 1: dropped 0, lost 3.
     Dropped = 2 + 7 + 3 = 12. Worst agent age p95: 80 ms."""

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from gcs.analyze import AnalysisConfig, analyze, analyze_file, load_run, pair_distances
+from gcs.analysis.analyze import AnalysisConfig, analyze, analyze_file, load_run, pair_distances
 from gcs.cli.main import app
 import logfactory
 
@@ -216,7 +216,7 @@ def test_every_plot_and_the_html_report_are_produced(tmp_path):
     res = runner.invoke(app, ["analyze", str(k.path), "--plots", str(plots), "--html", str(page),
                               "--no-baselines"])
     assert res.exit_code == 0, res.output
-    from gcs.report import PLOT_NAMES
+    from gcs.analysis.report import PLOT_NAMES
 
     for name in PLOT_NAMES:
         png = plots / f"{name}.png"
@@ -237,7 +237,7 @@ def test_bench_analyze_runs_small(tmp_path):
 
 def test_offline_plan_log_agrees_with_the_planners_own_summary(tmp_path):
     """End to end with the real writer user: `gcs plan -s swap4 --log` then `gcs analyze`."""
-    pytest.importorskip("gcs.plan")
+    pytest.importorskip("gcs.plan.run")
     log = tmp_path / "swap4.mcap"
     res = runner.invoke(app, ["plan", "-s", "swap4", "--log", str(log), "--json"])
     if res.exit_code != 0:
@@ -253,8 +253,8 @@ def test_offline_plan_log_agrees_with_the_planners_own_summary(tmp_path):
 
 def test_fast_paths_agree_with_full_json_parsing(tmp_path):
     """The regex fast paths (poses, DMPC fields) give exactly what json.loads gives."""
-    from gcs import analyze as an
-    from gcs.mcapread import decode, read_log
+    from gcs.analysis import analyze as an
+    from gcs.runlog.reader import decode, read_log
 
     k = logfactory.arrival_and_solver(tmp_path / "arrive.mcap")
     log = read_log(k.path, topics=an._wanted)

@@ -7,7 +7,9 @@ import numpy as np
 import pytest
 
 from core.errors import ConfigError, VehicleTimeout
-from gcs.fleet import FakeLink, FakeVehicleModel, Fleet, FleetError, LinkConfig, VehicleLink
+from gcs.link.base import LinkConfig, VehicleLink
+from gcs.link.fake import FakeLink, FakeVehicleModel
+from gcs.link.fleet import Fleet, FleetError
 
 
 def run(coro):
@@ -140,7 +142,7 @@ def test_mavsdk_link_against_embedded_simulator(tmp_path):
 
 
 def _mavsdk_link(tmp_path, first):
-    from gcs.frames import FleetFrame, GeoPoint, homes_for_formation
+    from core.frames import FleetFrame, GeoPoint, homes_for_formation
     from sitl.backend import BuiltinBackend, make_specs
 
     frame = FleetFrame(GeoPoint(47.397742, 8.545594, 488.0))

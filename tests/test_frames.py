@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from core.errors import ConfigError
-from gcs.frames import (
+from core.frames import (
     ARDUPILOT_EARTH_RADIUS_M, FleetFrame, GeoPoint, enu_from_ned_vector, geodetic_from_ned,
     homes_for_formation, ned_from_enu_vector, ned_from_geodetic, yaw_ned_deg_from_enu_rad,
 )

@@ -16,9 +16,9 @@ import pytest
 from mcap.reader import make_reader
 
 from core.errors import LogFormatError
-from gcs import mcaplog
-from gcs.mcaplog import RunLogger
-from gcs.mcapread import check_ours, decode, read_log, recover
+from gcs.runlog import writer
+from gcs.runlog.writer import RunLogger
+from gcs.runlog.reader import check_ours, decode, read_log, recover
 
 SHARED_SCHEMAS = Path(__file__).resolve().parents[1] / ".." / "shared" / "foxglove-schemas"
 REPO = Path(__file__).resolve().parents[1]
@@ -97,7 +97,7 @@ def test_topics_times_metadata_and_nan_round_trip(tmp_path):
     assert log.meta("backend") == "builtin"
     assert "python" in log.meta("versions")
     assert log.metadata["config"]["dmpc.r_min_m"] == "1.5"  # flattened for Foxglove display
-    assert mcaplog.FORMAT_METADATA in log.metadata
+    assert writer.FORMAT_METADATA in log.metadata
     # the official reader agrees on the summary
     with open(path, "rb") as f:
         summary = make_reader(f).get_summary()
@@ -115,7 +115,7 @@ def test_close_is_idempotent_and_later_calls_are_ignored(tmp_path):
 
 _KILLED_WRITER = textwrap.dedent("""
     import sys, time
-    from gcs.mcaplog import RunLogger
+    from gcs.runlog.writer import RunLogger
     log = RunLogger(sys.argv[1], {"mission": {"n": 2}}, flush_interval_s=0.05)
     k = 0
     while True:

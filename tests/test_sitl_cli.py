@@ -18,7 +18,7 @@ from typer.testing import CliRunner
 
 from gcs.cli.main import app
 from sitl.backend import BuiltinBackend, listening_tcp_ports, make_specs
-from gcs.frames import FleetFrame, GeoPoint, homes_for_formation
+from core.frames import FleetFrame, GeoPoint, homes_for_formation
 from sitl.ardupilot import serial0_port
 from sitl_instances import lease
 
@@ -233,7 +233,7 @@ def _up_status_down(state_dir, first):
     assert r.exit_code == 0 and "ready" in r.stdout and str(ports[1]) in r.stdout
     # an orchestrator connects to the running fleet from its state
     import asyncio
-    from gcs.supervisor import connect_running_fleet
+    from gcs.sitlctl.supervisor import connect_running_fleet
 
     async def connect():
         fleet, _ = await connect_running_fleet(timeout_s=10)

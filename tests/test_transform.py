@@ -23,11 +23,14 @@ import pytest
 from typer.testing import CliRunner
 
 from core.dmpc_model import rollout
-from gcs.agent import Agent, AgentConfig, MissionClock, Plan
-from gcs.agentlink import FakeAgentLink
+from core.tick import Plan
+from gcs.live.agent import Agent
+from gcs.live.agent_config import AgentConfig
+from gcs.live.clock import MissionClock
+from gcs.live.vehicle_link import FakeAgentLink
 from gcs.cli.main import app
-from gcs.transform import min_separation
-from gcs.transport import LossConfig, LossyTransport, MemoryNetwork, PredictionExchange
+from gcs.live.orchestrator import min_separation
+from gcs.live.exchange import LossConfig, LossyTransport, MemoryNetwork, PredictionExchange
 
 ROOT = Path(__file__).resolve().parent.parent
 BASE_INSTANCE = int(os.environ.get("GCS_TEST_INSTANCE", "70"))
@@ -211,7 +214,7 @@ def test_second_run_on_the_same_ports_is_refused(tmp_path):
         r = runner.invoke(app, base)
     assert r.exit_code != 0
     _one_line_error(r, str(5760 + 10 * (inst + 2)), "in use")
-    from gcs.transform import UDP_PORT_BASE
+    from gcs.live.orchestrator import UDP_PORT_BASE
 
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", UDP_PORT_BASE + inst + 5))
@@ -230,7 +233,7 @@ def _run(args, timeout=120, **kw):
 
 
 def _read(path):
-    from gcs.mcapread import decode, read_log
+    from gcs.runlog.reader import decode, read_log
 
     log = read_log(path)
     return log, (lambda topic: decode(log, topic))
@@ -242,7 +245,7 @@ def _validate_foxglove(log, decode):
     has beside the clone; without it only the declared schemas are checked)."""
     import jsonschema
 
-    from gcs.logschemas import SCHEMAS as DECLARED
+    from gcs.runlog.schemas import SCHEMAS as DECLARED
 
     official = SCHEMAS.is_dir()
     checked = 0
@@ -415,7 +418,7 @@ def test_signal_stops_everything_within_5s_and_log_is_complete(tmp_path, sig, wa
     p = subprocess.Popen([*GCS, "transform", "--from", "I", "--to", "V", "-n", "4", "--backend", "builtin",
                           "--speedup", "8", "--instance", str(inst), "--log", str(log_path), "--quiet"],
                          cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    from gcs.mcapread import decode, read_log
+    from gcs.runlog.reader import decode, read_log
 
     deadline = time.monotonic() + 60
     kids: set[int] = set()
@@ -457,7 +460,7 @@ def test_kill9_of_gcs_leaves_readable_log_and_no_orphans(tmp_path):
     p = subprocess.Popen([*GCS, "transform", "--from", "I", "--to", "V", "-n", "3", "--backend", "builtin",
                           "--speedup", "8", "--instance", str(BASE_INSTANCE + 45), "--log", str(log_path), "--quiet"],
                          cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=open(tmp_path / "stderr.txt", "w"))
-    from gcs.mcapread import decode, read_log
+    from gcs.runlog.reader import decode, read_log
 
     kids: set[int] = set()
     deadline = time.monotonic() + 60
@@ -486,7 +489,7 @@ def test_kill9_of_gcs_leaves_readable_log_and_no_orphans(tmp_path):
 
 def test_live_margin_never_puts_two_goal_slots_inside_each_others_planning_radius():
     from core.dmpc import DmpcConfig
-    from gcs.transform import LIVE_DMPC_DEFAULTS, live_collision_margin_m
+    from gcs.live.orchestrator import LIVE_DMPC_DEFAULTS, live_collision_margin_m
 
     base = DmpcConfig()
     wide = np.array([[0, 0, 10], [10, 0, 10], [0, 10, 10]], dtype=float)

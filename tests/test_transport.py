@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from core.errors import ConfigError, TransportError
-from gcs import wire
-from gcs.transport import (
+from gcs.live import wire
+from gcs.live.exchange import (
     STATIC_ID_BASE,
     LossConfig,
     LossyTransport,

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from gcs import wire
+from gcs.live import wire
 
 KEY = b"k" * 32
 

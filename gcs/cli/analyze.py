@@ -15,12 +15,12 @@ from rich.markup import escape
 from rich.table import Table
 
 from core.errors import InputError
-from gcs.analyze import Analysis, AnalysisConfig, analyze, load_run
+from gcs.analysis.analyze import Analysis, AnalysisConfig, analyze, load_run
 from gcs.cli.common import console, err_console, handle_errors, print_json
 
 
 def _summary_table(analyses: list[Analysis]) -> Table:
-    from gcs.report import summary_rows
+    from gcs.analysis.report import summary_rows
 
     sums = [a.summary for a in analyses]
     t = Table(title="Run analysis" if len(sums) == 1 else "Runs side by side")
@@ -33,7 +33,7 @@ def _summary_table(analyses: list[Analysis]) -> Table:
 
 
 def _vehicle_table(a: Analysis) -> Table:
-    from gcs.report import _fmt
+    from gcs.analysis.report import _fmt
 
     s = a.summary
     t = Table(title="Per vehicle [m, s, m/s, ms]", pad_edge=False)
@@ -98,7 +98,7 @@ def analyze_cmd(
             err_console.print(f"[yellow]warning:[/] {escape(note)}", highlight=False)
         analyses.append(a)
     if plots is not None or html_out is not None:
-        from gcs.report import render_pngs, write_html, write_plots
+        from gcs.analysis.report import render_pngs, write_html, write_plots
 
         with err_console.status("rendering figures"):
             pngs = [render_pngs(a) for a in analyses]
@@ -135,7 +135,7 @@ def bench_analyze_cmd(
     repeat: int = typer.Option(1, "--repeat", help="Time the analysis this many times (best is reported)."),
 ) -> None:
     """Time `gcs analyze` (summary + JSON, no plots) on a synthetic 13-vehicle, 5-minute log."""
-    from gcs.synthlog import write_synthetic_log
+    from gcs.runlog.synth import write_synthetic_log
 
     if vehicles < 2 or duration_s <= 0 or repeat < 1:
         raise InputError("need --vehicles >= 2, --duration > 0 and --repeat >= 1")

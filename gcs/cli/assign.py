@@ -114,7 +114,7 @@ def bench_assign_cmd(
     out: Path = typer.Option(Path("logs/bench-assign"), "--out", help="Directory for the CSV and PNG."),
 ) -> None:
     """Reproduce paper Fig. 7 for every method and check the assignment targets."""
-    from gcs.bench_assign import BenchSettings, render_report, run_bench, write_outputs
+    from gcs.bench.assign import BenchSettings, render_report, run_bench, write_outputs
 
     settings = BenchSettings(
         sizes=_int_list(sizes, "--sizes", 2),

@@ -10,7 +10,7 @@ from rich.table import Table
 
 from core.errors import InputError
 from gcs.cli.common import console, err_console, handle_errors, print_json
-from gcs.mcapread import read_log, recover
+from gcs.runlog.reader import read_log, recover
 
 log_app = typer.Typer(help="Run logs (MCAP): inspect, recover a truncated file.",
                       no_args_is_help=True)

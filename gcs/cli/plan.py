@@ -78,7 +78,7 @@ def plan_cmd(
     max_time: Optional[float] = typer.Option(None, "--max-time", help="Time limit of the simulation in seconds (default: estimated)."),
 ) -> None:
     """Plan a formation transition offline with the DMPC (paper §3–4) and print the figures of merit."""
-    from gcs.plan import build_scenario, run_plan
+    from gcs.plan.run import build_scenario, run_plan
 
     cfg = _dmpc_config(r_min, scale_c, conflict_steps, right_hand, solver, qp_mode)
     if max_time is not None and not (math.isfinite(max_time) and max_time > 0):
@@ -152,7 +152,7 @@ def bench_dmpc_cmd(
     json_out: bool = typer.Option(False, "--json", help="Print the figures as JSON."),
 ) -> None:
     """Per-vehicle QP speed (p50/p99 build+solve) and Luis & Schoellig-style scale figures."""
-    from gcs.bench_dmpc import bench_scale, bench_speed
+    from gcs.bench.dmpc import bench_scale, bench_speed
 
     if trials < 1:
         raise InputError(f"--trials must be >= 1, got {trials}")

@@ -11,7 +11,7 @@ from rich.table import Table
 
 from core.errors import ConfigError
 from gcs.cli.common import console, err_console, fail, handle_errors, print_json
-from gcs.frames import GeoPoint
+from core.frames import GeoPoint
 
 sitl_app = typer.Typer(help="Simulated fleets: ArduPilot SITL or the embedded simulator.", no_args_is_help=True)
 
@@ -24,7 +24,7 @@ def _origin(text: Optional[str]) -> Optional[GeoPoint]:
 
 
 def _state_dir(path: Optional[Path]) -> Path:
-    from gcs.supervisor import state_dir_default
+    from gcs.sitlctl.supervisor import state_dir_default
 
     return path if path is not None else state_dir_default()
 
@@ -47,7 +47,7 @@ def sitl_up(
     json_out: bool = typer.Option(False, "--json", help="Print the fleet state as JSON."),
 ) -> None:
     """Start a fleet in the background and return (stop it with `gcs sitl down`)."""
-    from gcs import supervisor
+    from gcs.sitlctl import supervisor
 
     plan, be, message = supervisor.plan_fleet(n, formation=formation, backend=backend, speedup=speedup,
                                               origin=_origin(origin), ardupilot_path=ardupilot,
@@ -75,7 +75,7 @@ def sitl_status(
     state_dir: Optional[Path] = typer.Option(None, "--state-dir", help="Fleet state folder (default logs/sitl)."),
 ) -> None:
     """Show the fleet that `up` started: index, sysid, port, mode, armed, ENU position, health."""
-    from gcs import supervisor
+    from gcs.sitlctl import supervisor
 
     st = supervisor.status(_state_dir(state_dir), timeout_s)
     if st is None:
@@ -109,7 +109,7 @@ def sitl_down(
     state_dir: Optional[Path] = typer.Option(None, "--state-dir", help="Fleet state folder (default logs/sitl)."),
 ) -> None:
     """Stop everything `gcs sitl up` started (within 5 s)."""
-    from gcs import supervisor
+    from gcs.sitlctl import supervisor
 
     st = supervisor.down(_state_dir(state_dir))
     if st is None:
@@ -132,7 +132,7 @@ def sitl_smoke(
     json_out: bool = typer.Option(False, "--json", help="Print the result as JSON."),
 ) -> None:
     """Up, connect, arm, take off to 10 m, fly each vehicle 10 m east, check, land, down."""
-    from gcs.smoke import run_smoke
+    from gcs.sitlctl.smoke import run_smoke
 
     try:
         res = run_smoke(n, backend=backend, speedup=speedup, origin=_origin(origin), ardupilot_path=ardupilot,
@@ -168,7 +168,7 @@ def bench_sitl(
     json_out: bool = typer.Option(False, "--json", help="Print the figures as JSON."),
 ) -> None:
     """Time to ready-to-arm and CPU of N vehicles streaming telemetry (targets: ≤ 10 s, ≤ 50 %)."""
-    from gcs.smoke import run_bench
+    from gcs.sitlctl.smoke import run_bench
 
     if not 1.0 <= window_s <= 600.0:
         raise ConfigError(f"--window must be in 1..600 s, got {window_s}")

@@ -45,7 +45,7 @@ def _print_summary(s: dict) -> None:
             f"speedup {s['speedup']:g}: {ok}")
     pair = s.get("min_separation_pair")
     c.print(f"  min separation      {f(s['min_separation_m'])} m (r_min {s['r_min_m']:.2f} m"
-            + (f", vehicles {pair[0]}–{pair[1]}" if pair else "") + f"): "
+            + (f", vehicles {pair[0]}–{pair[1]}" if pair else "") + "): "
             + ("collision-free" if s["collision_free"] else "[red]TOO CLOSE[/]"))
     c.print(f"  final formation err max {f(s['max_final_error_m'])} m (target ≤ {s['final_tol_m']:.2f} m)")
     c.print(f"  DMPC steps          {s['dmpc_steps']}, late {s['late_steps']} ({s['late_pct']:.2f} %), "
@@ -95,7 +95,7 @@ def transform_cmd(
     """Fly the fleet from formation FROM to formation TO: GA assignment on live positions, one DMPC
     agent process per vehicle exchanging predictions over UDP, everything logged to one MCAP."""
     from core.errors import ConfigError
-    from gcs.transform import TransformConfig, run_transform
+    from gcs.live.orchestrator import TransformConfig, run_transform
 
     kv, ka = None, 5.0
     if kill_vehicle:

@@ -1,4 +1,4 @@
-"""JSON-schema definitions of every channel :mod:`gcs.mcaplog` writes.
+"""JSON-schema definitions of every channel :mod:`gcs.runlog.writer` writes.
 
 Two kinds:
 

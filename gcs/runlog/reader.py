@@ -1,4 +1,4 @@
-"""Read run logs written by :mod:`gcs.mcaplog`, including files cut short by a killed writer.
+"""Read run logs written by :mod:`gcs.runlog.writer`, including files cut short by a killed writer.
 
 The reader walks the file record by record (chunk by chunk) instead of trusting the summary at
 the end, so a file without footer/summary is read as far as it goes: every complete chunk is
@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from core.errors import InputError, LogError, LogFormatError
-from gcs import mcaplog
+from gcs.runlog import writer
 
 MAGIC = b"\x89MCAP0\r\n"
 
@@ -102,12 +102,12 @@ class LogContents:
         rec = self.metadata.get(name)
         if rec is None:
             return None
-        if mcaplog.JSON_KEY in rec:
+        if writer.JSON_KEY in rec:
             try:
-                return json.loads(rec[mcaplog.JSON_KEY])
+                return json.loads(rec[writer.JSON_KEY])
             except ValueError:
                 pass
-        return {k: v for k, v in rec.items() if k != mcaplog.JSON_KEY}
+        return {k: v for k, v in rec.items() if k != writer.JSON_KEY}
 
     @property
     def vehicle_ids(self) -> list[int]:
@@ -322,11 +322,11 @@ def _read(path: Path, buf: Any, topics: TopicFilter) -> LogContents:
 def check_ours(log: LogContents) -> None:
     """Raise :class:`LogFormatError` (one line, naming what is missing) unless ``log`` is a
     run log of this tool with at least one vehicle pose channel."""
-    has_meta = mcaplog.FORMAT_METADATA in log.metadata
+    has_meta = writer.FORMAT_METADATA in log.metadata
     if not log.vehicle_ids:
         what = "no /vehicle/<i>/pose channels"
         if not has_meta:
-            what += f" and no '{mcaplog.FORMAT_METADATA}' metadata"
+            what += f" and no '{writer.FORMAT_METADATA}' metadata"
             raise LogFormatError(f"{log.path} is not a formation-gcs log: {what}")
         raise LogFormatError(f"{log.path} has {what}: nothing to analyse")
     for c in log.channels.values():

@@ -7,7 +7,7 @@ Layers, each small and swappable:
   loopback by default), :class:`MemoryNetwork`/:class:`MemoryTransport` (in-memory fake for
   tests) and :class:`LossyTransport` (wraps any transport and injects loss, delay and duplication
   from an injected, seeded random source, applied on the receiving side).
-* :class:`PredictionExchange` — encodes/authenticates predictions (:mod:`gcs.wire`), rejects
+* :class:`PredictionExchange` — encodes/authenticates predictions (:mod:`gcs.live.wire`), rejects
   replays, keeps the latest prediction of each neighbour, counts drops by reason, measures ages,
   and applies the stale-neighbour rule.
 
@@ -43,7 +43,7 @@ from typing import Callable, Iterable, Protocol, Sequence
 import numpy as np
 
 from core.errors import ConfigError, TransportError
-from gcs import wire
+from gcs.live import wire
 
 #: First UDP port of the prediction exchange; vehicle i listens on ``port_base + i``.
 DEFAULT_PORT_BASE = 14900

@@ -2,8 +2,8 @@
 
 The library half of the command (the CLI in ``gcs/cli/plan.py`` only parses options):
 :func:`build_scenario` picks the scenario, :func:`run_plan` runs ``core.offline.simulate``,
-streams every step into a :class:`gcs.mcaplog.RunLogger` when a log path is given, and writes the
-figures of :mod:`gcs.plots` when a folder is given.
+streams every step into a :class:`gcs.runlog.writer.RunLogger` when a log path is given, and writes the
+figures of :mod:`gcs.analysis.plots` when a folder is given.
 """
 
 from __future__ import annotations
@@ -115,7 +115,7 @@ def run_plan(
     on_step = None
     if log_path is not None:
         try:
-            from gcs.mcaplog import RunLogger
+            from gcs.runlog.writer import RunLogger
         except ImportError as exc:  # pragma: no cover - the logging module ships with gcs
             raise LogError(f"MCAP logging unavailable: {exc}") from exc
         logger = RunLogger(
@@ -157,8 +157,8 @@ def run_plan(
 
 
 def plot_result(result: OfflineResult, plots_dir: str | Path) -> list[Path]:
-    """The paper-style figures of an offline result (see :func:`gcs.plots.save_figures`)."""
-    from gcs.plots import save_figures
+    """The paper-style figures of an offline result (see :func:`gcs.analysis.plots.save_figures`)."""
+    from gcs.analysis.plots import save_figures
 
     try:
         return save_figures(

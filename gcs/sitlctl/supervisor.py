@@ -1,7 +1,7 @@
 """A background fleet for ``gcs sitl up``: a detached supervisor process owns the vehicles.
 
 ``up`` checks everything it can (vehicle count, ports, binary) in the calling process, writes a
-plan into a fresh run folder and starts ``python -m gcs.supervisor RUN_DIR`` in its own session.
+plan into a fresh run folder and starts ``python -m gcs.sitlctl.supervisor RUN_DIR`` in its own session.
 The supervisor starts the vehicle processes (its children, with PR_SET_PDEATHSIG, so killing the
 supervisor kills them), records the fleet in ``STATE_DIR/state.json`` and keeps watching: a
 vehicle that dies is recorded there within 1 s (exit code, tail of its output) and appended to
@@ -38,7 +38,7 @@ from typing import Any, Callable
 import numpy as np
 
 from core.errors import ConfigError, SitlError
-from gcs.frames import FleetFrame, GeoPoint, homes_for_formation
+from core.frames import FleetFrame, GeoPoint, homes_for_formation
 from sitl.backend import (
     ArduPilotBackend, BuiltinBackend, VehicleBackend, VehicleExit, VehicleSpec, make_specs,
     select_backend,
@@ -279,7 +279,7 @@ def up(plan: FleetPlan, backend: VehicleBackend, state_dir: Path, *, wait_s: flo
     root = str(Path(__file__).resolve().parent.parent)
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     try:
-        proc = subprocess.Popen([sys.executable, "-m", "gcs.supervisor", str(run_dir.resolve()),
+        proc = subprocess.Popen([sys.executable, "-m", "gcs.sitlctl.supervisor", str(run_dir.resolve()),
                                  str(Path(state_dir).resolve())],
                                 stdin=subprocess.DEVNULL, stdout=log, stderr=log, start_new_session=True,
                                 close_fds=True, env=env)
@@ -368,7 +368,7 @@ async def connect_running_fleet(state_dir: Path | None = None, *, timeout_s: flo
     reads ``state["vehicles"][i]["port"]`` and ``state["origin"]`` and calls
     ``MavsdkLink.connect(port, GeoPoint(**state["origin"]))`` itself.
     """
-    from gcs.fleet import Fleet
+    from gcs.link.fleet import Fleet
 
     st = StateStore(Path(state_dir) if state_dir is not None else state_dir_default()).live()
     if st is None:
@@ -574,7 +574,7 @@ def status(state_dir: Path, timeout_s: float = 3.0) -> dict | None:
 def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else argv
     if len(args) != 2:
-        print("usage: python -m gcs.supervisor RUN_DIR STATE_DIR", file=sys.stderr)
+        print("usage: python -m gcs.sitlctl.supervisor RUN_DIR STATE_DIR", file=sys.stderr)
         return 2
     return supervise(Path(args[0]), Path(args[1]))
 

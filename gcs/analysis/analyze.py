@@ -40,12 +40,12 @@ from typing import Any
 import numpy as np
 
 from core.errors import InputError
-from gcs import mcaplog
-from gcs.mcapread import LogContents, check_ours, decode, read_log
+from gcs.runlog import writer
+from gcs.runlog.reader import LogContents, check_ours, decode, read_log
 
 #: per-vehicle topic suffixes the analysis decodes (the others are skipped unread)
 _NEEDED = ("pose", "state", "setpoint", "dmpc", "udp")
-_FLEET_NEEDED = (mcaplog.TOPIC_ASSIGNMENT, mcaplog.TOPIC_GOALS, mcaplog.TOPIC_EVENTS)
+_FLEET_NEEDED = (writer.TOPIC_ASSIGNMENT, writer.TOPIC_GOALS, writer.TOPIC_EVENTS)
 
 DEFAULT_R_MIN_M = 1.5
 DEFAULT_SCALE_Z_C = 2.0
@@ -209,7 +209,7 @@ def load_run(path: str | Path) -> RunData:
     ids = log.vehicle_ids
     pose, vel, sp, dmpc, udp = {}, {}, {}, {}, {}
     firsts = [min(td.times) for i in ids
-              if (td := log.messages.get(mcaplog.vehicle_topic(mcaplog.TOPIC_POSE, i)))]
+              if (td := log.messages.get(writer.vehicle_topic(writer.TOPIC_POSE, i)))]
     if not firsts:
         raise InputError(f"{log.path} has no vehicle pose messages: nothing to analyse")
     t0 = min(firsts)
@@ -218,33 +218,33 @@ def load_run(path: str | Path) -> RunData:
         return (t_ns - t0) / 1e9
 
     for i in ids:
-        topic = mcaplog.vehicle_topic(mcaplog.TOPIC_POSE, i)
+        topic = writer.vehicle_topic(writer.TOPIC_POSE, i)
         pose[i] = _fast_track(log, topic, _POSE_RE, t0) or _track(
             [(ts(t), _p3(m["pose"]["position"])) for t, m in decode(log, topic)
              if _is_pose(m)])
-        topic = mcaplog.vehicle_topic(mcaplog.TOPIC_STATE, i)
+        topic = writer.vehicle_topic(writer.TOPIC_STATE, i)
         vel[i] = _fast_track(log, topic, _VEL_RE, t0) or _track(
             [(ts(t), m["vel_enu_mps"]) for t, m in decode(log, topic)
              if _is3(m.get("vel_enu_mps"))])
-        topic = mcaplog.vehicle_topic(mcaplog.TOPIC_SETPOINT, i)
+        topic = writer.vehicle_topic(writer.TOPIC_SETPOINT, i)
         sp[i] = _fast_track(log, topic, _SP_RE, t0) or _track(
             [(ts(t), m["pos_enu_m"]) for t, m in decode(log, topic)
              if _is3(m.get("pos_enu_m"))])
-        topic = mcaplog.vehicle_topic(mcaplog.TOPIC_DMPC, i)
+        topic = writer.vehicle_topic(writer.TOPIC_DMPC, i)
         dmpc[i] = _dmpc_fast(log, topic, t0) or _dmpc_arrays(
             decode(log, topic, drop_matrices=True), ts)
         udp[i] = [dict(m, t_s=ts(t)) for t, m in
-                  decode(log, mcaplog.vehicle_topic(mcaplog.TOPIC_UDP, i))]
+                  decode(log, writer.vehicle_topic(writer.TOPIC_UDP, i))]
 
     if not any(len(tr) for tr in pose.values()):
         raise InputError(f"{log.path} has no readable vehicle pose messages: nothing to analyse")
     assignment, a_t = None, None
-    amsgs = decode(log, mcaplog.TOPIC_ASSIGNMENT)
+    amsgs = decode(log, writer.TOPIC_ASSIGNMENT)
     if amsgs:
         a_tns, assignment = amsgs[-1]
         a_t = ts(a_tns)
     goals = None
-    gmsgs = decode(log, mcaplog.TOPIC_GOALS)
+    gmsgs = decode(log, writer.TOPIC_GOALS)
     try:
         if gmsgs:
             goals = np.asarray(gmsgs[-1][1].get("goal_enu_m"), float)
@@ -260,7 +260,7 @@ def load_run(path: str | Path) -> RunData:
             goals = goals[np.asarray(ids)]
     events = [{"t_s": ts(t), "level": int(_num(m.get("level")) if math.isfinite(_num(m.get("level")))
                                           else 0), "message": str(m.get("message", "")),
-               "name": m.get("name", "")} for t, m in decode(log, mcaplog.TOPIC_EVENTS)]
+               "name": m.get("name", "")} for t, m in decode(log, writer.TOPIC_EVENTS)]
 
     meta = {name: log.meta(name) for name in log.metadata}
     return RunData(
@@ -486,11 +486,11 @@ def _separation(run: RunData, cfg: AnalysisConfig, r_min: float, c: float
 def _transform_window(run: RunData) -> tuple[float, float]:
     """(start, end) of the transform phase [s since log start].
 
-    Start: the ``phase transform`` event (see :func:`gcs.mcaplog.RunLogger.log_phase`), else
+    Start: the ``phase transform`` event (see :func:`gcs.runlog.writer.RunLogger.log_phase`), else
     the logged assignment, else the first DMPC step, else the log start. End: the next
     ``phase ...`` event after the start (e.g. ``phase landing``), else the end of the log."""
-    phases = [(e["t_s"], str(e["message"])[len(mcaplog.PHASE_PREFIX):].strip())
-              for e in run.events if str(e.get("message", "")).startswith(mcaplog.PHASE_PREFIX)]
+    phases = [(e["t_s"], str(e["message"])[len(writer.PHASE_PREFIX):].strip())
+              for e in run.events if str(e.get("message", "")).startswith(writer.PHASE_PREFIX)]
     t_start = next((t for t, name in phases if name == "transform"), None)
     if t_start is None:
         if run.assignment_t_s is not None:

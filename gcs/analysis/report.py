@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from core.errors import InputError
-from gcs.analyze import Analysis
+from gcs.analysis.analyze import Analysis
 
 PLOT_NAMES = ("trajectories_3d", "separation", "displacement", "velocity", "formation_error",
               "solver_time")
@@ -34,7 +34,7 @@ _STYLE = {"font.size": 9, "axes.grid": True, "grid.alpha": 0.3}
 
 
 def _figure(width_in: float, height_in: float):
-    """A Figure on an Agg canvas (no pyplot global state, as in gcs.plots)."""
+    """A Figure on an Agg canvas (no pyplot global state, as in gcs.analysis.plots)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -412,7 +412,7 @@ def write_html(analyses: Sequence[Analysis], path: str | Path,
     names = [Path(s["log"]["path"]).name for s in sums]
     parts = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>formation-gcs report: "
              f"{html.escape(', '.join(names))}</title><style>{_CSS}</style></head><body>",
-             f"<h1>formation-gcs run report</h1>"]
+             "<h1>formation-gcs run report</h1>"]
     for s in sums:
         note = s["log"].get("recovery_note")
         if note:

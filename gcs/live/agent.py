@@ -1,10 +1,10 @@
-"""One DMPC agent per vehicle, each its own OS process: ``python -m gcs.agent --control HOST:PORT --vehicle I``.
+"""One DMPC agent per vehicle, each its own OS process: ``python -m gcs.live.agent --control HOST:PORT --vehicle I``.
 
-The agent owns its vehicle's MAVSDK link (``gcs.fleet``), so it could run on another host: it
+The agent owns its vehicle's MAVSDK link (``gcs.link.mavsdk``), so it could run on another host: it
 needs only the vehicle's MAVLink address, the other agents' UDP addresses and the orchestrator's
 control address, all from configuration (loopback by default).
 
-Control channel (TCP, one JSON object per line, to the orchestrator ``gcs.transform``)
+Control channel (TCP, one JSON object per line, to the orchestrator ``gcs.live.orchestrator``)
   orchestrator → agent: ``config`` (first; carries the run key, so it never appears in argv),
   ``takeoff`` (slot), ``goal``, ``obstacle`` (a lost vehicle's last position), ``hold``, ``land``,
   ``stop``. agent → orchestrator: ``hello``, ``phase``, ``telemetry`` (with the last setpoint
@@ -24,7 +24,7 @@ Control loop (paper §3, step h = 0.2 s of mission time)
   every h: take the latest own telemetry, extrapolated to now with its velocity; the initial
   state of the QP is the current plan's state at t while the vehicle tracks the plan (within
   ``replan_reset_m`` / ``replan_reset_mps``), else the measurement (a *reset*, counted); drain the
-  exchange and apply the stale-neighbour rule (:mod:`gcs.transport`); ``DmpcPlanner.step``;
+  exchange and apply the stale-neighbour rule (:mod:`gcs.live.exchange`); ``DmpcPlanner.step``;
   broadcast ``[measured state; prediction]`` (K+1 samples starting at t); report the step. A
   step whose own telemetry is older than ``telemetry_timeout_s`` publishes nothing, so that the
   neighbours see a vehicle whose link died go stale instead of trusting plans made from old data.
@@ -40,7 +40,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import dataclasses
 import json
 import math
 import os
@@ -48,163 +47,20 @@ import random
 import signal
 import sys
 import time
-from dataclasses import dataclass, field
-from typing import Any, Callable, Protocol
+from typing import Any, Callable
 
 import numpy as np
 
-from core.errors import ConfigError, GcsError
+from core.errors import GcsError
+from core.tick import Plan
+from gcs.live.agent_config import AgentConfig
+from gcs.live.clock import MissionClock
+from gcs.live.control import json_default, read_json_lines
+from gcs.live.vehicle_link import AgentLink, make_link
 
 #: Agent phases, in the order a normal run goes through them.
 PHASES = ("connecting", "ready", "takeoff", "forming", "transform", "arrived", "holding", "landing",
           "landed", "lost", "failed", "stopped")
-
-
-class MissionClock:
-    """``(time.time() − epoch_wall_s) · speedup`` [s]: the run's shared clock (see module doc)."""
-
-    def __init__(self, epoch_wall_s: float, speedup: float) -> None:
-        self.epoch_wall_s = float(epoch_wall_s)
-        self.speedup = float(speedup)
-
-    def __call__(self) -> float:
-        return (time.time() - self.epoch_wall_s) * self.speedup
-
-    def wall_period(self, mission_s: float) -> float:
-        """Wall-clock seconds of a mission-time interval [s]."""
-        return mission_s / self.speedup
-
-
-@dataclass(frozen=True)
-class AgentConfig:
-    """Everything one agent needs (sent by the orchestrator in the ``config`` message).
-
-    Times in mission seconds unless the name says ``wall``.
-    """
-
-    vehicle_id: int
-    vehicle_ids: tuple[int, ...]
-    link_url: str  #: MAVSDK connection URL, e.g. ``tcpout://127.0.0.1:5760``
-    origin: tuple[float, float, float]  #: fleet ENU origin (lat_deg, lon_deg, alt_m AMSL)
-    key_hex: str  #: per-run HMAC key
-    epoch_wall_s: float
-    speedup: float = 1.0
-    dmpc: dict = field(default_factory=dict)  #: DmpcConfig fields
-    transport: dict = field(default_factory=dict)  #: TransportConfig fields
-    loss: dict = field(default_factory=dict)  #: LossConfig fields (fault injection)
-    seed: int = 0
-    setpoint_hz: float = 10.0  #: setpoint stream rate [Hz, mission time], ≥ 10
-    setpoint_wall_max_hz: float = 50.0  #: cap on the wall-clock setpoint rate [Hz]
-    setpoint_lead_s: float = 0.0  #: setpoints sample the plan this far ahead [s, mission]
-    report_hz: float = 10.0  #: telemetry reports to the orchestrator [Hz, mission time]
-    report_wall_max_hz: float = 25.0
-    udp_report_s: float = 1.0  #: period of exchange statistics reports [s]
-    arrive_tol_m: float = 0.3  #: within this of the goal ...
-    arrive_speed_mps: float = 0.3  #: ... and slower than this counts as arrived
-    replan_reset_m: float = 1.5  #: plan from the measured state when it is this far from the plan ...
-    replan_reset_mps: float = 1.5  #: ... or its velocity this far from the plan's
-    telemetry_timeout_s: float = 0.6  #: own telemetry older than this [s, mission] ...
-    telemetry_timeout_wall_s: float = 0.1  #: ... and than this [s wall]: skip the step
-    link_lost_wall_s: float = 2.0  #: no telemetry for this long [s wall] → vehicle lost
-    takeoff_timeout_s: float = 60.0  #: takeoff to the slot altitude [s, mission time]
-    healthy_timeout_wall_s: float = 120.0
-
-    def __post_init__(self) -> None:
-        if self.vehicle_id not in self.vehicle_ids:
-            raise ConfigError(f"agent vehicle {self.vehicle_id} not among {self.vehicle_ids}")
-        if not self.speedup > 0:
-            raise ConfigError(f"speedup must be > 0, got {self.speedup}")
-        if self.setpoint_hz < 10:
-            raise ConfigError(f"setpoint_hz must be >= 10 Hz, got {self.setpoint_hz}")
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "AgentConfig":
-        d = dict(d)
-        d["vehicle_ids"] = tuple(d["vehicle_ids"])
-        d["origin"] = tuple(d["origin"])
-        return cls(**d)
-
-
-# -- the plan → setpoint interpolation ------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class Plan:
-    """A plan to follow: state ``(pos0, vel0)`` at ``t_s`` and piecewise-constant accelerations
-    ``accel_enu_mps2[k]`` over ``[t_s + k·h, t_s + (k+1)·h)`` (eq. (24)). ENU, [m], [m/s], [m/s²]."""
-
-    t_s: float
-    h_s: float
-    pos0_enu_m: np.ndarray
-    vel0_enu_mps: np.ndarray
-    accel_enu_mps2: np.ndarray
-    knots_pos_enu_m: np.ndarray  #: (K+1, 3) positions at t_s + k·h
-    knots_vel_enu_mps: np.ndarray
-
-    @classmethod
-    def from_step(cls, step: Any, pos0_enu_m: np.ndarray, vel0_enu_mps: np.ndarray) -> "Plan":
-        pos0 = np.asarray(pos0_enu_m, float)
-        vel0 = np.asarray(vel0_enu_mps, float)
-        kp = np.vstack([pos0, step.pred_pos_enu_m])
-        kv = np.vstack([vel0, step.pred_vel_enu_mps])
-        return cls(step.t_s, step.h_s, pos0, vel0, np.asarray(step.accel_enu_mps2, float), kp, kv)
-
-    @classmethod
-    def hold(cls, t_s: float, pos_enu_m: np.ndarray, h_s: float = 0.2) -> "Plan":
-        """Hold still at ``pos_enu_m``."""
-        p = np.asarray(pos_enu_m, float).reshape(3)
-        z = np.zeros(3)
-        return cls(t_s, h_s, p, z, np.zeros((1, 3)), np.vstack([p, p]), np.vstack([z, z]))
-
-    def sample(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
-        """Position [m] and velocity [m/s] (ENU) at mission time ``t_s``; before the plan: its
-        start; after its end: its last position, velocity zero (never extrapolated)."""
-        k_n = len(self.accel_enu_mps2)
-        tau = t_s - self.t_s
-        if tau <= 0:
-            return self.knots_pos_enu_m[0].copy(), self.knots_vel_enu_mps[0].copy()
-        k = int(tau // self.h_s)
-        if k >= k_n:
-            return self.knots_pos_enu_m[-1].copy(), np.zeros(3)
-        dt = tau - k * self.h_s
-        p, v, a = self.knots_pos_enu_m[k], self.knots_vel_enu_mps[k], self.accel_enu_mps2[k]
-        return p + v * dt + 0.5 * a * dt * dt, v + a * dt
-
-
-# -- the vehicle link the agent needs -------------------------------------------------------------
-
-
-@dataclass
-class Telemetry:
-    """Latest own telemetry in the fleet frame, stamped with the mission clock [s]."""
-
-    t_s: float
-    pos_enu_m: np.ndarray
-    vel_enu_mps: np.ndarray
-    mode: str = ""
-    armed: bool = False
-    lat_deg: float = math.nan
-    lon_deg: float = math.nan
-    alt_m: float = math.nan
-    time_boot_ms: int | None = None
-
-
-class AgentLink(Protocol):
-    """What the agent needs from a vehicle link (``gcs.fleet.VehicleLink`` adapted by
-    :func:`make_link`)."""
-
-    async def start(self, timeout_wall_s: float) -> None: ...
-    async def takeoff(self, alt_m: float) -> None: ...
-    async def start_offboard(self, pos_enu_m: np.ndarray) -> None: ...
-    async def setpoint(self, pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray) -> None: ...
-    async def hold(self) -> None: ...
-    async def land(self) -> None: ...
-    def telemetry(self) -> Telemetry | None: ...
-    def last_wall_s(self) -> float: ...
-    async def close(self) -> None: ...
 
 
 # -- the agent ----------------------------------------------------------------------------------
@@ -317,7 +173,7 @@ class Agent:
 
     async def _dmpc_loop(self) -> None:
         from core.dmpc import NeighbourPrediction
-        from gcs import wire
+        from gcs.live import wire
 
         h = self.dmpc_cfg.h_s
         period_wall = self.clock.wall_period(h)
@@ -362,7 +218,7 @@ class Agent:
             self.plan = Plan.from_step(step, x_pos, x_vel)
             self._plan_is_dmpc = True
             # sample 0 = the measured state (where the vehicle is), then the plan: a neighbour that
-            # loses this vehicle keeps an obstacle at sample 0 (stale rule, gcs.transport)
+            # loses this vehicle keeps an obstacle at sample 0 (stale rule, gcs.live.exchange)
             wp = wire.WirePrediction(self.vid, self.step_index, t, h,
                                      np.vstack([pos, self.plan.knots_pos_enu_m[1:]]),
                                      np.vstack([vel, self.plan.knots_vel_enu_mps[1:]]))
@@ -506,7 +362,7 @@ class Agent:
 
 def build_exchange(cfg: AgentConfig, clock: MissionClock):
     """The agent's prediction exchange: UDP on the configured addresses, lossy if asked."""
-    from gcs.transport import LossConfig, LossyTransport, PredictionExchange, TransportConfig, UdpTransport
+    from gcs.live.exchange import LossConfig, LossyTransport, PredictionExchange, TransportConfig, UdpTransport
 
     tcfg = TransportConfig(**{k: (tuple(tuple(a) for a in v) if k == "addresses" else v) for k, v in cfg.transport.items()})
     tr = UdpTransport(cfg.vehicle_id, tcfg.address_map(cfg.vehicle_ids))
@@ -523,7 +379,7 @@ async def _main_async(control: str, vehicle_id: int) -> int:
 
     def send(msg: dict) -> None:
         if not writer.is_closing():
-            writer.write((json.dumps(msg, default=_json_default) + "\n").encode())
+            writer.write((json.dumps(msg, default=json_default) + "\n").encode())
 
     send({"type": "hello", "vehicle": vehicle_id, "pid": os.getpid()})
     line = await reader.readline()
@@ -537,7 +393,6 @@ async def _main_async(control: str, vehicle_id: int) -> int:
     commands: asyncio.Queue[dict] = asyncio.Queue()
     try:
         exchange = build_exchange(cfg, clock)
-        from gcs.agentlink import make_link
 
         link = make_link(cfg, clock)
     except GcsError as exc:
@@ -588,27 +443,6 @@ async def _main_async(control: str, vehicle_id: int) -> int:
     return 0
 
 
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, float) and not math.isfinite(o):
-        return None
-    raise TypeError(type(o).__name__)
-
-
-async def read_json_lines(reader: asyncio.StreamReader):
-    """The control channel's framing, both directions: one JSON object a line; a line that is
-    not JSON is skipped. Ends at EOF."""
-    while True:
-        line = await reader.readline()
-        if not line:
-            return
-        try:
-            yield json.loads(line)
-        except json.JSONDecodeError:
-            continue
 
 
 #: Longest an agent may take to shut down once told to stop [s, wall].
@@ -641,8 +475,8 @@ def _set_parent_death_signal() -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m gcs.agent --control HOST:PORT --vehicle I``."""
-    ap = argparse.ArgumentParser(prog="python -m gcs.agent", description="formation-gcs DMPC agent (one per vehicle)")
+    """``python -m gcs.live.agent --control HOST:PORT --vehicle I``."""
+    ap = argparse.ArgumentParser(prog="python -m gcs.live.agent", description="formation-gcs DMPC agent (one per vehicle)")
     ap.add_argument("--control", required=True, help="orchestrator control address HOST:PORT")
     ap.add_argument("--vehicle", type=int, required=True, help="vehicle index")
     ap.add_argument("--no-pdeathsig", action="store_true", help="keep running if the parent process dies")

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gcs.mcaplog import RunLogger
+from gcs.runlog.writer import RunLogger
 
 NS = 1_000_000_000
 

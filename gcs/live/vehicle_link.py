@@ -1,9 +1,9 @@
-"""The agent's vehicle link: :class:`MavsdkAgentLink` over ``gcs.fleet`` (MAVSDK), and
+"""The agent's vehicle link: :class:`MavsdkAgentLink` over ``gcs.link.mavsdk`` (MAVSDK), and
 :class:`FakeAgentLink`, a point-mass vehicle for tests (``fake://x,y,z`` URLs).
 
-Both implement :class:`gcs.agent.AgentLink`. Positions and velocities are in the fleet ENU frame
-([m], [m/s]); the MAVSDK link converts to the vehicle's own local NED in ``gcs.frames`` (through
-``gcs.fleet``). Telemetry is stamped with the mission clock on arrival.
+Both implement :class:`gcs.live.agent.AgentLink`. Positions and velocities are in the fleet ENU frame
+([m], [m/s]); the MAVSDK link converts to the vehicle's own local NED in ``core.frames`` (through
+``gcs.link.mavsdk``). Telemetry is stamped with the mission clock on arrival.
 """
 
 from __future__ import annotations
@@ -11,11 +11,43 @@ from __future__ import annotations
 import asyncio
 import math
 import time
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, Protocol
 
 import numpy as np
 
-from gcs.agent import AgentConfig, MissionClock, Telemetry
+from gcs.live.agent_config import AgentConfig
+from gcs.live.clock import MissionClock
+
+
+@dataclass
+class Telemetry:
+    """Latest own telemetry in the fleet frame, stamped with the mission clock [s]."""
+
+    t_s: float
+    pos_enu_m: np.ndarray
+    vel_enu_mps: np.ndarray
+    mode: str = ""
+    armed: bool = False
+    lat_deg: float = math.nan
+    lon_deg: float = math.nan
+    alt_m: float = math.nan
+    time_boot_ms: int | None = None
+
+
+class AgentLink(Protocol):
+    """What the agent needs from a vehicle link (``gcs.link.base.VehicleLink`` adapted by
+    :func:`make_link`)."""
+
+    async def start(self, timeout_wall_s: float) -> None: ...
+    async def takeoff(self, alt_m: float) -> None: ...
+    async def start_offboard(self, pos_enu_m: np.ndarray) -> None: ...
+    async def setpoint(self, pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray) -> None: ...
+    async def hold(self) -> None: ...
+    async def land(self) -> None: ...
+    def telemetry(self) -> Telemetry | None: ...
+    def last_wall_s(self) -> float: ...
+    async def close(self) -> None: ...
 
 
 def make_link(cfg: AgentConfig, clock: MissionClock):
@@ -35,7 +67,7 @@ class FakeAgentLink:
 
     def __init__(self, pos_enu_m: np.ndarray, clock: MissionClock, rate_hz: float = 20.0,
                  origin: tuple[float, float, float] | None = None) -> None:
-        from gcs.frames import FleetFrame, GeoPoint
+        from core.frames import FleetFrame, GeoPoint
 
         self.frame = FleetFrame(GeoPoint(*origin)) if origin else None
         self.clock = clock
@@ -129,7 +161,7 @@ class FakeAgentLink:
 
 
 class MavsdkAgentLink:
-    """The agent's link over ``gcs.fleet.MavsdkLink`` (see that module for the ArduPilot/MAVSDK
+    """The agent's link over ``gcs.link.mavsdk.MavsdkLink`` (see that module for the ArduPilot/MAVSDK
     quirks it handles: telemetry rates, GUIDED, arm → takeoff → first setpoint → offboard start).
 
     Telemetry is read on demand from the link's cache; its ``time.monotonic()`` stamp is mapped to
@@ -145,8 +177,8 @@ class MavsdkAgentLink:
         self.port = int(port)
 
     async def start(self, timeout_wall_s: float) -> None:
-        from gcs.fleet import MavsdkLink
-        from gcs.frames import GeoPoint
+        from gcs.link.mavsdk import MavsdkLink
+        from core.frames import GeoPoint
 
         self._started_wall = time.time()
         self.link = await MavsdkLink.connect(self.port, GeoPoint(*self.cfg.origin), name=f"vehicle {self.cfg.vehicle_id}",

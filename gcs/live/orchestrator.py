@@ -6,7 +6,7 @@ The orchestrator (this module, one process) does:
    count, the backend exists, every MAVLink TCP port and prediction UDP port is free;
 2. starts the fleet with the backend (:mod:`sitl.backend`), each vehicle's home straight below its
    start slot, so that it takes off vertically into the start formation;
-3. starts one agent process per vehicle (``python -m gcs.agent``, :mod:`gcs.agent`), each owning
+3. starts one agent process per vehicle (``python -m gcs.live.agent``, :mod:`gcs.live.agent`), each owning
    its vehicle's MAVSDK link, and talks to them over a local TCP control channel (JSON lines);
 4. agents connect, wait for health, arm, take off to their slot's altitude and hold the slot;
    the orchestrator waits until every vehicle is within ``form_tol_m`` of its slot;
@@ -26,7 +26,7 @@ completed but missed a target (separation or final error); 130 / 143 SIGINT / SI
 error's own code (1 run failure, 2 bad input) otherwise.
 
 Times: ``*_s`` without qualifier are mission-clock seconds (simulated time, see
-:class:`gcs.agent.MissionClock`); ``*_wall_s`` are wall-clock seconds. MCAP log times are the
+:class:`gcs.live.clock.MissionClock`); ``*_wall_s`` are wall-clock seconds. MCAP log times are the
 mission-clock stamps the agents give each telemetry sample on arrival (loopback: < 1 ms after the
 vehicle sent it), so all vehicles' messages share one time axis; the summary's separation check
 interpolates each vehicle's track at every pose sample of every other vehicle.
@@ -152,7 +152,7 @@ def preflight(cfg: TransformConfig) -> Plan:
     """Check everything before anything starts; raise InputError/SitlError with one line."""
     from core.dmpc import DmpcConfig
     from core.formation import resolve_formation
-    from gcs.frames import FleetFrame, GeoPoint
+    from core.frames import FleetFrame, GeoPoint
     from sitl.backend import make_specs, port_free, select_backend
 
     start = resolve_formation(cfg.start, cfg.n)
@@ -280,8 +280,8 @@ class Orchestrator:
 
     def __init__(self, cfg: TransformConfig, plan: Plan, progress: Callable[["Orchestrator"], None] | None = None,
                  echo: Callable[[str], None] | None = None) -> None:
-        from gcs.agent import MissionClock
-        from gcs.mcaplog import default_log_path
+        from gcs.live.clock import MissionClock
+        from gcs.runlog.writer import default_log_path
 
         self.cfg = cfg
         self.plan = plan
@@ -370,7 +370,7 @@ class Orchestrator:
 
     # -- control channel ----------------------------------------------------------------------
     async def _serve_agent(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        from gcs.agent import read_json_lines
+        from gcs.live.control import read_json_lines
 
         vid = None
         try:
@@ -392,7 +392,7 @@ class Orchestrator:
                 self.mark_lost(vid, "agent control channel closed")
 
     def agent_config(self, vid: int):
-        from gcs.agent import AgentConfig
+        from gcs.live.agent_config import AgentConfig
 
         spec = self.plan.specs[vid]
         if self.plan.backend.kind == "fake":
@@ -509,7 +509,7 @@ class Orchestrator:
 
     # -- the run ----------------------------------------------------------------------------------
     async def run(self) -> dict:
-        from gcs.mcaplog import RunLogger
+        from gcs.runlog.writer import RunLogger
 
         loop = asyncio.get_running_loop()
         self.interrupt = asyncio.Event()
@@ -697,7 +697,7 @@ class Orchestrator:
                 # the vehicles through the agents. PR_SET_PDEATHSIG + the control channel end an
                 # agent whose orchestrator died.
                 self.agent_procs[i] = subprocess.Popen(
-                    [sys.executable, "-m", "gcs.agent", "--control", f"127.0.0.1:{ctl_port}", "--vehicle", str(i)],
+                    [sys.executable, "-m", "gcs.live.agent", "--control", f"127.0.0.1:{ctl_port}", "--vehicle", str(i)],
                     stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT, start_new_session=True,
                     env=env, close_fds=True)
             finally:

@@ -10,7 +10,7 @@ little-endian; the layout of version 1 is::
     6       2        vehicle_id       u16, the sender's fleet index (0-based)
     8       4        step             u32, the sender's DMPC step index (0, 1, 2, ... per run)
     12      8        t0_s             f64, time of the first sample in [s] on the run's shared
-                                      mission clock (see ``gcs.agent``: scaled wall clock)
+                                      mission clock (see ``gcs.live.agent``: scaled wall clock)
     20      8        h_s              f64, sample spacing in [s] (the sender's DMPC step h)
     28      2        k                u16, number of samples K (1..MAX_K)
     30      2        reserved         0

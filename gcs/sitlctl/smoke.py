@@ -22,9 +22,10 @@ from typing import Callable
 import numpy as np
 
 from core.errors import VehicleError
-from gcs.fleet import Fleet, FleetError, LinkConfig
-from gcs.frames import GeoPoint
-from gcs.supervisor import plan_fleet, state_dir_default
+from gcs.link.base import LinkConfig
+from gcs.link.fleet import Fleet, FleetError
+from core.frames import GeoPoint
+from gcs.sitlctl.supervisor import plan_fleet, state_dir_default
 from sitl.backend import VehicleBackend, VehicleExit, proc_cpu_s
 
 Progress = Callable[[str], None]

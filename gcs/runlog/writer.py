@@ -2,7 +2,7 @@
 
 Usage (``gcs plan --log``, ``gcs transform``)::
 
-    from gcs.mcaplog import RunLogger, default_log_path
+    from gcs.runlog.writer import RunLogger, default_log_path
 
     with RunLogger(default_log_path("transform"), {
         "mission": {"start": "M", "goal": "A", "n": 13},
@@ -46,7 +46,7 @@ Guarantees:
 * NaN/inf (not JSON) are written as null; numpy arrays/scalars, tuples and dataclasses are
   converted.
 
-Topic names (``TOPIC_*``) are a stable contract: :mod:`gcs.analyze` reads them.
+Topic names (``TOPIC_*``) are a stable contract: :mod:`gcs.analysis.analyze` reads them.
 """
 
 from __future__ import annotations
@@ -65,7 +65,7 @@ from typing import Any
 import numpy as np
 
 from core.errors import LogError
-from gcs import logschemas
+from gcs.runlog import schemas
 
 # --- topics (stable: the analysis reads these) ---------------------------------------------
 TOPIC_POSE = "/vehicle/{i}/pose"  #: foxglove.PoseInFrame, fleet ENU [m]
@@ -310,7 +310,7 @@ class RunLogger:
         if cid is None:
             sid = self._schema_ids.get(schema_name)
             if sid is None:
-                schema = logschemas.SCHEMAS.get(schema_name, {"type": "object"})
+                schema = schemas.SCHEMAS.get(schema_name, {"type": "object"})
                 sid = self._writer.register_schema(
                     name=schema_name, encoding="jsonschema",
                     data=json.dumps(schema, separators=(",", ":")).encode())
@@ -469,7 +469,7 @@ class RunLogger:
 
     def log_phase(self, name: str, t_ns: int) -> None:
         """Phase change of the run (``takeoff``, ``assign``, ``transform``, ``landing`` ...), as
-        the event ``"phase <name>"``: :mod:`gcs.analyze` takes the transform window from it."""
+        the event ``"phase <name>"``: :mod:`gcs.analysis.analyze` takes the transform window from it."""
         self.log_event("info", f"{PHASE_PREFIX}{name}", t_ns)
 
     def log_assignment(self, t_ns: int, result: Any, start_enu_m: Any = None,

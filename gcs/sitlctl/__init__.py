@@ -1,0 +1,1 @@
+"""Simulated fleets that outlive one command: `gcs sitl up/status/down` (supervisor) and the smoke test."""
