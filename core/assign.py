@@ -13,34 +13,44 @@
 - ``min_sync_sep_m``: the smallest distance between two vehicles when all fly straight lines at
   constant speeds, leaving together and arriving together (not in the paper).
 
-Methods: ``improved-ga`` (§2), ``ga`` (ordinary GA of §4.1), ``hungarian`` (scipy
-``linear_sum_assignment`` on distances), ``capt`` (on squared distances, Turpin et al.),
-``bottleneck`` (minimum makespan, then minimum total distance among those).
+Methods: ``improved-ga`` (§2 plus our additions), ``paper-ga`` (§2 exactly as published),
+``ga`` (ordinary GA of §4.1), ``hungarian`` (scipy ``linear_sum_assignment`` on distances),
+``capt`` (on squared distances, Turpin et al.), ``bottleneck`` (minimum makespan, then minimum
+total distance among those).
 
 ``improved-ga`` by default goes beyond the paper in two documented ways (``GaConfig``):
 ``seed_with_baselines`` puts the three exact baselines' answers into the initial population, so
-the result is never worse than any of them; ``local_search`` polishes those seeds, every new
-best and the final answer by pairwise-swap descent. With both off it is the paper's GA alone.
+the result is never worse than any of them *by construction*; ``local_search`` polishes those
+seeds, every new best and the final answer by pairwise-swap descent. ``paper-ga`` is the same
+GA with both forced off, whatever the config says: a random initial population, no descent.
 
 ``solve_ms`` is the wall time of the method: the solver call alone for the exact methods; for
-the GAs everything they do (cost model and tables, seeds, generations, local search).
+the GAs everything they do (cost model and tables, seeds, generations, local search). It never
+includes importing scipy: :func:`load_solvers` does that before the clock starts (scipy is not
+imported at module level because every ``gcs`` command imports this module, and scipy.optimize
+costs ~0.5 s); the one-off import time is reported apart as ``startup_ms``.
 """
 
 from __future__ import annotations
 
+import importlib
 import itertools
 import math
+import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from core.assign_cost import CostModel, Weights, build_cost_model, min_sync_separation_m
 from core.assign_ga import GaConfig, run_ga, swap_descent
+from core.config import LIMITS, SAFETY
 from core.errors import ConfigError, InputError
 
 __all__ = [
     "METHODS",
+    "GA_METHODS",
+    "EXACT_METHODS",
     "AssignmentResult",
     "GaConfig",
     "assign",
@@ -50,11 +60,19 @@ __all__ = [
     "hungarian",
     "capt",
     "bottleneck",
+    "load_solvers",
     "score_assignment",
 ]
 
 #: Method names accepted by :func:`assign`, in the order the benchmark reports them.
-METHODS = ("improved-ga", "ga", "hungarian", "capt", "bottleneck")
+METHODS = ("improved-ga", "paper-ga", "ga", "hungarian", "capt", "bottleneck")
+
+#: The stochastic methods (run once per seed) and the exact ones (one answer per instance).
+GA_METHODS = ("improved-ga", "paper-ga", "ga")
+EXACT_METHODS = ("hungarian", "capt", "bottleneck")
+
+#: Modules the exact solvers need; :func:`load_solvers` imports them before any clock starts.
+SOLVER_MODULES = ("scipy.optimize", "scipy.sparse", "scipy.sparse.csgraph")
 
 #: Largest n :func:`brute_force_optimum` accepts (10! = 3.6 M permutations).
 BRUTE_FORCE_MAX_N = 10
@@ -74,10 +92,12 @@ class AssignmentResult:
     weights: dict = field(default_factory=dict)  #: {"a1", "a2", "a3"}
     solve_ms: float = 0.0  #: wall time of the method itself (incl. the Hungarian normaliser)
     generations: int = 0  #: GA generations run (0 for exact methods)
-    eps_m: float = 1.5
-    speed_mps: float = 5.0
+    eps_m: float = SAFETY.r_min_m
+    speed_mps: float = LIMITS.vel_max_xy_mps
     norm_d_sum_m: float = 0.0  #: D of the composite cost [m]
     norm_t_max_s: float = 0.0  #: T of the composite cost [s]
+    #: one-off import of the solver libraries done by this call before its clock [ms]
+    startup_ms: float = 0.0
 
     def to_dict(self) -> dict:
         """JSON-ready dict (the ``gcs assign --json`` shape plus the extra fields)."""
@@ -96,6 +116,7 @@ class AssignmentResult:
             "speed_mps": self.speed_mps,
             "norm_d_sum_m": self.norm_d_sum_m,
             "norm_t_max_s": self.norm_t_max_s,
+            "startup_ms": self.startup_ms,
         }
 
 
@@ -108,9 +129,24 @@ def _dist(start: np.ndarray, goal: np.ndarray) -> np.ndarray:
     return np.linalg.norm(start[:, None, :] - goal[None, :, :], axis=-1)
 
 
+def load_solvers() -> float:
+    """Import the solver libraries (:data:`SOLVER_MODULES`) if not yet imported.
+
+    Returns the time it took [ms]: 0.0 once they are loaded. :func:`assign` calls this before
+    starting its clock, so ``solve_ms`` never contains an import.
+    """
+    missing = [m for m in SOLVER_MODULES if m not in sys.modules]
+    if not missing:
+        return 0.0
+    t0 = time.perf_counter()
+    for name in missing:
+        importlib.import_module(name)
+    return (time.perf_counter() - t0) * 1e3
+
+
 def hungarian(dist_m: np.ndarray) -> np.ndarray:
     """Minimum total distance assignment (scipy ``linear_sum_assignment``)."""
-    from scipy.optimize import linear_sum_assignment  # imported here: scipy costs 0.4 s of CLI start-up
+    from scipy.optimize import linear_sum_assignment  # cheap after load_solvers()
 
     rows, cols = linear_sum_assignment(dist_m)
     out = np.empty(dist_m.shape[0], dtype=np.int64)
@@ -222,9 +258,11 @@ def assign(
     start_enu_m, goal_enu_m : array (n, 3)
         Vehicle positions and target points [m, fleet ENU frame].
     method : str
-        ``improved-ga`` (default), ``ga``, ``hungarian``, ``capt`` or ``bottleneck``.
+        ``improved-ga`` (default), ``paper-ga``, ``ga``, ``hungarian``, ``capt`` or
+        ``bottleneck``.
     config : GaConfig, optional
         GA settings and the cost's weights, eps and speed (defaults documented on GaConfig).
+        For ``paper-ga`` its ``seed_with_baselines`` and ``local_search`` are ignored (off).
     seed : int
         Seed of the GA's random generator; the same seed gives the same answer.
 
@@ -238,7 +276,10 @@ def assign(
     if method not in METHODS:
         raise ConfigError(f"unknown assignment method {method!r}; known: {', '.join(METHODS)}")
     config = config or GaConfig()
+    if method == "paper-ga":
+        config = replace(config, seed_with_baselines=False, local_search=False)
     start, goal = _check_inputs(start_enu_m, goal_enu_m)
+    startup_ms = load_solvers()  # before the clock: solve_ms must not time an import
     t0 = time.perf_counter()
     dist = _dist(start, goal)
     exact = {"hungarian": hungarian, "capt": capt, "bottleneck": bottleneck}
@@ -250,14 +291,14 @@ def assign(
             start, goal, perm if method == "hungarian" else hungarian(dist),
             Weights(config.a1, config.a2, config.a3), config.eps_m, config.speed_mps,
         )
-        return _result(method, model, perm, solve_ms)
+        return replace(_result(method, model, perm, solve_ms), startup_ms=startup_ms)
     # A GA's solve time includes building its cost model (Hungarian normaliser, tables).
     ref = hungarian(dist)
     model = build_cost_model(
         start, goal, ref, Weights(config.a1, config.a2, config.a3), config.eps_m, config.speed_mps
     )
     rng = np.random.default_rng(seed)
-    improved = method == "improved-ga"
+    improved = method in ("improved-ga", "paper-ga")
     seeds: list[np.ndarray] = []
     if improved and config.seed_with_baselines:
         seeds = [ref, capt(dist), bottleneck(dist)]
@@ -275,7 +316,7 @@ def assign(
             cand = np.stack([perm, *seeds])
             perm = cand[int(np.argmin(model.cost(cand)))]
     solve_ms = (time.perf_counter() - t0) * 1e3
-    return _result(method, model, perm, solve_ms, generations)
+    return replace(_result(method, model, perm, solve_ms, generations), startup_ms=startup_ms)
 
 
 def score_assignment(

@@ -20,9 +20,10 @@ Improved GA, one generation (Fig. 6):
 The ordinary GA uses the same selection, PMX and reversal, but fixed ``P_c``/``P_m``, no
 de-duplication, and a fitness without the crossing term.
 
-Beyond the paper (both on by default in :func:`core.assign.assign`, both can be turned off):
-the initial population holds the Hungarian, CAPT and bottleneck answers, and a pairwise-swap
-local search (:func:`swap_descent`) polishes those seeds, every new best and the final answer.
+Beyond the paper (both on by default for ``improved-ga`` in :func:`core.assign.assign`, both
+off for ``paper-ga``): the initial population holds the Hungarian, CAPT and bottleneck answers,
+and a pairwise-swap local search (:func:`swap_descent`) polishes those seeds, every new best and
+the final answer.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from typing import Callable
 import numpy as np
 
 from core.assign_cost import CostModel
+from core.config import LIMITS, SAFETY
 from core.errors import ConfigError
 
 #: Default modulus of eq. (13): the Mersenne prime 2^31 - 1 ("mapped to the int range"). Powers
@@ -67,9 +69,10 @@ class GaConfig:
     a1, a2, a3 : float
         Weights of ``d_sum/D``, ``t_max/T`` and ``m_cross/n`` in the composite cost (>= 0).
     eps_m : float
-        Per-axis tolerance of the crossing test, eq. (9) [m]; default: the DMPC safety radius.
+        Per-axis tolerance of the crossing test, eq. (9) [m]; default: the DMPC safety radius
+        ``SAFETY.r_min_m``.
     speed_mps : float
-        Constant flight speed used for t_max, eq. (3) [m/s].
+        Constant flight speed used for t_max, eq. (3) [m/s]; default ``LIMITS.vel_max_xy_mps``.
     fitness_k : float or None
         The bounding constant k of eq. (10). None: ``K_FACTOR`` (1.5) times the lowest cost in
         the initial population, fixed for the run; individuals costlier than k get a tiny
@@ -111,8 +114,8 @@ class GaConfig:
     a1: float = 1.0
     a2: float = 1.0
     a3: float = 1.0
-    eps_m: float = 1.5
-    speed_mps: float = 5.0
+    eps_m: float = SAFETY.r_min_m
+    speed_mps: float = LIMITS.vel_max_xy_mps
     fitness_k: float | None = None
     seed_with_baselines: bool = True
     stall_generations: int | None = None

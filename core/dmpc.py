@@ -76,11 +76,14 @@ p50 0.64 / p99 1.37 ms, dense rebuild 0.64 / 1.11 ms (a tie: setup() is cheap at
 an exact-size QP needs one iteration fewer), sparse update 0.87 / 1.35, sparse rebuild
 0.98 / 1.44. Dense update is the default: no per-step allocation, same median.
 A failed or infeasible solve never raises: the step falls back to the previous plan shifted by
-one step (or a braking plan when there is none) and says so in ``MpcStep.status``.
+one step (or a braking plan when there is none) and says so in ``MpcStep.status``. Only PIQP's
+own outcome counts as a failed solve (its status, or a ValueError/RuntimeError it raises); any
+other exception is a bug of ours and propagates.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, fields
@@ -88,6 +91,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from core.config import LIMITS, SAFETY, TIMING, LimitsConfig, RunConfig, SafetyConfig, TimingConfig
 from core.dmpc_model import PredictionMatrices, build_prediction
 from core.errors import ConfigError
 
@@ -108,29 +112,29 @@ class DmpcConfig:
     Units in the names: [s], [m], [m/s], [m/s²]; frame ENU (x east, y north, z up).
     """
 
-    h_s: float = 0.2  #: discretisation step s of eq. (24) [s]
-    horizon_k: int = 15  #: prediction horizon K [steps]
+    h_s: float = TIMING.h_s  #: discretisation step s of eq. (24) [s]
+    horizon_k: int = TIMING.horizon_k  #: prediction horizon K [steps]
     kappa: int = 3  #: goal tracked over the last κ steps of the horizon, eq. (28)
     q_weight: float = 10.0  #: Q = q·I₃, tracking weight of eq. (29)
     r_weight: float = 0.05  #: R = r·I₃, input effort weight of eq. (30)
     s_weight: float = 0.5  #: S = s·I₃, input change weight of eq. (32)
     track_clip_m: float = 40.0  #: the tracked goal is clipped to this distance from the vehicle [m]
-    r_min_m: float = 1.5  #: minimum separation l_min in the scaled metric, eq. (34) [m]
+    r_min_m: float = SAFETY.r_min_m  #: minimum separation l_min in the scaled metric, eq. (34) [m]
     collision_margin_m: float = 0.35  #: r_plan = r_min + margin, covers between-sample chords [m]
     detect_margin_m: float = 1.0  #: conflict when ϑ < r_plan + this, eq. (36) [m]
-    norm_n: int = 2  #: the n of the n-norm of eq. (34)
-    scale_z_c: float = 2.0  #: c of M = diag(1, 1, c), eq. (35)
+    norm_n: int = SAFETY.norm_n  #: the n of the n-norm of eq. (34)
+    scale_z_c: float = SAFETY.scale_z_c  #: c of M = diag(1, 1, c), eq. (35)
     slack_quad_tau: float = 1e5  #: τ of H_ε, eq. (50)
     slack_lin_sigma: float = 1e4  #: ς of f_ε, eq. (50)
-    accel_max_mps2: float = 2.5  #: |a| per axis, eq. (46) [m/s²]
-    vel_max_xy_mps: float = 5.0  #: horizontal speed bound [m/s]
-    vel_max_up_mps: float = 2.5  #: climb rate bound [m/s]
-    vel_max_down_mps: float = 1.5  #: descent rate bound [m/s]
+    accel_max_mps2: float = LIMITS.accel_max_mps2  #: |a| per axis, eq. (46) [m/s²]
+    vel_max_xy_mps: float = LIMITS.vel_max_xy_mps  #: horizontal speed bound [m/s]
+    vel_max_up_mps: float = LIMITS.vel_max_up_mps  #: climb rate bound [m/s]
+    vel_max_down_mps: float = LIMITS.vel_max_down_mps  #: descent rate bound [m/s]
     vel_polygon_sides: int = 8  #: faces of the inscribed horizontal-velocity polygon (even)
     workspace_min_enu_m: tuple[float, float, float] = (-5000.0, -5000.0, 0.0)  #: eq. (46) [m]
     workspace_max_enu_m: tuple[float, float, float] = (5000.0, 5000.0, 1000.0)  #: eq. (46) [m]
     max_neighbour_slots: int = 10  #: fixed number of collision rows (closest conflicts kept)
-    stale_after_s: float = 1.0  #: a neighbour prediction older than this is held still [s]
+    stale_after_s: float = TIMING.stale_after_s  #: a neighbour prediction older than this is held still [s]
     right_hand_rad: float = 0.3  #: symmetry breaker: rotation of the constraint normal [rad]
     #: "first": all constraints at the first conflict step k_C (paper eqs. (36)–(37));
     #: "urgent" (default): each conflicting neighbour at its first real violation, else at its
@@ -195,6 +199,22 @@ class DmpcConfig:
     def scale_m(self) -> np.ndarray:
         """Diagonal of M, eq. (35)."""
         return np.array([1.0, 1.0, self.scale_z_c])
+
+    @property
+    def safety(self) -> SafetyConfig:
+        """The separation this planner keeps, as every verdict checks it."""
+        return SafetyConfig(self.r_min_m, self.scale_z_c, self.norm_n)
+
+    def run_config(self, **sections: Any) -> RunConfig:
+        """The run configuration (as logged) of a run planned with this config; ``sections``
+        replaces other sections (``arrival=...``, ``live=...``, ``ports=...``)."""
+        return RunConfig(
+            safety=self.safety,
+            limits=LimitsConfig(self.accel_max_mps2, self.vel_max_xy_mps, self.vel_max_up_mps, self.vel_max_down_mps),
+            timing=TimingConfig(self.h_s, self.horizon_k, self.stale_after_s),
+            dmpc=dataclasses.asdict(self),
+            **sections,
+        )
 
     @property
     def horizon_s(self) -> float:
@@ -635,64 +655,61 @@ class DmpcPlanner:
         n_u = qp.n_u
         n_c = len(rows_g)
         t0 = time.perf_counter()
-        try:
-            import piqp
-        except ImportError as exc:  # pragma: no cover - piqp is a hard dependency
-            from core.errors import SolverError
+        import piqp  # a hard dependency: its absence is a broken install, not a solver failure
 
-            raise SolverError(f"PIQP not installed: {exc}") from exc
+        # Our own matrix building stays outside the try: a bug of ours must raise, not become a
+        # "solver fallback". Only what PIQP itself raises (setup/update/solve) is a failed solve.
+        if cfg.qp_mode == "update":
+            # fixed layouts per set of boxed axes: without collision rows (most steps), with
+            # _SMALL_SLOTS and with max_neighbour_slots rows; unused slots are inert
+            # (0·U − ε ≥ −1000)
+            slots = 0 if n_c == 0 else (_SMALL_SLOTS if n_c <= _SMALL_SLOTS < cfg.max_neighbour_slots else cfg.max_neighbour_slots)
+            key: Any = (box_axes, slots)
+            layout = qp.layout(box_axes, slots)
+            m0 = layout.m_base
+            hl = np.concatenate([h_l, np.full(slots, _UNUSED_SLOT_LO)])
+            hu = np.concatenate([h_u, np.full(slots, _INF)])
+            g_arg = None
+            if n_c:
+                g_full = layout.g_fixed.copy(order="F")
+                g_full[m0 : m0 + n_c, :n_u] = np.asarray(rows_g)
+                hl[m0 : m0 + n_c] = rows_lo
+                g_arg = g_full
+            c = np.concatenate([c_u, np.full(slots, -cfg.slack_lin_sigma)])
+            # an unused slot's slack is a free variable with cost τε² (optimum 0, no active
+            # bound): pinning it at its bound ε ≤ 0 by the linear term cost ~5 iterations
+            c[n_u + n_c :] = 0.0
+            x_u = layout.x_u_fixed.copy()
+            x_u[n_u + n_c :] = _INF
+            solver = self._solvers.get(key)
+            g0m = qp.as_solver_matrix(g_arg if g_arg is not None else layout.g_fixed, layout.g_pattern)
+        else:
+            key = (box_axes, -1)
+            layout = qp.layout(box_axes, 0)
+            p_mat, g_mat, x_l, x_u = qp.exact(layout, rows_g)
+            c = np.concatenate([c_u, np.full(n_c, -cfg.slack_lin_sigma)])
+            hl = np.concatenate([h_l, np.asarray(rows_lo, dtype=float)])
+            hu = np.concatenate([h_u, np.full(n_c, _INF)])
+            solver = None
         try:
             if cfg.qp_mode == "update":
-                # fixed layouts per set of boxed axes: without collision rows (most steps), with
-                # _SMALL_SLOTS and with max_neighbour_slots rows; unused slots are inert
-                # (0·U − ε ≥ −1000)
-                slots = 0 if n_c == 0 else (_SMALL_SLOTS if n_c <= _SMALL_SLOTS < cfg.max_neighbour_slots else cfg.max_neighbour_slots)
-                key = (box_axes, slots)
-                layout = qp.layout(box_axes, slots)
-                m0 = layout.m_base
-                hl = np.concatenate([h_l, np.full(slots, _UNUSED_SLOT_LO)])
-                hu = np.concatenate([h_u, np.full(slots, _INF)])
-                g_arg = None
-                if n_c:
-                    g_full = layout.g_fixed.copy(order="F")
-                    g_full[m0 : m0 + n_c, :n_u] = np.asarray(rows_g)
-                    hl[m0 : m0 + n_c] = rows_lo
-                    g_arg = g_full
-                c = np.concatenate([c_u, np.full(slots, -cfg.slack_lin_sigma)])
-                # an unused slot's slack is a free variable with cost τε² (optimum 0, no active
-                # bound): pinning it at its bound ε ≤ 0 by the linear term cost ~5 iterations
-                c[n_u + n_c :] = 0.0
-                x_u = layout.x_u_fixed.copy()
-                x_u[n_u + n_c :] = _INF
-                solver = self._solvers.get(key)
                 if solver is None:
                     solver = qp.new_solver(cfg)
-                    g0 = g_arg if g_arg is not None else layout.g_fixed
-                    g0m = qp.as_solver_matrix(g0, layout.g_pattern)
                     solver.setup(layout.p_fixed, c, None, None, g0m, hl, hu, layout.x_l_fixed, x_u)
                     self._solvers[key] = solver
                 else:
-                    g_m = None if g_arg is None else qp.as_solver_matrix(g_arg, layout.g_pattern)
-                    solver.update(c=c, G=g_m, h_l=hl, h_u=hu, x_u=x_u if slots else None)
-                n_s = slots
+                    solver.update(c=c, G=None if g_arg is None else g0m, h_l=hl, h_u=hu, x_u=x_u if slots else None)
             else:
-                key = (box_axes, -1)
-                layout = qp.layout(box_axes, 0)
-                p_mat, g_mat, x_l, x_u = qp.exact(layout, rows_g)
-                c = np.concatenate([c_u, np.full(n_c, -cfg.slack_lin_sigma)])
-                hl = np.concatenate([h_l, np.asarray(rows_lo, dtype=float)])
-                hu = np.concatenate([h_u, np.full(n_c, _INF)])
                 solver = qp.new_solver(cfg)
                 solver.setup(qp.as_solver_matrix(p_mat), c, None, None, qp.as_solver_matrix(g_mat), hl, hu, x_l, x_u)
-                n_s = n_c
             st = solver.solve()
-            iters = int(solver.result.info.iter)
-            name = str(getattr(st, "name", st))
-            ok = st == piqp.PIQP_SOLVED
-            x = np.array(solver.result.x) if ok else None
-        except Exception as exc:  # noqa: BLE001 - any solver error becomes a fallback, never a crash
+        except (ValueError, RuntimeError) as exc:  # PIQP's own errors (bad data, numerical trouble)
             self._solvers.pop(key, None)
             return "failed", np.zeros(n_u), np.zeros(0), 0, f"error: {exc}", (time.perf_counter() - t0) * 1e3
+        iters = int(solver.result.info.iter)
+        name = str(getattr(st, "name", st))
+        ok = st == piqp.PIQP_SOLVED
+        x = np.array(solver.result.x) if ok else None
         solve_ms = (time.perf_counter() - t0) * 1e3
         if not ok or x is None or not np.all(np.isfinite(x)):
             return "failed", np.zeros(n_u), np.zeros(0), iters, name, solve_ms

@@ -8,32 +8,29 @@ Names a user can ask for (``resolve_formation``):
   With another vehicle count they are generated from the stroke data like any other letter.
 - ``paper-N``, ``paper-A``: Table 1, 13 vehicles, multiplied by ``k_tight``.
 - any capital letter ``A``–``Z`` or digit ``0``–``9`` (also as ``letter-X``): generated from
-  ``missions/strokes.toml`` with vehicles spaced evenly along the strokes.
+  the glyph strokes with vehicles spaced evenly along the strokes.
 - ``line``, ``grid``, ``circle``: simple shapes with ``spacing_m`` between neighbours.
-- a path to a JSON or TOML file holding ``{"points_enu_m": [[x, y, z], ...]}``.
+- a JSON or TOML file holding ``{"points_enu_m": [[x, y, z], ...]}`` (see :func:`spec_kind`).
 
-The data files live in ``missions/`` next to the packages.
+This module is pure: the paper sets and glyph strokes come in as a :class:`FormationLibrary`, a
+file's parsed content as ``file_data``. ``gcs.catalog`` reads them from disk.
 """
 
 from __future__ import annotations
 
-import json
 import math
-import tomllib
+import os
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from functools import lru_cache
-from pathlib import Path
-from typing import Sequence
+from typing import Any, Literal
 
 import numpy as np
 
+from core.config import SAFETY
 from core.errors import FormationError
 
-#: Folder holding the shipped formation and stroke data.
-MISSIONS_DIR = Path(__file__).resolve().parent.parent / "missions"
-
 #: Default minimum spacing between two slots [m]: the DMPC's default safety radius r_min.
-DEFAULT_MIN_SPACING_M = 1.5
+DEFAULT_MIN_SPACING_M = SAFETY.r_min_m
 #: Default neighbour spacing of generated letters and shapes [m]. 4 m keeps vertically stacked
 #: slots clear of r_min = 1.5 m in the DMPC's ellipsoid metric (z scaled by c = 2), and the
 #: tightest corner of a glyph still above r_min.
@@ -93,30 +90,51 @@ class FormationInfo:
 
 
 # --------------------------------------------------------------------------------------------
-# Data files
+# Library data
 # --------------------------------------------------------------------------------------------
 
 
-@lru_cache(maxsize=1)
-def _paper_sets() -> dict[str, dict]:
-    with open(MISSIONS_DIR / "formations" / "paper.toml", "rb") as f:
-        return tomllib.load(f)
+@dataclass(frozen=True)
+class FormationLibrary:
+    """The named data formations are built from, as parsed from the shipped TOML files.
+
+    Attributes
+    ----------
+    paper_sets : Mapping[str, dict]
+        Name → ``{"points_enu_m": [[x, y, z], ...], "description": str, "scaled_by_k_tight": bool}``.
+    glyphs : Mapping[str, list[dict]]
+        Glyph → strokes, each ``{"v": [[u, v], ...], "closed": bool, "attached": str}``.
+    """
+
+    paper_sets: Mapping[str, dict]
+    glyphs: Mapping[str, list[dict]]
+
+    @classmethod
+    def from_data(
+        cls, paper_data: Mapping[str, Any], strokes_data: Mapping[str, Any], *, paper_where: str, strokes_where: str
+    ) -> FormationLibrary:
+        """Check the parsed paper-set and stroke tables; FormationError naming ``*_where`` if malformed."""
+        for name, entry in paper_data.items():
+            formation_from_data(f"{paper_where} [{name}]", entry)
+        glyphs = strokes_data.get("glyphs")
+        if not isinstance(glyphs, dict) or not all(
+            isinstance(strokes, list)
+            and strokes
+            and all(isinstance(st, dict) and isinstance(st.get("v"), list) and len(st["v"]) >= 2 for st in strokes)
+            for strokes in glyphs.values()
+        ):
+            raise FormationError(f'{strokes_where}: expected a [glyphs] table of stroke lists {{v = [[u, v], ...]}}')
+        return cls(dict(paper_data), dict(glyphs))
 
 
-@lru_cache(maxsize=1)
-def _glyphs() -> dict[str, list[dict]]:
-    with open(MISSIONS_DIR / "strokes.toml", "rb") as f:
-        return tomllib.load(f)["glyphs"]
-
-
-def list_formations() -> list[FormationInfo]:
+def list_formations(library: FormationLibrary) -> list[FormationInfo]:
     """Every formation name a user can ask for."""
     rows = []
-    for name, entry in _paper_sets().items():
+    for name, entry in library.paper_sets.items():
         n = len(entry["points_enu_m"])
         scaled = " (x k_tight)" if entry.get("scaled_by_k_tight") else ""
         rows.append(FormationInfo(name, "paper", str(n), entry.get("description", "") + scaled))
-    glyphs = sorted(_glyphs())
+    glyphs = sorted(library.glyphs)
     rows.append(
         FormationInfo(
             "A-Z, 0-9",
@@ -131,9 +149,9 @@ def list_formations() -> list[FormationInfo]:
     return rows
 
 
-def known_names() -> list[str]:
+def known_names(library: FormationLibrary) -> list[str]:
     """Names for error messages."""
-    return list(_paper_sets()) + ["A-Z", "0-9", "letter-X"] + list(SHAPES)
+    return list(library.paper_sets) + ["A-Z", "0-9", "letter-X"] + list(SHAPES)
 
 
 # --------------------------------------------------------------------------------------------
@@ -145,6 +163,8 @@ def resolve_formation(
     spec: str,
     n: int | None = None,
     *,
+    library: FormationLibrary,
+    file_data: Mapping[str, Any] | None = None,
     k_tight: float = 10.0,
     spacing_m: float | None = None,
     altitude_m: float | None = None,
@@ -162,6 +182,11 @@ def resolve_formation(
         Vehicle count. Files and paper sets must hold at least ``n`` points (the first ``n`` are
         used); generated formations get exactly ``n``. Default: the set's own count, 13 for
         generated ones.
+    library : FormationLibrary
+        Paper sets and glyph strokes.
+    file_data : mapping, optional
+        Parsed content of the file ``spec`` names, when :func:`spec_kind` (plus an existence check
+        for a bare unknown name) says ``spec`` is a file; the caller does the reading.
     k_tight : float
         Compactness factor of the Table 1 sets (``paper-N``, ``paper-A``).
     spacing_m : float, optional
@@ -179,7 +204,7 @@ def resolve_formation(
     Raises
     ------
     FormationError
-        Unknown name, unreadable or invalid file, too few points, non-finite values, slots too
+        Unknown name, invalid file content, too few points, non-finite values, slots too
         close.
     """
     if n is not None and n < 1:
@@ -196,7 +221,12 @@ def resolve_formation(
     if origin.shape != (3,) or not np.all(np.isfinite(origin)):
         raise FormationError(f"origin must be three finite numbers (x, y, z metres), got {origin_enu_m}")
 
-    formation = _resolve_unchecked(spec, n, k_tight, spacing, altitude, plane, origin)
+    if file_data is not None:
+        formation = formation_from_data(spec, file_data)
+    elif spec_kind(spec, library) == "file":
+        raise FormationError(f"{spec}: formation file was not read")
+    else:
+        formation = _resolve_unchecked(spec, n, library, k_tight, spacing, altitude, plane, origin)
     validate_points(formation.points_enu_m, where=f"formation {formation.name}", n=n, min_spacing_m=min_spacing_m)
     if n is not None and formation.n > n:
         formation = Formation(formation.name, formation.points_enu_m[:n], formation.description)
@@ -204,11 +234,16 @@ def resolve_formation(
 
 
 def _resolve_unchecked(
-    spec: str, n: int | None, k_tight: float, spacing: float, altitude: float, plane: str, origin: np.ndarray
+    spec: str,
+    n: int | None,
+    library: FormationLibrary,
+    k_tight: float,
+    spacing: float,
+    altitude: float,
+    plane: str,
+    origin: np.ndarray,
 ) -> Formation:
-    paper = _paper_sets()
-    if _looks_like_path(spec):
-        return load_formation_file(Path(spec))
+    paper = library.paper_sets
     if spec in paper and not (spec in ("M", "A") and n not in (None, PAPER_COUNT)):
         entry = paper[spec]
         pts = np.asarray(entry["points_enu_m"], dtype=float)
@@ -216,41 +251,42 @@ def _resolve_unchecked(
             pts = pts * k_tight
         return Formation(spec, pts, entry.get("description", ""))
     count = PAPER_COUNT if n is None else n
-    glyph = spec[len("letter-"):] if spec.startswith("letter-") else spec
-    if glyph in _glyphs():
-        pts2 = glyph_points(glyph, count) * (spacing / _glyph_spacing_units(glyph, count))
+    glyph = spec.removeprefix("letter-")
+    if glyph in library.glyphs:
+        strokes = library.glyphs[glyph]
+        pts2 = glyph_points(strokes, count) * (spacing / _glyph_spacing_units(strokes, count))
         return Formation(spec, _place(pts2, plane, altitude, origin), f"letter {glyph}, {count} slots")
     if spec in SHAPES:
         return Formation(spec, shape_points(spec, count, spacing, altitude) + origin, f"{spec}, {count} slots")
-    raise FormationError(f"unknown formation {spec!r}; known: {', '.join(known_names())}, or a .json/.toml file")
+    raise FormationError(
+        f"unknown formation {spec!r}; known: {', '.join(known_names(library))}, or a .json/.toml file"
+    )
 
 
-def _looks_like_path(spec: str) -> bool:
-    return spec.endswith((".json", ".toml")) or "/" in spec or Path(spec).is_file()
+def spec_kind(spec: str, library: FormationLibrary) -> Literal["file", "name", "unknown"]:
+    """How to read ``spec``: "file" if it ends in .json/.toml or holds a path separator, else "name"
+    if it is a known name, else "unknown" (the I/O side reads it as a file if one exists)."""
+    if spec.endswith((".json", ".toml")) or "/" in spec or os.sep in spec:
+        return "file"
+    glyph = spec.removeprefix("letter-")
+    if spec in library.paper_sets or glyph in library.glyphs or spec in SHAPES:
+        return "name"
+    return "unknown"
 
 
-def load_formation_file(path: Path) -> Formation:
-    """Read ``{"points_enu_m": [[x, y, z], ...]}`` from a JSON or TOML file (values unchecked)."""
-    try:
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise FormationError(f"{path}: cannot read formation file ({exc.strerror or exc})") from None
-    try:
-        if path.suffix == ".toml":
-            data = tomllib.loads(raw.decode("utf-8"))
-        else:
-            data = json.loads(raw.decode("utf-8"))
-    except (ValueError, UnicodeDecodeError) as exc:
-        raise FormationError(f"{path}: not valid {'TOML' if path.suffix == '.toml' else 'JSON'} ({exc})") from None
-    if not isinstance(data, dict) or "points_enu_m" not in data:
-        raise FormationError(f'{path}: missing "points_enu_m" (expected {{"points_enu_m": [[x, y, z], ...]}})')
+def formation_from_data(name: str, data: Any) -> Formation:
+    """Formation from a file's parsed ``{"points_enu_m": [[x, y, z], ...]}`` (values unchecked).
+
+    ``name`` (the file) starts every FormationError message."""
+    if not isinstance(data, Mapping) or "points_enu_m" not in data:
+        raise FormationError(f'{name}: missing "points_enu_m" (expected {{"points_enu_m": [[x, y, z], ...]}})')
     pts = data["points_enu_m"]
     if not isinstance(pts, list) or not pts or not all(
         isinstance(p, list) and len(p) == 3 and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in p)
         for p in pts
     ):
-        raise FormationError(f"{path}: points_enu_m must be a non-empty list of [x, y, z] numbers")
-    return Formation(str(path), np.asarray(pts, dtype=float), str(data.get("description", data.get("name", ""))))
+        raise FormationError(f"{name}: points_enu_m must be a non-empty list of [x, y, z] numbers")
+    return Formation(name, np.asarray(pts, dtype=float), str(data.get("description", data.get("name", ""))))
 
 
 def validate_points(
@@ -282,7 +318,7 @@ def validate_points(
 _SHARP_TURN_RAD = math.radians(40.0)
 
 
-def _segments(glyph: str) -> list[tuple[np.ndarray, int]]:
+def _segments(strokes: Sequence[Mapping[str, Any]]) -> list[tuple[np.ndarray, int]]:
     """Split a glyph into polylines with no sharp corner inside, each with an end bonus.
 
     The bonus is the number of ends that carry a point (closed loops: 0 extra, an open run with
@@ -290,7 +326,7 @@ def _segments(glyph: str) -> list[tuple[np.ndarray, int]]:
     spacing d holds l/d + bonus points.
     """
     runs: list[tuple[np.ndarray, bool, bool]] = []  # (vertices, start_has_point, end_has_point)
-    for stroke in _glyphs()[glyph]:
+    for stroke in strokes:
         v = np.asarray(stroke["v"], dtype=float)
         closed = bool(stroke.get("closed", False))
         attached = stroke.get("attached", "")
@@ -323,11 +359,12 @@ def _polyline_at(verts: np.ndarray, s: np.ndarray) -> np.ndarray:
     return verts[idx] + seg[idx] * frac[:, None]
 
 
-def glyph_points(glyph: str, n: int) -> np.ndarray:
-    """``n`` points spaced evenly along a glyph's strokes, in glyph units (u right, v up), (n, 2)."""
+def glyph_points(strokes: Sequence[Mapping[str, Any]], n: int) -> np.ndarray:
+    """``n`` points spaced evenly along a glyph's ``strokes`` (``FormationLibrary.glyphs[g]``), in
+    glyph units (u right, v up), (n, 2)."""
     if n < 1:
         raise FormationError(f"a letter formation needs at least 1 vehicle, got {n}")
-    runs = _segments(glyph)
+    runs = _segments(strokes)
     lengths = np.array([np.linalg.norm(np.diff(v, axis=0), axis=1).sum() for v, _ in runs])
     # Points a run holds for spacing d: l/d - 1 + (#ends carrying a point).
     bonus = np.array([((code & 1) > 0) + ((code & 2) > 0) - 1 for _, code in runs], dtype=float)
@@ -366,9 +403,9 @@ def glyph_points(glyph: str, n: int) -> np.ndarray:
     return np.vstack(pts)[:n]
 
 
-def _glyph_spacing_units(glyph: str, n: int) -> float:
+def _glyph_spacing_units(strokes: Sequence[Mapping[str, Any]], n: int) -> float:
     """Median nearest-neighbour distance of the glyph's points, in glyph units."""
-    p = glyph_points(glyph, n)
+    p = glyph_points(strokes, n)
     if len(p) < 2:
         return 1.0
     d = np.linalg.norm(p[:, None] - p[None, :], axis=2)

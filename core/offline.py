@@ -1,15 +1,16 @@
 """Offline multi-vehicle DMPC simulation (the paper's Matlab study, §4.2–4.3). Pure: no I/O.
 
-Every step ``h_s``, every vehicle's :class:`~core.dmpc.DmpcPlanner` is stepped with only the
-predictions the others published at the *previous* step (synchronous DMPC); the first input of
-each solution is applied to the exact double-integrator model (eq. (24)). Separation is checked on
-the continuous trajectory: acceleration is piecewise constant, so positions between steps are
-exact quadratics, sampled every ``check_dt_s`` (default 0.01 s) inside each step.
+Every step ``h_s``, every vehicle's :class:`~core.tick.ControlTick` (the same tick the live agent
+runs) is stepped with only the predictions the others published at the *previous* step
+(synchronous DMPC), after the same stale-neighbour rule (:func:`core.tick.neighbour_views`); the
+first input of each plan is applied to the exact double-integrator model (eq. (24)), so the tick's
+initial state always comes from its plan. Separation is checked on the continuous trajectory in
+both metrics (:mod:`core.separation`): acceleration is piecewise constant, so positions between
+steps are exact quadratics, sampled every ``check_dt_s`` (default 0.01 s) inside each step.
 
-Neighbour filtering (for speed at 100 vehicles): vehicle j is passed to vehicle i only when the
-two previous predictions come within ``r_plan + detect_margin + 2·v_max·h + 0.5 m`` (scaled
-metric) somewhere on the horizon. The planner's own conflict test (eq. (36)) compares exactly
-those predictions, one step shifted, so the filter drops no neighbour it could constrain.
+The run ends when every vehicle has been arrived (:class:`core.config.ArrivalConfig`: within
+``tol_m`` and slower than ``speed_mps``) for ``hold_s``, as the live run does; ``arrival_time_s``
+is the first instant all had arrived.
 """
 
 from __future__ import annotations
@@ -21,9 +22,12 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from core.dmpc import DmpcConfig, DmpcPlanner, MpcStep, NeighbourPrediction
+from core.config import ARRIVAL, ArrivalConfig
+from core.dmpc import DmpcConfig, MpcStep
 from core.errors import ConfigError
 from core.scenarios import Scenario
+from core.separation import SeparationVerdict, pairwise_distances, verdict_from_minima
+from core.tick import ControlTick, HeardPrediction, TickConfig, neighbour_views
 
 #: Progress callback: (sim time [s], time limit [s], vehicles within tolerance of their goal).
 ProgressFn = Callable[[float, float, int], None]
@@ -36,19 +40,22 @@ StepFn = Callable[[float, np.ndarray, np.ndarray, Sequence[MpcStep]], None]
 class OfflineConfig:
     """Settings of the offline simulation."""
 
-    arrive_tol_m: float = 0.1  #: a vehicle has arrived within this distance of its goal [m]
-    arrive_speed_mps: float = 0.1  #: ... and below this speed [m/s]
+    arrival: ArrivalConfig = ARRIVAL  #: when a vehicle has arrived (shared with the live run)
+    hold_s: float | None = None  #: end after all held arrival this long [s]; None: arrival.hold_s
     max_time_s: float | None = None  #: time limit [s]; None: estimated from the distances
     check_dt_s: float = 0.01  #: sampling of the continuous separation check [s]
-    filter_neighbours: bool = True  #: pass only neighbours that can conflict (see module doc)
 
     def __post_init__(self) -> None:
-        if not (self.arrive_tol_m > 0 and self.arrive_speed_mps > 0):
-            raise ConfigError("arrival tolerances must be > 0")
+        if self.hold_s is not None and not (self.hold_s >= 0 and math.isfinite(self.hold_s)):
+            raise ConfigError(f"hold_s must be >= 0 s, got {self.hold_s}")
         if self.max_time_s is not None and not (self.max_time_s > 0 and math.isfinite(self.max_time_s)):
             raise ConfigError(f"max_time_s must be a positive number of seconds, got {self.max_time_s}")
         if not (0 < self.check_dt_s <= 0.01):
             raise ConfigError(f"check_dt_s must be in (0, 0.01] s, got {self.check_dt_s}")
+
+    @property
+    def hold_time_s(self) -> float:
+        return self.arrival.hold_s if self.hold_s is None else self.hold_s
 
 
 @dataclass(frozen=True)
@@ -87,6 +94,8 @@ class OfflineResult:
     wall_s: float
     cpu_s: float  #: process CPU time of the whole simulation [s] (unaffected by other load)
     status_counts: dict[str, int] = field(default_factory=dict)
+    separation: SeparationVerdict | None = None  #: the verdict in both metrics
+    resets: int = 0  #: ticks that planned from the measurement instead of the plan
 
     @property
     def solve_ms_p50(self) -> float:
@@ -102,6 +111,7 @@ class OfflineResult:
             "scenario": self.scenario,
             "n": self.n,
             "collision_free": self.collision_free,
+            "separation": None if self.separation is None else self.separation.to_dict(),
             "min_separation_m": round(self.min_separation_m, 4),
             "min_scaled_separation_m": round(self.min_scaled_separation_m, 4),
             "r_min_m": self.r_min_m,
@@ -122,38 +132,8 @@ class OfflineResult:
             "wall_s": round(self.wall_s, 3),
             "cpu_s": round(self.cpu_s, 3),
             "status_counts": dict(self.status_counts),
+            "resets": self.resets,
         }
-
-
-def pairwise_scaled(pos_enu_m: np.ndarray, scale: np.ndarray) -> np.ndarray:
-    """Scaled distances ``||M⁻¹(p_i − p_j)||₂`` over the last two axes: (..., N, 3) → (..., N, N),
-    diagonal set to inf."""
-    d = (pos_enu_m[..., :, None, :] - pos_enu_m[..., None, :, :]) / scale
-    out = np.sqrt(np.sum(d * d, axis=-1))
-    n = pos_enu_m.shape[-2]
-    idx = np.arange(n)
-    out[..., idx, idx] = np.inf
-    return out
-
-
-def _near_pairs(preds_pos: np.ndarray, scale: np.ndarray, radius_m: float) -> np.ndarray:
-    """(N, N) bool: pairs whose predictions (N, K, 3) come within ``radius_m`` (scaled) at a
-    common sample. Bounding spheres first, exact check on the surviving pairs only."""
-    n = preds_pos.shape[0]
-    sp = preds_pos / scale
-    centre = 0.5 * (sp.max(axis=1) + sp.min(axis=1))
-    rad = np.linalg.norm(sp - centre[:, None, :], axis=2).max(axis=1)
-    dc = np.linalg.norm(centre[:, None, :] - centre[None, :, :], axis=2)
-    cand = dc - rad[:, None] - rad[None, :] < radius_m
-    np.fill_diagonal(cand, False)
-    ii, jj = np.nonzero(np.triu(cand))
-    near = np.zeros((n, n), dtype=bool)
-    if ii.size:
-        d = np.linalg.norm(sp[ii] - sp[jj], axis=2).min(axis=1)
-        hit = d < radius_m
-        near[ii[hit], jj[hit]] = True
-        near[jj[hit], ii[hit]] = True
-    return near
 
 
 def _dense_check(
@@ -164,13 +144,13 @@ def _dense_check(
     skipped: they cannot come close within the step, so the minima are exact whenever they are
     below ``check_r``, and otherwise the smallest start-of-step distance (a lower-accuracy curve
     only far from any conflict). Returns (scaled (T,), Euclidean (T,), closest pair, sample)."""
-    d0 = pairwise_scaled(pos, scale)
+    d0 = pairwise_distances(pos, scale)
     ii, jj = np.nonzero(np.triu(d0 < check_r, 1))
     if ii.size == 0:
         flat = int(np.argmin(d0))
         n = pos.shape[0]
         m0 = float(d0.min())
-        me0 = float(np.min(pairwise_scaled(pos, np.ones(3))))
+        me0 = float(np.min(pairwise_distances(pos)))
         return np.full(tau.shape, m0), np.full(tau.shape, me0), (flat // n, flat % n), 0
     dp = pos[ii] - pos[jj]
     dv = vel[ii] - vel[jj]
@@ -201,10 +181,16 @@ def simulate(
     *,
     progress: ProgressFn | None = None,
     on_step: StepFn | None = None,
+    tick_config: TickConfig | None = None,
 ) -> OfflineResult:
-    """Fly ``scenario`` with one DMPC planner per vehicle; see the module docstring."""
+    """Fly ``scenario`` with one control tick per vehicle; see the module docstring.
+
+    ``tick_config`` (default: ``config`` and the shared arrival rule) is the live agent's."""
     cfg = config or DmpcConfig()
     sim = sim or OfflineConfig()
+    tcfg = tick_config or TickConfig(dmpc=cfg, arrival=sim.arrival)
+    if tcfg.dmpc != cfg:
+        raise ConfigError("simulate: tick_config.dmpc differs from config")
     t_wall = time.perf_counter()
     t_cpu = time.process_time()
     n = scenario.n
@@ -214,14 +200,12 @@ def simulate(
     goal = scenario.goal_enu_m
     t_limit = sim.max_time_s if sim.max_time_s is not None else estimate_time_limit_s(scenario, cfg)
     max_steps = int(math.ceil(t_limit / h))
-    planners = [DmpcPlanner(i, cfg) for i in range(n)]
+    ticks = [ControlTick(i, tcfg) for i in range(n)]
     pos = scenario.start_enu_m.copy()
     vel = np.zeros((n, 3))
     # before the first step every vehicle is known to hover at its start
-    preds_pos = np.repeat(pos[:, None, :], kn, axis=1)  # (N, K, 3) at t0 = 0
-    preds_vel = np.zeros((n, kn, 3))
-    preds_t0 = 0.0
-    filt_r = cfg.r_plan_m + cfg.detect_margin_m + 2.0 * max(cfg.vel_max_xy_mps, cfg.vel_max_up_mps) * h + 0.5
+    heard = [HeardPrediction(j, 0.0, h, np.repeat(pos[j][None], kn + 1, axis=0), np.zeros((kn + 1, 3)), 0.0)
+             for j in range(n)]
     # pairs farther apart than this (scaled) at a step start cannot come within r_min in one step
     vmax = max(cfg.vel_max_xy_mps, cfg.vel_max_up_mps, cfg.vel_max_down_mps)
     check_r = cfg.r_min_m + 2.0 * (2.0 * vmax * h + cfg.accel_max_mps2 * h * h) + 1.0
@@ -234,28 +218,24 @@ def simulate(
     dense_t: list[np.ndarray] = []
     dense_e: list[np.ndarray] = []
     dense_s: list[np.ndarray] = []
-    best = (math.inf, math.inf, (0, 1), 0.0)  # (scaled, euclid, pair, t)
+    best_s = (math.inf, (0, 1), 0.0)  # (scaled, pair, t)
+    best_e = (math.inf, (0, 1), 0.0)  # (euclidean, pair, t)
     solve_ms: list[float] = []
     iters: list[int] = []
     infeasible = 0
     slack_steps = 0
     status_counts: dict[str, int] = {}
     arrival_time: float | None = None
+    held_since: float | None = None
     step = 0
     t = 0.0
     for step in range(max_steps):
         t = step * h
-        # neighbour candidates from the previous predictions (module docstring)
-        if n > 1 and sim.filter_neighbours:
-            near = _near_pairs(preds_pos, scale, filt_r)
-        else:
-            near = ~np.eye(n, dtype=bool)
-        preds = [NeighbourPrediction(j, preds_t0, preds_pos[j], preds_vel[j], h) for j in range(n)]
-        results: list[MpcStep] = []
-        for i, planner in enumerate(planners):
-            nbs = [preds[j] for j in np.nonzero(near[i])[0]]
-            r = planner.step(t, pos[i], vel[i], goal[i], nbs)
-            results.append(r)
+        # every vehicle hears every other's last prediction at once (synchronous DMPC)
+        views = neighbour_views(heard, t, horizon_k=kn, h_s=h, stale_after_s=cfg.stale_after_s)
+        outs = [tick.step(t, pos[i], vel[i], goal[i], views) for i, tick in enumerate(ticks)]
+        results: list[MpcStep] = [o.step for o in outs]
+        for r in results:
             solve_ms.append(r.total_ms)
             iters.append(r.iterations)
             status_counts[r.status] = status_counts.get(r.status, 0) + 1
@@ -265,46 +245,58 @@ def simulate(
                 slack_steps += 1
         if on_step is not None:
             on_step(t, pos, vel, results)
-        acc = np.stack([r.accel_enu_mps2[0] for r in results])
+        acc = np.stack([o.plan.accel_enu_mps2[0] for o in outs])
         # continuous separation check on [t, t + h): exact quadratic positions
         if n > 1:
             ms, me, pair, k = _dense_check(pos, vel, acc, tau, scale, check_r)
             dense_t.append(t + tau)
             dense_s.append(ms)
             dense_e.append(me)
-            if ms[k] < best[0]:
-                best = (float(ms[k]), best[1], pair, float(t + tau[k]))
-            best = (best[0], min(best[1], float(me.min())), best[2], best[3])
+            if ms[k] < best_s[0]:
+                best_s = (float(ms[k]), pair, float(t + tau[k]))
+            ke = int(np.argmin(me))
+            if me[ke] < best_e[0]:
+                best_e = (float(me[ke]), _closest_pair(pos, vel, acc, float(tau[ke])), float(t + tau[ke]))
         pos = pos + h * vel + 0.5 * h * h * acc
         vel = vel + h * acc
-        preds_pos = np.stack([r.pred_pos_enu_m for r in results])
-        preds_vel = np.stack([r.pred_vel_enu_mps for r in results])
-        preds_t0 = t + h
+        heard = [HeardPrediction(o.vehicle_id, o.t_s, o.h_s, o.published_pos_enu_m, o.published_vel_enu_mps, t + h)
+                 for o in outs]
         times.append(t + h)
         pos_hist.append(pos.copy())
         vel_hist.append(vel.copy())
         acc_hist.append(acc)
         err = np.linalg.norm(pos - goal, axis=1)
-        arrived = (err <= sim.arrive_tol_m) & (np.linalg.norm(vel, axis=1) <= sim.arrive_speed_mps)
+        arrived = (err <= sim.arrival.tol_m) & (np.linalg.norm(vel, axis=1) <= sim.arrival.speed_mps)
         if progress is not None:
             progress(t + h, t_limit, int(arrived.sum()))
         if arrived.all():
-            arrival_time = t + h
-            break
+            if arrival_time is None:
+                arrival_time = t + h
+            if held_since is None:
+                held_since = t + h
+            if t + h - held_since >= sim.hold_time_s - 1e-9:
+                break
+        else:
+            held_since = None
     # final sample
     if n > 1:
-        dfin = pairwise_scaled(pos, scale)
-        fin = float(dfin.min())
+        dfin = pairwise_distances(pos, scale)
+        efin = pairwise_distances(pos)
         dense_t.append(np.array([times[-1]]))
-        dense_s.append(np.array([fin]))
-        dense_e.append(np.array([float(pairwise_scaled(pos, np.ones(3)).min())]))
-        if fin < best[0]:
+        dense_s.append(np.array([float(dfin.min())]))
+        dense_e.append(np.array([float(efin.min())]))
+        if float(dfin.min()) < best_s[0]:
             flat = int(np.argmin(dfin))
-            best = (fin, best[1], (flat // n, flat % n), times[-1])
-        best = (best[0], min(best[1], float(dense_e[-1][0])), best[2], best[3])
+            best_s = (float(dfin.min()), (flat // n, flat % n), times[-1])
+        if float(efin.min()) < best_e[0]:
+            flat = int(np.argmin(efin))
+            best_e = (float(efin.min()), (flat // n, flat % n), times[-1])
     err = np.linalg.norm(pos - goal, axis=1)
-    start_sep = float(pairwise_scaled(scenario.start_enu_m, scale).min()) if n > 1 else math.inf
-    goal_sep = float(pairwise_scaled(goal, scale).min()) if n > 1 else math.inf
+    start_sep = float(pairwise_distances(scenario.start_enu_m, scale).min()) if n > 1 else math.inf
+    goal_sep = float(pairwise_distances(goal, scale).min()) if n > 1 else math.inf
+    verdict = verdict_from_minima(cfg.safety, best_e[0], best_s[0], pair_euclidean=best_e[1], pair_scaled=best_s[1],
+                                  t_euclidean_s=best_e[2], t_scaled_s=best_s[2],
+                                  samples=sum(len(d) for d in dense_t))
     return OfflineResult(
         scenario=scenario.name,
         n=n,
@@ -318,14 +310,14 @@ def simulate(
         dense_times_s=np.concatenate(dense_t) if dense_t else np.zeros(0),
         dense_min_sep_m=np.concatenate(dense_e) if dense_e else np.zeros(0),
         dense_min_scaled_sep_m=np.concatenate(dense_s) if dense_s else np.zeros(0),
-        min_separation_m=best[1],
-        min_scaled_separation_m=best[0],
-        min_pair=best[2],
-        min_pair_time_s=best[3],
+        min_separation_m=best_e[0],
+        min_scaled_separation_m=best_s[0],
+        min_pair=best_s[1],
+        min_pair_time_s=best_s[2],
         start_min_scaled_separation_m=start_sep,
         goal_min_scaled_separation_m=goal_sep,
-        collision_free=bool(best[0] >= cfg.r_min_m - 1e-9),
-        all_arrived=bool(np.all(err <= sim.arrive_tol_m)),
+        collision_free=verdict.collision_free,
+        all_arrived=bool(np.all(err <= sim.arrival.tol_m)),
         arrival_time_s=arrival_time,
         max_final_error_m=float(err.max()),
         steps=len(acc_hist),
@@ -337,4 +329,15 @@ def simulate(
         wall_s=time.perf_counter() - t_wall,
         cpu_s=time.process_time() - t_cpu,
         status_counts=status_counts,
+        separation=verdict,
+        resets=sum(t_.resets for t_ in ticks),
     )
+
+
+def _closest_pair(pos: np.ndarray, vel: np.ndarray, acc: np.ndarray, tau_s: float) -> tuple[int, int]:
+    """The Euclidean-closest pair at ``t + tau_s`` on the exact quadratic trajectories."""
+    p = pos + tau_s * vel + 0.5 * tau_s * tau_s * acc
+    d = pairwise_distances(p)
+    flat = int(np.argmin(d))
+    n = pos.shape[0]
+    return (flat // n, flat % n)

@@ -1,7 +1,8 @@
 """Named formation-transition scenarios shared by tests, benchmarks and ``gcs plan``.
 
 A :class:`Scenario` is a start position and a goal per vehicle (already assigned) in the fleet
-ENU frame [m]. Names (``get_scenario``):
+ENU frame [m]. Formations come in resolved, or as a ``core.formation.FormationLibrary`` for the
+paper scenarios (no file is read here). Names (``get_scenario``):
 
 - ``swap4`` — paper §4.2: four vehicles at (0, 0), (50, 50), (50, 0), (0, 50) exchange diagonal
   corners in the xy plane (perfectly symmetric: all four meet in the middle);
@@ -18,7 +19,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from core.config import SAFETY
 from core.errors import ConfigError, InputError
+from core.formation import Formation, FormationLibrary, resolve_formation
 
 #: Names accepted by :func:`get_scenario`.
 SCENARIO_NAMES = ("swap4", "n-to-a", "m-to-a")
@@ -83,49 +86,49 @@ def assign_goals(start_enu_m: np.ndarray, slots_enu_m: np.ndarray, seed: int = 0
 
 
 def from_formations(
-    start_spec: str, goal_spec: str, n: int | None = None, *, k_tight: float = 10.0, seed: int = 0, name: str | None = None
+    start: Formation, goal: Formation, *, k_tight: float = 10.0, seed: int = 0, name: str | None = None
 ) -> Scenario:
-    """Transition between two formations (``core.formation.resolve_formation`` names or files),
-    goals assigned by the improved GA with ``seed``. Raises FormationError / InputError."""
-    from core.formation import resolve_formation
-
-    start = resolve_formation(start_spec, n, k_tight=k_tight)
-    goal = resolve_formation(goal_spec, n if n is not None else start.n, k_tight=k_tight)
+    """Transition between two resolved formations, goals assigned by the improved GA with ``seed``
+    (``k_tight`` only goes into the description). InputError if the slot counts differ."""
     if start.n != goal.n:
-        raise InputError(f"formation {start_spec!r} has {start.n} slots but {goal_spec!r} has {goal.n}; give -n")
+        raise InputError(f"formation {start.name!r} has {start.n} slots but {goal.name!r} has {goal.n}; give -n")
     goals, perm, method = assign_goals(start.points_enu_m, goal.points_enu_m, seed)
     return Scenario(
-        name or f"{start_spec}-to-{goal_spec}",
+        name or f"{start.name}-to-{goal.name}",
         start.points_enu_m,
         goals,
-        f"{start_spec} → {goal_spec}, {start.n} vehicles, k_tight {k_tight:g}",
+        f"{start.name} → {goal.name}, {start.n} vehicles, k_tight {k_tight:g}",
         perm,
         method,
     )
 
 
-def n_to_a(k_tight: float = 10.0, seed: int = 0) -> Scenario:
+def n_to_a(library: FormationLibrary, k_tight: float = 10.0, seed: int = 0) -> Scenario:
     """Paper §4.3 / Table 1: ``paper-N`` → ``paper-A`` scaled by ``k_tight`` (10 sparse, 2 compact)."""
-    return from_formations("paper-N", "paper-A", k_tight=k_tight, seed=seed, name="n-to-a")
+    start = resolve_formation("paper-N", library=library, k_tight=k_tight)
+    goal = resolve_formation("paper-A", start.n, library=library, k_tight=k_tight)
+    return from_formations(start, goal, k_tight=k_tight, seed=seed, name="n-to-a")
 
 
-def m_to_a(seed: int = 0) -> Scenario:
+def m_to_a(library: FormationLibrary, seed: int = 0) -> Scenario:
     """Paper §4.4: ``M`` at z = 10 m → ``A`` at z = 50 m, 13 vehicles."""
-    return from_formations("M", "A", seed=seed, name="m-to-a")
+    start = resolve_formation("M", library=library)
+    goal = resolve_formation("A", start.n, library=library)
+    return from_formations(start, goal, seed=seed, name="m-to-a")
 
 
-def get_scenario(name: str, *, k_tight: float = 10.0, seed: int = 0) -> Scenario:
+def get_scenario(name: str, *, library: FormationLibrary, k_tight: float = 10.0, seed: int = 0) -> Scenario:
     """A named scenario (:data:`SCENARIO_NAMES`); InputError for an unknown name."""
     if name == "swap4":
         return swap4()
     if name == "n-to-a":
-        return n_to_a(k_tight, seed)
+        return n_to_a(library, k_tight, seed)
     if name == "m-to-a":
-        return m_to_a(seed)
+        return m_to_a(library, seed)
     raise InputError(f"unknown scenario {name!r}; known: {', '.join(SCENARIO_NAMES)}")
 
 
-def cube_side_m(n: int, r_min_m: float = 1.5) -> float:
+def cube_side_m(n: int, r_min_m: float = SAFETY.r_min_m) -> float:
     """Side of the cube holding ``n`` random start (or goal) points at constant density [m]:
     ``4·r_min·n^(1/3)``, i.e. one vehicle per (4·r_min)³ (13 → 14.1 m, 100 → 27.8 m at 1.5 m)."""
     return 4.0 * r_min_m * n ** (1.0 / 3.0)
@@ -153,7 +156,7 @@ def random_points(
 
 
 def random_transition(
-    n: int, seed: int, *, r_min_m: float = 1.5, scale_z_c: float = 2.0, base_z_m: float = 10.0
+    n: int, seed: int, *, r_min_m: float = SAFETY.r_min_m, scale_z_c: float = SAFETY.scale_z_c, base_z_m: float = 10.0
 ) -> Scenario:
     """Random start and goal sets of ``n`` vehicles (Luis & Schoellig RA-L 2019 style): both in
     the same cube of side :func:`cube_side_m`, every start (and every goal) at least 2·r_min apart

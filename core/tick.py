@@ -1,11 +1,50 @@
-"""The control tick shared by the offline simulator and the live agent. Pure: no I/O, no clock."""
+"""The control tick: one vehicle's step of the distributed MPC, the same object offline and live.
+
+:class:`ControlTick` is pure (no I/O, no clock, no sockets): the measured state, the neighbours'
+predictions and the goal go in; the plan to follow, the prediction to publish and diagnostics
+come out (:class:`TickOutput`). The offline simulator (:mod:`core.offline`) and the live agent
+(:mod:`gcs.live.agent`) both drive it; the live layer adds only the I/O around it (MAVSDK
+telemetry and setpoints, the UDP exchange, the mission clock).
+
+One tick at time ``t_s`` [s]:
+
+1. **initial state** ``x0``: the current plan's state at ``t_s`` while the vehicle tracks it
+   (within ``replan_reset_m`` / ``replan_reset_mps``), else the measurement (a *reset*, counted).
+   Re-planning from the measurement every step would command the vehicle's own current state
+   (position error ~0, velocity feed-forward = its current velocity): the autopilot's lag would
+   never be corrected and a vehicle could coast past its goal. Offline the model is exact, so the
+   plan and the measurement agree and the plan is always used.
+2. **neighbours**: the latest prediction heard from each neighbour goes through the
+   stale-neighbour rule (:func:`neighbour_views`), then to :meth:`core.dmpc.DmpcPlanner.step`,
+   which resamples them onto this vehicle's grid and constrains only those within its detection
+   radius (eq. (36)): that test is the neighbour filter, offline and live alike.
+3. **plan** with :class:`core.dmpc.DmpcPlanner` from ``x0``.
+4. **publish** ``K + 1`` samples starting at ``t_s``: sample 0 is the *measured* state (where the
+   vehicle is; a neighbour that loses this vehicle keeps an obstacle there), samples 1..K the plan.
+5. **arrival**: within ``arrival.tol_m`` of the goal and slower than ``arrival.speed_mps``.
+
+Stale-neighbour rule (:func:`neighbour_views`)
+  A neighbour is *fresh* while its newest prediction arrived less than ``stale_after_s`` ago; it
+  is passed unchanged (the planner shifts it onto its grid, extending at constant velocity). A
+  *stale* neighbour is two obstacles: one along its last prediction, holding the last sample
+  (never extrapolated further), and one static at its last known position (the measured first
+  sample of its last prediction, or a position the orchestrator pinned), with id
+  ``STATIC_ID_BASE + vehicle_id``. A stale neighbour is never forgotten during a run.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any
+from dataclasses import dataclass, field
+from typing import Mapping, Sequence
 
 import numpy as np
+
+from core.config import ARRIVAL, LIVE, TIMING, ArrivalConfig
+from core.dmpc import DmpcConfig, DmpcPlanner, MpcStep, NeighbourPrediction
+from core.errors import ConfigError
+
+#: Synthetic neighbour ids of static obstacles: ``STATIC_ID_BASE + vehicle_id``.
+STATIC_ID_BASE = 10000
 
 
 @dataclass(frozen=True)
@@ -22,7 +61,8 @@ class Plan:
     knots_vel_enu_mps: np.ndarray
 
     @classmethod
-    def from_step(cls, step: Any, pos0_enu_m: np.ndarray, vel0_enu_mps: np.ndarray) -> "Plan":
+    def from_step(cls, step: MpcStep, pos0_enu_m: np.ndarray, vel0_enu_mps: np.ndarray) -> "Plan":
+        """The plan of a planner step that started from ``(pos0, vel0)`` at ``step.t_s``."""
         pos0 = np.asarray(pos0_enu_m, float)
         vel0 = np.asarray(vel0_enu_mps, float)
         kp = np.vstack([pos0, step.pred_pos_enu_m])
@@ -30,7 +70,7 @@ class Plan:
         return cls(step.t_s, step.h_s, pos0, vel0, np.asarray(step.accel_enu_mps2, float), kp, kv)
 
     @classmethod
-    def hold(cls, t_s: float, pos_enu_m: np.ndarray, h_s: float = 0.2) -> "Plan":
+    def hold(cls, t_s: float, pos_enu_m: np.ndarray, h_s: float = TIMING.h_s) -> "Plan":
         """Hold still at ``pos_enu_m``."""
         p = np.asarray(pos_enu_m, float).reshape(3)
         z = np.zeros(3)
@@ -49,3 +89,184 @@ class Plan:
         dt = tau - k * self.h_s
         p, v, a = self.knots_pos_enu_m[k], self.knots_vel_enu_mps[k], self.accel_enu_mps2[k]
         return p + v * dt + 0.5 * a * dt * dt, v + a * dt
+
+
+@dataclass(frozen=True)
+class HeardPrediction:
+    """The newest prediction heard from one neighbour: ``pos_enu_m[k]`` / ``vel_enu_mps[k]`` [m;
+    m/s; ENU] at ``t0_s + k·h_s`` [s], received at ``recv_s`` [s] (same clock)."""
+
+    vehicle_id: int
+    t0_s: float
+    h_s: float
+    pos_enu_m: np.ndarray
+    vel_enu_mps: np.ndarray
+    recv_s: float
+
+
+@dataclass(frozen=True)
+class NeighbourView:
+    """What the planner gets for one neighbour after the stale rule: the prediction, whether it is
+    stale, and the age of what it was made from [s]."""
+
+    pred: NeighbourPrediction
+    stale: bool
+    age_s: float
+
+    @property
+    def vehicle_id(self) -> int:
+        return self.pred.vehicle_id
+
+    @property
+    def t0_s(self) -> float:
+        return self.pred.t0_s
+
+    @property
+    def pos_enu_m(self) -> np.ndarray:
+        return self.pred.pos_enu_m
+
+    @property
+    def vel_enu_mps(self) -> np.ndarray | None:
+        return self.pred.vel_enu_mps
+
+
+def _sample_held(pred: HeardPrediction, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Positions/velocities of ``pred`` at times ``t_s``: linear between samples, the first sample
+    before ``t0``, the **last sample held** (velocity zero) after the end."""
+    k = pred.pos_enu_m.shape[0]
+    t_knots = pred.t0_s + pred.h_s * np.arange(k)
+    pos = np.column_stack([np.interp(t_s, t_knots, pred.pos_enu_m[:, j]) for j in range(3)])
+    vel = np.column_stack([np.interp(t_s, t_knots, pred.vel_enu_mps[:, j]) for j in range(3)])
+    vel[t_s >= t_knots[-1]] = 0.0
+    return pos, vel
+
+
+def neighbour_views(
+    heard: Sequence[HeardPrediction],
+    t_s: float,
+    *,
+    horizon_k: int,
+    h_s: float,
+    stale_after_s: float,
+    pinned_enu_m: Mapping[int, np.ndarray] | None = None,
+) -> list[NeighbourView]:
+    """Apply the stale-neighbour rule (module docstring) at time ``t_s`` [s].
+
+    ``pinned_enu_m`` maps vehicle ids to positions [m; ENU] that stay obstacles for the rest of
+    the run (a lost vehicle's last telemetry); they replace the stale rule's own static obstacle.
+    """
+    out: list[NeighbourView] = []
+    static = {int(k): np.asarray(v, float).reshape(3) for k, v in (pinned_enu_m or {}).items()}
+    grid = t_s + h_s * np.arange(horizon_k + 1)
+    for nb in sorted(heard, key=lambda n: n.vehicle_id):
+        age_s = t_s - nb.t0_s
+        if t_s - nb.recv_s <= stale_after_s:
+            out.append(NeighbourView(NeighbourPrediction(nb.vehicle_id, nb.t0_s, nb.pos_enu_m, nb.vel_enu_mps, nb.h_s), False, age_s))
+        else:
+            pos, vel = _sample_held(nb, grid)
+            out.append(NeighbourView(NeighbourPrediction(nb.vehicle_id, float(t_s), pos, vel, h_s), True, age_s))
+            static.setdefault(nb.vehicle_id, nb.pos_enu_m[0])
+    for vid, p in sorted(static.items()):
+        pos = np.tile(p, (horizon_k + 1, 1))
+        out.append(NeighbourView(NeighbourPrediction(STATIC_ID_BASE + vid, float(t_s), pos, np.zeros_like(pos), h_s), True, 0.0))
+    return out
+
+
+@dataclass(frozen=True)
+class TickConfig:
+    """Settings of the control tick (defaults from :mod:`core.config`)."""
+
+    dmpc: DmpcConfig = field(default_factory=DmpcConfig)
+    arrival: ArrivalConfig = ARRIVAL
+    replan_reset_m: float = LIVE.replan_reset_m  #: plan from the measurement beyond this [m] ...
+    replan_reset_mps: float = LIVE.replan_reset_mps  #: ... or this velocity difference [m/s]
+
+    def __post_init__(self) -> None:
+        if not (self.replan_reset_m > 0 and self.replan_reset_mps > 0):
+            raise ConfigError("replan_reset_m and replan_reset_mps must be > 0")
+
+
+@dataclass(frozen=True)
+class TickOutput:
+    """One tick's result. ``published_*`` (K+1, 3) [m; m/s; ENU] start at ``t_s`` with step
+    ``h_s``: the prediction to share (sample 0 measured, then the plan)."""
+
+    vehicle_id: int
+    t_s: float
+    h_s: float
+    step: MpcStep
+    plan: Plan
+    published_pos_enu_m: np.ndarray
+    published_vel_enu_mps: np.ndarray
+    x0_source: str  #: "plan" or "measured"
+    tracking_error_m: float  #: |measured − previous plan at t_s| [m] (0 before the first plan)
+    goal_dist_m: float
+    speed_mps: float
+    arrived: bool
+    resets: int  #: resets to the measured state so far
+    neighbours: int
+    stale_neighbours: tuple[int, ...]
+
+
+class ControlTick:
+    """One vehicle's control tick (module docstring). Holds that vehicle's planner and plan only,
+    so ticks of many vehicles can run in any process."""
+
+    def __init__(self, vehicle_id: int, config: TickConfig | None = None) -> None:
+        self.vehicle_id = int(vehicle_id)
+        self.config = config or TickConfig()
+        self.planner = DmpcPlanner(self.vehicle_id, self.config.dmpc)
+        self.plan: Plan | None = None  #: the plan of the last tick (None before the first)
+        self.resets = 0
+        self.steps = 0
+
+    def reset(self) -> None:
+        """Forget the plan (e.g. the vehicle was flown by something else meanwhile)."""
+        self.plan = None
+        self.planner.reset()
+
+    def step(
+        self,
+        t_s: float,
+        pos_enu_m: np.ndarray,
+        vel_enu_mps: np.ndarray,
+        goal_enu_m: np.ndarray,
+        neighbours: Sequence[NeighbourView] = (),
+    ) -> TickOutput:
+        """Tick at ``t_s`` [s] from the measured state (fleet ENU [m], [m/s]) towards the goal."""
+        cfg = self.config
+        pos = np.asarray(pos_enu_m, float).reshape(3)
+        vel = np.asarray(vel_enu_mps, float).reshape(3)
+        goal = np.asarray(goal_enu_m, float).reshape(3)
+        x_pos, x_vel, source = pos, vel, "measured"
+        track_err = 0.0
+        if self.plan is not None:
+            p_ref, v_ref = self.plan.sample(t_s)
+            track_err = float(np.linalg.norm(pos - p_ref))
+            if track_err <= cfg.replan_reset_m and float(np.linalg.norm(vel - v_ref)) <= cfg.replan_reset_mps:
+                x_pos, x_vel, source = p_ref, v_ref, "plan"
+            else:
+                self.resets += 1
+        step = self.planner.step(t_s, x_pos, x_vel, goal, [v.pred for v in neighbours])
+        plan = Plan.from_step(step, x_pos, x_vel)
+        self.plan = plan
+        self.steps += 1
+        dist = float(np.linalg.norm(pos - goal))
+        speed = float(np.linalg.norm(vel))
+        return TickOutput(
+            vehicle_id=self.vehicle_id,
+            t_s=float(t_s),
+            h_s=step.h_s,
+            step=step,
+            plan=plan,
+            published_pos_enu_m=np.vstack([pos, plan.knots_pos_enu_m[1:]]),
+            published_vel_enu_mps=np.vstack([vel, plan.knots_vel_enu_mps[1:]]),
+            x0_source=source,
+            tracking_error_m=track_err,
+            goal_dist_m=dist,
+            speed_mps=speed,
+            arrived=bool(dist <= cfg.arrival.tol_m and speed <= cfg.arrival.speed_mps),
+            resets=self.resets,
+            neighbours=len(neighbours),
+            stale_neighbours=tuple(v.vehicle_id for v in neighbours if v.stale),
+        )

@@ -25,13 +25,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Mapping, Sequence
 
+from core.config import PORTS
 from core.errors import ConfigError, SitlError
 
-#: SERIAL0 TCP port of instance 0; each instance adds PORT_STRIDE.
-BASE_PORT = 5760
+#: SERIAL0 TCP port of instance 0; each instance adds PORT_STRIDE (core.config.PORTS).
+BASE_PORT = PORTS.mavlink_base
 #: RC-input UDP port of instance 0.
 RC_IN_PORT = 5501
-PORT_STRIDE = 10
+PORT_STRIDE = PORTS.instance_stride
 MAX_PORT = 65535
 #: MAVSDK identifies itself as system 245 (compid 190): no vehicle may use it.
 MAVSDK_SYSID = 245
@@ -61,7 +62,7 @@ def serial0_port(instance: int) -> int:
     """MAVLink TCP port (SERIAL0) of SITL instance ``instance``: 5760 + 10·instance."""
     if instance < 0:
         raise ConfigError(f"instance must be >= 0, got {instance}")
-    return BASE_PORT + PORT_STRIDE * instance
+    return PORTS.serial0(instance)
 
 
 def instance_ports(instance: int) -> InstancePorts:

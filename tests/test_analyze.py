@@ -115,7 +115,7 @@ def test_a_lost_vehicle_is_named_and_left_out_of_the_fleet_figures(tmp_path):
 
 
 def test_assignment_compared_with_recomputed_baselines(tmp_path):
-    pytest.importorskip("core.assign")
+    import core.assign  # noqa: F401  (the recomputed baselines need it)
     k = logfactory.arrival_and_solver(tmp_path / "arrive.mcap")
     asg = analyze_file(k.path).summary["assignment"]
     assert asg["logged"]["assignment"] == [1, 0]
@@ -237,11 +237,10 @@ def test_bench_analyze_runs_small(tmp_path):
 
 def test_offline_plan_log_agrees_with_the_planners_own_summary(tmp_path):
     """End to end with the real writer user: `gcs plan -s swap4 --log` then `gcs analyze`."""
-    pytest.importorskip("gcs.plan.run")
+    import gcs.plan.run  # noqa: F401
     log = tmp_path / "swap4.mcap"
     res = runner.invoke(app, ["plan", "-s", "swap4", "--log", str(log), "--json"])
-    if res.exit_code != 0:
-        pytest.skip(f"gcs plan failed here (not this module's code): {res.output[-300:]}")
+    assert res.exit_code == 0, f"gcs plan failed: {res.output[-2000:]}"
     plan = json.loads(res.stdout)
     s = analyze_file(log, AnalysisConfig(baselines=False)).summary
     assert s["log"]["n_vehicles"] == 4

@@ -33,6 +33,7 @@ from core.assign_ga import (
     swap_descent,
     two_cuts,
 )
+from core.config import LIMITS, SAFETY
 from core.errors import ConfigError, InputError
 
 
@@ -265,7 +266,9 @@ def test_ga_config_rejects_bad_values(kwargs):
 
 def test_ga_config_defaults_and_elites():
     cfg = GaConfig()
-    assert (cfg.eps_m, cfg.speed_mps, cfg.a1, cfg.a2, cfg.a3, cfg.elite_fraction) == (1.5, 5.0, 1, 1, 1, 0.05)
+    # eps and speed come from core.config (the DMPC safety radius and the horizontal speed limit).
+    assert (cfg.eps_m, cfg.speed_mps) == (SAFETY.r_min_m, LIMITS.vel_max_xy_mps)
+    assert (cfg.a1, cfg.a2, cfg.a3, cfg.elite_fraction) == (1, 1, 1, 0.05)
     assert GaConfig(population=60).n_elite == 3 and GaConfig(population=10).n_elite == 1
     with pytest.raises(dataclasses.FrozenInstanceError):
         cfg.population = 5  # type: ignore[misc]
@@ -354,12 +357,15 @@ def test_paper_only_ga_reaches_optimum_at_n5():
         start, goal = _instance(5, 900 + inst, planar=True)
         _, best = brute_force_optimum(start, goal)
         assert assign(start, goal, "improved-ga", cfg, seed=inst).cost == pytest.approx(best, abs=1e-9)
+        assert assign(start, goal, "paper-ga", seed=inst).cost == pytest.approx(best, abs=1e-9)
 
 
 def test_improved_ga_never_worse_than_any_baseline():
+    # Against hungarian/capt/bottleneck this holds by construction (they seed the population);
+    # this pins the mechanism. Against the ordinary GA it is only what these instances give.
     for n, inst in ((13, 0), (20, 1), (30, 2)):
         start, goal = _instance(n, inst, planar=inst != 1)
-        costs = {m: assign(start, goal, m, seed=inst).cost for m in METHODS}
+        costs = {m: assign(start, goal, m, seed=inst).cost for m in METHODS if m != "paper-ga"}
         assert costs["improved-ga"] <= min(costs.values()) + 1e-12, costs
 
 

@@ -306,8 +306,11 @@ def _free(port: int) -> bool:
 def simulator(instance: int, *extra: str, speedup: float = 10.0):
     """Run ``python -m sitl.builtin`` and wait for its READY line; yields (proc, port)."""
     port = serial0_port(instance)
-    if not _free(port):
-        pytest.skip(f"port {port} busy")
+    deadline = time.monotonic() + 30.0  # another run of these tests may still hold it briefly
+    while not _free(port) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    if not _free(port):  # a simulator left running (by us, or another run) is a failure, not a skip
+        pytest.fail(f"TCP port {port} (instance {instance}) still in use after 30 s")
     proc = subprocess.Popen(
         [sys.executable, "-m", "sitl.builtin", "--instance", str(instance),
          "--home", "47.397742,8.545594,488,0", "--speedup", str(speedup), *extra],
@@ -614,7 +617,7 @@ def test_simulator_exits_when_its_parent_dies() -> None:
 
 # ============================================================== MAVSDK (mavsdk.asyncio)
 def test_mavsdk_connect_health_arm_takeoff_offboard_land() -> None:
-    mavsdk_asyncio = pytest.importorskip("mavsdk.asyncio")
+    import mavsdk.asyncio as mavsdk_asyncio
     from mavsdk.asyncio.plugins.action import ActionAsync
     from mavsdk.asyncio.plugins.offboard import OffboardAsync, PositionNedYaw, VelocityNedYaw
     from mavsdk.asyncio.plugins.param import ParamAsync
@@ -688,7 +691,7 @@ def test_probe_figures_match_real_ardupilot_sitl(tmp_path: Path) -> None:
     if not binary:
         pytest.skip("ARDUPILOT_SITL is not set: no real ArduPilot binary to compare with")
     if not os.access(binary, os.X_OK):
-        pytest.skip(f"ARDUPILOT_SITL={binary} is not an executable file")
+        pytest.fail(f"ARDUPILOT_SITL={binary} is set but is not an executable file")
     if shutil.which("unshare") is None or os.geteuid() != 0:
         pytest.skip("needs root and unshare to run SITL in a loopback-only network namespace")
     tree_parm = Path(binary).resolve().parents[3] / "Tools/autotest/default_params/copter.parm"

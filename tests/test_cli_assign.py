@@ -10,12 +10,13 @@ import pytest
 from typer.testing import CliRunner
 
 from core.assign import assign
-from core.formation import resolve_formation
+from gcs.catalog import resolve_formation
 from gcs.cli.main import app
 
 runner = CliRunner()
 
-JSON_KEYS = {"method", "assignment", "d_sum_m", "t_max_s", "crossings", "cost", "min_sync_sep_m", "weights", "solve_ms"}
+JSON_KEYS = {"method", "assignment", "d_sum_m", "t_max_s", "crossings", "cost", "min_sync_sep_m", "weights",
+             "solve_ms", "startup_ms"}
 
 
 def _one_line_error(result) -> str:
@@ -27,7 +28,7 @@ def _one_line_error(result) -> str:
     return lines[0]
 
 
-@pytest.mark.parametrize("method", ["improved-ga", "ga", "hungarian", "capt", "bottleneck"])
+@pytest.mark.parametrize("method", ["improved-ga", "paper-ga", "ga", "hungarian", "capt", "bottleneck"])
 def test_assign_json_m_to_a(method):
     result = runner.invoke(app, ["assign", "--from", "M", "--to", "A", "--method", method, "--seed", "3", "--json"])
     assert result.exit_code == 0, result.stderr
@@ -113,9 +114,25 @@ def test_bench_assign_small_run_writes_outputs(tmp_path):
         rows = list(csv.DictReader(f))
     # 2 sizes x (2 letter + 1 random) instances x (3 exact + 3 GA methods x 1 seed)
     assert len(rows) == 2 * 3 * 6
-    assert {r["method"] for r in rows} >= {"improved-ga", "ga", "hungarian", "capt", "bottleneck"}
-    assert "improved-GA cost <= every baseline" in r.stdout
-    assert "PASS" in r.stdout or "FAIL" in r.stdout
+    assert {r["method"] for r in rows} == {"improved-ga", "paper-ga", "ga", "hungarian", "capt", "bottleneck"}
+    # Both variants in the optimality check, on the same instance and seeds.
+    with (out / "optimality.csv").open() as f:
+        opt = list(csv.DictReader(f))
+    assert sorted((o["method"], o["seed"]) for o in opt) == [
+        ("improved-ga", "0"), ("improved-ga", "1"), ("paper-ga", "0"), ("paper-ga", "1")]
+    # Paired comparison of each variant with each baseline: wins + ties + losses = runs.
+    with (out / "compare.csv").open() as f:
+        comp = list(csv.DictReader(f))
+    assert {(c["method"], c["baseline"]) for c in comp} == {
+        (v, b) for v in ("paper-ga", "improved-ga") for b in ("hungarian", "capt", "bottleneck", "ga")}
+    for c in comp:
+        assert int(c["wins"]) + int(c["ties"]) + int(c["losses"]) == int(c["runs"]) > 0
+    # The seeded <= baseline property is labelled as holding by construction, never as a PASS.
+    line = next(ln for ln in r.stdout.splitlines() if "seeded with their answers" in ln)
+    assert "BY CONSTRUCTION" in line or "FAIL" in line
+    assert "PASS" not in line
+    assert "paper-ga reaches the brute-force optimum" in r.stdout
+    assert "paper-ga composite cost vs the ordinary GA" in r.stdout
     assert "23 %" in r.stdout
 
 

@@ -24,6 +24,7 @@ from core.dmpc_model import build_prediction, rollout
 from core.errors import ConfigError
 from core.offline import OfflineConfig, simulate
 from core.scenarios import Scenario, get_scenario, random_transition, swap4
+from gcs.catalog import library
 
 RNG = np.random.default_rng(1234)
 
@@ -312,13 +313,13 @@ def test_swap4_paper_4_2() -> None:
 
 
 def test_m_to_a_paper_4_4() -> None:
-    _assert_target(simulate(get_scenario("m-to-a")))
+    _assert_target(simulate(get_scenario("m-to-a", library=library())))
 
 
 def test_n_to_a_compact_k_tight_2() -> None:
     # k_tight 2 is the paper's compact case (and the short one: ~40 s flown, ~2 s computed);
     # k_tight 10 (~190 s flown) is run by `gcs plan --scenario n-to-a` and the bench.
-    _assert_target(simulate(get_scenario("n-to-a", k_tight=2.0)))
+    _assert_target(simulate(get_scenario("n-to-a", library=library(), k_tight=2.0)))
 
 
 def test_random_transition_13_vehicles() -> None:

@@ -134,7 +134,7 @@ def test_link_config_validated():
 # ---------------------------------------------------------------------------------------------
 @pytest.mark.timeout(150)
 def test_mavsdk_link_against_embedded_simulator(tmp_path):
-    pytest.importorskip("sitl.builtin.__main__")
+    import sitl.builtin.__main__  # noqa: F401  (the simulator the test runs)
     from sitl_instances import lease
 
     with lease(2) as first:

@@ -9,7 +9,9 @@ import pytest
 from typer.testing import CliRunner
 
 from core.errors import FormationError
-from core.formation import glyph_points, resolve_formation
+from core.formation import FormationLibrary, glyph_points
+from core.formation import resolve_formation as core_resolve
+from gcs.catalog import library, resolve_formation
 from gcs.cli.main import app
 
 runner = CliRunner()
@@ -50,7 +52,7 @@ def test_generated_glyphs_have_n_distinct_well_spaced_points(glyph, n):
 
 
 def test_points_are_evenly_spaced_along_a_single_stroke():
-    p = glyph_points("L", 9)  # (0,6)->(0,0)->(4,0): length 10, corner carries a point
+    p = glyph_points(library().glyphs["L"], 9)  # (0,6)->(0,0)->(4,0): length 10, corner carries a point
     steps = np.linalg.norm(np.diff(p, axis=0), axis=1)
     assert p[0].tolist() == [0, 6] and p[-1].tolist() == [4, 0]
     assert [0.0, 0.0] in p.tolist()
@@ -144,3 +146,49 @@ def test_cli_unknown_name_lists_known_ones_exit_2():
     assert r.exit_code == 2
     assert "unknown formation 'nonsense'" in r.output and "paper-N" in r.output
     assert "Traceback" not in r.output
+
+
+def test_known_name_wins_over_a_file_of_that_name_in_cwd(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "M").write_text('{"points_enu_m": [[0, 0, 5], [4, 0, 5]]}')
+    paper_m = resolve_formation("M")
+    assert paper_m.n == 13 and paper_m.points_enu_m[11].tolist() == [6, 8, 10]
+    r = runner.invoke(app, ["formations", "show", "M", "--json"])
+    assert r.exit_code == 0 and json.loads(r.output)["points_enu_m"] == paper_m.points_enu_m.tolist()
+    assert resolve_formation("./M").points_enu_m.tolist() == [[0, 0, 5], [4, 0, 5]]
+    r = runner.invoke(app, ["formations", "show", "./M", "--json"])
+    assert r.exit_code == 0 and len(json.loads(r.output)["points_enu_m"]) == 2
+
+
+def test_bare_unknown_name_that_is_a_file_is_read(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "myset").write_text('{"points_enu_m": [[0, 0, 5], [4, 0, 5]]}')
+    assert resolve_formation("myset").n == 2
+
+
+def test_core_resolution_takes_its_data_as_arguments():
+    lib = FormationLibrary(
+        paper_sets={"two": {"points_enu_m": [[0, 0, 1], [3, 0, 1]]}},
+        glyphs={"I": [{"v": [[0, 0], [0, 6]]}]},
+    )
+    assert core_resolve("two", library=lib).n == 2
+    assert core_resolve("I", 4, library=lib).n == 4
+    f = core_resolve("x.json", library=lib, file_data={"points_enu_m": [[0, 0, 1], [5, 0, 1]]})
+    assert f.name == "x.json" and f.n == 2
+    with pytest.raises(FormationError, match="unknown formation 'M'"):
+        core_resolve("M", library=lib)
+
+
+def test_missing_shipped_data_file_is_one_line_error(tmp_path, monkeypatch):
+    from gcs import catalog
+
+    monkeypatch.setattr(catalog, "missions_dir", lambda: tmp_path)
+    catalog.library.cache_clear()
+    try:
+        r = runner.invoke(app, ["formations", "show", "M"])
+        assert r.exit_code == 2 and "Traceback" not in r.output
+        assert str(tmp_path / "formations" / "paper.toml") in r.output
+        r = runner.invoke(app, ["formations"])
+        assert r.exit_code == 2 and "paper.toml" in r.output
+    finally:
+        catalog.library.cache_clear()

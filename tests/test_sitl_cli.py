@@ -17,12 +17,12 @@ import pytest
 from typer.testing import CliRunner
 
 from gcs.cli.main import app
+import sitl.builtin.__main__  # noqa: F401  (the simulator these tests run)
 from sitl.backend import BuiltinBackend, listening_tcp_ports, make_specs
 from core.frames import FleetFrame, GeoPoint, homes_for_formation
 from sitl.ardupilot import serial0_port
 from sitl_instances import lease
 
-pytest.importorskip("sitl.builtin.__main__")
 runner = CliRunner()
 ROOT = Path(__file__).resolve().parent.parent
 GCS = [sys.executable, "-m", "gcs"]
@@ -333,3 +333,96 @@ def test_vehicle_killed_during_smoke_is_named_and_the_rest_stopped(state_dir):
         assert not v0["passed"] and "aborted" in v0["reason"]
         assert b"killed by SIGKILL" in err and b"smoke failed on 2 of 2 vehicles" in err
         assert not sim_pids(first, first + 1)
+
+
+# ---------------------------------------------------------------------------------------------
+# gcs bench sitl: a vehicle that dies during the CPU window
+# ---------------------------------------------------------------------------------------------
+def test_cpu_window_counts_a_dead_vehicle_up_to_its_death_and_leaves_it_out_of_the_averages():
+    """Fake process table: vehicle 1 burns 40 % for 2 s, dies (exit -9) and is reaped."""
+    from gcs.bench.sitl import BenchResult, CpuWindow
+
+    now = [100.0]
+    cpu = {11: 5.0, 12: 7.0}  # pid -> utime + stime [s]; a reaped process is absent
+    rc = {0: None, 1: None}
+    w = CpuWindow([("vehicle 0", 11), ("vehicle 1", 12)], rc.get,
+                  read_cpu_s=cpu.get, clock_s=lambda: now[0])
+    for _ in range(10):  # 2 s at 0.2 s: both at 40 %
+        now[0] += 0.2
+        cpu[11] += 0.08
+        cpu[12] += 0.08
+        assert w.sample() == []
+    rc[1] = -signal.SIGKILL  # died right after that reading
+    del cpu[12]  # reaped: /proc/<pid> gone
+    now[0] += 0.2
+    cpu[11] += 0.08
+    assert w.sample() == [1]
+    for _ in range(39):  # vehicle 0 runs on to 10 s
+        now[0] += 0.2
+        cpu[11] += 0.08
+        w.sample()
+    vs = w.finish()
+    assert not vs[0].died and vs[0].measured_s == pytest.approx(10.0) and vs[0].cpu_pct == pytest.approx(40.0)
+    v1 = vs[1]
+    assert v1.died and v1.exit_code == -9 and v1.died_after_s == pytest.approx(2.2)
+    assert v1.cpu_s == pytest.approx(0.8) and v1.cpu_pct == pytest.approx(40.0)  # not 0 %
+    assert "vehicle 1 (pid 12) killed by SIGKILL 2.2 s into the window" in v1.describe_exit()
+    res = BenchResult("builtin", 2, 1.0, window_s=10.0, vehicles_cpu=vs)
+    assert not res.passed and [v.index for v in res.dead] == [1]
+    assert res.cpu_mean_pct == pytest.approx(40.0)  # survivors only: not (40 + 0) / 2
+    assert res.cpu_total_pct == pytest.approx(100.0 * (4.0 + 0.8) / 10.0)
+    d = res.to_dict()
+    assert d["passed"] is False and d["vehicles_died"] == 1 and d["cpu_pct_per_vehicle"] == [40.0, None]
+    assert d["dead_vehicles"][0]["exit_code"] == -9
+
+
+@pytest.mark.timeout(120)
+def test_bench_sitl_vehicle_killed_mid_window_fails_and_is_named(monkeypatch):
+    import threading
+
+    import gcs.bench.sitl as bench
+
+    killed: list[int] = []
+
+    def kill_vehicle_1_after_1_s(procs):
+        def kill():
+            killed.append(procs[1].pid)
+            os.kill(procs[1].pid, signal.SIGKILL)
+        threading.Timer(1.0, kill).start()
+
+    real = bench.run_bench
+    results = []
+
+    def run_bench(*a, **kw):
+        results.append(real(*a, on_window_start=kill_vehicle_1_after_1_s, **kw))
+        return results[-1]
+
+    monkeypatch.setattr(bench, "run_bench", run_bench)
+    with lease(2) as first:
+        t0 = time.monotonic()
+        r = runner.invoke(app, ["bench", "sitl", "-n", "2", "--backend", "builtin", "--speedup", "5",
+                                "--window", "3", "--first-instance", str(first)], env={"COLUMNS": "200"})
+        assert not sim_pids(first, first + 1)
+    assert r.exit_code == 1, r.output
+    assert "bench FAILED: 1 of 2 vehicles died during the CPU window" in r.output
+    assert f"vehicle 1 (sysid 2, port {serial0_port(first + 1)}) (pid {killed[0]}) killed by SIGKILL" in r.output
+    assert "FAIL: 1 of 2 died" in r.stdout and "mean of 1 alive" in r.stdout
+    res = results[0]
+    assert not res.passed and [(v.index, v.exit_code) for v in res.dead] == [(1, -9)]
+    dead, alive = res.vehicles_cpu[1], res.vehicles_cpu[0]
+    assert 0.7 < dead.died_after_s < 1.6 and dead.cpu_s > 0.0  # its own accounting up to its death
+    assert res.cpu_mean_pct == pytest.approx(alive.cpu_pct)
+    # ready is from each vehicle's launch: boot (5 simulated s = 1 s wall at speedup 5) included
+    assert all(t >= 1.0 for t in res.ready_to_arm_s)
+    assert time.monotonic() - t0 < 60.0
+
+
+@pytest.mark.timeout(120)
+def test_bench_sitl_two_vehicles_pass_json():
+    with lease(2) as first:
+        r = runner.invoke(app, ["bench", "sitl", "-n", "2", "--backend", "builtin", "--speedup", "5",
+                                "--window", "2", "--first-instance", str(first), "--json"])
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.stdout[r.stdout.index("{"):])
+    assert d["passed"] and d["vehicles_died"] == 0 and len(d["cpu_pct_per_vehicle"]) == 2
+    assert all(x > 0 for x in d["cpu_pct_per_vehicle"]) and d["ready_to_arm_max_s"] >= 1.0

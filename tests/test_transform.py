@@ -7,6 +7,8 @@ simulator + one agent per vehicle) at speedup. Their SITL instances start at
 
 from __future__ import annotations
 
+import dataclasses
+
 import asyncio
 import json
 import os
@@ -29,7 +31,8 @@ from gcs.live.agent_config import AgentConfig
 from gcs.live.clock import MissionClock
 from gcs.live.vehicle_link import FakeAgentLink
 from gcs.cli.main import app
-from gcs.live.orchestrator import min_separation
+from core.config import SAFETY
+from core.separation import verdict_from_tracks
 from gcs.live.exchange import LossConfig, LossyTransport, MemoryNetwork, PredictionExchange
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -65,16 +68,33 @@ def test_plan_sample_is_exact_double_integrator_between_knots():
     np.testing.assert_allclose(plan.sample(0.0)[0], p0)
 
 
-def test_min_separation_interpolates_the_other_track():
+def test_track_separation_interpolates_the_other_track():
     t = np.array([0.0, 1.0, 2.0])
     a = np.array([[0.0, 0, 10], [1.0, 0, 10], [2.0, 0, 10]])
     b = np.array([[4.0, 0, 10], [2.0, 0, 10], [0.0, 0, 10]])  # passes a between samples
     c_t = np.array([0.5, 1.5])
     c = np.array([[100.0, 0, 0], [100.0, 0, 0]])
-    d, pair = min_separation([t, t, c_t], [a, b, c])
-    assert d == pytest.approx(1.0) and pair == [0, 1]
-    d, pair = min_separation([t, c_t], [a, c])  # c sampled inside a's span only
-    assert d == pytest.approx(np.hypot(98.5, 10.0))  # c at t=1.5 against a interpolated there
+    v = verdict_from_tracks(SAFETY, [t, t, c_t], [a, b, c])
+    assert v.min_euclidean_m == pytest.approx(1.0) and v.pair_euclidean == (0, 1)
+    v = verdict_from_tracks(SAFETY, [t, c_t], [a, c])  # c sampled inside a's span only
+    assert v.min_euclidean_m == pytest.approx(np.hypot(98.5, 10.0))  # c at t=1.5 against a there
+    assert v.min_scaled_m == pytest.approx(np.hypot(98.5, 10.0 / SAFETY.scale_z_c))
+
+
+def test_a_vertical_stack_fails_the_ellipsoid_metric_though_euclidean_passes():
+    """2.5 m straight above each other: Euclidean 2.5 ≥ 1.5, ellipsoid 2.5 / c = 1.25 < 1.5."""
+    t = np.array([0.0, 1.0])
+    low = np.array([[0.0, 0, 10], [0.0, 0, 10]])
+    high = np.array([[0.0, 0, 12.5], [0.0, 0, 12.5]])
+    v = verdict_from_tracks(SAFETY, [t, t], [low, high])
+    assert v.euclidean_ok and not v.scaled_ok and not v.collision_free
+    assert v.failed_metrics() == ["ellipsoid"]
+
+
+def test_no_overlapping_poses_is_no_verdict():
+    v = verdict_from_tracks(SAFETY, [np.array([0.0, 1.0]), np.array([5.0, 6.0])],
+                            [np.zeros((2, 3)), np.ones((2, 3))])
+    assert not v.judged and not v.collision_free and v.failed_metrics() == ["no data"]
 
 
 def _fleet(n_start, n_goal, speedup, loss=None, seed=0):
@@ -146,8 +166,7 @@ def test_silent_neighbour_goes_stale_and_is_avoided_at_its_last_position():
     starts = [(0, 0, 10), (20, 0, 10)]  # far enough to see it go stale (~1.5 s) and go around
     goals = [(40, 0, 10), (20, 8, 10)]
     clock, agents, queues, msgs = _fleet(starts, goals, speedup=6.0)
-    agents[1].cfg = AgentConfig(**{**agents[1].cfg.to_dict(), "vehicle_ids": (0, 1), "origin": (0.0, 0.0, 0.0),
-                                   "link_lost_wall_s": 0.3})
+    agents[1].cfg = dataclasses.replace(agents[1].cfg, link_lost_wall_s=0.3)
     state = {}
 
     def on_tick(t, agents, queues):
@@ -214,7 +233,9 @@ def test_second_run_on_the_same_ports_is_refused(tmp_path):
         r = runner.invoke(app, base)
     assert r.exit_code != 0
     _one_line_error(r, str(5760 + 10 * (inst + 2)), "in use")
-    from gcs.live.orchestrator import UDP_PORT_BASE
+    from core.config import PORTS
+
+    UDP_PORT_BASE = PORTS.exchange_udp_base
 
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", UDP_PORT_BASE + inst + 5))
@@ -317,8 +338,8 @@ def test_swap4_style_exchange_on_embedded_simulator(tmp_path):
     log, decode = _read(log_path)
     assert log.complete
     tt, pp = _poses(decode, 4)
-    d, _ = min_separation(tt, pp)
-    assert d >= s["r_min_m"]  # recomputed from the log itself
+    v = verdict_from_tracks(SAFETY, tt, pp)
+    assert v.collision_free and v.min_euclidean_m >= s["r_min_m"]  # recomputed from the log itself
     for i in range(4):
         assert np.linalg.norm(pp[i][-1] - np.array(goal[i])) < 0.6
         assert decode(f"/vehicle/{i}/dmpc") and decode(f"/vehicle/{i}/udp")
@@ -339,7 +360,7 @@ def test_letter_transform_with_20pct_loss_lands(tmp_path):
     log, decode = _read(log_path)
     assert log.complete
     tt, pp = _poses(decode, 6)
-    assert min_separation(tt, pp)[0] >= s["r_min_m"]
+    assert verdict_from_tracks(SAFETY, tt, pp).collision_free
     inj = [m.get("injected") for i in range(6) for _, m in decode(f"/vehicle/{i}/udp")[-1:]]
     assert all(x and x["lost"] > 0 for x in inj), inj
     lost = sum(x["lost"] for x in inj)
@@ -489,11 +510,12 @@ def test_kill9_of_gcs_leaves_readable_log_and_no_orphans(tmp_path):
 
 def test_live_margin_never_puts_two_goal_slots_inside_each_others_planning_radius():
     from core.dmpc import DmpcConfig
-    from gcs.live.orchestrator import LIVE_DMPC_DEFAULTS, live_collision_margin_m
+    from core.config import LIVE
+    from gcs.live.orchestrator import live_collision_margin_m
 
     base = DmpcConfig()
     wide = np.array([[0, 0, 10], [10, 0, 10], [0, 10, 10]], dtype=float)
-    assert live_collision_margin_m(wide, base) == LIVE_DMPC_DEFAULTS["collision_margin_m"]
+    assert live_collision_margin_m(wide, base) == LIVE.collision_margin_m
     tight = np.array([[0, 0, 10], [2.0, 0, 10], [0, 10, 10]], dtype=float)  # the M formation's 2 m pair
     m = live_collision_margin_m(tight, base)
     assert base.r_min_m + m == pytest.approx(1.9) and m >= base.collision_margin_m

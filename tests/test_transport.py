@@ -10,8 +10,8 @@ import pytest
 
 from core.errors import ConfigError, TransportError
 from gcs.live import wire
+from core.tick import STATIC_ID_BASE
 from gcs.live.exchange import (
-    STATIC_ID_BASE,
     LossConfig,
     LossyTransport,
     MemoryNetwork,

@@ -39,6 +39,7 @@ from typing import Any
 
 import numpy as np
 
+from core.config import ARRIVAL, SAFETY, TIMING, RunConfig
 from core.errors import InputError
 from gcs.runlog import writer
 from gcs.runlog.reader import LogContents, check_ours, decode, read_log
@@ -47,11 +48,13 @@ from gcs.runlog.reader import LogContents, check_ours, decode, read_log
 _NEEDED = ("pose", "state", "setpoint", "dmpc", "udp")
 _FLEET_NEEDED = (writer.TOPIC_ASSIGNMENT, writer.TOPIC_GOALS, writer.TOPIC_EVENTS)
 
-DEFAULT_R_MIN_M = 1.5
-DEFAULT_SCALE_Z_C = 2.0
-DEFAULT_NORM_N = 2
-DEFAULT_H_S = 0.2
-DEFAULT_ARRIVE_TOL_M = 0.5
+#: Logs without a logged configuration are read with the tool's defaults (core.config).
+DEFAULT_R_MIN_M = SAFETY.r_min_m
+DEFAULT_SCALE_Z_C = SAFETY.scale_z_c
+DEFAULT_NORM_N = SAFETY.norm_n
+DEFAULT_H_S = TIMING.h_s
+#: arrival tolerance for logs that do not say theirs: the final-error target
+DEFAULT_ARRIVE_TOL_M = ARRIVAL.final_tol_m
 #: at most this many samples on the common grid (0.05 s covers 83 min; longer → coarser)
 MAX_GRID_STEPS = 100_000
 #: ``summary["format"]``: bumped when a key changes meaning or disappears
@@ -267,11 +270,22 @@ def load_run(path: str | Path) -> RunData:
         path=log.path, log=log, t0_ns=t0, vehicle_ids=ids, pose=pose, vel=vel, setpoint=sp,
         dmpc=dmpc, udp=udp, assignment=assignment, assignment_t_s=a_t, goals_enu_m=goals,
         events=events, metadata=meta,
-        r_min_m=float(_config_value(meta, "r_min_m", DEFAULT_R_MIN_M)),
-        scale_z_c=float(_config_value(meta, "scale_z_c", DEFAULT_SCALE_Z_C)),
-        norm_n=int(_config_value(meta, "norm_n", DEFAULT_NORM_N)),
-        h_s=float(_config_value(meta, "h_s", DEFAULT_H_S)),
-        arrive_tol_m=_opt_float(_config_value(meta, "arrive_tol_m", None)))
+        **_logged_config(meta))
+
+
+def _logged_config(meta: dict[str, Any]) -> dict[str, Any]:
+    """r_min, c, n, h and the arrival tolerance of the run: from its logged ``RunConfig``
+    (``config.run``, core.config) when present, else searched in older logs' metadata."""
+    run_d = (meta.get("config") or {}).get("run") if isinstance(meta.get("config"), dict) else None
+    if isinstance(run_d, dict):
+        rc = RunConfig.from_dict(run_d)
+        return {"r_min_m": rc.safety.r_min_m, "scale_z_c": rc.safety.scale_z_c, "norm_n": rc.safety.norm_n,
+                "h_s": rc.timing.h_s, "arrive_tol_m": rc.arrival.tol_m}
+    return {"r_min_m": float(_config_value(meta, "r_min_m", DEFAULT_R_MIN_M)),
+            "scale_z_c": float(_config_value(meta, "scale_z_c", DEFAULT_SCALE_Z_C)),
+            "norm_n": int(_config_value(meta, "norm_n", DEFAULT_NORM_N)),
+            "h_s": float(_config_value(meta, "h_s", DEFAULT_H_S)),
+            "arrive_tol_m": _opt_float(_config_value(meta, "arrive_tol_m", None))}
 
 
 def _opt_float(v: Any) -> float | None:
@@ -868,7 +882,7 @@ def analyze(run: RunData, cfg: AnalysisConfig | None = None) -> Analysis:
 
 def checks(summary: dict[str, Any], cfg: AnalysisConfig) -> dict[str, dict[str, Any]]:
     """The run's targets (issue 5) as ``{name: {"ok", "value", "limit"}}``: no pair closer than
-    r_min (Euclidean), every vehicle within ``max_final_error_m`` of its slot, all arrived,
+    r_min in either metric (Euclidean and the planner's ellipsoid), every vehicle within ``max_final_error_m`` of its slot, all arrived,
     none lost, at most ``max_late_fraction`` of DMPC steps late. A check without data is
     ``ok: None`` (not failed)."""
     r_min = summary["config"]["r_min_m"]
@@ -877,13 +891,17 @@ def checks(summary: dict[str, Any], cfg: AnalysisConfig) -> dict[str, dict[str, 
         return {"ok": ok, "value": value, "limit": limit}
 
     sep = summary["min_separation_m"]
+    sep_e = summary["min_separation_ellipsoid_m"]
     fe = summary["max_final_error_m"]
     late = summary["late_fraction"]
     n = summary["log"]["n_vehicles"]
     lost = summary["lost_vehicles"]
     have_goals = summary["formation"].get("available", False)
     return {
-        "separation": chk(sep, None if sep is None else sep >= r_min, f">= {r_min:g} m"),
+        # both metrics (core.separation); with two or more vehicles, no data is no pass
+        "separation": chk({"euclidean_m": sep, "ellipsoid_m": sep_e},
+                          (n < 2) if sep is None or sep_e is None else bool(sep >= r_min and sep_e >= r_min),
+                          f">= {r_min:g} m in both metrics"),
         "final_error": chk(fe, None if fe is None else fe <= cfg.max_final_error_m,
                            f"<= {cfg.max_final_error_m:g} m"),
         "arrived": chk(f"{summary['arrived']}/{n - len(lost)}",

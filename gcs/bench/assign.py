@@ -12,6 +12,13 @@ Instances (all positions ENU metres):
 
 Exact methods run once per instance; GA methods once per seed. The optimality check solves
 small random instances by brute force over all n! assignments.
+
+Two variants of the improved GA are reported side by side on the same instances and seeds:
+``paper-ga`` (§2 exactly as published: random initial population, no local search) and
+``improved-ga`` (ours: seeded with the Hungarian, CAPT and bottleneck answers and polished by
+swap descent). Ours is never costlier than those three baselines *by construction*; that line is
+labelled so and is not a result. What is measured: brute-force optimality, paired cost against
+every baseline (median %, wins/ties/losses) and solve time, for each variant.
 """
 
 from __future__ import annotations
@@ -20,19 +27,35 @@ import csv
 import math
 import statistics
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
-from core.assign import METHODS, AssignmentResult, GaConfig, assign, brute_force_optimum
+from core.assign import (
+    EXACT_METHODS,
+    GA_METHODS,
+    METHODS,
+    AssignmentResult,
+    GaConfig,
+    assign,
+    brute_force_optimum,
+)
 from core.errors import ConfigError, LogError
-from core.formation import resolve_formation
+from gcs.catalog import resolve_formation
 
-#: Label of the paper-only variant of the improved GA (no baseline seeding, no local search).
-PAPER_VARIANT = "improved-ga-paper"
-GA_METHODS = ("improved-ga", "ga", PAPER_VARIANT)
+#: The two improved-GA variants compared, with their labels: as published, and with our additions.
+VARIANTS = {
+    "paper-ga": "paper GA (as published)",
+    "improved-ga": "ours (+ baseline seeds, + swap descent)",
+}
+#: What each variant is compared with, paired by instance (and by seed for the ordinary GA).
+BASELINES = (*EXACT_METHODS, "ga")
+#: Two costs closer than this are a tie.
+TIE_TOL = 1e-9
+#: The paper's claim (abstract): the improved GA's cost is 23 % below the other algorithms'.
+PAPER_CLAIM_PCT = 23.0
 
 #: Targets of issue 2.
 MEDIAN_MS_TARGETS = {13: 50.0, 100: 2000.0}
@@ -49,8 +72,8 @@ class BenchSettings:
     optimality_sizes: tuple[int, ...] = (5, 6, 7, 8, 9)
     optimality_instances: int = 4
     optimality_seeds: int = 5
-    paper_variant: bool = True
-    #: The paper-only GA is run up to this n (it is slow and far off at n = 100).
+    paper_variant: bool = True  #: also run ``paper-ga`` (the GA as published)
+    #: ``paper-ga`` is run up to this n (at n = 100 it takes seconds per run).
     paper_variant_max_n: int = 50
     config: GaConfig = field(default_factory=GaConfig)
 
@@ -95,6 +118,7 @@ class Row:
 
 @dataclass(frozen=True)
 class OptimalityRow:
+    method: str  #: "paper-ga" or "improved-ga"
     n: int
     instance: int
     seed: int
@@ -116,7 +140,12 @@ class BenchReport:
 
     def methods(self) -> list[str]:
         present = {r.method for r in self.rows}
-        return [m for m in (*METHODS, PAPER_VARIANT) if m in present]
+        return [m for m in METHODS if m in present]
+
+    def variants(self) -> list[str]:
+        """The improved-GA variants present (in rows or in the optimality check)."""
+        present = {r.method for r in self.rows} | {o.method for o in self.optimality}
+        return [v for v in VARIANTS if v in present]
 
 
 # --------------------------------------------------------------------------------------------
@@ -172,12 +201,8 @@ def instances_for(n: int, settings: BenchSettings) -> list[Instance]:
 # --------------------------------------------------------------------------------------------
 
 
-def _run_method(inst: Instance, method: str, cfg: GaConfig, seed: int) -> AssignmentResult:
-    if method == PAPER_VARIANT:
-        res = assign(inst.start_enu_m, inst.goal_enu_m, "improved-ga",
-                     replace(cfg, seed_with_baselines=False, local_search=False), seed)
-        return replace(res, method=PAPER_VARIANT)
-    return assign(inst.start_enu_m, inst.goal_enu_m, method, cfg, seed)
+def _paper_runs(settings: BenchSettings, n: int) -> bool:
+    return settings.paper_variant and n <= settings.paper_variant_max_n
 
 
 def run_bench(
@@ -188,9 +213,7 @@ def run_bench(
     cfg = settings.config
     plan: list[tuple[Instance, str, int]] = []
     for n in settings.sizes:
-        methods = list(METHODS)
-        if settings.paper_variant and n <= settings.paper_variant_max_n:
-            methods.append(PAPER_VARIANT)
+        methods = [m for m in METHODS if m != "paper-ga" or _paper_runs(settings, n)]
         for inst in instances_for(n, settings):
             for m in methods:
                 for s in (range(settings.seeds) if m in GA_METHODS else (-1,)):
@@ -200,7 +223,7 @@ def run_bench(
     ]
     total = len(plan) + len(opt_plan)
     done = 0
-    # Warm-up (imports, first-call allocations) so the first timed run is not penalised.
+    # Warm-up (first-call allocations; assign() itself imports scipy before its clock).
     warm = random_instance(8, 99)
     assign(warm.start_enu_m, warm.goal_enu_m, "improved-ga", cfg, 0)
     rows = []
@@ -208,7 +231,7 @@ def run_bench(
         if progress:
             progress(done, total, f"n={inst.n} {inst.name} {m}" + (f" seed {s}" if s >= 0 else ""))
         c0 = time.process_time()
-        res = _run_method(inst, m, cfg, max(s, 0))
+        res = assign(inst.start_enu_m, inst.goal_enu_m, m, cfg, max(s, 0))
         cpu_ms = (time.process_time() - c0) * 1e3
         rows.append(Row(inst.name, inst.kind, inst.n, m, s, res, cpu_ms))
         done += 1
@@ -220,9 +243,11 @@ def run_bench(
         tb = time.perf_counter()
         _, best = brute_force_optimum(inst.start_enu_m, inst.goal_enu_m, cfg)
         tb = time.perf_counter() - tb
-        for s in range(settings.optimality_seeds):
-            res = assign(inst.start_enu_m, inst.goal_enu_m, "improved-ga", cfg, s)
-            opt_rows.append(OptimalityRow(n, k, s, res.cost, best, tb))
+        # Both variants on the same instances and seeds.
+        for m in (v for v in VARIANTS if v != "paper-ga" or settings.paper_variant):
+            for s in range(settings.optimality_seeds):
+                res = assign(inst.start_enu_m, inst.goal_enu_m, m, cfg, s)
+                opt_rows.append(OptimalityRow(m, n, k, s, res.cost, best, tb))
         done += 1
     if progress:
         progress(total, total, "done")
@@ -259,87 +284,173 @@ def summary(report: BenchReport) -> list[dict]:
 
 
 @dataclass(frozen=True)
+class Paired:
+    """A variant's cost against one baseline's, paired run by run.
+
+    ``diff_pct`` is ``100 (variant - baseline) / baseline`` per pair: negative means the variant
+    is cheaper. A win is a variant cost more than ``TIE_TOL`` below the baseline's.
+    """
+
+    variant: str
+    baseline: str
+    diff_pct: tuple[float, ...]
+    wins: int
+    ties: int
+    losses: int
+
+    @property
+    def runs(self) -> int:
+        return len(self.diff_pct)
+
+    @property
+    def median_pct(self) -> float:
+        return _median(list(self.diff_pct))
+
+    @property
+    def mean_pct(self) -> float:
+        return statistics.fmean(self.diff_pct) if self.diff_pct else math.nan
+
+
+def paired(report: BenchReport, variant: str, baseline: str, sizes: tuple[int, ...]) -> Paired:
+    """Pair every run of ``variant`` at the given sizes with ``baseline`` on the same instance
+    (and the same seed when the baseline is a GA)."""
+    base: dict[tuple, float] = {
+        (r.n, r.instance, r.seed if baseline in GA_METHODS else -1): r.result.cost
+        for r in report.rows if r.method == baseline
+    }
+    diffs: list[float] = []
+    wins = ties = losses = 0
+    for r in report.rows:
+        if r.method != variant or r.n not in sizes:
+            continue
+        key = (r.n, r.instance, r.seed if baseline in GA_METHODS else -1)
+        if key not in base:
+            continue
+        c_v, c_b = r.result.cost, base[key]
+        diffs.append(100.0 * (c_v - c_b) / c_b)
+        if c_v < c_b - TIE_TOL:
+            wins += 1
+        elif c_v > c_b + TIE_TOL:
+            losses += 1
+        else:
+            ties += 1
+    return Paired(variant, baseline, tuple(diffs), wins, ties, losses)
+
+
+def common_sizes(report: BenchReport) -> tuple[int, ...]:
+    """Sizes at which every variant present ran (the fair ground for an "all n" figure)."""
+    sizes = [
+        n for n in report.settings.sizes
+        if all(any(r.n == n and r.method == v for r in report.rows) for v in report.variants())
+    ]
+    return tuple(sizes)
+
+
+def comparison(report: BenchReport) -> list[dict]:
+    """Per variant and n (then ``"all"``: over :func:`common_sizes`): runs, paired cost against
+    each baseline, and solve time median/max [ms]."""
+    out = []
+    groups = [(n, (n,)) for n in report.settings.sizes]
+    common = common_sizes(report)
+    if len(common) > 1:
+        groups.append(("all", common))
+    for label, sizes in groups:
+        for v in report.variants():
+            rs = [r for r in report.rows if r.method == v and r.n in sizes]
+            if not rs:
+                continue
+            ts = [r.result.solve_ms for r in rs]
+            out.append({
+                "n": label, "method": v, "runs": len(rs),
+                "vs": {b: paired(report, v, b, sizes) for b in BASELINES},
+                "solve_ms_median": _median(ts), "solve_ms_max": max(ts),
+            })
+    return out
+
+
+def optimality_rates(report: BenchReport) -> dict[str, dict[int, tuple[int, int]]]:
+    """Per variant and n: (hits, runs) of the brute-force optimality check."""
+    out: dict[str, dict[int, tuple[int, int]]] = {}
+    for v in report.variants():
+        per_n: dict[int, tuple[int, int]] = {}
+        for n in sorted({o.n for o in report.optimality if o.method == v}):
+            os_ = [o for o in report.optimality if o.method == v and o.n == n]
+            per_n[n] = (sum(o.hit for o in os_), len(os_))
+        out[v] = per_n
+    return out
+
+
+@dataclass(frozen=True)
 class Check:
     name: str
     passed: bool | None  #: None: not measured with these settings
     detail: str
+    #: True: the property holds by construction (shown as such when it holds, never as PASS)
+    by_construction: bool = False
 
 
 def checks(report: BenchReport) -> list[Check]:
-    """The issue's targets as PASS/FAIL lines with figures."""
+    """The issue's targets as PASS/FAIL lines with figures, for each variant."""
     out: list[Check] = []
-    by_inst: dict[tuple[int, str], list[Row]] = {}
-    for r in report.rows:
-        by_inst.setdefault((r.n, r.instance), []).append(r)
-    # 1. improved GA <= every baseline, per instance and seed.
-    violations = []
-    compared = 0
-    for (n, name), rs in by_inst.items():
-        exact = [r.result.cost for r in rs if r.method in ("hungarian", "capt", "bottleneck")]
-        ga = {r.seed: r.result.cost for r in rs if r.method == "ga"}
-        for r in rs:
-            if r.method != "improved-ga":
-                continue
-            compared += 1
-            base = min(exact + ([ga[r.seed]] if r.seed in ga else []))
-            if r.result.cost > base + 1e-9:
-                violations.append(f"n={n} {name} seed {r.seed}: {r.result.cost:.4f} > {base:.4f}")
+    # Ours <= the exact baselines: by construction (they are in its initial population and the
+    # elites keep them). A failure here is a bug, not a finding.
+    exact = {
+        (r.n, r.instance): min(o.result.cost for o in report.rows
+                               if o.method in EXACT_METHODS and (o.n, o.instance) == (r.n, r.instance))
+        for r in report.rows if r.method == "improved-ga"
+    }
+    ours = [r for r in report.rows if r.method == "improved-ga"]
+    bad = [r for r in ours if r.result.cost > exact[(r.n, r.instance)] + TIE_TOL]
     out.append(Check(
-        "improved-GA cost <= every baseline's (hungarian, capt, bottleneck, ga) on every instance",
-        (not violations) if compared else None,
-        f"{compared - len(violations)}/{compared} runs" + (f"; worst: {violations[0]}" if violations else ""),
+        "ours <= hungarian, capt, bottleneck (seeded with their answers)",
+        (not bad) if ours else None,
+        f"{len(ours) - len(bad)}/{len(ours)} runs",
+        by_construction=True,
     ))
-    # 2. optimum for n <= 9.
-    opt = list(report.optimality)
-    opt_parts = []
-    for n in sorted({o.n for o in opt}):
-        os_ = [o for o in opt if o.n == n]
-        opt_parts.append(f"n={n}: {sum(o.hit for o in os_)}/{len(os_)}")
-    hits = sum(o.hit for o in opt)
-    share = hits / len(opt) if opt else math.nan
-    out.append(Check(
-        f"improved-GA reaches the brute-force optimum for n <= 9 in >= {OPTIMUM_SHARE_TARGET:.0%} of seeds",
-        (share >= OPTIMUM_SHARE_TARGET) if opt else None,
-        f"{hits}/{len(opt)} = {share:.1%} ({', '.join(opt_parts)})" if opt else "not run",
-    ))
-    # 3. median solve time.
-    for n, limit in MEDIAN_MS_TARGETS.items():
-        sel = [r for r in report.rows if r.n == n and r.method == "improved-ga"]
-        ts = [r.result.solve_ms for r in sel]
-        med = _median(ts)
-        cpu = _median([r.cpu_ms for r in sel])
+    rates = optimality_rates(report)
+    for v in report.variants():
+        per_n = rates.get(v, {})
+        hits = sum(h for h, _ in per_n.values())
+        runs = sum(t for _, t in per_n.values())
+        share = hits / runs if runs else math.nan
+        parts = ", ".join(f"n={n}: {h}/{t}" for n, (h, t) in per_n.items())
         out.append(Check(
-            f"improved-GA median solve time at n = {n} <= {limit:g} ms",
-            (med <= limit) if ts else None,
-            f"median {med:.1f} ms wall over {len(ts)} runs (max {max(ts):.1f} ms; median CPU "
-            f"{cpu:.1f} ms)" if ts else "size not run",
+            f"{v} reaches the brute-force optimum for n <= 9 in >= {OPTIMUM_SHARE_TARGET:.0%} of seeds",
+            (share >= OPTIMUM_SHARE_TARGET) if runs else None,
+            f"{hits}/{runs} = {share:.1%} ({parts})" if runs else "not run",
         ))
+    for v in report.variants():
+        for n, limit in MEDIAN_MS_TARGETS.items():
+            sel = [r for r in report.rows if r.n == n and r.method == v]
+            ts = [r.result.solve_ms for r in sel]
+            cpu = _median([r.cpu_ms for r in sel])
+            out.append(Check(
+                f"{v} median solve time at n = {n} <= {limit:g} ms",
+                (_median(ts) <= limit) if ts else None,
+                f"median {_median(ts):.1f} ms wall over {len(ts)} runs (max {max(ts):.1f} ms; median "
+                f"CPU {cpu:.1f} ms)" if ts else "size not run for this variant",
+            ))
     return out
 
 
-def improvement(report: BenchReport) -> dict[str, dict]:
-    """Mean % by which the improved GA's composite cost is below Hungarian's and the GA's,
-    per n and overall (paired by instance, and by seed for the GA)."""
-    res: dict[str, dict] = {}
-    for other in ("hungarian", "ga"):
-        per_n: dict[int, list[float]] = {}
-        for r in report.rows:
-            if r.method != "improved-ga":
-                continue
-            match = [
-                o for o in report.rows
-                if o.method == other and o.n == r.n and o.instance == r.instance
-                and (other != "ga" or o.seed == r.seed)
-            ]
-            if not match:
-                continue
-            c_other = match[0].result.cost
-            per_n.setdefault(r.n, []).append(100.0 * (c_other - r.result.cost) / c_other)
-        allv = [v for vs in per_n.values() for v in vs]
-        res[other] = {
-            "overall": statistics.fmean(allv) if allv else math.nan,
-            "per_n": {n: statistics.fmean(vs) for n, vs in sorted(per_n.items())},
-        }
+def improvement(report: BenchReport) -> dict[str, dict[str, dict]]:
+    """Per variant and baseline: mean and median % by which the variant's composite cost is
+    *below* the baseline's (paired), per n and over :func:`common_sizes`."""
+    res: dict[str, dict[str, dict]] = {}
+    common = common_sizes(report)
+    for v in report.variants():
+        res[v] = {}
+        for b in BASELINES:
+            per_n = {}
+            for n in report.settings.sizes:
+                p = paired(report, v, b, (n,))
+                if p.runs:
+                    per_n[n] = -p.mean_pct
+            allp = paired(report, v, b, common)
+            res[v][b] = {
+                "overall": -allp.mean_pct, "overall_median": -allp.median_pct,
+                "sizes": common, "per_n": per_n,
+            }
     return res
 
 
@@ -349,7 +460,8 @@ def improvement(report: BenchReport) -> dict[str, dict]:
 
 
 def write_outputs(report: BenchReport, out_dir: Path) -> list[Path]:
-    """Write ``runs.csv`` (every run), ``summary.csv`` (medians) and ``fig7.png``."""
+    """Write ``runs.csv`` (every run), ``summary.csv`` (medians), ``optimality.csv``,
+    ``compare.csv`` (paired costs of each variant against each baseline) and ``fig7.png``."""
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
         runs = out_dir / "runs.csv"
@@ -373,15 +485,26 @@ def write_outputs(report: BenchReport, out_dir: Path) -> list[Path]:
         opt = out_dir / "optimality.csv"
         with opt.open("w", newline="") as f:
             w = csv.writer(f)
-            w.writerow(["n", "instance", "seed", "ga_cost", "optimum_cost", "hit", "brute_force_s"])
+            w.writerow(["method", "n", "instance", "seed", "ga_cost", "optimum_cost", "hit",
+                        "brute_force_s"])
             for o in report.optimality:
-                w.writerow([o.n, o.instance, o.seed, f"{o.ga_cost:.6f}", f"{o.optimum_cost:.6f}",
-                            int(o.hit), f"{o.brute_force_s:.3f}"])
+                w.writerow([o.method, o.n, o.instance, o.seed, f"{o.ga_cost:.6f}",
+                            f"{o.optimum_cost:.6f}", int(o.hit), f"{o.brute_force_s:.3f}"])
+        comp = out_dir / "compare.csv"
+        with comp.open("w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["n", "method", "baseline", "runs", "wins", "ties", "losses",
+                        "median_diff_pct", "mean_diff_pct", "solve_ms_median", "solve_ms_max"])
+            for c in comparison(report):
+                for b, pr in c["vs"].items():
+                    w.writerow([c["n"], c["method"], b, pr.runs, pr.wins, pr.ties, pr.losses,
+                                f"{pr.median_pct:.4f}", f"{pr.mean_pct:.4f}",
+                                f"{c['solve_ms_median']:.3f}", f"{c['solve_ms_max']:.3f}"])
         png = out_dir / "fig7.png"
         _plot(report, rows, png)
     except OSError as exc:
         raise LogError(f"cannot write benchmark output to {out_dir}: {exc}") from None
-    return [runs, summ, opt, png]
+    return [runs, summ, opt, comp, png]
 
 
 def _plot(report: BenchReport, rows: list[dict], path: Path) -> None:
@@ -419,10 +542,16 @@ def _plot(report: BenchReport, rows: list[dict], path: Path) -> None:
 
 
 def render_report(report: BenchReport, console) -> None:  # noqa: ANN001 (rich Console)
-    """Print the Fig. 7 table, the target checks and the closing note."""
+    """Print the Fig. 7 table, the paper-GA vs ours comparison, the checks and the 23 % claim."""
+    from rich.console import Console
     from rich.table import Table
 
     from rich import box
+
+    # A pipe gets 80 columns by default, which would cut figures: print tables wider there.
+    out = console
+    if not console.is_terminal and console.width < 132:
+        out = Console(width=132, highlight=False)
 
     table = Table(
         title="gcs bench assign: medians over instances x seeds (cf. paper Fig. 7)",
@@ -439,27 +568,50 @@ def render_report(report: BenchReport, console) -> None:  # noqa: ANN001 (rich C
             str(r["n"]), r["method"], str(r["runs"]), f"{r['d_sum_m']:.1f}", f"{r['t_max_s']:.2f}",
             f"{r['solve_ms']:.1f}", f"{r['crossings']:g}", f"{r['cost']:.4f}", f"{r['min_sync_sep_m']:.2f}",
         )
-    # A pipe gets 80 columns by default, which would cut figures: print the table wider there.
-    out = console
-    if not console.is_terminal and console.width < 100:
-        from rich.console import Console
-
-        out = Console(width=100, highlight=False)
     out.print(table)
+
+    legend = "; ".join(f"{v} = {label}" for v, label in VARIANTS.items() if v in report.variants())
+    common = common_sizes(report)
+    if len(common) > 1:
+        legend += f"; all = n in {{{', '.join(map(str, common))}}} (sizes every variant ran)"
+    comp = Table(
+        title="paper GA vs ours: cost vs each baseline, median % (- = cheaper) and wins/ties/losses",
+        box=box.SIMPLE_HEAD, padding=(0, 1),
+    )
+    for col in ("n", "method", "runs", *(f"vs {b}" for b in BASELINES), "ms med", "ms max"):
+        comp.add_column(col, justify="left" if col == "method" else "right", no_wrap=True)
+    last = None
+    for c in comparison(report):
+        if last is not None and c["n"] != last:
+            comp.add_section()
+        last = c["n"]
+        cells = [f"{p.median_pct:+.1f}% {p.wins}/{p.ties}/{p.losses}" if p.runs else "-"
+                 for p in c["vs"].values()]
+        comp.add_row(str(c["n"]), c["method"], str(c["runs"]), *cells,
+                     f"{c['solve_ms_median']:.1f}", f"{c['solve_ms_max']:.1f}")
+    out.print(comp)
+    console.print(legend, highlight=False, soft_wrap=True)
+
     for c in checks(report):
-        tag = {True: "[bold green]PASS[/]", False: "[bold red]FAIL[/]", None: "[yellow]N/A [/]"}[c.passed]
+        if c.by_construction and c.passed:
+            tag = "[cyan]BY CONSTRUCTION[/]"
+        else:
+            tag = {True: "[bold green]PASS[/]", False: "[bold red]FAIL[/]", None: "[yellow]N/A [/]"}[c.passed]
         console.print(f"{tag} {c.name}: {c.detail}", highlight=False, soft_wrap=True)
     imp = improvement(report)
-    parts = []
-    for other, label in (("hungarian", "Hungarian"), ("ga", "the ordinary GA")):
-        d = imp[other]
-        per = ", ".join(f"n={n}: {v:.1f}%" for n, v in d["per_n"].items())
-        parts.append(f"{d['overall']:.1f}% lower than {label} ({per})")
-    console.print(
-        "Improved-GA composite cost, mean paired reduction: " + "; ".join(parts)
-        + ". The paper claims 23 %.",
-        highlight=False, soft_wrap=True,
-    )
+    for v in report.variants():
+        d = imp[v]["ga"]
+        if not d["per_n"]:
+            continue
+        per = ", ".join(f"n={n}: {x:.1f}%" for n, x in d["per_n"].items())
+        sizes = d["sizes"]
+        span = f"n in {{{', '.join(map(str, sizes))}}}" if sizes else "no common sizes"
+        console.print(
+            f"{v} composite cost vs the ordinary GA, paired: mean {d['overall']:.1f}% lower, "
+            f"median {d['overall_median']:.1f}% lower over {span}; mean per n: {per}. "
+            f"The paper claims {PAPER_CLAIM_PCT:g} %.",
+            highlight=False, soft_wrap=True,
+        )
     load = _load_avg()
     console.print(
         f"bench wall time {report.wall_s:.1f} s" + (f"; 1-min load average at the end {load:.2f}" if load is not None else ""),

@@ -21,6 +21,7 @@ import numpy as np
 from core.dmpc import DmpcConfig
 from core.offline import OfflineConfig, simulate
 from core.scenarios import cube_side_m, get_scenario, random_transition
+from gcs.catalog import library
 
 #: Progress callback: (what is running, done, total).
 BenchProgress = Callable[[str, int, int], None]
@@ -84,7 +85,7 @@ def bench_speed(
 
         for spec in scenarios:
             name, _, kt = spec.partition("@")
-            sc = get_scenario(name, k_tight=float(kt) if kt else 10.0)
+            sc = get_scenario(name, library=library(), k_tight=float(kt) if kt else 10.0)
             solve_acc: list[float] = []
             build_acc: list[float] = []
 

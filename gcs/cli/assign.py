@@ -12,7 +12,7 @@ from rich.table import Table
 
 from core.assign import METHODS, GaConfig, assign
 from core.errors import InputError
-from core.formation import resolve_formation
+from gcs.catalog import resolve_formation
 from gcs.cli.common import console, err_console, handle_errors, print_json
 
 _METHODS_HELP = "|".join(METHODS)
@@ -32,13 +32,16 @@ def _ga_config(
 def assign_cmd(
     from_spec: str = typer.Option(..., "--from", help="Start formation: name or JSON/TOML file."),
     to_spec: str = typer.Option(..., "--to", help="Target formation: name or JSON/TOML file."),
-    method: str = typer.Option("improved-ga", "--method", "-m", help=f"One of {_METHODS_HELP}."),
+    method: str = typer.Option(
+        "improved-ga", "--method", "-m",
+        help=f"One of {_METHODS_HELP}. paper-ga: the paper's GA as published (no seeds, no descent).",
+    ),
     seed: int = typer.Option(0, "--seed", help="Random seed of the GA (same seed, same answer)."),
     json_out: bool = typer.Option(False, "--json", help="Print the result as JSON."),
     n: Optional[int] = typer.Option(None, "-n", "--count", help="Vehicle count (default: the formations' own)."),
     k_tight: float = typer.Option(10.0, "--k-tight", help="Compactness factor of paper-N / paper-A."),
-    eps_m: float = typer.Option(1.5, "--eps", help="Crossing tolerance of eq. (9), metres (DMPC safety radius)."),
-    speed_mps: float = typer.Option(5.0, "--speed", help="Flight speed for t_max, eq. (3), m/s."),
+    eps_m: float = typer.Option(GaConfig.eps_m, "--eps", help="Crossing tolerance of eq. (9), metres (DMPC safety radius)."),
+    speed_mps: float = typer.Option(GaConfig.speed_mps, "--speed", help="Flight speed for t_max, eq. (3), m/s."),
     a1: float = typer.Option(1.0, "--a1", help="Weight of d_sum/D in the composite cost."),
     a2: float = typer.Option(1.0, "--a2", help="Weight of t_max/T."),
     a3: float = typer.Option(1.0, "--a3", help="Weight of m_cross/n."),
@@ -46,11 +49,12 @@ def assign_cmd(
     generations: int = typer.Option(GaConfig.generations, "--generations", help="GA generation limit."),
     seed_baselines: bool = typer.Option(
         True, "--seed-baselines/--no-seed-baselines",
-        help="Seed the improved GA with the baselines' answers (never worse than them).",
+        help="Seed improved-ga with the baselines' answers (never worse than them, by construction; "
+        "paper-ga never seeds).",
     ),
     local_search: bool = typer.Option(
         True, "--local-search/--no-local-search",
-        help="Polish with pairwise-swap descent (beyond the paper).",
+        help="Polish improved-ga with pairwise-swap descent (beyond the paper; paper-ga never does).",
     ),
 ) -> None:
     """Assign each vehicle of --from a slot of --to and print the metrics (paper §2)."""
@@ -86,7 +90,8 @@ def assign_cmd(
         f"cost {result.cost:.4f} = {w['a1']:g}·d_sum/{result.norm_d_sum_m:.1f} + "
         f"{w['a2']:g}·t_max/{result.norm_t_max_s:.2f} + {w['a3']:g}·m_cross/{start.n}",
         f"solved in {result.solve_ms:.1f} ms"
-        + (f" ({result.generations} generations)" if result.generations else ""),
+        + (f" ({result.generations} generations)" if result.generations else "")
+        + (f"; solver import before that {result.startup_ms:.0f} ms" if result.startup_ms else ""),
     ]
     for line in lines:
         console.print(line, highlight=False, soft_wrap=True)
@@ -108,12 +113,12 @@ def bench_assign_cmd(
     optimality_seeds: int = typer.Option(5, "--optimality-seeds", help="GA seeds per optimality instance."),
     paper_variant: bool = typer.Option(
         True, "--paper-variant/--no-paper-variant",
-        help="Also run the paper's GA alone (no baseline seeding, no local search).",
+        help="Also run paper-ga (the GA as published: no baseline seeding, no local search).",
     ),
-    paper_variant_max_n: int = typer.Option(50, "--paper-variant-max-n", help="Largest n for the paper-only GA."),
+    paper_variant_max_n: int = typer.Option(50, "--paper-variant-max-n", help="Largest n for paper-ga."),
     out: Path = typer.Option(Path("logs/bench-assign"), "--out", help="Directory for the CSV and PNG."),
 ) -> None:
-    """Reproduce paper Fig. 7 for every method and check the assignment targets."""
+    """Reproduce paper Fig. 7 for every method; compare the paper's GA and ours with every baseline."""
     from gcs.bench.assign import BenchSettings, render_report, run_bench, write_outputs
 
     settings = BenchSettings(

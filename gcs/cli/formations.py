@@ -9,7 +9,8 @@ import typer
 from rich.markup import escape
 from rich.table import Table
 
-from core.formation import DEFAULT_MIN_SPACING_M, list_formations, resolve_formation
+from core.formation import DEFAULT_MIN_SPACING_M
+from gcs.catalog import list_formations, resolve_formation
 from gcs.cli.common import console, handle_errors, print_json
 from gcs.cli.options import parse_triple
 
@@ -17,6 +18,7 @@ formations_app = typer.Typer(help="Formations: the paper's sets, letters, digits
 
 
 @formations_app.callback(invoke_without_command=True)
+@handle_errors
 def formations_list(ctx: typer.Context) -> None:
     """List the formations a --from/--to/show can name."""
     if ctx.invoked_subcommand is not None:

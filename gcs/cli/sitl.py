@@ -167,8 +167,11 @@ def bench_sitl(
     first_instance: int = typer.Option(0, "--first-instance", help="SITL instance of vehicle 0."),
     json_out: bool = typer.Option(False, "--json", help="Print the figures as JSON."),
 ) -> None:
-    """Time to ready-to-arm and CPU of N vehicles streaming telemetry (targets: ≤ 10 s, ≤ 50 %)."""
-    from gcs.sitlctl.smoke import run_bench
+    """Launch-to-ready time and CPU of N vehicles streaming telemetry (targets: ≤ 10 s, ≤ 50 %).
+
+    A vehicle that exits during the CPU window is named and the bench fails (exit code 1).
+    """
+    from gcs.bench.sitl import run_bench
 
     if not 1.0 <= window_s <= 600.0:
         raise ConfigError(f"--window must be in 1..600 s, got {window_s}")
@@ -177,22 +180,34 @@ def bench_sitl(
                         first_instance=first_instance, progress=_progress)
     except KeyboardInterrupt:
         raise fail("interrupted: every vehicle process stopped", 130) from None
-    d = res.to_dict()
     if json_out:
-        print_json(d)
-        return
+        print_json(res.to_dict())
+    else:
+        _print_bench(res)
+    if not res.passed:
+        raise fail(f"bench FAILED: {len(res.dead)} of {res.n} vehicles died during the CPU window: "
+                   + "; ".join(v.describe_exit() for v in res.dead), 1)
+
+
+def _print_bench(res) -> None:
     ok_ready = res.ready_max_s <= 10.0
-    ok_cpu = res.cpu_total_pct <= 50.0
+    ok_cpu = res.passed and res.cpu_total_pct <= 50.0
+    n_alive = len(res.alive)
     table = Table(title=f"bench sitl: {res.n} {res.backend} vehicles, speedup {res.speedup:g}")
     for col in ("figure", "value", "target"):
         table.add_column(col)
+    table.add_row("result", "[green]ok[/]" if res.passed else f"[red]FAIL: {len(res.dead)} of {res.n} died[/]", "")
     table.add_row("processes listening", f"{res.listen_s:.2f} s", "")
     table.add_row("all connected (MAVSDK)", f"{res.connect_s:.2f} s", "")
-    table.add_row("ready to arm (slowest)", f"{res.ready_max_s:.2f} s",
+    table.add_row("launch to ready to arm (slowest)", f"{res.ready_max_s:.2f} s",
                   ("[green]" if ok_ready else "[red]") + "≤ 10 s[/]")
     table.add_row(f"vehicle CPU over {res.window_s:.1f} s (total)", f"{res.cpu_total_pct:.1f} % of one core",
                   ("[green]" if ok_cpu else "[red]") + "≤ 50 %[/]")
-    table.add_row("vehicle CPU (per vehicle, max)", f"{max(res.cpu_pct_per_vehicle):.2f} %", "")
+    table.add_row(f"vehicle CPU (per vehicle, mean of {n_alive} alive)", f"{res.cpu_mean_pct:.2f} %", "")
+    table.add_row(f"vehicle CPU (per vehicle, max of {n_alive} alive)", f"{res.cpu_max_pct:.2f} %", "")
+    table.add_row("vehicles died during the window", str(len(res.dead)), "0")
+    for v in res.dead:
+        table.add_row("  died", escape(v.describe_exit()), "")
     table.add_row("gcs process CPU (MAVSDK side)", f"{res.gcs_cpu_pct:.1f} %", "")
     table.add_row("LOCAL_POSITION_NED per vehicle", f"{res.telemetry_hz:.1f} Hz", "")
     console.print(table)

@@ -44,9 +44,16 @@ def _print_summary(s: dict) -> None:
     c.print(f"transform {s['start']} → {s['goal']}, {s['n']} vehicles, backend {s['backend']}, "
             f"speedup {s['speedup']:g}: {ok}")
     pair = s.get("min_separation_pair")
-    c.print(f"  min separation      {f(s['min_separation_m'])} m (r_min {s['r_min_m']:.2f} m"
-            + (f", vehicles {pair[0]}–{pair[1]}" if pair else "") + "): "
-            + ("collision-free" if s["collision_free"] else "[red]TOO CLOSE[/]"))
+    spair = s.get("min_scaled_separation_pair")
+    sep = s.get("separation") or {}
+    verdict = ("collision-free in both metrics" if s["collision_free"] else
+               "[red]NOT JUDGED: no overlapping poses[/]" if not sep.get("judged", True) else
+               "[red]TOO CLOSE (" + ", ".join(sep.get("failed_metrics") or []) + ")[/]")
+    c.print(f"  min separation      {f(s['min_separation_m'])} m Euclidean"
+            + (f" (vehicles {pair[0]}–{pair[1]})" if pair else "")
+            + f", {f(s.get('min_scaled_separation_m'))} m ellipsoid c={s.get('scale_z_c', 0):g}"
+            + (f" (vehicles {spair[0]}–{spair[1]})" if spair else "")
+            + f"; r_min {s['r_min_m']:.2f} m: " + verdict)
     c.print(f"  final formation err max {f(s['max_final_error_m'])} m (target ≤ {s['final_tol_m']:.2f} m)")
     c.print(f"  DMPC steps          {s['dmpc_steps']}, late {s['late_steps']} ({s['late_pct']:.2f} %), "
             f"fallbacks {s['fallback_steps']}")

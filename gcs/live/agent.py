@@ -52,7 +52,8 @@ from typing import Any, Callable
 import numpy as np
 
 from core.errors import GcsError
-from core.tick import Plan
+from core.tick import ControlTick, Plan
+from gcs.live import wire
 from gcs.live.agent_config import AgentConfig
 from gcs.live.clock import MissionClock
 from gcs.live.control import json_default, read_json_lines
@@ -71,8 +72,6 @@ class Agent:
 
     def __init__(self, cfg: AgentConfig, link: AgentLink, exchange: Any, send: Callable[[dict], None],
                  clock: MissionClock | None = None) -> None:
-        from core.dmpc import DmpcConfig, DmpcPlanner
-
         #: Called once when the agent starts stopping (the process entry point arms a watchdog).
         self.on_stop: Callable[[], None] | None = None
 
@@ -82,8 +81,9 @@ class Agent:
         self.exchange = exchange
         self.send = send
         self.clock = clock or MissionClock(cfg.epoch_wall_s, cfg.speedup)
-        self.dmpc_cfg = DmpcConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.dmpc.items()})
-        self.planner = DmpcPlanner(self.vid, self.dmpc_cfg)
+        self.dmpc_cfg = cfg.dmpc
+        #: the control tick: the same object the offline simulator steps (core.tick)
+        self.tick = ControlTick(self.vid, cfg.tick_config())
         self.phase = "connecting"
         self.plan: Plan | None = None
         self.goal_enu_m: np.ndarray | None = None
@@ -93,7 +93,6 @@ class Agent:
         self.late_steps = 0
         self.fallbacks = 0
         self.lateness_s: list[float] = []
-        self.resets = 0
         self.skipped_steps = 0
         self._plan_is_dmpc = False
         self._tasks: list[asyncio.Task] = []
@@ -172,9 +171,6 @@ class Agent:
             await self._sleep_wall(period)
 
     async def _dmpc_loop(self) -> None:
-        from core.dmpc import NeighbourPrediction
-        from gcs.live import wire
-
         h = self.dmpc_cfg.h_s
         period_wall = self.clock.wall_period(h)
         t_next = time.monotonic()
@@ -196,52 +192,33 @@ class Agent:
                 t_next += period_wall
                 continue
             pos, vel = state
-            # Plan from the current plan's state at t while the vehicle tracks it, else from the
-            # measurement. Re-planning from the measurement each step would command the
-            # vehicle's own current state (position error ~0, velocity feed-forward = its
-            # current velocity): the autopilot's lag then never gets corrected and a vehicle can
-            # coast past its goal. Tracking the plan makes the setpoints one smooth trajectory
-            # that ArduCopter's position controller follows.
-            x_pos, x_vel, source = pos, vel, "measured"
-            if self.plan is not None and self._plan_is_dmpc:
-                p_ref, v_ref = self.plan.sample(t)
-                if (np.linalg.norm(pos - p_ref) <= self.cfg.replan_reset_m
-                        and np.linalg.norm(vel - v_ref) <= self.cfg.replan_reset_mps):
-                    x_pos, x_vel, source = p_ref, v_ref, "plan"
-                else:
-                    self.resets += 1
-            track_err = float(np.linalg.norm(pos - self.plan.sample(t)[0])) if self.plan is not None else 0.0
+            if not self._plan_is_dmpc:
+                self.tick.reset()  # a hold or takeoff plan is not the tick's: plan from the measurement
             self.exchange.pump()
             views = self.exchange.views(t, self.dmpc_cfg.horizon_k, h)
-            nbs = [NeighbourPrediction(v.vehicle_id, v.t0_s, v.pos_enu_m, v.vel_enu_mps, h) for v in views]
-            step = self.planner.step(t, x_pos, x_vel, self.goal_enu_m, nbs)
-            self.plan = Plan.from_step(step, x_pos, x_vel)
+            out = self.tick.step(t, pos, vel, self.goal_enu_m, views)
+            step = out.step
+            self.plan = out.plan
             self._plan_is_dmpc = True
-            # sample 0 = the measured state (where the vehicle is), then the plan: a neighbour that
-            # loses this vehicle keeps an obstacle at sample 0 (stale rule, gcs.live.exchange)
-            wp = wire.WirePrediction(self.vid, self.step_index, t, h,
-                                     np.vstack([pos, self.plan.knots_pos_enu_m[1:]]),
-                                     np.vstack([vel, self.plan.knots_vel_enu_mps[1:]]))
-            self.exchange.publish(wp)
+            self.exchange.publish(wire.WirePrediction(self.vid, self.step_index, t, h, out.published_pos_enu_m,
+                                                      out.published_vel_enu_mps))
             finished = time.monotonic()
             late = (finished - t_next) > period_wall
             self.late_steps += int(late)
             self.fallbacks += int(not step.solved)
-            # arrival: close to the goal and slow (the agent keeps planning, holding the goal)
-            dist = float(np.linalg.norm(pos - self.goal_enu_m))
-            speed = float(np.linalg.norm(vel))
-            arrived = dist <= self.cfg.arrive_tol_m and speed <= self.cfg.arrive_speed_mps
-            if self.phase == "transform" and arrived:
+            # arrival (the tick's rule); the agent keeps planning, holding the goal
+            if self.phase == "transform" and out.arrived:
                 self.set_phase("arrived")
-            elif self.phase == "arrived" and dist > 2 * self.cfg.arrive_tol_m:
+            elif self.phase == "arrived" and out.goal_dist_m > 2 * self.cfg.arrive_tol_m:
                 self.set_phase("transform", "left the goal")
             d = step.to_dict()
             d.pop("accel_enu_mps2", None)
             d.update(type="step", vehicle=self.vid, step=self.step_index, pos_enu_m=pos.tolist(),
-                     x0_source=source, tracking_error_m=track_err, resets=self.resets, skipped_steps=self.skipped_steps,
-                     vel_enu_mps=vel.tolist(), goal_dist_m=dist, lateness_s=lateness_wall * self.cfg.speedup,
-                     lateness_wall_s=lateness_wall, cycle_wall_ms=(finished - started) * 1e3, late=late,
-                     neighbours=len(nbs), stale_neighbours=[v.vehicle_id for v in views if v.stale])
+                     x0_source=out.x0_source, tracking_error_m=out.tracking_error_m, resets=out.resets,
+                     skipped_steps=self.skipped_steps, vel_enu_mps=vel.tolist(), goal_dist_m=out.goal_dist_m,
+                     lateness_s=lateness_wall * self.cfg.speedup, lateness_wall_s=lateness_wall,
+                     cycle_wall_ms=(finished - started) * 1e3, late=late, neighbours=out.neighbours,
+                     stale_neighbours=list(out.stale_neighbours))
             self.send(d)
             self.step_index += 1
             t_next += period_wall
@@ -279,6 +256,25 @@ class Agent:
             self.set_phase("transform")
         if self._dmpc_task is None:
             self._dmpc_task = asyncio.create_task(self._dmpc_loop())
+            self._dmpc_task.add_done_callback(self._on_dmpc_done)
+
+    def _on_dmpc_done(self, task: "asyncio.Task[None]") -> None:
+        """The control loop ended. Cancelled (stop, hold, land, link lost) is normal; an exception
+        is a bug or a broken vehicle: say so, stop streaming the dead plan, hold where the vehicle
+        is, and report the agent failed (the orchestrator then treats the vehicle as lost and pins
+        it as an obstacle), instead of silently holding the last plan."""
+        if task.cancelled() or self._stop.is_set():
+            return
+        exc = task.exception()
+        if exc is None:
+            return
+        self.event("error", f"vehicle {self.vid}: control loop crashed: {type(exc).__name__}: {exc}")
+        self._dmpc_task = None
+        st = self.state_at(self.clock())
+        if st is not None:
+            self.plan = Plan.hold(self.clock(), st[0], self.dmpc_cfg.h_s)
+            self._plan_is_dmpc = False
+        self.set_phase("failed", f"control loop crashed: {type(exc).__name__}: {exc}")
 
     async def _stop_dmpc(self) -> None:
         if self._dmpc_task is not None:
@@ -362,11 +358,11 @@ class Agent:
 
 def build_exchange(cfg: AgentConfig, clock: MissionClock):
     """The agent's prediction exchange: UDP on the configured addresses, lossy if asked."""
-    from gcs.live.exchange import LossConfig, LossyTransport, PredictionExchange, TransportConfig, UdpTransport
+    from gcs.live.exchange import LossyTransport, PredictionExchange, UdpTransport
 
-    tcfg = TransportConfig(**{k: (tuple(tuple(a) for a in v) if k == "addresses" else v) for k, v in cfg.transport.items()})
+    tcfg = cfg.transport
     tr = UdpTransport(cfg.vehicle_id, tcfg.address_map(cfg.vehicle_ids))
-    loss = LossConfig(**cfg.loss)
+    loss = cfg.loss
     if loss.active:
         # the wall clock drives delays: the transport knows nothing of the mission clock
         tr = LossyTransport(tr, loss, random.Random(cfg.seed * 1000 + cfg.vehicle_id), time.monotonic)
@@ -449,14 +445,21 @@ async def _main_async(control: str, vehicle_id: int) -> int:
 SHUTDOWN_DEADLINE_S = 3.0
 
 
+#: Exit code of an agent whose shutdown overran SHUTDOWN_DEADLINE_S (the watchdog fired).
+WATCHDOG_EXIT_CODE = 70
+
+
 def _exit_after(delay_s: float) -> None:
-    """Hard-exit the process ``delay_s`` from now unless it has exited by then (daemon timer)."""
+    """Hard-exit the process ``delay_s`` from now unless it has exited by then (daemon timer),
+    with WATCHDOG_EXIT_CODE and a line on stderr: an overrun shutdown is not a clean exit."""
     import threading
 
     def _bail() -> None:
         sys.stderr.flush()
         sys.stdout.flush()
-        os._exit(0)
+        print(f"agent: shutdown overran {delay_s:.1f} s; forced exit", file=sys.stderr)
+        sys.stderr.flush()
+        os._exit(WATCHDOG_EXIT_CODE)
 
     t = threading.Timer(delay_s, _bail)
     t.daemon = True

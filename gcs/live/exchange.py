@@ -11,23 +11,10 @@ Layers, each small and swappable:
   replays, keeps the latest prediction of each neighbour, counts drops by reason, measures ages,
   and applies the stale-neighbour rule.
 
-Stale-neighbour rule
---------------------
-A neighbour is *fresh* while its newest prediction arrived less than ``stale_after_s`` [s,
-mission clock] ago; it is handed to the planner unchanged (the planner shifts it onto its own time
-grid and extends the tail at constant velocity). When its predictions stop arriving it becomes
-*stale* and is then two obstacles:
-
-1. one that moves **along its last prediction** and, past the prediction's last sample, **stays
-   at that last predicted position** (velocity zero, never extrapolated further): where it was
-   going if it is still flying its plan;
-2. one that stays at its **last known position** (the first sample of its last datagram, which
-   agents fill with their measured state): where it is if it stopped, fell or its autopilot
-   holds its last setpoint. This obstacle has the id ``STATIC_ID_BASE + vehicle_id``.
-
-A stale neighbour is never forgotten during a run: a vehicle that fell silent may still be in
-the air. :meth:`PredictionExchange.add_static_obstacle` lets the orchestrator replace obstacle 2
-by a lost vehicle's last telemetry position (fresher than its last datagram).
+Stale-neighbour rule: :func:`core.tick.neighbour_views` (the control tick's, shared with the
+offline simulator); this module only keeps what was heard and when.
+:meth:`PredictionExchange.add_static_obstacle` lets the orchestrator pin a lost vehicle's last
+telemetry position as an obstacle (fresher than its last datagram).
 """
 
 from __future__ import annotations
@@ -42,13 +29,13 @@ from typing import Callable, Iterable, Protocol, Sequence
 
 import numpy as np
 
+from core.config import PORTS, TIMING
 from core.errors import ConfigError, TransportError
+from core.tick import HeardPrediction, NeighbourView, neighbour_views
 from gcs.live import wire
 
-#: First UDP port of the prediction exchange; vehicle i listens on ``port_base + i``.
-DEFAULT_PORT_BASE = 14900
-#: Synthetic neighbour ids of static obstacles: ``STATIC_ID_BASE + vehicle_id``.
-STATIC_ID_BASE = 10000
+
+
 
 
 @dataclass(frozen=True)
@@ -57,13 +44,13 @@ class TransportConfig:
 
     ``addresses`` maps vehicle id → (host, UDP port); when empty, vehicle i uses
     ``(host, port_base + i)``. ``stale_after_s`` [s, mission clock] is the silence after which a
-    neighbour counts as stale (default 1.0 s = 5 missed steps at h = 0.2 s).
+    neighbour counts as stale (``core.config.TIMING``: 5 missed steps).
     """
 
     host: str = "127.0.0.1"
-    port_base: int = DEFAULT_PORT_BASE
+    port_base: int = PORTS.exchange_udp_base
     addresses: tuple[tuple[int, str, int], ...] = ()
-    stale_after_s: float = 1.0
+    stale_after_s: float = TIMING.stale_after_s
 
     def __post_init__(self) -> None:
         if not 1 <= self.port_base <= 65535:
@@ -287,30 +274,6 @@ class _Neighbour:
 
 
 @dataclass
-class NeighbourView:
-    """What the planner gets for one neighbour: the prediction (as fields of
-    ``core.dmpc.NeighbourPrediction``) and whether it is stale."""
-
-    vehicle_id: int
-    t0_s: float
-    pos_enu_m: np.ndarray
-    vel_enu_mps: np.ndarray
-    stale: bool
-    age_s: float
-
-
-def _sample_held(pred: wire.WirePrediction, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Positions/velocities of ``pred`` at times ``t_s``: linear between samples, the first sample
-    before ``t0``, and the **last sample held** (velocity zero) after the end (the stale rule)."""
-    k = pred.k
-    t_knots = pred.t0_s + pred.h_s * np.arange(k)
-    pos = np.column_stack([np.interp(t_s, t_knots, pred.pos_enu_m[:, j]) for j in range(3)])
-    vel = np.column_stack([np.interp(t_s, t_knots, pred.vel_enu_mps[:, j]) for j in range(3)])
-    vel[t_s >= t_knots[-1]] = 0.0
-    return pos, vel
-
-
-@dataclass
 class ExchangeStats:
     """Counters of one agent's exchange (JSON-loggable via :meth:`to_dict`)."""
 
@@ -347,7 +310,7 @@ class PredictionExchange:
     """
 
     def __init__(self, own_id: int, key: bytes, transport: DatagramTransport,
-                 clock: Callable[[], float], stale_after_s: float = 1.0) -> None:
+                 clock: Callable[[], float], stale_after_s: float = TIMING.stale_after_s) -> None:
         self.own_id = own_id
         self.key = key
         self.transport = transport
@@ -400,29 +363,16 @@ class PredictionExchange:
         nb = self._latest.get(vehicle_id)
         return nb.pred if nb else None
 
-    def views(self, t_s: float, horizon_k: int, h_s: float) -> list[NeighbourView]:
-        """Neighbours for a planner step at mission time ``t_s`` [s] with the stale rule applied.
+    def heard(self) -> list[HeardPrediction]:
+        """The newest prediction of every neighbour heard from, with its arrival time."""
+        return [HeardPrediction(vid, nb.pred.t0_s, nb.pred.h_s, nb.pred.pos_enu_m, nb.pred.vel_enu_mps, nb.recv_s)
+                for vid, nb in sorted(self._latest.items())]
 
-        Fresh neighbours are passed as received. Stale ones are re-sampled at
-        ``t_s + k*h_s, k = 0..horizon_k`` along their last prediction, holding its last sample,
-        plus a static obstacle at their last known position (see the module doc).
-        """
-        out = []
-        static = dict(self._static)
-        grid = t_s + h_s * np.arange(horizon_k + 1)
-        for vid, nb in sorted(self._latest.items()):
-            silent_s = t_s - nb.recv_s
-            age_s = t_s - nb.pred.t0_s
-            if silent_s <= self.stale_after_s:
-                out.append(NeighbourView(vid, nb.pred.t0_s, nb.pred.pos_enu_m, nb.pred.vel_enu_mps, False, age_s))
-            else:
-                pos, vel = _sample_held(nb.pred, grid)
-                out.append(NeighbourView(vid, float(t_s), pos, vel, True, age_s))
-                static.setdefault(vid, nb.pred.pos_enu_m[0])
-        for vid, p in sorted(static.items()):
-            pos = np.tile(p, (horizon_k + 1, 1))
-            out.append(NeighbourView(STATIC_ID_BASE + vid, float(t_s), pos, np.zeros_like(pos), True, 0.0))
-        return out
+    def views(self, t_s: float, horizon_k: int, h_s: float) -> list[NeighbourView]:
+        """Neighbours for a tick at mission time ``t_s`` [s], after the stale rule
+        (:func:`core.tick.neighbour_views`), with the pinned obstacles."""
+        return neighbour_views(self.heard(), t_s, horizon_k=horizon_k, h_s=h_s,
+                               stale_after_s=self.stale_after_s, pinned_enu_m=self._static)
 
     def stale_ids(self, t_s: float) -> tuple[int, ...]:
         """Neighbours stale at mission time ``t_s``."""

@@ -51,24 +51,20 @@ from typing import Any, Callable
 
 import numpy as np
 
+from core.config import ARRIVAL, LIVE, PORTS, TIMING, RunConfig
+from core.dmpc import DmpcConfig
 from core.errors import ConfigError, GcsError, InputError, SitlError, VehicleError
 
 #: Default fleet origin: ArduPilot's CMAC test field (lat, lon, alt AMSL).
 DEFAULT_ORIGIN = (-35.363261, 149.165230, 584.0)
-#: DMPC settings for live flight, over ``core.dmpc.DmpcConfig``'s defaults. The planner's
-#: collision margin (r_plan = r_min + margin) must also cover the autopilot's tracking error
-#: of the plan, which the offline model does not have: measured on the embedded simulator,
-#: p95 ≈ 0.8–1.2 m during swaps (ArduCopter's position controller lags an accelerating target).
-#: 0.35 m (offline default) did not keep runs ≥ r_min (swap4 at speedup 8: 1.06–1.32 m in 2 of
-#: 5 runs). 0.6 m held on the embedded simulator, but real ArduPilot SITL tracks worse (RMS
-#: setpoint-to-pose 0.58–0.68 m vs 0.42–0.61 m embedded, both overshooting the planned 5 m/s to
-#: ~6.5 m/s while catching up): M→A went to 1.28 m in one of two real runs. 1.0 m (r_plan 2.5 m):
-#: real M→A min 2.01 m (the start formation's own 2 m pair), embedded likewise.
-LIVE_DMPC_DEFAULTS = {"collision_margin_m": 1.0}
-#: Agent settings for live flight: setpoints lead the plan by 0.2 s to offset that lag.
-LIVE_AGENT_DEFAULTS = {"setpoint_lead_s": 0.2}
-#: First UDP port of the prediction exchange for instance 0; instance offset is added.
-UDP_PORT_BASE = 15600
+#: The live planning margin (``core.config.LIVE.collision_margin_m``, r_plan = r_min + margin) must
+#: also cover the autopilot's tracking error of the plan, which the offline model does not have:
+#: measured on the embedded simulator, p95 ≈ 0.8–1.2 m during swaps (ArduCopter's position
+#: controller lags an accelerating target). 0.35 m (offline default) did not keep runs ≥ r_min
+#: (swap4 at speedup 8: 1.06–1.32 m in 2 of 5 runs). 0.6 m held on the embedded simulator, but real
+#: ArduPilot SITL tracks worse (RMS setpoint-to-pose 0.58–0.68 m vs 0.42–0.61 m embedded, both
+#: overshooting the planned 5 m/s to ~6.5 m/s while catching up): M→A went to 1.28 m in one of two
+#: real runs. 1.0 m (r_plan 2.5 m): real M→A min 2.01 m (the start formation's own 2 m pair).
 
 
 class Interrupted(GcsError):
@@ -99,20 +95,21 @@ class TransformConfig:
     delay_max_s: float = 0.0  #: injected delay, uniform in [0, delay_max_s] [s wall]
     origin: tuple[float, float, float] = DEFAULT_ORIGIN
     first_instance: int = 0  #: SITL instance of vehicle 0 (ports 5760+10·instance)
-    udp_port_base: int | None = None  #: default UDP_PORT_BASE + first_instance
-    form_tol_m: float = 0.6  #: start formation reached when every vehicle is this close
-    arrive_tol_m: float = 0.3  #: a vehicle has arrived within this of its goal ...
-    hold_s: float = 3.0  #: ... and the run ends when all held that for this long [s]
-    final_tol_m: float = 0.5  #: target for the final formation error (reported)
+    udp_port_base: int | None = None  #: default PORTS.exchange_udp_base + first_instance
+    form_tol_m: float = LIVE.form_tol_m  #: start formation reached when every vehicle is this close
+    arrive_tol_m: float = ARRIVAL.tol_m  #: a vehicle has arrived within this of its goal ...
+    hold_s: float = ARRIVAL.hold_s  #: ... and the run ends when all held that for this long [s]
+    final_tol_m: float = ARRIVAL.final_tol_m  #: target for the final formation error (reported)
     form_timeout_s: float = 90.0
     transform_timeout_s: float = 150.0
     ready_timeout_wall_s: float = 120.0
     land_timeout_s: float = 60.0
     kill_vehicle: int | None = None  #: fault injection: SIGKILL this vehicle's simulator ...
     kill_after_s: float = 5.0  #: ... this long after the goals were sent [s]
-    dmpc: dict = field(default_factory=dict)  #: DmpcConfig overrides
-    agent: dict = field(default_factory=dict)  #: AgentConfig overrides (e.g. setpoint_lead_s)
-    stale_after_s: float = 1.0
+    #: the planner; None: the defaults with the live planning margin (live_collision_margin_m)
+    dmpc: DmpcConfig | None = None
+    setpoint_lead_s: float = LIVE.setpoint_lead_s  #: setpoints sample the plan this far ahead [s]
+    stale_after_s: float = TIMING.stale_after_s
     run_dir: str | None = None  #: vehicle working dirs; default next to the log
 
     def __post_init__(self) -> None:
@@ -127,7 +124,7 @@ class TransformConfig:
 
     @property
     def udp_base(self) -> int:
-        return self.udp_port_base if self.udp_port_base is not None else UDP_PORT_BASE + self.first_instance
+        return self.udp_port_base if self.udp_port_base is not None else PORTS.exchange_udp_base + self.first_instance
 
 
 # -- preflight -------------------------------------------------------------------------------------
@@ -150,8 +147,7 @@ class Plan:
 
 def preflight(cfg: TransformConfig) -> Plan:
     """Check everything before anything starts; raise InputError/SitlError with one line."""
-    from core.dmpc import DmpcConfig
-    from core.formation import resolve_formation
+    from gcs.catalog import resolve_formation
     from core.frames import FleetFrame, GeoPoint
     from sitl.backend import make_specs, port_free, select_backend
 
@@ -160,13 +156,11 @@ def preflight(cfg: TransformConfig) -> Plan:
     if start.n != goal.n:
         raise InputError(f"count mismatch: start formation {cfg.start!r} has {start.n} slots, "
                          f"goal {cfg.goal!r} has {goal.n} (pass -n to resample generated letters)")
-    try:
-        base = DmpcConfig(**cfg.dmpc)
-        live = {} if "collision_margin_m" in cfg.dmpc else {
-            "collision_margin_m": live_collision_margin_m(goal.points_enu_m, base)}
-        dmpc_cfg = DmpcConfig(**{**cfg.dmpc, **live})
-    except TypeError as exc:
-        raise ConfigError(f"bad DMPC option: {exc}") from None
+    if cfg.dmpc is not None:
+        dmpc_cfg = cfg.dmpc
+    else:
+        base = DmpcConfig()
+        dmpc_cfg = dataclasses.replace(base, collision_margin_m=live_collision_margin_m(goal.points_enu_m, base))
     n = start.n
     from core.assign import METHODS
 
@@ -198,13 +192,13 @@ def preflight(cfg: TransformConfig) -> Plan:
 
 
 def live_collision_margin_m(goal_enu_m: np.ndarray, base) -> float:
-    """The live planning margin [m]: ``LIVE_DMPC_DEFAULTS``'s, but never so wide that two goal
+    """The live planning margin [m]: ``core.config.LIVE``'s, but never so wide that two goal
     slots sit inside each other's planning radius (they could not both arrive): at most the goal
     formation's tightest pair, in the DMPC's scaled metric, minus r_min and 0.1 m, and never
     below the offline default (which covers the chords between samples)."""
     from core.dmpc import scaled_norm
 
-    want = LIVE_DMPC_DEFAULTS["collision_margin_m"]
+    want = LIVE.collision_margin_m
     if len(goal_enu_m) < 2:
         return want
     scale = np.array([1.0, 1.0, base.scale_z_c])
@@ -393,6 +387,7 @@ class Orchestrator:
 
     def agent_config(self, vid: int):
         from gcs.live.agent_config import AgentConfig
+        from gcs.live.exchange import LossConfig, TransportConfig
 
         spec = self.plan.specs[vid]
         if self.plan.backend.kind == "fake":
@@ -400,18 +395,15 @@ class Orchestrator:
             link_url = f"fake://{p[0]:.6f},{p[1]:.6f}"
         else:
             link_url = f"tcpout://127.0.0.1:{spec.port}"
-        loss = {}
-        if self.cfg.loss_p or self.cfg.dup_p or self.cfg.delay_max_s:
-            loss = {"loss_p": self.cfg.loss_p, "dup_p": self.cfg.dup_p, "delay_min_s": 0.0,
-                    "delay_max_s": self.cfg.delay_max_s}
+        loss = LossConfig(loss_p=self.cfg.loss_p, dup_p=self.cfg.dup_p, delay_min_s=0.0,
+                          delay_max_s=self.cfg.delay_max_s)
         return AgentConfig(
             vehicle_id=vid, vehicle_ids=tuple(range(self.n)), link_url=link_url,
             origin=tuple(self.cfg.origin), key_hex=self.key.hex(), epoch_wall_s=self.epoch_wall_s,
-            speedup=self.cfg.speedup, dmpc=dataclasses.asdict(self.plan.dmpc_cfg),
-            transport={"host": "127.0.0.1", "port_base": self.cfg.udp_base, "stale_after_s": self.cfg.stale_after_s},
+            speedup=self.cfg.speedup, dmpc=self.plan.dmpc_cfg,
+            transport=TransportConfig(host="127.0.0.1", port_base=self.cfg.udp_base, stale_after_s=self.cfg.stale_after_s),
             loss=loss, seed=self.cfg.seed, arrive_tol_m=self.cfg.arrive_tol_m,
-            healthy_timeout_wall_s=self.cfg.ready_timeout_wall_s,
-            **{**LIVE_AGENT_DEFAULTS, **self.cfg.agent},
+            healthy_timeout_wall_s=self.cfg.ready_timeout_wall_s, setpoint_lead_s=self.cfg.setpoint_lead_s,
         )
 
     def on_message(self, msg: dict) -> None:
@@ -547,7 +539,7 @@ class Orchestrator:
                                 f"the start formation (every vehicle within {self.cfg.form_tol_m} m of its slot)")
             self._raise_if_lost_before_transform()
             self.set_phase("assign")
-            self.assign()
+            await self.assign()
             self.set_phase("transform")
             await self.wait_for(self._all_held, self.clock.wall_period(self.cfg.transform_timeout_s),
                                 "every vehicle at its goal")
@@ -643,14 +635,17 @@ class Orchestrator:
                 ok = False
         return ok
 
-    def assign(self) -> None:
+    async def assign(self) -> None:
+        """The GA on the live positions, off the event loop (it takes ~20 ms at 13 vehicles but
+        up to seconds at 100, and agents' telemetry and the signal handlers must keep flowing)."""
         from core.assign import assign
 
         live = np.stack([v.pos_enu_m for v in self.vehicles])
         if self.cfg.assign_method == "fixed":  # the file's order: vehicle i → slot i (paper §4.2 swap)
             res = _fixed_assignment(live, self.plan.goal_enu_m)
         else:
-            res = assign(live, self.plan.goal_enu_m, method=self.cfg.assign_method, seed=self.cfg.seed)
+            res = await asyncio.to_thread(assign, live, self.plan.goal_enu_m, method=self.cfg.assign_method,
+                                          seed=self.cfg.seed)
         self.assignment = res
         t = self.clock()
         self.logger.log_assignment(self.t_ns(t), res, start_enu_m=live, goal_enu_m=self.plan.goal_enu_m)
@@ -726,6 +721,11 @@ class Orchestrator:
                 p.wait(timeout=0.5)
             except subprocess.TimeoutExpired:
                 pass
+        from gcs.live.agent import WATCHDOG_EXIT_CODE
+
+        for vid, p in sorted(self.agent_procs.items()):
+            if p.returncode == WATCHDOG_EXIT_CODE:
+                self.event("warning", f"vehicle {vid}: agent shutdown overran its deadline; the agent was forced to exit")
         for c in self.conns.values():
             c.writer.close()
         if self._server is not None:
@@ -750,12 +750,24 @@ class Orchestrator:
         self.cpu["orchestrator_pct_of_core"] = 100.0 * self.cpu.get("orchestrator_s", 0.0) / wall
 
     # -- metadata and summary ---------------------------------------------------------------------
+    def run_config(self) -> RunConfig:
+        """The run's effective configuration (logged; the analysis reads it back)."""
+        d = self.plan.dmpc_cfg
+        return d.run_config(
+            arrival=dataclasses.replace(ARRIVAL, tol_m=self.cfg.arrive_tol_m, hold_s=self.cfg.hold_s,
+                                        final_tol_m=self.cfg.final_tol_m),
+            ports=dataclasses.replace(PORTS, exchange_udp_base=self.cfg.udp_base - self.cfg.first_instance),
+            live=dataclasses.replace(LIVE, collision_margin_m=d.collision_margin_m,
+                                     setpoint_lead_s=self.cfg.setpoint_lead_s, form_tol_m=self.cfg.form_tol_m),
+        )
+
     def metadata(self) -> dict:
         cfg = dataclasses.asdict(self.cfg)
         return {
             "mission": {"kind": "transform", "start": self.plan.start_name, "goal": self.plan.goal_name, "n": self.n,
                         "start_enu_m": self.plan.start_enu_m.tolist(), "goal_enu_m": self.plan.goal_enu_m.tolist()},
             "config": {"transform": cfg, "dmpc": dataclasses.asdict(self.plan.dmpc_cfg),
+                       "run": self.run_config().to_dict(),
                        "clock": {"epoch_wall_s": self.epoch_wall_s, "speedup": self.cfg.speedup}},
             "backend": {"name": self.plan.backend.kind, "description": self.plan.backend_note,
                         "speedup": self.cfg.speedup,
@@ -764,10 +776,11 @@ class Orchestrator:
         }
 
     def summary(self, error: BaseException | None) -> dict:
-        r_min = self.plan.dmpc_cfg.r_min_m
-        min_sep, pair = min_separation([np.asarray(v.track_t) for v in self.vehicles],
-                                       [np.asarray(v.track_p).reshape(-1, 3) for v in self.vehicles],
-                                       t_from=None)
+        from core.separation import verdict_from_tracks
+
+        safety = self.plan.dmpc_cfg.safety
+        sep = verdict_from_tracks(safety, [np.asarray(v.track_t) for v in self.vehicles],
+                                  [np.asarray(v.track_p).reshape(-1, 3) for v in self.vehicles])
         errs = {}
         for v in self.vehicles:
             if v.goal_enu_m is not None and v.final_pos_enu_m is not None and not v.lost:
@@ -793,9 +806,14 @@ class Orchestrator:
             "completed": completed,
             "start": self.plan.start_name, "goal": self.plan.goal_name, "n": self.n,
             "backend": self.plan.backend.kind, "speedup": self.cfg.speedup,
-            "r_min_m": r_min,
-            "min_separation_m": min_sep, "min_separation_pair": pair,
-            "collision_free": bool(min_sep >= r_min) if math.isfinite(min_sep) else True,
+            "r_min_m": safety.r_min_m, "scale_z_c": safety.scale_z_c,
+            "min_separation_m": sep.min_euclidean_m if sep.judged else None,
+            "min_separation_pair": None if sep.pair_euclidean is None else list(sep.pair_euclidean),
+            "min_scaled_separation_m": sep.min_scaled_m if sep.judged else None,
+            "min_scaled_separation_pair": None if sep.pair_scaled is None else list(sep.pair_scaled),
+            # both metrics, and only when two vehicles' poses overlapped (core.separation)
+            "collision_free": sep.collision_free,
+            "separation": sep.to_dict(),
             "final_error_m": {str(k): v for k, v in sorted(errs.items())},
             "max_final_error_m": max(errs.values()) if errs else None,
             "final_tol_m": self.cfg.final_tol_m,
@@ -842,34 +860,6 @@ def exit_code_for(summary: dict, error: BaseException | None) -> int:
     if error is not None:
         return 1
     return 0 if summary["ok"] else 4
-
-
-def min_separation(track_t: list[np.ndarray], track_p: list[np.ndarray], t_from: float | None = None
-                   ) -> tuple[float, list[int] | None]:
-    """Smallest Euclidean distance [m] between any two vehicles at every pose sample: each
-    sample of vehicle i against vehicle j's track linearly interpolated at the same time (only
-    where j has samples on both sides). Returns (distance, [i, j])."""
-    best, pair = math.inf, None
-    n = len(track_t)
-    for i in range(n):
-        ti, pi = track_t[i], track_p[i]
-        if len(ti) == 0:
-            continue
-        for j in range(n):
-            if j == i or len(track_t[j]) < 2:
-                continue
-            tj, pj = track_t[j], track_p[j]
-            m = (ti >= tj[0]) & (ti <= tj[-1])
-            if t_from is not None:
-                m &= ti >= t_from
-            if not m.any():
-                continue
-            q = np.column_stack([np.interp(ti[m], tj, pj[:, k]) for k in range(3)])
-            d = np.linalg.norm(pi[m] - q, axis=1)
-            k = int(np.argmin(d))
-            if d[k] < best:
-                best, pair = float(d[k]), sorted([i, j])
-    return best, pair
 
 
 async def run_transform(cfg: TransformConfig, progress: Callable[[Orchestrator], None] | None = None,

@@ -20,6 +20,7 @@ from core.dmpc import DmpcConfig, MpcStep
 from core.errors import InputError, LogError
 from core.offline import OfflineConfig, OfflineResult, simulate
 from core.scenarios import SCENARIO_NAMES, Scenario, from_formations, get_scenario
+from gcs.catalog import library, resolve_formation
 
 #: Progress callback (sim time [s], time limit [s], vehicles arrived).
 ProgressFn = Callable[[float, float, int], None]
@@ -45,12 +46,14 @@ def build_scenario(
             raise InputError("-n applies to --from/--to only (named scenarios have a fixed size)")
         if scenario not in SCENARIO_NAMES:
             raise InputError(f"unknown scenario {scenario!r}; known: {', '.join(SCENARIO_NAMES)}")
-        return get_scenario(scenario, k_tight=k_tight, seed=seed)
+        return get_scenario(scenario, library=library(), k_tight=k_tight, seed=seed)
     if from_spec is None or to_spec is None:
         raise InputError("give --scenario NAME, or both --from X and --to Y")
     if n is not None and n < 1:
         raise InputError(f"-n must be >= 1, got {n}")
-    return from_formations(from_spec, to_spec, n, k_tight=k_tight, seed=seed)
+    start = resolve_formation(from_spec, n, k_tight=k_tight)
+    goal = resolve_formation(to_spec, n if n is not None else start.n, k_tight=k_tight)
+    return from_formations(start, goal, k_tight=k_tight, seed=seed)
 
 
 @dataclass(frozen=True)
@@ -122,7 +125,8 @@ def run_plan(
             Path(log_path),
             {
                 "mission": {"kind": "plan", **scenario.to_dict()},
-                "config": {"dmpc": dataclasses.asdict(cfg), "offline": dataclasses.asdict(sim)},
+                "config": {"dmpc": dataclasses.asdict(cfg), "offline": dataclasses.asdict(sim),
+                           "run": cfg.run_config(arrival=sim.arrival).to_dict()},
                 "backend": {"name": "offline", "model": "double integrator, eq. (24)"},
             },
         )

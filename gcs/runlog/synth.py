@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from core.config import SAFETY
 from gcs.runlog.writer import RunLogger
 
 NS = 1_000_000_000
@@ -38,7 +39,7 @@ def min_jerk(s: np.ndarray) -> np.ndarray:
 
 
 def write_synthetic_log(path: str | Path, n: int = 13, duration_s: float = 300.0, *,
-                        seed: int = 0, r_min_m: float = 1.5, t_transform_s: float = 10.0,
+                        seed: int = 0, r_min_m: float = SAFETY.r_min_m, t_transform_s: float = 10.0,
                         move_s: float = 60.0, t0_ns: int = 1_000 * NS) -> SyntheticRun:
     """Write a synthetic ``n``-vehicle log of ``duration_s`` to ``path``."""
     rng = np.random.default_rng(seed)

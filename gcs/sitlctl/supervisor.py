@@ -37,6 +37,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from core.config import SAFETY
 from core.errors import ConfigError, SitlError
 from core.frames import FleetFrame, GeoPoint, homes_for_formation
 from sitl.backend import (
@@ -48,7 +49,7 @@ from sitl.backend import (
 DEFAULT_ORIGIN = GeoPoint(-35.363261, 149.165230, 584.0)
 DEFAULT_STATE_DIR = Path("logs") / "sitl"
 #: Minimum distance [m] between two homes on the ground.
-MIN_HOME_SPACING_M = 1.5
+MIN_HOME_SPACING_M = SAFETY.r_min_m
 STATE_VERSION = 1
 
 
@@ -68,8 +69,8 @@ def default_formation_name(n: int) -> str:
 
 
 def start_formation(n: int, name: str | None = None):
-    """The start formation for ``n`` vehicles (core.formation.resolve_formation)."""
-    from core.formation import resolve_formation
+    """The start formation for ``n`` vehicles (gcs.catalog.resolve_formation)."""
+    from gcs.catalog import resolve_formation
 
     name = name or default_formation_name(n)
     spacing = 5.0 if name in ("line", "grid") else None

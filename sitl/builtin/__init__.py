@@ -10,6 +10,7 @@ Modules: :mod:`.vehicle` (physics + ArduCopter-like controller, no I/O), :mod:`.
 (parameter table), :mod:`.mavlink_server` (the MAVLink face), :mod:`.__main__` (CLI).
 """
 
+from core.config import PORTS
 from sitl.builtin.mavlink_server import ServerConfig, Simulator
 from sitl.builtin.params import ParamStore
 from sitl.builtin.vehicle import Vehicle, VehicleConfig
@@ -23,4 +24,4 @@ __all__ = ["READY_PREFIX", "ParamStore", "ServerConfig", "Simulator", "Vehicle",
 
 def serial0_port(instance: int) -> int:
     """TCP port of SERIAL0 for ``instance`` (ArduPilot SITL: 5760 + 10·instance)."""
-    return 5760 + 10 * instance
+    return PORTS.serial0(instance)

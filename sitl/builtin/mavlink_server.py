@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from core.config import PORTS
 from sitl.builtin import vehicle as vh
 from sitl.builtin.params import STREAM_GROUPS, ParamStore
 
@@ -129,7 +130,7 @@ class ServerConfig:
     @property
     def ports(self) -> tuple[int, int, int]:
         """SERIAL0..2 TCP ports, ArduPilot SITL's layout (+10 per instance)."""
-        base = 5760 + 10 * self.instance
+        base = PORTS.serial0(self.instance)
         return base, base + 2, base + 3
 
 

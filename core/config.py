@@ -1,0 +1,157 @@
+"""One typed configuration: every default that the tool plans, flies and judges with is defined
+here, once. The CLI, the live run, the offline planner and the analysis read these dataclasses;
+the live run logs its effective :class:`RunConfig` in the MCAP metadata (``config``) and the
+analysis reads it back from there (:meth:`RunConfig.from_dict`).
+
+Units are in every name ([m], [s], [m/s], [m/s²]); frame ENU (x east, y north, z up) about the
+fleet origin. Pure: no I/O.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+import numpy as np
+
+from core.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """The separation every verdict uses (paper eqs. (34)–(35)).
+
+    Two vehicles are separated when ``||M⁻¹(p_i − p_j)||_n ≥ r_min_m`` with M = diag(1, 1, c)
+    (the planner's ellipsoid: r_min horizontally, c·r_min vertically) **and** their Euclidean
+    distance is ≥ r_min_m. A run is collision-free only when both hold at every instant.
+    """
+
+    r_min_m: float = 1.5  #: minimum separation l_min [m]
+    scale_z_c: float = 2.0  #: c of M = diag(1, 1, c): the vertical clearance is c·r_min
+    norm_n: int = 2  #: n of the n-norm of eq. (34)
+
+    def __post_init__(self) -> None:
+        if not (self.r_min_m > 0 and math.isfinite(self.r_min_m)):
+            raise ConfigError(f"r_min_m must be a positive number of metres, got {self.r_min_m}")
+        if not (self.scale_z_c > 0 and math.isfinite(self.scale_z_c)):
+            raise ConfigError(f"scale_z_c (c) must be > 0, got {self.scale_z_c}")
+        if self.norm_n < 1:
+            raise ConfigError(f"norm_n must be >= 1, got {self.norm_n}")
+
+    @property
+    def scale_m(self) -> np.ndarray:
+        """Diagonal of M, eq. (35)."""
+        return np.array([1.0, 1.0, self.scale_z_c])
+
+
+@dataclass(frozen=True)
+class LimitsConfig:
+    """What the planner lets a vehicle do (full-size SITL copters; ArduCopter's own limits are
+    WPNAV_SPEED 10 m/s, PILOT/WPNAV up 2.5 m/s, down 1.5 m/s)."""
+
+    accel_max_mps2: float = 2.5  #: |a| per axis [m/s²]
+    vel_max_xy_mps: float = 5.0  #: horizontal speed [m/s]
+    vel_max_up_mps: float = 2.5  #: climb rate [m/s]
+    vel_max_down_mps: float = 1.5  #: descent rate [m/s]
+
+
+@dataclass(frozen=True)
+class TimingConfig:
+    """The control tick: every ``h_s`` each vehicle plans ``horizon_k`` steps ahead."""
+
+    h_s: float = 0.2  #: DMPC step [s] (paper: 0.2 s)
+    horizon_k: int = 15  #: prediction horizon K [steps] (3 s)
+    stale_after_s: float = 1.0  #: a neighbour's prediction older than this is stale [s]
+
+
+@dataclass(frozen=True)
+class ArrivalConfig:
+    """When a vehicle has arrived at its goal (offline and live alike)."""
+
+    tol_m: float = 0.3  #: within this distance of the goal [m] ...
+    speed_mps: float = 0.3  #: ... and slower than this [m/s]
+    hold_s: float = 3.0  #: a run ends when all have held arrival this long [s]
+    final_tol_m: float = 0.5  #: target for the final formation error [m] (a run verdict)
+
+
+@dataclass(frozen=True)
+class PortsConfig:
+    """Network ports. Vehicle ``i`` of a run at SITL instance ``I0`` has MAVLink SERIAL0 on
+    ``mavlink_base + stride·(I0 + i)`` (ArduPilot SITL's ``-I`` scheme) and its agent's prediction
+    endpoint on UDP ``exchange_udp_base + I0 + i``."""
+
+    mavlink_base: int = 5760  #: SERIAL0 of instance 0 (TCP)
+    instance_stride: int = 10  #: every SITL instance shifts its ports by this
+    exchange_udp_base: int = 15600  #: prediction exchange, vehicle 0 of instance 0 (UDP)
+
+    def serial0(self, instance: int) -> int:
+        """MAVLink TCP port (SERIAL0) of SITL instance ``instance``."""
+        return self.mavlink_base + self.instance_stride * int(instance)
+
+
+@dataclass(frozen=True)
+class LiveConfig:
+    """Live-run settings beyond the planner (mission-clock seconds unless ``_wall_s``)."""
+
+    #: extra planning margin live: r_plan = r_min + this, capped by the goal formation's tightest
+    #: pair (see gcs.live.orchestrator.live_collision_margin_m for what was measured)
+    collision_margin_m: float = 1.0
+    setpoint_lead_s: float = 0.2  #: setpoints sample the plan this far ahead (autopilot lag) [s]
+    setpoint_hz: float = 10.0  #: setpoint stream rate [Hz, mission time], ≥ 10
+    replan_reset_m: float = 1.5  #: plan from the measurement when it is this far from the plan ...
+    replan_reset_mps: float = 1.5  #: ... or its velocity this far from the plan's [m/s]
+    telemetry_timeout_s: float = 0.6  #: own telemetry older than this: skip the step [s]
+    telemetry_timeout_wall_s: float = 0.1  #: ... and older than this [s wall]
+    link_lost_wall_s: float = 2.0  #: no telemetry for this long: vehicle lost [s wall]
+    takeoff_timeout_s: float = 60.0  #: takeoff to the slot altitude [s]
+    healthy_timeout_wall_s: float = 120.0  #: vehicle healthy (EKF, home) [s wall]
+    form_tol_m: float = 0.6  #: start formation reached when every vehicle is this close [m]
+
+
+#: The defaults, as instances (read these; do not repeat their numbers elsewhere).
+SAFETY = SafetyConfig()
+LIMITS = LimitsConfig()
+TIMING = TimingConfig()
+ARRIVAL = ArrivalConfig()
+PORTS = PortsConfig()
+LIVE = LiveConfig()
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """The effective configuration of one run, as logged in the MCAP metadata ``config``.
+
+    ``dmpc`` holds the planner's full :class:`core.dmpc.DmpcConfig` as a dict (kept as data here
+    so that this module needs nothing above it); :meth:`safety` is what every separation verdict
+    of the run uses.
+    """
+
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    limits: LimitsConfig = field(default_factory=LimitsConfig)
+    timing: TimingConfig = field(default_factory=TimingConfig)
+    arrival: ArrivalConfig = field(default_factory=ArrivalConfig)
+    ports: PortsConfig = field(default_factory=PortsConfig)
+    live: LiveConfig = field(default_factory=LiveConfig)
+    dmpc: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict (the MCAP metadata form)."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any] | None) -> "RunConfig":
+        """Inverse of :meth:`to_dict`; missing sections or fields take their defaults, unknown
+        fields are ignored (a log written by another version still reads)."""
+        d = d or {}
+        parts: dict[str, Any] = {}
+        for f in fields(cls):
+            if f.name == "dmpc":
+                parts["dmpc"] = dict(d.get("dmpc") or {})
+                continue
+            sub_cls = type(getattr(RunConfig(), f.name))
+            sub = d.get(f.name) or {}
+            known = {sf.name for sf in fields(sub_cls)}
+            parts[f.name] = sub_cls(**{k: v for k, v in sub.items() if k in known})
+        return cls(**parts)

@@ -1,0 +1,107 @@
+"""Formation data on disk: the shipped library and user formation files.
+
+The I/O half of :mod:`core.formation`: :func:`library` reads the shipped paper sets and glyph
+strokes once; :func:`resolve_formation`, :func:`list_formations` and :func:`known_names` have the
+signatures of the old core functions and read a user's JSON/TOML file when the spec names one.
+
+Which specs are files: one ending in .json/.toml or holding a path separator always is; otherwise
+a known name wins, and only an unknown bare name that is an existing file is read as a file
+(so a file called ``M`` in the working directory does not replace the formation M; use ``./M``).
+"""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from collections.abc import Sequence
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+from core import formation as _core
+from core.errors import FormationError
+from core.formation import (
+    DEFAULT_MIN_SPACING_M,
+    Formation,
+    FormationInfo,
+    FormationLibrary,
+)
+
+
+def missions_dir() -> Path:
+    """Folder holding the shipped formation and stroke data (``missions/`` beside the packages)."""
+    return Path(__file__).resolve().parent.parent / "missions"
+
+
+def _read_toml(path: Path) -> dict[str, Any]:
+    try:
+        return tomllib.loads(path.read_bytes().decode("utf-8"))
+    except OSError as exc:
+        raise FormationError(f"{path}: cannot read shipped formation data ({exc.strerror or exc})") from None
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise FormationError(f"{path}: not valid TOML ({exc})") from None
+
+
+@lru_cache(maxsize=1)
+def library() -> FormationLibrary:
+    """The shipped paper sets and glyph strokes, read once. FormationError (one line) if missing."""
+    paper_path = missions_dir() / "formations" / "paper.toml"
+    strokes_path = missions_dir() / "strokes.toml"
+    return FormationLibrary.from_data(
+        _read_toml(paper_path), _read_toml(strokes_path), paper_where=str(paper_path), strokes_where=str(strokes_path)
+    )
+
+
+def read_formation_file(spec: str) -> dict[str, Any]:
+    """Parsed content of the JSON or TOML formation file ``spec`` (TOML if it ends in .toml)."""
+    is_toml = spec.endswith(".toml")
+    try:
+        raw = Path(spec).read_bytes()
+    except OSError as exc:
+        raise FormationError(f"{spec}: cannot read formation file ({exc.strerror or exc})") from None
+    try:
+        return tomllib.loads(raw.decode("utf-8")) if is_toml else json.loads(raw.decode("utf-8"))
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise FormationError(f"{spec}: not valid {'TOML' if is_toml else 'JSON'} ({exc})") from None
+
+
+def _is_file_spec(spec: str, lib: FormationLibrary) -> bool:
+    kind = _core.spec_kind(spec, lib)
+    return kind == "file" or (kind == "unknown" and Path(spec).is_file())
+
+
+def resolve_formation(
+    spec: str,
+    n: int | None = None,
+    *,
+    k_tight: float = 10.0,
+    spacing_m: float | None = None,
+    altitude_m: float | None = None,
+    plane: str = "horizontal",
+    origin_enu_m: Sequence[float] = (0.0, 0.0, 0.0),
+    min_spacing_m: float | None = DEFAULT_MIN_SPACING_M,
+) -> Formation:
+    """``core.formation.resolve_formation`` with the shipped library, reading ``spec`` if it is a file."""
+    lib = library()
+    return _core.resolve_formation(
+        spec,
+        n,
+        library=lib,
+        file_data=read_formation_file(spec) if _is_file_spec(spec, lib) else None,
+        k_tight=k_tight,
+        spacing_m=spacing_m,
+        altitude_m=altitude_m,
+        plane=plane,
+        origin_enu_m=origin_enu_m,
+        min_spacing_m=min_spacing_m,
+    )
+
+
+def list_formations() -> list[FormationInfo]:
+    """Every formation name a user can ask for."""
+    return _core.list_formations(library())
+
+
+def known_names() -> list[str]:
+    """Names for error messages."""
+    return _core.known_names(library())

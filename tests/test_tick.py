@@ -1,0 +1,194 @@
+"""The control tick (core.tick): one object offline and live, its rules on hand cases, and the
+one configuration (core.config) it and the rest read."""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import time
+
+import numpy as np
+import pytest
+
+import core.tick as tick_mod
+from core.config import ARRIVAL, SAFETY, TIMING, RunConfig, SafetyConfig
+from core.dmpc import DmpcConfig
+from core.errors import ConfigError
+from core.offline import OfflineConfig, simulate
+from core.scenarios import Scenario
+from core.tick import STATIC_ID_BASE, ControlTick, HeardPrediction, TickConfig, neighbour_views
+from gcs.live.agent import Agent
+from gcs.live.agent_config import AgentConfig
+from gcs.live.clock import MissionClock
+from gcs.live.exchange import MemoryNetwork, PredictionExchange
+from gcs.live.vehicle_link import FakeAgentLink
+
+
+def _hover(vid: int, p, t0: float, recv: float, k: int = TIMING.horizon_k + 1) -> HeardPrediction:
+    pos = np.tile(np.asarray(p, float), (k, 1))
+    return HeardPrediction(vid, t0, TIMING.h_s, pos, np.zeros_like(pos), recv)
+
+
+def test_tick_publishes_the_measured_state_first_then_its_plan():
+    tick = ControlTick(0)
+    out = tick.step(0.0, [0.0, 0.0, 10.0], [0.0, 0.0, 0.0], [10.0, 0.0, 10.0])
+    k = tick.config.dmpc.horizon_k
+    assert out.published_pos_enu_m.shape == (k + 1, 3)
+    np.testing.assert_allclose(out.published_pos_enu_m[0], [0.0, 0.0, 10.0])
+    np.testing.assert_allclose(out.published_pos_enu_m[1:], out.step.pred_pos_enu_m)
+    assert out.x0_source == "measured" and out.published_pos_enu_m[-1, 0] > 0.5  # it moves east
+    assert not out.arrived
+
+
+def test_tick_plans_from_its_plan_while_tracked_and_resets_when_off_it():
+    tick = ControlTick(0)
+    goal = [20.0, 0.0, 10.0]
+    out = tick.step(0.0, [0.0, 0.0, 10.0], [0.0, 0.0, 0.0], goal)
+    h = out.h_s
+    p_ref, v_ref = out.plan.sample(h)
+    on_plan = tick.step(h, p_ref + [0.2, 0.0, 0.0], v_ref, goal)  # 0.2 m off: still tracking
+    assert on_plan.x0_source == "plan" and on_plan.resets == 0
+    assert on_plan.tracking_error_m == pytest.approx(0.2)
+    p_ref, v_ref = on_plan.plan.sample(2 * h)
+    off = tick.step(2 * h, p_ref + [0.0, 3.0, 0.0], v_ref, goal)  # pushed 3 m aside: reset
+    assert off.x0_source == "measured" and off.resets == 1
+    np.testing.assert_allclose(off.plan.knots_pos_enu_m[0], p_ref + [0.0, 3.0, 0.0])
+
+
+def test_tick_arrival_is_the_shared_rule():
+    tick = ControlTick(0, TickConfig(arrival=dataclasses.replace(ARRIVAL, tol_m=0.5, speed_mps=0.2)))
+    assert tick.step(0.0, [0.4, 0.0, 10.0], [0.1, 0.0, 0.0], [0.0, 0.0, 10.0]).arrived
+    assert not tick.step(0.2, [0.4, 0.0, 10.0], [0.3, 0.0, 0.0], [0.0, 0.0, 10.0]).arrived  # too fast
+    assert not tick.step(0.4, [0.6, 0.0, 10.0], [0.0, 0.0, 0.0], [0.0, 0.0, 10.0]).arrived  # too far
+
+
+def test_stale_rule_fresh_neighbour_unchanged():
+    (v,) = neighbour_views([_hover(3, [5, 0, 10], t0=1.0, recv=1.0)], 1.5, horizon_k=4, h_s=0.2, stale_after_s=1.0)
+    assert v.vehicle_id == 3 and not v.stale and v.t0_s == 1.0 and v.age_s == pytest.approx(0.5)
+
+
+def test_stale_rule_silent_neighbour_is_its_last_plan_held_plus_its_last_position():
+    pos = np.array([[0.0, 0, 10], [1.0, 0, 10], [2.0, 0, 10]])  # moving east at 5 m/s, h = 0.2
+    heard = HeardPrediction(2, 0.0, 0.2, pos, np.tile([5.0, 0, 0], (3, 1)), 0.0)
+    along, ghost = neighbour_views([heard], 2.0, horizon_k=3, h_s=0.2, stale_after_s=1.0)
+    assert along.stale and along.t0_s == 2.0
+    np.testing.assert_allclose(along.pos_enu_m, np.tile([2.0, 0, 10], (4, 1)))  # last sample held
+    np.testing.assert_allclose(along.vel_enu_mps, 0.0)  # never extrapolated further
+    assert ghost.vehicle_id == STATIC_ID_BASE + 2 and ghost.stale
+    np.testing.assert_allclose(ghost.pos_enu_m, np.tile([0.0, 0, 10], (4, 1)))  # its measured sample 0
+
+
+def test_stale_rule_pinned_position_replaces_the_last_datagram():
+    heard = _hover(1, [0, 0, 10], t0=0.0, recv=0.0)
+    views = neighbour_views([heard], 5.0, horizon_k=2, h_s=0.2, stale_after_s=1.0, pinned_enu_m={1: [7, 7, 7]})
+    assert [v.vehicle_id for v in views] == [1, STATIC_ID_BASE + 1]
+    np.testing.assert_allclose(views[1].pos_enu_m, [[7.0, 7.0, 7.0]] * 3)
+
+
+def test_tick_avoids_a_stale_neighbour_parked_on_its_path():
+    """A neighbour that went silent 2 s ago, parked on the straight line: the plan goes around."""
+    heard = [_hover(1, [6.0, 0.0, 10.0], t0=-2.0, recv=-2.0)]
+    tick = ControlTick(0)
+    pos, vel = np.array([0.0, 0.0, 10.0]), np.zeros(3)
+    goal = np.array([12.0, 0.0, 10.0])
+    closest = np.inf
+    for s in range(120):
+        t = s * TIMING.h_s
+        views = neighbour_views(heard, t, horizon_k=TIMING.horizon_k, h_s=TIMING.h_s, stale_after_s=1.0)
+        assert all(v.stale for v in views)
+        out = tick.step(t, pos, vel, goal, views)
+        pos, vel = out.plan.sample(t + TIMING.h_s)
+        closest = min(closest, float(np.linalg.norm(pos - [6.0, 0.0, 10.0])))
+    assert closest >= SAFETY.r_min_m and np.linalg.norm(pos - goal) < 0.3
+
+
+def test_the_offline_simulator_and_the_live_agent_step_the_same_tick(monkeypatch):
+    """Both drive core.tick.ControlTick.step: were either to run its own control tick, the
+    count for it would stay at zero."""
+    calls: dict[str, int] = {"offline": 0, "live": 0}
+    real_step = tick_mod.ControlTick.step
+    where = {"now": "offline"}
+
+    def counting(self, *a, **kw):
+        calls[where["now"]] += 1
+        return real_step(self, *a, **kw)
+
+    monkeypatch.setattr(tick_mod.ControlTick, "step", counting)
+    sc = Scenario("two", np.array([[0.0, 0, 10], [10.0, 0, 10]]), np.array([[10.0, 0, 10], [0.0, 0, 10]]))
+    res = simulate(sc, sim=OfflineConfig(max_time_s=2.0))
+    assert calls["offline"] == res.vehicle_steps > 0
+
+    where["now"] = "live"
+    clock = MissionClock(time.time(), 10.0)
+    net = MemoryNetwork()
+    cfg = AgentConfig(0, (0,), "fake://0,0", (0.0, 0.0, 0.0), "00" * 32, clock.epoch_wall_s, 10.0)
+    agent = Agent(cfg, FakeAgentLink(np.zeros(3), clock), PredictionExchange(0, b"k" * 32, net.endpoint(0), clock),
+                  lambda m: None, clock)
+    assert isinstance(agent.tick, tick_mod.ControlTick)
+
+    async def fly() -> None:
+        q: asyncio.Queue = asyncio.Queue()
+        task = asyncio.create_task(agent.run(q))
+        q.put_nowait({"type": "takeoff", "slot_enu_m": [0.0, 0.0, 5.0]})
+        while agent.phase != "forming":
+            await asyncio.sleep(0.01)
+        q.put_nowait({"type": "goal", "goal_enu_m": [3.0, 0.0, 5.0]})
+        while agent.step_index < 3:
+            await asyncio.sleep(0.01)
+        q.put_nowait({"type": "stop"})
+        await task
+
+    asyncio.run(asyncio.wait_for(fly(), 30))
+    assert calls["live"] >= 3
+
+
+def test_a_crashing_control_loop_fails_the_agent_loudly():
+    """An exception in the tick must not leave the vehicle silently holding its last plan."""
+    clock = MissionClock(time.time(), 10.0)
+    net = MemoryNetwork()
+    msgs: list[dict] = []
+    cfg = AgentConfig(0, (0,), "fake://0,0", (0.0, 0.0, 0.0), "00" * 32, clock.epoch_wall_s, 10.0)
+    agent = Agent(cfg, FakeAgentLink(np.zeros(3), clock), PredictionExchange(0, b"k" * 32, net.endpoint(0), clock),
+                  msgs.append, clock)
+
+    def broken(*a, **kw):
+        raise ZeroDivisionError("a bug of ours")
+
+    agent.tick.step = broken  # type: ignore[method-assign]
+
+    async def fly() -> None:
+        q: asyncio.Queue = asyncio.Queue()
+        task = asyncio.create_task(agent.run(q))
+        q.put_nowait({"type": "takeoff", "slot_enu_m": [0.0, 0.0, 5.0]})
+        while agent.phase != "forming":
+            await asyncio.sleep(0.01)
+        q.put_nowait({"type": "goal", "goal_enu_m": [3.0, 0.0, 5.0]})
+        for _ in range(300):
+            if agent.phase == "failed":
+                break
+            await asyncio.sleep(0.01)
+        q.put_nowait({"type": "stop"})
+        await task
+
+    asyncio.run(asyncio.wait_for(fly(), 30))
+    phases = [m for m in msgs if m["type"] == "phase" and m["phase"] == "failed"]
+    assert phases and "ZeroDivisionError" in phases[0]["detail"]
+    assert any(m["type"] == "event" and m["level"] == "error" and "crashed" in m["text"] for m in msgs)
+
+
+def test_run_config_round_trips_and_reads_old_logs():
+    rc = DmpcConfig(r_min_m=2.0, scale_z_c=3.0).run_config()
+    back = RunConfig.from_dict(rc.to_dict())
+    assert back == rc and back.safety == SafetyConfig(2.0, 3.0)
+    assert RunConfig.from_dict({"safety": {"r_min_m": 1.0, "from_the_future": 1}}).safety.r_min_m == 1.0
+    assert RunConfig.from_dict(None) == RunConfig()
+
+
+def test_defaults_are_defined_once():
+    """The planner, the tick and the exchange read core.config's numbers."""
+    d = DmpcConfig()
+    assert (d.r_min_m, d.scale_z_c, d.h_s, d.horizon_k, d.stale_after_s) == (
+        SAFETY.r_min_m, SAFETY.scale_z_c, TIMING.h_s, TIMING.horizon_k, TIMING.stale_after_s)
+    assert TickConfig().arrival == ARRIVAL
+    with pytest.raises(ConfigError):
+        SafetyConfig(r_min_m=0.0)
