@@ -879,7 +879,6 @@ class _QpTemplate:
         already outside of is left out (live overshoot) rather than making the QP infeasible.
         Rows that cannot bind cost solve time (measured: 45 box rows double it)."""
         cfg = self.cfg
-        kn = cfg.horizon_k
         p0, v0 = x0[:3], x0[3:]
         t_h = cfg.horizon_s
         lo_w = cfg.workspace_min_enu_m
