@@ -4,7 +4,10 @@ Every step ``h_s``, every vehicle's :class:`~core.tick.ControlTick` (the same ti
 runs) is stepped with only the predictions the others published at the *previous* step
 (synchronous DMPC), after the same stale-neighbour rule (:func:`core.tick.neighbour_views`); the
 first input of each plan is applied to the exact double-integrator model (eq. (24)), so the tick's
-initial state always comes from its plan. Separation is checked on the continuous trajectory in
+initial state always comes from its plan. For speed at 100 vehicles each tick is handed only the
+neighbours whose published predictions come within :func:`core.tick.prefilter_radius_m` of its own
+(:func:`core.tick.near_pairs`, one batched test per step); the planner could constrain no other,
+so no plan changes (``filter_neighbours=False`` hands every tick everything, as live). Separation is checked on the continuous trajectory in
 both metrics (:mod:`core.separation`): acceleration is piecewise constant, so positions between
 steps are exact quadratics, sampled every ``check_dt_s`` (default 0.01 s) inside each step.
 
@@ -27,7 +30,7 @@ from core.dmpc import DmpcConfig, MpcStep
 from core.errors import ConfigError
 from core.scenarios import Scenario
 from core.separation import SeparationVerdict, pairwise_distances, verdict_from_minima
-from core.tick import ControlTick, HeardPrediction, TickConfig, neighbour_views
+from core.tick import ControlTick, HeardPrediction, TickConfig, near_pairs, neighbour_views, prefilter_radius_m
 
 #: Progress callback: (sim time [s], time limit [s], vehicles within tolerance of their goal).
 ProgressFn = Callable[[float, float, int], None]
@@ -44,6 +47,8 @@ class OfflineConfig:
     hold_s: float | None = None  #: end after all held arrival this long [s]; None: arrival.hold_s
     max_time_s: float | None = None  #: time limit [s]; None: estimated from the distances
     check_dt_s: float = 0.01  #: sampling of the continuous separation check [s]
+    #: hand each tick only the neighbours it could constrain (core.tick.near_pairs; no plan changes)
+    filter_neighbours: bool = True
 
     def __post_init__(self) -> None:
         if self.hold_s is not None and not (self.hold_s >= 0 and math.isfinite(self.hold_s)):
@@ -206,6 +211,7 @@ def simulate(
     # before the first step every vehicle is known to hover at its start
     heard = [HeardPrediction(j, 0.0, h, np.repeat(pos[j][None], kn + 1, axis=0), np.zeros((kn + 1, 3)), 0.0)
              for j in range(n)]
+    filt_r = prefilter_radius_m(cfg)
     # pairs farther apart than this (scaled) at a step start cannot come within r_min in one step
     vmax = max(cfg.vel_max_xy_mps, cfg.vel_max_up_mps, cfg.vel_max_down_mps)
     check_r = cfg.r_min_m + 2.0 * (2.0 * vmax * h + cfg.accel_max_mps2 * h * h) + 1.0
@@ -233,7 +239,13 @@ def simulate(
         t = step * h
         # every vehicle hears every other's last prediction at once (synchronous DMPC)
         views = neighbour_views(heard, t, horizon_k=kn, h_s=h, stale_after_s=cfg.stale_after_s)
-        outs = [tick.step(t, pos[i], vel[i], goal[i], views) for i, tick in enumerate(ticks)]
+        # speed-up only (core.tick.near_pairs): hand each tick the neighbours it could constrain
+        if n > 1 and sim.filter_neighbours:
+            near = near_pairs(np.stack([hp.pos_enu_m for hp in heard]), scale, filt_r)
+            outs = [tick.step(t, pos[i], vel[i], goal[i], [views[j] for j in np.flatnonzero(near[i])])
+                    for i, tick in enumerate(ticks)]
+        else:
+            outs = [tick.step(t, pos[i], vel[i], goal[i], views) for i, tick in enumerate(ticks)]
         results: list[MpcStep] = [o.step for o in outs]
         for r in results:
             solve_ms.append(r.total_ms)

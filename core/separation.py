@@ -122,45 +122,6 @@ def verdict_from_minima(
                              pair_euclidean, pair_scaled, t_euclidean_s, t_scaled_s, int(samples))
 
 
-def verdict_from_samples(
-    safety: SafetyConfig,
-    times_s: np.ndarray,
-    pos_enu_m: np.ndarray,
-    ids: list[int] | None = None,
-) -> SeparationVerdict:
-    """The verdict over positions ``pos_enu_m`` (T, N, 3) [m; ENU] sampled at ``times_s`` (T,) [s].
-
-    NaN rows (a vehicle without a sample at that instant) are left out of that instant. ``ids``
-    names the vehicles of the N columns (default 0..N-1)."""
-    times = np.asarray(times_s, float)
-    pos = np.asarray(pos_enu_m, float)
-    n = pos.shape[1] if pos.ndim == 3 else 0
-    ids = list(range(n)) if ids is None else list(ids)
-    best_e = (math.inf, None, None)
-    best_s = (math.inf, None, None)
-    samples = 0
-    if n >= 2 and len(times):
-        de = pairwise_distances(pos)
-        ds = pairwise_distances(pos, safety.scale_m, safety.norm_n)
-        de = np.where(np.isnan(de), np.inf, de)
-        ds = np.where(np.isnan(ds), np.inf, ds)
-        valid = np.isfinite(de).any(axis=(1, 2))
-        samples = int(valid.sum())
-        if samples:
-            for arr, which in ((de, "e"), (ds, "s")):
-                flat = int(np.argmin(arr))
-                t_i, rem = divmod(flat, n * n)
-                a, b = divmod(rem, n)
-                val = float(arr.reshape(-1)[flat])
-                entry = (val, (ids[min(a, b)], ids[max(a, b)]), float(times[t_i]))
-                if which == "e":
-                    best_e = entry
-                else:
-                    best_s = entry
-    return SeparationVerdict(safety.r_min_m, safety.scale_z_c, best_e[0], best_s[0], best_e[1], best_s[1],
-                             best_e[2], best_s[2], samples)
-
-
 def verdict_from_tracks(
     safety: SafetyConfig,
     track_t_s: list[np.ndarray],

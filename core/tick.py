@@ -141,6 +141,41 @@ def _sample_held(pred: HeardPrediction, t_s: np.ndarray) -> tuple[np.ndarray, np
     return pos, vel
 
 
+def is_stale(heard: HeardPrediction, t_s: float, stale_after_s: float) -> bool:
+    """The stale rule's test: nothing heard from this neighbour for more than ``stale_after_s``."""
+    return t_s - heard.recv_s > stale_after_s
+
+
+def prefilter_radius_m(cfg: DmpcConfig) -> float:
+    """Radius [m, scaled metric] of :func:`near_pairs`: the planner's detection radius (r_plan +
+    detect margin, eq. (36)) plus what two vehicles can close in one step, plus 0.5 m. The planner
+    compares its own previous prediction with neighbours' predictions shifted by one step, so a
+    pair farther apart than this on their published predictions cannot be constrained."""
+    return cfg.r_plan_m + cfg.detect_margin_m + 2.0 * max(cfg.vel_max_xy_mps, cfg.vel_max_up_mps) * cfg.h_s + 0.5
+
+
+def near_pairs(pos_enu_m: np.ndarray, scale: np.ndarray, radius_m: float) -> np.ndarray:
+    """(N, N) bool: pairs whose predictions (N, S, 3) [m; ENU], sampled on one common time grid,
+    come within ``radius_m`` (scaled by ``scale``) at a common sample. Bounding spheres first, the
+    exact check on the surviving pairs only. A speed-up only: with ``radius_m`` ≥
+    :func:`prefilter_radius_m`, dropping the other pairs changes no plan."""
+    n = pos_enu_m.shape[0]
+    sp = pos_enu_m / scale
+    centre = 0.5 * (sp.max(axis=1) + sp.min(axis=1))
+    rad = np.linalg.norm(sp - centre[:, None, :], axis=2).max(axis=1)
+    dc = np.linalg.norm(centre[:, None, :] - centre[None, :, :], axis=2)
+    cand = dc - rad[:, None] - rad[None, :] < radius_m
+    np.fill_diagonal(cand, False)
+    ii, jj = np.nonzero(np.triu(cand))
+    near = np.zeros((n, n), dtype=bool)
+    if ii.size:
+        d = np.linalg.norm(sp[ii] - sp[jj], axis=2).min(axis=1)
+        hit = d < radius_m
+        near[ii[hit], jj[hit]] = True
+        near[jj[hit], ii[hit]] = True
+    return near
+
+
 def neighbour_views(
     heard: Sequence[HeardPrediction],
     t_s: float,
@@ -160,7 +195,7 @@ def neighbour_views(
     grid = t_s + h_s * np.arange(horizon_k + 1)
     for nb in sorted(heard, key=lambda n: n.vehicle_id):
         age_s = t_s - nb.t0_s
-        if t_s - nb.recv_s <= stale_after_s:
+        if not is_stale(nb, t_s, stale_after_s):
             out.append(NeighbourView(NeighbourPrediction(nb.vehicle_id, nb.t0_s, nb.pos_enu_m, nb.vel_enu_mps, nb.h_s), False, age_s))
         else:
             pos, vel = _sample_held(nb, grid)

@@ -29,6 +29,30 @@ def _hover(vid: int, p, t0: float, recv: float, k: int = TIMING.horizon_k + 1) -
     return HeardPrediction(vid, t0, TIMING.h_s, pos, np.zeros_like(pos), recv)
 
 
+def _lone_agent(send) -> Agent:
+    """One agent on a fake point-mass link at speedup 10, alone on an in-memory network."""
+    clock = MissionClock(time.time(), 10.0)
+    cfg = AgentConfig(0, (0,), "fake://0,0", (0.0, 0.0, 0.0), "00" * 32, clock.epoch_wall_s, 10.0)
+    return Agent(cfg, FakeAgentLink(np.zeros(3), clock),
+                 PredictionExchange(0, b"k" * 32, MemoryNetwork().endpoint(0), clock), send, clock)
+
+
+async def _take_off_then_fly(agent: Agent, until, polls: int = 3000) -> None:
+    """Take off to 5 m, send a goal 3 m east, poll until ``until()`` (or ``polls`` × 10 ms), stop."""
+    q: asyncio.Queue = asyncio.Queue()
+    task = asyncio.create_task(agent.run(q))
+    q.put_nowait({"type": "takeoff", "slot_enu_m": [0.0, 0.0, 5.0]})
+    while agent.phase != "forming":
+        await asyncio.sleep(0.01)
+    q.put_nowait({"type": "goal", "goal_enu_m": [3.0, 0.0, 5.0]})
+    for _ in range(polls):
+        if until():
+            break
+        await asyncio.sleep(0.01)
+    q.put_nowait({"type": "stop"})
+    await task
+
+
 def test_tick_publishes_the_measured_state_first_then_its_plan():
     tick = ControlTick(0)
     out = tick.step(0.0, [0.0, 0.0, 10.0], [0.0, 0.0, 0.0], [10.0, 0.0, 10.0])
@@ -119,58 +143,22 @@ def test_the_offline_simulator_and_the_live_agent_step_the_same_tick(monkeypatch
     assert calls["offline"] == res.vehicle_steps > 0
 
     where["now"] = "live"
-    clock = MissionClock(time.time(), 10.0)
-    net = MemoryNetwork()
-    cfg = AgentConfig(0, (0,), "fake://0,0", (0.0, 0.0, 0.0), "00" * 32, clock.epoch_wall_s, 10.0)
-    agent = Agent(cfg, FakeAgentLink(np.zeros(3), clock), PredictionExchange(0, b"k" * 32, net.endpoint(0), clock),
-                  lambda m: None, clock)
+    agent = _lone_agent(lambda m: None)
     assert isinstance(agent.tick, tick_mod.ControlTick)
-
-    async def fly() -> None:
-        q: asyncio.Queue = asyncio.Queue()
-        task = asyncio.create_task(agent.run(q))
-        q.put_nowait({"type": "takeoff", "slot_enu_m": [0.0, 0.0, 5.0]})
-        while agent.phase != "forming":
-            await asyncio.sleep(0.01)
-        q.put_nowait({"type": "goal", "goal_enu_m": [3.0, 0.0, 5.0]})
-        while agent.step_index < 3:
-            await asyncio.sleep(0.01)
-        q.put_nowait({"type": "stop"})
-        await task
-
-    asyncio.run(asyncio.wait_for(fly(), 30))
+    asyncio.run(asyncio.wait_for(_take_off_then_fly(agent, lambda: agent.step_index >= 3), 30))
     assert calls["live"] >= 3
 
 
 def test_a_crashing_control_loop_fails_the_agent_loudly():
     """An exception in the tick must not leave the vehicle silently holding its last plan."""
-    clock = MissionClock(time.time(), 10.0)
-    net = MemoryNetwork()
     msgs: list[dict] = []
-    cfg = AgentConfig(0, (0,), "fake://0,0", (0.0, 0.0, 0.0), "00" * 32, clock.epoch_wall_s, 10.0)
-    agent = Agent(cfg, FakeAgentLink(np.zeros(3), clock), PredictionExchange(0, b"k" * 32, net.endpoint(0), clock),
-                  msgs.append, clock)
+    agent = _lone_agent(msgs.append)
 
     def broken(*a, **kw):
         raise ZeroDivisionError("a bug of ours")
 
     agent.tick.step = broken  # type: ignore[method-assign]
-
-    async def fly() -> None:
-        q: asyncio.Queue = asyncio.Queue()
-        task = asyncio.create_task(agent.run(q))
-        q.put_nowait({"type": "takeoff", "slot_enu_m": [0.0, 0.0, 5.0]})
-        while agent.phase != "forming":
-            await asyncio.sleep(0.01)
-        q.put_nowait({"type": "goal", "goal_enu_m": [3.0, 0.0, 5.0]})
-        for _ in range(300):
-            if agent.phase == "failed":
-                break
-            await asyncio.sleep(0.01)
-        q.put_nowait({"type": "stop"})
-        await task
-
-    asyncio.run(asyncio.wait_for(fly(), 30))
+    asyncio.run(asyncio.wait_for(_take_off_then_fly(agent, lambda: agent.phase == "failed", polls=300), 30))
     phases = [m for m in msgs if m["type"] == "phase" and m["phase"] == "failed"]
     assert phases and "ZeroDivisionError" in phases[0]["detail"]
     assert any(m["type"] == "event" and m["level"] == "error" and "crashed" in m["text"] for m in msgs)
@@ -192,3 +180,14 @@ def test_defaults_are_defined_once():
     assert TickConfig().arrival == ARRIVAL
     with pytest.raises(ConfigError):
         SafetyConfig(r_min_m=0.0)
+
+
+def test_the_offline_neighbour_prefilter_changes_no_plan():
+    """core.tick.near_pairs is a speed-up only: with and without it the flown paths agree."""
+    from core.scenarios import random_transition
+
+    sc = random_transition(13, 3)
+    a = simulate(sc, sim=OfflineConfig(filter_neighbours=True, max_time_s=8.0))
+    b = simulate(sc, sim=OfflineConfig(filter_neighbours=False, max_time_s=8.0))
+    np.testing.assert_allclose(a.pos_enu_m, b.pos_enu_m, atol=1e-9)
+    assert a.min_scaled_separation_m == pytest.approx(b.min_scaled_separation_m, abs=1e-9)

@@ -94,7 +94,6 @@ class Agent:
         self.fallbacks = 0
         self.lateness_s: list[float] = []
         self.skipped_steps = 0
-        self._plan_is_dmpc = False
         self._tasks: list[asyncio.Task] = []
         self._dmpc_task: asyncio.Task | None = None
         self._stop = asyncio.Event()
@@ -192,14 +191,11 @@ class Agent:
                 t_next += period_wall
                 continue
             pos, vel = state
-            if not self._plan_is_dmpc:
-                self.tick.reset()  # a hold or takeoff plan is not the tick's: plan from the measurement
             self.exchange.pump()
             views = self.exchange.views(t, self.dmpc_cfg.horizon_k, h)
             out = self.tick.step(t, pos, vel, self.goal_enu_m, views)
             step = out.step
             self.plan = out.plan
-            self._plan_is_dmpc = True
             self.exchange.publish(wire.WirePrediction(self.vid, self.step_index, t, h, out.published_pos_enu_m,
                                                       out.published_vel_enu_mps))
             finished = time.monotonic()
@@ -270,10 +266,7 @@ class Agent:
             return
         self.event("error", f"vehicle {self.vid}: control loop crashed: {type(exc).__name__}: {exc}")
         self._dmpc_task = None
-        st = self.state_at(self.clock())
-        if st is not None:
-            self.plan = Plan.hold(self.clock(), st[0], self.dmpc_cfg.h_s)
-            self._plan_is_dmpc = False
+        self._hold_here()
         self.set_phase("failed", f"control loop crashed: {type(exc).__name__}: {exc}")
 
     async def _stop_dmpc(self) -> None:
@@ -285,12 +278,17 @@ class Agent:
                 pass
             self._dmpc_task = None
 
-    async def cmd_hold(self) -> None:
-        await self._stop_dmpc()
+    def _hold_here(self) -> None:
+        """Follow a hold at the vehicle's position; the tick forgets its plan, so the next tick
+        plans from the measurement."""
         st = self.state_at(self.clock())
         if st is not None:
             self.plan = Plan.hold(self.clock(), st[0], self.dmpc_cfg.h_s)
-            self._plan_is_dmpc = False
+            self.tick.reset()
+
+    async def cmd_hold(self) -> None:
+        await self._stop_dmpc()
+        self._hold_here()
         if self.phase not in ("lost", "failed", "connecting", "ready"):
             self.set_phase("holding")
 

@@ -31,7 +31,7 @@ import numpy as np
 
 from core.config import PORTS, TIMING
 from core.errors import ConfigError, TransportError
-from core.tick import HeardPrediction, NeighbourView, neighbour_views
+from core.tick import HeardPrediction, NeighbourView, is_stale, neighbour_views
 from gcs.live import wire
 
 
@@ -375,8 +375,8 @@ class PredictionExchange:
                                stale_after_s=self.stale_after_s, pinned_enu_m=self._static)
 
     def stale_ids(self, t_s: float) -> tuple[int, ...]:
-        """Neighbours stale at mission time ``t_s``."""
-        return tuple(v for v, nb in sorted(self._latest.items()) if t_s - nb.recv_s > self.stale_after_s)
+        """Neighbours stale at mission time ``t_s`` (the tick's rule, :func:`core.tick.is_stale`)."""
+        return tuple(h.vehicle_id for h in self.heard() if is_stale(h, t_s, self.stale_after_s))
 
     def close(self) -> None:
         self.transport.close()
