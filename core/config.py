@@ -150,7 +150,7 @@ class RunConfig:
             if f.name == "dmpc":
                 parts["dmpc"] = dict(d.get("dmpc") or {})
                 continue
-            sub_cls = type(getattr(RunConfig(), f.name))
+            sub_cls = f.default_factory  # the section's dataclass
             sub = d.get(f.name) or {}
             known = {sf.name for sf in fields(sub_cls)}
             parts[f.name] = sub_cls(**{k: v for k, v in sub.items() if k in known})

@@ -80,13 +80,9 @@ class OfflineResult:
     dense_times_s: np.ndarray  # (D,) continuous-check sample times [s]
     dense_min_sep_m: np.ndarray  # (D,) smallest Euclidean pair distance at each sample [m]
     dense_min_scaled_sep_m: np.ndarray  # (D,) smallest scaled pair distance [m]
-    min_separation_m: float
-    min_scaled_separation_m: float
-    min_pair: tuple[int, int]
-    min_pair_time_s: float
+    separation: SeparationVerdict  #: the verdict in both metrics, on the continuous trajectory
     start_min_scaled_separation_m: float
     goal_min_scaled_separation_m: float
-    collision_free: bool
     all_arrived: bool
     arrival_time_s: float | None
     max_final_error_m: float
@@ -99,8 +95,32 @@ class OfflineResult:
     wall_s: float
     cpu_s: float  #: process CPU time of the whole simulation [s] (unaffected by other load)
     status_counts: dict[str, int] = field(default_factory=dict)
-    separation: SeparationVerdict | None = None  #: the verdict in both metrics
     resets: int = 0  #: ticks that planned from the measurement instead of the plan
+
+    @property
+    def min_separation_m(self) -> float:
+        """Smallest Euclidean distance between two vehicles [m]."""
+        return self.separation.min_euclidean_m
+
+    @property
+    def min_scaled_separation_m(self) -> float:
+        """Smallest distance in the planner's ellipsoid metric [m, scaled]."""
+        return self.separation.min_scaled_m
+
+    @property
+    def min_pair(self) -> tuple[int, int]:
+        """The pair of the ellipsoid minimum."""
+        return self.separation.pair_scaled or (0, 1)
+
+    @property
+    def min_pair_time_s(self) -> float:
+        """When the ellipsoid minimum happened [s]."""
+        return self.separation.t_scaled_s or 0.0
+
+    @property
+    def collision_free(self) -> bool:
+        """Both metrics ≥ r_min throughout (core.separation)."""
+        return self.separation.collision_free
 
     @property
     def solve_ms_p50(self) -> float:
@@ -116,7 +136,7 @@ class OfflineResult:
             "scenario": self.scenario,
             "n": self.n,
             "collision_free": self.collision_free,
-            "separation": None if self.separation is None else self.separation.to_dict(),
+            "separation": self.separation.to_dict(),
             "min_separation_m": round(self.min_separation_m, 4),
             "min_scaled_separation_m": round(self.min_scaled_separation_m, 4),
             "r_min_m": self.r_min_m,
@@ -308,7 +328,7 @@ def simulate(
     goal_sep = float(pairwise_distances(goal, scale).min()) if n > 1 else math.inf
     verdict = verdict_from_minima(cfg.safety, best_e[0], best_s[0], pair_euclidean=best_e[1], pair_scaled=best_s[1],
                                   t_euclidean_s=best_e[2], t_scaled_s=best_s[2],
-                                  samples=sum(len(d) for d in dense_t))
+                                  samples=sum(len(d) for d in dense_t), vehicles=n)
     return OfflineResult(
         scenario=scenario.name,
         n=n,
@@ -322,13 +342,9 @@ def simulate(
         dense_times_s=np.concatenate(dense_t) if dense_t else np.zeros(0),
         dense_min_sep_m=np.concatenate(dense_e) if dense_e else np.zeros(0),
         dense_min_scaled_sep_m=np.concatenate(dense_s) if dense_s else np.zeros(0),
-        min_separation_m=best_e[0],
-        min_scaled_separation_m=best_s[0],
-        min_pair=best_s[1],
-        min_pair_time_s=best_s[2],
+        separation=verdict,
         start_min_scaled_separation_m=start_sep,
         goal_min_scaled_separation_m=goal_sep,
-        collision_free=verdict.collision_free,
         all_arrived=bool(np.all(err <= sim.arrival.tol_m)),
         arrival_time_s=arrival_time,
         max_final_error_m=float(err.max()),
@@ -341,7 +357,6 @@ def simulate(
         wall_s=time.perf_counter() - t_wall,
         cpu_s=time.process_time() - t_cpu,
         status_counts=status_counts,
-        separation=verdict,
         resets=sum(t_.resets for t_ in ticks),
     )
 

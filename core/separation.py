@@ -5,8 +5,8 @@
   [m, scaled]: r_min horizontally, c·r_min vertically.
 
 A run is collision-free only when **both** minima are ≥ r_min, and only when there was something
-to judge: a run with fewer than two vehicles' samples overlapping in time has no verdict
-(``collision_free`` is False and ``judged`` is False). Pure: no I/O.
+to judge: a run of two or more vehicles whose samples never overlap in time has no verdict
+(``collision_free`` and ``judged`` are False). A lone vehicle cannot collide. Pure: no I/O.
 """
 
 from __future__ import annotations
@@ -52,6 +52,7 @@ class SeparationVerdict:
     t_euclidean_s: float | None
     t_scaled_s: float | None
     samples: int  #: instants compared (0: nothing to judge)
+    vehicles: int = 2  #: vehicles in the run (fewer than 2: nothing can collide)
 
     @property
     def judged(self) -> bool:
@@ -68,17 +69,21 @@ class SeparationVerdict:
 
     @property
     def collision_free(self) -> bool:
-        """Both metrics ≥ r_min, and something was judged."""
-        return self.euclidean_ok and self.scaled_ok
+        """Both metrics ≥ r_min, and something was judged (a lone vehicle cannot collide)."""
+        return self.vehicles < 2 or (self.euclidean_ok and self.scaled_ok)
 
     def failed_metrics(self) -> list[str]:
         """Names of the metrics below r_min ("no data" when nothing was judged)."""
+        if self.vehicles < 2:
+            return []
         if not self.judged:
             return ["no data"]
         return [name for name, ok in (("euclidean", self.euclidean_ok), ("ellipsoid", self.scaled_ok)) if not ok]
 
     def describe(self) -> str:
         """One line: both minima and the verdict."""
+        if self.vehicles < 2:
+            return "separation: a single vehicle (nothing to collide with)"
         if not self.judged:
             return "separation: no overlapping samples of two vehicles (not judged)"
         word = "ok" if self.collision_free else "BELOW r_min (" + ", ".join(self.failed_metrics()) + ")"
@@ -116,10 +121,11 @@ def verdict_from_minima(
     t_euclidean_s: float | None = None,
     t_scaled_s: float | None = None,
     samples: int,
+    vehicles: int = 2,
 ) -> SeparationVerdict:
     """A verdict from minima computed elsewhere (e.g. on exact trajectories)."""
     return SeparationVerdict(safety.r_min_m, safety.scale_z_c, float(min_euclidean_m), float(min_scaled_m),
-                             pair_euclidean, pair_scaled, t_euclidean_s, t_scaled_s, int(samples))
+                             pair_euclidean, pair_scaled, t_euclidean_s, t_scaled_s, int(samples), int(vehicles))
 
 
 def verdict_from_tracks(
@@ -164,4 +170,4 @@ def verdict_from_tracks(
             if ds[ks] < best_s[0]:
                 best_s = (float(ds[ks]), pair, float(ti[m][ks]))
     return SeparationVerdict(safety.r_min_m, safety.scale_z_c, best_e[0], best_s[0], best_e[1], best_s[1],
-                             best_e[2], best_s[2], samples)
+                             best_e[2], best_s[2], samples, n)

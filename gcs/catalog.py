@@ -33,13 +33,18 @@ def missions_dir() -> Path:
     return Path(__file__).resolve().parent.parent / "missions"
 
 
-def _read_toml(path: Path) -> dict[str, Any]:
+def _read_data(path: str | Path, what: str) -> dict[str, Any]:
+    """Parsed content of a JSON or TOML file (TOML if it ends in .toml); one-line FormationError
+    naming the file as given and ``what`` it is when it cannot be read or parsed."""
+    is_toml = str(path).endswith(".toml")
     try:
-        return tomllib.loads(path.read_bytes().decode("utf-8"))
+        raw = Path(path).read_bytes()
     except OSError as exc:
-        raise FormationError(f"{path}: cannot read shipped formation data ({exc.strerror or exc})") from None
+        raise FormationError(f"{path}: cannot read {what} ({exc.strerror or exc})") from None
+    try:
+        return tomllib.loads(raw.decode("utf-8")) if is_toml else json.loads(raw.decode("utf-8"))
     except (ValueError, UnicodeDecodeError) as exc:
-        raise FormationError(f"{path}: not valid TOML ({exc})") from None
+        raise FormationError(f"{path}: not valid {'TOML' if is_toml else 'JSON'} ({exc})") from None
 
 
 @lru_cache(maxsize=1)
@@ -48,21 +53,14 @@ def library() -> FormationLibrary:
     paper_path = missions_dir() / "formations" / "paper.toml"
     strokes_path = missions_dir() / "strokes.toml"
     return FormationLibrary.from_data(
-        _read_toml(paper_path), _read_toml(strokes_path), paper_where=str(paper_path), strokes_where=str(strokes_path)
+        _read_data(paper_path, "shipped formation data"), _read_data(strokes_path, "shipped formation data"),
+        paper_where=str(paper_path), strokes_where=str(strokes_path)
     )
 
 
 def read_formation_file(spec: str) -> dict[str, Any]:
     """Parsed content of the JSON or TOML formation file ``spec`` (TOML if it ends in .toml)."""
-    is_toml = spec.endswith(".toml")
-    try:
-        raw = Path(spec).read_bytes()
-    except OSError as exc:
-        raise FormationError(f"{spec}: cannot read formation file ({exc.strerror or exc})") from None
-    try:
-        return tomllib.loads(raw.decode("utf-8")) if is_toml else json.loads(raw.decode("utf-8"))
-    except (ValueError, UnicodeDecodeError) as exc:
-        raise FormationError(f"{spec}: not valid {'TOML' if is_toml else 'JSON'} ({exc})") from None
+    return _read_data(spec, "formation file")
 
 
 def _is_file_spec(spec: str, lib: FormationLibrary) -> bool:

@@ -902,7 +902,8 @@ def checks(summary: dict[str, Any], cfg: AnalysisConfig) -> dict[str, dict[str, 
         # both metrics (core.separation); with two or more vehicles, no data is no pass
         "separation": chk({"euclidean_m": sep, "ellipsoid_m": sep_e},
                           (n < 2) if sep is None or sep_e is None else verdict_from_minima(
-                              SafetyConfig(r_min, summary["config"]["scale_z_c"]), sep, sep_e, samples=1).collision_free,
+                              SafetyConfig(r_min, summary["config"]["scale_z_c"]), sep, sep_e, samples=1,
+                              vehicles=n).collision_free,
                           f">= {r_min:g} m in both metrics"),
         "final_error": chk(fe, None if fe is None else fe <= cfg.max_final_error_m,
                            f"<= {cfg.max_final_error_m:g} m"),

@@ -102,7 +102,7 @@ class TransformConfig:
     final_tol_m: float = ARRIVAL.final_tol_m  #: target for the final formation error (reported)
     form_timeout_s: float = 90.0
     transform_timeout_s: float = 150.0
-    ready_timeout_wall_s: float = 120.0
+    ready_timeout_wall_s: float = LIVE.healthy_timeout_wall_s
     land_timeout_s: float = 60.0
     kill_vehicle: int | None = None  #: fault injection: SIGKILL this vehicle's simulator ...
     kill_after_s: float = 5.0  #: ... this long after the goals were sent [s]
@@ -196,14 +196,12 @@ def live_collision_margin_m(goal_enu_m: np.ndarray, base) -> float:
     slots sit inside each other's planning radius (they could not both arrive): at most the goal
     formation's tightest pair, in the DMPC's scaled metric, minus r_min and 0.1 m, and never
     below the offline default (which covers the chords between samples)."""
-    from core.dmpc import scaled_norm
+    from core.separation import pairwise_distances
 
     want = LIVE.collision_margin_m
     if len(goal_enu_m) < 2:
         return want
-    scale = np.array([1.0, 1.0, base.scale_z_c])
-    d = scaled_norm(goal_enu_m[:, None, :] - goal_enu_m[None, :, :], scale, base.norm_n)
-    d[np.diag_indices_from(d)] = np.inf
+    d = pairwise_distances(goal_enu_m, base.scale_m, base.norm_n)
     return float(np.clip(d.min() - base.r_min_m - 0.1, base.collision_margin_m, want))
 
 
