@@ -67,6 +67,36 @@ class TimingConfig:
 
 
 @dataclass(frozen=True)
+class DegradeConfig:
+    """How the tick degrades when the computer, the link or a neighbour falls behind (the rule is
+    stated in :mod:`core.tick` and docs/architecture.md). [m] in the scaled (ellipsoid) metric."""
+
+    tube_window_s: float = 2.0  #: a vehicle's tube: its largest tracking error over this window [s]
+    tube_max_m: float = 5.0  #: ... at most this [m] (beyond it the tick re-plans from the measurement)
+    #: a silent (stale) neighbour may be this much farther from its last prediction per second of
+    #: silence [m/s]: the speed bound, i.e. anywhere it could have flown
+    silent_reach_mps: float = 5.0
+    #: ... up to ``silent_reach_min_m + silent_settle_s · v``, v its fastest predicted speed:
+    #: ArduCopter holding the last GUIDED position+velocity target (MAVSDK re-sends it) settles
+    #: |v_ff| / PSC_POSXY_P past it (P = 1 s⁻¹; facts: 2.5 m past for 2.24 m/s) ...
+    silent_settle_s: float = 1.0
+    silent_reach_min_m: float = 0.5
+    #: ... and never more than this [m]
+    silent_reach_max_m: float = 5.0
+    #: the orchestrator holds the whole fleet while more than this share of the last second's
+    #: steps were late, or a vehicle is silent (see gcs.live.orchestrator)
+    hold_late_share: float = 0.25
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ConfigError(f"DegradeConfig.{f.name} must be finite and >= 0, got {v}")
+        if self.tube_window_s <= 0:
+            raise ConfigError("DegradeConfig.tube_window_s must be > 0 s")
+
+
+@dataclass(frozen=True)
 class ArrivalConfig:
     """When a vehicle has arrived at its goal (offline and live alike)."""
 
@@ -104,7 +134,9 @@ class LiveConfig:
     replan_reset_mps: float = 1.5  #: ... or its velocity this far from the plan's [m/s]
     telemetry_timeout_s: float = 0.6  #: own telemetry older than this: skip the step [s]
     telemetry_timeout_wall_s: float = 0.1  #: ... and older than this [s wall]
-    link_lost_wall_s: float = 2.0  #: no telemetry for this long: vehicle lost [s wall]
+    #: silent this long (no telemetry, or no word from its agent): vehicle lost [s wall]. Shorter
+    #: silences are stalls: neighbours avoid where it could have got to, and it rejoins
+    link_lost_wall_s: float = 6.0
     takeoff_timeout_s: float = 60.0  #: takeoff to the slot altitude [s]
     healthy_timeout_wall_s: float = 120.0  #: vehicle healthy (EKF, home) [s wall]
     form_tol_m: float = 0.6  #: start formation reached when every vehicle is this close [m]
@@ -115,6 +147,7 @@ SAFETY = SafetyConfig()
 LIMITS = LimitsConfig()
 TIMING = TimingConfig()
 ARRIVAL = ArrivalConfig()
+DEGRADE = DegradeConfig()
 PORTS = PortsConfig()
 LIVE = LiveConfig()
 
@@ -132,6 +165,7 @@ class RunConfig:
     limits: LimitsConfig = field(default_factory=LimitsConfig)
     timing: TimingConfig = field(default_factory=TimingConfig)
     arrival: ArrivalConfig = field(default_factory=ArrivalConfig)
+    degrade: DegradeConfig = field(default_factory=DegradeConfig)
     ports: PortsConfig = field(default_factory=PortsConfig)
     live: LiveConfig = field(default_factory=LiveConfig)
     dmpc: dict[str, Any] = field(default_factory=dict)

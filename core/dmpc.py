@@ -134,6 +134,10 @@ class DmpcConfig:
     workspace_min_enu_m: tuple[float, float, float] = (-5000.0, -5000.0, 0.0)  #: eq. (46) [m]
     workspace_max_enu_m: tuple[float, float, float] = (5000.0, 5000.0, 1000.0)  #: eq. (46) [m]
     max_neighbour_slots: int = 10  #: fixed number of collision rows (closest conflicts kept)
+    #: tracking-error tubes: neighbour j is kept at r_plan + max(0, e_i + e_j − this), e the two
+    #: vehicles' published tube radii [m, scaled metric]; the part of collision_margin_m that
+    #: already budgets for tracking error (live: the margin beyond the chord's 0.35 m)
+    tube_budget_m: float = 0.0
     stale_after_s: float = TIMING.stale_after_s  #: a neighbour prediction older than this is held still [s]
     right_hand_rad: float = 0.3  #: symmetry breaker: rotation of the constraint normal [rad]
     #: "first": all constraints at the first conflict step k_C (paper eqs. (36)–(37));
@@ -180,6 +184,7 @@ class DmpcConfig:
             "workspace_min_enu_m must be below workspace_max_enu_m on every axis",
         )
         need(self.max_neighbour_slots >= 1, "max_neighbour_slots must be >= 1")
+        need(self.tube_budget_m >= 0, "tube_budget_m must be >= 0 m")
         need(self.stale_after_s > 0, "stale_after_s must be > 0 s")
         need(abs(self.right_hand_rad) < math.pi / 2, "right_hand_rad must be within ±π/2")
         need(self.solver in ("dense", "sparse"), f"solver must be 'dense' or 'sparse', got {self.solver!r}")
@@ -234,6 +239,8 @@ class NeighbourPrediction:
 
     ``pos_enu_m[k]`` [m; ENU] is the position at ``t0_s + k·h_s`` (k = 0..K-1) [s], ``h_s`` that of
     the sender's planner (the receiver's is assumed when None); ``vel_enu_mps`` optional.
+    ``tube_m`` [m, scaled metric]: how far the vehicle may be from these positions (its measured
+    tracking error, grown while it is silent; see :mod:`core.tick`).
     """
 
     vehicle_id: int
@@ -241,12 +248,15 @@ class NeighbourPrediction:
     pos_enu_m: np.ndarray
     vel_enu_mps: np.ndarray | None = None
     h_s: float | None = None
+    tube_m: float = 0.0
 
     def __post_init__(self) -> None:
         pos = np.asarray(self.pos_enu_m, dtype=float)
         if pos.ndim != 2 or pos.shape[1] != 3 or pos.shape[0] < 1:
             raise ConfigError(f"NeighbourPrediction {self.vehicle_id}: pos_enu_m must be (K, 3), got {pos.shape}")
         object.__setattr__(self, "pos_enu_m", pos)
+        if not (math.isfinite(self.tube_m) and self.tube_m >= 0):
+            raise ConfigError(f"NeighbourPrediction {self.vehicle_id}: tube_m must be finite and >= 0, got {self.tube_m}")
         if self.vel_enu_mps is not None:
             vel = np.asarray(self.vel_enu_mps, dtype=float)
             if vel.shape != pos.shape:
@@ -261,6 +271,7 @@ class NeighbourPrediction:
             "h_s": None if self.h_s is None else float(self.h_s),
             "pos_enu_m": self.pos_enu_m.tolist(),
             "vel_enu_mps": None if self.vel_enu_mps is None else self.vel_enu_mps.tolist(),
+            "tube_m": float(self.tube_m),
         }
 
     @classmethod
@@ -273,6 +284,7 @@ class NeighbourPrediction:
             pos_enu_m=np.asarray(d["pos_enu_m"], dtype=float),
             vel_enu_mps=None if vel is None else np.asarray(vel, dtype=float),
             h_s=None if d.get("h_s") is None else float(d["h_s"]),
+            tube_m=float(d.get("tube_m", 0.0)),
         )
 
 
@@ -487,8 +499,12 @@ class DmpcPlanner:
         vel_enu_mps: Sequence[float] | np.ndarray,
         goal_enu_m: Sequence[float] | np.ndarray,
         neighbours: Sequence[NeighbourPrediction] = (),
+        own_tube_m: float = 0.0,
     ) -> MpcStep:
         """Plan from the measured state at time ``t_s`` [s] towards ``goal_enu_m`` [m; ENU].
+
+        ``own_tube_m`` [m, scaled]: this vehicle's tracking-error tube; each neighbour j is kept
+        at ``r_plan + max(0, own_tube_m + j.tube_m − tube_budget_m)`` (detection likewise).
 
         Never raises on solver trouble (falls back); raises ConfigError on malformed input
         (non-finite state or goal)."""
@@ -518,6 +534,7 @@ class DmpcPlanner:
         scale = cfg.scale_m
         stale_ids: list[int] = []
         nb_ids: list[int] = []
+        nb_tube: list[float] = []
         nb_pos: list[np.ndarray] = []
         # batch the neighbours that share a time grid (offline: all of them) into one resample
         groups: dict[tuple[float, float, int, bool], list[NeighbourPrediction]] = {}
@@ -531,6 +548,7 @@ class DmpcPlanner:
             vel_b = np.stack([m.vel_enu_mps for m in members]) if has_vel else None  # type: ignore[misc]
             pj, stale = resample_batch(g_t0, g_h, pos_b, vel_b, times, cfg.stale_after_s, t_s)
             ids = [m.vehicle_id for m in members]
+            nb_tube.extend(m.tube_m for m in members)
             if stale:
                 stale_ids.extend(ids)
             nb_ids.extend(ids)
@@ -545,7 +563,9 @@ class DmpcPlanner:
             nbp = np.concatenate(nb_pos) if len(nb_pos) > 1 else nb_pos[0]  # (J, K, 3)
             theta = scaled_norm(own_prev[None, :, :] - nbp, scale, cfg.norm_n)  # (J, K)
             min_sep = float(theta.min())
-            conflict = theta < cfg.r_plan_m + cfg.detect_margin_m
+            # per-neighbour planning radius: r_plan widened by the tubes beyond the budget
+            r_j = cfg.r_plan_m + np.maximum(0.0, float(own_tube_m) + np.asarray(nb_tube) - cfg.tube_budget_m)
+            conflict = theta < (r_j + cfg.detect_margin_m)[:, None]
             if conflict.any():
                 k_c = int(np.argmax(conflict.any(axis=0)))
                 if cfg.conflict_steps == "first":  # paper: all constraints at the first conflict step
@@ -562,7 +582,7 @@ class DmpcPlanner:
                     order = np.argsort(theta[cands, ks], kind="stable")  # slots to the closest first
                 elif cfg.conflict_steps == "urgent":  # first real violation, else closest approach
                     cands = np.nonzero(conflict.any(axis=1))[0]
-                    viol = theta[cands] < cfg.r_plan_m
+                    viol = theta[cands] < r_j[cands, None]
                     ks = np.where(viol.any(axis=1), np.argmax(viol, axis=1), np.argmin(theta[cands], axis=1))
                     order = np.argsort(theta[cands, ks], kind="stable")
                 elif cfg.conflict_steps == "all":  # every conflicting (neighbour, step) pair
@@ -589,7 +609,7 @@ class DmpcPlanner:
                 lam_k = pm.lam.reshape(kn, 3, -1)[kk]  # (C, 3, 3K)
                 free_k = (pm.a0 @ x0).reshape(kn, 3)[kk]  # (C, 3)
                 rows_g = list(np.einsum("cd,cdn->cn", g, lam_k))
-                rows_lo = list(cfg.r_plan_m + np.einsum("cd,cd->c", g, nbp[jj, kk] - free_k))
+                rows_lo = list(r_j[jj] + np.einsum("cd,cd->c", g, nbp[jj, kk] - free_k))
                 act_ids = [int(nb_ids[j]) for j in jj]
                 act_steps = [int(k) for k in kk]
 

@@ -291,7 +291,7 @@ def simulate(
                 best_e = (float(me[ke]), _closest_pair(pos, vel, acc, float(tau[ke])), float(t + tau[ke]))
         pos = pos + h * vel + 0.5 * h * h * acc
         vel = vel + h * acc
-        heard = [HeardPrediction(o.vehicle_id, o.t_s, o.h_s, o.published_pos_enu_m, o.published_vel_enu_mps, t + h)
+        heard = [HeardPrediction(o.vehicle_id, o.t_s, o.h_s, o.published_pos_enu_m, o.published_vel_enu_mps, t + h, o.tube_m)
                  for o in outs]
         times.append(t + h)
         pos_hist.append(pos.copy())

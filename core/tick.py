@@ -23,6 +23,22 @@ One tick at time ``t_s`` [s]:
    vehicle is; a neighbour that loses this vehicle keeps an obstacle there), samples 1..K the plan.
 5. **arrival**: within ``arrival.tol_m`` of the goal and slower than ``arrival.speed_mps``.
 
+Degradation rule (tubes, silence, lateness)
+  Every published prediction carries a **tube** radius e [m, scaled metric]: the largest
+  distance between where the vehicle was measured and where its plan put it, over the last
+  ``degrade.tube_window_s``. A planner keeps neighbour j at ``r_plan + max(0, e_i + e_j −
+  tube_budget_m)`` (the budget is the part of the live margin that already covers nominal
+  tracking error), so the separation it plans for covers what both vehicles have shown they
+  deviate by. A neighbour that falls **silent** (stale) is avoided along its last prediction and
+  at its last known position with a tube that grows at ``silent_reach_mps`` per second of
+  silence, up to ``silent_reach_max_m``: the positions it could reach flying its last setpoint.
+  An agent that **cannot re-plan in time** keeps streaming its last plan, the one it published;
+  after that plan's last knot the plan brakes to rest (:meth:`Plan.sample`), so a vehicle whose
+  agent stops re-planning stops. Its neighbours, who stop hearing from it, widen its tube as
+  above. A vehicle whose agent comes back re-plans from its measurement (the tracking error is
+  then beyond ``replan_reset_m``) and publishes again; silent past ``link_lost_wall_s`` it is
+  lost and pinned as an obstacle. Why this is safe: docs/architecture.md, "Degrading safely".
+
 Stale-neighbour rule (:func:`neighbour_views`)
   A neighbour is *fresh* while its newest prediction arrived less than ``stale_after_s`` ago; it
   is passed unchanged (the planner shifts it onto its grid, extending at constant velocity). A
@@ -34,13 +50,16 @@ Stale-neighbour rule (:func:`neighbour_views`)
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Mapping, Sequence
 
 import numpy as np
 
-from core.config import ARRIVAL, LIVE, TIMING, ArrivalConfig
-from core.dmpc import DmpcConfig, DmpcPlanner, MpcStep, NeighbourPrediction
+from collections import deque
+
+from core.config import ARRIVAL, DEGRADE, LIMITS, LIVE, TIMING, ArrivalConfig, DegradeConfig
+from core.dmpc import DmpcConfig, DmpcPlanner, MpcStep, NeighbourPrediction, scaled_norm
 from core.errors import ConfigError
 
 #: Synthetic neighbour ids of static obstacles: ``STATIC_ID_BASE + vehicle_id``.
@@ -59,6 +78,8 @@ class Plan:
     accel_enu_mps2: np.ndarray
     knots_pos_enu_m: np.ndarray  #: (K+1, 3) positions at t_s + k·h
     knots_vel_enu_mps: np.ndarray
+    #: after its last knot the plan brakes to rest along its velocity at this rate [m/s²]
+    brake_mps2: float = LIMITS.accel_max_mps2
 
     @classmethod
     def from_step(cls, step: MpcStep, pos0_enu_m: np.ndarray, vel0_enu_mps: np.ndarray) -> "Plan":
@@ -76,19 +97,37 @@ class Plan:
         z = np.zeros(3)
         return cls(t_s, h_s, p, z, np.zeros((1, 3)), np.vstack([p, p]), np.vstack([z, z]))
 
+    @property
+    def end_s(self) -> float:
+        """Time of the last knot [s]."""
+        return self.t_s + self.h_s * len(self.accel_enu_mps2)
+
     def sample(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
         """Position [m] and velocity [m/s] (ENU) at mission time ``t_s``; before the plan: its
-        start; after its end: its last position, velocity zero (never extrapolated)."""
+        start; after its last knot: braking to rest along the last velocity at ``brake_mps2``
+        (a vehicle whose agent stopped re-planning stops, and stops where it can)."""
         k_n = len(self.accel_enu_mps2)
         tau = t_s - self.t_s
         if tau <= 0:
             return self.knots_pos_enu_m[0].copy(), self.knots_vel_enu_mps[0].copy()
         k = int(tau // self.h_s)
         if k >= k_n:
-            return self.knots_pos_enu_m[-1].copy(), np.zeros(3)
+            return self.brake_from_end(t_s - self.end_s)
         dt = tau - k * self.h_s
         p, v, a = self.knots_pos_enu_m[k], self.knots_vel_enu_mps[k], self.accel_enu_mps2[k]
         return p + v * dt + 0.5 * a * dt * dt, v + a * dt
+
+    def brake_from_end(self, tau_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """State ``tau_s`` [s] after the last knot, braking at ``brake_mps2`` along the last
+        velocity; at rest after ``|v| / brake_mps2``, ``|v|² / (2·brake_mps2)`` [m] further on."""
+        p, v = self.knots_pos_enu_m[-1], self.knots_vel_enu_mps[-1]
+        speed = float(np.linalg.norm(v))
+        if speed < 1e-9 or self.brake_mps2 <= 0:
+            return p.copy(), np.zeros(3)
+        u = v / speed
+        t_stop = speed / self.brake_mps2
+        tau = min(max(tau_s, 0.0), t_stop)
+        return p + u * (speed * tau - 0.5 * self.brake_mps2 * tau * tau), u * (speed - self.brake_mps2 * tau)
 
 
 @dataclass(frozen=True)
@@ -102,6 +141,7 @@ class HeardPrediction:
     pos_enu_m: np.ndarray
     vel_enu_mps: np.ndarray
     recv_s: float
+    tube_m: float = 0.0  #: the sender's tracking-error tube [m, scaled metric]
 
 
 @dataclass(frozen=True)
@@ -184,27 +224,48 @@ def neighbour_views(
     h_s: float,
     stale_after_s: float,
     pinned_enu_m: Mapping[int, np.ndarray] | None = None,
+    degrade: DegradeConfig = DEGRADE,
+    pinned_tube_m: Mapping[int, float] | None = None,
 ) -> list[NeighbourView]:
     """Apply the stale-neighbour rule (module docstring) at time ``t_s`` [s].
 
     ``pinned_enu_m`` maps vehicle ids to positions [m; ENU] that stay obstacles for the rest of
-    the run (a lost vehicle's last telemetry); they replace the stale rule's own static obstacle.
+    the run (a lost vehicle's last telemetry), with tubes ``pinned_tube_m`` [m] (default 0): a
+    pinned vehicle is that obstacle only (the orchestrator's word replaces its last prediction).
+    A stale neighbour's tube is :func:`silent_tube_m`.
     """
     out: list[NeighbourView] = []
-    static = {int(k): np.asarray(v, float).reshape(3) for k, v in (pinned_enu_m or {}).items()}
+    tubes = pinned_tube_m or {}
+    static = {int(k): (np.asarray(v, float).reshape(3), float(tubes.get(k, 0.0))) for k, v in (pinned_enu_m or {}).items()}
     grid = t_s + h_s * np.arange(horizon_k + 1)
     for nb in sorted(heard, key=lambda n: n.vehicle_id):
         age_s = t_s - nb.t0_s
+        if nb.vehicle_id in static and is_stale(nb, t_s, stale_after_s):
+            continue
         if not is_stale(nb, t_s, stale_after_s):
-            out.append(NeighbourView(NeighbourPrediction(nb.vehicle_id, nb.t0_s, nb.pos_enu_m, nb.vel_enu_mps, nb.h_s), False, age_s))
+            out.append(NeighbourView(NeighbourPrediction(nb.vehicle_id, nb.t0_s, nb.pos_enu_m, nb.vel_enu_mps, nb.h_s,
+                                                         nb.tube_m), False, age_s))
         else:
+            tube = silent_tube_m(nb, t_s, degrade)
             pos, vel = _sample_held(nb, grid)
-            out.append(NeighbourView(NeighbourPrediction(nb.vehicle_id, float(t_s), pos, vel, h_s), True, age_s))
-            static.setdefault(nb.vehicle_id, nb.pos_enu_m[0])
-    for vid, p in sorted(static.items()):
+            out.append(NeighbourView(NeighbourPrediction(nb.vehicle_id, float(t_s), pos, vel, h_s, tube), True, age_s))
+            static.setdefault(nb.vehicle_id, (nb.pos_enu_m[0], tube))
+    for vid, (p, tube) in sorted(static.items()):
         pos = np.tile(p, (horizon_k + 1, 1))
-        out.append(NeighbourView(NeighbourPrediction(STATIC_ID_BASE + vid, float(t_s), pos, np.zeros_like(pos), h_s), True, 0.0))
+        out.append(NeighbourView(NeighbourPrediction(STATIC_ID_BASE + vid, float(t_s), pos, np.zeros_like(pos), h_s, tube),
+                                 True, 0.0))
     return out
+
+
+def silent_tube_m(heard: HeardPrediction, t_s: float, degrade: DegradeConfig = DEGRADE) -> float:
+    """Tube [m, scaled] of a neighbour silent since ``heard.recv_s``: its own tube then, plus
+    everywhere it could have flown since at ``silent_reach_mps``, up to where a copter flying its
+    last setpoint settles (``silent_reach_min_m + silent_settle_s·v``, v the fastest speed of its
+    last prediction), never more than ``silent_reach_max_m``."""
+    silent_s = max(0.0, t_s - heard.recv_s)
+    v_max = float(np.linalg.norm(heard.vel_enu_mps, axis=1).max()) if len(heard.vel_enu_mps) else 0.0
+    cap = min(degrade.silent_reach_min_m + degrade.silent_settle_s * v_max, degrade.silent_reach_max_m)
+    return heard.tube_m + min(degrade.silent_reach_mps * silent_s, cap)
 
 
 @dataclass(frozen=True)
@@ -215,6 +276,7 @@ class TickConfig:
     arrival: ArrivalConfig = ARRIVAL
     replan_reset_m: float = LIVE.replan_reset_m  #: plan from the measurement beyond this [m] ...
     replan_reset_mps: float = LIVE.replan_reset_mps  #: ... or this velocity difference [m/s]
+    degrade: DegradeConfig = DEGRADE  #: tubes and silent neighbours
 
     def __post_init__(self) -> None:
         if not (self.replan_reset_m > 0 and self.replan_reset_mps > 0):
@@ -235,6 +297,7 @@ class TickOutput:
     published_vel_enu_mps: np.ndarray
     x0_source: str  #: "plan" or "measured"
     tracking_error_m: float  #: |measured − previous plan at t_s| [m] (0 before the first plan)
+    tube_m: float  #: published tube: largest scaled tracking error over the tube window [m]
     goal_dist_m: float
     speed_mps: float
     arrived: bool
@@ -254,11 +317,22 @@ class ControlTick:
         self.plan: Plan | None = None  #: the plan of the last tick (None before the first)
         self.resets = 0
         self.steps = 0
+        self._errors: deque[tuple[float, float]] = deque()  # (t_s, scaled tracking error [m])
 
     def reset(self) -> None:
-        """Forget the plan (e.g. the vehicle was flown by something else meanwhile)."""
+        """Forget the plan (e.g. the vehicle was flown by something else meanwhile). The tube's
+        history is kept: how far the vehicle strayed stays part of what it publishes."""
         self.plan = None
         self.planner.reset()
+
+    def tube_m(self, t_s: float, error_m: float) -> float:
+        """Record the scaled tracking error ``error_m`` at ``t_s`` and return the tube: the
+        largest error over the last ``tube_window_s``, at most ``tube_max_m`` [m]."""
+        dg = self.config.degrade
+        self._errors.append((t_s, error_m))
+        while self._errors and self._errors[0][0] < t_s - dg.tube_window_s:
+            self._errors.popleft()
+        return min(max(e for _, e in self._errors), dg.tube_max_m)
 
     def step(
         self,
@@ -274,16 +348,18 @@ class ControlTick:
         vel = np.asarray(vel_enu_mps, float).reshape(3)
         goal = np.asarray(goal_enu_m, float).reshape(3)
         x_pos, x_vel, source = pos, vel, "measured"
-        track_err = 0.0
+        track_err = scaled_err = 0.0
         if self.plan is not None:
             p_ref, v_ref = self.plan.sample(t_s)
             track_err = float(np.linalg.norm(pos - p_ref))
+            scaled_err = float(scaled_norm(pos - p_ref, cfg.dmpc.scale_m, cfg.dmpc.norm_n))
             if track_err <= cfg.replan_reset_m and float(np.linalg.norm(vel - v_ref)) <= cfg.replan_reset_mps:
                 x_pos, x_vel, source = p_ref, v_ref, "plan"
             else:
                 self.resets += 1
-        step = self.planner.step(t_s, x_pos, x_vel, goal, [v.pred for v in neighbours])
-        plan = Plan.from_step(step, x_pos, x_vel)
+        tube = self.tube_m(float(t_s), scaled_err)
+        step = self.planner.step(t_s, x_pos, x_vel, goal, [v.pred for v in neighbours], own_tube_m=tube)
+        plan = dataclasses.replace(Plan.from_step(step, x_pos, x_vel), brake_mps2=cfg.dmpc.accel_max_mps2)
         self.plan = plan
         self.steps += 1
         dist = float(np.linalg.norm(pos - goal))
@@ -298,6 +374,7 @@ class ControlTick:
             published_vel_enu_mps=np.vstack([vel, plan.knots_vel_enu_mps[1:]]),
             x0_source=source,
             tracking_error_m=track_err,
+            tube_m=tube,
             goal_dist_m=dist,
             speed_mps=speed,
             arrived=bool(dist <= cfg.arrival.tol_m and speed <= cfg.arrival.speed_mps),

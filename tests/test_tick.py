@@ -104,9 +104,14 @@ def test_stale_rule_silent_neighbour_is_its_last_plan_held_plus_its_last_positio
 
 def test_stale_rule_pinned_position_replaces_the_last_datagram():
     heard = _hover(1, [0, 0, 10], t0=0.0, recv=0.0)
-    views = neighbour_views([heard], 5.0, horizon_k=2, h_s=0.2, stale_after_s=1.0, pinned_enu_m={1: [7, 7, 7]})
+    views = neighbour_views([heard], 5.0, horizon_k=2, h_s=0.2, stale_after_s=1.0, pinned_enu_m={1: [7, 7, 7]},
+                            pinned_tube_m={1: 2.5})
+    assert [v.vehicle_id for v in views] == [STATIC_ID_BASE + 1]  # the pin replaces the stale plan
+    np.testing.assert_allclose(views[0].pos_enu_m, [[7.0, 7.0, 7.0]] * 3)
+    assert views[0].pred.tube_m == 2.5
+    fresh = _hover(1, [0, 0, 10], t0=4.9, recv=4.9)  # heard again: its prediction counts too
+    views = neighbour_views([fresh], 5.0, horizon_k=2, h_s=0.2, stale_after_s=1.0, pinned_enu_m={1: [7, 7, 7]})
     assert [v.vehicle_id for v in views] == [1, STATIC_ID_BASE + 1]
-    np.testing.assert_allclose(views[1].pos_enu_m, [[7.0, 7.0, 7.0]] * 3)
 
 
 def test_tick_avoids_a_stale_neighbour_parked_on_its_path():

@@ -62,9 +62,16 @@ def test_plan_sample_is_exact_double_integrator_between_knots():
     p_mid, v_mid = plan.sample(3.1)  # half a step: p0 + v0 τ + a τ²/2
     np.testing.assert_allclose(p_mid, p0 + v0 * 0.1 + 0.5 * acc[0] * 0.01)
     np.testing.assert_allclose(v_mid, v0 + acc[0] * 0.1)
-    p_end, v_end = plan.sample(100.0)  # after the plan: hold its end, never extrapolate
-    np.testing.assert_allclose(p_end, pos[-1])
-    np.testing.assert_allclose(v_end, 0.0)
+    # after the last knot: braking to rest along the last velocity at brake_mps2, then still
+    speed = float(np.linalg.norm(vel[-1]))
+    u = vel[-1] / speed
+    t_end = 3.0 + 0.2 * 5
+    p_half, v_half = plan.sample(t_end + 0.5 * speed / plan.brake_mps2)
+    np.testing.assert_allclose(v_half, 0.5 * vel[-1], atol=1e-9)
+    np.testing.assert_allclose(p_half, pos[-1] + u * 0.375 * speed**2 / plan.brake_mps2, atol=1e-9)
+    p_end, v_end = plan.sample(100.0)
+    np.testing.assert_allclose(p_end, pos[-1] + u * speed**2 / (2 * plan.brake_mps2), atol=1e-9)
+    np.testing.assert_allclose(v_end, 0.0, atol=1e-12)
     np.testing.assert_allclose(plan.sample(0.0)[0], p0)
 
 

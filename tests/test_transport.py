@@ -189,10 +189,11 @@ def test_orchestrator_obstacle_replaces_the_last_datagram_position():
     ex = PredictionExchange(1, KEY, rx, clock, stale_after_s=1.0)
     tx.send_to(1, wire.encode(_pred(0, 1, 0.0), KEY))
     ex.pump()
-    ex.add_static_obstacle(0, (5.0, 5.0, 5.0))
+    ex.add_static_obstacle(0, (5.0, 5.0, 5.0), tube_m=1.5)
     views = ex.views(3.0, horizon_k=2, h_s=0.2)
-    assert [v.vehicle_id for v in views] == [0, STATIC_ID_BASE]
-    np.testing.assert_allclose(views[1].pos_enu_m, [[5.0, 5.0, 5.0]] * 3)
+    assert [v.vehicle_id for v in views] == [STATIC_ID_BASE]  # the pin replaces the stale plan
+    np.testing.assert_allclose(views[0].pos_enu_m, [[5.0, 5.0, 5.0]] * 3)
+    assert views[0].pred.tube_m == 1.5
 
 
 def test_static_obstacle_is_reported_with_synthetic_id():

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import struct
 
 import numpy as np
@@ -31,9 +32,10 @@ def test_round_trip_keeps_fields_and_float32_values():
 
 
 def test_layout_matches_docstring():
-    data = wire.encode(_pred(vid=5, step=9, k=2, t0=1.0), KEY)
-    magic, ver, flags, vid, step, t0, h, k, res = struct.unpack_from("<4sBBHIddHH", data)
-    assert (magic, ver, flags, vid, step, t0, k, res) == (b"GCSP", 1, 0, 5, 9, 1.0, 2, 0)
+    data = wire.encode(dataclasses.replace(_pred(vid=5, step=9, k=2, t0=1.0), tube_m=0.4321), KEY)
+    magic, ver, flags, vid, step, t0, h, k, tube_mm = struct.unpack_from("<4sBBHIddHH", data)
+    assert (magic, ver, flags, vid, step, t0, k, tube_mm) == (b"GCSP", 2, 0, 5, 9, 1.0, 2, 433)  # mm, rounded up
+    assert wire.decode(data, KEY).tube_m == pytest.approx(0.433)
 
 
 @pytest.mark.parametrize(
@@ -43,7 +45,7 @@ def test_layout_matches_docstring():
         (lambda d: d[:-1], "truncated"),
         (lambda d: d + b"x", "malformed"),
         (lambda d: b"XXXX" + d[4:], "malformed"),
-        (lambda d: d[:4] + b"\x02" + d[5:], "bad-version"),
+        (lambda d: d[:4] + b"\x01" + d[5:], "bad-version"),
         (lambda d: d[:40] + bytes([d[40] ^ 1]) + d[41:], "bad-mac"),
         (lambda d: d[:-1] + bytes([d[-1] ^ 0x80]), "bad-mac"),
         (lambda d: d[:28] + struct.pack("<H", 0) + d[30:], "malformed"),

@@ -11,6 +11,7 @@ import typer
 from rich.live import Live
 from rich.table import Table
 
+from core.config import LIVE
 from gcs.cli.common import console, err_console, handle_errors, print_json
 
 
@@ -96,6 +97,10 @@ def transform_cmd(
     first_instance: int = typer.Option(0, "--instance", help="SITL instance of vehicle 0 (ports 5760+10·i)"),
     kill_vehicle: Optional[str] = typer.Option(None, "--fault-kill", help="fault injection: I@T kills vehicle I's "
                                                "simulator T s (mission time) after the goals were sent"),
+    fault_delay: Optional[str] = typer.Option(None, "--fault-delay", help="fault injection: P@MS blocks each agent "
+                                              "for MS ms of wall time before a DMPC step, with probability P"),
+    lost_after: float = typer.Option(LIVE.link_lost_wall_s, "--lost-after", help="a vehicle silent this long "
+                                     "(s, wall) is lost; shorter silences are stalls it recovers from"),
     as_json: bool = typer.Option(False, "--json", help="print the summary as JSON on stdout"),
     quiet: bool = typer.Option(False, "--quiet", help="no live table"),
 ) -> None:
@@ -111,9 +116,17 @@ def transform_cmd(
             kv, ka = int(a), float(b or 5.0)
         except ValueError:
             raise ConfigError(f"--fault-kill wants I@T (vehicle index @ seconds), got {kill_vehicle!r}") from None
+    dp, dms = 0.0, 150.0
+    if fault_delay:
+        try:
+            a, _, b = fault_delay.partition("@")
+            dp, dms = float(a), float(b or 150.0)
+        except ValueError:
+            raise ConfigError(f"--fault-delay wants P@MS (probability @ milliseconds), got {fault_delay!r}") from None
     cfg = TransformConfig(start=from_, goal=to, n=n, backend=backend, ardupilot_path=ardupilot, speedup=speedup,
                           log_path=log, land=land, seed=seed, assign_method=assign_method, loss_p=loss, first_instance=first_instance,
-                          kill_vehicle=kv, kill_after_s=ka)
+                          kill_vehicle=kv, kill_after_s=ka, lost_after_wall_s=lost_after, delay_step_p=dp,
+                          delay_step_ms=dms)
     show = not quiet and err_console.is_terminal
     live = Live(console=err_console, refresh_per_second=4, transient=False) if show else None
 

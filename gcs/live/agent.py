@@ -98,6 +98,7 @@ class Agent:
         self._dmpc_task: asyncio.Task | None = None
         self._stop = asyncio.Event()
         self._op_lock = asyncio.Lock()
+        self._fault_rng = random.Random(cfg.seed * 7919 + cfg.vehicle_id)
 
     # reporting
     def set_phase(self, phase: str, detail: str = "") -> None:
@@ -145,6 +146,8 @@ class Agent:
                 self.event("error", f"vehicle {self.vid}: link lost (no telemetry for {self.cfg.link_lost_wall_s:.1f} s)")
                 if self._dmpc_task:
                     self._dmpc_task.cancel()
+                    self._dmpc_task = None
+                self._hold_here()  # if the link comes back, the vehicle holds where it is
             t = self.clock()
             if self.exchange is not None and t - last_udp >= self.cfg.udp_report_s:
                 last_udp = t
@@ -160,7 +163,7 @@ class Agent:
         period = max(self.clock.wall_period(1.0 / self.cfg.setpoint_hz), 1.0 / self.cfg.setpoint_wall_max_hz)
         while not self._stop.is_set():
             plan = self.plan
-            if plan is not None and self.phase in ("forming", "transform", "arrived", "holding"):
+            if plan is not None and self.phase in ("forming", "transform", "arrived", "holding", "lost"):
                 p, v = plan.sample(self.clock() + self.cfg.setpoint_lead_s)
                 self.last_sp = (p, v)
                 try:
@@ -177,6 +180,8 @@ class Agent:
             now = time.monotonic()
             if now < t_next:
                 await asyncio.sleep(t_next - now)
+            if self.cfg.delay_step_p and self._fault_rng.random() < self.cfg.delay_step_p:
+                time.sleep(self.cfg.delay_step_ms / 1e3)  # injected: blocks the whole process
             started = time.monotonic()
             lateness_wall = started - t_next
             t = self.clock()
@@ -197,7 +202,7 @@ class Agent:
             step = out.step
             self.plan = out.plan
             self.exchange.publish(wire.WirePrediction(self.vid, self.step_index, t, h, out.published_pos_enu_m,
-                                                      out.published_vel_enu_mps))
+                                                      out.published_vel_enu_mps, out.tube_m))
             finished = time.monotonic()
             late = (finished - t_next) > period_wall
             self.late_steps += int(late)
@@ -210,7 +215,7 @@ class Agent:
             d = step.to_dict()
             d.pop("accel_enu_mps2", None)
             d.update(type="step", vehicle=self.vid, step=self.step_index, pos_enu_m=pos.tolist(),
-                     x0_source=out.x0_source, tracking_error_m=out.tracking_error_m, resets=out.resets,
+                     x0_source=out.x0_source, tracking_error_m=out.tracking_error_m, tube_m=out.tube_m, resets=out.resets,
                      skipped_steps=self.skipped_steps, vel_enu_mps=vel.tolist(), goal_dist_m=out.goal_dist_m,
                      lateness_s=lateness_wall * self.cfg.speedup, lateness_wall_s=lateness_wall,
                      cycle_wall_ms=(finished - started) * 1e3, late=late, neighbours=out.neighbours,
@@ -331,7 +336,7 @@ class Agent:
                 elif kind == "goal":
                     self.cmd_goal(msg["goal_enu_m"])
                 elif kind == "obstacle":
-                    self.exchange.add_static_obstacle(int(msg["vehicle"]), msg["pos_enu_m"])
+                    self.exchange.add_static_obstacle(int(msg["vehicle"]), msg["pos_enu_m"], float(msg.get("tube_m", 0.0)))
                 elif kind == "hold":
                     await self.cmd_hold()
                 elif kind == "land":

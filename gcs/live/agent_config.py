@@ -49,6 +49,10 @@ class AgentConfig:
     link_lost_wall_s: float = LIVE.link_lost_wall_s  #: no telemetry this long [s wall]: lost
     takeoff_timeout_s: float = LIVE.takeoff_timeout_s  #: takeoff to the slot altitude [s]
     healthy_timeout_wall_s: float = LIVE.healthy_timeout_wall_s
+    #: fault injection: a DMPC step blocks the whole agent process for delay_step_ms [wall] with
+    #: probability delay_step_p (a busy companion computer)
+    delay_step_p: float = 0.0
+    delay_step_ms: float = 150.0
 
     def __post_init__(self) -> None:
         if self.vehicle_id not in self.vehicle_ids:

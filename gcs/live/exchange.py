@@ -320,6 +320,7 @@ class PredictionExchange:
         self.stats = ExchangeStats()
         self._latest: dict[int, _Neighbour] = {}
         self._static: dict[int, np.ndarray] = {}
+        self._static_tube: dict[int, float] = {}
 
     def publish(self, pred: wire.WirePrediction) -> None:
         """Encode ``pred`` once and send it to every peer."""
@@ -349,10 +350,12 @@ class PredictionExchange:
             accepted += 1
         return accepted
 
-    def add_static_obstacle(self, vehicle_id: int, pos_enu_m: Sequence[float]) -> None:
-        """Pin an obstacle at ``pos_enu_m`` [m, ENU] for the rest of the run (a lost vehicle's
-        last known position); it is reported with id ``STATIC_ID_BASE + vehicle_id``."""
+    def add_static_obstacle(self, vehicle_id: int, pos_enu_m: Sequence[float], tube_m: float = 0.0) -> None:
+        """Pin an obstacle at ``pos_enu_m`` [m, ENU] with tube ``tube_m`` [m] for the rest of the
+        run (a lost vehicle's last known position; pinning again moves it); it is reported with
+        id ``STATIC_ID_BASE + vehicle_id``."""
         self._static[vehicle_id] = np.asarray(pos_enu_m, dtype=float).reshape(3)
+        self._static_tube[vehicle_id] = float(tube_m)
 
     def known(self) -> tuple[int, ...]:
         """Ids of neighbours heard from at least once."""
@@ -365,14 +368,16 @@ class PredictionExchange:
 
     def heard(self) -> list[HeardPrediction]:
         """The newest prediction of every neighbour heard from, with its arrival time."""
-        return [HeardPrediction(vid, nb.pred.t0_s, nb.pred.h_s, nb.pred.pos_enu_m, nb.pred.vel_enu_mps, nb.recv_s)
+        return [HeardPrediction(vid, nb.pred.t0_s, nb.pred.h_s, nb.pred.pos_enu_m, nb.pred.vel_enu_mps, nb.recv_s,
+                                nb.pred.tube_m)
                 for vid, nb in sorted(self._latest.items())]
 
     def views(self, t_s: float, horizon_k: int, h_s: float) -> list[NeighbourView]:
         """Neighbours for a tick at mission time ``t_s`` [s], after the stale rule
         (:func:`core.tick.neighbour_views`), with the pinned obstacles."""
         return neighbour_views(self.heard(), t_s, horizon_k=horizon_k, h_s=h_s,
-                               stale_after_s=self.stale_after_s, pinned_enu_m=self._static)
+                               stale_after_s=self.stale_after_s, pinned_enu_m=self._static,
+                               pinned_tube_m=self._static_tube)
 
     def stale_ids(self, t_s: float) -> tuple[int, ...]:
         """Neighbours stale at mission time ``t_s`` (the tick's rule, :func:`core.tick.is_stale`)."""

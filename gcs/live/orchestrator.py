@@ -51,7 +51,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from core.config import ARRIVAL, LIVE, PORTS, TIMING, RunConfig
+from core.config import ARRIVAL, DEGRADE, LIVE, PORTS, TIMING, RunConfig
 from core.dmpc import DmpcConfig
 from core.errors import ConfigError, GcsError, InputError, SitlError, VehicleError
 
@@ -110,6 +110,12 @@ class TransformConfig:
     dmpc: DmpcConfig | None = None
     setpoint_lead_s: float = LIVE.setpoint_lead_s  #: setpoints sample the plan this far ahead [s]
     stale_after_s: float = TIMING.stale_after_s
+    #: a vehicle silent this long (no telemetry, or its agent silent) is lost [s wall]
+    lost_after_wall_s: float = LIVE.link_lost_wall_s
+    #: fault injection: each DMPC step of every agent blocks its process for delay_ms with this
+    #: probability (a busy or stalled companion computer)
+    delay_step_p: float = 0.0
+    delay_step_ms: float = 150.0
     run_dir: str | None = None  #: vehicle working dirs; default next to the log
 
     def __post_init__(self) -> None:
@@ -121,6 +127,11 @@ class TransformConfig:
             raise ConfigError(f"-n must be >= 1, got {self.n}")
         if self.first_instance < 0:
             raise ConfigError(f"first instance must be >= 0, got {self.first_instance}")
+        if not self.lost_after_wall_s > 0:
+            raise ConfigError(f"--lost-after must be > 0 s, got {self.lost_after_wall_s}")
+        if not (0.0 <= self.delay_step_p <= 1.0 and self.delay_step_ms >= 0):
+            raise ConfigError(f"--fault-delay wants P@MS with P in [0, 1] and MS >= 0, got "
+                              f"{self.delay_step_p}@{self.delay_step_ms}")
 
     @property
     def udp_base(self) -> int:
@@ -160,7 +171,11 @@ def preflight(cfg: TransformConfig) -> Plan:
         dmpc_cfg = cfg.dmpc
     else:
         base = DmpcConfig()
-        dmpc_cfg = dataclasses.replace(base, collision_margin_m=live_collision_margin_m(goal.points_enu_m, base))
+        margin = live_collision_margin_m(goal.points_enu_m, base)
+        # the live margin beyond the chord's share budgets nominal tracking error; tubes beyond it
+        # widen the separation (core.tick, degradation rule)
+        dmpc_cfg = dataclasses.replace(base, collision_margin_m=margin,
+                                       tube_budget_m=max(0.0, margin - base.collision_margin_m))
     n = start.n
     from core.assign import METHODS
 
@@ -243,6 +258,8 @@ class VehicleState:
     slot_enu_m: np.ndarray | None = None
     lost: bool = False
     lost_reason: str = ""
+    last_msg_wall_s: float = 0.0  #: monotonic time of the last message from its agent [s]
+    pin_reach_m: float = 0.0  #: tube of its pinned obstacle while lost (it may still fly) [m]
     arrived_since_s: float | None = None
     steps: int = 0
     late: int = 0
@@ -339,7 +356,11 @@ class Orchestrator:
             await asyncio.sleep(0.05)
 
     # -- vehicle loss -------------------------------------------------------------------------
-    def mark_lost(self, vid: int, reason: str) -> None:
+    def mark_lost(self, vid: int, reason: str, *, may_fly: bool = False) -> None:
+        """Vehicle ``vid`` is lost: pin it as an obstacle for the others. ``may_fly``: it may
+        still be flying its last setpoint (its agent went silent), so the obstacle gets the
+        silent-neighbour reach (``DegradeConfig.silent_reach_max_m``) until its telemetry is
+        heard again."""
         v = self.vehicles[vid]
         if v.lost:
             return
@@ -347,15 +368,32 @@ class Orchestrator:
         v.lost_reason = reason
         v.phase = "lost"
         self.event("error", f"vehicle {vid} lost: {reason}")
-        if v.pos_enu_m is not None:
-            others = [u.vid for u in self.alive()]
-            self.broadcast({"type": "obstacle", "vehicle": vid, "pos_enu_m": v.pos_enu_m.tolist()}, only=others)
-            self.event("warning", f"vehicle {vid}: others avoid its last known position "
-                       f"({v.pos_enu_m[0]:.1f}, {v.pos_enu_m[1]:.1f}, {v.pos_enu_m[2]:.1f}) m", show=False)
+        if may_fly and vid in self.conns:
+            self.conns[vid].send({"type": "hold"})  # when its agent comes back, it holds
+        self._pin(vid, DEGRADE.silent_reach_max_m if may_fly else 0.0)
+
+    def _pin(self, vid: int, tube_m: float) -> None:
+        v = self.vehicles[vid]
+        if v.pos_enu_m is None:
+            return
+        v.pin_reach_m = tube_m
+        others = [u.vid for u in self.alive()]
+        self.broadcast({"type": "obstacle", "vehicle": vid, "pos_enu_m": v.pos_enu_m.tolist(), "tube_m": tube_m},
+                       only=others)
+        self.event("warning", f"vehicle {vid}: others avoid its last known position "
+                   f"({v.pos_enu_m[0]:.1f}, {v.pos_enu_m[1]:.1f}, {v.pos_enu_m[2]:.1f}) m"
+                   + (f" by {tube_m:.1f} m more (it may still be flying)" if tube_m else ""), show=False)
 
     def _check_vehicles(self) -> None:
         for ex in self.plan.backend.poll():
             self.mark_lost(ex.spec.index, ex.message().splitlines()[0])
+        if self.phase in ("transform", "holding", "forming"):
+            now = time.monotonic()
+            for v in self.vehicles:
+                silent = now - v.last_msg_wall_s
+                if not v.lost and v.last_msg_wall_s > 0 and silent > self.cfg.lost_after_wall_s:
+                    self.mark_lost(v.vid, f"agent silent for {silent:.1f} s (--lost-after "
+                                   f"{self.cfg.lost_after_wall_s:g} s)", may_fly=True)
         for vid, p in self.agent_procs.items():
             if p.poll() is not None and not self.vehicles[vid].lost and self.phase not in ("stopping", "done"):
                 self.mark_lost(vid, f"agent process exited with code {p.returncode}")
@@ -402,6 +440,8 @@ class Orchestrator:
             transport=TransportConfig(host="127.0.0.1", port_base=self.cfg.udp_base, stale_after_s=self.cfg.stale_after_s),
             loss=loss, seed=self.cfg.seed, arrive_tol_m=self.cfg.arrive_tol_m,
             healthy_timeout_wall_s=self.cfg.ready_timeout_wall_s, setpoint_lead_s=self.cfg.setpoint_lead_s,
+            link_lost_wall_s=self.cfg.lost_after_wall_s, delay_step_p=self.cfg.delay_step_p,
+            delay_step_ms=self.cfg.delay_step_ms,
         )
 
     def on_message(self, msg: dict) -> None:
@@ -410,6 +450,7 @@ class Orchestrator:
         if not isinstance(vid, int) or not 0 <= vid < self.n:
             return
         v = self.vehicles[vid]
+        v.last_msg_wall_s = time.monotonic()
         t_s = float(msg.get("t_s") or self.clock())
         lg = self.logger
         t_ns = self.t_ns(t_s)
@@ -420,6 +461,10 @@ class Orchestrator:
             if v.phase not in ("lost",):
                 v.track_t.append(t_s)
                 v.track_p.append(v.pos_enu_m)
+            elif v.pin_reach_m > 0 and msg.get("phase") in ("holding", "lost"):
+                # a lost vehicle heard again, its agent holding it where it is: pin it there,
+                # without the reach of a vehicle that may still be flying
+                self._pin(vid, 0.0)
             lg.log_pose(vid, t_ns, v.pos_enu_m)
             if msg.get("lat_deg") is not None and math.isfinite(msg["lat_deg"]):
                 lg.log_location(vid, t_ns, msg["lat_deg"], msg["lon_deg"], msg["alt_m"], v.vel_enu_mps)

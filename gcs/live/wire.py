@@ -1,11 +1,11 @@
 """Versioned binary wire format of the DMPC agents' predicted trajectories.
 
 One UDP datagram carries one prediction of one vehicle. All integers and floats are
-little-endian; the layout of version 1 is::
+little-endian; the layout of version 2 is::
 
     offset  size     field
     0       4        magic            b"GCSP"
-    4       1        version          1
+    4       1        version          2 (1 had a reserved u16 where ``tube_mm`` is)
     5       1        flags            0 (reserved; a receiver rejects other values as malformed)
     6       2        vehicle_id       u16, the sender's fleet index (0-based)
     8       4        step             u32, the sender's DMPC step index (0, 1, 2, ... per run)
@@ -13,7 +13,8 @@ little-endian; the layout of version 1 is::
                                       mission clock (see ``gcs.live.agent``: scaled wall clock)
     20      8        h_s              f64, sample spacing in [s] (the sender's DMPC step h)
     28      2        k                u16, number of samples K (1..MAX_K)
-    30      2        reserved         0
+    30      2        tube_mm          u16, the sender's tracking-error tube [mm, scaled metric]
+                                      (``core.tick``; 65535 = 65.5 m or more)
     32      12·K     pos_enu_m        K×3 f32, positions in the fleet ENU frame [m], sample k at
                                       t0_s + k·h_s, row-major (x0 y0 z0 x1 ...)
     32+12K  12·K     vel_enu_mps      K×3 f32, velocities in the fleet ENU frame [m/s]
@@ -43,9 +44,9 @@ import numpy as np
 from core.errors import TransportError
 
 MAGIC = b"GCSP"
-VERSION = 1
+VERSION = 2
 MAX_K = 256
-#: Header: magic, version, flags, vehicle_id, step, t0_s, h_s, k, reserved.
+#: Header: magic, version, flags, vehicle_id, step, t0_s, h_s, k, tube_mm.
 _HEADER = struct.Struct("<4sBBHIddHH")
 HEADER_LEN = _HEADER.size  # 32
 TAG_LEN = 32
@@ -78,6 +79,7 @@ class WirePrediction:
     h_s: float
     pos_enu_m: np.ndarray
     vel_enu_mps: np.ndarray
+    tube_m: float = 0.0  #: tracking-error tube [m, scaled metric], carried in mm
 
     @property
     def k(self) -> int:
@@ -106,7 +108,10 @@ def encode(pred: WirePrediction, key: bytes) -> bytes:
         raise TransportError(f"bad time stamp t0={pred.t0_s} h={pred.h_s}")
     if not (np.isfinite(pos).all() and np.isfinite(vel).all()):
         raise TransportError("prediction contains non-finite values")
-    header = _HEADER.pack(MAGIC, VERSION, 0, pred.vehicle_id, pred.step, float(pred.t0_s), float(pred.h_s), pos.shape[0], 0)
+    if not (math.isfinite(pred.tube_m) and pred.tube_m >= 0):
+        raise TransportError(f"bad tube {pred.tube_m}")
+    tube_mm = min(int(math.ceil(pred.tube_m * 1000.0)), 0xFFFF)  # rounded up: never smaller
+    header = _HEADER.pack(MAGIC, VERSION, 0, pred.vehicle_id, pred.step, float(pred.t0_s), float(pred.h_s), pos.shape[0], tube_mm)
     body = header + pos.tobytes() + vel.tobytes()
     return body + hmac.new(key, body, hashlib.sha256).digest()
 
@@ -129,9 +134,9 @@ def decode(data: bytes, key: bytes) -> WirePrediction:
         raise WireError("bad-version", f"version {data[4]}, expected {VERSION}")
     if len(data) < MIN_LEN:
         raise WireError("truncated", f"{len(data)} bytes < {MIN_LEN}")
-    _magic, _ver, flags, vehicle_id, step, t0_s, h_s, k, reserved = _HEADER.unpack_from(data)
-    if flags != 0 or reserved != 0 or not 1 <= k <= MAX_K:
-        raise WireError("malformed", f"flags={flags} reserved={reserved} k={k}")
+    _magic, _ver, flags, vehicle_id, step, t0_s, h_s, k, tube_mm = _HEADER.unpack_from(data)
+    if flags != 0 or not 1 <= k <= MAX_K:
+        raise WireError("malformed", f"flags={flags} k={k}")
     need = encoded_length(k)
     if len(data) < need:
         raise WireError("truncated", f"{len(data)} bytes < {need} for K={k}")
@@ -146,7 +151,7 @@ def decode(data: bytes, key: bytes) -> WirePrediction:
         raise WireError("malformed", "non-finite values")
     pos = arr[: 3 * k].reshape(k, 3)
     vel = arr[3 * k :].reshape(k, 3)
-    return WirePrediction(int(vehicle_id), int(step), float(t0_s), float(h_s), pos, vel)
+    return WirePrediction(int(vehicle_id), int(step), float(t0_s), float(h_s), pos, vel, tube_mm / 1000.0)
 
 
 @dataclass
