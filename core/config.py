@@ -73,15 +73,16 @@ class DegradeConfig:
 
     tube_window_s: float = 2.0  #: a vehicle's tube: its largest tracking error over this window [s]
     tube_max_m: float = 5.0  #: ... at most this [m] (beyond it the tick re-plans from the measurement)
-    #: a silent (stale) neighbour may be this much farther from its last prediction per second of
-    #: silence [m/s]: the speed bound, i.e. anywhere it could have flown
-    silent_reach_mps: float = 5.0
-    #: ... up to ``silent_reach_min_m + silent_settle_s · v``, v its fastest predicted speed:
-    #: ArduCopter holding the last GUIDED position+velocity target (MAVSDK re-sends it) settles
-    #: |v_ff| / PSC_POSXY_P past it (P = 1 s⁻¹; facts: 2.5 m past for 2.24 m/s) ...
-    silent_settle_s: float = 1.0
+    #: a silent (stale) neighbour is either still flying its last plan (its agent alive, its
+    #: link down) or flying its last setpoint (its agent frozen): ArduCopter holds the last GUIDED
+    #: position+velocity target (MAVSDK re-sends it) and settles |v_ff| / PSC_POSXY_P past it
+    #: (P = 1 s⁻¹; facts: 2.5 m past for 2.24 m/s), the target itself ``setpoint_lead_s`` ahead.
+    #: So it stays on the segment from its last position p0 along its velocity v0 for this long
+    #: [s] ...
+    silent_settle_s: float = 1.2
+    #: ... give or take this [m] (overshoot)
     silent_reach_min_m: float = 0.5
-    #: ... and never more than this [m]
+    #: never a tube wider than this [m]
     silent_reach_max_m: float = 5.0
     #: the orchestrator holds the whole fleet while more than this share of the last second's
     #: steps were late, or a vehicle is silent (see gcs.live.orchestrator)

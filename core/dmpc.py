@@ -75,6 +75,15 @@ dense/sparse × update/rebuild (quiet machine, 4764 vehicle steps, build + solve
 p50 0.64 / p99 1.37 ms, dense rebuild 0.64 / 1.11 ms (a tie: setup() is cheap at this size and
 an exact-size QP needs one iteration fewer), sparse update 0.87 / 1.35, sparse rebuild
 0.98 / 1.44. Dense update is the default: no per-step allocation, same median.
+Safety check (beyond the paper): the collision rows are soft and each neighbour is constrained
+at one step, so in a squeeze (or after a plan jumps into a neighbour it had no row for) the QP
+can return a plan that passes closer than r_min. Every plan's first ``safety_check_steps`` (1 s)
+are therefore checked against every neighbour's resampled prediction at
+``r_min + max(0, e_i + e_j − tube_budget_m)`` (no planning or chord margin; later conflicts are
+left to the next re-plans: checking the whole horizon braked so often that fleets deadlocked
+offline); one that fails is replaced by braking to rest as hard as the bounds allow when
+that keeps more clearance (``MpcStep.safety == "brake"``). The vehicle publishes the braking
+plan, so its neighbours plan around a vehicle that is stopping.
 A failed or infeasible solve never raises: the step falls back to the previous plan shifted by
 one step (or a braking plan when there is none) and says so in ``MpcStep.status``. Only PIQP's
 own outcome counts as a failed solve (its status, or a ValueError/RuntimeError it raises); any
@@ -138,6 +147,10 @@ class DmpcConfig:
     #: vehicles' published tube radii [m, scaled metric]; the part of collision_margin_m that
     #: already budgets for tracking error (live: the margin beyond the chord's 0.35 m)
     tube_budget_m: float = 0.0
+    #: check every plan at r_min (+ tubes) over its first safety_check_steps steps, and brake
+    #: instead when that keeps more clearance (later conflicts are left to the next re-plans)
+    safety_check: bool = True
+    safety_check_steps: int = 5
     stale_after_s: float = TIMING.stale_after_s  #: a neighbour prediction older than this is held still [s]
     right_hand_rad: float = 0.3  #: symmetry breaker: rotation of the constraint normal [rad]
     #: "first": all constraints at the first conflict step k_C (paper eqs. (36)–(37));
@@ -184,6 +197,7 @@ class DmpcConfig:
             "workspace_min_enu_m must be below workspace_max_enu_m on every axis",
         )
         need(self.max_neighbour_slots >= 1, "max_neighbour_slots must be >= 1")
+        need(self.safety_check_steps >= 1, "safety_check_steps must be >= 1")
         need(self.tube_budget_m >= 0, "tube_budget_m must be >= 0 m")
         need(self.stale_after_s > 0, "stale_after_s must be > 0 s")
         need(abs(self.right_hand_rad) < math.pi / 2, "right_hand_rad must be within ±π/2")
@@ -318,6 +332,8 @@ class MpcStep:
     stale_neighbours: tuple[int, ...] = ()
     solver_status: str = ""
     fallback_count: int = 0  #: fallbacks so far on this planner
+    #: "brake" when the safety check replaced the plan by braking to a stop (see DmpcPlanner.step)
+    safety: str = ""
 
     @property
     def solved(self) -> bool:
@@ -480,6 +496,7 @@ class DmpcPlanner:
         self._last: MpcStep | None = None
         self._u_last = np.zeros(3)
         self.fallback_count = 0
+        self.safety_brakes = 0
         self.steps = 0
 
     @property
@@ -559,8 +576,14 @@ class DmpcPlanner:
         rows_lo: list[float] = []
         k_c = -1
         min_sep = math.inf
+        nbp_all: np.ndarray | None = None
+        r_safe = np.zeros(0)
         if nb_pos:
             nbp = np.concatenate(nb_pos) if len(nb_pos) > 1 else nb_pos[0]  # (J, K, 3)
+            nbp_all = nbp
+            # what separation must really hold (the safety check below): r_min, widened by the
+            # tubes beyond the budget, no chord or planning margin
+            r_safe = cfg.r_min_m + np.maximum(0.0, float(own_tube_m) + np.asarray(nb_tube) - cfg.tube_budget_m)
             theta = scaled_norm(own_prev[None, :, :] - nbp, scale, cfg.norm_n)  # (J, K)
             min_sep = float(theta.min())
             # per-neighbour planning radius: r_plan widened by the tubes beyond the budget
@@ -631,6 +654,22 @@ class DmpcPlanner:
             slack = np.zeros(len(act_ids))
         pos_pred = (pm.a0 @ x0 + pm.lam @ u).reshape(kn, 3)
         vel_pred = (pm.b0 @ x0 + pm.lam_v @ u).reshape(kn, 3)
+        safety = ""
+        if nbp_all is not None and cfg.safety_check:
+            # Safety check (the soft collision rows can be outweighed in a squeeze, or miss a
+            # neighbour the new plan jumped into): a plan that would bring a neighbour inside
+            # r_safe is kept only if braking to a stop now would be worse.
+            ks = min(cfg.safety_check_steps, kn)
+            near = nbp_all[:, :ks]
+            clear = float((scaled_norm(pos_pred[None, :ks] - near, scale, cfg.norm_n) - r_safe[:, None]).min())
+            if clear < 0.0:
+                u_b = self._brake_inputs(v0)
+                pos_b = (pm.a0 @ x0 + pm.lam @ u_b).reshape(kn, 3)
+                clear_b = float((scaled_norm(pos_b[None, :ks] - near, scale, cfg.norm_n) - r_safe[:, None]).min())
+                if clear_b > clear:
+                    u, pos_pred, safety = u_b, pos_b, "brake"
+                    vel_pred = (pm.b0 @ x0 + pm.lam_v @ u).reshape(kn, 3)
+                    self.safety_brakes += 1
         acc = u.reshape(kn, 3)
         build_ms += (time.perf_counter() - t_after) * 1e3
         res = MpcStep(
@@ -653,6 +692,7 @@ class DmpcPlanner:
             stale_neighbours=tuple(stale_ids),
             solver_status=solver_status,
             fallback_count=self.fallback_count,
+            safety=safety,
         )
         self._last = res
         self._u_last = acc[0].copy()
@@ -737,6 +777,16 @@ class DmpcPlanner:
         slack = np.minimum(x[n_u : n_u + n_c], 0.0)
         return "solved", u, slack, iters, name, solve_ms
 
+
+    def _brake_inputs(self, v0: np.ndarray) -> np.ndarray:
+        """Brake to rest from velocity ``v0`` as hard as the bounds allow, then hold [m/s²]."""
+        cfg = self.config
+        acc = np.zeros((cfg.horizon_k, 3))
+        v = np.asarray(v0, float).copy()
+        for k in range(cfg.horizon_k):
+            acc[k] = np.clip(-v / cfg.h_s, -cfg.accel_max_mps2, cfg.accel_max_mps2)
+            v = v + cfg.h_s * acc[k]
+        return acc.reshape(-1)
 
     def _fallback_inputs(self, v0: np.ndarray) -> np.ndarray:
         """Previous plan shifted by one step (last input: brake), else a braking plan [m/s²]."""

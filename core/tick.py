@@ -29,12 +29,12 @@ Degradation rule (tubes, silence, lateness)
   ``degrade.tube_window_s``. A planner keeps neighbour j at ``r_plan + max(0, e_i + e_j −
   tube_budget_m)`` (the budget is the part of the live margin that already covers nominal
   tracking error), so the separation it plans for covers what both vehicles have shown they
-  deviate by. A neighbour that falls **silent** (stale) is avoided along its last prediction and
-  at its last known position with a tube that grows at ``silent_reach_mps`` per second of
-  silence, up to ``silent_reach_max_m``: the positions it could reach flying its last setpoint.
+  deviate by. A neighbour that falls **silent** (stale) is avoided along its last prediction (it
+  may still fly its plan: its link died, not its agent) and along the segment it settles along
+  while it flies its last setpoint (its agent froze; :func:`silent_obstacle`).
   An agent that **cannot re-plan in time** keeps streaming its last plan, the one it published;
   after that plan's last knot the plan brakes to rest (:meth:`Plan.sample`), so a vehicle whose
-  agent stops re-planning stops. Its neighbours, who stop hearing from it, widen its tube as
+  agent stops re-planning stops. Its neighbours, who stop hearing from it, avoid it as
   above. A vehicle whose agent comes back re-plans from its measurement (the tracking error is
   then beyond ``replan_reset_m``) and publishes again; silent past ``link_lost_wall_s`` it is
   lost and pinned as an obstacle. Why this is safe: docs/architecture.md, "Degrading safely".
@@ -43,8 +43,8 @@ Stale-neighbour rule (:func:`neighbour_views`)
   A neighbour is *fresh* while its newest prediction arrived less than ``stale_after_s`` ago; it
   is passed unchanged (the planner shifts it onto its grid, extending at constant velocity). A
   *stale* neighbour is two obstacles: one along its last prediction, holding the last sample
-  (never extrapolated further), and one static at its last known position (the measured first
-  sample of its last prediction, or a position the orchestrator pinned), with id
+  (never extrapolated further), and one static (:func:`silent_obstacle`: the segment from its
+  measured first sample along its velocity, or a position the orchestrator pinned), with id
   ``STATIC_ID_BASE + vehicle_id``. A stale neighbour is never forgotten during a run.
 """
 
@@ -232,7 +232,7 @@ def neighbour_views(
     ``pinned_enu_m`` maps vehicle ids to positions [m; ENU] that stay obstacles for the rest of
     the run (a lost vehicle's last telemetry), with tubes ``pinned_tube_m`` [m] (default 0): a
     pinned vehicle is that obstacle only (the orchestrator's word replaces its last prediction).
-    A stale neighbour's tube is :func:`silent_tube_m`.
+    A stale neighbour's static obstacle is :func:`silent_obstacle`.
     """
     out: list[NeighbourView] = []
     tubes = pinned_tube_m or {}
@@ -246,10 +246,11 @@ def neighbour_views(
             out.append(NeighbourView(NeighbourPrediction(nb.vehicle_id, nb.t0_s, nb.pos_enu_m, nb.vel_enu_mps, nb.h_s,
                                                          nb.tube_m), False, age_s))
         else:
-            tube = silent_tube_m(nb, t_s, degrade)
+            # still flying its last plan (held, its own tube), or its last setpoint (the segment
+            # it settles along, see silent_obstacle)
             pos, vel = _sample_held(nb, grid)
-            out.append(NeighbourView(NeighbourPrediction(nb.vehicle_id, float(t_s), pos, vel, h_s, tube), True, age_s))
-            static.setdefault(nb.vehicle_id, (nb.pos_enu_m[0], tube))
+            out.append(NeighbourView(NeighbourPrediction(nb.vehicle_id, float(t_s), pos, vel, h_s, nb.tube_m), True, age_s))
+            static.setdefault(nb.vehicle_id, silent_obstacle(nb.pos_enu_m[0], nb.vel_enu_mps[0], nb.tube_m, degrade))
     for vid, (p, tube) in sorted(static.items()):
         pos = np.tile(p, (horizon_k + 1, 1))
         out.append(NeighbourView(NeighbourPrediction(STATIC_ID_BASE + vid, float(t_s), pos, np.zeros_like(pos), h_s, tube),
@@ -257,15 +258,17 @@ def neighbour_views(
     return out
 
 
-def silent_tube_m(heard: HeardPrediction, t_s: float, degrade: DegradeConfig = DEGRADE) -> float:
-    """Tube [m, scaled] of a neighbour silent since ``heard.recv_s``: its own tube then, plus
-    everywhere it could have flown since at ``silent_reach_mps``, up to where a copter flying its
-    last setpoint settles (``silent_reach_min_m + silent_settle_s·v``, v the fastest speed of its
-    last prediction), never more than ``silent_reach_max_m``."""
-    silent_s = max(0.0, t_s - heard.recv_s)
-    v_max = float(np.linalg.norm(heard.vel_enu_mps, axis=1).max()) if len(heard.vel_enu_mps) else 0.0
-    cap = min(degrade.silent_reach_min_m + degrade.silent_settle_s * v_max, degrade.silent_reach_max_m)
-    return heard.tube_m + min(degrade.silent_reach_mps * silent_s, cap)
+def silent_obstacle(pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray, tube_m: float = 0.0,
+                    degrade: DegradeConfig = DEGRADE) -> tuple[np.ndarray, float]:
+    """Where a vehicle last seen at ``pos_enu_m`` [m; ENU] with ``vel_enu_mps`` [m/s] is while it
+    flies its last setpoint: on the segment ``p0 → p0 + v0·silent_settle_s``, covered by a sphere
+    about its middle. Returns the centre [m; ENU] and the tube [m]: half the segment (Euclidean,
+    never less than scaled) plus ``silent_reach_min_m`` plus the vehicle's own ``tube_m``, at
+    most ``silent_reach_max_m``."""
+    p0 = np.asarray(pos_enu_m, float).reshape(3)
+    half = 0.5 * degrade.silent_settle_s * np.asarray(vel_enu_mps, float).reshape(3)
+    reach = float(np.linalg.norm(half)) + degrade.silent_reach_min_m + float(tube_m)
+    return p0 + half, min(reach, degrade.silent_reach_max_m)
 
 
 @dataclass(frozen=True)

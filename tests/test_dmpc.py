@@ -181,8 +181,9 @@ def test_constraint_normal_sign_and_homogeneity() -> None:
 
 def test_planned_position_satisfies_the_collision_constraint() -> None:
     """A neighbour hovering on the straight path: the step adds a constraint at the first
-    conflict step and the new plan is at least r_plan away there (right sign in the QP)."""
-    cfg = DmpcConfig(right_hand_rad=0.0, conflict_steps="first")
+    conflict step and the new plan is at least r_plan away there (right sign in the QP; the
+    safety check off, which would brake: "first" leaves the other steps unconstrained)."""
+    cfg = DmpcConfig(right_hand_rad=0.0, conflict_steps="first", safety_check=False)
     p = DmpcPlanner(0, cfg)
     p.step(0.0, [0, 0.3, 10], [4.0, 0, 0], [40, 0.3, 10], [])  # no neighbour yet: straight plan
     nb = NeighbourPrediction(7, 0.2, np.tile([8.0, 0.0, 10.0], (cfg.horizon_k, 1)), None, cfg.h_s)

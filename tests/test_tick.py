@@ -99,7 +99,10 @@ def test_stale_rule_silent_neighbour_is_its_last_plan_held_plus_its_last_positio
     np.testing.assert_allclose(along.pos_enu_m, np.tile([2.0, 0, 10], (4, 1)))  # last sample held
     np.testing.assert_allclose(along.vel_enu_mps, 0.0)  # never extrapolated further
     assert ghost.vehicle_id == STATIC_ID_BASE + 2 and ghost.stale
-    np.testing.assert_allclose(ghost.pos_enu_m, np.tile([0.0, 0, 10], (4, 1)))  # its measured sample 0
+    # the segment its last setpoint takes it along, from its measured sample 0 at 5 m/s
+    from core.config import DEGRADE
+
+    np.testing.assert_allclose(ghost.pos_enu_m, np.tile([2.5 * DEGRADE.silent_settle_s, 0, 10], (4, 1)))
 
 
 def test_stale_rule_pinned_position_replaces_the_last_datagram():
@@ -196,3 +199,68 @@ def test_the_offline_neighbour_prefilter_changes_no_plan():
     b = simulate(sc, sim=OfflineConfig(filter_neighbours=False, max_time_s=8.0))
     np.testing.assert_allclose(a.pos_enu_m, b.pos_enu_m, atol=1e-9)
     assert a.min_scaled_separation_m == pytest.approx(b.min_scaled_separation_m, abs=1e-9)
+
+
+# -- the degradation rule on hand cases ----------------------------------------------------------
+
+
+def test_a_silent_neighbour_is_avoided_along_its_plan_and_where_its_last_setpoint_takes_it():
+    """Stale: its last prediction held (it may fly its plan), and a sphere over the segment it
+    settles along if it flies its last setpoint: p0 → p0 + v0·silent_settle_s, plus overshoot."""
+    from core.config import DEGRADE
+    from core.tick import silent_obstacle
+
+    T = DEGRADE.silent_settle_s
+    c, tube = silent_obstacle([0, 0, 10], [0, 0, 0], 0.2)
+    np.testing.assert_allclose(c, [0, 0, 10])
+    assert tube == pytest.approx(0.2 + DEGRADE.silent_reach_min_m)  # a hover stays put
+    c, tube = silent_obstacle([0, 0, 10], [3.0, 0, 0])
+    np.testing.assert_allclose(c, [1.5 * T, 0, 10])
+    assert tube == pytest.approx(1.5 * T + DEGRADE.silent_reach_min_m)
+    assert silent_obstacle([0, 0, 10], [40.0, 0, 0])[1] == DEGRADE.silent_reach_max_m
+    pos = np.array([[0.0, 0, 10], [0.6, 0, 10], [1.2, 0, 10]])
+    moving = HeardPrediction(2, 0.0, 0.2, pos, np.tile([3.0, 0, 0], (3, 1)), 0.0, tube_m=0.3)
+    held, seg = neighbour_views([moving], 2.0, horizon_k=3, h_s=0.2, stale_after_s=1.0)
+    assert held.stale and held.pred.tube_m == pytest.approx(0.3)  # its plan, its own tube
+    assert seg.vehicle_id == STATIC_ID_BASE + 2
+    np.testing.assert_allclose(seg.pos_enu_m, np.tile([1.5 * T, 0, 10], (4, 1)))
+    assert seg.pred.tube_m == pytest.approx(1.5 * T + DEGRADE.silent_reach_min_m + 0.3)
+    fresh = neighbour_views([dataclasses.replace(moving, recv_s=1.5)], 2.0, horizon_k=3, h_s=0.2, stale_after_s=1.0)
+    assert [v.pred.tube_m for v in fresh] == [0.3]  # heard 0.5 s ago: as published
+
+
+def test_the_tube_is_the_largest_tracking_error_of_the_window():
+    tick = ControlTick(0)
+    window = tick.config.degrade.tube_window_s
+    assert tick.tube_m(0.0, 0.1) == pytest.approx(0.1)
+    assert tick.tube_m(0.2, 0.8) == pytest.approx(0.8)
+    assert tick.tube_m(0.4, 0.3) == pytest.approx(0.8)  # the worst of the window
+    assert tick.tube_m(0.2 + window + 0.01, 0.3) == pytest.approx(0.3)  # ... and only of the window
+    assert tick.tube_m(10.0, 99.0) == tick.config.degrade.tube_max_m
+
+
+def _closest_pass_m(tube_nb: float, budget: float = 0.0) -> float:
+    """Fly past a hovering neighbour 2.5 m beside the straight line; closest approach [m]."""
+    cfg = dataclasses.replace(DmpcConfig(), tube_budget_m=budget)
+    tick = ControlTick(0, TickConfig(dmpc=cfg))
+    pos, vel, goal = np.array([0.0, 0.0, 10.0]), np.zeros(3), np.array([16.0, 0.0, 10.0])
+    nb = np.array([8.0, 2.5, 10.0])
+    closest = np.inf
+    for s in range(150):
+        t = s * TIMING.h_s
+        heard = dataclasses.replace(_hover(1, nb, t0=t, recv=t), tube_m=tube_nb)
+        views = neighbour_views([heard], t, horizon_k=TIMING.horizon_k, h_s=TIMING.h_s, stale_after_s=1.0)
+        out = tick.step(t, pos, vel, goal, views)
+        for tau in np.linspace(0.0, TIMING.h_s, 5):
+            closest = min(closest, float(np.linalg.norm(out.plan.sample(t + tau)[0] - nb)))
+        pos, vel = out.plan.sample(t + TIMING.h_s)
+    assert np.linalg.norm(pos - goal) < 0.3
+    return closest
+
+
+def test_a_neighbours_tube_widens_the_berth_beyond_the_budget():
+    r_plan = DmpcConfig().r_plan_m
+    assert _closest_pass_m(0.0) == pytest.approx(2.5, abs=0.05)  # 2.5 m > r_plan: straight on
+    wide = _closest_pass_m(1.5)
+    assert wide >= r_plan + 1.5 - 0.15, wide  # r_plan + tube (the chord allowance aside)
+    assert _closest_pass_m(1.5, budget=1.5) == pytest.approx(2.5, abs=0.05)  # the budget absorbs it

@@ -193,6 +193,85 @@ def test_silent_neighbour_goes_stale_and_is_avoided_at_its_last_position():
     assert any(m["type"] == "phase" and m["vehicle"] == 1 and m["phase"] == "lost" for m in msgs)
 
 
+def _scaled(d):
+    return d / SAFETY.scale_m
+
+
+def _min_seps(agents):
+    """Smallest pairwise distance now, Euclidean and ellipsoid [m]."""
+    live = [a for a in agents if not a.link.dead]
+    pos = np.array([a.link.pos for a in live])
+    rel = pos[:, None] - pos[None]
+    big = np.eye(len(live)) * 1e9
+    return (float((np.linalg.norm(rel, axis=2) + big).min()), float((np.linalg.norm(_scaled(rel), axis=2) + big).min()))
+
+
+def test_four_agents_swap_safely_while_their_computer_stalls():
+    """The diagonal swap while the whole process (agents and vehicles alike) stalls 20–150 ms
+    every 20–80 ms of wall time (mission time runs 6× faster), with 20 % loss:
+    vehicles then deviate from the plans their neighbours avoid, and the tubes must cover it."""
+    starts = [(0, 0, 10), (16, 16, 10), (16, 0, 10), (0, 16, 10)]
+    goals = [starts[1], starts[0], starts[3], starts[2]]
+    loss = LossConfig(loss_p=0.2, dup_p=0.1, delay_min_s=0.0, delay_max_s=0.03)
+    clock, agents, queues, msgs = _fleet(starts, goals, speedup=6.0, loss=loss, seed=4)
+    rng, seps, stalls = random.Random(4), [np.inf, np.inf], []
+    next_wall = [time.monotonic()]
+
+    def on_tick(t, agents, queues):
+        e, c = _min_seps(agents)
+        seps[0], seps[1] = min(seps[0], e), min(seps[1], c)
+        if time.monotonic() >= next_wall[0]:  # a stall every 20–80 ms of wall time
+            d = rng.uniform(0.02, 0.15)
+            stalls.append(d)
+            time.sleep(d)
+            next_wall[0] = time.monotonic() + rng.uniform(0.02, 0.08)
+
+    asyncio.run(_fly(clock, agents, queues, starts, goals, on_tick=on_tick))
+    assert len(stalls) >= 8 and sum(stalls) > 0.6, stalls  # it did stall: > 3.6 s of mission time
+    assert seps[0] >= SAFETY.r_min_m and seps[1] >= SAFETY.r_min_m, seps
+    for a, g in zip(agents, goals):
+        assert np.linalg.norm(a.link.pos - np.array(g)) < 0.5
+    steps = [m for m in msgs if m["type"] == "step"]
+    assert sum(m["late"] for m in steps) > 0 and max(m["tube_m"] for m in steps) > 0.3  # it hurt, and tubes grew
+
+
+def test_a_silent_neighbour_that_comes_back_is_avoided_then_rejoins():
+    """Vehicle 1's agent goes silent for 2 s (mission) mid-swap: no predictions out, no new
+    setpoints (its vehicle flies the last one), as a frozen companion computer. The others avoid
+    where it could be; it comes back, re-plans from its measurement, and everyone arrives."""
+    starts = [(0, 0, 10), (16, 16, 10), (16, 0, 10), (0, 16, 10)]
+    goals = [starts[1], starts[0], starts[3], starts[2]]
+    clock, agents, queues, msgs = _fleet(starts, goals, speedup=6.0, seed=2)
+    a1 = agents[1]
+    real_publish, real_setpoint = a1.exchange.publish, a1.link.setpoint
+    state = {"seps": [np.inf, np.inf], "stale_seen": False}
+
+    async def no_setpoint(p, v):
+        return None
+
+    def on_tick(t, agents, queues):
+        e, c = _min_seps(agents)
+        state["seps"] = [min(state["seps"][0], e), min(state["seps"][1], c)]
+        if "muted" not in state and t >= 2.0:  # about to meet in the middle
+            state["muted"] = t
+            a1.exchange.publish = lambda pred: None
+            a1.link.setpoint = no_setpoint
+        if "muted" in state and "back" not in state:
+            state["stale_seen"] |= 1 in agents[0].exchange.stale_ids(clock())
+            if t >= state["muted"] + 2.0:
+                state["back"] = t
+                a1.exchange.publish, a1.link.setpoint = real_publish, real_setpoint
+
+    asyncio.run(_fly(clock, agents, queues, starts, goals, on_tick=on_tick))
+    assert "back" in state and state["stale_seen"]
+    assert min(state["seps"]) >= SAFETY.r_min_m, state
+    assert a1.phase != "lost" and not any(m["type"] == "phase" and m["phase"] == "lost" for m in msgs)
+    for a, g in zip(agents, goals):
+        assert np.linalg.norm(a.link.pos - np.array(g)) < 0.5
+    tubes = [m["stale_neighbours"] for m in msgs if m["type"] == "step" and m["vehicle"] != 1]
+    assert any(1 in s for s in tubes)  # the others planned around it as a silent neighbour
+
+
 # -- CLI: bad input gets one line before anything starts -------------------------------------------
 
 

@@ -171,9 +171,12 @@ def test_stale_neighbour_follows_last_prediction_then_holds_its_end():
     # Too late to be fresh; still inside the prediction? No: t=1.3 is past its end at 0.8 s.
     v, ghost = ex.views(1.3, horizon_k=4, h_s=0.2)
     assert v.stale and v.t0_s == 1.3 and ex.stale_ids(1.3) == (0,)
-    # plus an obstacle held at its last known position (first sample of its last datagram)
+    # plus an obstacle over the segment its last setpoint takes it along (core.tick.silent_obstacle:
+    # from the first sample of its last datagram, at 1 m/s)
     assert ghost.vehicle_id == STATIC_ID_BASE + 0 and ghost.stale
-    np.testing.assert_allclose(ghost.pos_enu_m, [[0.0, 0.0, 10.0]] * 5)
+    from core.config import DEGRADE
+
+    np.testing.assert_allclose(ghost.pos_enu_m, [[0.5 * DEGRADE.silent_settle_s, 0.0, 10.0]] * 5)
     np.testing.assert_allclose(v.pos_enu_m[:, 0], 0.8, atol=1e-6)  # held at its last position
     np.testing.assert_allclose(v.vel_enu_mps, 0.0)
     ex.stale_after_s = 0.1

@@ -25,7 +25,8 @@ detail sections ``log``, ``config``, ``separation``, ``vehicles``, ``formation``
 Per-vehicle metrics (arrival, final error, path, tracking, speed) cover the **transform
 window**: from the ``phase transform`` event to the next phase event (see
 ``RunLogger.log_phase``); separation covers the whole log. A vehicle whose poses stop more
-than 2 s before the others' is *lost*: listed, and left out of the fleet's final figures.
+than 2 s before the others' is *lost*, and so is one the run declared lost (its event "vehicle N
+lost: ..."): listed, and left out of the fleet's final figures.
 """
 
 from __future__ import annotations
@@ -60,6 +61,10 @@ DEFAULT_ARRIVE_TOL_M = ARRIVAL.final_tol_m
 MAX_GRID_STEPS = 100_000
 #: ``summary["format"]``: bumped when a key changes meaning or disappears
 ANALYSIS_FORMAT = "formation-gcs-analysis/1"
+
+
+#: the orchestrator's event when it declares a vehicle lost (gcs.live.orchestrator.mark_lost)
+_LOST_EVENT = re.compile(r"^vehicle (\d+) lost: ")
 
 
 def _wanted(topic: str) -> bool:
@@ -322,7 +327,7 @@ def _num(v: Any) -> float:
 
 _NUM_OR_NULL = rb"(-?[0-9][0-9.eE+-]*|null)"
 _DMPC_NUM_RE = {k: re.compile(b'"' + k.encode() + b'":' + _NUM_OR_NULL)
-                for k in ("solve_ms", "build_ms", "iterations", "lateness_ms")}
+                for k in ("solve_ms", "build_ms", "iterations", "lateness_ms", "missed_steps")}
 _DMPC_STATUS_RE = re.compile(rb'"status":"([^"\\]*)"')
 _DMPC_LATE_RE = re.compile(rb'"late":(true|false|null)')
 _DMPC_ACTIVE_RE = re.compile(rb'"active_constraints":\[([-0-9, ]*)\]')
@@ -378,6 +383,7 @@ def _dmpc_arrays(steps: list[tuple[int, dict]], ts) -> dict[str, Any]:
         "build_ms": np.fromiter((_num(m.get("build_ms")) for _, m in steps), float, n),
         "iterations": np.fromiter((_num(m.get("iterations")) for _, m in steps), float, n),
         "lateness_ms": np.fromiter((_num(m.get("lateness_ms")) for _, m in steps), float, n),
+        "missed_steps": np.fromiter((_num(m.get("missed_steps")) for _, m in steps), float, n),
         "late_flag": [m.get("late") for _, m in steps],
         "n_active": np.fromiter((len(m.get("active_constraints") or ()) for _, m in steps),
                                 float, n),
@@ -648,15 +654,18 @@ def _solver(run: RunData, cfg: AnalysisConfig) -> dict[str, Any]:
         fb = sum(1 for s in d["status"] if s != "solved")
         for s in d["status"]:
             statuses[s] = statuses.get(s, 0) + 1
-        tot_steps += n
-        tot_late += int(late.sum())
+        # periods that passed with no step at all (the agent stalled) count as late steps
+        missed_col = d.get("missed_steps")
+        missed = int(np.nansum(missed_col)) if missed_col is not None and len(missed_col) else 0
+        tot_steps += n + missed
+        tot_late += int(late.sum()) + missed
         tot_fb += fb
         iters_all.append(d["iterations"])
         s = d["solve_ms"]
         hist, _ = np.histogram(s[np.isfinite(s)], bins=edges)
-        per[str(i)] = {"steps": n, "solve_ms_p50": _r(_pct(s, 50)), "solve_ms_p99": _r(_pct(s, 99)),
+        per[str(i)] = {"steps": n, "missed_steps": missed, "solve_ms_p50": _r(_pct(s, 50)), "solve_ms_p99": _r(_pct(s, 99)),
                        "solve_ms_max": _r(_pct(s, 100)), "fallback_steps": fb,
-                       "late_steps": int(late.sum()),
+                       "late_steps": int(late.sum()) + missed,
                        "iterations_mean": _r(float(np.nanmean(d["iterations"])))
                        if np.isfinite(d["iterations"]).any() else None,
                        "histogram_counts": hist.tolist()}
@@ -821,8 +830,13 @@ def analyze(run: RunData, cfg: AnalysisConfig | None = None) -> Analysis:
     # final error and arrival are reported per vehicle but left out of the fleet figures
     lasts = [v["last_pose_s"] for v in vehicles if v.get("last_pose_s") is not None]
     horizon = min(max(lasts), t_end) if lasts else 0.0
+    # ... and so was one the run itself declared lost (its poses may go on: a frozen agent that
+    # came back holds where it is)
+    declared = {int(m.group(1)) for e in run.events
+                if (m := _LOST_EVENT.match(str(e.get("message", "")))) is not None}
     for v in vehicles:
-        v["lost"] = bool(v.get("last_pose_s") is None or v["last_pose_s"] < horizon - cfg.lost_gap_s)
+        v["lost"] = bool(v.get("last_pose_s") is None or v["last_pose_s"] < horizon - cfg.lost_gap_s
+                         or v["id"] in declared)
     lost = [v["id"] for v in vehicles if v["lost"]]
     formation, form_series = _formation(run, sep_series, t_start, t_end, set(lost))
     alive = [v for v in vehicles if not v["lost"]]

@@ -56,8 +56,9 @@ def _print_summary(s: dict) -> None:
             + (f" (vehicles {spair[0]}–{spair[1]})" if spair else "")
             + f"; r_min {s['r_min_m']:.2f} m: " + verdict)
     c.print(f"  final formation err max {f(s['max_final_error_m'])} m (target ≤ {s['final_tol_m']:.2f} m)")
-    c.print(f"  DMPC steps          {s['dmpc_steps']}, late {s['late_steps']} ({s['late_pct']:.2f} %), "
-            f"fallbacks {s['fallback_steps']}")
+    c.print(f"  DMPC steps          {s['dmpc_steps']}, late {s['late_steps']} ({s['late_pct']:.2f} %"
+            + (f", {s['missed_steps']} of them missed in stalls" if s.get("missed_steps") else "")
+            + f"), fallbacks {s['fallback_steps']}, safety brakes {s.get('safety_brakes', 0)}")
     c.print(f"  solve+build ms      p50 {f(s['solve_ms_p50'])}, p99 {f(s['solve_ms_p99'])}, "
             f"max {f(s['solve_ms_max'])}; iterations mean {f(s['iterations_mean'], '{:.1f}')}")
     c.print(f"  loop lateness ms    p50 {f(s['lateness_ms_p50'])}, p99 {f(s['lateness_ms_p99'])}")

@@ -205,7 +205,9 @@ class Agent:
                                                       out.published_vel_enu_mps, out.tube_m))
             finished = time.monotonic()
             late = (finished - t_next) > period_wall
-            self.late_steps += int(late)
+            # periods that passed without a step at all (this process stalled) were late too
+            missed = int(lateness_wall // period_wall)
+            self.late_steps += int(late) + missed
             self.fallbacks += int(not step.solved)
             # arrival (the tick's rule); the agent keeps planning, holding the goal
             if self.phase == "transform" and out.arrived:
@@ -218,14 +220,14 @@ class Agent:
                      x0_source=out.x0_source, tracking_error_m=out.tracking_error_m, tube_m=out.tube_m, resets=out.resets,
                      skipped_steps=self.skipped_steps, vel_enu_mps=vel.tolist(), goal_dist_m=out.goal_dist_m,
                      lateness_s=lateness_wall * self.cfg.speedup, lateness_wall_s=lateness_wall,
-                     cycle_wall_ms=(finished - started) * 1e3, late=late, neighbours=out.neighbours,
+                     cycle_wall_ms=(finished - started) * 1e3, late=late, missed_steps=missed,
+                     safety=step.safety, neighbours=out.neighbours,
                      stale_neighbours=list(out.stale_neighbours))
             self.send(d)
             self.step_index += 1
             t_next += period_wall
             if time.monotonic() - t_next > period_wall:  # more than a whole period behind: skip ahead
-                missed = int((time.monotonic() - t_next) // period_wall)
-                t_next += missed * period_wall
+                t_next += int((time.monotonic() - t_next) // period_wall) * period_wall
 
     # commands
     async def cmd_takeoff(self, slot_enu_m: list[float]) -> None:

@@ -51,7 +51,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from core.config import ARRIVAL, DEGRADE, LIVE, PORTS, TIMING, RunConfig
+from core.config import ARRIVAL, LIVE, PORTS, TIMING, RunConfig
 from core.dmpc import DmpcConfig
 from core.errors import ConfigError, GcsError, InputError, SitlError, VehicleError
 
@@ -262,7 +262,9 @@ class VehicleState:
     pin_reach_m: float = 0.0  #: tube of its pinned obstacle while lost (it may still fly) [m]
     arrived_since_s: float | None = None
     steps: int = 0
-    late: int = 0
+    late: int = 0  #: late DMPC steps, and periods missed without a step (a stall)
+    missed: int = 0  #: periods missed without a step
+    safety_brakes: int = 0  #: steps whose plan the safety check replaced by braking
     fallbacks: int = 0
     solve_ms: list = field(default_factory=list)
     iterations: list = field(default_factory=list)
@@ -370,19 +372,27 @@ class Orchestrator:
         self.event("error", f"vehicle {vid} lost: {reason}")
         if may_fly and vid in self.conns:
             self.conns[vid].send({"type": "hold"})  # when its agent comes back, it holds
-        self._pin(vid, DEGRADE.silent_reach_max_m if may_fly else 0.0)
+        self._pin(vid, may_fly)
 
-    def _pin(self, vid: int, tube_m: float) -> None:
+    def _pin(self, vid: int, may_fly: bool) -> None:
+        """Pin lost vehicle ``vid`` as an obstacle: at its last known position, or, when it may
+        still be flying its last setpoint, over the segment it settles along
+        (:func:`core.tick.silent_obstacle`)."""
+        from core.tick import silent_obstacle
+
         v = self.vehicles[vid]
         if v.pos_enu_m is None:
             return
-        v.pin_reach_m = tube_m
+        centre, tube = v.pos_enu_m, 0.0
+        if may_fly and v.vel_enu_mps is not None:
+            centre, tube = silent_obstacle(v.pos_enu_m, v.vel_enu_mps)
+        v.pin_reach_m = tube
         others = [u.vid for u in self.alive()]
-        self.broadcast({"type": "obstacle", "vehicle": vid, "pos_enu_m": v.pos_enu_m.tolist(), "tube_m": tube_m},
+        self.broadcast({"type": "obstacle", "vehicle": vid, "pos_enu_m": np.asarray(centre).tolist(), "tube_m": tube},
                        only=others)
         self.event("warning", f"vehicle {vid}: others avoid its last known position "
-                   f"({v.pos_enu_m[0]:.1f}, {v.pos_enu_m[1]:.1f}, {v.pos_enu_m[2]:.1f}) m"
-                   + (f" by {tube_m:.1f} m more (it may still be flying)" if tube_m else ""), show=False)
+                   f"({centre[0]:.1f}, {centre[1]:.1f}, {centre[2]:.1f}) m"
+                   + (f" by {tube:.1f} m more (it may still be flying its last setpoint)" if tube else ""), show=False)
 
     def _check_vehicles(self) -> None:
         for ex in self.plan.backend.poll():
@@ -464,7 +474,7 @@ class Orchestrator:
             elif v.pin_reach_m > 0 and msg.get("phase") in ("holding", "lost"):
                 # a lost vehicle heard again, its agent holding it where it is: pin it there,
                 # without the reach of a vehicle that may still be flying
-                self._pin(vid, 0.0)
+                self._pin(vid, False)
             lg.log_pose(vid, t_ns, v.pos_enu_m)
             if msg.get("lat_deg") is not None and math.isfinite(msg["lat_deg"]):
                 lg.log_location(vid, t_ns, msg["lat_deg"], msg["lon_deg"], msg["alt_m"], v.vel_enu_mps)
@@ -473,7 +483,9 @@ class Orchestrator:
                 lg.log_setpoint(vid, t_ns, msg["sp_pos_enu_m"], msg["sp_vel_enu_mps"])
         elif kind == "step":
             v.steps += 1
-            v.late += int(bool(msg.get("late")))
+            v.missed += int(msg.get("missed_steps") or 0)
+            v.late += int(bool(msg.get("late"))) + int(msg.get("missed_steps") or 0)
+            v.safety_brakes += int(msg.get("safety") == "brake")
             v.fallbacks += int(msg.get("status") != "solved")
             v.solve_ms.append(float(msg.get("solve_ms", 0.0)) + float(msg.get("build_ms", 0.0)))
             v.iterations.append(int(msg.get("iterations", 0)))
@@ -830,6 +842,8 @@ class Orchestrator:
                 errs[v.vid] = float(np.linalg.norm(v.final_pos_enu_m - v.goal_enu_m))
         steps = sum(v.steps for v in self.vehicles)
         late = sum(v.late for v in self.vehicles)
+        missed = sum(v.missed for v in self.vehicles)
+        brakes = sum(v.safety_brakes for v in self.vehicles)
         solve = np.concatenate([np.asarray(v.solve_ms, float) for v in self.vehicles]) if steps else np.zeros(0)
         iters = np.concatenate([np.asarray(v.iterations, float) for v in self.vehicles]) if steps else np.zeros(0)
         lat = np.concatenate([np.asarray(v.lateness_s, float) for v in self.vehicles]) if steps else np.zeros(0)
@@ -860,7 +874,8 @@ class Orchestrator:
             "final_error_m": {str(k): v for k, v in sorted(errs.items())},
             "max_final_error_m": max(errs.values()) if errs else None,
             "final_tol_m": self.cfg.final_tol_m,
-            "dmpc_steps": steps, "late_steps": late, "late_pct": (100.0 * late / steps) if steps else 0.0,
+            "dmpc_steps": steps, "late_steps": late, "missed_steps": missed, "safety_brakes": brakes,
+            "late_pct": (100.0 * late / (steps + missed)) if steps + missed else 0.0,
             "fallback_steps": sum(v.fallbacks for v in self.vehicles),
             "solve_ms_p50": float(np.percentile(solve, 50)) if solve.size else None,
             "solve_ms_p99": float(np.percentile(solve, 99)) if solve.size else None,

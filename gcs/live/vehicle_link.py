@@ -95,7 +95,11 @@ class FakeAgentLink:
             t = self.clock()
             dt = max(t - t_prev, 1e-4)
             t_prev = t
-            self._step(dt)
+            # sub-steps of at most 50 ms: after a stall of this process the point mass has flown
+            # its last setpoint meanwhile (an autopilot runs on its own), not a straight line
+            n_sub = max(1, math.ceil(dt / 0.05))
+            for _ in range(n_sub):
+                self._step(dt / n_sub)
             geo = self.frame.geodetic_from_enu(self.pos) if self.frame else None
             self._tel = Telemetry(t, self.pos.copy(), self.vel.copy(), self.mode, self.armed,
                                   *(geo.as_tuple() if geo else (math.nan,) * 3))
