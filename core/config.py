@@ -77,16 +77,17 @@ class DegradeConfig:
     #: link down) or flying its last setpoint (its agent frozen): ArduCopter holds the last GUIDED
     #: position+velocity target (MAVSDK re-sends it) and settles |v_ff| / PSC_POSXY_P past it
     #: (P = 1 s⁻¹; facts: 2.5 m past for 2.24 m/s), the target itself ``setpoint_lead_s`` ahead.
-    #: So it stays on the segment from its last position p0 along its velocity v0 for this long
-    #: [s] ...
-    silent_settle_s: float = 1.2
-    #: ... give or take this [m] (overshoot)
+    #: So it stays on the segment from its last published position p0 along its velocity v0 for
+    #: this long [s]: one DMPC step h of setpoints after p0 was published, the setpoint lead, and
+    #: 1/P, plus 0.2 s of lag ...
+    silent_settle_s: float = 1.6
+    #: ... approaching its end with this time constant [s] (1/P) ...
+    silent_time_constant_s: float = 1.0
+    #: ... give or take this [m] (overshoot) ...
     silent_reach_min_m: float = 0.5
-    #: never a tube wider than this [m]
-    silent_reach_max_m: float = 5.0
-    #: the orchestrator holds the whole fleet while more than this share of the last second's
-    #: steps were late, or a vehicle is silent (see gcs.live.orchestrator)
-    hold_late_share: float = 0.25
+    #: ... and a lost vehicle, pinned by the orchestrator, is that segment as a chain of points
+    #: at most this far apart [m]
+    silent_spacing_m: float = 1.0
 
     def __post_init__(self) -> None:
         for f in fields(self):

@@ -133,10 +133,13 @@ def verdict_from_tracks(
     track_t_s: list[np.ndarray],
     track_pos_enu_m: list[np.ndarray],
     t_from_s: float | None = None,
+    max_gap_s: float | None = None,
 ) -> SeparationVerdict:
     """The verdict over per-vehicle tracks (times (T_i,) [s], positions (T_i, 3) [m; ENU]):
     every sample of vehicle i against vehicle j's track linearly interpolated at the same time
-    (only where j has samples on both sides), in both metrics."""
+    (only where j has samples on both sides), in both metrics. With ``max_gap_s``, j is not
+    interpolated across a gap longer than that [s]: it was unobserved then (see
+    :func:`unobserved_intervals`), and a straight line between two samples is no track."""
     scale = safety.scale_m
     best_e: tuple[float, tuple[int, int] | None, float | None] = (math.inf, None, None)
     best_s: tuple[float, tuple[int, int] | None, float | None] = (math.inf, None, None)
@@ -155,6 +158,9 @@ def verdict_from_tracks(
             m = (ti >= tj[0]) & (ti <= tj[-1])
             if t_from_s is not None:
                 m &= ti >= t_from_s
+            if max_gap_s is not None and len(tj) > 1:
+                k = np.clip(np.searchsorted(tj, ti, side="right"), 1, len(tj) - 1)
+                m &= (tj[k] - tj[k - 1]) <= max_gap_s
             if not m.any():
                 continue
             q = np.column_stack([np.interp(ti[m], tj, pj[:, k]) for k in range(3)])
@@ -171,3 +177,13 @@ def verdict_from_tracks(
                 best_s = (float(ds[ks]), pair, float(ti[m][ks]))
     return SeparationVerdict(safety.r_min_m, safety.scale_z_c, best_e[0], best_s[0], best_e[1], best_s[1],
                              best_e[2], best_s[2], samples, n)
+
+
+def unobserved_intervals(track_t_s: np.ndarray, max_gap_s: float) -> list[tuple[float, float]]:
+    """Gaps longer than ``max_gap_s`` [s] between consecutive samples of one track: (start, end)
+    [s]. Where the vehicle was then is unknown (e.g. its agent was frozen and reported nothing)."""
+    t = np.asarray(track_t_s, float)
+    if len(t) < 2:
+        return []
+    d = np.diff(t)
+    return [(float(t[k]), float(t[k + 1])) for k in np.nonzero(d > max_gap_s)[0]]

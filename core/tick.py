@@ -43,14 +43,15 @@ Stale-neighbour rule (:func:`neighbour_views`)
   A neighbour is *fresh* while its newest prediction arrived less than ``stale_after_s`` ago; it
   is passed unchanged (the planner shifts it onto its grid, extending at constant velocity). A
   *stale* neighbour is two obstacles: one along its last prediction, holding the last sample
-  (never extrapolated further), and one static (:func:`silent_obstacle`: the segment from its
-  measured first sample along its velocity, or a position the orchestrator pinned), with id
-  ``STATIC_ID_BASE + vehicle_id``. A stale neighbour is never forgotten during a run.
+  (never extrapolated further), and one where its last setpoint takes it
+  (:func:`silent_prediction`, id ``STATIC_ID_BASE + vehicle_id``). A vehicle the orchestrator
+  pinned (lost) is the pinned points only, ids ``STATIC_ID_BASE·(k + 1) + vehicle_id``. A stale neighbour is never forgotten during a run.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Mapping, Sequence
 
@@ -62,7 +63,8 @@ from core.config import ARRIVAL, DEGRADE, LIMITS, LIVE, TIMING, ArrivalConfig, D
 from core.dmpc import DmpcConfig, DmpcPlanner, MpcStep, NeighbourPrediction, scaled_norm
 from core.errors import ConfigError
 
-#: Synthetic neighbour ids of static obstacles: ``STATIC_ID_BASE + vehicle_id``.
+#: Synthetic neighbour ids of static obstacles: ``STATIC_ID_BASE·(k + 1) + vehicle_id`` for the
+#: k-th point of vehicle ``vehicle_id``'s obstacle (k = 0: its last known position).
 STATIC_ID_BASE = 10000
 
 
@@ -229,14 +231,16 @@ def neighbour_views(
 ) -> list[NeighbourView]:
     """Apply the stale-neighbour rule (module docstring) at time ``t_s`` [s].
 
-    ``pinned_enu_m`` maps vehicle ids to positions [m; ENU] that stay obstacles for the rest of
-    the run (a lost vehicle's last telemetry), with tubes ``pinned_tube_m`` [m] (default 0): a
+    ``pinned_enu_m`` maps vehicle ids to positions [m; ENU], (3,) or points (P, 3), that stay
+    obstacles for the rest of the run (a lost vehicle's last telemetry, or the segment its last
+    setpoint takes it along), with tubes ``pinned_tube_m`` [m] (default 0): a
     pinned vehicle is that obstacle only (the orchestrator's word replaces its last prediction).
     A stale neighbour's static obstacle is :func:`silent_obstacle`.
     """
     out: list[NeighbourView] = []
     tubes = pinned_tube_m or {}
-    static = {int(k): (np.asarray(v, float).reshape(3), float(tubes.get(k, 0.0))) for k, v in (pinned_enu_m or {}).items()}
+    static = {int(k): (np.asarray(v, float).reshape(-1, 3), float(tubes.get(k, 0.0)))
+              for k, v in (pinned_enu_m or {}).items()}
     grid = t_s + h_s * np.arange(horizon_k + 1)
     for nb in sorted(heard, key=lambda n: n.vehicle_id):
         age_s = t_s - nb.t0_s
@@ -246,29 +250,56 @@ def neighbour_views(
             out.append(NeighbourView(NeighbourPrediction(nb.vehicle_id, nb.t0_s, nb.pos_enu_m, nb.vel_enu_mps, nb.h_s,
                                                          nb.tube_m), False, age_s))
         else:
-            # still flying its last plan (held, its own tube), or its last setpoint (the segment
-            # it settles along, see silent_obstacle)
+            # still flying its last plan (held, its own tube), or flying its last setpoint
+            # (silent_prediction); a pinned vehicle is the pin only (skipped above)
             pos, vel = _sample_held(nb, grid)
             out.append(NeighbourView(NeighbourPrediction(nb.vehicle_id, float(t_s), pos, vel, h_s, nb.tube_m), True, age_s))
-            static.setdefault(nb.vehicle_id, silent_obstacle(nb.pos_enu_m[0], nb.vel_enu_mps[0], nb.tube_m, degrade))
-    for vid, (p, tube) in sorted(static.items()):
-        pos = np.tile(p, (horizon_k + 1, 1))
-        out.append(NeighbourView(NeighbourPrediction(STATIC_ID_BASE + vid, float(t_s), pos, np.zeros_like(pos), h_s, tube),
-                                 True, 0.0))
+            if nb.vehicle_id not in static:
+                gpos, gvel, gtube = silent_prediction(nb, grid, degrade)
+                out.append(NeighbourView(NeighbourPrediction(STATIC_ID_BASE + nb.vehicle_id, float(t_s), gpos, gvel, h_s,
+                                                             gtube), True, age_s))
+    for vid, (pts, tube) in sorted(static.items()):
+        for k, p in enumerate(pts):
+            pos = np.tile(p, (horizon_k + 1, 1))
+            out.append(NeighbourView(NeighbourPrediction(STATIC_ID_BASE * (k + 1) + vid, float(t_s), pos,
+                                                         np.zeros_like(pos), h_s, tube), True, 0.0))
     return out
+
+
+def silent_prediction(heard: HeardPrediction, times_s: np.ndarray,
+                      degrade: DegradeConfig = DEGRADE) -> tuple[np.ndarray, np.ndarray, float]:
+    """Where a neighbour silent since its prediction ``heard`` is at ``times_s`` [s] if it flies
+    its last setpoint: from its measured sample 0 (p0, v0 at ``t0_s``) towards
+    ``p0 + v0·silent_settle_s``, approached with time constant ``silent_time_constant_s`` (a
+    copter holding a position+velocity target, P = 1/time constant). Returns positions (T, 3)
+    [m; ENU], velocities (T, 3) [m/s] and the tube [m]: its own, plus ``silent_reach_min_m``,
+    plus a tenth of the segment (the model's error)."""
+    p0, v0 = heard.pos_enu_m[0], heard.vel_enu_mps[0]
+    seg = degrade.silent_settle_s * v0
+    tc = degrade.silent_time_constant_s
+    tau = np.maximum(np.asarray(times_s, float) - heard.t0_s, 0.0)[:, None]
+    decay = np.exp(-tau / tc)
+    pos = p0 + seg * (1.0 - decay)
+    vel = seg * decay / tc
+    return pos, vel, heard.tube_m + degrade.silent_reach_min_m + 0.1 * float(np.linalg.norm(seg))
 
 
 def silent_obstacle(pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray, tube_m: float = 0.0,
                     degrade: DegradeConfig = DEGRADE) -> tuple[np.ndarray, float]:
-    """Where a vehicle last seen at ``pos_enu_m`` [m; ENU] with ``vel_enu_mps`` [m/s] is while it
-    flies its last setpoint: on the segment ``p0 → p0 + v0·silent_settle_s``, covered by a sphere
-    about its middle. Returns the centre [m; ENU] and the tube [m]: half the segment (Euclidean,
-    never less than scaled) plus ``silent_reach_min_m`` plus the vehicle's own ``tube_m``, at
-    most ``silent_reach_max_m``."""
+    """Where a lost vehicle last seen at ``pos_enu_m`` [m; ENU] with ``vel_enu_mps`` [m/s] may be
+    by now, if it flies its last setpoint (settling, or back towards the target once GUIDED's
+    velocity times out): anywhere on the segment ``p0 → p0 + v0·silent_settle_s``, as points (P, 3)
+    [m; ENU] at most ``silent_spacing_m`` apart (P ≥ 1), each with the returned tube [m]: half
+    the spacing plus ``silent_reach_min_m`` plus the vehicle's own ``tube_m``. A chain of small
+    spheres, not one big one: a neighbour caught inside a big sphere is pushed from its centre,
+    which can be towards the vehicle."""
     p0 = np.asarray(pos_enu_m, float).reshape(3)
-    half = 0.5 * degrade.silent_settle_s * np.asarray(vel_enu_mps, float).reshape(3)
-    reach = float(np.linalg.norm(half)) + degrade.silent_reach_min_m + float(tube_m)
-    return p0 + half, min(reach, degrade.silent_reach_max_m)
+    seg = degrade.silent_settle_s * np.asarray(vel_enu_mps, float).reshape(3)
+    length = float(np.linalg.norm(seg))
+    n = max(1, math.ceil(length / degrade.silent_spacing_m)) + 1 if length > 1e-9 else 1
+    pts = p0 + np.linspace(0.0, 1.0, n)[:, None] * seg
+    tube = 0.5 * (length / (n - 1) if n > 1 else 0.0) + degrade.silent_reach_min_m + float(tube_m)
+    return pts, tube
 
 
 @dataclass(frozen=True)

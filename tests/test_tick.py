@@ -99,10 +99,8 @@ def test_stale_rule_silent_neighbour_is_its_last_plan_held_plus_its_last_positio
     np.testing.assert_allclose(along.pos_enu_m, np.tile([2.0, 0, 10], (4, 1)))  # last sample held
     np.testing.assert_allclose(along.vel_enu_mps, 0.0)  # never extrapolated further
     assert ghost.vehicle_id == STATIC_ID_BASE + 2 and ghost.stale
-    # the segment its last setpoint takes it along, from its measured sample 0 at 5 m/s
-    from core.config import DEGRADE
-
-    np.testing.assert_allclose(ghost.pos_enu_m, np.tile([2.5 * DEGRADE.silent_settle_s, 0, 10], (4, 1)))
+    # ... and where its last setpoint takes it, from its measured sample 0 on (silent_prediction)
+    assert np.all(np.diff(ghost.pos_enu_m[:, 0]) > 0) and ghost.pos_enu_m[0, 0] > 0.0
 
 
 def test_stale_rule_pinned_position_replaces_the_last_datagram():
@@ -205,28 +203,37 @@ def test_the_offline_neighbour_prefilter_changes_no_plan():
 
 
 def test_a_silent_neighbour_is_avoided_along_its_plan_and_where_its_last_setpoint_takes_it():
-    """Stale: its last prediction held (it may fly its plan), and a sphere over the segment it
-    settles along if it flies its last setpoint: p0 → p0 + v0·silent_settle_s, plus overshoot."""
+    """Stale: its last prediction held (it may fly its plan), and where its last setpoint takes
+    it: from its measured sample 0 towards p0 + v0·silent_settle_s, with the copter's time
+    constant; a lost vehicle's pin is a chain of small spheres over that segment."""
     from core.config import DEGRADE
-    from core.tick import silent_obstacle
+    from core.tick import silent_obstacle, silent_prediction
 
-    T = DEGRADE.silent_settle_s
-    c, tube = silent_obstacle([0, 0, 10], [0, 0, 0], 0.2)
-    np.testing.assert_allclose(c, [0, 0, 10])
-    assert tube == pytest.approx(0.2 + DEGRADE.silent_reach_min_m)  # a hover stays put
-    c, tube = silent_obstacle([0, 0, 10], [3.0, 0, 0])
-    np.testing.assert_allclose(c, [1.5 * T, 0, 10])
-    assert tube == pytest.approx(1.5 * T + DEGRADE.silent_reach_min_m)
-    assert silent_obstacle([0, 0, 10], [40.0, 0, 0])[1] == DEGRADE.silent_reach_max_m
+    T, tc, r0 = DEGRADE.silent_settle_s, DEGRADE.silent_time_constant_s, DEGRADE.silent_reach_min_m
     pos = np.array([[0.0, 0, 10], [0.6, 0, 10], [1.2, 0, 10]])
     moving = HeardPrediction(2, 0.0, 0.2, pos, np.tile([3.0, 0, 0], (3, 1)), 0.0, tube_m=0.3)
-    held, seg = neighbour_views([moving], 2.0, horizon_k=3, h_s=0.2, stale_after_s=1.0)
+    times = np.array([0.0, tc, 10 * tc])
+    gp, gv, gtube = silent_prediction(moving, times)
+    np.testing.assert_allclose(gp[0], [0, 0, 10])  # where it was measured
+    np.testing.assert_allclose(gp[1], [3.0 * T * (1 - np.exp(-1)), 0, 10])  # one time constant on
+    np.testing.assert_allclose(gp[2], [3.0 * T, 0, 10], atol=1e-3)  # settled past its setpoint
+    np.testing.assert_allclose(gv[0], [3.0 * T / tc, 0, 0])
+    assert gtube == pytest.approx(0.3 + r0 + 0.1 * 3.0 * T)
+    held, ghost = neighbour_views([moving], 2.0, horizon_k=3, h_s=0.2, stale_after_s=1.0)
     assert held.stale and held.pred.tube_m == pytest.approx(0.3)  # its plan, its own tube
-    assert seg.vehicle_id == STATIC_ID_BASE + 2
-    np.testing.assert_allclose(seg.pos_enu_m, np.tile([1.5 * T, 0, 10], (4, 1)))
-    assert seg.pred.tube_m == pytest.approx(1.5 * T + DEGRADE.silent_reach_min_m + 0.3)
+    assert ghost.vehicle_id == STATIC_ID_BASE + 2 and ghost.pred.tube_m == pytest.approx(gtube)
+    np.testing.assert_allclose(ghost.pos_enu_m, silent_prediction(moving, 2.0 + 0.2 * np.arange(4))[0])
     fresh = neighbour_views([dataclasses.replace(moving, recv_s=1.5)], 2.0, horizon_k=3, h_s=0.2, stale_after_s=1.0)
     assert [v.pred.tube_m for v in fresh] == [0.3]  # heard 0.5 s ago: as published
+    # the lost vehicle's pin: a chain with no hole in it
+    pts, tube = silent_obstacle([0, 0, 10], [3.0, 0, 0])
+    assert pts[0] == pytest.approx([0, 0, 10]) and pts[-1] == pytest.approx([3.0 * T, 0, 10])
+    gaps = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    assert gaps.max() <= DEGRADE.silent_spacing_m + 1e-9 and tube == pytest.approx(0.5 * gaps.max() + r0)
+    pinned = neighbour_views([moving], 2.0, horizon_k=3, h_s=0.2, stale_after_s=1.0, pinned_enu_m={2: pts},
+                             pinned_tube_m={2: tube})
+    assert [v.vehicle_id for v in pinned] == [STATIC_ID_BASE * (k + 1) + 2 for k in range(len(pts))]
+    assert silent_obstacle([0, 0, 10], [0, 0, 0])[0].shape == (1, 3)  # a hover: one point
 
 
 def test_the_tube_is_the_largest_tracking_error_of_the_window():

@@ -241,7 +241,7 @@ def test_a_silent_neighbour_that_comes_back_is_avoided_then_rejoins():
     where it could be; it comes back, re-plans from its measurement, and everyone arrives."""
     starts = [(0, 0, 10), (16, 16, 10), (16, 0, 10), (0, 16, 10)]
     goals = [starts[1], starts[0], starts[3], starts[2]]
-    clock, agents, queues, msgs = _fleet(starts, goals, speedup=6.0, seed=2)
+    clock, agents, queues, msgs = _fleet(starts, goals, speedup=3.0, seed=2)
     a1 = agents[1]
     real_publish, real_setpoint = a1.exchange.publish, a1.link.setpoint
     state = {"seps": [np.inf, np.inf], "stale_seen": False}
@@ -435,9 +435,10 @@ def test_swap4_style_exchange_on_embedded_simulator(tmp_path):
 
 @pytest.mark.timeout(150)
 def test_letter_transform_with_20pct_loss_lands(tmp_path):
-    """Six vehicles, letter I → letter V with 20 % of prediction datagrams dropped, then land."""
+    """Six vehicles, letter I → letter V with 20 % of prediction datagrams dropped, then land
+    (speedup 4: at 6 the capacity preflight refuses six vehicles on two cores)."""
     log_path = tmp_path / "letters.mcap"
-    r = _run(["transform", "--from", "I", "--to", "V", "-n", "6", "--backend", "builtin", "--speedup", "6",
+    r = _run(["transform", "--from", "I", "--to", "V", "-n", "6", "--backend", "builtin", "--speedup", "4",
               "--instance", str(BASE_INSTANCE + 5), "--log", str(log_path), "--loss", "0.2", "--json", "--seed", "3"],
              timeout=140)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
@@ -464,7 +465,7 @@ def test_killed_simulator_is_named_and_avoided(tmp_path):
     (tmp_path / "s.json").write_text(json.dumps({"points_enu_m": start}))
     (tmp_path / "g.json").write_text(json.dumps({"points_enu_m": goal}))
     r = _run(["transform", "--from", str(tmp_path / "s.json"), "--to", str(tmp_path / "g.json"), "--assign", "fixed",
-              "--backend", "builtin", "--speedup", "8", "--instance", str(BASE_INSTANCE + 10), "--log", str(log_path),
+              "--backend", "builtin", "--speedup", "6", "--instance", str(BASE_INSTANCE + 10), "--log", str(log_path),
               "--json", "--no-land", "--fault-kill", "2@3"])
     assert r.returncode == 3, r.stdout[-3000:] + r.stderr[-3000:]
     s = json.loads(r.stdout)
@@ -515,6 +516,13 @@ def _descendants(pid):
     return res
 
 
+def _cmdline(pid):
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode().strip()
+    except OSError:
+        return ""
+
+
 @pytest.mark.timeout(90)
 @pytest.mark.parametrize("sig, wait_for, code", [(signal.SIGINT, "phase transform", 130),
                                                   (signal.SIGTERM, "phase connecting", 143)])
@@ -523,7 +531,7 @@ def test_signal_stops_everything_within_5s_and_log_is_complete(tmp_path, sig, wa
     inst = BASE_INSTANCE + (15 if sig == signal.SIGINT else 30)
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     p = subprocess.Popen([*GCS, "transform", "--from", "I", "--to", "V", "-n", "4", "--backend", "builtin",
-                          "--speedup", "8", "--instance", str(inst), "--log", str(log_path), "--quiet"],
+                          "--speedup", "8", "--force", "--instance", str(inst), "--log", str(log_path), "--quiet"],
                          cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     from gcs.runlog.reader import decode, read_log
 
@@ -565,7 +573,7 @@ def test_kill9_of_gcs_leaves_readable_log_and_no_orphans(tmp_path):
     log_path = tmp_path / "k9.mcap"
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     p = subprocess.Popen([*GCS, "transform", "--from", "I", "--to", "V", "-n", "3", "--backend", "builtin",
-                          "--speedup", "8", "--instance", str(BASE_INSTANCE + 45), "--log", str(log_path), "--quiet"],
+                          "--speedup", "8", "--force", "--instance", str(BASE_INSTANCE + 45), "--log", str(log_path), "--quiet"],
                          cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=open(tmp_path / "stderr.txt", "w"))
     from gcs.runlog.reader import decode, read_log
 
@@ -607,3 +615,46 @@ def test_live_margin_never_puts_two_goal_slots_inside_each_others_planning_radiu
     assert base.r_min_m + m == pytest.approx(1.9) and m >= base.collision_margin_m
     stacked = np.array([[0, 0, 10], [0, 0, 14]], dtype=float)  # 4 m vertically = 2 m scaled (c = 2)
     assert base.r_min_m + live_collision_margin_m(stacked, base) == pytest.approx(1.9)
+
+
+@pytest.mark.timeout(150)
+def test_an_agent_frozen_mid_transform_rejoins_and_everyone_arrives(tmp_path):
+    """SIGSTOP of vehicle 1's agent process for 1.5 s of wall time (6 s of mission time at
+    speedup 4) while the four vehicles cross in the middle, then SIGCONT: its vehicle flies its
+    last setpoint meanwhile, the others avoid it, it is not lost, and all four arrive."""
+    start = [[0, 0, 10], [16, 16, 10], [16, 0, 10], [0, 16, 10]]
+    goal = [start[1], start[0], start[3], start[2]]
+    (tmp_path / "s.json").write_text(json.dumps({"points_enu_m": start}))
+    (tmp_path / "g.json").write_text(json.dumps({"points_enu_m": goal}))
+    log_path = tmp_path / "freeze.mcap"
+    proc = subprocess.Popen(
+        [*GCS, "transform", "--from", str(tmp_path / "s.json"), "--to", str(tmp_path / "g.json"), "--assign", "fixed",
+         "--backend", "builtin", "--speedup", "4", "--instance", str(BASE_INSTANCE + 20), "--log", str(log_path),
+         "--json", "--no-land", "--quiet"],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    stderr_lines = []
+    try:
+        for line in proc.stderr:  # progress lines: wait for the transform to start
+            stderr_lines.append(line)
+            if line.startswith("phase transform"):
+                break
+        time.sleep(0.8)  # ~3 s of mission time in: the vehicles are closing on the middle
+        agent = [p for p in _descendants(proc.pid) if "gcs.live.agent" in _cmdline(p) and _cmdline(p).endswith("--vehicle 1")]
+        assert agent, "vehicle 1's agent process not found"
+        os.kill(agent[0], signal.SIGSTOP)
+        time.sleep(1.5)
+        os.kill(agent[0], signal.SIGCONT)
+        out, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, out[-3000:] + "".join(stderr_lines)[-2000:] + err[-3000:]
+    s = json.loads(out)
+    assert not s["lost_vehicles"] and s["max_final_error_m"] <= 0.5
+    assert s["missed_steps"] >= 20  # the stall is counted: 6 s of mission time at 5 Hz, less the catch-up
+    log, decode = _read(log_path)
+    tt, pp = _poses(decode, 4)
+    v = verdict_from_tracks(SAFETY, tt, pp)
+    assert v.collision_free, v  # both metrics, recomputed from the log
+    stale_seen = [m.get("stale_neighbours") or [] for i in (0, 2, 3) for _, m in decode(f"/vehicle/{i}/dmpc")]
+    assert any(1 in sn for sn in stale_seen), "the others never saw vehicle 1 go silent"

@@ -171,16 +171,17 @@ def test_stale_neighbour_follows_last_prediction_then_holds_its_end():
     # Too late to be fresh; still inside the prediction? No: t=1.3 is past its end at 0.8 s.
     v, ghost = ex.views(1.3, horizon_k=4, h_s=0.2)
     assert v.stale and v.t0_s == 1.3 and ex.stale_ids(1.3) == (0,)
-    # plus an obstacle over the segment its last setpoint takes it along (core.tick.silent_obstacle:
-    # from the first sample of its last datagram, at 1 m/s)
-    assert ghost.vehicle_id == STATIC_ID_BASE + 0 and ghost.stale
-    from core.config import DEGRADE
+    # plus where its last setpoint takes it (core.tick.silent_prediction), from the first sample
+    # of its last datagram, at 1 m/s
+    from core.tick import HeardPrediction, silent_prediction
 
-    np.testing.assert_allclose(ghost.pos_enu_m, [[0.5 * DEGRADE.silent_settle_s, 0.0, 10.0]] * 5)
+    assert ghost.vehicle_id == STATIC_ID_BASE + 0 and ghost.stale
+    last = ex.heard()[0]
+    np.testing.assert_allclose(ghost.pos_enu_m, silent_prediction(last, 1.3 + 0.2 * np.arange(5))[0])
     np.testing.assert_allclose(v.pos_enu_m[:, 0], 0.8, atol=1e-6)  # held at its last position
     np.testing.assert_allclose(v.vel_enu_mps, 0.0)
     ex.stale_after_s = 0.1
-    v, _ = ex.views(0.4, horizon_k=4, h_s=0.2)  # stale but inside the prediction: along it
+    v, *_ = ex.views(0.4, horizon_k=4, h_s=0.2)  # stale but inside the prediction: along it
     np.testing.assert_allclose(v.pos_enu_m[:, 0], [0.4, 0.6, 0.8, 0.8, 0.8], atol=1e-6)
     np.testing.assert_allclose(v.vel_enu_mps[:, 0], [1, 1, 0, 0, 0], atol=1e-6)
 

@@ -42,7 +42,7 @@ import numpy as np
 
 from core.config import ARRIVAL, SAFETY, TIMING, RunConfig, SafetyConfig
 from core.errors import InputError
-from core.separation import verdict_from_minima
+from core.separation import unobserved_intervals, verdict_from_minima
 from gcs.runlog import writer
 from gcs.runlog.reader import LogContents, check_ours, decode, read_log
 
@@ -88,6 +88,7 @@ class AnalysisConfig:
     scale_z_c: float | None = None  #: override the logged ellipsoid c
     baselines: bool = True  #: recompute assignment baselines (needs core.assign)
     lost_gap_s: float = 2.0  #: lost = poses end this long before the fleet's (within the window)
+    max_pose_gap_s: float = 1.0  #: poses further apart than this [s]: unobserved in between
     max_final_error_m: float = 0.5  #: check: every vehicle ends within this of its slot
     max_late_fraction: float = 0.01  #: check: at most this fraction of DMPC steps late
 
@@ -414,9 +415,11 @@ def _r(x: float | None, nd: int = 3) -> float | None:
     return round(float(x), nd)
 
 
-def resample(tracks: Mapping[int, Track], ids: list[int], t_grid: np.ndarray) -> np.ndarray:
+def resample(tracks: Mapping[int, Track], ids: list[int], t_grid: np.ndarray,
+             max_gap_s: float | None = None) -> np.ndarray:
     """Positions (T, N, 3) of vehicles ``ids`` at ``t_grid`` by linear interpolation; NaN
-    outside each vehicle's own sample range."""
+    outside each vehicle's own sample range, and inside gaps longer than ``max_gap_s`` [s]
+    (the vehicle was unobserved: a straight line between two samples is no track)."""
     out = np.full((len(t_grid), len(ids), 3), np.nan)
     for k, i in enumerate(ids):
         tr = tracks[i]
@@ -430,6 +433,9 @@ def resample(tracks: Mapping[int, Track], ids: list[int], t_grid: np.ndarray) ->
         tg = t_grid[inside]
         for ax in range(3):
             out[inside, k, ax] = np.interp(tg, tr.t_s, tr.v[:, ax])
+        if max_gap_s is not None:
+            for a, b in unobserved_intervals(tr.t_s, max_gap_s):
+                out[(t_grid > a) & (t_grid < b), k] = np.nan
     return out
 
 
@@ -462,6 +468,11 @@ def _episodes(below: np.ndarray) -> int:
 def _separation(run: RunData, cfg: AnalysisConfig, r_min: float, c: float
                 ) -> tuple[dict[str, Any], dict[str, Any]]:
     ids = run.vehicle_ids
+    # a vehicle whose poses stop for longer than max_pose_gap_s was unobserved then (e.g. its
+    # agent was frozen): separation is not judged for it in those intervals, and they are listed
+    unobserved = {str(i): [[_r(a, 3), _r(b, 3)] for a, b in unobserved_intervals(run.pose[i].t_s, cfg.max_pose_gap_s)]
+                  for i in ids if len(run.pose[i]) > 1}
+    unobserved = {k: v for k, v in unobserved.items() if v}
     starts = [run.pose[i].t_s[0] for i in ids if len(run.pose[i])]
     ends = [run.pose[i].t_s[-1] for i in ids if len(run.pose[i])]
     t_lo, t_hi = min(starts), max(ends)
@@ -469,13 +480,14 @@ def _separation(run: RunData, cfg: AnalysisConfig, r_min: float, c: float
     dt = max(cfg.dt_s, (t_hi - t_lo) / (MAX_GRID_STEPS - 1))
     n_steps = int(math.floor((t_hi - t_lo) / dt + 1e-9)) + 1
     grid = t_lo + dt * np.arange(n_steps)
-    pos = resample(run.pose, ids, grid)
+    pos = resample(run.pose, ids, grid, cfg.max_pose_gap_s)
     series: dict[str, Any] = {"t_s": grid, "pos_enu_m": pos, "ids": ids, "dt_s": dt}
     empty = {"min_separation_m": None, "min_pair": None, "min_time_s": None,
              "min_separation_ellipsoid_m": None, "min_pair_ellipsoid": None,
              "min_time_ellipsoid_s": None, "time_below_r_min_s": 0.0,
              "time_below_r_min_ellipsoid_s": 0.0, "violations": 0, "near_misses": 0,
-             "near_miss_threshold_m": r_min * cfg.near_miss_factor, "grid_dt_s": dt}
+             "near_miss_threshold_m": r_min * cfg.near_miss_factor, "grid_dt_s": dt,
+             "unobserved": unobserved}
     if len(ids) < 2:
         return empty, series
     iu, ju, de = pair_distances(pos)
@@ -855,6 +867,7 @@ def analyze(run: RunData, cfg: AnalysisConfig | None = None) -> Analysis:
         "min_separation_ellipsoid_m": sep["min_separation_ellipsoid_m"],
         "time_below_r_min_s": sep["time_below_r_min_s"],
         "near_misses": sep["near_misses"],
+        "unobserved": sep["unobserved"],
         "max_final_error_m": max(final_errs) if final_errs else None,
         "arrival_time_s": arrival,
         "arrived": sum(1 for a in arrivals if a is not None),

@@ -300,6 +300,8 @@ SUMMARY_ROWS: list[tuple[str, Any, str]] = [
     ("min separation (ellipsoid)", "min_separation_ellipsoid_m", "m"),
     ("time below r_min", "time_below_r_min_s", "s"),
     ("near misses", "near_misses", ""),
+    ("unobserved (not judged)", lambda s: ", ".join(
+        f"vehicle {k}: {sum(b - a for a, b in v):.1f} s" for k, v in (s.get("unobserved") or {}).items()) or "none", ""),
     ("max final error", "max_final_error_m", "m"),
     ("final formation error RMS", "formation_error_final_rms_m", "m"),
     ("arrival time (last vehicle)", "arrival_time_s", "s"),

@@ -53,6 +53,11 @@ def sitl_up(
                                               origin=_origin(origin), ardupilot_path=ardupilot,
                                               first_instance=first_instance)
     _progress(message)
+    from gcs.live.capacity import estimate
+
+    cap = estimate(n, speedup, be.kind)
+    _progress(f"{n} simulators need ~{cap.simulators_cores:.1f} cores; flying them with gcs transform, "
+              + cap.line().removeprefix("capacity: "))
     if plan.homes_note and plan.homes_note != "under the formation":
         _progress(f"homes: {plan.homes_note}")
     with err_console.status(f"starting {n} vehicles ..."):

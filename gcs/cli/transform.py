@@ -75,6 +75,9 @@ def _print_summary(s: dict) -> None:
                 f"({cpu.get('agent_mean_pct_of_core', 0):.1f} % of a core each), simulators "
                 f"{cpu.get('simulators_s', 0):.1f} s ({cpu.get('simulator_mean_pct_of_core', 0):.1f} % each), "
                 f"orchestrator {cpu.get('orchestrator_s', 0):.1f} s ({cpu.get('orchestrator_pct_of_core', 0):.1f} %)")
+    for vid, dur in (s.get("unobserved_s") or {}).items():
+        c.print(f"  [yellow]vehicle {vid} unobserved[/] for {dur:.1f} s (no telemetry from its agent): "
+                "separation not judged then")
     for lv in s["lost_vehicles"]:
         c.print(f"  [red]lost vehicle {lv['vehicle']}[/]: {lv['reason']}")
     if s.get("error"):
@@ -102,6 +105,10 @@ def transform_cmd(
                                               "for MS ms of wall time before a DMPC step, with probability P"),
     lost_after: float = typer.Option(LIVE.link_lost_wall_s, "--lost-after", help="a vehicle silent this long "
                                      "(s, wall) is lost; shorter silences are stalls it recovers from"),
+    force: bool = typer.Option(False, "--force", help="fly a fleet that the preflight capacity estimate says "
+                               "does not fit this machine"),
+    cores: Optional[float] = typer.Option(None, "--cores", help="cores to plan the capacity for (default: "
+                                          "those this process may use)"),
     as_json: bool = typer.Option(False, "--json", help="print the summary as JSON on stdout"),
     quiet: bool = typer.Option(False, "--quiet", help="no live table"),
 ) -> None:
@@ -127,7 +134,7 @@ def transform_cmd(
     cfg = TransformConfig(start=from_, goal=to, n=n, backend=backend, ardupilot_path=ardupilot, speedup=speedup,
                           log_path=log, land=land, seed=seed, assign_method=assign_method, loss_p=loss, first_instance=first_instance,
                           kill_vehicle=kv, kill_after_s=ka, lost_after_wall_s=lost_after, delay_step_p=dp,
-                          delay_step_ms=dms)
+                          delay_step_ms=dms, force=force, cores=cores)
     show = not quiet and err_console.is_terminal
     live = Live(console=err_console, refresh_per_second=4, transient=False) if show else None
 

@@ -94,6 +94,7 @@ class Agent:
         self.fallbacks = 0
         self.lateness_s: list[float] = []
         self.skipped_steps = 0
+        self.missed_pending = 0  #: periods missed since the last reported step
         self._tasks: list[asyncio.Task] = []
         self._dmpc_task: asyncio.Task | None = None
         self._stop = asyncio.Event()
@@ -183,6 +184,13 @@ class Agent:
             if self.cfg.delay_step_p and self._fault_rng.random() < self.cfg.delay_step_p:
                 time.sleep(self.cfg.delay_step_ms / 1e3)  # injected: blocks the whole process
             started = time.monotonic()
+            # whole periods that passed without a step (this process stalled): late, counted
+            # once, here, and skipped (no catching up on steps that are already history)
+            missed = int((started - t_next) // period_wall)
+            if missed > 0:
+                self.late_steps += missed
+                self.missed_pending += missed
+                t_next += missed * period_wall
             lateness_wall = started - t_next
             t = self.clock()
             state = self.state_at(t)
@@ -205,9 +213,8 @@ class Agent:
                                                       out.published_vel_enu_mps, out.tube_m))
             finished = time.monotonic()
             late = (finished - t_next) > period_wall
-            # periods that passed without a step at all (this process stalled) were late too
-            missed = int(lateness_wall // period_wall)
-            self.late_steps += int(late) + missed
+            self.late_steps += int(late)
+            missed, self.missed_pending = self.missed_pending, 0
             self.fallbacks += int(not step.solved)
             # arrival (the tick's rule); the agent keeps planning, holding the goal
             if self.phase == "transform" and out.arrived:
@@ -226,8 +233,7 @@ class Agent:
             self.send(d)
             self.step_index += 1
             t_next += period_wall
-            if time.monotonic() - t_next > period_wall:  # more than a whole period behind: skip ahead
-                t_next += int((time.monotonic() - t_next) // period_wall) * period_wall
+
 
     # commands
     async def cmd_takeoff(self, slot_enu_m: list[float]) -> None:

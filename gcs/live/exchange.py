@@ -350,11 +350,12 @@ class PredictionExchange:
             accepted += 1
         return accepted
 
-    def add_static_obstacle(self, vehicle_id: int, pos_enu_m: Sequence[float], tube_m: float = 0.0) -> None:
-        """Pin an obstacle at ``pos_enu_m`` [m, ENU] with tube ``tube_m`` [m] for the rest of the
-        run (a lost vehicle's last known position; pinning again moves it); it is reported with
-        id ``STATIC_ID_BASE + vehicle_id``."""
-        self._static[vehicle_id] = np.asarray(pos_enu_m, dtype=float).reshape(3)
+    def add_static_obstacle(self, vehicle_id: int, pos_enu_m: Sequence[float] | Sequence[Sequence[float]],
+                            tube_m: float = 0.0) -> None:
+        """Pin an obstacle at ``pos_enu_m`` [m, ENU], a point (3,) or points (P, 3), with tube
+        ``tube_m`` [m] for the rest of the run (a lost vehicle's last known position; pinning
+        again replaces it); point k is reported with id ``STATIC_ID_BASE·(k + 1) + vehicle_id``."""
+        self._static[vehicle_id] = np.asarray(pos_enu_m, dtype=float).reshape(-1, 3)
         self._static_tube[vehicle_id] = float(tube_m)
 
     def known(self) -> tuple[int, ...]:

@@ -116,6 +116,10 @@ class TransformConfig:
     #: probability (a busy or stalled companion computer)
     delay_step_p: float = 0.0
     delay_step_ms: float = 150.0
+    #: preflight capacity: plan for this many cores (None: this machine's); refuse a fleet that
+    #: does not fit unless ``force`` (gcs.live.capacity)
+    cores: float | None = None
+    force: bool = False
     run_dir: str | None = None  #: vehicle working dirs; default next to the log
 
     def __post_init__(self) -> None:
@@ -127,6 +131,8 @@ class TransformConfig:
             raise ConfigError(f"-n must be >= 1, got {self.n}")
         if self.first_instance < 0:
             raise ConfigError(f"first instance must be >= 0, got {self.first_instance}")
+        if self.cores is not None and not self.cores > 0:
+            raise ConfigError(f"--cores must be > 0, got {self.cores}")
         if not self.lost_after_wall_s > 0:
             raise ConfigError(f"--lost-after must be > 0 s, got {self.lost_after_wall_s}")
         if not (0.0 <= self.delay_step_p <= 1.0 and self.delay_step_ms >= 0):
@@ -143,7 +149,7 @@ class TransformConfig:
 
 @dataclass
 class Plan:
-    """What preflight decided: formations, DMPC config, backend, vehicle specs."""
+    """What preflight decided: formations, DMPC config, backend, vehicle specs, capacity."""
 
     start_enu_m: np.ndarray
     goal_enu_m: np.ndarray
@@ -154,6 +160,7 @@ class Plan:
     backend_note: str
     specs: list
     frame: Any
+    capacity: Any = None  #: gcs.live.capacity.CapacityEstimate
 
 
 def preflight(cfg: TransformConfig) -> Plan:
@@ -196,6 +203,13 @@ def preflight(cfg: TransformConfig) -> Plan:
         backend, note = FakeBackend(), "backend: fake (in-agent point masses, for tests)"
     else:
         backend, note = select_backend(cfg.backend, cfg.ardupilot_path)
+    from gcs.live.capacity import estimate
+
+    capacity = estimate(n, cfg.speedup, backend.kind, cores=cfg.cores)
+    if not capacity.fits and not cfg.force:
+        raise InputError(f"{n} vehicles at speedup {cfg.speedup:g} do not fit this machine: they need "
+                         f"~{capacity.demand_cores:.1f} cores of {capacity.usable_cores:.1f} usable; it fits up "
+                         f"to {capacity.max_n} (fewer vehicles, a lower --speedup, or --force to try anyway)")
     backend.preflight(specs)
     for i in range(n):
         port = cfg.udp_base + i
@@ -203,7 +217,7 @@ def preflight(cfg: TransformConfig) -> Plan:
             raise SitlError(f"UDP port {port} for vehicle {i}'s predictions is already in use "
                             f"(another transform running?)")
     return Plan(start.points_enu_m.copy(), goal.points_enu_m.copy(), start.name, goal.name, dmpc_cfg,
-                backend, note, specs, frame)
+                backend, note, specs, frame, capacity)
 
 
 def live_collision_margin_m(goal_enu_m: np.ndarray, base) -> float:
@@ -337,6 +351,7 @@ class Orchestrator:
     def set_phase(self, phase: str) -> None:
         self.phase = phase
         self.event("info", f"phase {phase}")
+        self.echo(f"phase {phase} at t = {self.clock():.1f} s")  # progress, also when not a terminal
 
     def alive(self) -> list[VehicleState]:
         return [v for v in self.vehicles if not v.lost]
@@ -361,7 +376,7 @@ class Orchestrator:
     def mark_lost(self, vid: int, reason: str, *, may_fly: bool = False) -> None:
         """Vehicle ``vid`` is lost: pin it as an obstacle for the others. ``may_fly``: it may
         still be flying its last setpoint (its agent went silent), so the obstacle gets the
-        silent-neighbour reach (``DegradeConfig.silent_reach_max_m``) until its telemetry is
+        segment its last setpoint takes it along (``core.tick.silent_obstacle``) until its telemetry is
         heard again."""
         v = self.vehicles[vid]
         if v.lost:
@@ -383,16 +398,17 @@ class Orchestrator:
         v = self.vehicles[vid]
         if v.pos_enu_m is None:
             return
-        centre, tube = v.pos_enu_m, 0.0
+        pts, tube = v.pos_enu_m.reshape(1, 3), 0.0
         if may_fly and v.vel_enu_mps is not None:
-            centre, tube = silent_obstacle(v.pos_enu_m, v.vel_enu_mps)
+            pts, tube = silent_obstacle(v.pos_enu_m, v.vel_enu_mps)
         v.pin_reach_m = tube
         others = [u.vid for u in self.alive()]
-        self.broadcast({"type": "obstacle", "vehicle": vid, "pos_enu_m": np.asarray(centre).tolist(), "tube_m": tube},
+        self.broadcast({"type": "obstacle", "vehicle": vid, "pos_enu_m": np.asarray(pts).tolist(), "tube_m": tube},
                        only=others)
-        self.event("warning", f"vehicle {vid}: others avoid its last known position "
-                   f"({centre[0]:.1f}, {centre[1]:.1f}, {centre[2]:.1f}) m"
-                   + (f" by {tube:.1f} m more (it may still be flying its last setpoint)" if tube else ""), show=False)
+        p = v.pos_enu_m
+        self.event("warning", f"vehicle {vid}: others avoid its last known position ({p[0]:.1f}, {p[1]:.1f}, {p[2]:.1f}) m"
+                   + (f" and the {len(pts)}-point segment its last setpoint takes it along, {tube:.1f} m wide"
+                      if may_fly else ""), show=False)
 
     def _check_vehicles(self) -> None:
         for ex in self.plan.backend.poll():
@@ -577,6 +593,11 @@ class Orchestrator:
             ctl_port = self._server.sockets[0].getsockname()[1]
             self.spawn_agents(ctl_port)
             self.echo(f"starting {self.n} vehicles ({self.plan.backend_note}), log {self.log_path}")
+            cap = self.plan.capacity
+            if cap is not None:
+                self.echo(cap.line() + ("" if cap.fits else " — over capacity, flying anyway (--force)"))
+                if not cap.fits:
+                    self.event("warning", f"over capacity (--force): {cap.line()}", show=False)
             # Called from the main thread: the vehicles' parent-death signal is tied to it. The
             # wait for their ports is ours (async), so that Ctrl-C is served at once.
             self.plan.backend.start(self.plan.specs, self.run_dir, wait=False)
@@ -834,8 +855,15 @@ class Orchestrator:
         from core.separation import verdict_from_tracks
 
         safety = self.plan.dmpc_cfg.safety
+        from core.separation import unobserved_intervals
+
+        # poses further apart than 1 s: the vehicle was unobserved in between (its agent was
+        # frozen): not judged there, and said so
         sep = verdict_from_tracks(safety, [np.asarray(v.track_t) for v in self.vehicles],
-                                  [np.asarray(v.track_p).reshape(-1, 3) for v in self.vehicles])
+                                  [np.asarray(v.track_p).reshape(-1, 3) for v in self.vehicles], max_gap_s=1.0)
+        unobserved = {str(v.vid): round(sum(b - a for a, b in unobserved_intervals(np.asarray(v.track_t), 1.0)), 2)
+                      for v in self.vehicles}
+        unobserved = {k: x for k, x in unobserved.items() if x > 0}
         errs = {}
         for v in self.vehicles:
             if v.goal_enu_m is not None and v.final_pos_enu_m is not None and not v.lost:
@@ -889,6 +917,12 @@ class Orchestrator:
                     "loss_injected_p": self.cfg.loss_p, "injected_lost": injected_lost},
             "assignment": None if self.assignment is None else self.assignment.to_dict(),
             "lost_vehicles": lost,
+            "unobserved_s": unobserved,
+            "capacity": None if self.plan.capacity is None else {
+                "fits": self.plan.capacity.fits, "forced": bool(self.cfg.force and not self.plan.capacity.fits),
+                "demand_cores": round(self.plan.capacity.demand_cores, 2),
+                "usable_cores": round(self.plan.capacity.usable_cores, 2), "max_n": self.plan.capacity.max_n,
+                "speed_factor": round(self.plan.capacity.speed_factor, 2)},
             "error": None if error is None else str(error),
             "cpu_s": dict(self.cpu),
             "log": str(self.log_path),

@@ -1,0 +1,156 @@
+"""Preflight capacity: can this machine fly N vehicles at speedup X?
+
+The estimate is the CPU the run will need, from measured per-event costs, against the cores this
+process may use. A vehicle costs a fixed share of a core plus a share per unit of speedup X, for its agent and
+for its simulator, plus ``5·X·(N−1)`` received predictions a second for its agent; the
+orchestrator a fixed share plus a share per vehicle and unit of X (:class:`CostModel`, fitted to
+runs on the reference machine: a 2-core VM of the project's CI kind). :func:`machine_speed`
+times a DMPC step and a datagram decode here (CPU time, ~0.3 s) and scales every cost by the
+ratio to the reference machine's. A fleet fits when its
+demand is at most ``usable_share`` of the cores: above that, measured on the reference machine,
+DMPC steps start to be late (13 vehicles at speedup 1: 1.0 cores, 0 late steps; 25: 2.0 cores,
+3–5 % late; 40: 3.2 cores, 28 % late and a collision).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from core.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class CostModel:
+    """CPU per vehicle on the reference machine [cores], linear in the speedup X, fitted to the
+    run summaries of ``gcs transform`` (agents / simulators / orchestrator, % of a core):
+    13 vehicles at X = 1: 5.0 / 2.0 / 11 (all); 4 at X = 4: 12.3 / 4.8 / 17; 6 at X = 6:
+    13.5 / 5.4 / 23; 4 at X = 8: 16.8 / 7.3 / 25. Received predictions are counted apart, as
+    they grow with the fleet. ``usable_share``: 13 vehicles on ArduPilot SITL (~1.25 cores)
+    flew with 0 late steps, 6 at X = 6 (~1.36 cores) had 7.9 % late steps."""
+
+    agent_fixed: float = 0.033  #: an agent's cores at any speedup (asyncio, MAVSDK, reports)
+    agent_per_x: float = 0.017  #: ... plus this per unit of speedup
+    datagram_cpu_s: float = 20e-6  #: one received prediction (decode, HMAC, bookkeeping) [CPU s]
+    builtin_fixed: float = 0.013  #: embedded simulator's cores at any speedup ...
+    builtin_per_x: float = 0.0075  #: ... plus this per unit of speedup
+    ardupilot_fixed: float = 0.016  #: arducopter SITL (3.6 % of a core at X = 1) ...
+    ardupilot_per_x: float = 0.020
+    orch_fixed: float = 0.03  #: the orchestrator's own cores ...
+    orch_per_vehicle_x: float = 0.006  #: ... plus this per vehicle and unit of speedup
+    usable_share: float = 0.65  #: of the cores; beyond it steps start to be late
+    ref_step_cpu_s: float = 1.2e-3  #: :func:`machine_speed`'s DMPC step, reference machine [CPU s]
+    ref_datagram_cpu_s: float = 10.0e-6  #: :func:`machine_speed`'s decode, reference machine [CPU s]
+
+
+COSTS = CostModel()
+
+
+@dataclass(frozen=True)
+class CapacityEstimate:
+    """CPU demand of a run [cores] against what this machine offers."""
+
+    n: int
+    speedup: float
+    backend: str
+    cores: int
+    speed_factor: float  #: this machine's cost per event / the reference machine's
+    agents_cores: float
+    simulators_cores: float
+    orchestrator_cores: float
+    usable_cores: float
+    max_n: int  #: the largest fleet that fits at this speedup
+
+    @property
+    def demand_cores(self) -> float:
+        return self.agents_cores + self.simulators_cores + self.orchestrator_cores
+
+    @property
+    def fits(self) -> bool:
+        return self.demand_cores <= self.usable_cores
+
+    def line(self) -> str:
+        """One line for the terminal."""
+        return (f"capacity: {self.n} vehicles at speedup {self.speedup:g} need ~{self.demand_cores:.1f} cores "
+                f"(agents {self.agents_cores:.1f}, simulators {self.simulators_cores:.1f}, orchestrator "
+                f"{self.orchestrator_cores:.1f}) of {self.usable_cores:.1f} usable ({self.cores} cores × "
+                f"{COSTS.usable_share:.0%}, machine speed ×{self.speed_factor:.2f}); this machine fits up to "
+                f"{self.max_n}")
+
+
+def cores_available() -> int:
+    """Cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+def machine_speed(model: CostModel = COSTS, repeats: int = 30) -> float:
+    """This machine's cost per event relative to the reference machine (1.0 = as fast; 2.0 =
+    twice as slow): the DMPC step and the datagram decode, timed in CPU time, best of five (~0.3 s)."""
+    from core.dmpc import DmpcConfig, DmpcPlanner, NeighbourPrediction
+    from gcs.live import wire
+
+    planner = DmpcPlanner(0, DmpcConfig())
+    k = planner.config.horizon_k
+    nbs = [NeighbourPrediction(j, 0.0, np.tile([6.0, 2.0 * j - 3.0, 10.0], (k, 1)), None, 0.2) for j in range(4)]
+    key = b"k" * 32
+    data = wire.encode(wire.WirePrediction(1, 0, 0.0, 0.2, np.zeros((k + 1, 3)), np.zeros((k + 1, 3))), key)
+
+    def steps() -> float:
+        t0 = time.process_time()
+        for s in range(1, repeats + 1):
+            planner.step(0.2 * s, [0.5 * s * 0.2, 0, 10], [2.5, 0, 0], [20, 0, 10], nbs)
+        return (time.process_time() - t0) / repeats
+
+    def decodes() -> float:
+        t0 = time.process_time()
+        for _ in range(20 * repeats):
+            wire.decode(data, key)
+        return (time.process_time() - t0) / (20 * repeats)
+
+    steps()  # warm-up: solver set-up, caches
+    step_s = min(steps() for _ in range(5))  # the best of five: the least disturbed by other work
+    dgram_s = min(decodes() for _ in range(5))
+    ratio = 0.5 * (step_s / model.ref_step_cpu_s + dgram_s / model.ref_datagram_cpu_s)
+    return float(min(max(ratio, 0.25), 20.0))
+
+
+def _demand(n: int, speedup: float, backend: str, speed: float, model: CostModel) -> tuple[float, float, float]:
+    x = speedup
+    agent = model.agent_fixed + model.agent_per_x * x + 5.0 * x * max(n - 1, 0) * model.datagram_cpu_s
+    if backend == "ardupilot":
+        sim = model.ardupilot_fixed + model.ardupilot_per_x * x
+    elif backend == "fake":  # point masses inside the agents
+        sim = 0.0
+    else:
+        sim = model.builtin_fixed + model.builtin_per_x * x
+    orch = model.orch_fixed + n * x * model.orch_per_vehicle_x
+    return n * agent * speed, n * sim * speed, orch * speed
+
+
+def estimate(n: int, speedup: float, backend: str = "builtin", *, cores: int | None = None,
+             speed_factor: float | None = None, model: CostModel = COSTS) -> CapacityEstimate:
+    """The CPU a run of ``n`` vehicles at ``speedup`` needs on this machine (``cores`` and
+    ``speed_factor`` default to this machine's)."""
+    if n < 1 or not (speedup > 0 and math.isfinite(speedup)):
+        raise ConfigError(f"capacity: need n >= 1 and speedup > 0, got {n}, {speedup}")
+    cores = cores_available() if cores is None else cores
+    speed = machine_speed(model) if speed_factor is None else speed_factor
+    usable = model.usable_share * cores
+    a, s, o = _demand(n, speedup, backend, speed, model)
+    lo, hi = 0, 1
+    while sum(_demand(hi, speedup, backend, speed, model)) <= usable and hi < 100000:
+        lo, hi = hi, hi * 2
+    while hi - lo > 1:  # demand grows with n: bisect the largest n that fits
+        mid = (lo + hi) // 2
+        if sum(_demand(mid, speedup, backend, speed, model)) <= usable:
+            lo = mid
+        else:
+            hi = mid
+    return CapacityEstimate(n, float(speedup), backend, cores, speed, a, s, o, usable, lo)

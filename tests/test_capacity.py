@@ -1,0 +1,57 @@
+"""Preflight capacity (gcs.live.capacity): the estimate, the refusal, and --force."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from gcs.cli.main import app
+from gcs.live.capacity import COSTS, estimate, machine_speed
+
+runner = CliRunner()
+
+
+def test_the_reference_machine_fits_what_flew_clean_and_refuses_what_did_not():
+    """On the reference machine (2 cores, speed 1): 13 vehicles at speedup 1 flew with 0 late
+    steps; 25 had 3–5 % late steps; 40 collided with 28 % late."""
+    ref = dict(cores=2, speed_factor=1.0)
+    assert estimate(13, 1.0, **ref).fits
+    assert not estimate(25, 1.0, **ref).fits
+    assert not estimate(40, 1.0, **ref).fits
+    e = estimate(13, 1.0, **ref)
+    assert 13 <= e.max_n < 25
+    assert estimate(e.max_n, 1.0, **ref).fits and not estimate(e.max_n + 1, 1.0, **ref).fits
+    assert f"fits up to {e.max_n}" in e.line() and "13 vehicles at speedup 1" in e.line()
+
+
+def test_demand_grows_with_fleet_speedup_and_a_slower_machine():
+    a = estimate(10, 1.0, cores=2, speed_factor=1.0)
+    assert estimate(20, 1.0, cores=2, speed_factor=1.0).agents_cores > 2 * a.agents_cores  # the exchange grows as N²
+    assert estimate(10, 4.0, cores=2, speed_factor=1.0).demand_cores > a.demand_cores
+    assert estimate(10, 1.0, cores=2, speed_factor=2.0).demand_cores == pytest.approx(2 * a.demand_cores)
+    assert estimate(10, 1.0, cores=4, speed_factor=1.0).max_n > a.max_n
+    real = estimate(10, 1.0, "ardupilot", cores=2, speed_factor=1.0)
+    assert real.simulators_cores == pytest.approx(10 * (COSTS.ardupilot_fixed + COSTS.ardupilot_per_x))
+
+
+def test_machine_speed_is_measured_here():
+    f = machine_speed()
+    assert 0.25 <= f <= 20.0
+
+
+def test_a_fleet_that_does_not_fit_is_refused_in_one_line_and_force_flies_it(tmp_path):
+    log = tmp_path / "x.mcap"
+    base = ["transform", "--from", "line", "--to", "V", "-n", "4", "--backend", "fake", "--speedup", "4",
+            "--log", str(log), "--quiet", "--no-land", "--instance", "95"]
+    r = runner.invoke(app, [*base, "--cores", "0.2"])
+    assert r.exit_code == 2, r.output
+    lines = [ln for ln in r.output.strip().splitlines() if ln.strip()]
+    assert lines[-1].startswith("error:") and "Traceback" not in r.output
+    assert "4 vehicles" in lines[-1] and "fits up to" in lines[-1] and "--force" in lines[-1]
+    assert not log.exists()  # nothing started
+    r = runner.invoke(app, [*base, "--cores", "0.2", "--force", "--json"])
+    assert r.exit_code == 0, r.output[-3000:]
+    s = json.loads(r.stdout)
+    assert s["ok"] and s["collision_free"] and s["capacity"]["forced"] and not s["capacity"]["fits"]
