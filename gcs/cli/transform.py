@@ -85,6 +85,19 @@ def _print_summary(s: dict) -> None:
     c.print(f"  log                 {s['log']}")
 
 
+def _pair(text: str | None, option: str, shape: str, first: type, first_default, second_default: float):
+    """``A@B`` of a fault-injection option → (first(A), float(B)); B defaults; one-line error."""
+    from core.errors import ConfigError
+
+    if not text:
+        return first_default, second_default
+    try:
+        a, _, b = text.partition("@")
+        return first(a), float(b or second_default)
+    except ValueError:
+        raise ConfigError(f"{option} wants {shape}, got {text!r}") from None
+
+
 def transform_cmd(
     from_: str = typer.Option("M", "--from", help="start formation (name or JSON/TOML file)"),
     to: str = typer.Option("A", "--to", help="target formation (name or JSON/TOML file)"),
@@ -114,23 +127,10 @@ def transform_cmd(
 ) -> None:
     """Fly the fleet from formation FROM to formation TO: GA assignment on live positions, one DMPC
     agent process per vehicle exchanging predictions over UDP, everything logged to one MCAP."""
-    from core.errors import ConfigError
     from gcs.live.orchestrator import TransformConfig, run_transform
 
-    kv, ka = None, 5.0
-    if kill_vehicle:
-        try:
-            a, _, b = kill_vehicle.partition("@")
-            kv, ka = int(a), float(b or 5.0)
-        except ValueError:
-            raise ConfigError(f"--fault-kill wants I@T (vehicle index @ seconds), got {kill_vehicle!r}") from None
-    dp, dms = 0.0, 150.0
-    if fault_delay:
-        try:
-            a, _, b = fault_delay.partition("@")
-            dp, dms = float(a), float(b or 150.0)
-        except ValueError:
-            raise ConfigError(f"--fault-delay wants P@MS (probability @ milliseconds), got {fault_delay!r}") from None
+    kv, ka = _pair(kill_vehicle, "--fault-kill", "I@T (vehicle index @ seconds)", int, None, 5.0)
+    dp, dms = _pair(fault_delay, "--fault-delay", "P@MS (probability @ milliseconds)", float, 0.0, 150.0)
     cfg = TransformConfig(start=from_, goal=to, n=n, backend=backend, ardupilot_path=ardupilot, speedup=speedup,
                           log_path=log, land=land, seed=seed, assign_method=assign_method, loss_p=loss, first_instance=first_instance,
                           kill_vehicle=kv, kill_after_s=ka, lost_after_wall_s=lost_after, delay_step_p=dp,
@@ -156,8 +156,23 @@ def transform_cmd(
         print_json(summary)
     else:
         _print_summary(summary)
+    _exit_now_if_a_worker_is_left(summary["exit_code"])
     if summary["exit_code"]:
         raise typer.Exit(summary["exit_code"])
+
+
+def _exit_now_if_a_worker_is_left(code: int) -> None:
+    """A stopped run can leave the assignment's daemon thread computing (a GA on a saturated
+    machine takes minutes); everything is logged and printed by now, so do not let interpreter
+    shutdown wait for it."""
+    import os
+    import sys
+    import threading
+
+    if any(t.name == "gcs-assign" and t.is_alive() for t in threading.enumerate()):
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
 
 
 def register(app: typer.Typer, bench_app: typer.Typer) -> None:

@@ -7,9 +7,9 @@ orchestrator a fixed share plus a share per vehicle and unit of X (:class:`CostM
 runs on the reference machine: a 2-core VM of the project's CI kind). :func:`machine_speed`
 times a DMPC step and a datagram decode here (CPU time, ~0.3 s) and scales every cost by the
 ratio to the reference machine's. A fleet fits when its
-demand is at most ``usable_share`` of the cores: above that, measured on the reference machine,
-DMPC steps start to be late (13 vehicles at speedup 1: 1.0 cores, 0 late steps; 25: 2.0 cores,
-3–5 % late; 40: 3.2 cores, 28 % late and a collision).
+demand is at most the usable share of the cores (:meth:`CostModel.usable`): above that,
+measured on the reference machine, DMPC steps start to be late (13 vehicles at speedup 1: 1.0
+cores, 0 late steps; 25: 2.0 cores, 3–5 % late; 40: 3.2 cores, 28 % late and a collision).
 """
 
 from __future__ import annotations
@@ -30,19 +30,26 @@ class CostModel:
     run summaries of ``gcs transform`` (agents / simulators / orchestrator, % of a core):
     13 vehicles at X = 1: 5.0 / 2.0 / 11 (all); 4 at X = 4: 12.3 / 4.8 / 17; 6 at X = 6:
     13.5 / 5.4 / 23; 4 at X = 8: 16.8 / 7.3 / 25. Received predictions are counted apart, as
-    they grow with the fleet. ``usable_share``: 13 vehicles on ArduPilot SITL (~1.25 cores)
-    flew with 0 late steps, 6 at X = 6 (~1.36 cores) had 7.9 % late steps."""
+    they grow with the fleet. The usable share of the cores falls with the speedup, as a step's
+    wall period shrinks and scheduling jitter makes it late: 13 vehicles on ArduPilot SITL at
+    X = 1 (1.39 cores measured) flew with 0 late steps, 6 on the embedded simulator at X = 6
+    (1.36 cores) had 7.9 % late steps."""
+
+    def usable(self, speedup: float) -> float:
+        """Usable share of the cores at ``speedup`` (at least half)."""
+        return max(0.5, self.usable_share - self.usable_drop_per_x * max(speedup - 1.0, 0.0))
 
     agent_fixed: float = 0.033  #: an agent's cores at any speedup (asyncio, MAVSDK, reports)
     agent_per_x: float = 0.017  #: ... plus this per unit of speedup
     datagram_cpu_s: float = 20e-6  #: one received prediction (decode, HMAC, bookkeeping) [CPU s]
     builtin_fixed: float = 0.013  #: embedded simulator's cores at any speedup ...
     builtin_per_x: float = 0.0075  #: ... plus this per unit of speedup
-    ardupilot_fixed: float = 0.016  #: arducopter SITL (3.6 % of a core at X = 1) ...
+    ardupilot_fixed: float = 0.032  #: arducopter SITL (5.2 % of a core each at X = 1, 13 M→A) ...
     ardupilot_per_x: float = 0.020
     orch_fixed: float = 0.03  #: the orchestrator's own cores ...
     orch_per_vehicle_x: float = 0.006  #: ... plus this per vehicle and unit of speedup
-    usable_share: float = 0.65  #: of the cores; beyond it steps start to be late
+    usable_share: float = 0.8  #: of the cores at X = 1; beyond it steps start to be late ...
+    usable_drop_per_x: float = 0.025  #: ... less this per unit of speedup above 1 (shorter periods)
     ref_step_cpu_s: float = 1.2e-3  #: :func:`machine_speed`'s DMPC step, reference machine [CPU s]
     ref_datagram_cpu_s: float = 10.0e-6  #: :func:`machine_speed`'s decode, reference machine [CPU s]
 
@@ -78,7 +85,7 @@ class CapacityEstimate:
         return (f"capacity: {self.n} vehicles at speedup {self.speedup:g} need ~{self.demand_cores:.1f} cores "
                 f"(agents {self.agents_cores:.1f}, simulators {self.simulators_cores:.1f}, orchestrator "
                 f"{self.orchestrator_cores:.1f}) of {self.usable_cores:.1f} usable ({self.cores} cores × "
-                f"{COSTS.usable_share:.0%}, machine speed ×{self.speed_factor:.2f}); this machine fits up to "
+                f"{self.usable_cores / self.cores:.0%}, machine speed ×{self.speed_factor:.2f}); this machine fits up to "
                 f"{self.max_n}")
 
 
@@ -142,7 +149,7 @@ def estimate(n: int, speedup: float, backend: str = "builtin", *, cores: int | N
         raise ConfigError(f"capacity: need n >= 1 and speedup > 0, got {n}, {speedup}")
     cores = cores_available() if cores is None else cores
     speed = machine_speed(model) if speed_factor is None else speed_factor
-    usable = model.usable_share * cores
+    usable = model.usable(speedup) * cores
     a, s, o = _demand(n, speedup, backend, speed, model)
     lo, hi = 0, 1
     while sum(_demand(hi, speedup, backend, speed, model)) <= usable and hi < 100000:

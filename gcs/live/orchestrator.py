@@ -328,6 +328,9 @@ class Orchestrator:
         self.assignment: Any = None
         self.t_goals_s: float | None = None
         self.t_arrived_s: float | None = None
+        self.shed = 0  #: reports not logged because the run was stopping
+        self.stopping = False  #: a stop signal arrived (set by the signal handler itself)
+        self.t_signal_wall: float | None = None
         self.t_start_wall = time.monotonic()
         self.logger: Any = None
         self._server: asyncio.base_events.Server | None = None
@@ -429,6 +432,7 @@ class Orchestrator:
         from gcs.live.control import read_json_lines
 
         vid = None
+        handled = 0
         try:
             async for msg in read_json_lines(reader):
                 if msg.get("type") == "hello":
@@ -441,6 +445,11 @@ class Orchestrator:
                     conn.send({"type": "config", "config": self.agent_config(vid).to_dict()})
                     continue
                 self.on_message(msg)
+                handled += 1
+                if handled % 32 == 0:
+                    # buffered lines are read without yielding: let the signal handler and the
+                    # run's own checks in between, or a backlog delays a stop by many seconds
+                    await asyncio.sleep(0)
         except (ConnectionError, asyncio.IncompleteReadError, ValueError, asyncio.CancelledError):
             pass  # CancelledError: the server is shutting down (returning keeps asyncio quiet)
         finally:
@@ -477,6 +486,15 @@ class Orchestrator:
             return
         v = self.vehicles[vid]
         v.last_msg_wall_s = time.monotonic()
+        if kind == "telemetry" and self.stopping:
+            v.pos_enu_m = np.asarray(msg["pos_enu_m"], float)  # stopping: state only, no logging
+            self.shed += 1
+            return
+        if kind in ("step", "udp") and self.stopping:
+            # stopping: shed the heavy reports so that the loop gets to the stop at once even when
+            # the machine is saturated and a backlog of them is queued (the last ones go unlogged)
+            self.shed += 1
+            return
         t_s = float(msg.get("t_s") or self.clock())
         lg = self.logger
         t_ns = self.t_ns(t_s)
@@ -580,10 +598,23 @@ class Orchestrator:
         def on_signal(name: str) -> None:
             if not self.interrupt.is_set():
                 self.signame = name
+                self.t_signal_wall = time.monotonic()
                 self.interrupt.set()
+                # the landing or holding command goes out first, from the handler itself: on a
+                # saturated machine the loop may take a while to get back to the run
+                self.broadcast({"type": "land" if self.cfg.land else "hold"})
+            else:  # a second signal: no more waiting for anyone
+                self._kill_everything()
 
-        loop.add_signal_handler(signal.SIGINT, on_signal, "SIGINT")
-        loop.add_signal_handler(signal.SIGTERM, on_signal, "SIGTERM")
+        def raw_handler(signum: int, _frame: Any) -> None:
+            # Runs in the main thread at the next bytecode, even in the middle of a backlog of
+            # agent reports (asyncio's own handlers wait for the loop to get round to them, many
+            # seconds on a saturated machine): from here on reports are shed, and the loop does
+            # the rest as its next callback.
+            self.stopping = True
+            loop.call_soon_threadsafe(on_signal, signal.Signals(signum).name)
+
+        previous = {sig: signal.signal(sig, raw_handler) for sig in (signal.SIGINT, signal.SIGTERM)}
         self.logger = RunLogger(self.log_path, self.metadata())
         error: BaseException | None = None
         ticker = None
@@ -654,13 +685,21 @@ class Orchestrator:
             self.event("info", "phase stopping")
             if ticker:
                 ticker.cancel()
+            t_stop = time.monotonic()
             await self.stop_all()
+            t_procs = time.monotonic()
             summary = self.summary(error)
             self.logger.add_metadata("summary", summary)
             self.logger.close()
+            t_done = time.monotonic()
+            if error is not None or t_done - t_stop > 5.0:
+                began = "" if self.t_signal_wall is None else f" ({t_stop - self.t_signal_wall:.1f} s after the signal)"
+                self.echo(f"stopped: every process ended {t_procs - t_stop:.1f} s after the stop began{began}, the "
+                          f"summary and the log took {t_done - t_procs:.1f} s more"
+                          + (f"; {self.shed} reports left unlogged while stopping" if self.shed else ""))
             self.phase = "done"
-            loop.remove_signal_handler(signal.SIGINT)
-            loop.remove_signal_handler(signal.SIGTERM)
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
         return summary
 
     async def _wait_listening(self, timeout_wall_s: float) -> None:
@@ -711,6 +750,37 @@ class Orchestrator:
                 ok = False
         return ok
 
+    async def _in_daemon_thread(self, work: Callable[[], Any]) -> Any:
+        """``work()`` in a daemon thread; a stop signal meanwhile raises Interrupted at once (the
+        thread is left to finish or die with the process: a default-executor thread would hold
+        the exit until it is done, minutes for a GA on a saturated machine)."""
+        import threading
+
+        loop = asyncio.get_running_loop()
+        fut: asyncio.Future = loop.create_future()
+
+        def settle(ok: bool, value: Any) -> None:
+            if not fut.done():
+                (fut.set_result if ok else fut.set_exception)(value)
+
+        def run() -> None:
+            try:
+                r = work()
+            except BaseException as exc:  # noqa: BLE001 - handed to the awaiting coroutine
+                loop.call_soon_threadsafe(settle, False, exc)
+            else:
+                loop.call_soon_threadsafe(settle, True, r)
+
+        threading.Thread(target=run, daemon=True, name="gcs-assign").start()
+        stop = asyncio.ensure_future(self.interrupt.wait())
+        try:
+            await asyncio.wait({fut, stop}, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            stop.cancel()
+        if not fut.done():
+            raise Interrupted(self.signame)
+        return fut.result()
+
     async def assign(self) -> None:
         """The GA on the live positions, off the event loop (it takes ~20 ms at 13 vehicles but
         up to seconds at 100, and agents' telemetry and the signal handlers must keep flowing)."""
@@ -720,8 +790,8 @@ class Orchestrator:
         if self.cfg.assign_method == "fixed":  # the file's order: vehicle i → slot i (paper §4.2 swap)
             res = _fixed_assignment(live, self.plan.goal_enu_m)
         else:
-            res = await asyncio.to_thread(assign, live, self.plan.goal_enu_m, method=self.cfg.assign_method,
-                                          seed=self.cfg.seed)
+            res = await self._in_daemon_thread(lambda: assign(live, self.plan.goal_enu_m, method=self.cfg.assign_method,
+                                                              seed=self.cfg.seed))
         self.assignment = res
         t = self.clock()
         self.logger.log_assignment(self.t_ns(t), res, start_enu_m=live, goal_enu_m=self.plan.goal_enu_m)
@@ -774,6 +844,16 @@ class Orchestrator:
             finally:
                 out.close()
 
+    def _kill_everything(self) -> None:
+        """SIGKILL every agent and vehicle process now (a second Ctrl-C or SIGTERM)."""
+        self.echo("second signal: killing every agent and vehicle process now")
+        for p in self.agent_procs.values():
+            if p.poll() is None:
+                p.kill()
+        for vp in self.plan.backend.procs:
+            if vp.popen.poll() is None:
+                vp.popen.kill()
+
     async def stop_all(self) -> None:
         """Stop agents (stop command, then SIGTERM, then SIGKILL) and the fleet: ≤ ~4 s."""
         self._record_cpu()
@@ -781,7 +861,7 @@ class Orchestrator:
         for vid, p in self.agent_procs.items():
             if vid not in self.conns and p.poll() is None:
                 p.terminate()  # not connected yet: nothing to tell it
-        deadline = time.monotonic() + 1.2
+        deadline = time.monotonic() + 1.0
         while time.monotonic() < deadline and any(p.poll() is None for p in self.agent_procs.values()):
             await asyncio.sleep(0.05)
         for p in self.agent_procs.values():
