@@ -418,9 +418,14 @@ class Orchestrator:
             self.mark_lost(ex.spec.index, ex.message().splitlines()[0])
         if self.phase in ("transform", "holding", "forming"):
             now = time.monotonic()
+            heard = [now - v.last_msg_wall_s for v in self.vehicles if not v.lost and v.last_msg_wall_s > 0]
+            # Only when this process keeps up: if most agents look silent at once, the backlog is
+            # ours (a saturated machine), not theirs; declaring them lost would hold the fleet
+            # on false alarms (measured at 40 vehicles with --force: 31 "lost").
+            keeping_up = bool(heard) and float(np.median(heard)) < 0.5 * self.cfg.lost_after_wall_s
             for v in self.vehicles:
                 silent = now - v.last_msg_wall_s
-                if not v.lost and v.last_msg_wall_s > 0 and silent > self.cfg.lost_after_wall_s:
+                if keeping_up and not v.lost and v.last_msg_wall_s > 0 and silent > self.cfg.lost_after_wall_s:
                     self.mark_lost(v.vid, f"agent silent for {silent:.1f} s (--lost-after "
                                    f"{self.cfg.lost_after_wall_s:g} s)", may_fly=True)
         for vid, p in self.agent_procs.items():
