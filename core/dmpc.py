@@ -790,18 +790,12 @@ class DmpcPlanner:
 
     def _fallback_inputs(self, v0: np.ndarray) -> np.ndarray:
         """Previous plan shifted by one step (last input: brake), else a braking plan [m/s²]."""
-        cfg = self.config
-        kn, h, amax = cfg.horizon_k, cfg.h_s, cfg.accel_max_mps2
-        acc = np.zeros((kn, 3))
-        start = 0
-        if self._last is not None:
-            prev = self._last.accel_enu_mps2
-            acc[: kn - 1] = prev[1:]
-            start = kn - 1
-        v = v0 + h * acc[:start].sum(axis=0)
-        for k in range(start, kn):
-            acc[k] = np.clip(-v / h, -amax, amax)
-            v = v + h * acc[k]
+        if self._last is None:
+            return self._brake_inputs(v0)
+        kn, h = self.config.horizon_k, self.config.h_s
+        acc = np.empty((kn, 3))
+        acc[: kn - 1] = self._last.accel_enu_mps2[1:]
+        acc[kn - 1] = self._brake_inputs(v0 + h * acc[: kn - 1].sum(axis=0)).reshape(kn, 3)[0]
         return acc.reshape(-1)
 
 

@@ -254,10 +254,9 @@ def neighbour_views(
             # (silent_prediction); a pinned vehicle is the pin only (skipped above)
             pos, vel = _sample_held(nb, grid)
             out.append(NeighbourView(NeighbourPrediction(nb.vehicle_id, float(t_s), pos, vel, h_s, nb.tube_m), True, age_s))
-            if nb.vehicle_id not in static:
-                gpos, gvel, gtube = silent_prediction(nb, grid, degrade)
-                out.append(NeighbourView(NeighbourPrediction(STATIC_ID_BASE + nb.vehicle_id, float(t_s), gpos, gvel, h_s,
-                                                             gtube), True, age_s))
+            gpos, gvel, gtube = silent_prediction(nb, grid, degrade)
+            out.append(NeighbourView(NeighbourPrediction(STATIC_ID_BASE + nb.vehicle_id, float(t_s), gpos, gvel, h_s,
+                                                         gtube), True, age_s))
     for vid, (pts, tube) in sorted(static.items()):
         for k, p in enumerate(pts):
             pos = np.tile(p, (horizon_k + 1, 1))

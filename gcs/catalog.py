@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import json
 import tomllib
-from collections.abc import Sequence
 from functools import lru_cache
 from pathlib import Path
 from typing import Any
@@ -21,7 +20,6 @@ from typing import Any
 from core import formation as _core
 from core.errors import FormationError
 from core.formation import (
-    DEFAULT_MIN_SPACING_M,
     Formation,
     FormationInfo,
     FormationLibrary,
@@ -68,31 +66,13 @@ def _is_file_spec(spec: str, lib: FormationLibrary) -> bool:
     return kind == "file" or (kind == "unknown" and Path(spec).is_file())
 
 
-def resolve_formation(
-    spec: str,
-    n: int | None = None,
-    *,
-    k_tight: float = 10.0,
-    spacing_m: float | None = None,
-    altitude_m: float | None = None,
-    plane: str = "horizontal",
-    origin_enu_m: Sequence[float] = (0.0, 0.0, 0.0),
-    min_spacing_m: float | None = DEFAULT_MIN_SPACING_M,
-) -> Formation:
-    """``core.formation.resolve_formation`` with the shipped library, reading ``spec`` if it is a file."""
+def resolve_formation(spec: str, n: int | None = None, **options: Any) -> Formation:
+    """``core.formation.resolve_formation`` with the shipped library, reading ``spec`` if it is a
+    file; ``options`` are that function's keywords (k_tight, spacing_m, altitude_m, ...)."""
     lib = library()
-    return _core.resolve_formation(
-        spec,
-        n,
-        library=lib,
-        file_data=read_formation_file(spec) if _is_file_spec(spec, lib) else None,
-        k_tight=k_tight,
-        spacing_m=spacing_m,
-        altitude_m=altitude_m,
-        plane=plane,
-        origin_enu_m=origin_enu_m,
-        min_spacing_m=min_spacing_m,
-    )
+    return _core.resolve_formation(spec, n, library=lib,
+                                   file_data=read_formation_file(spec) if _is_file_spec(spec, lib) else None,
+                                   **options)
 
 
 def list_formations() -> list[FormationInfo]:

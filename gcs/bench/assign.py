@@ -27,6 +27,7 @@ import csv
 import math
 import statistics
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -541,24 +542,28 @@ def _plot(report: BenchReport, rows: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
+def _table(title: str, columns: Sequence[str]):  # noqa: ANN202 (rich Table, imported late)
+    """A bench table: ``method`` left-aligned, figures right-aligned."""
+    from rich import box
+    from rich.table import Table
+
+    t = Table(title=title, box=box.SIMPLE_HEAD, padding=(0, 1))
+    for col in columns:
+        t.add_column(col, justify="left" if col == "method" else "right", no_wrap=True)
+    return t
+
+
 def render_report(report: BenchReport, console) -> None:  # noqa: ANN001 (rich Console)
     """Print the Fig. 7 table, the paper-GA vs ours comparison, the checks and the 23 % claim."""
     from rich.console import Console
-    from rich.table import Table
-
-    from rich import box
 
     # A pipe gets 80 columns by default, which would cut figures: print tables wider there.
     out = console
     if not console.is_terminal and console.width < 132:
         out = Console(width=132, highlight=False)
 
-    table = Table(
-        title="gcs bench assign: medians over instances x seeds (cf. paper Fig. 7)",
-        box=box.SIMPLE_HEAD, padding=(0, 1),
-    )
-    for col in ("n", "method", "runs", "d_sum m", "t_max s", "solve ms", "cross", "cost", "sep m"):
-        table.add_column(col, justify="left" if col == "method" else "right", no_wrap=True)
+    table = _table("gcs bench assign: medians over instances x seeds (cf. paper Fig. 7)",
+                   ("n", "method", "runs", "d_sum m", "t_max s", "solve ms", "cross", "cost", "sep m"))
     last_n = None
     for r in summary(report):
         if last_n is not None and r["n"] != last_n:
@@ -574,12 +579,8 @@ def render_report(report: BenchReport, console) -> None:  # noqa: ANN001 (rich C
     common = common_sizes(report)
     if len(common) > 1:
         legend += f"; all = n in {{{', '.join(map(str, common))}}} (sizes every variant ran)"
-    comp = Table(
-        title="paper GA vs ours: cost vs each baseline, median % (- = cheaper) and wins/ties/losses",
-        box=box.SIMPLE_HEAD, padding=(0, 1),
-    )
-    for col in ("n", "method", "runs", *(f"vs {b}" for b in BASELINES), "ms med", "ms max"):
-        comp.add_column(col, justify="left" if col == "method" else "right", no_wrap=True)
+    comp = _table("paper GA vs ours: cost vs each baseline, median % (- = cheaper) and wins/ties/losses",
+                  ("n", "method", "runs", *(f"vs {b}" for b in BASELINES), "ms med", "ms max"))
     last = None
     for c in comparison(report):
         if last is not None and c["n"] != last:
