@@ -232,7 +232,10 @@ def test_four_agents_swap_safely_while_their_computer_stalls():
     for a, g in zip(agents, goals):
         assert np.linalg.norm(a.link.pos - np.array(g)) < 0.5
     steps = [m for m in msgs if m["type"] == "step"]
-    assert sum(m["late"] for m in steps) > 0 and max(m["tube_m"] for m in steps) > 0.3  # it hurt, and tubes grew
+    # it hurt: periods were missed while the process slept (a step that runs after the stall is
+    # not itself late: the stall falls between steps), and the tubes grew
+    assert sum(m["missed_steps"] + m["late"] for m in steps) > 0, "no step was missed or late"
+    assert max(m["tube_m"] for m in steps) > 0.3
 
 
 def test_a_silent_neighbour_that_comes_back_is_avoided_then_rejoins():
