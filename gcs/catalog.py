@@ -14,6 +14,8 @@ from __future__ import annotations
 import json
 import tomllib
 from functools import lru_cache
+from importlib import resources
+from importlib.resources.abc import Traversable
 from pathlib import Path
 from typing import Any
 
@@ -26,17 +28,18 @@ from core.formation import (
 )
 
 
-def missions_dir() -> Path:
-    """Folder holding the shipped formation and stroke data (``missions/`` beside the packages)."""
-    return Path(__file__).resolve().parent.parent / "missions"
+def missions_dir() -> Traversable:
+    """The shipped formation and stroke data: the ``missions`` package's files, from a checkout
+    or an installed wheel alike."""
+    return resources.files("missions")
 
 
-def _read_data(path: str | Path, what: str) -> dict[str, Any]:
+def _read_data(path: str | Path | Traversable, what: str) -> dict[str, Any]:
     """Parsed content of a JSON or TOML file (TOML if it ends in .toml); one-line FormationError
     naming the file as given and ``what`` it is when it cannot be read or parsed."""
     is_toml = str(path).endswith(".toml")
     try:
-        raw = Path(path).read_bytes()
+        raw = (Path(path) if isinstance(path, str) else path).read_bytes()
     except OSError as exc:
         raise FormationError(f"{path}: cannot read {what} ({exc.strerror or exc})") from None
     try:
