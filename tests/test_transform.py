@@ -40,6 +40,9 @@ BASE_INSTANCE = int(os.environ.get("GCS_TEST_INSTANCE", "70"))
 GCS = [sys.executable, "-m", "gcs"]
 SCHEMAS = Path(os.environ.get("FOXGLOVE_SCHEMAS", ROOT.parent / "shared" / "foxglove-schemas"))
 runner = CliRunner()
+#: These runs test other things than the preflight capacity check (tests/test_capacity.py does):
+#: fly them whatever this machine's measured speed, which varies with the host's load.
+FLY = ("--force",)
 
 
 # -- units -------------------------------------------------------------------------------------
@@ -289,7 +292,7 @@ def _one_line_error(result, *needles):
 
 def test_bad_input_is_one_line_before_anything_starts(tmp_path):
     log = tmp_path / "x.mcap"
-    base = ["transform", "--backend", "builtin", "--instance", str(BASE_INSTANCE), "--log", str(log), "--quiet"]
+    base = ["transform", *FLY, "--backend", "builtin", "--instance", str(BASE_INSTANCE), "--log", str(log), "--quiet"]
     r = runner.invoke(app, [*base, "--from", "nonsense-formation", "--to", "A"])
     assert r.exit_code == 2
     _one_line_error(r, "nonsense-formation")
@@ -315,7 +318,7 @@ def test_second_run_on_the_same_ports_is_refused(tmp_path):
     already uses the ports: one line naming the port, nothing started."""
     inst = BASE_INSTANCE + 20
     log = tmp_path / "x.mcap"
-    base = ["transform", "--from", "M", "--to", "A", "--backend", "builtin", "--instance", str(inst), "--log", str(log)]
+    base = ["transform", *FLY, "--from", "M", "--to", "A", "--backend", "builtin", "--instance", str(inst), "--log", str(log)]
     with socket.socket() as s:
         s.bind(("127.0.0.1", 5760 + 10 * (inst + 2)))
         s.listen()
@@ -383,7 +386,7 @@ def _poses(decode, n):
 def test_fake_backend_run_logs_everything_and_validates(tmp_path):
     """Orchestrator + 5 agent processes + UDP + MCAP, vehicles simulated inside the agents."""
     log_path = tmp_path / "fake.mcap"
-    r = _run(["transform", "--from", "line", "--to", "V", "-n", "5", "--backend", "fake", "--speedup", "6",
+    r = _run(["transform", *FLY, "--from", "line", "--to", "V", "-n", "5", "--backend", "fake", "--speedup", "6",
               "--log", str(log_path), "--no-land", "--json", "--instance", str(BASE_INSTANCE + 40)])
     assert r.returncode == 0, r.stderr[-2000:]
     s = json.loads(r.stdout)
@@ -417,7 +420,7 @@ def test_swap4_style_exchange_on_embedded_simulator(tmp_path):
     (tmp_path / "s.json").write_text(json.dumps({"points_enu_m": start}))
     (tmp_path / "g.json").write_text(json.dumps({"points_enu_m": goal}))
     log_path = tmp_path / "swap.mcap"
-    r = _run(["transform", "--from", str(tmp_path / "s.json"), "--to", str(tmp_path / "g.json"), "--assign", "fixed",
+    r = _run(["transform", *FLY, "--from", str(tmp_path / "s.json"), "--to", str(tmp_path / "g.json"), "--assign", "fixed",
               "--backend", "builtin", "--speedup", "5", "--instance", str(BASE_INSTANCE), "--log", str(log_path),
               "--json", "--no-land"])
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
@@ -441,7 +444,7 @@ def test_letter_transform_with_20pct_loss_lands(tmp_path):
     """Six vehicles, letter I → letter V with 20 % of prediction datagrams dropped, then land
     (speedup 4: at 6 the capacity preflight refuses six vehicles on two cores)."""
     log_path = tmp_path / "letters.mcap"
-    r = _run(["transform", "--from", "I", "--to", "V", "-n", "6", "--backend", "builtin", "--speedup", "4",
+    r = _run(["transform", *FLY, "--from", "I", "--to", "V", "-n", "6", "--backend", "builtin", "--speedup", "4",
               "--instance", str(BASE_INSTANCE + 5), "--log", str(log_path), "--loss", "0.2", "--json", "--seed", "3"],
              timeout=140)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
@@ -467,7 +470,7 @@ def test_killed_simulator_is_named_and_avoided(tmp_path):
     goal = [start[1], start[0], start[3], start[2]]
     (tmp_path / "s.json").write_text(json.dumps({"points_enu_m": start}))
     (tmp_path / "g.json").write_text(json.dumps({"points_enu_m": goal}))
-    r = _run(["transform", "--from", str(tmp_path / "s.json"), "--to", str(tmp_path / "g.json"), "--assign", "fixed",
+    r = _run(["transform", *FLY, "--from", str(tmp_path / "s.json"), "--to", str(tmp_path / "g.json"), "--assign", "fixed",
               "--backend", "builtin", "--speedup", "6", "--instance", str(BASE_INSTANCE + 10), "--log", str(log_path),
               "--json", "--no-land", "--fault-kill", "2@3"])
     assert r.returncode == 3, r.stdout[-3000:] + r.stderr[-3000:]
@@ -533,7 +536,7 @@ def test_signal_stops_everything_within_5s_and_log_is_complete(tmp_path, sig, wa
     log_path = tmp_path / "sig.mcap"
     inst = BASE_INSTANCE + (15 if sig == signal.SIGINT else 30)
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    p = subprocess.Popen([*GCS, "transform", "--from", "I", "--to", "V", "-n", "4", "--backend", "builtin",
+    p = subprocess.Popen([*GCS, "transform", *FLY, "--from", "I", "--to", "V", "-n", "4", "--backend", "builtin",
                           "--speedup", "8", "--force", "--instance", str(inst), "--log", str(log_path), "--quiet"],
                          cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     from gcs.runlog.reader import decode, read_log
@@ -575,7 +578,7 @@ def test_signal_stops_everything_within_5s_and_log_is_complete(tmp_path, sig, wa
 def test_kill9_of_gcs_leaves_readable_log_and_no_orphans(tmp_path):
     log_path = tmp_path / "k9.mcap"
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    p = subprocess.Popen([*GCS, "transform", "--from", "I", "--to", "V", "-n", "3", "--backend", "builtin",
+    p = subprocess.Popen([*GCS, "transform", *FLY, "--from", "I", "--to", "V", "-n", "3", "--backend", "builtin",
                           "--speedup", "8", "--force", "--instance", str(BASE_INSTANCE + 45), "--log", str(log_path), "--quiet"],
                          cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=open(tmp_path / "stderr.txt", "w"))
     from gcs.runlog.reader import decode, read_log
@@ -631,7 +634,7 @@ def test_an_agent_frozen_mid_transform_rejoins_and_everyone_arrives(tmp_path):
     (tmp_path / "g.json").write_text(json.dumps({"points_enu_m": goal}))
     log_path = tmp_path / "freeze.mcap"
     proc = subprocess.Popen(
-        [*GCS, "transform", "--from", str(tmp_path / "s.json"), "--to", str(tmp_path / "g.json"), "--assign", "fixed",
+        [*GCS, "transform", *FLY, "--from", str(tmp_path / "s.json"), "--to", str(tmp_path / "g.json"), "--assign", "fixed",
          "--backend", "builtin", "--speedup", "4", "--instance", str(BASE_INSTANCE + 20), "--log", str(log_path),
          "--json", "--no-land", "--quiet"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -661,3 +664,43 @@ def test_an_agent_frozen_mid_transform_rejoins_and_everyone_arrives(tmp_path):
     assert v.collision_free, v  # both metrics, recomputed from the log
     stale_seen = [m.get("stale_neighbours") or [] for i in (0, 2, 3) for _, m in decode(f"/vehicle/{i}/dmpc")]
     assert any(1 in sn for sn in stale_seen), "the others never saw vehicle 1 go silent"
+
+
+def _fly_past_a_silent_hoverer(seed_fleet: bool) -> tuple[float, np.ndarray, np.ndarray]:
+    """Vehicle 1 hovers on vehicle 0's straight path and never publishes (its agent has not run
+    a step: starved, or slow to get its goal). Returns (closest approach [m], 0's end, 0's goal)."""
+    starts = [(0, 0, 10), (10, 0.3, 10)]
+    goal0 = np.array([20.0, 0, 10])
+    clock, agents, queues, _ = _fleet(starts, [goal0, starts[1]], speedup=6.0)
+
+    async def fly() -> float:
+        tasks = [asyncio.create_task(a.run(q)) for a, q in zip(agents, queues)]
+        await asyncio.sleep(0.05)
+        for q, s in zip(queues, starts):
+            q.put_nowait({"type": "takeoff", "slot_enu_m": list(s)})
+        while not all(a.phase == "forming" for a in agents):
+            await asyncio.sleep(0.02)
+        fleet = [{"vehicle": i, "t_s": clock(), "pos_enu_m": a.link.pos.tolist(), "vel_enu_mps": [0.0, 0.0, 0.0]}
+                 for i, a in enumerate(agents)]
+        queues[0].put_nowait({"type": "goal", "goal_enu_m": goal0.tolist(), **({"fleet": fleet} if seed_fleet else {})})
+        t0, closest = clock(), np.inf
+        while clock() - t0 < 40.0 and agents[0].phase != "arrived":
+            closest = min(closest, float(np.linalg.norm(agents[0].link.pos - agents[1].link.pos)))
+            await asyncio.sleep(0.005)
+        for q in queues:
+            q.put_nowait({"type": "stop"})
+        await asyncio.gather(*tasks)
+        return closest
+
+    closest = asyncio.run(fly())
+    assert not agents[1].exchange.stats.sent  # 1 never published
+    return closest, agents[0].link.pos.copy(), goal0
+
+
+def test_a_neighbour_never_heard_is_avoided_where_the_orchestrator_last_saw_it():
+    closest, end, goal = _fly_past_a_silent_hoverer(seed_fleet=True)
+    assert closest >= SAFETY.r_min_m, closest
+    assert np.linalg.norm(end - goal) < 0.5
+    # and the seed is what kept it clear: without the fleet's positions, 0 flies through 1
+    closest_blind, _, _ = _fly_past_a_silent_hoverer(seed_fleet=False)
+    assert closest_blind < SAFETY.r_min_m, closest_blind

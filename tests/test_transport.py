@@ -207,3 +207,24 @@ def test_static_obstacle_is_reported_with_synthetic_id():
     (v,) = ex.views(2.0, horizon_k=3, h_s=0.2)
     assert v.vehicle_id == STATIC_ID_BASE + 4 and v.stale and v.pos_enu_m.shape == (4, 3)
     np.testing.assert_allclose(v.pos_enu_m, [[1, 2, 3]] * 4)
+
+
+def test_seeded_neighbour_is_an_obstacle_until_heard_and_never_replaces_newer_news():
+    net = MemoryNetwork()
+    tx, rx = net.endpoint(0), net.endpoint(1)
+    clock = Clock(2.0)
+    ex = PredictionExchange(1, KEY, rx, clock, stale_after_s=1.0)
+    assert ex.views(2.0, horizon_k=4, h_s=0.2) == []  # never heard: no obstacle at all
+    assert not ex.seed(1, 2.0, (0, 0, 0), (0, 0, 0), 4, 0.2)  # not itself
+    assert ex.seed(0, 2.0, (5.0, 0, 10), (0, 0, 0), 4, 0.2)
+    (v,) = ex.views(2.5, horizon_k=4, h_s=0.2)
+    assert v.vehicle_id == 0 and not v.stale
+    np.testing.assert_allclose(v.pos_enu_m, np.tile([5.0, 0, 10], (5, 1)))
+    # silent past stale_after_s: the stale rule applies to the seed as to a datagram
+    assert ex.stale_ids(3.5) == (0,)
+    # a datagram heard from the vehicle itself replaces the seed; an older seed does not undo it
+    tx.send_to(1, wire.encode(_pred(0, 1, 2.2, k=5, start=(6.0, 0, 10)), KEY))
+    clock.t = 2.3
+    ex.pump()
+    assert not ex.seed(0, 2.1, (5.0, 0, 10), (0, 0, 0), 4, 0.2)
+    assert ex.latest(0).t0_s == 2.2 and ex.latest(0).pos_enu_m[0][0] == 6.0

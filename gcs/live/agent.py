@@ -259,8 +259,17 @@ class Agent:
                 self.set_phase("failed", str(exc))
                 self.event("error", str(exc))
 
-    def cmd_goal(self, goal_enu_m: list[float]) -> None:
+    def cmd_goal(self, goal_enu_m: list[float], fleet: list[dict] | None = None) -> None:
+        """Fly to ``goal_enu_m`` [m, fleet ENU]. ``fleet``: the orchestrator's last word on every
+        vehicle (``vehicle``, ``t_s``, ``pos_enu_m``, ``vel_enu_mps``), seeding neighbours not
+        heard since (:meth:`PredictionExchange.seed`)."""
         self.goal_enu_m = np.asarray(goal_enu_m, float)
+        if self.exchange is not None:
+            for f in fleet or ():
+                if f.get("pos_enu_m") is not None and f.get("t_s") is not None:
+                    self.exchange.seed(int(f["vehicle"]), float(f["t_s"]), f["pos_enu_m"],
+                                       f.get("vel_enu_mps") or (0.0, 0.0, 0.0), self.dmpc_cfg.horizon_k,
+                                       self.dmpc_cfg.h_s)
         if self.phase in ("forming", "arrived", "transform", "holding"):
             self.set_phase("transform")
         if self._dmpc_task is None:
@@ -342,7 +351,7 @@ class Agent:
                 if kind == "takeoff":
                     self._tasks.append(asyncio.create_task(self.cmd_takeoff(msg["slot_enu_m"])))
                 elif kind == "goal":
-                    self.cmd_goal(msg["goal_enu_m"])
+                    self.cmd_goal(msg["goal_enu_m"], msg.get("fleet"))
                 elif kind == "obstacle":
                     self.exchange.add_static_obstacle(int(msg["vehicle"]), msg["pos_enu_m"], float(msg.get("tube_m", 0.0)))
                 elif kind == "hold":

@@ -358,6 +358,26 @@ class PredictionExchange:
         self._static[vehicle_id] = np.asarray(pos_enu_m, dtype=float).reshape(-1, 3)
         self._static_tube[vehicle_id] = float(tube_m)
 
+    def seed(self, vehicle_id: int, t_s: float, pos_enu_m: Sequence[float], vel_enu_mps: Sequence[float],
+             horizon_k: int, h_s: float) -> bool:
+        """Know neighbour ``vehicle_id`` from someone else's word (the orchestrator's telemetry at
+        mission time ``t_s`` [s]: ``pos_enu_m`` [m], ``vel_enu_mps`` [m/s], fleet ENU) until it
+        is heard itself: a neighbour never heard from would otherwise be no obstacle at all (at
+        the start of a transform, a starved agent may not have published yet). The seed is a
+        constant-velocity prediction of K+1 samples stamped ``t_s``, so the stale rule applies to
+        it as to any prediction; it never replaces a newer one. True if it was taken."""
+        if vehicle_id == self.own_id:
+            return False
+        nb = self._latest.get(vehicle_id)
+        if nb is not None and nb.pred.t0_s >= t_s:
+            return False
+        p0 = np.asarray(pos_enu_m, float).reshape(3)
+        v0 = np.asarray(vel_enu_mps, float).reshape(3)
+        k = np.arange(horizon_k + 1)[:, None] * h_s
+        pred = wire.WirePrediction(vehicle_id, -1, float(t_s), float(h_s), p0 + k * v0, np.tile(v0, (horizon_k + 1, 1)))
+        self._latest[vehicle_id] = _Neighbour(pred, float(t_s), nb.received if nb else 0)
+        return True
+
     def known(self) -> tuple[int, ...]:
         """Ids of neighbours heard from at least once."""
         return tuple(sorted(self._latest))

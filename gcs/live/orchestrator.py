@@ -54,6 +54,7 @@ import numpy as np
 from core.config import ARRIVAL, LIVE, PORTS, TIMING, RunConfig
 from core.dmpc import DmpcConfig
 from core.errors import ConfigError, GcsError, InputError, SitlError, VehicleError
+from gcs.live.assign_worker import AssignWorker
 
 #: Default fleet origin: ArduPilot's CMAC test field (lat, lon, alt AMSL).
 DEFAULT_ORIGIN = (-35.363261, 149.165230, 584.0)
@@ -330,6 +331,7 @@ class Orchestrator:
         self.t_arrived_s: float | None = None
         self.shed = 0  #: reports not logged because the run was stopping
         self.stopping = False  #: a stop signal arrived (set by the signal handler itself)
+        self.assign_worker: AssignWorker | None = None
         self.t_signal_wall: float | None = None
         self.t_start_wall = time.monotonic()
         self.logger: Any = None
@@ -627,6 +629,8 @@ class Orchestrator:
             self.set_phase("starting")
             self._server = await asyncio.start_server(self._serve_agent, "127.0.0.1", 0)
             ctl_port = self._server.sockets[0].getsockname()[1]
+            if self.cfg.assign_method != "fixed":  # before the fleet: it imports while the machine is idle
+                self.assign_worker = await AssignWorker.start()
             self.spawn_agents(ctl_port)
             self.echo(f"starting {self.n} vehicles ({self.plan.backend_note}), log {self.log_path}")
             cap = self.plan.capacity
@@ -691,6 +695,8 @@ class Orchestrator:
             if ticker:
                 ticker.cancel()
             t_stop = time.monotonic()
+            if self.assign_worker is not None:
+                self.assign_worker.kill()
             await self.stop_all()
             t_procs = time.monotonic()
             summary = self.summary(error)
@@ -755,57 +761,47 @@ class Orchestrator:
                 ok = False
         return ok
 
-    async def _in_daemon_thread(self, work: Callable[[], Any]) -> Any:
-        """``work()`` in a daemon thread; a stop signal meanwhile raises Interrupted at once (the
-        thread is left to finish or die with the process: a default-executor thread would hold
-        the exit until it is done, minutes for a GA on a saturated machine)."""
-        import threading
-
-        loop = asyncio.get_running_loop()
-        fut: asyncio.Future = loop.create_future()
-
-        def settle(ok: bool, value: Any) -> None:
-            if not fut.done():
-                (fut.set_result if ok else fut.set_exception)(value)
-
-        def run() -> None:
-            try:
-                r = work()
-            except BaseException as exc:  # noqa: BLE001 - handed to the awaiting coroutine
-                loop.call_soon_threadsafe(settle, False, exc)
-            else:
-                loop.call_soon_threadsafe(settle, True, r)
-
-        threading.Thread(target=run, daemon=True, name="gcs-assign").start()
+    async def _unless_interrupted(self, work: "asyncio.Future[Any] | Any") -> Any:
+        """Await ``work``; a stop signal meanwhile cancels it and raises Interrupted at once."""
+        task = asyncio.ensure_future(work)
         stop = asyncio.ensure_future(self.interrupt.wait())
         try:
-            await asyncio.wait({fut, stop}, return_when=asyncio.FIRST_COMPLETED)
+            await asyncio.wait({task, stop}, return_when=asyncio.FIRST_COMPLETED)
         finally:
             stop.cancel()
-        if not fut.done():
+        if not task.done():
+            task.cancel()
             raise Interrupted(self.signame)
-        return fut.result()
+        return task.result()
 
     async def assign(self) -> None:
-        """The GA on the live positions, off the event loop (it takes ~20 ms at 13 vehicles but
-        up to seconds at 100, and agents' telemetry and the signal handlers must keep flowing)."""
-        from core.assign import assign
+        """The GA on the live positions, off the event loop and out of its process (it takes
+        ~20 ms at 13 vehicles but seconds at 100, and agents' reports and the signal handlers
+        must keep flowing)."""
 
         live = np.stack([v.pos_enu_m for v in self.vehicles])
         if self.cfg.assign_method == "fixed":  # the file's order: vehicle i → slot i (paper §4.2 swap)
             res = _fixed_assignment(live, self.plan.goal_enu_m)
         else:
-            res = await self._in_daemon_thread(lambda: assign(live, self.plan.goal_enu_m, method=self.cfg.assign_method,
-                                                              seed=self.cfg.seed))
+            # in its own process (gcs.live.assign_worker), started before the fleet
+            if self.assign_worker is None:
+                self.assign_worker = await AssignWorker.start()
+            res = await self._unless_interrupted(self.assign_worker.assign(
+                start_enu_m=live, goal_enu_m=self.plan.goal_enu_m, method=self.cfg.assign_method, seed=self.cfg.seed))
         self.assignment = res
         t = self.clock()
         self.logger.log_assignment(self.t_ns(t), res, start_enu_m=live, goal_enu_m=self.plan.goal_enu_m)
         self.event("info", f"assignment ({res.method}): {list(res.assignment)} d_sum {res.d_sum_m:.1f} m, "
                    f"t_max {res.t_max_s:.1f} s, crossings {res.crossings}, cost {res.cost:.3f}")
         self.t_goals_s = t
+        # every vehicle's last known state goes with the goals: an agent that has not yet heard a
+        # neighbour (a starved one may not have published) still avoids it where it was
+        fleet = [{"vehicle": v.vid, "t_s": v.t_s, "pos_enu_m": v.pos_enu_m.tolist(),
+                  "vel_enu_mps": v.vel_enu_mps.tolist()} for v in self.vehicles
+                 if not v.lost and math.isfinite(v.t_s) and v.pos_enu_m is not None and v.vel_enu_mps is not None]
         for v in self.vehicles:
             v.goal_enu_m = self.plan.goal_enu_m[res.assignment[v.vid]].copy()
-            self.conns[v.vid].send({"type": "goal", "goal_enu_m": v.goal_enu_m.tolist()})
+            self.conns[v.vid].send({"type": "goal", "goal_enu_m": v.goal_enu_m.tolist(), "fleet": fleet})
 
     async def finish_flight(self, land: bool) -> None:
         alive_ids = [v.vid for v in self.alive()]
@@ -833,7 +829,7 @@ class Orchestrator:
     def spawn_agents(self, ctl_port: int) -> None:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         env = dict(os.environ)
-        root = str(Path(__file__).resolve().parent.parent)
+        root = str(Path(__file__).resolve().parent.parent.parent)  # the folder holding gcs/
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         env.setdefault("OMP_NUM_THREADS", "1")
         for i in range(self.n):
@@ -852,6 +848,8 @@ class Orchestrator:
     def _kill_everything(self) -> None:
         """SIGKILL every agent and vehicle process now (a second Ctrl-C or SIGTERM)."""
         self.echo("second signal: killing every agent and vehicle process now")
+        if self.assign_worker is not None:
+            self.assign_worker.kill()
         for p in self.agent_procs.values():
             if p.poll() is None:
                 p.kill()
