@@ -704,3 +704,28 @@ def test_a_neighbour_never_heard_is_avoided_where_the_orchestrator_last_saw_it()
     # and the seed is what kept it clear: without the fleet's positions, 0 flies through 1
     closest_blind, _, _ = _fly_past_a_silent_hoverer(seed_fleet=False)
     assert closest_blind < SAFETY.r_min_m, closest_blind
+
+
+def test_orchestrator_reads_only_the_newest_of_a_backlog_of_telemetry():
+    """A reader that fell behind its agent finds many telemetry lines at once: it parses the
+    newest only (and counts the rest), and keeps every other report; the agent's lines start
+    with the prefix the reader looks for."""
+    from gcs.live.control import TELEMETRY_PREFIX, json_default, read_json_batches
+
+    line = lambda m: (json.dumps(m, default=json_default) + "\n").encode()  # noqa: E731 - as the agent sends
+    tel = [{"type": "telemetry", "vehicle": 0, "t_s": float(k), "pos_enu_m": np.zeros(3)} for k in range(5)]
+    assert line(tel[0]).startswith(TELEMETRY_PREFIX)
+    backlog = b"".join([line(tel[0]), line({"type": "step", "vehicle": 0, "step": 1}), *map(line, tel[1:]),
+                        line({"type": "phase", "vehicle": 0, "phase": "arrived"})])
+
+    async def read() -> tuple[list, list]:
+        r = asyncio.StreamReader()
+        r.feed_data(backlog[:-7])  # the last line arrives in two pieces
+        r.feed_data(backlog[-7:])
+        r.feed_eof()
+        skipped = []
+        return [m async for m in read_json_batches(r, skipped.append, chunk_bytes=1 << 16)], skipped
+
+    msgs, skipped = asyncio.run(read())
+    assert [m["type"] for m in msgs] == ["step", "telemetry", "phase"]
+    assert msgs[1]["t_s"] == 4.0 and sum(skipped) == 4

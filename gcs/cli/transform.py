@@ -75,6 +75,15 @@ def _print_summary(s: dict) -> None:
                 f"({cpu.get('agent_mean_pct_of_core', 0):.1f} % of a core each), simulators "
                 f"{cpu.get('simulators_s', 0):.1f} s ({cpu.get('simulator_mean_pct_of_core', 0):.1f} % each), "
                 f"orchestrator {cpu.get('orchestrator_s', 0):.1f} s ({cpu.get('orchestrator_pct_of_core', 0):.1f} %)")
+    if s.get("report_lag_ms_p99") is not None:
+        c.print(f"  reports             telemetry read {f(s['report_lag_ms_p99'])} ms after its sample (p99, wall), max "
+                f"{f(s['report_lag_ms_max'])} ms" + (f"; {s['telemetry_conflated']} superseded telemetry reports "
+                                                    "skipped while behind" if s.get("telemetry_conflated") else ""))
+    tail = s.get("record_tail_missing_s") or {}
+    if tail:
+        c.print(f"  [red]record incomplete[/]: the last {max(tail.values()):.1f} s of vehicles "
+                f"{', '.join(sorted(tail, key=int))} were never read (the orchestrator fell behind its agents): "
+                "not judged, so not a PASS")
     for vid, dur in (s.get("unobserved_s") or {}).items():
         c.print(f"  [yellow]vehicle {vid} unobserved[/] for {dur:.1f} s (no telemetry from its agent): "
                 "separation not judged then")
@@ -156,23 +165,8 @@ def transform_cmd(
         print_json(summary)
     else:
         _print_summary(summary)
-    _exit_now_if_a_worker_is_left(summary["exit_code"])
     if summary["exit_code"]:
         raise typer.Exit(summary["exit_code"])
-
-
-def _exit_now_if_a_worker_is_left(code: int) -> None:
-    """A stopped run can leave the assignment's daemon thread computing (a GA on a saturated
-    machine takes minutes); everything is logged and printed by now, so do not let interpreter
-    shutdown wait for it."""
-    import os
-    import sys
-    import threading
-
-    if any(t.name == "gcs-assign" and t.is_alive() for t in threading.enumerate()):
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(code)
 
 
 def register(app: typer.Typer, bench_app: typer.Typer) -> None:

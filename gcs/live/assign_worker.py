@@ -103,6 +103,11 @@ class AssignWorker:
         except asyncio.TimeoutError:
             return None
 
+    async def close(self) -> None:
+        """Kill the worker and reap it (at most ~1 s)."""
+        self.kill()
+        await self._code()
+
     def kill(self) -> None:
         """End the worker now (idempotent)."""
         if self.proc.returncode is None:

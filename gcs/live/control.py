@@ -5,7 +5,7 @@ from __future__ import annotations
 import asyncio
 import json
 import math
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -34,3 +34,35 @@ async def read_json_lines(reader: asyncio.StreamReader):
             continue
 
 
+
+
+#: How every telemetry report's line begins (the agent's ``json.dumps`` of a dict whose first key
+#: is ``type``): the orchestrator recognises superseded telemetry without parsing it.
+TELEMETRY_PREFIX = b'{"type": "telemetry"'
+
+
+async def read_json_batches(reader: asyncio.StreamReader, on_conflated: "Callable[[int], None] | None" = None,
+                            chunk_bytes: int = 1 << 16):
+    """The orchestrator's side of the framing: like :func:`read_json_lines`, but reading what has
+    arrived in one go and, of the telemetry lines in it, parsing only the newest: a batch holds
+    more than one telemetry report only when the reader fell behind its agent (a saturated
+    machine), and then the newest state matters, not a backlog of old ones. ``on_conflated(k)``
+    is told how many were skipped. Every other report is kept. Ends at EOF."""
+    buf = b""
+    while True:
+        chunk = await reader.read(chunk_bytes)
+        if not chunk:
+            return
+        buf += chunk
+        *lines, buf = buf.split(b"\n")
+        tel = [k for k, ln in enumerate(lines) if ln.startswith(TELEMETRY_PREFIX)]
+        skip = set(tel[:-1])
+        if skip and on_conflated is not None:
+            on_conflated(len(skip))
+        for k, line in enumerate(lines):
+            if k in skip or not line.strip():
+                continue
+            try:
+                yield json.loads(line)
+            except json.JSONDecodeError:
+                continue

@@ -332,6 +332,9 @@ class Orchestrator:
         self.shed = 0  #: reports not logged because the run was stopping
         self.stopping = False  #: a stop signal arrived (set by the signal handler itself)
         self.assign_worker: AssignWorker | None = None
+        self.t_record_end_s: float | None = None  #: mission time the record ends (stop began)
+        self.conflated = 0  #: superseded telemetry reports skipped because the loop was behind
+        self.report_lag_s: list[float] = []  #: telemetry's age when read [s, wall]
         self.t_signal_wall: float | None = None
         self.t_start_wall = time.monotonic()
         self.logger: Any = None
@@ -436,12 +439,16 @@ class Orchestrator:
 
     # -- control channel ----------------------------------------------------------------------
     async def _serve_agent(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        from gcs.live.control import read_json_lines
+        from gcs.live.control import read_json_batches
 
         vid = None
         handled = 0
+
+        def conflated(k: int) -> None:
+            self.conflated += k
+
         try:
-            async for msg in read_json_lines(reader):
+            async for msg in read_json_batches(reader, conflated):
                 if msg.get("type") == "hello":
                     vid = int(msg["vehicle"])
                     if not 0 <= vid < self.n or vid in self.conns:
@@ -506,6 +513,7 @@ class Orchestrator:
         lg = self.logger
         t_ns = self.t_ns(t_s)
         if kind == "telemetry":
+            self.report_lag_s.append((self.clock() - t_s) / self.cfg.speedup)
             v.pos_enu_m = np.asarray(msg["pos_enu_m"], float)
             v.vel_enu_mps = np.asarray(msg["vel_enu_mps"], float)
             v.t_s, v.mode, v.armed = t_s, msg.get("mode", ""), bool(msg.get("armed"))
@@ -619,6 +627,8 @@ class Orchestrator:
             # seconds on a saturated machine): from here on reports are shed, and the loop does
             # the rest as its next callback.
             self.stopping = True
+            if self.t_record_end_s is None:
+                self.t_record_end_s = self.clock()
             loop.call_soon_threadsafe(on_signal, signal.Signals(signum).name)
 
         previous = {sig: signal.signal(sig, raw_handler) for sig in (signal.SIGINT, signal.SIGTERM)}
@@ -690,13 +700,15 @@ class Orchestrator:
             self.broadcast({"type": "land" if self.cfg.land else "hold"})
             await asyncio.sleep(0.3)
         finally:
+            if self.t_record_end_s is None:
+                self.t_record_end_s = self.clock()
             self.phase = "stopping"
             self.event("info", "phase stopping")
             if ticker:
                 ticker.cancel()
             t_stop = time.monotonic()
             if self.assign_worker is not None:
-                self.assign_worker.kill()
+                await self.assign_worker.close()
             await self.stop_all()
             t_procs = time.monotonic()
             summary = self.summary(error)
@@ -947,6 +959,12 @@ class Orchestrator:
         unobserved = {str(v.vid): round(sum(b - a for a, b in unobserved_intervals(np.asarray(v.track_t), 1.0)), 2)
                       for v in self.vehicles}
         unobserved = {k: x for k, x in unobserved.items() if x > 0}
+        # the record's tail: a vehicle still flying whose last logged pose is older than a second
+        # was unobserved to the end (the orchestrator fell behind its reports): not judged, said
+        t_end = self.t_record_end_s if self.t_record_end_s is not None else self.clock()
+        tail = {str(v.vid): round(t_end - v.track_t[-1], 2) for v in self.vehicles
+                if not v.lost and v.track_t and t_end - v.track_t[-1] > 1.0 and v.phase not in ("landed",)}
+        lag = np.asarray(self.report_lag_s, float)
         errs = {}
         for v in self.vehicles:
             if v.goal_enu_m is not None and v.final_pos_enu_m is not None and not v.lost:
@@ -1001,6 +1019,11 @@ class Orchestrator:
             "assignment": None if self.assignment is None else self.assignment.to_dict(),
             "lost_vehicles": lost,
             "unobserved_s": unobserved,
+            # the record ends early for these vehicles [s before the run's end]
+            "record_tail_missing_s": tail,
+            "report_lag_ms_p99": float(np.percentile(lag, 99) * 1e3) if lag.size else None,
+            "report_lag_ms_max": float(lag.max() * 1e3) if lag.size else None,
+            "telemetry_conflated": self.conflated,
             "capacity": None if self.plan.capacity is None else {
                 "fits": self.plan.capacity.fits, "forced": bool(self.cfg.force and not self.plan.capacity.fits),
                 "demand_cores": round(self.plan.capacity.demand_cores, 2),
@@ -1010,7 +1033,7 @@ class Orchestrator:
             "cpu_s": dict(self.cpu),
             "log": str(self.log_path),
         }
-        s["ok"] = bool(completed and s["collision_free"] and s["max_final_error_m"] is not None
+        s["ok"] = bool(completed and s["collision_free"] and not tail and s["max_final_error_m"] is not None
                        and s["max_final_error_m"] <= self.cfg.final_tol_m)
         s["exit_code"] = exit_code_for(s, error)
         return s
