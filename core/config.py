@@ -88,13 +88,6 @@ class DegradeConfig:
     #: ... and a lost vehicle, pinned by the orchestrator, is that segment as a chain of points
     #: at most this far apart [m]
     silent_spacing_m: float = 1.0
-    #: a vehicle whose computer runs late slows down: its speed bounds are scaled by
-    #: ``min(1, slow_lag_ref_s / lag)`` (lag: how late its step ran plus the periods it missed,
-    #: the largest over the last ``slow_window_s``), never below ``slow_min_scale``; so the
-    #: distance it covers unseen, speed × lag, stays that of an on-time step (docs/architecture.md)
-    slow_lag_ref_s: float = 0.2
-    slow_window_s: float = 3.0
-    slow_min_scale: float = 0.15
 
     def __post_init__(self) -> None:
         for f in fields(self):

@@ -517,14 +517,11 @@ class DmpcPlanner:
         goal_enu_m: Sequence[float] | np.ndarray,
         neighbours: Sequence[NeighbourPrediction] = (),
         own_tube_m: float = 0.0,
-        speed_scale: float = 1.0,
     ) -> MpcStep:
         """Plan from the measured state at time ``t_s`` [s] towards ``goal_enu_m`` [m; ENU].
 
         ``own_tube_m`` [m, scaled]: this vehicle's tracking-error tube; each neighbour j is kept
         at ``r_plan + max(0, own_tube_m + j.tube_m − tube_budget_m)`` (detection likewise).
-        ``speed_scale`` in (0, 1]: this step's speed bounds are the configured ones times it (the
-        tick slows a vehicle whose computer runs late; a faster start is braked down to it).
 
         Never raises on solver trouble (falls back); raises ConfigError on malformed input
         (non-finite state or goal)."""
@@ -645,7 +642,7 @@ class DmpcPlanner:
         goal_t = goal if dist <= cfg.track_clip_m else p0 + dgoal * (cfg.track_clip_m / dist)
 
         c_u = qp.linear_cost(pm, x0, goal_t, self._u_last)
-        h_l, h_u, box_axes = qp.bounds(pm, x0, speed_scale)
+        h_l, h_u, box_axes = qp.bounds(pm, x0)
         build_ms = (time.perf_counter() - t_start) * 1e3
 
         status, u, slack, iters, solver_status, solve_ms = self._solve(c_u, h_l, h_u, box_axes, rows_g, rows_lo)
@@ -938,10 +935,8 @@ class _QpTemplate:
         err = pm.a0 @ x0 - self.goal_tile @ goal
         return self.lam_q @ err - self.gs_first @ u_last
 
-    def bounds(self, pm: PredictionMatrices, x0: np.ndarray,
-               speed_scale: float = 1.0) -> tuple[np.ndarray, np.ndarray, tuple[bool, bool, bool]]:
-        """h_l, h_u of the base rows for initial state x0, and which axes get position-box rows;
-        the speed bounds times ``speed_scale`` (in (0, 1]).
+    def bounds(self, pm: PredictionMatrices, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray, tuple[bool, bool, bool]]:
+        """h_l, h_u of the base rows for initial state x0, and which axes get position-box rows.
 
         A box axis is included only when the box is within reach during the horizon (speed
         bounded by the velocity limits, or the current speed if higher); an axis the vehicle is
@@ -970,15 +965,11 @@ class _QpTemplate:
         # velocity rows: bound relaxed by what braking can remove when v0 is already beyond it
         dv_k = self.dv_k
         proj = self.poly_n @ v0[:2]  # (P/2,)
-        sc = min(max(float(speed_scale), 1e-3), 1.0)
-        # braking straight against v0 at the acceleration limit is always feasible (inside the
-        # per-axis box); it lowers face i's projection at that rate times its share |proj_i|/|v0|
-        share = np.abs(proj) / max(float(np.linalg.norm(v0[:2])), 1e-9)
-        lim = np.maximum(sc * self.apothem_mps, np.abs(proj)[:, None] - dv_k[None, :] * share[:, None] + 1e-6)  # (P/2, K)
+        lim = np.maximum(self.apothem_mps, np.abs(proj)[:, None] - dv_k[None, :] + 1e-6)  # (P/2, K)
         parts_l.append((-lim - proj[:, None]).ravel())
         parts_u.append((lim - proj[:, None]).ravel())
-        up = np.maximum(sc * cfg.vel_max_up_mps, v0[2] - dv_k + 1e-6)
-        down = np.maximum(sc * cfg.vel_max_down_mps, -v0[2] - dv_k + 1e-6)
+        up = np.maximum(cfg.vel_max_up_mps, v0[2] - dv_k + 1e-6)
+        down = np.maximum(cfg.vel_max_down_mps, -v0[2] - dv_k + 1e-6)
         parts_l.append(-down - v0[2])
         parts_u.append(up - v0[2])
         return np.concatenate(parts_l), np.concatenate(parts_u), box_axes

@@ -337,7 +337,6 @@ class TickOutput:
     resets: int  #: resets to the measured state so far
     neighbours: int
     stale_neighbours: tuple[int, ...]
-    speed_scale: float = 1.0  #: this step's speed bounds / the configured ones (slowed when late)
 
 
 class ControlTick:
@@ -352,7 +351,6 @@ class ControlTick:
         self.resets = 0
         self.steps = 0
         self._errors: deque[tuple[float, float]] = deque()  # (t_s, scaled tracking error [m])
-        self._lags: deque[tuple[float, float]] = deque()  # (t_s, lag [s]) for the speed scale
 
     def reset(self) -> None:
         """Forget the plan (e.g. the vehicle was flown by something else meanwhile). The tube's
@@ -369,19 +367,6 @@ class ControlTick:
             self._errors.popleft()
         return min(max(e for _, e in self._errors), dg.tube_max_m)
 
-    def speed_scale(self, t_s: float, lag_s: float) -> float:
-        """Record this step's lag [s, mission] (how late it runs, periods missed included) and
-        return the speed scale: ``min(1, slow_lag_ref_s / L)`` with L the largest lag over the
-        last ``slow_window_s``, at least ``slow_min_scale`` (1 when L ≤ the reference)."""
-        dg = self.config.degrade
-        self._lags.append((t_s, max(float(lag_s), 0.0)))
-        while self._lags and self._lags[0][0] < t_s - dg.slow_window_s:
-            self._lags.popleft()
-        worst = max(lag for _, lag in self._lags)
-        if worst <= dg.slow_lag_ref_s:
-            return 1.0
-        return max(dg.slow_min_scale, dg.slow_lag_ref_s / worst)
-
     def step(
         self,
         t_s: float,
@@ -389,11 +374,8 @@ class ControlTick:
         vel_enu_mps: np.ndarray,
         goal_enu_m: np.ndarray,
         neighbours: Sequence[NeighbourView] = (),
-        lag_s: float = 0.0,
     ) -> TickOutput:
-        """Tick at ``t_s`` [s] from the measured state (fleet ENU [m], [m/s]) towards the goal;
-        ``lag_s`` [s, mission]: how late this step runs (0 offline), which slows the vehicle
-        (:meth:`speed_scale`)."""
+        """Tick at ``t_s`` [s] from the measured state (fleet ENU [m], [m/s]) towards the goal."""
         cfg = self.config
         pos = np.asarray(pos_enu_m, float).reshape(3)
         vel = np.asarray(vel_enu_mps, float).reshape(3)
@@ -409,9 +391,7 @@ class ControlTick:
             else:
                 self.resets += 1
         tube = self.tube_m(float(t_s), scaled_err)
-        scale = self.speed_scale(float(t_s), lag_s)
-        step = self.planner.step(t_s, x_pos, x_vel, goal, [v.pred for v in neighbours], own_tube_m=tube,
-                                 speed_scale=scale)
+        step = self.planner.step(t_s, x_pos, x_vel, goal, [v.pred for v in neighbours], own_tube_m=tube)
         plan = dataclasses.replace(Plan.from_step(step, x_pos, x_vel), brake_mps2=cfg.dmpc.accel_max_mps2)
         self.plan = plan
         self.steps += 1
@@ -434,5 +414,4 @@ class ControlTick:
             resets=self.resets,
             neighbours=len(neighbours),
             stale_neighbours=tuple(v.vehicle_id for v in neighbours if v.stale),
-            speed_scale=scale,
         )

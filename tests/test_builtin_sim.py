@@ -21,6 +21,7 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
+import numpy as np
 import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -718,3 +719,21 @@ def test_probe_figures_match_real_ardupilot_sitl(tmp_path: Path) -> None:
     assert sim["stopped_after_last_s"] == pytest.approx(real["stopped_after_last_s"], abs=1.5)
     assert sim["land_disarm_s"] == pytest.approx(real["land_disarm_s"], rel=0.15)
     assert sim["arm_in_brake"] == real["arm_in_brake"] == mavlink.MAV_RESULT_FAILED
+
+
+def test_truth_log_records_the_true_position_against_the_wall_clock(tmp_path: Path, monkeypatch) -> None:
+    """$GCS_SIM_TRUTH_DIR: the validation log of where the vehicle really was, and when (wall)."""
+    monkeypatch.setenv("GCS_SIM_TRUTH_DIR", str(tmp_path))
+    t_before = time.time()
+    with simulator(42) as (proc, port):
+        link = Link(port)  # the clock starts with the first client
+        time.sleep(1.0)
+        link.close()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(3) == 0
+    rows = np.loadtxt(tmp_path / "truth-42.csv", delimiter=",", ndmin=2)
+    assert rows.shape[1] == 5 and len(rows) >= 40  # ≥ 4 s simulated at speedup 10, every 0.1 s
+    wall, sim_t = rows[:, 0], rows[:, 1]
+    assert t_before <= wall[0] and wall[-1] <= time.time() and np.all(np.diff(wall) >= 0)
+    assert np.allclose(np.diff(sim_t), 0.1, atol=0.011)
+    assert np.allclose(rows[:, 2], 47.397742, atol=1e-6) and np.allclose(rows[:, 3], 8.545594, atol=1e-6)

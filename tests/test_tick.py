@@ -271,39 +271,3 @@ def test_a_neighbours_tube_widens_the_berth_beyond_the_budget():
     wide = _closest_pass_m(1.5)
     assert wide >= r_plan + 1.5 - 0.15, wide  # r_plan + tube (the chord allowance aside)
     assert _closest_pass_m(1.5, budget=1.5) == pytest.approx(2.5, abs=0.05)  # the budget absorbs it
-
-
-def test_a_late_computer_slows_its_vehicle_and_speeds_up_again_once_on_time():
-    """The degradation rule for a late own plan: a step that runs L late (L > 0.2 s) plans with
-    speed bounds × 0.2/L (at least 0.15), for the next 3 s; an on-time tick plans at full speed."""
-    dg = tick_mod.DEGRADE
-    goal = np.array([60.0, 0, 10])
-
-    def fly(lags):
-        t = ControlTick(0)
-        pos, vel, speeds, scales = np.array([0.0, 0, 10]), np.zeros(3), [], []
-        for k, lag in enumerate(lags):
-            out = t.step(0.2 * k, pos, vel, goal, (), lag_s=lag)
-            pos, vel = out.plan.sample(0.2 * (k + 1))
-            speeds.append(float(np.linalg.norm(vel)))
-            scales.append(out.speed_scale)
-        return np.array(speeds), np.array(scales)
-
-    v_max = DmpcConfig().vel_max_xy_mps
-    on_time, s_on = fly([0.0] * 40)
-    assert s_on.min() == 1.0 and on_time[-10:].min() > 0.85 * v_max
-    # 1 s late from step 20 on: the speed falls to 0.2/1.0 of the bound (the QP brakes to it at
-    # the acceleration limit, so allow 2 s for that), and stays there while late
-    late, s_late = fly([0.0] * 20 + [1.0] * 30)
-    assert s_late[19] == 1.0 and s_late[20:].max() == pytest.approx(max(dg.slow_min_scale, dg.slow_lag_ref_s / 1.0))
-    assert late[35:].max() <= s_late[-1] * v_max + 1e-6
-    # very late: never below the floor
-    _, s_very = fly([5.0] * 5)
-    assert s_very.min() == pytest.approx(dg.slow_min_scale)
-    # on time again: full speed once the last late step is slow_window_s old
-    n_back = int(round(dg.slow_window_s / 0.2)) + 1
-    _, s_back = fly([1.0] + [0.0] * (n_back + 2))
-    assert s_back[n_back - 2] < 1.0 and s_back[-1] == 1.0
-    # small jitter (≤ the reference lag) does not slow anything
-    _, s_jit = fly([0.15, 0.05, 0.19] * 5)
-    assert s_jit.min() == 1.0

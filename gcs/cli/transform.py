@@ -59,9 +59,6 @@ def _print_summary(s: dict) -> None:
     c.print(f"  DMPC steps          {s['dmpc_steps']}, late {s['late_steps']} ({s['late_pct']:.2f} %"
             + (f", {s['missed_steps']} of them missed in stalls" if s.get("missed_steps") else "")
             + f"), fallbacks {s['fallback_steps']}, safety brakes {s.get('safety_brakes', 0)}")
-    if s.get("slowed_steps"):
-        c.print(f"  [yellow]slowed[/]              {s['slowed_steps']} steps flown slower because their agent ran late "
-                f"(speed bounds down to {s['min_speed_scale']:.0%})")
     c.print(f"  solve+build ms      p50 {f(s['solve_ms_p50'])}, p99 {f(s['solve_ms_p99'])}, "
             f"max {f(s['solve_ms_max'])}; iterations mean {f(s['iterations_mean'], '{:.1f}')}")
     c.print(f"  loop lateness ms    p50 {f(s['lateness_ms_p50'])}, p99 {f(s['lateness_ms_p99'])}")

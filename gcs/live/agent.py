@@ -206,10 +206,7 @@ class Agent:
             pos, vel = state
             self.exchange.pump()
             views = self.exchange.views(t, self.dmpc_cfg.horizon_k, h)
-            # how late this step runs [s, mission], the periods just missed included: the tick
-            # slows the vehicle while its computer falls behind (core.tick, speed_scale)
-            lag_s = (lateness_wall + self.missed_pending * period_wall) * self.cfg.speedup
-            out = self.tick.step(t, pos, vel, self.goal_enu_m, views, lag_s=lag_s)
+            out = self.tick.step(t, pos, vel, self.goal_enu_m, views)
             step = out.step
             self.plan = out.plan
             self.exchange.publish(wire.WirePrediction(self.vid, self.step_index, t, h, out.published_pos_enu_m,
@@ -231,7 +228,7 @@ class Agent:
                      skipped_steps=self.skipped_steps, vel_enu_mps=vel.tolist(), goal_dist_m=out.goal_dist_m,
                      lateness_s=lateness_wall * self.cfg.speedup, lateness_wall_s=lateness_wall,
                      cycle_wall_ms=(finished - started) * 1e3, late=late, missed_steps=missed,
-                     safety=step.safety, neighbours=out.neighbours, speed_scale=out.speed_scale,
+                     safety=step.safety, neighbours=out.neighbours,
                      stale_neighbours=list(out.stale_neighbours))
             self.send(d)
             self.step_index += 1

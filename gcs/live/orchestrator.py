@@ -280,8 +280,6 @@ class VehicleState:
     late: int = 0  #: late DMPC steps, and periods missed without a step (a stall)
     missed: int = 0  #: periods missed without a step
     safety_brakes: int = 0  #: steps whose plan the safety check replaced by braking
-    slowed_steps: int = 0  #: steps flown slower because the agent ran late (core.tick.speed_scale)
-    min_speed_scale: float = 1.0  #: the slowest of them (speed bounds × this)
     fallbacks: int = 0
     solve_ms: list = field(default_factory=list)
     iterations: list = field(default_factory=list)
@@ -537,10 +535,6 @@ class Orchestrator:
             v.missed += int(msg.get("missed_steps") or 0)
             v.late += int(bool(msg.get("late"))) + int(msg.get("missed_steps") or 0)
             v.safety_brakes += int(msg.get("safety") == "brake")
-            sc = float(msg.get("speed_scale", 1.0) or 1.0)
-            if sc < 1.0:
-                v.slowed_steps += 1
-                v.min_speed_scale = min(v.min_speed_scale, sc)
             v.fallbacks += int(msg.get("status") != "solved")
             v.solve_ms.append(float(msg.get("solve_ms", 0.0)) + float(msg.get("build_ms", 0.0)))
             v.iterations.append(int(msg.get("iterations", 0)))
@@ -1010,9 +1004,6 @@ class Orchestrator:
             "max_final_error_m": max(errs.values()) if errs else None,
             "final_tol_m": self.cfg.final_tol_m,
             "dmpc_steps": steps, "late_steps": late, "missed_steps": missed, "safety_brakes": brakes,
-            # steps flown slower because their computer ran late (core.tick.speed_scale)
-            "slowed_steps": sum(v.slowed_steps for v in self.vehicles),
-            "min_speed_scale": min((v.min_speed_scale for v in self.vehicles), default=1.0),
             "late_pct": (100.0 * late / (steps + missed)) if steps + missed else 0.0,
             "fallback_steps": sum(v.fallbacks for v in self.vehicles),
             "solve_ms_p50": float(np.percentile(solve, 50)) if solve.size else None,

@@ -29,6 +29,11 @@ from core.config import PORTS
 from sitl.builtin import vehicle as vh
 from sitl.builtin.params import STREAM_GROUPS, ParamStore
 
+#: Environment variable naming a folder for truth logs (validation; see :meth:`_write_truth`).
+TRUTH_DIR_ENV = "GCS_SIM_TRUTH_DIR"
+#: Period of the truth log [s, simulated].
+TRUTH_PERIOD_S = 0.1
+
 AP_VERSION = (4, 7, 0)           # reported as ArduCopter V4.7.0-dev
 FW_TYPE_DEV = 0
 COMPID = mavlink.MAV_COMP_ID_AUTOPILOT1
@@ -186,6 +191,13 @@ class Simulator:
         self.channels = [_Channel(i, p, cfg.sysid) for i, p in enumerate(cfg.ports)]
         self.started = False
         self._home_sent = 0
+        # validation: with $GCS_SIM_TRUTH_DIR set, the true trajectory goes to truth-<I>.csv
+        # there, stamped with the wall clock when it was simulated (an observer over MAVLink is
+        # itself starved on a saturated machine, and its stamps with it)
+        truth_dir = os.environ.get(TRUTH_DIR_ENV)
+        self._truth = open(os.path.join(truth_dir, f"truth-{cfg.instance}.csv"), "w") if truth_dir else None
+        self._truth_next_s = 0.0
+        self._truth_flush_s = 0.0
         self._wall0 = 0.0
         self._epoch0_us = 0
         self._ppid = os.getppid()
@@ -315,6 +327,8 @@ class Simulator:
                     target = veh.t_s + max_lag_s
                 while veh.t_s + dt <= target + 1e-9:
                     veh.step()
+                    if self._truth is not None and veh.t_s >= self._truth_next_s - 1e-9:
+                        self._write_truth()
                 if veh.statustexts:
                     self._flush_statustexts()
                 if veh.home_set and self._home_sent != veh.home_version:
@@ -342,6 +356,17 @@ class Simulator:
                         self._read(ch)
                     if mask & selectors.EVENT_WRITE and ch.client is not None:
                         self._flush(ch)
+
+    def _write_truth(self) -> None:
+        """One line of the truth log: wall time [s, Unix], simulated time [s], the true
+        position (lat, lon [deg], alt AMSL [m]), at ``TRUTH_PERIOD_S`` of simulated time."""
+        v = self.veh
+        lat, lon, alt = v.location(*v.pos_ned_m)
+        self._truth.write(f"{time.time():.3f},{v.t_s:.3f},{lat:.8f},{lon:.8f},{alt:.3f}\n")
+        self._truth_next_s += TRUTH_PERIOD_S
+        if v.t_s >= self._truth_flush_s:
+            self._truth.flush()
+            self._truth_flush_s = v.t_s + 1.0
 
     def watch_stdin(self) -> None:
         self.sel.register(sys.stdin.fileno(), selectors.EVENT_READ, ("stdin", None))
