@@ -63,7 +63,10 @@ class TimingConfig:
 
     h_s: float = 0.2  #: DMPC step [s] (paper: 0.2 s)
     horizon_k: int = 15  #: prediction horizon K [steps] (3 s)
-    stale_after_s: float = 1.0  #: a neighbour's prediction older than this is stale [s]
+    #: a neighbour's prediction older than this is stale [s] (2.5 periods). 1.0 s left too little
+    #: time to react to an agent that froze mid-climb: its copter stopped within its silent
+    #: segment while a neighbour, still trusting its plan, climbed past 1.11 m away (ellipsoid)
+    stale_after_s: float = 0.5
 
 
 @dataclass(frozen=True)

@@ -123,13 +123,19 @@ def _fleet(n_start, n_goal, speedup, loss=None, seed=0):
     return clock, agents, queues, msgs
 
 
-async def _fly(clock, agents, queues, starts, goals, timeout_s=60.0, on_tick=None):
+async def _run_and_form(agents, queues, starts) -> list:
+    """Start the agents' tasks, take every vehicle off to its start slot; returns the tasks."""
     tasks = [asyncio.create_task(a.run(q)) for a, q in zip(agents, queues)]
     await asyncio.sleep(0.05)
     for q, s in zip(queues, starts):
         q.put_nowait({"type": "takeoff", "slot_enu_m": list(s)})
     while not all(a.phase == "forming" for a in agents):
         await asyncio.sleep(0.02)
+    return tasks
+
+
+async def _fly(clock, agents, queues, starts, goals, timeout_s=60.0, on_tick=None):
+    tasks = await _run_and_form(agents, queues, starts)
     for q, g in zip(queues, goals):
         q.put_nowait({"type": "goal", "goal_enu_m": list(g)})
     t0, min_sep = clock(), np.inf
@@ -477,6 +483,8 @@ def test_killed_simulator_is_named_and_avoided(tmp_path):
     s = json.loads(r.stdout)
     assert [lv["vehicle"] for lv in s["lost_vehicles"]] == [2]
     assert s["collision_free"]
+    # from its last pose on, the lost vehicle was unobserved: said, not judged
+    assert s["unobserved_s"].get("2", 0) > 1.0, s["unobserved_s"]
     assert set(s["final_error_m"]) == {"0", "1", "3"} and s["max_final_error_m"] <= 0.5
     log, decode = _read(log_path)
     assert log.complete
@@ -674,12 +682,7 @@ def _fly_past_a_silent_hoverer(seed_fleet: bool) -> tuple[float, np.ndarray, np.
     clock, agents, queues, _ = _fleet(starts, [goal0, starts[1]], speedup=6.0)
 
     async def fly() -> float:
-        tasks = [asyncio.create_task(a.run(q)) for a, q in zip(agents, queues)]
-        await asyncio.sleep(0.05)
-        for q, s in zip(queues, starts):
-            q.put_nowait({"type": "takeoff", "slot_enu_m": list(s)})
-        while not all(a.phase == "forming" for a in agents):
-            await asyncio.sleep(0.02)
+        tasks = await _run_and_form(agents, queues, starts)
         fleet = [{"vehicle": i, "t_s": clock(), "pos_enu_m": a.link.pos.tolist(), "vel_enu_mps": [0.0, 0.0, 0.0]}
                  for i, a in enumerate(agents)]
         queues[0].put_nowait({"type": "goal", "goal_enu_m": goal0.tolist(), **({"fleet": fleet} if seed_fleet else {})})

@@ -964,6 +964,11 @@ class Orchestrator:
         t_end = self.t_record_end_s if self.t_record_end_s is not None else self.clock()
         tail = {str(v.vid): round(t_end - v.track_t[-1], 2) for v in self.vehicles
                 if not v.lost and v.track_t and t_end - v.track_t[-1] > 1.0 and v.phase not in ("landed",)}
+        # a lost vehicle was unobserved from its last logged pose on (it may still have flown
+        # there): not judged then either, and said so
+        for v in self.vehicles:
+            if v.lost and v.track_t and t_end - v.track_t[-1] > 1.0:
+                unobserved[str(v.vid)] = round(unobserved.get(str(v.vid), 0.0) + t_end - v.track_t[-1], 2)
         lag = np.asarray(self.report_lag_s, float)
         errs = {}
         for v in self.vehicles:
