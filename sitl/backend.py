@@ -287,11 +287,14 @@ class VehicleBackend(ABC):
                         f"(another fleet running? try `gcs sitl down`)"
                     )
 
-    def start(self, specs: Sequence[VehicleSpec], run_dir: Path, *, wait: bool = True) -> list[VehicleProc]:
+    def start(self, specs: Sequence[VehicleSpec], run_dir: Path, *, wait: bool = True,
+              should_stop: Callable[[], bool] | None = None) -> list[VehicleProc]:
         """Start one process per spec, each in ``run_dir/vehicle-<index>/``.
 
         With ``wait``, returns once every vehicle's MAVLink port listens; if a vehicle dies or
-        times out first, everything is stopped and SitlError names the vehicle.
+        times out first, everything is stopped and SitlError names the vehicle. ``should_stop``
+        is asked before each process: once it says so, no more are started (a stop signal while
+        a large fleet starts on a saturated machine, where each start takes a while).
         """
         self.preflight(specs)
         # Absolute: each vehicle runs with its own working directory as cwd, so a relative run
@@ -301,6 +304,8 @@ class VehicleBackend(ABC):
         setup = _make_child_setup()
         try:
             for spec in specs:
+                if should_stop is not None and should_stop():
+                    break
                 workdir = run_dir / f"vehicle-{spec.index}"
                 workdir.mkdir(parents=True, exist_ok=True)
                 argv = self.argv(spec, workdir)
@@ -399,9 +404,12 @@ class VehicleBackend(ABC):
         for p in procs:
             if p.returncode is None:
                 _killpg(p.pid, signal.SIGKILL)
+        # one deadline for all (waiting up to a second for each, in turn, took 35 s at 100
+        # vehicles on a saturated machine, where a killed process needs CPU to finish exiting)
+        deadline = time.monotonic() + 1.0
         for p in procs:
             try:
-                p.popen.wait(timeout=1.0)
+                p.popen.wait(timeout=max(0.01, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
                 pass
             # The group may hold children of the vehicle (none expected): make sure.

@@ -247,7 +247,7 @@ class FakeBackend:
     def preflight(self, specs) -> None:
         pass
 
-    def start(self, specs, run_dir, wait: bool = True) -> list:
+    def start(self, specs, run_dir, wait: bool = True, should_stop=None) -> list:
         return []
 
     def poll(self) -> list:
@@ -650,7 +650,7 @@ class Orchestrator:
                     self.event("warning", f"over capacity (--force): {cap.line()}", show=False)
             # Called from the main thread: the vehicles' parent-death signal is tied to it. The
             # wait for their ports is ours (async), so that Ctrl-C is served at once.
-            self.plan.backend.start(self.plan.specs, self.run_dir, wait=False)
+            self.plan.backend.start(self.plan.specs, self.run_dir, wait=False, should_stop=lambda: self.stopping)
             await self._wait_listening(getattr(self.plan.backend, "start_timeout_s", 20.0))
             self.event("info", f"fleet started: {self.plan.backend_note}")
             ticker = asyncio.create_task(self._ticker())
@@ -702,6 +702,9 @@ class Orchestrator:
         finally:
             if self.t_record_end_s is None:
                 self.t_record_end_s = self.clock()
+            # the land or hold command is out (above, or from the signal handler): from here on
+            # agents' reports are shed, so that a backlog of them never delays the stop
+            self.stopping = True
             self.phase = "stopping"
             self.event("info", "phase stopping")
             if ticker:
@@ -845,6 +848,8 @@ class Orchestrator:
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         env.setdefault("OMP_NUM_THREADS", "1")
         for i in range(self.n):
+            if self.stopping:  # a stop signal while they start: start no more
+                break
             out = open(self.run_dir / f"agent-{i}.log", "wb")
             try:
                 # Own session: a terminal Ctrl-C reaches only the orchestrator, which then lands
@@ -872,6 +877,13 @@ class Orchestrator:
     async def stop_all(self) -> None:
         """Stop agents (stop command, then SIGTERM, then SIGKILL) and the fleet: ≤ ~4 s."""
         self._record_cpu()
+        # on a saturated machine this process gets 1/2N of the CPU: lower the children's
+        # priority, so that the stop itself is not starved (they still get what it leaves)
+        for pid in [p.pid for p in self.agent_procs.values()] + [vp.pid for vp in self.plan.backend.procs]:
+            try:
+                os.setpriority(os.PRIO_PROCESS, pid, 10)
+            except OSError:
+                pass
         self.broadcast({"type": "stop"})
         for vid, p in self.agent_procs.items():
             if vid not in self.conns and p.poll() is None:
@@ -888,8 +900,10 @@ class Orchestrator:
         for p in self.agent_procs.values():
             if p.poll() is None:
                 p.kill()
+        deadline = time.monotonic() + 0.5  # one deadline for all, not half a second each
+        for p in self.agent_procs.values():
             try:
-                p.wait(timeout=0.5)
+                p.wait(timeout=max(0.01, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
                 pass
         from gcs.live.agent import WATCHDOG_EXIT_CODE
