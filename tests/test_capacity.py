@@ -55,3 +55,16 @@ def test_a_fleet_that_does_not_fit_is_refused_in_one_line_and_force_flies_it(tmp
     assert r.exit_code == 0, r.output[-3000:]
     s = json.loads(r.stdout)
     assert s["ok"] and s["collision_free"] and s["capacity"]["forced"] and not s["capacity"]["fits"]
+
+
+def test_the_calibration_cannot_claim_more_than_the_trusted_slowdown(monkeypatch):
+    """A transient ×3 reading of the micro-benchmark would refuse the paper's 13 vehicles on a
+    machine that flies them with 1.0 core: the estimate trusts it up to ×1.5."""
+    from gcs.live import capacity
+
+    monkeypatch.setattr(capacity, "machine_speed", lambda model=capacity.COSTS: 3.0)
+    est = capacity.estimate(13, 1.0, "builtin", cores=2)
+    assert est.speed_factor == capacity.SPEED_TRUSTED and est.fits
+    monkeypatch.setattr(capacity, "machine_speed", lambda model=capacity.COSTS: 0.8)
+    assert capacity.estimate(13, 1.0, "builtin", cores=2).speed_factor == 0.8
+    assert not capacity.estimate(40, 1.0, "builtin", cores=2).fits

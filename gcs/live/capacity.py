@@ -6,6 +6,7 @@ for its simulator, plus ``5·X·(N−1)`` received predictions a second for its 
 orchestrator a fixed share plus a share per vehicle and unit of X (:class:`CostModel`, fitted to
 runs on the reference machine: a 2-core VM of the project's CI kind). :func:`machine_speed`
 times a DMPC step and a datagram decode here (CPU time, ~0.3 s) and scales every cost by the
+ratio (trusted up to ×1.5, see :func:`estimate`)
 ratio to the reference machine's. A fleet fits when its
 demand is at most the usable share of the cores (:meth:`CostModel.usable`): above that,
 measured on the reference machine, DMPC steps start to be late (13 vehicles at speedup 1: 1.0
@@ -89,6 +90,10 @@ class CapacityEstimate:
                 f"{self.max_n}")
 
 
+#: The largest slow-down the calibration may claim (see :func:`estimate`).
+SPEED_TRUSTED = 1.5
+
+
 def cores_available() -> int:
     """Cores this process may run on."""
     try:
@@ -148,7 +153,13 @@ def estimate(n: int, speedup: float, backend: str = "builtin", *, cores: int | N
     if n < 1 or not (speedup > 0 and math.isfinite(speedup)):
         raise ConfigError(f"capacity: need n >= 1 and speedup > 0, got {n}, {speedup}")
     cores = cores_available() if cores is None else cores
-    speed = machine_speed(model) if speed_factor is None else speed_factor
+    if speed_factor is None:
+        # the calibration is a 0.3 s micro-benchmark: on the reference VM it read ×1.2 to ×3.1
+        # within minutes while the 13-vehicle runs it judged used 0.96–1.06 cores each, as the
+        # model says at ×1.0; it is trusted to say a machine is slower only up to SPEED_TRUSTED
+        speed = min(machine_speed(model), SPEED_TRUSTED)
+    else:
+        speed = speed_factor
     usable = model.usable(speedup) * cores
     a, s, o = _demand(n, speedup, backend, speed, model)
     lo, hi = 0, 1
