@@ -6,8 +6,7 @@ for its simulator, plus ``5·X·(N−1)`` received predictions a second for its 
 orchestrator a fixed share plus a share per vehicle and unit of X (:class:`CostModel`, fitted to
 runs on the reference machine: a 2-core VM of the project's CI kind). :func:`machine_speed`
 times a DMPC step and a datagram decode here (CPU time, ~0.3 s) and scales every cost by the
-ratio (trusted up to ×1.5, see :func:`estimate`)
-ratio to the reference machine's. A fleet fits when its
+ratio to the reference machine's (trusted up to ×1.5, see :func:`estimate`). A fleet fits when its
 demand is at most the usable share of the cores (:meth:`CostModel.usable`): above that,
 measured on the reference machine, DMPC steps start to be late (13 vehicles at speedup 1: 1.0
 cores, 0 late steps; 25: 2.0 cores, 3–5 % late; 40: 3.2 cores, 28 % late and a collision).
