@@ -42,9 +42,10 @@ Degradation rule (tubes, silence, lateness)
 Stale-neighbour rule (:func:`neighbour_views`)
   A neighbour is *fresh* while its newest prediction arrived less than ``stale_after_s`` ago; it
   is passed unchanged (the planner shifts it onto its grid, extending at constant velocity). A
-  *stale* neighbour is two obstacles: one along its last prediction, holding the last sample
-  (never extrapolated further), and one where its last setpoint takes it
-  (:func:`silent_prediction`, id ``STATIC_ID_BASE + vehicle_id``). A vehicle the orchestrator
+  *stale* neighbour is three obstacles: one along its last prediction, holding the last sample
+  (never extrapolated further), one where its last setpoint takes it
+  (:func:`silent_prediction`, id ``STATIC_ID_BASE + vehicle_id``), and one still where it was
+  last measured (id ``2·STATIC_ID_BASE + vehicle_id``: it may have stopped dead). A vehicle the orchestrator
   pinned (lost) is the pinned points only, ids ``STATIC_ID_BASE·(k + 1) + vehicle_id``. A stale neighbour is never forgotten during a run.
 """
 
@@ -257,6 +258,12 @@ def neighbour_views(
             gpos, gvel, gtube = silent_prediction(nb, grid, degrade)
             out.append(NeighbourView(NeighbourPrediction(STATIC_ID_BASE + nb.vehicle_id, float(t_s), gpos, gvel, h_s,
                                                          gtube), True, age_s))
+            # ... or it stopped dead where it was last measured (a frozen or killed vehicle
+            # stopped short of both: neighbours passed 1.1–1.5 m from it)
+            p0 = np.tile(nb.pos_enu_m[0], (len(grid), 1))
+            out.append(NeighbourView(NeighbourPrediction(2 * STATIC_ID_BASE + nb.vehicle_id, float(t_s), p0,
+                                                         np.zeros_like(p0), h_s, nb.tube_m + degrade.silent_reach_min_m),
+                                     True, age_s))
     for vid, (pts, tube) in sorted(static.items()):
         for k, p in enumerate(pts):
             pos = np.tile(p, (horizon_k + 1, 1))

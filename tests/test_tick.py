@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import core.tick as tick_mod
-from core.config import ARRIVAL, SAFETY, TIMING, RunConfig, SafetyConfig
+from core.config import ARRIVAL, DEGRADE, SAFETY, TIMING, RunConfig, SafetyConfig
 from core.dmpc import DmpcConfig
 from core.errors import ConfigError
 from core.offline import OfflineConfig, simulate
@@ -94,13 +94,18 @@ def test_stale_rule_fresh_neighbour_unchanged():
 def test_stale_rule_silent_neighbour_is_its_last_plan_held_plus_its_last_position():
     pos = np.array([[0.0, 0, 10], [1.0, 0, 10], [2.0, 0, 10]])  # moving east at 5 m/s, h = 0.2
     heard = HeardPrediction(2, 0.0, 0.2, pos, np.tile([5.0, 0, 0], (3, 1)), 0.0)
-    along, ghost = neighbour_views([heard], 2.0, horizon_k=3, h_s=0.2, stale_after_s=1.0)
+    along, ghost, stopped = neighbour_views([heard], 2.0, horizon_k=3, h_s=0.2, stale_after_s=1.0)
     assert along.stale and along.t0_s == 2.0
     np.testing.assert_allclose(along.pos_enu_m, np.tile([2.0, 0, 10], (4, 1)))  # last sample held
     np.testing.assert_allclose(along.vel_enu_mps, 0.0)  # never extrapolated further
     assert ghost.vehicle_id == STATIC_ID_BASE + 2 and ghost.stale
     # ... and where its last setpoint takes it, from its measured sample 0 on (silent_prediction)
     assert np.all(np.diff(ghost.pos_enu_m[:, 0]) > 0) and ghost.pos_enu_m[0, 0] > 0.0
+    # ... and where it was measured, still (it may have stopped dead: frozen, or killed)
+    assert stopped.vehicle_id == 2 * STATIC_ID_BASE + 2 and stopped.stale
+    np.testing.assert_allclose(stopped.pos_enu_m, np.tile(pos[0], (4, 1)))
+    np.testing.assert_allclose(stopped.vel_enu_mps, 0.0)
+    assert stopped.pred.tube_m == pytest.approx(heard.tube_m + DEGRADE.silent_reach_min_m)
 
 
 def test_stale_rule_pinned_position_replaces_the_last_datagram():
@@ -219,7 +224,7 @@ def test_a_silent_neighbour_is_avoided_along_its_plan_and_where_its_last_setpoin
     np.testing.assert_allclose(gp[2], [3.0 * T, 0, 10], atol=1e-3)  # settled past its setpoint
     np.testing.assert_allclose(gv[0], [3.0 * T / tc, 0, 0])
     assert gtube == pytest.approx(0.3 + r0 + 0.1 * 3.0 * T)
-    held, ghost = neighbour_views([moving], 2.0, horizon_k=3, h_s=0.2, stale_after_s=1.0)
+    held, ghost, _ = neighbour_views([moving], 2.0, horizon_k=3, h_s=0.2, stale_after_s=1.0)
     assert held.stale and held.pred.tube_m == pytest.approx(0.3)  # its plan, its own tube
     assert ghost.vehicle_id == STATIC_ID_BASE + 2 and ghost.pred.tube_m == pytest.approx(gtube)
     np.testing.assert_allclose(ghost.pos_enu_m, silent_prediction(moving, 2.0 + 0.2 * np.arange(4))[0])

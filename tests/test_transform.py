@@ -732,3 +732,22 @@ def test_orchestrator_reads_only_the_newest_of_a_backlog_of_telemetry():
     msgs, skipped = asyncio.run(read())
     assert [m["type"] for m in msgs] == ["step", "telemetry", "phase"]
     assert msgs[1]["t_s"] == 4.0 and sum(skipped) == 4
+
+    # stopping: the heavy reports are dropped unparsed (as the agent writes them: "type" is not
+    # always the first key), the phase change is kept
+    from gcs.live.control import is_heavy
+
+    step = {"status": "solved", "solve_ms": 1.0}
+    step.update(type="step", vehicle=0)
+    udp = {"sent": 3}
+    udp.update(type="udp", vehicle=0)
+    lines = [line(tel[0]), line(step), line(udp), line({"type": "phase", "vehicle": 0, "phase": "landed"})]
+    assert [is_heavy(x) for x in lines] == [True, True, True, False]
+
+    async def read_stopping() -> list:
+        r = asyncio.StreamReader()
+        r.feed_data(b"".join(lines))
+        r.feed_eof()
+        return [m async for m in read_json_batches(r, shed=is_heavy)]
+
+    assert [m["type"] for m in asyncio.run(read_stopping())] == ["phase"]

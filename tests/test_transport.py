@@ -169,7 +169,7 @@ def test_stale_neighbour_follows_last_prediction_then_holds_its_end():
     assert not fresh.stale and fresh.t0_s == 0.0 and ex.stale_ids(0.5) == ()
     clock.t = 0.3 + 1.0  # silent for 1.3 s > 1.0 s
     # Too late to be fresh; still inside the prediction? No: t=1.3 is past its end at 0.8 s.
-    v, ghost = ex.views(1.3, horizon_k=4, h_s=0.2)
+    v, ghost, stopped = ex.views(1.3, horizon_k=4, h_s=0.2)
     assert v.stale and v.t0_s == 1.3 and ex.stale_ids(1.3) == (0,)
     # plus where its last setpoint takes it (core.tick.silent_prediction), from the first sample
     # of its last datagram, at 1 m/s
@@ -179,6 +179,7 @@ def test_stale_neighbour_follows_last_prediction_then_holds_its_end():
     last = ex.heard()[0]
     np.testing.assert_allclose(ghost.pos_enu_m, silent_prediction(last, 1.3 + 0.2 * np.arange(5))[0])
     np.testing.assert_allclose(v.pos_enu_m[:, 0], 0.8, atol=1e-6)  # held at its last position
+    np.testing.assert_allclose(stopped.pos_enu_m[:, 0], 0.0, atol=1e-6)  # or stopped where last measured
     np.testing.assert_allclose(v.vel_enu_mps, 0.0)
     ex.stale_after_s = 0.1
     v, *_ = ex.views(0.4, horizon_k=4, h_s=0.2)  # stale but inside the prediction: along it

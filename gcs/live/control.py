@@ -42,12 +42,13 @@ TELEMETRY_PREFIX = b'{"type": "telemetry"'
 
 
 async def read_json_batches(reader: asyncio.StreamReader, on_conflated: "Callable[[int], None] | None" = None,
-                            chunk_bytes: int = 1 << 16):
+                            chunk_bytes: int = 1 << 16, shed: "Callable[[bytes], bool] | None" = None):
     """The orchestrator's side of the framing: like :func:`read_json_lines`, but reading what has
     arrived in one go and, of the telemetry lines in it, parsing only the newest: a batch holds
     more than one telemetry report only when the reader fell behind its agent (a saturated
     machine), and then the newest state matters, not a backlog of old ones. ``on_conflated(k)``
-    is told how many were skipped. Every other report is kept. Ends at EOF."""
+    is told how many were skipped. Every other report is kept, except lines ``shed(line)``
+    rejects unparsed (a stopping orchestrator: parsing a backlog held the stop up). Ends at EOF."""
     buf = b""
     while True:
         chunk = await reader.read(chunk_bytes)
@@ -60,9 +61,19 @@ async def read_json_batches(reader: asyncio.StreamReader, on_conflated: "Callabl
         if skip and on_conflated is not None:
             on_conflated(len(skip))
         for k, line in enumerate(lines):
-            if k in skip or not line.strip():
+            if k in skip or not line.strip() or (shed is not None and shed(line)):
                 continue
             try:
                 yield json.loads(line)
             except json.JSONDecodeError:
                 continue
+
+
+#: What a report of each heavy kind contains (not necessarily first): a stopping orchestrator
+#: drops these unparsed.
+HEAVY_MARKERS = (b'"type": "telemetry"', b'"type": "step"', b'"type": "udp"')
+
+
+def is_heavy(line: bytes) -> bool:
+    """A telemetry, step or udp report (by substring, without parsing)."""
+    return any(m in line for m in HEAVY_MARKERS)

@@ -332,6 +332,7 @@ class Orchestrator:
         self.shed = 0  #: reports not logged because the run was stopping
         self.stopping = False  #: a stop signal arrived (set by the signal handler itself)
         self.assign_worker: AssignWorker | None = None
+        self._deprioritised = False  #: the children's priority was lowered for the stop
         self.t_record_end_s: float | None = None  #: mission time the record ends (stop began)
         self.conflated = 0  #: superseded telemetry reports skipped because the loop was behind
         self.report_lag_s: list[float] = []  #: telemetry's age when read [s, wall]
@@ -439,7 +440,7 @@ class Orchestrator:
 
     # -- control channel ----------------------------------------------------------------------
     async def _serve_agent(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        from gcs.live.control import read_json_batches
+        from gcs.live.control import is_heavy, read_json_batches
 
         vid = None
         handled = 0
@@ -447,8 +448,14 @@ class Orchestrator:
         def conflated(k: int) -> None:
             self.conflated += k
 
+        def shed(line: bytes) -> bool:
+            if self.stopping and is_heavy(line):
+                self.shed += 1
+                return True
+            return False
+
         try:
-            async for msg in read_json_batches(reader, conflated):
+            async for msg in read_json_batches(reader, conflated, shed=shed):
                 if msg.get("type") == "hello":
                     vid = int(msg["vehicle"])
                     if not 0 <= vid < self.n or vid in self.conns:
@@ -629,6 +636,7 @@ class Orchestrator:
             self.stopping = True
             if self.t_record_end_s is None:
                 self.t_record_end_s = self.clock()
+            self._deprioritise_children()  # now, not when the loop gets round to the stop
             loop.call_soon_threadsafe(on_signal, signal.Signals(signum).name)
 
         previous = {sig: signal.signal(sig, raw_handler) for sig in (signal.SIGINT, signal.SIGTERM)}
@@ -877,13 +885,7 @@ class Orchestrator:
     async def stop_all(self) -> None:
         """Stop agents (stop command, then SIGTERM, then SIGKILL) and the fleet: ≤ ~4 s."""
         self._record_cpu()
-        # on a saturated machine this process gets 1/2N of the CPU: lower the children's
-        # priority, so that the stop itself is not starved (they still get what it leaves)
-        for pid in [p.pid for p in self.agent_procs.values()] + [vp.pid for vp in self.plan.backend.procs]:
-            try:
-                os.setpriority(os.PRIO_PROCESS, pid, 10)
-            except OSError:
-                pass
+        self._deprioritise_children()
         self.broadcast({"type": "stop"})
         for vid, p in self.agent_procs.items():
             if vid not in self.conns and p.poll() is None:
@@ -916,6 +918,18 @@ class Orchestrator:
         if self._server is not None:
             self._server.close()
         self.plan.backend.stop(timeout_s=2.0)
+
+    def _deprioritise_children(self) -> None:
+        """On a saturated machine this process gets 1/(2N+1) of the CPU: lower the children's
+        priority so that stopping them is not starved (they still get what it leaves)."""
+        if self._deprioritised:
+            return
+        self._deprioritised = True
+        for pid in [p.pid for p in self.agent_procs.values()] + [vp.pid for vp in self.plan.backend.procs]:
+            try:
+                os.setpriority(os.PRIO_PROCESS, pid, 10)
+            except OSError:
+                pass
 
     def _record_cpu(self) -> None:
         from sitl.backend import proc_cpu_s
