@@ -15,11 +15,9 @@ message)``, both framed by an 8-byte big-endian length.
 from __future__ import annotations
 
 import asyncio
-import os
 import pickle
 import signal
 import sys
-from pathlib import Path
 from typing import Any
 
 from core.errors import GcsError, InputError
@@ -66,11 +64,8 @@ class AssignWorker:
         self._ready = False
 
     @classmethod
-    async def start(cls) -> "AssignWorker":
-        env = dict(os.environ)
-        root = str(Path(__file__).resolve().parent.parent.parent)
-        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-        env.setdefault("OMP_NUM_THREADS", "1")
+    async def start(cls, env: dict[str, str]) -> "AssignWorker":
+        """Start the worker with environment ``env``."""
         proc = await asyncio.create_subprocess_exec(
             sys.executable, "-m", "gcs.live.assign_worker", stdin=asyncio.subprocess.PIPE,
             stdout=asyncio.subprocess.PIPE, stderr=None, env=env, start_new_session=True)

@@ -68,6 +68,16 @@ DEFAULT_ORIGIN = (-35.363261, 149.165230, 584.0)
 #: real runs. 1.0 m (r_plan 2.5 m): real M→A min 2.01 m (the start formation's own 2 m pair).
 
 
+def python_child_env() -> dict[str, str]:
+    """The environment of our Python children (agents, the assignment worker): this one, with
+    the folder holding ``gcs/`` first on PYTHONPATH and one BLAS thread."""
+    env = dict(os.environ)
+    root = str(Path(__file__).resolve().parent.parent.parent)
+    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    env.setdefault("OMP_NUM_THREADS", "1")
+    return env
+
+
 class Interrupted(GcsError):
     """The run was interrupted by a signal."""
 
@@ -507,15 +517,6 @@ class Orchestrator:
             return
         v = self.vehicles[vid]
         v.last_msg_wall_s = time.monotonic()
-        if kind == "telemetry" and self.stopping:
-            v.pos_enu_m = np.asarray(msg["pos_enu_m"], float)  # stopping: state only, no logging
-            self.shed += 1
-            return
-        if kind in ("step", "udp") and self.stopping:
-            # stopping: shed the heavy reports so that the loop gets to the stop at once even when
-            # the machine is saturated and a backlog of them is queued (the last ones go unlogged)
-            self.shed += 1
-            return
         t_s = float(msg.get("t_s") or self.clock())
         lg = self.logger
         t_ns = self.t_ns(t_s)
@@ -648,7 +649,7 @@ class Orchestrator:
             self._server = await asyncio.start_server(self._serve_agent, "127.0.0.1", 0)
             ctl_port = self._server.sockets[0].getsockname()[1]
             if self.cfg.assign_method != "fixed":  # before the fleet: it imports while the machine is idle
-                self.assign_worker = await AssignWorker.start()
+                self.assign_worker = await AssignWorker.start(python_child_env())
             self.spawn_agents(ctl_port)
             self.echo(f"starting {self.n} vehicles ({self.plan.backend_note}), log {self.log_path}")
             cap = self.plan.capacity
@@ -807,8 +808,7 @@ class Orchestrator:
             res = _fixed_assignment(live, self.plan.goal_enu_m)
         else:
             # in its own process (gcs.live.assign_worker), started before the fleet
-            if self.assign_worker is None:
-                self.assign_worker = await AssignWorker.start()
+            assert self.assign_worker is not None
             res = await self._unless_interrupted(self.assign_worker.assign(
                 start_enu_m=live, goal_enu_m=self.plan.goal_enu_m, method=self.cfg.assign_method, seed=self.cfg.seed))
         self.assignment = res
@@ -851,10 +851,7 @@ class Orchestrator:
 
     def spawn_agents(self, ctl_port: int) -> None:
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        env = dict(os.environ)
-        root = str(Path(__file__).resolve().parent.parent.parent)  # the folder holding gcs/
-        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-        env.setdefault("OMP_NUM_THREADS", "1")
+        env = python_child_env()
         for i in range(self.n):
             if self.stopping:  # a stop signal while they start: start no more
                 break
