@@ -442,3 +442,30 @@ def shape_points(shape: str, n: int, spacing_m: float, altitude_m: float) -> np.
     else:  # pragma: no cover - guarded by the caller
         raise FormationError(f"unknown shape {shape!r}")
     return np.column_stack([xy, np.full(n, altitude_m)])
+
+
+def ground_homes_enu_m(points_enu_m: np.ndarray, min_spacing_m: float = SAFETY.r_min_m) -> tuple[np.ndarray, str]:
+    """Ground positions (z = 0) for the vehicles of a formation, and how they were made.
+
+    The formation's z is its flight altitude: each vehicle stands under its slot. If two slots
+    stand above each other (a vertical formation), the formation is laid flat instead
+    (x, y + z − z_min), and failing that a 5 m grid is used. Homes are ``min_spacing_m`` [m]
+    apart at least (horizontally).
+    """
+    pts = np.asarray(points_enu_m, dtype=float)
+
+    def ok(ground: np.ndarray) -> bool:
+        if len(ground) < 2:
+            return True
+        d = np.linalg.norm(ground[:, None, :2] - ground[None, :, :2], axis=-1)
+        return float(d[~np.eye(len(ground), dtype=bool)].min()) >= min_spacing_m
+
+    under = np.column_stack([pts[:, 0], pts[:, 1], np.zeros(len(pts))])
+    if ok(under):
+        return under, "under the formation"
+    flat = np.column_stack([pts[:, 0], pts[:, 1] + pts[:, 2] - pts[:, 2].min(), np.zeros(len(pts))])
+    if ok(flat):
+        return flat, "formation laid flat (slots stand above each other)"
+    cols = int(np.ceil(np.sqrt(len(pts))))
+    grid = np.array([[5.0 * (i % cols), 5.0 * (i // cols), 0.0] for i in range(len(pts))])
+    return grid, "5 m grid (formation slots too close on the ground)"

@@ -365,6 +365,19 @@ class ControlTick:
         self.plan = None
         self.planner.reset()
 
+    def set_speed_bound(self, vel_max_xy_mps: float | None) -> None:
+        """Bound the horizontal speed of the plans from now on [m/s], never above the
+        configured one (None: the configured one). The plan and its input are kept."""
+        base = self.config.dmpc
+        want = base.vel_max_xy_mps if vel_max_xy_mps is None else min(float(vel_max_xy_mps), base.vel_max_xy_mps)
+        if want == self.planner.config.vel_max_xy_mps:
+            return
+        old = self.planner
+        self.planner = DmpcPlanner(self.vehicle_id, dataclasses.replace(base, vel_max_xy_mps=want))
+        self.planner._last, self.planner._u_last = old._last, old._u_last
+        self.planner.fallback_count, self.planner.safety_brakes, self.planner.steps = (
+            old.fallback_count, old.safety_brakes, old.steps)
+
     def tube_m(self, t_s: float, error_m: float) -> float:
         """Record the scaled tracking error ``error_m`` at ``t_s`` and return the tube: the
         largest error over the last ``tube_window_s``, at most ``tube_max_m`` [m]."""

@@ -48,7 +48,7 @@ from gcs.runlog.reader import LogContents, check_ours, decode, read_log
 
 #: per-vehicle topic suffixes the analysis decodes (the others are skipped unread)
 _NEEDED = ("pose", "state", "setpoint", "dmpc", "udp")
-_FLEET_NEEDED = (writer.TOPIC_ASSIGNMENT, writer.TOPIC_GOALS, writer.TOPIC_EVENTS)
+_FLEET_NEEDED = (writer.TOPIC_ASSIGNMENT, writer.TOPIC_GOALS, writer.TOPIC_EVENTS, writer.TOPIC_LEG)
 
 #: Logs without a logged configuration are read with the tool's defaults (core.config).
 DEFAULT_R_MIN_M = SAFETY.r_min_m
@@ -135,6 +135,9 @@ class RunData:
     norm_n: int
     h_s: float
     arrive_tol_m: float | None = None  #: as logged by the run (None if absent)
+    #: mission legs (``/mission/leg``): ``index``, ``name``, ``fixed``, ``t_start_s``, ``t_end_s``
+    #: [s since log start; end None while unfinished] and ``goals_enu_m`` (row per vehicle id)
+    legs: list[dict[str, Any]] = field(default_factory=list)
 
 
 @dataclass
@@ -273,11 +276,43 @@ def load_run(path: str | Path) -> RunData:
                "name": m.get("name", "")} for t, m in decode(log, writer.TOPIC_EVENTS)]
 
     meta = {name: log.meta(name) for name in log.metadata}
+    legs = _legs(log, ts, gmsgs, ids)
+    formation_legs = [leg for leg in legs if not leg["fixed"] and leg["goals_enu_m"] is not None]
+    if formation_legs:  # the fleet's goals: the last formation's (not the return over the homes)
+        goals = formation_legs[-1]["goals_enu_m"]
     return RunData(
         path=log.path, log=log, t0_ns=t0, vehicle_ids=ids, pose=pose, vel=vel, setpoint=sp,
         dmpc=dmpc, udp=udp, assignment=assignment, assignment_t_s=a_t, goals_enu_m=goals,
-        events=events, metadata=meta,
+        events=events, metadata=meta, legs=legs,
         **_logged_config(meta))
+
+
+def _legs(log: LogContents, ts, goal_msgs: list, ids: list[int]) -> list[dict[str, Any]]:
+    """The mission's legs from ``/mission/leg`` marks, each with the goals sent at its start."""
+    legs: dict[int, dict[str, Any]] = {}
+    for t_ns, m in decode(log, writer.TOPIC_LEG):
+        try:
+            k = int(m["index"])
+        except (KeyError, TypeError, ValueError):
+            continue
+        leg = legs.setdefault(k, {"index": k, "name": str(m.get("name", k)), "fixed": bool(m.get("fixed", False)),
+                                  "t_start_s": None, "t_end_s": None, "goals_enu_m": None})
+        if m.get("edge") == "start":
+            leg["t_start_s"] = ts(t_ns)
+        elif m.get("edge") == "end":
+            leg["t_end_s"] = ts(t_ns)
+            leg["fixed"] = bool(m.get("fixed", leg["fixed"]))
+    out = sorted((leg for leg in legs.values() if leg["t_start_s"] is not None), key=lambda x: x["t_start_s"])
+    for leg in out:
+        # the goals logged at the leg's start (with its assignment), row per vehicle id
+        at = [g for t_ns, g in goal_msgs if abs(ts(t_ns) - leg["t_start_s"]) < 1.0]
+        try:
+            g = np.asarray(at[-1].get("goal_enu_m"), float) if at else None
+            if g is not None and g.ndim == 2 and g.shape[1] == 3 and len(g) > max(ids):
+                leg["goals_enu_m"] = g[np.asarray(ids)]
+        except (ValueError, TypeError, IndexError):
+            pass
+    return out
 
 
 def _logged_config(meta: dict[str, Any]) -> dict[str, Any]:
@@ -519,9 +554,15 @@ def _separation(run: RunData, cfg: AnalysisConfig, r_min: float, c: float
 def _transform_window(run: RunData) -> tuple[float, float]:
     """(start, end) of the transform phase [s since log start].
 
-    Start: the ``phase transform`` event (see :func:`gcs.runlog.writer.RunLogger.log_phase`), else
-    the logged assignment, else the first DMPC step, else the log start. End: the next
-    ``phase ...`` event after the start (e.g. ``phase landing``), else the end of the log."""
+    A mission (``/mission/leg`` marks): from the first leg's start to the end of its last
+    formation leg (the return over the homes is not part of it). Otherwise start: the ``phase
+    transform`` event (see :func:`gcs.runlog.writer.RunLogger.log_phase`), else the logged
+    assignment, else the first DMPC step, else the log start. End: the next ``phase ...`` event
+    after the start (e.g. ``phase landing``), else the end of the log."""
+    formation_legs = [leg for leg in run.legs if not leg["fixed"]]
+    if formation_legs:
+        end = formation_legs[-1]["t_end_s"]
+        return run.legs[0]["t_start_s"], (math.inf if end is None else end)
     phases = [(e["t_s"], str(e["message"])[len(writer.PHASE_PREFIX):].strip())
               for e in run.events if str(e.get("message", "")).startswith(writer.PHASE_PREFIX)]
     t_start = next((t for t, name in phases if name == "transform"), None)
@@ -857,6 +898,7 @@ def analyze(run: RunData, cfg: AnalysisConfig | None = None) -> Analysis:
     have_goal = [v for v in alive if v.get("goal_enu_m") is not None]
     arrival = (None if not have_goal or any(v.get("arrival_time_s") is None for v in have_goal)
                else max(v["arrival_time_s"] for v in have_goal))
+    legs = _leg_figures(run, sep_series, r_min, set(lost), tol_m)
     log = run.log
     n_warn = sum(1 for e in run.events if int(e.get("level", 0)) >= 3)
     summary: dict[str, Any] = {
@@ -896,6 +938,7 @@ def analyze(run: RunData, cfg: AnalysisConfig | None = None) -> Analysis:
         "solver": solver,
         "exchange": exchange,
         "assignment": assignment,
+        "legs": legs,
         "events": {"count": len(run.events), "warnings_or_worse": n_warn,
                    "messages": [{"t_s": _r(e["t_s"]), "level": e["level"],
                                  "message": e["message"]} for e in run.events[:200]]},
@@ -906,6 +949,48 @@ def analyze(run: RunData, cfg: AnalysisConfig | None = None) -> Analysis:
               "t_end_s": t_end,
               "r_min_m": r_min}
     return Analysis(summary=summary, series=series, run=run)
+
+
+def _leg_figures(run: RunData, sep_series: dict[str, Any], r_min: float, lost: set[int],
+                 tol_m: float) -> list[dict[str, Any]]:
+    """Per mission leg: its window, the minimum separation in both metrics inside it, when every
+    vehicle had arrived, and the final error at its end (``lost`` vehicles left out)."""
+    out = []
+    grid = sep_series.get("t_s")
+    for k, leg in enumerate(run.legs):
+        t0 = leg["t_start_s"]
+        t1 = leg["t_end_s"] if leg["t_end_s"] is not None else (
+            run.legs[k + 1]["t_start_s"] if k + 1 < len(run.legs) else math.inf)
+        row: dict[str, Any] = {"index": leg["index"], "name": leg["name"], "fixed": leg["fixed"],
+                               "t_start_s": _r(t0), "t_end_s": _r(t1) if math.isfinite(t1) else None,
+                               "completed": leg["t_end_s"] is not None}
+        if grid is not None and "dist_m" in sep_series:
+            w = (grid >= t0) & (grid <= t1)
+            for key, name in (("dist_m", "min_separation_m"), ("dist_ellipsoid_m", "min_separation_ellipsoid_m")):
+                d = sep_series[key][w]
+                row[name] = None if d.size == 0 or np.all(np.isnan(d)) else _r(float(np.nanmin(d)), 4)
+            row["collision_free"] = (None if row["min_separation_m"] is None else
+                                     bool(row["min_separation_m"] >= r_min and row["min_separation_ellipsoid_m"] >= r_min))
+        goals = leg["goals_enu_m"]
+        if goals is not None:
+            errs, arrivals = [], []
+            for j, i in enumerate(run.vehicle_ids):
+                tr = run.pose[i]
+                if i in lost or len(tr) == 0:
+                    continue
+                fin = _final_pose(tr, t1)
+                if fin is not None:
+                    errs.append(float(np.linalg.norm(fin - goals[j])))
+                w = (tr.t_s >= t0) & (tr.t_s <= t1)
+                e = np.linalg.norm(tr.v[w] - goals[j], axis=1)
+                outside = np.nonzero(e > tol_m)[0]
+                arrivals.append(0.0 if len(outside) == 0 else
+                                (float(tr.t_s[w][outside[-1] + 1] - t0) if outside[-1] + 1 < len(e) else None))
+            row["max_final_error_m"] = _r(max(errs), 4) if errs else None
+            row["arrival_time_s"] = (None if not arrivals or any(a is None for a in arrivals)
+                                     else _r(max(arrivals)))
+        out.append(row)
+    return out
 
 
 def checks(summary: dict[str, Any], cfg: AnalysisConfig) -> dict[str, dict[str, Any]]:

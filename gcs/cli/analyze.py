@@ -57,9 +57,28 @@ def _vehicle_table(a: Analysis) -> Table:
     return t
 
 
+def _leg_table(a: Analysis) -> Table:
+    from gcs.analysis.report import _fmt
+
+    t = Table(title="Per leg [s, m]", pad_edge=False)
+    for h in ("leg", "name", "start", "arrived in", "min sep", "min sep ellipsoid", "final err max", "verdict"):
+        t.add_column(h, justify="left" if h in ("name", "verdict") else "right", no_wrap=True)
+    for leg in a.summary.get("legs") or []:
+        ok = leg.get("collision_free")
+        verdict = ("n/a" if ok is None else "collision-free" if ok else "TOO CLOSE") + (
+            "" if leg.get("completed") else ", unfinished")
+        t.add_row(str(leg["index"] + 1), escape(str(leg["name"])) + (" (return)" if leg.get("fixed") else ""),
+                  _fmt(leg.get("t_start_s"), 1), _fmt(leg.get("arrival_time_s"), 1),
+                  _fmt(leg.get("min_separation_m"), 2), _fmt(leg.get("min_separation_ellipsoid_m"), 2),
+                  _fmt(leg.get("max_final_error_m"), 2), verdict)
+    return t
+
+
 def _print_human(analyses: list[Analysis], out: Console) -> None:
     out.print(_summary_table(analyses))
     if len(analyses) == 1:
+        if len(analyses[0].summary.get("legs") or []) > 1:
+            out.print(_leg_table(analyses[0]))
         out.print(_vehicle_table(analyses[0]))
         ex = analyses[0].summary["exchange"]
         if ex.get("dropped_by_reason"):

@@ -70,6 +70,9 @@ def sitl_up(
                   f"ports {v[0]['port']}..{v[-1]['port']}, sysids {v[0]['sysid']}..{v[-1]['sysid']}, "
                   f"supervisor pid {st['supervisor_pid']}", highlight=False)
     console.print(f"run folder: {st['run_dir']}", highlight=False)
+    if st.get("fleet_file"):
+        console.print(f"fleet file: {st['fleet_file']} (fly it: gcs transform --fleet {st['fleet_file']})",
+                      highlight=False, soft_wrap=True)
 
 
 @sitl_app.command("status")
@@ -106,6 +109,8 @@ def sitl_status(
                       v.get("health", "-"), escape(v.get("statustext") or v.get("tail", "")[-80:]))
     console.print(table)
     console.print(f"run folder: {st['run_dir']} (supervisor pid {st['supervisor_pid']})", highlight=False)
+    if st.get("fleet_file"):
+        console.print(f"fleet file: {st['fleet_file']}", highlight=False, soft_wrap=True)
 
 
 @sitl_app.command("down")

@@ -42,7 +42,9 @@ def _print_summary(s: dict) -> None:
 
     ok = "[green]PASS[/]" if s["ok"] else "[red]FAIL[/]"
     c = console
-    c.print(f"transform {s['start']} → {s['goal']}, {s['n']} vehicles, backend {s['backend']}, "
+    what = (f"mission {s['mission']}" if len(s.get("legs_planned") or []) > 1 and "→" not in str(s.get("mission"))
+            else f"transform {s['start']} → {s['goal']}")
+    c.print(f"{what}, {s['n']} vehicles, backend {s['backend']}, "
             f"speedup {s['speedup']:g}: {ok}")
     pair = s.get("min_separation_pair")
     spair = s.get("min_scaled_separation_pair")
@@ -69,6 +71,12 @@ def _print_summary(s: dict) -> None:
                if u["loss_injected_p"] else ""))
     c.print(f"  transform time      {f(s['transform_s'], '{:.1f}')} s (mission clock); "
             f"whole run {s['duration_wall_s']:.1f} s wall")
+    legs = s.get("legs") or []
+    if len(s.get("legs_planned") or []) > 1:
+        c.print(f"  legs                {len(legs)} of {len(s['legs_planned'])} flown, then {s.get('end')}")
+        for leg in legs:
+            c.print(f"    {leg['index'] + 1}. {leg['name']:<12} arrived in {f(leg['duration_s'], '{:.1f}')} s, "
+                    f"held {leg['hold_s']:g} s, final error max {f(leg['max_final_error_m'])} m")
     cpu = s.get("cpu_s") or {}
     if cpu:
         c.print(f"  CPU                 agents {cpu.get('agents_s', 0):.1f} s "
@@ -131,19 +139,35 @@ def transform_cmd(
                                "does not fit this machine"),
     cores: Optional[float] = typer.Option(None, "--cores", help="cores to plan the capacity for (default: "
                                           "those this process may use)"),
+    fleet: Optional[str] = typer.Option(None, "--fleet", help="fly the vehicles of this fleet file (TOML, one "
+                                        "[[vehicle]] url each; `gcs sitl up` writes one) instead of starting any; "
+                                        "they are left running"),
+    end: Optional[str] = typer.Option(None, "--end", help="land (default), rtl (back over the homes, then land) "
+                                      "or hold; --no-land is --end hold"),
+    takeoff_alt: Optional[float] = typer.Option(None, "--takeoff-alt", help="altitude vehicles that climb before "
+                                                "the first formation climb to (m; default its lowest slot)"),
     as_json: bool = typer.Option(False, "--json", help="print the summary as JSON on stdout"),
     quiet: bool = typer.Option(False, "--quiet", help="no live table"),
 ) -> None:
     """Fly the fleet from formation FROM to formation TO: GA assignment on live positions, one DMPC
     agent process per vehicle exchanging predictions over UDP, everything logged to one MCAP."""
-    from gcs.live.orchestrator import TransformConfig, run_transform
+    from gcs.live.orchestrator import TransformConfig
 
     kv, ka = _pair(kill_vehicle, "--fault-kill", "I@T (vehicle index @ seconds)", int, None, 5.0)
     dp, dms = _pair(fault_delay, "--fault-delay", "P@MS (probability @ milliseconds)", float, 0.0, 150.0)
     cfg = TransformConfig(start=from_, goal=to, n=n, backend=backend, ardupilot_path=ardupilot, speedup=speedup,
                           log_path=log, land=land, seed=seed, assign_method=assign_method, loss_p=loss, first_instance=first_instance,
                           kill_vehicle=kv, kill_after_s=ka, lost_after_wall_s=lost_after, delay_step_p=dp,
-                          delay_step_ms=dms, force=force, cores=cores)
+                          delay_step_ms=dms, force=force, cores=cores, fleet_file=fleet,
+                          end=end if land else "hold", takeoff_alt_m=takeoff_alt)
+    run_live(cfg, quiet=quiet, as_json=as_json)
+
+
+def run_live(cfg, *, quiet: bool, as_json: bool) -> None:
+    """Run ``cfg`` (a TransformConfig: a transform or a mission) with the live table, print the
+    summary, exit with its code."""
+    from gcs.live.orchestrator import run_transform
+
     show = not quiet and err_console.is_terminal
     live = Live(console=err_console, refresh_per_second=4, transient=False) if show else None
 

@@ -152,32 +152,34 @@ class MavsdkLink:
     @classmethod
     async def connect(cls, port: int, fleet_origin: GeoPoint | FleetFrame, *, name: str | None = None,
                       timeout_s: float = 30.0, config: LinkConfig | None = None,
-                      host: str = "127.0.0.1") -> "MavsdkLink":
-        """Connect to the autopilot on TCP ``host:port`` and request telemetry.
+                      host: str = "127.0.0.1", url: str | None = None) -> "MavsdkLink":
+        """Connect to the autopilot on TCP ``host:port`` (or any MAVSDK connection ``url``:
+        ``tcpout://``, ``udpin://``, ``serial://``) and request telemetry.
 
         Raises VehicleTimeout (naming the port) if no autopilot heartbeat arrives in time.
         """
         from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, MavsdkConnectionError
 
-        if not host.startswith("127."):
-            raise ConfigError(f"only loopback vehicles are supported, got host {host}")
+        if url is None and not host.startswith("127."):
+            raise ConfigError(f"only loopback vehicles are supported by port, got host {host} (pass a url)")
+        address = url or f"tcpout://{host}:{port}"
         ensure_executor()
         route_mavsdk_logs()
         frame = fleet_origin if isinstance(fleet_origin, FleetFrame) else FleetFrame(fleet_origin)
-        link = cls(name or f"vehicle on port {port}", port, frame, config or LinkConfig())
+        link = cls(name or f"vehicle on {address}", port, frame, config or LinkConfig())
         link._mavsdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
         try:
             try:
-                await link._mavsdk.add_any_connection(f"tcpout://{host}:{port}")
+                await link._mavsdk.add_any_connection(address)
             except MavsdkConnectionError as exc:
-                raise VehicleError(f"{link.name}: cannot connect to tcpout://{host}:{port}: {exc}") from None
+                raise VehicleError(f"{link.name}: cannot connect to {address}: {exc}") from None
             system = await link._mavsdk.first_autopilot(timeout_s)
             if system is None:
-                raise VehicleTimeout(f"{link.name}: no autopilot heartbeat on TCP port {port} within {timeout_s:g} s")
+                raise VehicleTimeout(f"{link.name}: no autopilot heartbeat on {address} within {timeout_s:g} s")
             link._system = system
             link.sysid = await system.get_system_id()
             if name is None:
-                link.name = f"sysid {link.sysid} (port {port})"
+                link.name = f"sysid {link.sysid} ({address})"
             await link._start_plugins()
         except BaseException:
             await link.close()

@@ -236,12 +236,17 @@ class Agent:
 
 
     # commands
-    async def cmd_takeoff(self, slot_enu_m: list[float]) -> None:
+    async def cmd_takeoff(self, slot_enu_m: list[float], airborne: bool = False) -> None:
+        """Take off to ``slot_enu_m`` [m, fleet ENU] and hold it. ``airborne``: the vehicle is
+        already flying (an attached fleet): no take-off, it is taken over (GUIDED) where it is."""
         async with self._op_lock:
             self.slot_enu_m = np.asarray(slot_enu_m, float)
             self.set_phase("takeoff")
             try:
-                await self.link.takeoff(float(self.slot_enu_m[2]))
+                if airborne:
+                    await self.link.take_over()
+                else:
+                    await self.link.takeoff(float(self.slot_enu_m[2]))
                 # climb until the altitude is reached (ArduCopter's takeoff ends ~0.1–0.5 m short)
                 deadline = time.monotonic() + self.clock.wall_period(self.cfg.takeoff_timeout_s)
                 while True:
@@ -259,11 +264,14 @@ class Agent:
                 self.set_phase("failed", str(exc))
                 self.event("error", str(exc))
 
-    def cmd_goal(self, goal_enu_m: list[float], fleet: list[dict] | None = None) -> None:
+    def cmd_goal(self, goal_enu_m: list[float], fleet: list[dict] | None = None,
+                 vel_max_xy_mps: float | None = None) -> None:
         """Fly to ``goal_enu_m`` [m, fleet ENU]. ``fleet``: the orchestrator's last word on every
         vehicle (``vehicle``, ``t_s``, ``pos_enu_m``, ``vel_enu_mps``), seeding neighbours not
-        heard since (:meth:`PredictionExchange.seed`)."""
+        heard since (:meth:`PredictionExchange.seed`). ``vel_max_xy_mps``: this leg's horizontal
+        speed bound [m/s] (None: the planner's own)."""
         self.goal_enu_m = np.asarray(goal_enu_m, float)
+        self.tick.set_speed_bound(vel_max_xy_mps)
         if self.exchange is not None:
             for f in fleet or ():
                 if f.get("pos_enu_m") is not None and f.get("t_s") is not None:
@@ -349,9 +357,10 @@ class Agent:
                 if self.phase in ("failed", "lost") and kind in ("takeoff", "goal"):
                     continue
                 if kind == "takeoff":
-                    self._tasks.append(asyncio.create_task(self.cmd_takeoff(msg["slot_enu_m"])))
+                    self._tasks.append(asyncio.create_task(self.cmd_takeoff(msg["slot_enu_m"],
+                                                                            bool(msg.get("airborne")))))
                 elif kind == "goal":
-                    self.cmd_goal(msg["goal_enu_m"], msg.get("fleet"))
+                    self.cmd_goal(msg["goal_enu_m"], msg.get("fleet"), msg.get("vel_max_xy_mps"))
                 elif kind == "obstacle":
                     self.exchange.add_static_obstacle(int(msg["vehicle"]), msg["pos_enu_m"], float(msg.get("tube_m", 0.0)))
                 elif kind == "hold":

@@ -137,7 +137,7 @@ def _demand(n: int, speedup: float, backend: str, speed: float, model: CostModel
     agent = model.agent_fixed + model.agent_per_x * x + 5.0 * x * max(n - 1, 0) * model.datagram_cpu_s
     if backend == "ardupilot":
         sim = model.ardupilot_fixed + model.ardupilot_per_x * x
-    elif backend == "fake":  # point masses inside the agents
+    elif backend in ("fake", "attached"):  # point masses inside the agents; someone else's vehicles
         sim = 0.0
     else:
         sim = model.builtin_fixed + model.builtin_per_x * x

@@ -5,15 +5,22 @@ The orchestrator (this module, one process) does:
 1. **preflight** (before anything starts, one-line errors): both formations resolve to the same
    count, the backend exists, every MAVLink TCP port and prediction UDP port is free;
 2. starts the fleet with the backend (:mod:`sitl.backend`), each vehicle's home straight below its
-   start slot, so that it takes off vertically into the start formation;
+   start slot, so that it takes off vertically into the start formation (when two slots stand
+   above each other, on a ground layout instead: they climb vertically, and the DMPC flies them
+   into the start formation as a first leg). Or, with ``--fleet``, it attaches to vehicles that
+   are already running (:mod:`gcs.link.fleetfile`): probed first, taken off vertically over
+   their own homes (skipped when airborne), left running at the end;
 3. starts one agent process per vehicle (``python -m gcs.live.agent``, :mod:`gcs.live.agent`), each owning
    its vehicle's MAVSDK link, and talks to them over a local TCP control channel (JSON lines);
 4. agents connect, wait for health, arm, take off to their slot's altitude and hold the slot;
    the orchestrator waits until every vehicle is within ``form_tol_m`` of its slot;
-5. runs the improved GA (``core.assign``) on the **live** positions against the target formation
-   and hands each agent its goal; agents then plan with DMPC and exchange predictions over UDP;
-6. when every vehicle has been within ``arrive_tol_m`` of its goal for ``hold_s``: lands (or
-   holds), stops agents and fleet, and returns a summary.
+5. for each leg (a transform is one leg, a mission several, :mod:`gcs.live.mission`): runs the
+   improved GA (``core.assign``) on the **live** positions against the leg's formation and hands
+   each agent its goal; agents then plan with DMPC and exchange predictions over UDP; the leg
+   ends when every vehicle has been within ``arrive_tol_m`` of its goal for the leg's hold;
+6. lands where they are (when the last formation's ground projection keeps them apart, else
+   they first fly back over their homes, as ``end = "rtl"`` always does) or holds, stops agents
+   and fleet, and returns a summary.
 
 It is the single MCAP writer (agents report to it); one file per run in ``logs/``. A vehicle that
 is lost (its simulator died, or its agent) is logged, pinned as a static obstacle at its last
@@ -132,6 +139,16 @@ class TransformConfig:
     cores: float | None = None
     force: bool = False
     run_dir: str | None = None  #: vehicle working dirs; default next to the log
+    #: attach: fly the vehicles of this fleet file (gcs.link.fleetfile) instead of starting any
+    fleet_file: str | None = None
+    #: a mission file (gcs.live.mission): its legs instead of ``start`` → ``goal``
+    mission_file: str | None = None
+    #: how the run ends: land | rtl | hold; None: ``land`` (--land/--no-land), or the mission's
+    end: str | None = None
+    #: take-off altitude of vehicles that climb before the first leg [m, fleet ENU z]; None: the
+    #: first formation's lowest slot
+    takeoff_alt_m: float | None = None
+    probe_timeout_wall_s: float = 30.0  #: attach: wait this long for a vehicle's home [s wall]
 
     def __post_init__(self) -> None:
         if not 0 < self.speedup <= 100:
@@ -146,6 +163,10 @@ class TransformConfig:
             raise ConfigError(f"--cores must be > 0, got {self.cores}")
         if not self.lost_after_wall_s > 0:
             raise ConfigError(f"--lost-after must be > 0 s, got {self.lost_after_wall_s}")
+        if self.end is not None and self.end not in ("land", "rtl", "hold"):
+            raise ConfigError(f"--end must be land, rtl or hold, got {self.end!r}")
+        if self.takeoff_alt_m is not None and not 2.0 <= self.takeoff_alt_m <= 500.0:
+            raise ConfigError(f"--takeoff-alt must be in [2, 500] m, got {self.takeoff_alt_m}")
         if not (0.0 <= self.delay_step_p <= 1.0 and self.delay_step_ms >= 0):
             raise ConfigError(f"--fault-delay wants P@MS with P in [0, 1] and MS >= 0, got "
                               f"{self.delay_step_p}@{self.delay_step_ms}")
@@ -172,48 +193,136 @@ class Plan:
     specs: list
     frame: Any
     capacity: Any = None  #: gcs.live.capacity.CapacityEstimate
+    #: the legs to fly after the take-off (gcs.live.mission.Leg); a transform: one, the goal
+    legs: tuple = ()
+    #: where each vehicle takes off to [m, fleet ENU] (N×3): its start slot, or over its home
+    takeoff_enu_m: np.ndarray | None = None
+    homes_enu_m: np.ndarray | None = None  #: each vehicle's home [m, fleet ENU] (N×3)
+    end: str = "land"  #: land | rtl | hold
+    mission_name: str = ""
+    link_urls: list | None = None  #: attach: each vehicle's MAVSDK URL (None: vehicles we start)
+    airborne: list | None = None  #: attach: vehicles already flying (no take-off)
+    probes: list | None = None  #: attach: what each vehicle said (gcs.link.fleetfile.VehicleProbe)
+    origin: tuple = DEFAULT_ORIGIN  #: the fleet ENU origin (lat, lon, alt AMSL)
+    takeoff_note: str = ""
+
+    @property
+    def n(self) -> int:
+        return len(self.link_urls) if self.link_urls is not None else len(self.specs)
+
+    @property
+    def attached(self) -> bool:
+        return self.link_urls is not None
 
 
 def preflight(cfg: TransformConfig) -> Plan:
     """Check everything before anything starts; raise InputError/SitlError with one line."""
     from gcs.catalog import resolve_formation
+    from gcs.live.mission import Leg, Mission, ground_spacing_m, load_mission
+    from core.assign import METHODS
+    from core.formation import ground_homes_enu_m
     from core.frames import FleetFrame, GeoPoint
     from sitl.backend import make_specs, port_free, select_backend
 
-    start = resolve_formation(cfg.start, cfg.n)
-    goal = resolve_formation(cfg.goal, cfg.n)
-    if start.n != goal.n:
-        raise InputError(f"count mismatch: start formation {cfg.start!r} has {start.n} slots, "
-                         f"goal {cfg.goal!r} has {goal.n} (pass -n to resample generated letters)")
+    if cfg.assign_method not in (*METHODS, "fixed"):
+        raise ConfigError(f"unknown assignment method {cfg.assign_method!r}; known: {', '.join((*METHODS, 'fixed'))}")
+    if cfg.mission_file is not None:
+        mission = load_mission(cfg.mission_file, cfg.n, known_methods=tuple(METHODS))
+    else:
+        start = resolve_formation(cfg.start, cfg.n)
+        goal = resolve_formation(cfg.goal, cfg.n)
+        if start.n != goal.n:
+            raise InputError(f"count mismatch: start formation {cfg.start!r} has {start.n} slots, "
+                             f"goal {cfg.goal!r} has {goal.n} (pass -n to resample generated letters)")
+        if np.min(start.points_enu_m[:, 2]) < 2.0 or np.min(goal.points_enu_m[:, 2]) < 2.0:
+            raise InputError("every formation slot must be at least 2 m above the ground (z >= 2)")
+        mission = Mission(f"{start.name} → {goal.name}", start.name, start.points_enu_m.copy(),
+                          (Leg(goal.name, goal.points_enu_m.copy(), cfg.hold_s),),
+                          "land" if cfg.land else "hold", cfg.assign_method)
+    end = cfg.end or (mission.end if cfg.land else "hold")
+    n = mission.n
     if cfg.dmpc is not None:
         dmpc_cfg = cfg.dmpc
     else:
         base = DmpcConfig()
-        margin = live_collision_margin_m(goal.points_enu_m, base)
+        margin = min(live_collision_margin_m(leg.goal_enu_m, base) for leg in mission.legs)
         # the live margin beyond the chord's share budgets nominal tracking error; tubes beyond it
         # widen the separation (core.tick, degradation rule)
         dmpc_cfg = dataclasses.replace(base, collision_margin_m=margin,
                                        tube_budget_m=max(0.0, margin - base.collision_margin_m))
-    n = start.n
-    from core.assign import METHODS
-
-    if cfg.assign_method not in (*METHODS, "fixed"):
-        raise ConfigError(f"unknown assignment method {cfg.assign_method!r}; known: {', '.join((*METHODS, 'fixed'))}")
     if cfg.kill_vehicle is not None and not 0 <= cfg.kill_vehicle < n:
         raise ConfigError(f"--fault-kill vehicle {cfg.kill_vehicle} is not in the fleet of {n}")
-    if np.min(start.points_enu_m[:, 2]) < 2.0 or np.min(goal.points_enu_m[:, 2]) < 2.0:
-        raise InputError("every formation slot must be at least 2 m above the ground (z >= 2)")
-    origin = GeoPoint(*cfg.origin)
-    frame = FleetFrame(origin)
-    homes = []
-    for p in start.points_enu_m:
-        g = frame.geodetic_from_enu((float(p[0]), float(p[1]), 0.0))
-        homes.append((GeoPoint(g.lat_deg, g.lon_deg, origin.alt_m), 0.0))
-    specs = make_specs(homes, speedup=cfg.speedup, first_instance=cfg.first_instance)
-    if cfg.backend == "fake":
-        backend, note = FakeBackend(), "backend: fake (in-agent point masses, for tests)"
+    # homes respect r_min on the ground, with room for each vehicle's landing error
+    spacing_m = dmpc_cfg.r_min_m + 2.0 * cfg.arrive_tol_m
+    legs = list(mission.legs)
+    link_urls = airborne = probes = None
+    specs: list = []
+    if cfg.fleet_file is not None:
+        if cfg.kill_vehicle is not None:
+            raise ConfigError("--fault-kill needs a fleet gcs starts (not --fleet)")
+        from gcs.link.fleetfile import load_fleet_file, probe_fleet
+
+        ff = load_fleet_file(cfg.fleet_file)
+        if cfg.n is not None and cfg.n != len(ff.vehicles):
+            raise InputError(f"-n {cfg.n} but fleet file {ff.path} lists {len(ff.vehicles)} vehicles")
+        if len(ff.vehicles) != n:
+            raise InputError(f"fleet file {ff.path} lists {len(ff.vehicles)} vehicles, the formations have {n} "
+                             "slots (pass -n to resample generated letters)")
+        link_urls = [v.url for v in ff.vehicles]
+        probes = probe_fleet(link_urls, home_timeout_s=cfg.probe_timeout_wall_s)
+        origin_pt = ff.origin or probes[0].home
+        frame = FleetFrame(origin_pt)
+        homes = np.stack([frame.enu_from_geodetic(p.home) for p in probes])
+        here = np.stack([frame.enu_from_geodetic(p.position) for p in probes])
+        airborne = [bool(p.armed and (p.rel_alt_m or 0.0) > 1.0) for p in probes]
+        alt = cfg.takeoff_alt_m if cfg.takeoff_alt_m is not None else float(np.min(legs[0].goal_enu_m[:, 2]))
+        takeoff = np.array([here[i] if airborne[i] else [homes[i][0], homes[i][1], max(alt, homes[i][2] + 2.0)]
+                            for i in range(n)], float)
+        # the first leg's formation is flown into by the DMPC from where they climbed to
+        if cfg.mission_file is None:
+            legs = [Leg(mission.start, mission.start_enu_m.copy(), cfg.hold_s)] + legs
+        ground = [i for i in range(n) if not airborne[i]]
+        if len(ground) > 1 and ground_spacing_m(takeoff[ground]) < dmpc_cfg.r_min_m:
+            d = np.linalg.norm(takeoff[ground][:, None, :2] - takeoff[ground][None, :, :2], axis=-1)
+            d[np.eye(len(ground), dtype=bool)] = np.inf
+            a, b = np.unravel_index(int(np.argmin(d)), d.shape)
+            raise InputError(f"vehicles {ground[a]} and {ground[b]} stand {d[a, b]:.2f} m apart on the ground "
+                             f"(< r_min {dmpc_cfg.r_min_m:g} m): they cannot take off side by side")
+        backend, note = AttachedBackend(), f"attached: {n} vehicles of {ff.path}"
+        takeoff_note = ("over their own homes" + (f"; {sum(airborne)} already airborne" if any(airborne) else ""))
     else:
-        backend, note = select_backend(cfg.backend, cfg.ardupilot_path)
+        origin_pt = GeoPoint(*cfg.origin)
+        frame = FleetFrame(origin_pt)
+        if ground_spacing_m(mission.start_enu_m) >= spacing_m:
+            # straight up into the start formation (ArduCopter's take-off), as the paper's test
+            homes = np.column_stack([mission.start_enu_m[:, :2], np.zeros(n)])
+            takeoff = mission.start_enu_m.copy()
+            takeoff_note = "under the start formation"
+        else:
+            # slots stand above each other (a vertical formation): homes on a ground layout, a
+            # vertical climb, then the DMPC flies them into the start formation as a first leg
+            homes, how = ground_homes_enu_m(mission.start_enu_m, spacing_m)
+            alt = cfg.takeoff_alt_m if cfg.takeoff_alt_m is not None else max(
+                3.0, float(np.min(mission.start_enu_m[:, 2])))
+            takeoff = np.column_stack([homes[:, :2], np.full(n, alt)])
+            legs = [Leg(mission.start, mission.start_enu_m.copy(), cfg.hold_s)] + legs
+            takeoff_note = f"homes: {how}; climb to {alt:.1f} m, then the DMPC flies into {mission.start}"
+        geo = []
+        for p in homes:
+            g = frame.geodetic_from_enu((float(p[0]), float(p[1]), 0.0))
+            geo.append((GeoPoint(g.lat_deg, g.lon_deg, origin_pt.alt_m), 0.0))
+        specs = make_specs(geo, speedup=cfg.speedup, first_instance=cfg.first_instance)
+        if cfg.backend == "fake":
+            backend, note = FakeBackend(), "backend: fake (in-agent point masses, for tests)"
+        else:
+            backend, note = select_backend(cfg.backend, cfg.ardupilot_path)
+    if end == "hold":
+        pass
+    elif end == "rtl" or ground_spacing_m(legs[-1].goal_enu_m) < spacing_m:
+        # back over the homes (vehicle i to its own), then down: the last formation's ground
+        # projection would put two vehicles on one spot (or the mission asks for it)
+        back = np.column_stack([homes[:, :2], np.maximum(takeoff[:, 2], homes[:, 2] + 2.0)])
+        legs.append(Leg("return", back, 0.0, None, "fixed", fixed=True))
     from gcs.live.capacity import estimate
 
     capacity = estimate(n, cfg.speedup, backend.kind, cores=cfg.cores)
@@ -227,8 +336,12 @@ def preflight(cfg: TransformConfig) -> Plan:
         if port > 65535 or not port_free(port, socket.SOCK_DGRAM):
             raise SitlError(f"UDP port {port} for vehicle {i}'s predictions is already in use "
                             f"(another transform running?)")
-    return Plan(start.points_enu_m.copy(), goal.points_enu_m.copy(), start.name, goal.name, dmpc_cfg,
-                backend, note, specs, frame, capacity)
+    formation_legs = [leg for leg in legs if not leg.fixed]
+    return Plan(takeoff.copy(), formation_legs[-1].goal_enu_m.copy(), mission.start, formation_legs[-1].name,
+                dmpc_cfg, backend, note, specs, frame, capacity, legs=tuple(legs), takeoff_enu_m=takeoff,
+                homes_enu_m=homes, end="land" if end == "rtl" else end, mission_name=mission.name,
+                link_urls=link_urls, airborne=airborne, probes=probes, origin=origin_pt.as_tuple(),
+                takeoff_note=takeoff_note)
 
 
 def live_collision_margin_m(goal_enu_m: np.ndarray, base) -> float:
@@ -243,6 +356,27 @@ def live_collision_margin_m(goal_enu_m: np.ndarray, base) -> float:
         return want
     d = pairwise_distances(goal_enu_m, base.scale_m, base.norm_n)
     return float(np.clip(d.min() - base.r_min_m - 0.1, base.collision_margin_m, want))
+
+
+class AttachedBackend:
+    """Vehicles someone else runs (``--fleet``): nothing to start, and nothing of ours to stop."""
+
+    kind = "attached"
+
+    def __init__(self) -> None:
+        self.procs: list = []
+
+    def preflight(self, specs) -> None:
+        pass
+
+    def start(self, specs, run_dir, wait: bool = True, should_stop=None) -> list:
+        return []
+
+    def poll(self) -> list:
+        return []
+
+    def stop(self, timeout_s: float = 4.0) -> None:
+        pass
 
 
 class FakeBackend:
@@ -299,6 +433,7 @@ class VehicleState:
     track_t: list = field(default_factory=list)
     track_p: list = field(default_factory=list)
     final_pos_enu_m: np.ndarray | None = None
+    final_goal_enu_m: np.ndarray | None = None  #: its goal in the last formation leg
 
 
 class _AgentConn:
@@ -321,7 +456,7 @@ class Orchestrator:
 
         self.cfg = cfg
         self.plan = plan
-        self.n = len(plan.specs)
+        self.n = plan.n
         self.progress = progress
         self.echo = echo or (lambda s: None)
         self.key = secrets.token_bytes(32)
@@ -329,7 +464,7 @@ class Orchestrator:
         self.clock = MissionClock(self.epoch_wall_s, cfg.speedup)
         self.log_path = Path(cfg.log_path) if cfg.log_path else default_log_path("transform")
         self.run_dir = Path(cfg.run_dir) if cfg.run_dir else self.log_path.with_suffix("")
-        self.vehicles = [VehicleState(i, slot_enu_m=plan.start_enu_m[i].copy()) for i in range(self.n)]
+        self.vehicles = [VehicleState(i, slot_enu_m=plan.takeoff_enu_m[i].copy()) for i in range(self.n)]
         self.phase = "preflight"
         self.conns: dict[int, _AgentConn] = {}
         self.agent_procs: dict[int, subprocess.Popen] = {}
@@ -338,7 +473,8 @@ class Orchestrator:
         self.signame = ""
         self.assignment: Any = None
         self.t_goals_s: float | None = None
-        self.t_arrived_s: float | None = None
+        self.t_arrived_s: float | None = None  #: the last formation leg's arrival
+        self.t_formation_goals_s: float | None = None  #: ... and its goals
         self.shed = 0  #: reports not logged because the run was stopping
         self.stopping = False  #: a stop signal arrived (set by the signal handler itself)
         self.assign_worker: AssignWorker | None = None
@@ -354,6 +490,8 @@ class Orchestrator:
         self._killed = False
         self._last_scene_wall = 0.0
         self.cpu: dict[str, float] = {}
+        self.leg_index = -1  #: the leg being flown (-1: before the first)
+        self.legs_done: list[dict] = []  #: each flown leg's record (summary and log)
 
     # -- helpers --------------------------------------------------------------------------------
     def t_ns(self, t_s: float | None = None) -> int:
@@ -491,17 +629,18 @@ class Orchestrator:
         from gcs.live.agent_config import AgentConfig
         from gcs.live.exchange import LossConfig, TransportConfig
 
-        spec = self.plan.specs[vid]
-        if self.plan.backend.kind == "fake":
-            p = self.plan.start_enu_m[vid]
+        if self.plan.link_urls is not None:
+            link_url = self.plan.link_urls[vid]
+        elif self.plan.backend.kind == "fake":
+            p = self.plan.homes_enu_m[vid]
             link_url = f"fake://{p[0]:.6f},{p[1]:.6f}"
         else:
-            link_url = f"tcpout://127.0.0.1:{spec.port}"
+            link_url = f"tcpout://127.0.0.1:{self.plan.specs[vid].port}"
         loss = LossConfig(loss_p=self.cfg.loss_p, dup_p=self.cfg.dup_p, delay_min_s=0.0,
                           delay_max_s=self.cfg.delay_max_s)
         return AgentConfig(
             vehicle_id=vid, vehicle_ids=tuple(range(self.n)), link_url=link_url,
-            origin=tuple(self.cfg.origin), key_hex=self.key.hex(), epoch_wall_s=self.epoch_wall_s,
+            origin=tuple(self.plan.origin), key_hex=self.key.hex(), epoch_wall_s=self.epoch_wall_s,
             speedup=self.cfg.speedup, dmpc=self.plan.dmpc_cfg,
             transport=TransportConfig(host="127.0.0.1", port_base=self.cfg.udp_base, stale_after_s=self.cfg.stale_after_s),
             loss=loss, seed=self.cfg.seed, arrive_tol_m=self.cfg.arrive_tol_m,
@@ -625,7 +764,7 @@ class Orchestrator:
                 self.interrupt.set()
                 # the landing or holding command goes out first, from the handler itself: on a
                 # saturated machine the loop may take a while to get back to the run
-                self.broadcast({"type": "land" if self.cfg.land else "hold"})
+                self.broadcast({"type": "land" if self.plan.end != "hold" else "hold"})
             else:  # a second signal: no more waiting for anyone
                 self._kill_everything()
 
@@ -668,33 +807,30 @@ class Orchestrator:
                                 self.cfg.ready_timeout_wall_s, "every vehicle ready (healthy)")
             self._raise_if_lost_before_transform()
             self.set_phase("takeoff")
+            self.event("info", f"take-off: {self.plan.takeoff_note}")
+            airborne = self.plan.airborne or [False] * self.n
             for v in self.vehicles:
-                self.conns[v.vid].send({"type": "takeoff", "slot_enu_m": v.slot_enu_m.tolist()})
+                self.conns[v.vid].send({"type": "takeoff", "slot_enu_m": v.slot_enu_m.tolist(),
+                                        "airborne": bool(airborne[v.vid])})
             await self.wait_for(self._formed, self.clock.wall_period(self.cfg.form_timeout_s),
-                                f"the start formation (every vehicle within {self.cfg.form_tol_m} m of its slot)")
+                                f"the take-off (every vehicle within {self.cfg.form_tol_m} m of its slot)")
             self._raise_if_lost_before_transform()
-            self.set_phase("assign")
-            await self.assign()
-            self.set_phase("transform")
-            await self.wait_for(self._all_held, self.clock.wall_period(self.cfg.transform_timeout_s),
-                                "every vehicle at its goal")
-            self.t_arrived_s = self.clock()
-            for v in self.alive():
-                v.final_pos_enu_m = v.pos_enu_m.copy()
-            self.event("info", f"all vehicles arrived and held {self.cfg.hold_s:.0f} s")
-            await self.finish_flight(self.cfg.land)
+            for k, leg in enumerate(self.plan.legs):
+                await self.fly_leg(k, leg)
+            self.event("info", "every leg flown")
+            await self.finish_flight(self.plan.end)
         except Interrupted as exc:
             error = exc
             self.event("warning", f"{exc} during phase {self.phase}: telling vehicles to "
-                       f"{'land' if self.cfg.land else 'hold'}")
+                       f"{'land' if self.plan.end != 'hold' else 'hold'}")
             self._snapshot_final()
-            self.broadcast({"type": "land" if self.cfg.land else "hold"})
+            self.broadcast({"type": "land" if self.plan.end != "hold" else "hold"})
             await asyncio.sleep(0.3)
         except GcsError as exc:
             error = exc
             self.event("error", str(exc))
             self._snapshot_final()
-            self.broadcast({"type": "land" if self.cfg.land else "hold"})
+            self.broadcast({"type": "land" if self.plan.end != "hold" else "hold"})
             await asyncio.sleep(0.3)
         except Exception as exc:  # noqa: BLE001 - a bug: still land, stop everything, keep the log
             import traceback
@@ -706,7 +842,7 @@ class Orchestrator:
                 (self.run_dir / "error.txt").write_text(traceback.format_exc())
             except OSError:
                 pass
-            self.broadcast({"type": "land" if self.cfg.land else "hold"})
+            self.broadcast({"type": "land" if self.plan.end != "hold" else "hold"})
             await asyncio.sleep(0.3)
         finally:
             if self.t_record_end_s is None:
@@ -757,6 +893,7 @@ class Orchestrator:
         for v in self.alive():
             if v.final_pos_enu_m is None and v.pos_enu_m is not None:
                 v.final_pos_enu_m = v.pos_enu_m.copy()
+                v.final_goal_enu_m = v.goal_enu_m
 
     def _raise_if_lost_before_transform(self) -> None:
         lost = [v for v in self.vehicles if v.lost]
@@ -768,7 +905,8 @@ class Orchestrator:
         return all(v.phase == "forming" and v.pos_enu_m is not None
                    and np.linalg.norm(v.pos_enu_m - v.slot_enu_m) <= self.cfg.form_tol_m for v in self.vehicles)
 
-    def _all_held(self) -> bool:
+    def _all_held(self, hold_s: float | None = None) -> bool:
+        hold_s = self.cfg.hold_s if hold_s is None else hold_s
         now = self.clock()
         alive = self.alive()
         if not alive:
@@ -779,7 +917,7 @@ class Orchestrator:
             if inside:
                 if v.arrived_since_s is None:
                     v.arrived_since_s = now
-                ok &= now - v.arrived_since_s >= self.cfg.hold_s
+                ok &= now - v.arrived_since_s >= hold_s
             else:
                 v.arrived_since_s = None
                 ok = False
@@ -798,22 +936,59 @@ class Orchestrator:
             raise Interrupted(self.signame)
         return task.result()
 
-    async def assign(self) -> None:
+    async def fly_leg(self, k: int, leg) -> None:
+        """Leg ``k`` (:class:`gcs.live.mission.Leg`): assign on the live positions, send the goals,
+        wait until every vehicle has held its goal for the leg's hold; record the leg."""
+        self.leg_index = k
+        self.event("info", f"leg {k + 1}/{len(self.plan.legs)}: {leg.name}")
+        self.set_phase("assign")
+        await self.assign(leg)
+        t_goals = self.t_goals_s
+        self.logger.log_leg(self.t_ns(t_goals), k, leg.name, "start", t_goals, {"fixed": leg.fixed})
+        self.set_phase("transform")
+        for v in self.vehicles:
+            v.arrived_since_s = None
+        await self.wait_for(lambda: self._all_held(leg.hold_s), self.clock.wall_period(self.cfg.transform_timeout_s),
+                            f"every vehicle at its goal of leg {k + 1} ({leg.name})")
+        t_end = self.clock()
+        t_arrived = max((v.arrived_since_s for v in self.alive() if v.arrived_since_s is not None), default=t_end)
+        errs = {}
+        for v in self.alive():
+            errs[str(v.vid)] = round(float(np.linalg.norm(v.pos_enu_m - v.goal_enu_m)), 3)
+            if not leg.fixed:  # the formation's final error (not the return over the homes)
+                v.final_pos_enu_m = v.pos_enu_m.copy()
+                v.final_goal_enu_m = v.goal_enu_m.copy()
+        if not leg.fixed:
+            self.t_arrived_s = t_arrived
+            self.t_formation_goals_s = t_goals
+        rec = {"index": k, "name": leg.name, "fixed": leg.fixed, "t_start_s": t_goals, "t_arrived_s": t_arrived,
+               "t_end_s": t_end, "duration_s": t_arrived - t_goals, "hold_s": leg.hold_s,
+               "max_final_error_m": max(errs.values()) if errs else None, "final_error_m": errs,
+               "assignment": None if self.assignment is None else list(map(int, self.assignment.assignment))}
+        self.legs_done.append(rec)
+        self.logger.log_leg(self.t_ns(t_end), k, leg.name, "end", t_goals, rec)
+        self.event("info", f"leg {k + 1} ({leg.name}): every vehicle arrived in {t_arrived - t_goals:.1f} s and held "
+                   f"{leg.hold_s:.0f} s; final error max {rec['max_final_error_m']:.2f} m")
+
+    async def assign(self, leg) -> None:
         """The GA on the live positions, off the event loop and out of its process (it takes
         ~20 ms at 13 vehicles but seconds at 100, and agents' reports and the signal handlers
         must keep flowing)."""
 
         live = np.stack([v.pos_enu_m for v in self.vehicles])
-        if self.cfg.assign_method == "fixed":  # the file's order: vehicle i → slot i (paper §4.2 swap)
-            res = _fixed_assignment(live, self.plan.goal_enu_m)
+        goal = np.asarray(leg.goal_enu_m, float)
+        method = leg.assign_method or self.cfg.assign_method
+        if leg.fixed or method == "fixed":  # vehicle i → slot i (paper §4.2 swap; the return home)
+            res = _fixed_assignment(live, goal)
         else:
             # in its own process (gcs.live.assign_worker), started before the fleet
-            assert self.assign_worker is not None
+            if self.assign_worker is None:
+                self.assign_worker = await AssignWorker.start(python_child_env())
             res = await self._unless_interrupted(self.assign_worker.assign(
-                start_enu_m=live, goal_enu_m=self.plan.goal_enu_m, method=self.cfg.assign_method, seed=self.cfg.seed))
+                start_enu_m=live, goal_enu_m=goal, method=method, seed=self.cfg.seed + max(self.leg_index, 0)))
         self.assignment = res
         t = self.clock()
-        self.logger.log_assignment(self.t_ns(t), res, start_enu_m=live, goal_enu_m=self.plan.goal_enu_m)
+        self.logger.log_assignment(self.t_ns(t), res, start_enu_m=live, goal_enu_m=goal)
         self.event("info", f"assignment ({res.method}): {list(res.assignment)} d_sum {res.d_sum_m:.1f} m, "
                    f"t_max {res.t_max_s:.1f} s, crossings {res.crossings}, cost {res.cost:.3f}")
         self.t_goals_s = t
@@ -823,12 +998,16 @@ class Orchestrator:
                   "vel_enu_mps": v.vel_enu_mps.tolist()} for v in self.vehicles
                  if not v.lost and math.isfinite(v.t_s) and v.pos_enu_m is not None and v.vel_enu_mps is not None]
         for v in self.vehicles:
-            v.goal_enu_m = self.plan.goal_enu_m[res.assignment[v.vid]].copy()
-            self.conns[v.vid].send({"type": "goal", "goal_enu_m": v.goal_enu_m.tolist(), "fleet": fleet})
+            v.goal_enu_m = goal[res.assignment[v.vid]].copy()
+            if v.vid in self.conns:
+                self.conns[v.vid].send({"type": "goal", "goal_enu_m": v.goal_enu_m.tolist(), "fleet": fleet,
+                                        "vel_max_xy_mps": leg.vel_max_xy_mps, "leg": self.leg_index})
 
-    async def finish_flight(self, land: bool) -> None:
+    async def finish_flight(self, end: str) -> None:
+        """``end``: land (where they are) or hold."""
         alive_ids = [v.vid for v in self.alive()]
-        if land:
+        homes_z = self.plan.homes_enu_m[:, 2] if self.plan.homes_enu_m is not None else np.zeros(self.n)
+        if end != "hold":
             self.set_phase("landing")
             self.broadcast({"type": "land"}, only=alive_ids)
 
@@ -836,7 +1015,7 @@ class Orchestrator:
                 # The agent's land() returns once disarmed (ArduCopter disarms on touchdown); wait
                 # for its disarmed state report too, so the log's last state says so.
                 return all(not v.armed and (v.phase == "landed" or (v.pos_enu_m is not None
-                                                                   and v.pos_enu_m[2] < 0.5))
+                                                                   and v.pos_enu_m[2] - homes_z[v.vid] < 0.5))
                            for v in self.alive())
 
             try:
@@ -958,17 +1137,25 @@ class Orchestrator:
         )
 
     def metadata(self) -> dict:
+        from gcs.link.fleetfile import probes_to_dict
+
         cfg = dataclasses.asdict(self.cfg)
         return {
-            "mission": {"kind": "transform", "start": self.plan.start_name, "goal": self.plan.goal_name, "n": self.n,
-                        "start_enu_m": self.plan.start_enu_m.tolist(), "goal_enu_m": self.plan.goal_enu_m.tolist()},
+            "mission": {"kind": "mission" if self.cfg.mission_file else "transform", "name": self.plan.mission_name,
+                        "start": self.plan.start_name, "goal": self.plan.goal_name, "n": self.n,
+                        "start_enu_m": self.plan.start_enu_m.tolist(), "goal_enu_m": self.plan.goal_enu_m.tolist(),
+                        "legs": [dict(leg.to_dict(), goal_enu_m=np.asarray(leg.goal_enu_m).tolist())
+                                 for leg in self.plan.legs],
+                        "end": self.plan.end, "takeoff": self.plan.takeoff_note,
+                        "homes_enu_m": None if self.plan.homes_enu_m is None else self.plan.homes_enu_m.tolist()},
             "config": {"transform": cfg, "dmpc": dataclasses.asdict(self.plan.dmpc_cfg),
                        "run": self.run_config().to_dict(),
                        "clock": {"epoch_wall_s": self.epoch_wall_s, "speedup": self.cfg.speedup}},
             "backend": {"name": self.plan.backend.kind, "description": self.plan.backend_note,
                         "speedup": self.cfg.speedup,
                         "vehicles": [{"index": s.index, "instance": s.instance, "sysid": s.sysid, "port": s.port,
-                                      "home": list(s.home.as_tuple())} for s in self.plan.specs]},
+                                      "home": list(s.home.as_tuple())} for s in self.plan.specs]
+                        if not self.plan.attached else probes_to_dict(self.plan.probes)},
         }
 
     def summary(self, error: BaseException | None) -> dict:
@@ -997,8 +1184,9 @@ class Orchestrator:
         lag = np.asarray(self.report_lag_s, float)
         errs = {}
         for v in self.vehicles:
-            if v.goal_enu_m is not None and v.final_pos_enu_m is not None and not v.lost:
-                errs[v.vid] = float(np.linalg.norm(v.final_pos_enu_m - v.goal_enu_m))
+            goal = v.final_goal_enu_m if v.final_goal_enu_m is not None else v.goal_enu_m
+            if goal is not None and v.final_pos_enu_m is not None and not v.lost:
+                errs[v.vid] = float(np.linalg.norm(v.final_pos_enu_m - goal))
         steps = sum(v.steps for v in self.vehicles)
         late = sum(v.late for v in self.vehicles)
         missed = sum(v.missed for v in self.vehicles)
@@ -1042,7 +1230,11 @@ class Orchestrator:
             "iterations_mean": float(iters.mean()) if iters.size else None,
             "lateness_ms_p50": float(np.percentile(lat, 50) * 1e3) if lat.size else None,
             "lateness_ms_p99": float(np.percentile(lat, 99) * 1e3) if lat.size else None,
-            "transform_s": (self.t_arrived_s - self.t_goals_s) if self.t_arrived_s and self.t_goals_s else None,
+            "transform_s": (self.t_arrived_s - self.t_formation_goals_s)
+            if self.t_arrived_s and self.t_formation_goals_s else None,
+            "mission": self.plan.mission_name, "attached": self.plan.attached, "end": self.plan.end,
+            "takeoff": self.plan.takeoff_note,
+            "legs": self.legs_done, "legs_planned": [leg.to_dict() for leg in self.plan.legs],
             "duration_wall_s": wall,
             "udp": {"sent": sent, "received": received, "dropped": dropped,
                     "loss_injected_p": self.cfg.loss_p, "injected_lost": injected_lost},

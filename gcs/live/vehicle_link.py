@@ -41,6 +41,7 @@ class AgentLink(Protocol):
 
     async def start(self, timeout_wall_s: float) -> None: ...
     async def takeoff(self, alt_m: float) -> None: ...
+    async def take_over(self) -> None: ...
     async def start_offboard(self, pos_enu_m: np.ndarray) -> None: ...
     async def setpoint(self, pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray) -> None: ...
     async def hold(self) -> None: ...
@@ -134,6 +135,9 @@ class FakeAgentLink:
     async def takeoff(self, alt_m: float) -> None:
         self.mode, self.armed, self.takeoff_alt = "GUIDED", True, float(alt_m)
 
+    async def take_over(self) -> None:
+        self.mode = "GUIDED"
+
     async def start_offboard(self, pos_enu_m: np.ndarray) -> None:
         self.sp = (np.asarray(pos_enu_m, float), np.zeros(3))
 
@@ -176,9 +180,12 @@ class MavsdkAgentLink:
         self.clock = clock
         self.link: Any = None
         self._started_wall = time.time()
-        host_port = cfg.link_url.split("://", 1)[-1]
-        self.host, port = host_port.rsplit(":", 1)
-        self.port = int(port)
+        scheme, _, rest = cfg.link_url.partition("://")
+        host, _, port = rest.rpartition(":")
+        # a loopback TCP vehicle by port (as we start them); anything else by its URL
+        self.url = None if scheme == "tcpout" and host.startswith("127.") else cfg.link_url
+        self.host = host if self.url is None else "127.0.0.1"
+        self.port = int(port) if port.isdigit() else 0
 
     async def start(self, timeout_wall_s: float) -> None:
         from gcs.link.mavsdk import MavsdkLink
@@ -186,7 +193,7 @@ class MavsdkAgentLink:
 
         self._started_wall = time.time()
         self.link = await MavsdkLink.connect(self.port, GeoPoint(*self.cfg.origin), name=f"vehicle {self.cfg.vehicle_id}",
-                                             timeout_s=min(30.0, timeout_wall_s), host=self.host)
+                                             timeout_s=min(30.0, timeout_wall_s), host=self.host, url=self.url)
         await self.link.wait_healthy(timeout_wall_s)
 
     def _tel(self):
@@ -208,10 +215,21 @@ class MavsdkAgentLink:
         return time.time() - max(time.monotonic() - tel.t_s, 0.0)
 
     async def takeoff(self, alt_m: float) -> None:
+        """Arm and take off to fleet ENU altitude ``alt_m`` [m] (ArduCopter's take-off altitude
+        is above the vehicle's home, which need not be at the fleet origin's altitude)."""
+        from core.frames import FleetFrame, GeoPoint
+
         link = self.link
+        home = getattr(link, "_home", None)
+        home_z = 0.0 if home is None else float(FleetFrame(GeoPoint(*self.cfg.origin)).enu_from_geodetic(home)[2])
         await link.set_guided(timeout_s=10.0)
         await link.arm(timeout_s=max(30.0, self.cfg.healthy_timeout_wall_s))
-        await link.takeoff(float(alt_m), timeout_s=self.clock.wall_period(self.cfg.takeoff_timeout_s) + 5.0)
+        await link.takeoff(max(float(alt_m) - home_z, 1.0),
+                           timeout_s=self.clock.wall_period(self.cfg.takeoff_timeout_s) + 5.0)
+
+    async def take_over(self) -> None:
+        """An airborne vehicle: GUIDED, holding where it is (the agent's first setpoint follows)."""
+        await self.link.set_guided(timeout_s=10.0)
 
     async def start_offboard(self, pos_enu_m: np.ndarray) -> None:
         await self.link.set_position_velocity_enu(pos_enu_m, (0.0, 0.0, 0.0))

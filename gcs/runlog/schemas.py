@@ -158,7 +158,13 @@ ASSIGNMENT = _obj("gcs.Assignment", {
 GOALS = _obj("gcs.Goals", {"timestamp": TIME, "goal_enu_m": VEC3_LIST},
              description="Goal position of each vehicle (index = vehicle id) [m, fleet ENU]")
 
+LEG = _obj("gcs.Leg", {"timestamp": TIME, "index": _INT, "name": _STR, "edge": _STR, "t_start_s": _NUM},
+           required=["timestamp", "index", "name", "edge"],
+           description="A mission leg begins (edge 'start': the goals were sent) or ends (edge 'end': "
+                       "every vehicle held its goal; with the leg's figures); t_start_s: mission time "
+                       "its goals were sent [s]")
+
 #: schema name -> JSON schema (dict). Names starting with ``foxglove.`` are Foxglove types.
 SCHEMAS: dict[str, dict[str, Any]] = {s["title"]: s for s in (
     POSE_IN_FRAME, LOCATION_FIX, LOG, FRAME_TRANSFORMS, SCENE_UPDATE,
-    VEHICLE_STATE, SETPOINT, DMPC_STEP, PREDICTION, UDP_STATS, ASSIGNMENT, GOALS)}
+    VEHICLE_STATE, SETPOINT, DMPC_STEP, PREDICTION, UDP_STATS, ASSIGNMENT, GOALS, LEG)}

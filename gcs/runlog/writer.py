@@ -80,6 +80,7 @@ TOPIC_GOALS = "/fleet/goals"  #: gcs.Goals
 TOPIC_EVENTS = "/fleet/events"  #: foxglove.Log
 TOPIC_TF = "/tf"  #: foxglove.FrameTransforms
 TOPIC_SCENE = "/fleet/scene"  #: foxglove.SceneUpdate
+TOPIC_LEG = "/mission/leg"  #: gcs.Leg
 
 #: per-vehicle topic template -> schema name
 VEHICLE_TOPICS: dict[str, str] = {
@@ -98,6 +99,7 @@ FLEET_TOPICS: dict[str, str] = {
     TOPIC_EVENTS: "foxglove.Log",
     TOPIC_TF: "foxglove.FrameTransforms",
     TOPIC_SCENE: "foxglove.SceneUpdate",
+    TOPIC_LEG: "gcs.Leg",
 }
 
 #: events ``"phase <name>"`` mark the run's phases; the analysis takes the transform window
@@ -490,6 +492,16 @@ class RunLogger:
         if goal_enu_m is not None and msg["assignment"]:
             goal = np.asarray(goal_enu_m, float)
             self.log_goals(t_ns, goal[np.asarray(msg["assignment"])])
+
+    def log_leg(self, t_ns: int, index: int, name: str, edge: str, t_start_s: float,
+                figures: Mapping[str, Any] | None = None) -> None:
+        """Mark mission leg ``index`` (``name``): ``edge`` "start" (goals sent at ``t_start_s``
+        [s, mission]) or "end" (every vehicle held its goal), with the leg's ``figures``."""
+        msg: dict[str, Any] = {"timestamp": stamp(t_ns), "index": int(index), "name": str(name), "edge": edge,
+                               "t_start_s": float(t_start_s)}
+        if figures:
+            msg.update({k: v for k, v in figures.items() if k not in msg})
+        self.log(TOPIC_LEG, msg, t_ns, "gcs.Leg")
 
     def log_goals(self, t_ns: int, goal_enu_m: Any) -> None:
         """Each vehicle's goal (row i = vehicle i) [m, fleet ENU]."""

@@ -17,7 +17,10 @@ Layout (``STATE_DIR`` defaults to ``logs/sitl``)::
 
     STATE_DIR/state.json                  the fleet that is up (absent when none is)
     STATE_DIR/run-YYYYmmdd-HHMMSS/        one folder per `up`
-        plan.json  supervisor.log  events.jsonl  vehicle-<i>/{stdout,stderr}.log, eeprom.bin ...
+        plan.json  fleet.toml  supervisor.log  events.jsonl  vehicle-<i>/{stdout,stderr}.log, eeprom.bin ...
+
+``fleet.toml`` is the fleet file (:mod:`gcs.link.fleetfile`) that ``gcs transform --fleet`` and
+``gcs mission run --fleet`` fly; ``status`` prints its path.
 """
 
 from __future__ import annotations
@@ -35,10 +38,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-import numpy as np
 
-from core.config import SAFETY
 from core.errors import ConfigError, SitlError
+from core.formation import ground_homes_enu_m
+from gcs.link.fleetfile import write_fleet_file
 from core.frames import FleetFrame, GeoPoint, homes_for_formation
 from sitl.backend import (
     ArduPilotBackend, BuiltinBackend, VehicleBackend, VehicleExit, VehicleSpec, make_specs,
@@ -48,8 +51,6 @@ from sitl.backend import (
 #: Default fleet origin: ArduPilot SITL's default home (CMAC, Canberra), ground at 584 m AMSL.
 DEFAULT_ORIGIN = GeoPoint(-35.363261, 149.165230, 584.0)
 DEFAULT_STATE_DIR = Path("logs") / "sitl"
-#: Minimum distance [m] between two homes on the ground.
-MIN_HOME_SPACING_M = SAFETY.r_min_m
 STATE_VERSION = 1
 
 
@@ -75,32 +76,6 @@ def start_formation(n: int, name: str | None = None):
     name = name or default_formation_name(n)
     spacing = 5.0 if name in ("line", "grid") else None
     return resolve_formation(name, n, spacing_m=spacing)
-
-
-def ground_homes_enu_m(points_enu_m: np.ndarray) -> tuple[np.ndarray, str]:
-    """Ground positions (z = 0) for the vehicles of a formation, and how they were made.
-
-    The formation's z is its flight altitude: each vehicle stands under its slot. If two slots
-    stand above each other (a vertical formation), the formation is laid flat instead
-    (x, y + z − z_min), and failing that a 5 m grid is used.
-    """
-    pts = np.asarray(points_enu_m, dtype=float)
-
-    def ok(ground: np.ndarray) -> bool:
-        if len(ground) < 2:
-            return True
-        d = np.linalg.norm(ground[:, None, :2] - ground[None, :, :2], axis=-1)
-        return float(d[~np.eye(len(ground), dtype=bool)].min()) >= MIN_HOME_SPACING_M
-
-    under = np.column_stack([pts[:, 0], pts[:, 1], np.zeros(len(pts))])
-    if ok(under):
-        return under, "under the formation"
-    flat = np.column_stack([pts[:, 0], pts[:, 1] + pts[:, 2] - pts[:, 2].min(), np.zeros(len(pts))])
-    if ok(flat):
-        return flat, "formation laid flat (slots stand above each other)"
-    cols = int(np.ceil(np.sqrt(len(pts))))
-    grid = np.array([[5.0 * (i % cols), 5.0 * (i // cols), 0.0] for i in range(len(pts))])
-    return grid, "5 m grid (formation slots too close on the ground)"
 
 
 @dataclass(frozen=True)
@@ -275,6 +250,10 @@ def up(plan: FleetPlan, backend: VehicleBackend, state_dir: Path, *, wait_s: flo
         k += 1
     run_dir.mkdir(parents=True)
     (run_dir / "plan.json").write_text(json.dumps(plan.to_dict(), indent=2))
+    # the fleet as `gcs transform --fleet` / `gcs mission run --fleet` attach to it
+    write_fleet_file(run_dir / "fleet.toml", [f"tcpout://127.0.0.1:{s.port}" for s in plan.specs], plan.origin,
+                     comment=f"{plan.n} {plan.backend} vehicles started by `gcs sitl up` ({run_dir.name}); "
+                             "fly them with `gcs transform --fleet` this file")
     log = open(run_dir / "supervisor.log", "wb")
     env = dict(os.environ)
     root = str(Path(__file__).resolve().parent.parent)
@@ -413,7 +392,8 @@ def supervise(run_dir: Path, state_dir: Path) -> int:
             "supervisor_start_ticks": proc_start_ticks(os.getpid()), "backend": plan.backend,
             "ardupilot_binary": plan.ardupilot_binary, "origin": dataclasses.asdict(plan.origin),
             "formation": plan.formation, "points_enu_m": [list(p) for p in plan.points_enu_m],
-            "homes_note": plan.homes_note, "speedup": plan.specs[0].speedup, "started_unix": time.time()}
+            "homes_note": plan.homes_note, "speedup": plan.specs[0].speedup, "started_unix": time.time(),
+            "fleet_file": str(run_dir / "fleet.toml")}
     state = dict(base, status="starting", note=f"starting {plan.n} {plan.backend} vehicles",
                  vehicles=[_vehicle_state(s, None, str(run_dir / f"vehicle-{s.index}")) for s in plan.specs])
     store.write(state)

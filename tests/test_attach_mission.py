@@ -1,0 +1,247 @@
+"""Attach (``--fleet``) and missions (``gcs mission run``): fleets gcs did not start, several
+formations in one run, each leg marked in the log and analysed on its own."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from core.errors import InputError
+from gcs.link.fleetfile import load_fleet_file, probe_vehicle
+from gcs.live.mission import load_mission
+from sitl.ardupilot import serial0_port
+from sitl_instances import lease
+
+ROOT = Path(__file__).resolve().parent.parent
+GCS = [sys.executable, "-m", "gcs"]
+FLY = ("--force",)  # these runs test other things than the capacity check
+
+
+def _gcs(args, cwd, timeout=240, env=None):
+    e = dict(os.environ, PYTHONPATH=str(ROOT), **(env or {}))
+    return subprocess.run([*GCS, *args], capture_output=True, text=True, timeout=timeout, cwd=cwd, env=e)
+
+
+def _summary(r) -> dict:
+    return json.loads(r.stdout[r.stdout.index("{"):])
+
+
+# -- files ------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("text, match", [
+    ('vehicles = 4\n[[leg]]\nformation = "grid"\nhold = 3\n', r"leg 1: unknown field 'hold'"),
+    ('vehicles = 4\n[[leg]]\nformation = "grid"\n[[leg]]\nformation = "line"\nspeed_mps = 9\n',
+     r"leg 2: field 'speed_mps' must be in"),
+    ('[[leg]]\nformation = "M"\n[[leg]]\nformation = "grid"\nhold_s = -1\n', r"leg 2: field 'hold_s'"),
+    ('[[leg]]\nformation = "M"\n[[leg]]\nformation = "no-such-shape"\n', r"leg 2: field 'formation'"),
+    ('[[leg]]\nformation = "M"\n[[leg]]\nformation = "paper-N"\nassign = "magic"\n', r"leg 2: field 'assign'"),
+    ('vehicles = 4\nend = "crash"\n[[leg]]\nformation = "grid"\n', r"end must be one of"),
+    ('vehicles = 4\n', r"no \[\[leg\]\] entries"),
+    ('vehicles = 4\n[[leg]\n', r"not valid TOML"),
+])
+def test_bad_mission_file_names_the_leg_and_field(tmp_path, text, match):
+    p = tmp_path / "m.toml"
+    p.write_text(text)
+    with pytest.raises(InputError, match=match):
+        load_mission(p, known_methods=("improved-ga", "hungarian"))
+
+
+def test_bad_mission_file_is_one_line_and_nothing_starts(tmp_path):
+    p = tmp_path / "m.toml"
+    p.write_text('vehicles = 4\n[[leg]]\nformation = "grid"\nhold_s = "long"\n')
+    r = _gcs(["mission", "run", str(p), "--backend", "builtin", *FLY], cwd=tmp_path, timeout=60)
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.strip().count("\n") == 0 and "leg 1: field 'hold_s'" in r.stderr
+    assert "Traceback" not in r.stderr and not (tmp_path / "logs").exists()
+
+
+def test_shipped_demo_mission_resolves_by_name_and_path():
+    m = load_mission("demo", known_methods=("improved-ga",))
+    assert m.n == 13 and [leg.name for leg in m.legs] == ["G", "C", "S"]
+    assert m.legs[1].vel_max_xy_mps == 4.0
+    assert load_mission(ROOT / "missions" / "demo.toml").legs[2].name == "S"
+
+
+@pytest.mark.parametrize("text, match", [
+    ('[[vehicle]]\nurl = "http://x:1"\n', "not a MAVSDK connection URL"),
+    ('[[vehicle]]\nport = 5760\n', "unknown field 'port'"),
+    ('origin = [1, 2]\n[[vehicle]]\nurl = "tcpout://127.0.0.1:5760"\n', "origin must be"),
+    ('[[vehicle]]\nurl = "tcpout://127.0.0.1:5760"\n[[vehicle]]\nurl = "tcpout://127.0.0.1:5760"\n',
+     "vehicle 1: url tcpout://127.0.0.1:5760 is vehicle 0's too"),
+    ('origin = [1, 2, 3]\n', "no \\[\\[vehicle\\]\\] entries"),
+])
+def test_bad_fleet_file_names_the_entry(tmp_path, text, match):
+    p = tmp_path / "fleet.toml"
+    p.write_text(text)
+    with pytest.raises(InputError, match=match):
+        load_fleet_file(p)
+
+
+# -- missions on point masses ---------------------------------------------------------------------
+
+
+def test_mission_flies_every_leg_marks_it_and_analyze_reports_each(tmp_path):
+    """Three legs, the second with a 2 m/s speed bound: all flown in order, each marked in the
+    MCAP, and `gcs analyze` finds per-leg separation, arrival and final error matching the run."""
+    mission = tmp_path / "m.toml"
+    mission.write_text('vehicles = 4\nstart = "line"\n'
+                       '[[leg]]\nformation = "grid"\nhold_s = 1\n'
+                       '[[leg]]\nformation = "circle"\nhold_s = 1\nspeed_mps = 2.0\n'
+                       '[[leg]]\nformation = "line"\nhold_s = 1\nassign = "hungarian"\n')
+    with lease(4) as first:
+        r = _gcs(["mission", "run", str(mission), "--backend", "fake", "--speedup", "4", "--instance", str(first),
+                  "--json", "--quiet", "--log", "run.mcap", *FLY], cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-2000:]
+    s = _summary(r)
+    assert s["ok"] and [leg["name"] for leg in s["legs"]] == ["grid", "circle", "line"]
+    assert all(leg["max_final_error_m"] <= 0.5 for leg in s["legs"])
+    starts = [leg["t_start_s"] for leg in s["legs"]]
+    assert starts == sorted(starts) and all(b["t_start_s"] >= a["t_end_s"] for a, b in zip(s["legs"], s["legs"][1:]))
+    a = subprocess.run([*GCS, "analyze", "run.mcap", "--json", "--no-baselines"], capture_output=True, text=True,
+                       cwd=tmp_path, env=dict(os.environ, PYTHONPATH=str(ROOT)), timeout=120)
+    assert a.returncode == 0, a.stderr
+    legs = json.loads(a.stdout)["legs"]
+    assert [leg["name"] for leg in legs] == ["grid", "circle", "line"]
+    for leg, run_leg in zip(legs, s["legs"]):
+        assert leg["completed"] and leg["collision_free"]
+        assert leg["min_separation_m"] >= s["r_min_m"] and leg["min_separation_ellipsoid_m"] >= s["r_min_m"]
+        assert abs(leg["max_final_error_m"] - run_leg["max_final_error_m"]) < 0.25
+    # the speed bound held in its leg, and was not in force in the others (so it was applied)
+    from gcs.analysis.analyze import load_run
+
+    run = load_run(tmp_path / "run.mcap")
+    speeds = []
+    for leg in run.legs:
+        vmax = 0.0
+        for i in run.vehicle_ids:
+            v = run.vel[i]
+            w = (v.t_s >= leg["t_start_s"]) & (v.t_s <= leg["t_end_s"])
+            if w.any():
+                vmax = max(vmax, float(np.linalg.norm(v.v[w][:, :2], axis=1).max()))
+        speeds.append(vmax)
+    assert speeds[1] <= 2.0 * 1.1, speeds
+    assert max(speeds[0], speeds[2]) > 2.5, speeds
+
+
+def test_vertical_start_formation_takes_off_from_distinct_homes(tmp_path):
+    """Slots above each other (a column): homes on a ground layout, a vertical climb, then the
+    DMPC into the start formation; no two vehicles ever closer than r_min, the first pose on."""
+    col = tmp_path / "col.json"
+    col.write_text(json.dumps({"points_enu_m": [[0, 0, 4], [0, 0, 10], [0, 0, 16], [5, 0, 4]]}))
+    with lease(4) as first:
+        r = _gcs(["transform", "--from", str(col), "--to", "line", "-n", "4", "--backend", "fake", "--speedup", "4",
+                  "--instance", str(first), "--json", "--quiet", "--log", "run.mcap", *FLY], cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-2000:]
+    s = _summary(r)
+    assert s["ok"] and s["collision_free"]
+    assert s["min_separation_m"] >= s["r_min_m"] and s["min_scaled_separation_m"] >= s["r_min_m"]
+    assert [leg["name"] for leg in s["legs"]][-1] == "line" and len(s["legs"]) == 2
+    from gcs.runlog.reader import read_log
+
+    homes = np.asarray(read_log(tmp_path / "run.mcap").meta("mission")["homes_enu_m"], float)
+    d = np.linalg.norm(homes[:, None, :2] - homes[None, :, :2], axis=2) + np.eye(4) * 1e9
+    assert d.min() >= s["r_min_m"]
+
+
+# -- attach -------------------------------------------------------------------------------------------
+
+
+def _sim(instance: int, sysid: int, home: str, workdir: Path) -> subprocess.Popen:
+    workdir.mkdir(parents=True, exist_ok=True)
+    return subprocess.Popen([sys.executable, "-m", "sitl.builtin", "-I", str(instance), "--sysid", str(sysid),
+                             "--home", home, "--speedup", "4"], cwd=workdir, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, env=dict(os.environ, PYTHONPATH=str(ROOT)),
+                            start_new_session=True)
+
+
+def _wait_port(port: int, timeout_s: float = 20.0) -> None:
+    from sitl.backend import listening_tcp_ports
+
+    deadline = time.monotonic() + timeout_s
+    while port not in listening_tcp_ports():
+        assert time.monotonic() < deadline, f"port {port} never listened"
+        time.sleep(0.05)
+
+
+def test_attach_to_a_sitl_up_fleet_flies_it_and_leaves_it_running(tmp_path):
+    env = {"GCS_SITL_DIR": str(tmp_path / "sitl")}
+    with lease(3) as first:
+        up = _gcs(["sitl", "up", "-n", "3", "--backend", "builtin", "--speedup", "4", "--first-instance", str(first),
+                   "--formation", "line", "--json"], cwd=tmp_path, env=env, timeout=90)
+        assert up.returncode == 0, up.stderr
+        st = json.loads(up.stdout[up.stdout.index("{"):])
+        fleet = st["fleet_file"]
+        assert [v.url for v in load_fleet_file(fleet).vehicles] == [
+            f"tcpout://127.0.0.1:{serial0_port(first + k)}" for k in range(3)]
+        try:
+            status = _gcs(["sitl", "status"], cwd=tmp_path, env=env, timeout=60)
+            assert f"fleet file: {fleet}" in status.stdout
+            r = _gcs(["transform", "--fleet", fleet, "--from", "line", "--to", "circle", "-n", "3", "--speedup", "4",
+                      "--instance", str(first), "--json", "--quiet", "--log", "run.mcap", *FLY], cwd=tmp_path, env=env)
+            assert r.returncode == 0, r.stderr[-2000:]
+            s = _summary(r)
+            assert s["ok"] and s["attached"] and s["backend"] == "attached"
+            assert [leg["name"] for leg in s["legs"]] == ["line", "circle"]
+            # landed, disarmed, and still running: not ours to stop
+            after = json.loads(_gcs(["sitl", "status", "--json"], cwd=tmp_path, env=env, timeout=60).stdout)
+            assert [v["process"] for v in after["vehicles"]] == ["running"] * 3
+            assert [v["armed"] for v in after["vehicles"]] == [False] * 3
+            assert all(v["pos_enu_m"][2] < 0.5 for v in after["vehicles"])
+        finally:
+            _gcs(["sitl", "down"], cwd=tmp_path, env=env, timeout=60)
+
+
+def test_attach_to_hand_started_simulators_airborne_and_duplicate_sysid(tmp_path):
+    """Simulators started by hand, with homes 3 m higher than the fleet origin's: a first run
+    leaves them holding in the air, a second takes them over airborne (no take-off) and lands
+    them. A duplicate sysid is refused with one line naming both vehicles, nothing armed."""
+    with lease(4) as first:
+        homes = [f"-35.363261,{149.165230 + 4e-5 * k:.6f},587,0" for k in range(3)]
+        sims = [_sim(first + k, 11 + k, homes[k], tmp_path / f"v{k}") for k in range(3)]
+        dup = _sim(first + 3, 12, "-35.363300,149.165230,587,0", tmp_path / "v3")
+        try:
+            for k in range(4):
+                _wait_port(serial0_port(first + k))
+            urls = [f"tcpout://127.0.0.1:{serial0_port(first + k)}" for k in range(4)]
+            (tmp_path / "dup.toml").write_text("".join(f'[[vehicle]]\nurl = "{u}"\n' for u in urls[1:]))
+            r = _gcs(["transform", "--fleet", "dup.toml", "--from", "line", "--to", "circle", "-n", "3",
+                      "--speedup", "4", "--instance", str(first), "--quiet", *FLY], cwd=tmp_path, timeout=120)
+            assert r.returncode != 0 and "duplicate sysid 12" in r.stderr and "Traceback" not in r.stderr, r.stderr
+            assert r.stderr.strip().count("\n") == 0
+            assert not probe_vehicle(3, urls[3]).armed and not probe_vehicle(1, urls[1]).armed
+            # the fleet origin 3 m below the homes: take-off altitudes are above each home
+            (tmp_path / "fleet.toml").write_text("origin = [-35.363261, 149.165230, 584.0]\n" + "".join(
+                f'[[vehicle]]\nurl = "{u}"\n' for u in urls[:3]))
+            r = _gcs(["transform", "--fleet", "fleet.toml", "--from", "line", "--to", "circle", "-n", "3",
+                      "--speedup", "4", "--instance", str(first), "--no-land", "--json", "--quiet", *FLY],
+                     cwd=tmp_path)
+            assert r.returncode == 0, r.stderr[-2000:]
+            s = _summary(r)
+            assert s["ok"] and s["end"] == "hold"
+            held = [probe_vehicle(k, urls[k]) for k in range(3)]
+            # the line's slots are 10 m above the origin, 7 m above these homes
+            assert all(p.armed and abs(p.rel_alt_m - 7.0) < 0.6 for p in held), [(p.armed, p.rel_alt_m) for p in held]
+            r = _gcs(["transform", "--fleet", "fleet.toml", "--from", "circle", "--to", "line", "-n", "3",
+                      "--speedup", "4", "--instance", str(first), "--json", "--quiet", *FLY], cwd=tmp_path)
+            assert r.returncode == 0, r.stderr[-2000:]
+            s2 = _summary(r)
+            assert s2["ok"] and "3 already airborne" in s2["takeoff"], s2["takeoff"]
+            landed = [probe_vehicle(k, urls[k]) for k in range(3)]
+            assert not any(p.armed for p in landed) and all(abs(p.rel_alt_m) < 0.5 for p in landed)
+            assert all(p.poll() is None for p in sims), "the vehicles are not ours to stop"
+        finally:
+            for p in [*sims, dup]:
+                try:
+                    os.killpg(p.pid, signal.SIGTERM)
+                except ProcessLookupError:
+                    pass
+                p.wait(timeout=10)
