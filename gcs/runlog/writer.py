@@ -29,6 +29,8 @@ Usage (``gcs plan --log``, ``gcs transform``)::
         log.add_metadata("summary", {...})   # e.g. the run's own closing figures
     # close() (or leaving the with-block) writes the summary and footer.
 
+    # the same messages, live: RunLogger(path, meta, sink=LiveView.start(8765))  (gcs.runlog.live)
+
 Guarantees:
 
 * Chunked (small chunks, lz4) and flushed to the OS every ``flush_interval_s`` (0.5 s) or
@@ -45,6 +47,9 @@ Guarantees:
   fleet at ~50 messages/s per vehicle costs ~2 % of a core).
 * NaN/inf (not JSON) are written as null; numpy arrays/scalars, tuples and dataclasses are
   converted.
+* A :class:`LogSink` (``sink=``, e.g. the live view) gets every channel and message the file
+  gets, as the same bytes. A failing sink never stops the log: its errors are counted
+  (``sink_errors``) and the first is reported once (``on_sink_error``).
 
 Topic names (``TOPIC_*``) are a stable contract: :mod:`gcs.analysis.analyze` reads them.
 """
@@ -54,19 +59,21 @@ from __future__ import annotations
 import dataclasses
 import datetime as _dt
 import json
+import logging
 import math
 import os
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
 from core.errors import LogError
 from gcs.runlog import schemas
 
+_log = logging.getLogger(__name__)
 # --- topics (stable: the analysis reads these) ---------------------------------------------
 TOPIC_POSE = "/vehicle/{i}/pose"  #: foxglove.PoseInFrame, fleet ENU [m]
 TOPIC_GPS = "/vehicle/{i}/gps"  #: foxglove.LocationFix
@@ -235,6 +242,20 @@ def _finite(o: Any) -> Any:
     return o
 
 
+class LogSink(Protocol):
+    """A second destination for what a :class:`RunLogger` writes (the live view,
+    :class:`gcs.runlog.live.LiveView`). Called under the logger's lock in log order, from the
+    logging thread: it must return at once and never block."""
+
+    def on_channel(self, topic: str, schema_name: str, schema_json: bytes) -> None:
+        """A new topic: its schema's name and JSON schema (the MCAP's ``jsonschema`` bytes);
+        its messages are JSON."""
+
+    def on_message(self, topic: str, data: bytes, t_ns: int) -> None:
+        """One message: the JSON bytes written to the file, at log time ``t_ns`` [ns, mission
+        clock]."""
+
+
 class RunLogger:
     """Writes one run's MCAP log. See the module docstring for the API and guarantees.
 
@@ -252,12 +273,18 @@ class RunLogger:
         messages, whichever comes first.
     chunk_size
         Target uncompressed chunk size [bytes].
+    sink
+        Also hands every channel and message to this :class:`LogSink` (e.g. the live view).
+    on_sink_error
+        Called once, with one line, at the sink's first failure (default: ``logging`` warning);
+        later failures are only counted in ``sink_errors``.
     """
 
     def __init__(self, path: str | os.PathLike, metadata: Mapping[str, Any] | None = None, *,
                  flush_interval_s: float = 0.5, flush_every: int = 2000,
                  chunk_size: int = 256 * 1024, compression: str = "lz4",
-                 profile: str = "") -> None:
+                 profile: str = "", sink: LogSink | None = None,
+                 on_sink_error: Callable[[str], None] | None = None) -> None:
         from mcap.writer import CompressionType, Writer
 
         self.path = Path(path)
@@ -273,7 +300,11 @@ class RunLogger:
         self._writer = Writer(self._file, chunk_size=chunk_size, compression=comp)
         self._lock = threading.RLock()  # re-entrant: close() from a signal handler must not deadlock
         self._schema_ids: dict[str, int] = {}
+        self._schema_data: dict[str, bytes] = {}
         self._channel_ids: dict[str, int] = {}
+        self._sink = sink
+        self._on_sink_error = on_sink_error
+        self.sink_errors = 0  #: calls of the sink that raised (the log went on)
         self._flush_interval_s = float(flush_interval_s)
         self._flush_every = int(flush_every)
         self._since_flush = 0
@@ -311,14 +342,30 @@ class RunLogger:
             sid = self._schema_ids.get(schema_name)
             if sid is None:
                 schema = schemas.SCHEMAS.get(schema_name, {"type": "object"})
-                sid = self._writer.register_schema(
-                    name=schema_name, encoding="jsonschema",
-                    data=json.dumps(schema, separators=(",", ":")).encode())
+                data = json.dumps(schema, separators=(",", ":")).encode()
+                sid = self._writer.register_schema(name=schema_name, encoding="jsonschema",
+                                                   data=data)
                 self._schema_ids[schema_name] = sid
+                self._schema_data[schema_name] = data
             cid = self._writer.register_channel(topic=topic, message_encoding="json",
                                                 schema_id=sid)
             self._channel_ids[topic] = cid
+            if self._sink is not None:
+                try:
+                    self._sink.on_channel(topic, schema_name, self._schema_data[schema_name])
+                except Exception as exc:  # noqa: BLE001 - a sink never stops the log
+                    self._sink_failed(exc)
         return cid
+
+    def _sink_failed(self, exc: Exception) -> None:
+        self.sink_errors += 1
+        if self.sink_errors == 1:
+            text = (f"{type(self._sink).__name__} failed ({type(exc).__name__}: {exc}); the MCAP "
+                    "log goes on (later failures are counted, not shown)")
+            try:
+                (self._on_sink_error or _log.warning)(text)
+            except Exception:  # noqa: BLE001 - nor does the report of it
+                pass
 
     def log(self, topic: str, msg: Mapping[str, Any], t_ns: int,
             schema_name: str | None = None) -> None:
@@ -340,6 +387,11 @@ class RunLogger:
                 cid = self._channel(topic, schema_name)
                 self._writer.add_message(channel_id=cid, log_time=t, publish_time=t, data=data)
                 self.message_count += 1
+                if self._sink is not None:
+                    try:
+                        self._sink.on_message(topic, data, t)
+                    except Exception as exc:  # noqa: BLE001 - a sink never stops the log
+                        self._sink_failed(exc)
                 self._since_flush += 1
                 if self._since_flush >= self._flush_every or (
                         time.monotonic() - self._last_flush >= self._flush_interval_s):
