@@ -58,3 +58,7 @@ class LogError(GcsError):
 
 class LogFormatError(LogError, InputError):
     """A file is not an MCAP log of this tool."""
+
+
+class LiveViewError(GcsError):
+    """The live view (the Foxglove WebSocket server) could not start: its port is taken, say."""

@@ -18,7 +18,8 @@ import pytest
 from sitl_instances import lease
 
 REPO = Path(__file__).resolve().parent.parent
-DATA = ["missions/formations/paper.toml", "missions/strokes.toml", "sitl/params/copter-gcs.parm"]
+DATA = ["missions/formations/paper.toml", "missions/strokes.toml", "sitl/params/copter-gcs.parm",
+        "gcs/runlog/foxglove-layout.json"]
 
 
 def _run(argv: list[str], cwd: Path, timeout_s: float) -> subprocess.CompletedProcess[str]:
@@ -76,6 +77,17 @@ def test_installed_wheel_flies_a_short_transform_from_another_folder(installed):
     assert r.returncode == 0, (r.stdout + r.stderr)[-3000:]
     assert "PASS" in r.stdout, r.stdout[-2000:]
     assert list((elsewhere / "logs").rglob("*.mcap")), "no run log written under the working folder"
+
+
+def test_installed_wheel_prints_its_own_foxglove_layout(installed):
+    venv, elsewhere = installed
+    r = _run([str(venv / "bin" / "gcs"), "live", "layout"], elsewhere, 60)
+    assert r.returncode == 0, r.stdout + r.stderr
+    path = Path(r.stdout.strip())
+    assert path.is_relative_to(venv) and path.is_file(), path
+    import json
+
+    assert "configById" in json.loads(path.read_text())
 
 
 def test_installed_wheel_missing_data_file_is_one_line_error(installed, tmp_path):

@@ -1,8 +1,13 @@
-"""Option parsers shared by several commands."""
+"""Option parsers and options shared by several commands."""
 
 from __future__ import annotations
 
+from typing import Any, Optional
+
+import typer
+
 from core.errors import InputError
+from gcs.runlog.live import DEFAULT_PORT as LIVE_DEFAULT_PORT  # imports no foxglove until a run is served
 
 
 def parse_triple(text: str, what: str) -> tuple[float, float, float]:
@@ -15,3 +20,23 @@ def parse_triple(text: str, what: str) -> tuple[float, float, float]:
     if len(values) != 3:
         raise InputError(f"{what} must be three numbers separated by commas, got {text!r}")
     return values  # type: ignore[return-value]
+
+
+def live_option() -> Any:
+    """``--live``: serve the run to Foxglove while it flies (a command's parameter default)."""
+    return typer.Option(False, "--live", help=f"serve the run live to Foxglove over WebSocket on "
+                        f"ws://127.0.0.1:{LIVE_DEFAULT_PORT} (same topics as the log; panels: "
+                        "`gcs live layout`)")
+
+
+def live_port_option() -> Any:
+    """``--live-port N``: the live view's port (a command's parameter default)."""
+    return typer.Option(None, "--live-port", help=f"port of the live view (default {LIVE_DEFAULT_PORT}; "
+                        "implies --live; 0: any free port)")
+
+
+def live_port(live: bool, port: Optional[int]) -> Optional[int]:
+    """The live view's port from ``--live`` / ``--live-port``; None when the run is not served."""
+    if port is not None:
+        return port
+    return LIVE_DEFAULT_PORT if live else None

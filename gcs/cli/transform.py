@@ -13,6 +13,7 @@ from rich.table import Table
 
 from core.config import LIVE
 from gcs.cli.common import console, err_console, handle_errors, print_json
+from gcs.cli.options import live_option, live_port, live_port_option
 
 
 def _table(orch) -> Table:
@@ -133,6 +134,8 @@ def transform_cmd(
                                           "those this process may use)"),
     as_json: bool = typer.Option(False, "--json", help="print the summary as JSON on stdout"),
     quiet: bool = typer.Option(False, "--quiet", help="no live table"),
+    live: bool = live_option(),
+    live_port_: Optional[int] = live_port_option(),
 ) -> None:
     """Fly the fleet from formation FROM to formation TO: GA assignment on live positions, one DMPC
     agent process per vehicle exchanging predictions over UDP, everything logged to one MCAP."""
@@ -143,7 +146,7 @@ def transform_cmd(
     cfg = TransformConfig(start=from_, goal=to, n=n, backend=backend, ardupilot_path=ardupilot, speedup=speedup,
                           log_path=log, land=land, seed=seed, assign_method=assign_method, loss_p=loss, first_instance=first_instance,
                           kill_vehicle=kv, kill_after_s=ka, lost_after_wall_s=lost_after, delay_step_p=dp,
-                          delay_step_ms=dms, force=force, cores=cores)
+                          delay_step_ms=dms, force=force, cores=cores, live_port=live_port(live, live_port_))
     show = not quiet and err_console.is_terminal
     live = Live(console=err_console, refresh_per_second=4, transient=False) if show else None
 

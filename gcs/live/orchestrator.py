@@ -132,6 +132,8 @@ class TransformConfig:
     cores: float | None = None
     force: bool = False
     run_dir: str | None = None  #: vehicle working dirs; default next to the log
+    #: serve the run live to Foxglove on 127.0.0.1:live_port (gcs.runlog.live; 0: any free port)
+    live_port: int | None = None
 
     def __post_init__(self) -> None:
         if not 0 < self.speedup <= 100:
@@ -149,6 +151,8 @@ class TransformConfig:
         if not (0.0 <= self.delay_step_p <= 1.0 and self.delay_step_ms >= 0):
             raise ConfigError(f"--fault-delay wants P@MS with P in [0, 1] and MS >= 0, got "
                               f"{self.delay_step_p}@{self.delay_step_ms}")
+        if self.live_port is not None and not 0 <= self.live_port <= 65535:
+            raise ConfigError(f"--live-port must be in 0..65535, got {self.live_port}")
 
     @property
     def udp_base(self) -> int:
@@ -227,6 +231,10 @@ def preflight(cfg: TransformConfig) -> Plan:
         if port > 65535 or not port_free(port, socket.SOCK_DGRAM):
             raise SitlError(f"UDP port {port} for vehicle {i}'s predictions is already in use "
                             f"(another transform running?)")
+    if cfg.live_port is not None:
+        from gcs.runlog.live import check_port
+
+        check_port(cfg.live_port)
     return Plan(start.points_enu_m.copy(), goal.points_enu_m.copy(), start.name, goal.name, dmpc_cfg,
                 backend, note, specs, frame, capacity)
 
@@ -349,6 +357,7 @@ class Orchestrator:
         self.t_signal_wall: float | None = None
         self.t_start_wall = time.monotonic()
         self.logger: Any = None
+        self.live: Any = None  #: gcs.runlog.live.LiveView while the run is served live
         self._server: asyncio.base_events.Server | None = None
         self._vehicle_exits: list = []
         self._killed = False
@@ -640,8 +649,15 @@ class Orchestrator:
             self._deprioritise_children()  # now, not when the loop gets round to the stop
             loop.call_soon_threadsafe(on_signal, signal.Signals(signum).name)
 
+        if self.cfg.live_port is not None:  # before the signal handlers: a failure leaves nothing behind
+            from gcs.runlog.live import LiveView
+
+            self.live = LiveView.start(self.cfg.live_port)
         previous = {sig: signal.signal(sig, raw_handler) for sig in (signal.SIGINT, signal.SIGTERM)}
-        self.logger = RunLogger(self.log_path, self.metadata())
+        self.logger = RunLogger(self.log_path, self.metadata(), sink=self.live,
+                                on_sink_error=lambda text: self.echo(f"warning: {text}"))
+        if self.live is not None:
+            self.echo(self.live.banner())
         error: BaseException | None = None
         ticker = None
         try:
@@ -726,6 +742,8 @@ class Orchestrator:
             summary = self.summary(error)
             self.logger.add_metadata("summary", summary)
             self.logger.close()
+            if self.live is not None:
+                self.live.close()  # after the log: the last messages went out
             t_done = time.monotonic()
             if error is not None or t_done - t_stop > 5.0:
                 began = "" if self.t_signal_wall is None else f" ({t_stop - self.t_signal_wall:.1f} s after the signal)"
