@@ -8,6 +8,7 @@ import typer
 
 from core.config import LIVE
 from gcs.cli.common import handle_errors
+from gcs.cli.options import live_option, live_port, live_port_option
 
 mission_app = typer.Typer(help="Missions: several formations flown one after another.", no_args_is_help=True)
 
@@ -33,6 +34,8 @@ def run_cmd(
     cores: Optional[float] = typer.Option(None, "--cores", help="cores to plan the capacity for"),
     as_json: bool = typer.Option(False, "--json", help="print the summary as JSON on stdout"),
     quiet: bool = typer.Option(False, "--quiet", help="no live table"),
+    live: bool = live_option(),
+    live_port_: Optional[int] = live_port_option(),
 ) -> None:
     """Take off, fly every leg of FILE (each leg's assignment on the live positions at the end of
     the previous one), then land or return to launch; one MCAP with every leg marked."""
@@ -43,7 +46,8 @@ def run_cmd(
     cfg = TransformConfig(mission_file=file, n=n, fleet_file=fleet, backend=backend, ardupilot_path=ardupilot,
                           speedup=speedup, log_path=log or str(default_log_path("mission")), land=land,
                           end=end if land else "hold", takeoff_alt_m=takeoff_alt, seed=seed,
-                          first_instance=first_instance, lost_after_wall_s=lost_after, force=force, cores=cores)
+                          first_instance=first_instance, lost_after_wall_s=lost_after, force=force, cores=cores,
+                          live_port=live_port(live, live_port_))
     run_live(cfg, quiet=quiet, as_json=as_json)
 
 
