@@ -245,3 +245,25 @@ def test_attach_to_hand_started_simulators_airborne_and_duplicate_sysid(tmp_path
                 except ProcessLookupError:
                     pass
                 p.wait(timeout=10)
+
+
+def test_vertical_last_formation_lands_at_distinct_spots(tmp_path):
+    """A last formation whose slots stand above each other would land them on one spot: they
+    fly back over their homes first, and land there, r_min apart, the first pose to the last."""
+    col = tmp_path / "col.json"
+    col.write_text(json.dumps({"points_enu_m": [[0, 0, 4], [0, 0, 10], [0, 0, 16], [5, 0, 4]]}))
+    with lease(4) as first:
+        r = _gcs(["transform", "--from", "line", "--to", str(col), "-n", "4", "--backend", "fake", "--speedup", "4",
+                  "--instance", str(first), "--json", "--quiet", "--log", "run.mcap", *FLY], cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-2000:]
+    s = _summary(r)
+    assert s["ok"] and s["min_separation_m"] >= s["r_min_m"] and s["min_scaled_separation_m"] >= s["r_min_m"]
+    assert [leg["name"] for leg in s["legs"]] == [str(col), "return"], s["legs"]
+    assert s["max_final_error_m"] <= 0.5  # the column's, not the return's
+    from gcs.analysis.analyze import load_run
+
+    run = load_run(tmp_path / "run.mcap")
+    last = np.stack([run.pose[i].v[-1] for i in run.vehicle_ids])
+    assert np.all(last[:, 2] < 0.5), last
+    d = np.linalg.norm(last[:, None, :2] - last[None, :, :2], axis=2) + np.eye(4) * 1e9
+    assert d.min() >= s["r_min_m"], d.min()

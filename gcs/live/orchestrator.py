@@ -245,19 +245,16 @@ def preflight(cfg: TransformConfig) -> Plan:
                           "land" if cfg.land else "hold", cfg.assign_method)
     end = cfg.end or (mission.end if cfg.land else "hold")
     n = mission.n
-    if cfg.dmpc is not None:
-        dmpc_cfg = cfg.dmpc
-    else:
-        base = DmpcConfig()
-        margin = min(live_collision_margin_m(leg.goal_enu_m, base) for leg in mission.legs)
-        # the live margin beyond the chord's share budgets nominal tracking error; tubes beyond it
-        # widen the separation (core.tick, degradation rule)
-        dmpc_cfg = dataclasses.replace(base, collision_margin_m=margin,
-                                       tube_budget_m=max(0.0, margin - base.collision_margin_m))
+    base = cfg.dmpc if cfg.dmpc is not None else DmpcConfig()
+    r_min_m = base.r_min_m
+    # ground spots the vehicles fly to with the DMPC (a layout, a return) are this far apart, so
+    # that even the full live planning radius lets every vehicle reach its own
+    spot_spacing_m = r_min_m + LIVE.collision_margin_m + 0.1
     if cfg.kill_vehicle is not None and not 0 <= cfg.kill_vehicle < n:
         raise ConfigError(f"--fault-kill vehicle {cfg.kill_vehicle} is not in the fleet of {n}")
-    # homes respect r_min on the ground, with room for each vehicle's landing error
-    spacing_m = dmpc_cfg.r_min_m + 2.0 * cfg.arrive_tol_m
+    # homes respect r_min on the ground: vertical climbs and descents in columns r_min apart keep
+    # r_min in both metrics whatever the heights (the landing re-checks where they really are)
+    spacing_m = r_min_m
     legs = list(mission.legs)
     link_urls = airborne = probes = None
     specs: list = []
@@ -286,12 +283,12 @@ def preflight(cfg: TransformConfig) -> Plan:
         if cfg.mission_file is None:
             legs = [Leg(mission.start, mission.start_enu_m.copy(), cfg.hold_s)] + legs
         ground = [i for i in range(n) if not airborne[i]]
-        if len(ground) > 1 and ground_spacing_m(takeoff[ground]) < dmpc_cfg.r_min_m:
+        if len(ground) > 1 and ground_spacing_m(takeoff[ground]) < r_min_m:
             d = np.linalg.norm(takeoff[ground][:, None, :2] - takeoff[ground][None, :, :2], axis=-1)
             d[np.eye(len(ground), dtype=bool)] = np.inf
             a, b = np.unravel_index(int(np.argmin(d)), d.shape)
             raise InputError(f"vehicles {ground[a]} and {ground[b]} stand {d[a, b]:.2f} m apart on the ground "
-                             f"(< r_min {dmpc_cfg.r_min_m:g} m): they cannot take off side by side")
+                             f"(< r_min {r_min_m:g} m): they cannot take off side by side")
         backend, note = AttachedBackend(), f"attached: {n} vehicles of {ff.path}"
         takeoff_note = ("over their own homes" + (f"; {sum(airborne)} already airborne" if any(airborne) else ""))
     else:
@@ -305,7 +302,7 @@ def preflight(cfg: TransformConfig) -> Plan:
         else:
             # slots stand above each other (a vertical formation): homes on a ground layout, a
             # vertical climb, then the DMPC flies them into the start formation as a first leg
-            homes, how = ground_homes_enu_m(mission.start_enu_m, spacing_m)
+            homes, how = ground_homes_enu_m(mission.start_enu_m, spot_spacing_m)
             alt = cfg.takeoff_alt_m if cfg.takeoff_alt_m is not None else max(
                 3.0, float(np.min(mission.start_enu_m[:, 2])))
             takeoff = np.column_stack([homes[:, :2], np.full(n, alt)])
@@ -320,13 +317,25 @@ def preflight(cfg: TransformConfig) -> Plan:
             backend, note = FakeBackend(), "backend: fake (in-agent point masses, for tests)"
         else:
             backend, note = select_backend(cfg.backend, cfg.ardupilot_path)
+    # the DMPC's margin: from the formations it flies to (not the one the take-off forms)
+    if cfg.dmpc is not None:
+        dmpc_cfg = cfg.dmpc
+    else:
+        margin = min(live_collision_margin_m(leg.goal_enu_m, base) for leg in legs)
+        if end == "rtl":  # it flies back to the homes as they are
+            margin = min(margin, live_collision_margin_m(homes, base))
+        # the live margin beyond the chord's share budgets nominal tracking error; tubes beyond it
+        # widen the separation (core.tick, degradation rule)
+        dmpc_cfg = dataclasses.replace(base, collision_margin_m=margin,
+                                       tube_budget_m=max(0.0, margin - base.collision_margin_m))
     if end == "hold":
         pass
-    elif end == "rtl" or ground_spacing_m(legs[-1].goal_enu_m) < spacing_m:
-        # back over the homes (vehicle i to its own), then down: the last formation's ground
-        # projection would put two vehicles on one spot (or the mission asks for it)
+    elif end == "rtl":
         back = np.column_stack([homes[:, :2], np.maximum(takeoff[:, 2], homes[:, 2] + 2.0)])
         legs.append(Leg("return", back, 0.0, None, "fixed", fixed=True))
+    elif ground_spacing_m(legs[-1].goal_enu_m) < spacing_m:
+        # the last formation's ground projection would put two vehicles on one spot
+        legs.append(landing_leg(legs[-1].goal_enu_m, homes, spot_spacing_m))
     from gcs.live.capacity import estimate
 
     capacity = estimate(n, cfg.speedup, backend.kind, cores=cfg.cores)
@@ -350,6 +359,23 @@ def preflight(cfg: TransformConfig) -> Plan:
                 homes_enu_m=homes, end="land" if end == "rtl" else end, mission_name=mission.name,
                 link_urls=link_urls, airborne=airborne, probes=probes, origin=origin_pt.as_tuple(),
                 takeoff_note=takeoff_note)
+
+
+def landing_leg(last_enu_m: np.ndarray, homes_enu_m: np.ndarray, spot_spacing_m: float):
+    """The leg to fly before landing when ``last_enu_m`` (where the vehicles are, or their last
+    formation) [m, fleet ENU] stands too close over the ground: back over their own homes when
+    those are ``spot_spacing_m`` apart (vehicle i to its own), else to distinct spots (that
+    formation laid flat, else a grid), assigned; at the formation's lowest altitude."""
+    from core.formation import ground_homes_enu_m
+    from gcs.live.mission import Leg, ground_spacing_m
+
+    alt = max(float(np.min(last_enu_m[:, 2])), 3.0)
+    if ground_spacing_m(homes_enu_m) >= spot_spacing_m:
+        back = np.column_stack([homes_enu_m[:, :2], np.maximum(alt, homes_enu_m[:, 2] + 2.0)])
+        return Leg("return", back, 0.0, None, "fixed", fixed=True)
+    spots, _how = ground_homes_enu_m(last_enu_m, spot_spacing_m)
+    return Leg("landing spots", np.column_stack([spots[:, :2], np.full(len(spots), alt)]), 0.0, None, "hungarian",
+               fixed=True)
 
 
 def live_collision_margin_m(goal_enu_m: np.ndarray, base) -> float:
@@ -834,6 +860,7 @@ class Orchestrator:
             for k, leg in enumerate(self.plan.legs):
                 await self.fly_leg(k, leg)
             self.event("info", "every leg flown")
+            await self._return_if_stacked()
             await self.finish_flight(self.plan.end)
         except Interrupted as exc:
             error = exc
@@ -954,6 +981,25 @@ class Orchestrator:
             raise Interrupted(self.signame)
         return task.result()
 
+    async def _return_if_stacked(self) -> None:
+        """Before landing where they are: if two vehicles' ground projections are closer than
+        r_min (tracking error of a formation at the limit), fly back over the homes first."""
+        from gcs.live.mission import ground_spacing_m
+
+        legs = self.plan.legs
+        if self.plan.end == "hold" or (legs and legs[-1].fixed):
+            return
+        here = np.stack([v.pos_enu_m for v in self.alive()]) if self.alive() else np.zeros((0, 3))
+        d = ground_spacing_m(here)
+        if d >= self.plan.dmpc_cfg.r_min_m:
+            return
+        self.event("warning", f"two vehicles stand {d:.2f} m apart over the ground (< r_min): back over "
+                   "the homes before landing")
+        leg = landing_leg(np.stack([v.pos_enu_m for v in self.vehicles]), self.plan.homes_enu_m,
+                          self.plan.dmpc_cfg.r_min_m + LIVE.collision_margin_m + 0.1)
+        self.plan.legs = (*legs, leg)
+        await self.fly_leg(len(legs), leg)
+
     async def fly_leg(self, k: int, leg) -> None:
         """Leg ``k`` (:class:`gcs.live.mission.Leg`): assign on the live positions, send the goals,
         wait until every vehicle has held its goal for the leg's hold; record the leg."""
@@ -996,7 +1042,7 @@ class Orchestrator:
         live = np.stack([v.pos_enu_m for v in self.vehicles])
         goal = np.asarray(leg.goal_enu_m, float)
         method = leg.assign_method or self.cfg.assign_method
-        if leg.fixed or method == "fixed":  # vehicle i → slot i (paper §4.2 swap; the return home)
+        if method == "fixed":  # vehicle i → slot i (paper §4.2 swap; the return home)
             res = _fixed_assignment(live, goal)
         else:
             # in its own process (gcs.live.assign_worker), started before the fleet
