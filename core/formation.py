@@ -469,3 +469,45 @@ def ground_homes_enu_m(points_enu_m: np.ndarray, min_spacing_m: float = SAFETY.r
     cols = int(np.ceil(np.sqrt(len(pts))))
     grid = np.array([[5.0 * (i % cols), 5.0 * (i // cols), 0.0] for i in range(len(pts))])
     return grid, "5 m grid (formation slots too close on the ground)"
+
+
+@dataclass(frozen=True)
+class Tightest:
+    """The closest pair of slots of a formation: in the planner's ellipsoid metric
+    ``||M⁻¹(p_i − p_j)||_n`` with M = diag(scale_m) [m], and Euclidean [m]."""
+
+    scaled_m: float
+    euclidean_m: float
+    pair: tuple[int, int]
+
+
+def tightest_pair(points_enu_m: np.ndarray, scale_m: Sequence[float] = (1.0, 1.0, 2.0), norm_n: int = 2) -> Tightest:
+    """The closest pair of ``points_enu_m`` [m, fleet ENU] (inf for fewer than two points)."""
+    p = np.asarray(points_enu_m, float)
+    if len(p) < 2:
+        return Tightest(math.inf, math.inf, (0, 0))
+    diff = p[:, None, :] - p[None, :, :]
+    s = np.linalg.norm(diff / np.asarray(scale_m, float), ord=norm_n, axis=-1)
+    s[np.eye(len(p), dtype=bool)] = np.inf
+    i, j = np.unravel_index(int(np.argmin(s)), s.shape)
+    return Tightest(float(s[i, j]), float(np.linalg.norm(diff[i, j])), (int(min(i, j)), int(max(i, j))))
+
+
+def check_flyable(formation: Formation, *, r_min_m: float, need_m: float, scale_m: Sequence[float] = (1.0, 1.0, 2.0),
+                  norm_n: int = 2, k_tight: float | None = None, label: str | None = None) -> None:
+    """FormationError (one line) when two slots of ``formation`` are closer than ``need_m`` [m]
+    in the planner's ellipsoid metric: below r_min no vehicles may stand there at all; below
+    ``need_m`` (r_min plus the planner's margin) the planner keeps them apart farther than their
+    slots, so they cannot all arrive. ``k_tight``: the formation is scaled by it, and the line
+    names the smallest value that flies."""
+    t = tightest_pair(formation.points_enu_m, scale_m, norm_n)
+    if t.scaled_m >= need_m - 1e-9:
+        return
+    why = (f"below r_min {r_min_m:g} m: infeasible" if t.scaled_m < r_min_m else
+           f"below the {need_m:.2f} m the planner keeps between vehicles (r_min {r_min_m:g} m + its margin): "
+           "they cannot all arrive")
+    hint = (f"; the smallest --k-tight that flies is {math.ceil(k_tight * need_m / t.scaled_m * 100 - 1e-6) / 100:g}"
+            if k_tight is not None and t.scaled_m > 0 else "")
+    raise FormationError(f"{label or f'formation {formation.name!r}'}: slots {t.pair[0]} and {t.pair[1]} are "
+                         f"{t.scaled_m:.2f} m apart in the ellipsoid metric (c = {scale_m[2]:g}; "
+                         f"{t.euclidean_m:.2f} m Euclidean), {why}{hint}")

@@ -149,6 +149,7 @@ class TransformConfig:
     #: first formation's lowest slot
     takeoff_alt_m: float | None = None
     probe_timeout_wall_s: float = 30.0  #: attach: wait this long for a vehicle's home [s wall]
+    k_tight: float = 10.0  #: the paper's compactness factor: paper-N and paper-A are scaled by it
     #: serve the run live to Foxglove on 127.0.0.1:live_port (gcs.runlog.live; 0: any free port)
     live_port: int | None = None
 
@@ -233,8 +234,8 @@ def preflight(cfg: TransformConfig) -> Plan:
     if cfg.mission_file is not None:
         mission = load_mission(cfg.mission_file, cfg.n, known_methods=tuple(METHODS))
     else:
-        start = resolve_formation(cfg.start, cfg.n)
-        goal = resolve_formation(cfg.goal, cfg.n)
+        start = resolve_formation(cfg.start, cfg.n, k_tight=cfg.k_tight)
+        goal = resolve_formation(cfg.goal, cfg.n, k_tight=cfg.k_tight)
         if start.n != goal.n:
             raise InputError(f"count mismatch: start formation {cfg.start!r} has {start.n} slots, "
                              f"goal {cfg.goal!r} has {goal.n} (pass -n to resample generated letters)")
@@ -317,6 +318,20 @@ def preflight(cfg: TransformConfig) -> Plan:
             backend, note = FakeBackend(), "backend: fake (in-agent point masses, for tests)"
         else:
             backend, note = select_backend(cfg.backend, cfg.ardupilot_path)
+    # every formation must be flyable (one line before anything starts): the DMPC's targets
+    # r_min + the planner's margin apart, the one the take-off forms r_min apart
+    from core.formation import Formation, check_flyable
+
+    def scaled(name: str) -> float | None:
+        return cfg.k_tight if name.startswith("paper-") else None
+
+    kw = dict(r_min_m=r_min_m, scale_m=tuple(base.scale_m), norm_n=base.norm_n)
+    if not (legs and legs[0].name == mission.start and len(legs) > len(mission.legs)):
+        check_flyable(Formation(mission.start, mission.start_enu_m), need_m=r_min_m, k_tight=scaled(mission.start),
+                      label=f"the start formation {mission.start!r}", **kw)
+    for k, leg in enumerate(legs):
+        check_flyable(Formation(leg.name, leg.goal_enu_m), need_m=r_min_m + base.collision_margin_m,
+                      k_tight=scaled(leg.name), label=f"leg {k + 1} formation {leg.name!r}", **kw)
     # the DMPC's margin: from the formations it flies to (not the one the take-off forms)
     if cfg.dmpc is not None:
         dmpc_cfg = cfg.dmpc

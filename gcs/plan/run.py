@@ -46,14 +46,30 @@ def build_scenario(
             raise InputError("-n applies to --from/--to only (named scenarios have a fixed size)")
         if scenario not in SCENARIO_NAMES:
             raise InputError(f"unknown scenario {scenario!r}; known: {', '.join(SCENARIO_NAMES)}")
-        return get_scenario(scenario, library=library(), k_tight=k_tight, seed=seed)
+        return _checked(get_scenario(scenario, library=library(), k_tight=k_tight, seed=seed),
+                        k_tight if scenario == "n-to-a" else None)
     if from_spec is None or to_spec is None:
         raise InputError("give --scenario NAME, or both --from X and --to Y")
     if n is not None and n < 1:
         raise InputError(f"-n must be >= 1, got {n}")
     start = resolve_formation(from_spec, n, k_tight=k_tight)
     goal = resolve_formation(to_spec, n if n is not None else start.n, k_tight=k_tight)
-    return from_formations(start, goal, k_tight=k_tight, seed=seed)
+    scaled = k_tight if any(f.startswith("paper-") for f in (from_spec, to_spec)) else None
+    return _checked(from_formations(start, goal, k_tight=k_tight, seed=seed), scaled)
+
+
+def _checked(sc: Scenario, k_tight: float | None) -> Scenario:
+    """``sc``, unless its start or goal has two slots closer than the planner can fly to
+    (one-line FormationError before planning: core.formation.check_flyable)."""
+    from core.dmpc import DmpcConfig
+    from core.formation import Formation, check_flyable
+
+    cfg = DmpcConfig()
+    for role, pts in (("start", sc.start_enu_m), ("goal", sc.goal_enu_m)):
+        check_flyable(Formation(f"{sc.name} {role}", np.asarray(pts, float)), r_min_m=cfg.r_min_m,
+                      need_m=cfg.r_min_m + cfg.collision_margin_m, scale_m=tuple(cfg.scale_m), norm_n=cfg.norm_n,
+                      k_tight=k_tight, label=f"{sc.name}: the {role} formation")
+    return sc
 
 
 @dataclass(frozen=True)
