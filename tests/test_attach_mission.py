@@ -267,3 +267,12 @@ def test_vertical_last_formation_lands_at_distinct_spots(tmp_path):
     assert np.all(last[:, 2] < 0.5), last
     d = np.linalg.norm(last[:, None, :2] - last[None, :, :2], axis=2) + np.eye(4) * 1e9
     assert d.min() >= s["r_min_m"], d.min()
+
+
+def test_transform_refuses_a_formation_it_cannot_fly_before_anything_starts(tmp_path):
+    r = _gcs(["transform", "--from", "paper-N", "--to", "paper-A", "--k-tight", "1", "--backend", "builtin", *FLY],
+             cwd=tmp_path, timeout=60)
+    assert r.returncode == 2, r.stderr
+    err = r.stderr.strip()
+    assert err.count("\n") == 0 and "paper-N" in err and "smallest --k-tight that flies is 1.85" in err, err
+    assert not (tmp_path / "logs").exists()

@@ -71,13 +71,21 @@ def test_plan_human_output() -> None:
     assert "collision_free" in res.stdout and "OK" in res.stdout
 
 
-def test_plan_reports_an_impossible_spacing_instead_of_hiding_it() -> None:
-    """n-to-a at k_tight 1: the start formation itself is closer than r_min in the scaled metric."""
+def test_plan_refuses_an_impossible_spacing_up_front() -> None:
+    """n-to-a at k_tight 1: the start formation itself is closer than r_min in the scaled metric:
+    one line before planning, naming the pair, the distance and the smallest k_tight that flies;
+    at k_tight 1.5 (exactly r_min) the vehicles could not all arrive either."""
     res = _run("plan", "--scenario", "n-to-a", "--k-tight", "1", "--json", "--max-time", "4")
+    assert res.exit_code == 2, res.output
+    err = res.output.strip()
+    assert err.count("\n") == 0 and "Traceback" not in err, err
+    assert "start formation" in err and "1.00 m apart in the ellipsoid metric" in err and "infeasible" in err
+    assert "smallest --k-tight that flies is 1.85" in err
+    res = _run("plan", "--scenario", "n-to-a", "--k-tight", "1.5", "--json", "--max-time", "4")
+    assert res.exit_code == 2 and "cannot all arrive" in res.output, res.output
+    # and with a smaller r_min the same spacing flies: the check uses the planner's own r_min
+    res = _run("plan", "--scenario", "n-to-a", "--k-tight", "1", "--r-min", "0.5", "--json", "--max-time", "1")
     assert res.exit_code == 0, res.output
-    out = json.loads(res.stdout)
-    assert out["start_min_scaled_separation_m"] == pytest.approx(1.0)
-    assert out["collision_free"] is False
 
 
 @pytest.mark.parametrize(

@@ -87,7 +87,7 @@ def plan_cmd(
         _check_log_path(log)
     if plots is not None and plots.exists() and not plots.is_dir():
         raise InputError(f"--plots {str(plots)!r} exists and is not a directory")
-    sc = build_scenario(scenario, from_spec, to_spec, n, k_tight=k_tight, seed=seed)
+    sc = build_scenario(scenario, from_spec, to_spec, n, k_tight=k_tight, seed=seed, dmpc=cfg)
     sim = OfflineConfig(max_time_s=max_time)
     with _progress() as prog:
         cb = None

@@ -34,6 +34,7 @@ def build_scenario(
     *,
     k_tight: float = 10.0,
     seed: int = 0,
+    dmpc: DmpcConfig | None = None,
 ) -> Scenario:
     """The scenario named ``scenario``, or the transition ``from_spec`` → ``to_spec`` (improved-GA
     assignment). Raises InputError on a bad combination or value."""
@@ -47,7 +48,7 @@ def build_scenario(
         if scenario not in SCENARIO_NAMES:
             raise InputError(f"unknown scenario {scenario!r}; known: {', '.join(SCENARIO_NAMES)}")
         return _checked(get_scenario(scenario, library=library(), k_tight=k_tight, seed=seed),
-                        k_tight if scenario == "n-to-a" else None)
+                        k_tight if scenario == "n-to-a" else None, dmpc)
     if from_spec is None or to_spec is None:
         raise InputError("give --scenario NAME, or both --from X and --to Y")
     if n is not None and n < 1:
@@ -55,16 +56,15 @@ def build_scenario(
     start = resolve_formation(from_spec, n, k_tight=k_tight)
     goal = resolve_formation(to_spec, n if n is not None else start.n, k_tight=k_tight)
     scaled = k_tight if any(f.startswith("paper-") for f in (from_spec, to_spec)) else None
-    return _checked(from_formations(start, goal, k_tight=k_tight, seed=seed), scaled)
+    return _checked(from_formations(start, goal, k_tight=k_tight, seed=seed), scaled, dmpc)
 
 
-def _checked(sc: Scenario, k_tight: float | None) -> Scenario:
-    """``sc``, unless its start or goal has two slots closer than the planner can fly to
+def _checked(sc: Scenario, k_tight: float | None, cfg: DmpcConfig | None = None) -> Scenario:
+    """``sc``, unless its start or goal has two slots closer than the planner ``cfg`` can fly to
     (one-line FormationError before planning: core.formation.check_flyable)."""
-    from core.dmpc import DmpcConfig
     from core.formation import Formation, check_flyable
 
-    cfg = DmpcConfig()
+    cfg = cfg or DmpcConfig()
     for role, pts in (("start", sc.start_enu_m), ("goal", sc.goal_enu_m)):
         check_flyable(Formation(f"{sc.name} {role}", np.asarray(pts, float)), r_min_m=cfg.r_min_m,
                       need_m=cfg.r_min_m + cfg.collision_margin_m, scale_m=tuple(cfg.scale_m), norm_n=cfg.norm_n,
