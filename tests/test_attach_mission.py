@@ -249,7 +249,8 @@ def test_attach_to_hand_started_simulators_airborne_and_duplicate_sysid(tmp_path
 
 def test_vertical_last_formation_lands_at_distinct_spots(tmp_path):
     """A last formation whose slots stand above each other would land them on one spot: they
-    fly back over their homes first, and land there, r_min apart, the first pose to the last."""
+    slide level to distinct landing spots first and land there, r_min apart, the first pose to
+    the last."""
     col = tmp_path / "col.json"
     col.write_text(json.dumps({"points_enu_m": [[0, 0, 4], [0, 0, 10], [0, 0, 16], [5, 0, 4]]}))
     with lease(4) as first:
@@ -258,7 +259,7 @@ def test_vertical_last_formation_lands_at_distinct_spots(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     s = _summary(r)
     assert s["ok"] and s["min_separation_m"] >= s["r_min_m"] and s["min_scaled_separation_m"] >= s["r_min_m"]
-    assert [leg["name"] for leg in s["legs"]] == [str(col), "return"], s["legs"]
+    assert [leg["name"] for leg in s["legs"]] == [str(col), "landing spots"], s["legs"]
     assert s["max_final_error_m"] <= 0.5  # the column's, not the return's
     from gcs.analysis.analyze import load_run
 

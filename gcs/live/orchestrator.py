@@ -304,11 +304,20 @@ def preflight(cfg: TransformConfig) -> Plan:
             # slots stand above each other (a vertical formation): homes on a ground layout, a
             # vertical climb, then the DMPC flies them into the start formation as a first leg
             homes, how = ground_homes_enu_m(mission.start_enu_m, spot_spacing_m)
-            alt = cfg.takeoff_alt_m if cfg.takeoff_alt_m is not None else max(
-                3.0, float(np.min(mission.start_enu_m[:, 2])))
-            takeoff = np.column_stack([homes[:, :2], np.full(n, alt)])
-            legs = [Leg(mission.start, mission.start_enu_m.copy(), cfg.hold_s)] + legs
-            takeoff_note = f"homes: {how}; climb to {alt:.1f} m, then the DMPC flies into {mission.start}"
+            if how.startswith("formation laid flat") and cfg.takeoff_alt_m is None:
+                # each climbs to its own slot's altitude, then every row slides level into the
+                # formation, all by the same distance: rows r_min apart in height, vehicles of a
+                # row apart along it, safe by construction (no assignment: vehicle i → slot i)
+                takeoff = np.column_stack([homes[:, :2], mission.start_enu_m[:, 2]])
+                legs = [Leg(mission.start, mission.start_enu_m.copy(), cfg.hold_s, None, "fixed")] + legs
+                takeoff_note = (f"homes: {how}; each climbs to its slot's altitude, then slides level into "
+                                f"{mission.start}")
+            else:
+                alt = cfg.takeoff_alt_m if cfg.takeoff_alt_m is not None else max(
+                    3.0, float(np.min(mission.start_enu_m[:, 2])))
+                takeoff = np.column_stack([homes[:, :2], np.full(n, alt)])
+                legs = [Leg(mission.start, mission.start_enu_m.copy(), cfg.hold_s)] + legs
+                takeoff_note = f"homes: {how}; climb to {alt:.1f} m, then the DMPC flies into {mission.start}"
         geo = []
         for p in homes:
             g = frame.geodetic_from_enu((float(p[0]), float(p[1]), 0.0))
@@ -348,9 +357,8 @@ def preflight(cfg: TransformConfig) -> Plan:
     elif end == "rtl":
         back = np.column_stack([homes[:, :2], np.maximum(takeoff[:, 2], homes[:, 2] + 2.0)])
         legs.append(Leg("return", back, 0.0, None, "fixed", fixed=True))
-    elif ground_spacing_m(legs[-1].goal_enu_m) < spacing_m:
-        # the last formation's ground projection would put two vehicles on one spot
-        legs.append(landing_leg(legs[-1].goal_enu_m, homes, spot_spacing_m))
+    # else, when the last formation's ground projection would put two vehicles on one spot, a
+    # landing leg is added at the end of the run, from each vehicle's slot (landing_leg)
     from gcs.live.capacity import estimate
 
     capacity = estimate(n, cfg.speedup, backend.kind, cores=cfg.cores)
@@ -376,19 +384,21 @@ def preflight(cfg: TransformConfig) -> Plan:
                 takeoff_note=takeoff_note)
 
 
-def landing_leg(last_enu_m: np.ndarray, homes_enu_m: np.ndarray, spot_spacing_m: float):
-    """The leg to fly before landing when ``last_enu_m`` (where the vehicles are, or their last
-    formation) [m, fleet ENU] stands too close over the ground: back over their own homes when
-    those are ``spot_spacing_m`` apart (vehicle i to its own), else to distinct spots (that
-    formation laid flat, else a grid), assigned; at the formation's lowest altitude."""
+def landing_leg(slots_enu_m: np.ndarray, spot_spacing_m: float):
+    """The leg to fly before landing when the vehicles' slots ``slots_enu_m`` (row i: vehicle
+    i's) [m, fleet ENU] stand too close over the ground. The formation laid flat: each vehicle
+    slides level, at its own altitude, to (x, y + z − z_min): a row of the formation (one
+    altitude) moves as one, rows are apart in height, so the slide is safe by construction, and
+    the spots are apart on the ground (vehicle i to its own). Failing that (spots closer than
+    ``spot_spacing_m``), a grid at the lowest altitude, assigned."""
     from core.formation import ground_homes_enu_m
-    from gcs.live.mission import Leg, ground_spacing_m
+    from gcs.live.mission import Leg
 
-    alt = max(float(np.min(last_enu_m[:, 2])), 3.0)
-    if ground_spacing_m(homes_enu_m) >= spot_spacing_m:
-        back = np.column_stack([homes_enu_m[:, :2], np.maximum(alt, homes_enu_m[:, 2] + 2.0)])
-        return Leg("return", back, 0.0, None, "fixed", fixed=True)
-    spots, _how = ground_homes_enu_m(last_enu_m, spot_spacing_m)
+    slots = np.asarray(slots_enu_m, float)
+    spots, how = ground_homes_enu_m(slots, spot_spacing_m)
+    if how.startswith("formation laid flat") or how == "under the formation":  # (under: back onto the slots)
+        return Leg("landing spots", np.column_stack([spots[:, :2], slots[:, 2]]), 0.0, None, "fixed", fixed=True)
+    alt = max(float(np.min(slots[:, 2])), 3.0)
     return Leg("landing spots", np.column_stack([spots[:, :2], np.full(len(spots), alt)]), 0.0, None, "hungarian",
                fixed=True)
 
@@ -997,20 +1007,24 @@ class Orchestrator:
         return task.result()
 
     async def _return_if_stacked(self) -> None:
-        """Before landing where they are: if two vehicles' ground projections are closer than
-        r_min (tracking error of a formation at the limit), fly back over the homes first."""
+        """Before landing where they are: if two vehicles' slots or positions are closer than
+        r_min over the ground (a vertical formation), fly to distinct landing spots first."""
         from gcs.live.mission import ground_spacing_m
 
         legs = self.plan.legs
         if self.plan.end == "hold" or (legs and legs[-1].fixed):
             return
-        here = np.stack([v.pos_enu_m for v in self.alive()]) if self.alive() else np.zeros((0, 3))
-        d = ground_spacing_m(here)
+        alive = self.alive()
+        if not alive:
+            return
+        here = np.stack([v.pos_enu_m for v in alive])
+        slots = np.stack([v.goal_enu_m if v.goal_enu_m is not None else v.pos_enu_m for v in alive])
+        d = min(ground_spacing_m(here), ground_spacing_m(slots))
         if d >= self.plan.dmpc_cfg.r_min_m:
             return
-        self.event("warning", f"two vehicles stand {d:.2f} m apart over the ground (< r_min): back over "
-                   "the homes before landing")
-        leg = landing_leg(np.stack([v.pos_enu_m for v in self.vehicles]), self.plan.homes_enu_m,
+        self.event("info", f"two vehicles stand {d:.2f} m apart over the ground (< r_min): to distinct "
+                   "landing spots first")
+        leg = landing_leg(np.stack([v.goal_enu_m if v.goal_enu_m is not None else v.pos_enu_m for v in self.vehicles]),
                           self.plan.dmpc_cfg.r_min_m + LIVE.collision_margin_m + 0.1)
         self.plan.legs = (*legs, leg)
         await self.fly_leg(len(legs), leg)
