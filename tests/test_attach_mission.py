@@ -277,3 +277,52 @@ def test_transform_refuses_a_formation_it_cannot_fly_before_anything_starts(tmp_
     err = r.stderr.strip()
     assert err.count("\n") == 0 and "paper-N" in err and "smallest --k-tight that flies is 1.85" in err, err
     assert not (tmp_path / "logs").exists()
+
+
+# -- agent processes carrying several agents ------------------------------------------------------
+
+
+def _children(pid: int) -> list[tuple[int, str]]:
+    out = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            stat = (d / "stat").read_text()
+            ppid = int(stat[stat.rindex(")") + 2:].split()[1])
+            if ppid == pid:
+                out.append((int(d.name), (d / "cmdline").read_bytes().replace(b"\0", b" ").decode()))
+        except (OSError, ValueError):
+            continue
+    return out
+
+
+def test_a_crashed_agent_process_loses_every_vehicle_it_carried_and_only_those(tmp_path):
+    """Four agents in two processes: SIGKILL of the one carrying vehicles 0 and 1 mid-transform
+    reports both lost (and no other), the other two keep flying and arrive, exit code 3."""
+    with lease(4) as first:
+        proc = subprocess.Popen([*GCS, "transform", "--from", "line", "--to", "circle", "-n", "4", "--backend", "fake",
+                                 "--speedup", "2", "--instance", str(first), "--agents-per-process", "2", "--json",
+                                 "--quiet", "--log", "run.mcap", *FLY], cwd=tmp_path, stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONPATH=str(ROOT)))
+        try:
+            hosts = []
+            for line in proc.stderr:
+                if "phase transform" in line:
+                    hosts = [(pid, cmd) for pid, cmd in _children(proc.pid) if "gcs.live.agent" in cmd]
+                    break
+            assert len(hosts) == 2, hosts
+            victim = next(pid for pid, cmd in hosts if "--vehicles 0,1" in cmd)
+            time.sleep(1.0)
+            os.kill(victim, signal.SIGKILL)
+            out, _ = proc.communicate(timeout=240)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+    s = json.loads(out[out.index("{"):])
+    assert proc.returncode == 3, s.get("error")
+    assert sorted(v["vehicle"] for v in s["lost_vehicles"]) == [0, 1], s["lost_vehicles"]
+    assert all("agent process exited" in v["reason"] or "control channel closed" in v["reason"]
+               for v in s["lost_vehicles"]), s["lost_vehicles"]
+    assert set(s["final_error_m"]) == {"2", "3"} and max(s["final_error_m"].values()) <= 0.5, s["final_error_m"]
+    assert s["cpu_s"]["agent_processes"] == 2

@@ -26,6 +26,8 @@ def run_cmd(
     end: Optional[str] = typer.Option(None, "--end", help="override the mission's end: land, rtl or hold"),
     takeoff_alt: Optional[float] = typer.Option(None, "--takeoff-alt", help="climb altitude of vehicles that "
                                                 "climb before the first formation (m)"),
+    agents_per_process: int = typer.Option(1, "--agents-per-process", help="logical DMPC agents per OS process "
+                                           "on this machine (1: each its own process, as on companion computers)"),
     seed: int = typer.Option(0, "--seed", help="seed of the GA"),
     first_instance: int = typer.Option(0, "--instance", help="SITL instance of vehicle 0 (ports 5760+10·i)"),
     lost_after: float = typer.Option(LIVE.link_lost_wall_s, "--lost-after", help="a vehicle silent this long "
@@ -47,7 +49,7 @@ def run_cmd(
                           speedup=speedup, log_path=log or str(default_log_path("mission")), land=land,
                           end=end if land else "hold", takeoff_alt_m=takeoff_alt, seed=seed,
                           first_instance=first_instance, lost_after_wall_s=lost_after, force=force, cores=cores,
-                          live_port=live_port(live, live_port_))
+                          live_port=live_port(live, live_port_), agents_per_process=agents_per_process)
     run_live(cfg, quiet=quiet, as_json=as_json)
 
 

@@ -100,6 +100,9 @@ class Agent:
         self._stop = asyncio.Event()
         self._op_lock = asyncio.Lock()
         self._fault_rng = random.Random(cfg.seed * 7919 + cfg.vehicle_id)
+        #: this agent's share of the step period when several share a process (k of count): its
+        #: steps are staggered by k/count of a period so that they do not queue on one loop
+        self.step_slot: tuple[int, int] = (0, 1)
 
     # reporting
     def set_phase(self, phase: str, detail: str = "") -> None:
@@ -176,7 +179,8 @@ class Agent:
     async def _dmpc_loop(self) -> None:
         h = self.dmpc_cfg.h_s
         period_wall = self.clock.wall_period(h)
-        t_next = time.monotonic()
+        k, count = self.step_slot
+        t_next = time.monotonic() + period_wall * k / max(count, 1)
         while not self._stop.is_set():
             now = time.monotonic()
             if now < t_next:
@@ -398,7 +402,54 @@ def build_exchange(cfg: AgentConfig, clock: MissionClock):
     return PredictionExchange(cfg.vehicle_id, bytes.fromhex(cfg.key_hex), tr, clock, tcfg.stale_after_s)
 
 
-async def _main_async(control: str, vehicle_id: int) -> int:
+class _Host:
+    """What the agents of one process share: the process's signals and its exit watchdog. One
+    agent per process (its vehicle's companion computer) is the general case; on one machine,
+    several logical agents may share a process (``--vehicles``), each still with its own control
+    channel, MAVLink link and UDP endpoint."""
+
+    def __init__(self, count: int, vehicle_ids: "list[int] | None" = None) -> None:
+        self.count = count
+        self.vehicle_ids = list(vehicle_ids or [])
+        self.stopping: set[int] = set()
+        self.queues: list[asyncio.Queue] = []
+
+    def slot(self, vehicle_id: int) -> tuple[int, int]:
+        """(k, count): where this agent's steps fall in the period among the process's agents."""
+        if vehicle_id in self.vehicle_ids:
+            return self.vehicle_ids.index(vehicle_id), self.count
+        return 0, 1
+
+    def register(self, commands: "asyncio.Queue[dict]") -> None:
+        self.queues.append(commands)
+        if len(self.queues) == 1:
+            loop = asyncio.get_running_loop()
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                loop.add_signal_handler(sig, self.stop_all)
+
+    def stop_all(self) -> None:
+        for q in self.queues:
+            q.put_nowait({"type": "stop"})
+
+    def agent_stopping(self, vehicle_id: int) -> None:
+        """Agent ``vehicle_id`` began its shutdown (or ended): once all of them have, bound the
+        process's exit (SHUTDOWN_DEADLINE_S)."""
+        if vehicle_id in self.stopping:
+            return
+        self.stopping.add(vehicle_id)
+        if len(self.stopping) >= self.count:
+            _exit_after(SHUTDOWN_DEADLINE_S)
+
+
+async def _main_async(control: str, vehicle_id: int, host_ctx: "_Host | None" = None) -> int:
+    host_ctx = host_ctx or _Host(1)
+    try:
+        return await _agent_main(control, vehicle_id, host_ctx)
+    finally:
+        host_ctx.agent_stopping(vehicle_id)
+
+
+async def _agent_main(control: str, vehicle_id: int, host_ctx: "_Host") -> int:
     host, port = control.rsplit(":", 1)
     reader, writer = await asyncio.open_connection(host, int(port))
 
@@ -427,10 +478,11 @@ async def _main_async(control: str, vehicle_id: int) -> int:
         writer.close()
         return 2
     agent = Agent(cfg, link, exchange, send, clock)
+    agent.step_slot = host_ctx.slot(vehicle_id)
     # The orchestrator may be gone (kill -9) and the vehicle with it: MAVSDK calls on a dead link
     # block in executor threads that asyncio.run() would then wait for. Bound the whole shutdown
     # so no agent process outlives its run by more than a few seconds.
-    agent.on_stop = lambda: _exit_after(SHUTDOWN_DEADLINE_S)
+    agent.on_stop = lambda: host_ctx.agent_stopping(vehicle_id)
 
     async def read_commands() -> None:
         try:
@@ -448,9 +500,7 @@ async def _main_async(control: str, vehicle_id: int) -> int:
                 return
             await asyncio.sleep(0.02)
 
-    loop = asyncio.get_running_loop()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        loop.add_signal_handler(sig, lambda: commands.put_nowait({"type": "stop"}))
+    host_ctx.register(commands)
     rtask = asyncio.create_task(read_commands())
     dtask = asyncio.create_task(drain_loop())
     try:
@@ -506,19 +556,48 @@ def _set_parent_death_signal() -> None:
         pass
 
 
+async def _host_async(control: str, vehicle_ids: list[int]) -> int:
+    """Several logical agents on one event loop; the worst exit code of theirs."""
+    ctx = _Host(len(vehicle_ids), vehicle_ids)
+    codes = await asyncio.gather(*(_main_async(control, v, ctx) for v in vehicle_ids), return_exceptions=True)
+    worst = 0
+    for v, c in zip(vehicle_ids, codes):
+        if isinstance(c, BaseException):
+            print(f"agent {v}: {type(c).__name__}: {c}", file=sys.stderr)
+            c = 1
+        worst = max(worst, int(c))
+    return worst
+
+
+def _vehicle_list(text: str) -> list[int]:
+    try:
+        ids = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--vehicles wants I,J,..., got {text!r}") from None
+    if not ids or len(set(ids)) != len(ids) or min(ids) < 0:
+        raise argparse.ArgumentTypeError(f"--vehicles wants distinct indices >= 0, got {text!r}")
+    return ids
+
+
 def main(argv: list[str] | None = None) -> int:
-    """``python -m gcs.live.agent --control HOST:PORT --vehicle I``."""
+    """``python -m gcs.live.agent --control HOST:PORT --vehicle I`` (or ``--vehicles I,J,...``:
+    several logical agents in this process, each with its own channel, link and UDP port)."""
     ap = argparse.ArgumentParser(prog="python -m gcs.live.agent", description="formation-gcs DMPC agent (one per vehicle)")
     ap.add_argument("--control", required=True, help="orchestrator control address HOST:PORT")
-    ap.add_argument("--vehicle", type=int, required=True, help="vehicle index")
+    who = ap.add_mutually_exclusive_group(required=True)
+    who.add_argument("--vehicle", type=int, help="vehicle index")
+    who.add_argument("--vehicles", type=_vehicle_list, help="vehicle indices I,J,... (one process, many agents)")
     ap.add_argument("--no-pdeathsig", action="store_true", help="keep running if the parent process dies")
     args = ap.parse_args(argv)
     if not args.no_pdeathsig:
         _set_parent_death_signal()
+    ids = args.vehicles if args.vehicles is not None else [args.vehicle]
     try:
-        return asyncio.run(_main_async(args.control, args.vehicle))
+        if len(ids) == 1:
+            return asyncio.run(_main_async(args.control, ids[0]))
+        return asyncio.run(_host_async(args.control, ids))
     except (ConnectionError, OSError) as exc:
-        print(f"agent {args.vehicle}: control channel: {exc}", file=sys.stderr)
+        print(f"agent {','.join(map(str, ids))}: control channel: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         return 130

@@ -150,6 +150,9 @@ class TransformConfig:
     takeoff_alt_m: float | None = None
     probe_timeout_wall_s: float = 30.0  #: attach: wait this long for a vehicle's home [s wall]
     k_tight: float = 10.0  #: the paper's compactness factor: paper-N and paper-A are scaled by it
+    #: logical agents per OS process on this machine (1: each its own, as on companion computers);
+    #: each agent keeps its own control channel, MAVLink link and UDP endpoint either way
+    agents_per_process: int = 1
     #: serve the run live to Foxglove on 127.0.0.1:live_port (gcs.runlog.live; 0: any free port)
     live_port: int | None = None
 
@@ -166,6 +169,8 @@ class TransformConfig:
             raise ConfigError(f"--cores must be > 0, got {self.cores}")
         if not self.lost_after_wall_s > 0:
             raise ConfigError(f"--lost-after must be > 0 s, got {self.lost_after_wall_s}")
+        if self.agents_per_process < 1:
+            raise ConfigError(f"--agents-per-process must be >= 1, got {self.agents_per_process}")
         if self.end is not None and self.end not in ("land", "rtl", "hold"):
             raise ConfigError(f"--end must be land, rtl or hold, got {self.end!r}")
         if self.takeoff_alt_m is not None and not 2.0 <= self.takeoff_alt_m <= 500.0:
@@ -1122,22 +1127,37 @@ class Orchestrator:
             await asyncio.sleep(0.2)
 
     def spawn_agents(self, ctl_port: int) -> None:
+        """One process per ``agents_per_process`` agents (``python -m gcs.live.agent``); every
+        vehicle of a process that dies is lost (``_check_vehicles``)."""
         self.run_dir.mkdir(parents=True, exist_ok=True)
         env = python_child_env()
-        for i in range(self.n):
+        k = self.cfg.agents_per_process
+        groups = [list(range(i, min(i + k, self.n))) for i in range(0, self.n, k)]
+        for ids in groups:
             if self.stopping:  # a stop signal while they start: start no more
                 break
-            out = open(self.run_dir / f"agent-{i}.log", "wb")
+            name = f"agent-{ids[0]}" if len(ids) == 1 else f"agents-{ids[0]}-{ids[-1]}"
+            who = ["--vehicle", str(ids[0])] if len(ids) == 1 else ["--vehicles", ",".join(map(str, ids))]
+            out = open(self.run_dir / f"{name}.log", "wb")
             try:
                 # Own session: a terminal Ctrl-C reaches only the orchestrator, which then lands
                 # the vehicles through the agents. PR_SET_PDEATHSIG + the control channel end an
                 # agent whose orchestrator died.
-                self.agent_procs[i] = subprocess.Popen(
-                    [sys.executable, "-m", "gcs.live.agent", "--control", f"127.0.0.1:{ctl_port}", "--vehicle", str(i)],
+                proc = subprocess.Popen(
+                    [sys.executable, "-m", "gcs.live.agent", "--control", f"127.0.0.1:{ctl_port}", *who],
                     stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT, start_new_session=True,
                     env=env, close_fds=True)
             finally:
                 out.close()
+            for i in ids:
+                self.agent_procs[i] = proc
+
+    def _agent_processes(self) -> list:
+        """The agent processes, each once (several vehicles may share one)."""
+        seen: dict[int, Any] = {}
+        for p in self.agent_procs.values():
+            seen.setdefault(id(p), p)
+        return list(seen.values())
 
     def _kill_everything(self) -> None:
         """SIGKILL every agent and vehicle process now (a second Ctrl-C or SIGTERM)."""
@@ -1203,7 +1223,7 @@ class Orchestrator:
     def _record_cpu(self) -> None:
         from sitl.backend import proc_cpu_s
 
-        agents = [proc_cpu_s(p.pid) for p in self.agent_procs.values()]
+        agents = [proc_cpu_s(p.pid) for p in self._agent_processes()]
         sims = [proc_cpu_s(p.pid) for p in self.plan.backend.procs]
         try:
             ru = os.times()
@@ -1213,7 +1233,9 @@ class Orchestrator:
         wall = max(time.monotonic() - self.t_start_wall, 1e-3)
         self.cpu["agents_s"] = float(sum(a for a in agents if a))
         self.cpu["simulators_s"] = float(sum(s for s in sims if s))
-        self.cpu["agent_mean_pct_of_core"] = 100.0 * self.cpu["agents_s"] / max(len(agents), 1) / wall
+        # per vehicle (an agent process may carry several)
+        self.cpu["agent_mean_pct_of_core"] = 100.0 * self.cpu["agents_s"] / max(len(self.agent_procs), 1) / wall
+        self.cpu["agent_processes"] = len(agents)
         self.cpu["simulator_mean_pct_of_core"] = 100.0 * self.cpu["simulators_s"] / max(len(sims), 1) / wall
         self.cpu["orchestrator_pct_of_core"] = 100.0 * self.cpu.get("orchestrator_s", 0.0) / wall
 
