@@ -23,7 +23,7 @@ bench_app = typer.Typer(help="Benchmarks that print figures (speed, quality, sca
 app.add_typer(bench_app, name="bench")
 
 #: Command-group modules, registered in this order (help lists them so).
-_GROUPS = ("formations", "assign", "plan", "sitl", "transform", "mission", "live", "analyze", "logcmd")
+_GROUPS = ("formations", "assign", "plan", "sitl", "transform", "mission", "live", "analyze", "logcmd", "bench_live")
 
 for _name in _GROUPS:
     try:

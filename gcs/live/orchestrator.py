@@ -1216,6 +1216,7 @@ class Orchestrator:
         self.cpu["agent_mean_pct_of_core"] = 100.0 * self.cpu["agents_s"] / max(len(agents), 1) / wall
         self.cpu["simulator_mean_pct_of_core"] = 100.0 * self.cpu["simulators_s"] / max(len(sims), 1) / wall
         self.cpu["orchestrator_pct_of_core"] = 100.0 * self.cpu.get("orchestrator_s", 0.0) / wall
+        self.cpu["wall_s"] = wall  # what the percentages are of: from the orchestrator's start to the stop
 
     # -- metadata and summary ---------------------------------------------------------------------
     def run_config(self) -> RunConfig:
