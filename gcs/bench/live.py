@@ -62,6 +62,7 @@ class LiveBenchConfig:
     log_dir: str | None = None
     #: before a size, wait this long for the previous size's ports to be released [s, wall]
     port_wait_wall_s: float = 20.0
+    agents_per_process: int = 1  #: logical agents per OS process (TransformConfig's)
 
     def __post_init__(self) -> None:
         if not self.sizes or any(int(s) < 1 for s in self.sizes):
@@ -79,7 +80,8 @@ class LiveBenchConfig:
         extra = {} if self.transform_timeout_s is None else {"transform_timeout_s": self.transform_timeout_s}
         return TransformConfig(start=self.start, goal=self.goal, n=n, backend=self.backend,
                                ardupilot_path=self.ardupilot_path, speedup=self.speedup, log_path=log_path,
-                               first_instance=self.first_instance, force=True, **extra)
+                               first_instance=self.first_instance, force=True,
+                               agents_per_process=self.agents_per_process, **extra)
 
 
 @dataclass(frozen=True)
