@@ -91,6 +91,13 @@ class DegradeConfig:
     #: ... and a lost vehicle, pinned by the orchestrator, is that segment as a chain of points
     #: at most this far apart [m]
     silent_spacing_m: float = 1.0
+    #: A neighbour whose whole computer froze (agent and MAVSDK: no setpoint is re-sent) flies
+    #: on: ArduCopter's position+velocity target moves with its velocity until GUID_TIMEOUT
+    #: (3 s), then stops, and the copter settles 1/P past it. So it runs along v0 for this long
+    #: [s]: a step h since p0 was published, the setpoint lead, GUID_TIMEOUT, 0.2 s of lag (a
+    #: frozen agent's copter flew on 24 m at 4.7 m/s, and a neighbour passed 1.28 m from it in
+    #: the ellipsoid metric, when only the settling case was avoided)
+    frozen_run_s: float = 3.6
 
     def __post_init__(self) -> None:
         for f in fields(self):

@@ -42,11 +42,14 @@ Degradation rule (tubes, silence, lateness)
 Stale-neighbour rule (:func:`neighbour_views`)
   A neighbour is *fresh* while its newest prediction arrived less than ``stale_after_s`` ago; it
   is passed unchanged (the planner shifts it onto its grid, extending at constant velocity). A
-  *stale* neighbour is three obstacles: one along its last prediction, holding the last sample
-  (never extrapolated further), one where its last setpoint takes it
-  (:func:`silent_prediction`, id ``STATIC_ID_BASE + vehicle_id``), and one still where it was
-  last measured (id ``2·STATIC_ID_BASE + vehicle_id``: it may have stopped dead). A vehicle the orchestrator
-  pinned (lost) is the pinned points only, ids ``STATIC_ID_BASE·(k + 1) + vehicle_id``. A stale neighbour is never forgotten during a run.
+  *stale* neighbour is four obstacles: one along its last prediction, holding the last sample
+  (never extrapolated further), one where its last setpoint takes it when MAVSDK keeps re-sending
+  it (:func:`silent_prediction`, id ``STATIC_ID_BASE + vehicle_id``), one still where it was
+  last measured (id ``2·STATIC_ID_BASE + vehicle_id``: it may have stopped dead), and one running
+  on along its velocity until GUID_TIMEOUT when its whole computer froze
+  (:func:`frozen_prediction`, id ``3·STATIC_ID_BASE + vehicle_id``). A vehicle the orchestrator
+  pinned (lost) is the pinned points only, ids ``STATIC_ID_BASE·(k + 1) + vehicle_id``. A stale
+  neighbour is never forgotten during a run.
 """
 
 from __future__ import annotations
@@ -264,6 +267,11 @@ def neighbour_views(
             out.append(NeighbourView(NeighbourPrediction(2 * STATIC_ID_BASE + nb.vehicle_id, float(t_s), p0,
                                                          np.zeros_like(p0), h_s, nb.tube_m + degrade.silent_reach_min_m),
                                      True, age_s))
+            # ... or its whole computer froze and its target runs on along its velocity until
+            # GUID_TIMEOUT (frozen_prediction)
+            fpos, fvel, ftube = frozen_prediction(nb, grid, degrade)
+            out.append(NeighbourView(NeighbourPrediction(3 * STATIC_ID_BASE + nb.vehicle_id, float(t_s), fpos, fvel,
+                                                         h_s, ftube), True, age_s))
     for vid, (pts, tube) in sorted(static.items()):
         for k, p in enumerate(pts):
             pos = np.tile(p, (horizon_k + 1, 1))
@@ -288,6 +296,38 @@ def silent_prediction(heard: HeardPrediction, times_s: np.ndarray,
     pos = p0 + seg * (1.0 - decay)
     vel = seg * decay / tc
     return pos, vel, heard.tube_m + degrade.silent_reach_min_m + 0.1 * float(np.linalg.norm(seg))
+
+
+def frozen_prediction(heard: HeardPrediction, times_s: np.ndarray,
+                      degrade: DegradeConfig = DEGRADE) -> tuple[np.ndarray, np.ndarray, float]:
+    """Where a neighbour silent since ``heard`` is at ``times_s`` [s] if its whole computer froze
+    (no setpoint re-sent): on along its measured velocity v0 from p0 for ``frozen_run_s``
+    (ArduCopter's position+velocity target moves with its velocity until GUID_TIMEOUT), then
+    settling with time constant ``silent_time_constant_s``, v0·that past. Positions (T, 3) [m;
+    ENU], velocities (T, 3) [m/s], the tube [m]: its own, ``silent_reach_min_m`` and a tenth of
+    the run (the model's error)."""
+    p0, v0 = heard.pos_enu_m[0], heard.vel_enu_mps[0]
+    t_run, tc = degrade.frozen_run_s, degrade.silent_time_constant_s
+    dt = np.maximum(np.asarray(times_s, float) - heard.t0_s, 0.0)[:, None]
+    after = np.maximum(dt - t_run, 0.0)
+    decay = np.exp(-after / tc)
+    pos = p0 + v0 * (np.minimum(dt, t_run) + tc * (1.0 - decay))
+    vel = v0 * np.where(dt < t_run, 1.0, decay)
+    length = float(np.linalg.norm(v0)) * (t_run + tc)
+    return pos, vel, heard.tube_m + degrade.silent_reach_min_m + 0.1 * length
+
+
+def silent_ends_enu_m(pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray,
+                      degrade: DegradeConfig = DEGRADE) -> tuple[np.ndarray, float]:
+    """Where a vehicle silent long enough to have stopped (lost) may be [m; ENU] (3, 3): where it
+    was last seen (``pos_enu_m``), where flying its last setpoint settles it, where a frozen
+    computer's run along ``vel_enu_mps`` [m/s] ends; and the tube of each [m] (a tenth of the
+    run plus ``silent_reach_min_m``)."""
+    p0 = np.asarray(pos_enu_m, float).reshape(3)
+    v0 = np.asarray(vel_enu_mps, float).reshape(3)
+    tc = degrade.silent_time_constant_s
+    ends = np.stack([p0, p0 + v0 * degrade.silent_settle_s, p0 + v0 * (degrade.frozen_run_s + tc)])
+    return ends, degrade.silent_reach_min_m + 0.1 * float(np.linalg.norm(v0)) * (degrade.frozen_run_s + tc)
 
 
 def silent_obstacle(pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray, tube_m: float = 0.0,

@@ -94,7 +94,7 @@ def test_stale_rule_fresh_neighbour_unchanged():
 def test_stale_rule_silent_neighbour_is_its_last_plan_held_plus_its_last_position():
     pos = np.array([[0.0, 0, 10], [1.0, 0, 10], [2.0, 0, 10]])  # moving east at 5 m/s, h = 0.2
     heard = HeardPrediction(2, 0.0, 0.2, pos, np.tile([5.0, 0, 0], (3, 1)), 0.0)
-    along, ghost, stopped = neighbour_views([heard], 2.0, horizon_k=3, h_s=0.2, stale_after_s=1.0)
+    along, ghost, stopped, frozen = neighbour_views([heard], 2.0, horizon_k=3, h_s=0.2, stale_after_s=1.0)
     assert along.stale and along.t0_s == 2.0
     np.testing.assert_allclose(along.pos_enu_m, np.tile([2.0, 0, 10], (4, 1)))  # last sample held
     np.testing.assert_allclose(along.vel_enu_mps, 0.0)  # never extrapolated further
@@ -106,6 +106,31 @@ def test_stale_rule_silent_neighbour_is_its_last_plan_held_plus_its_last_positio
     np.testing.assert_allclose(stopped.pos_enu_m, np.tile(pos[0], (4, 1)))
     np.testing.assert_allclose(stopped.vel_enu_mps, 0.0)
     assert stopped.pred.tube_m == pytest.approx(heard.tube_m + DEGRADE.silent_reach_min_m)
+    # ... and running on at its velocity (its whole computer froze: no setpoint re-sent)
+    assert frozen.vehicle_id == 3 * STATIC_ID_BASE + 2 and frozen.stale
+    np.testing.assert_allclose(frozen.pos_enu_m[:, 0], 5.0 * (2.0 + 0.2 * np.arange(4)))
+    np.testing.assert_allclose(frozen.vel_enu_mps, np.tile([5.0, 0, 0], (4, 1)))
+
+
+def test_a_frozen_neighbour_runs_on_until_guided_times_out_then_settles():
+    """Agent and MAVSDK frozen together: ArduCopter's position+velocity target moves on with v0
+    until GUID_TIMEOUT, then stops; the copter settles 1/P past it. A lost vehicle's pin: where
+    it was seen and where either case ends."""
+    from core.tick import frozen_prediction, silent_ends_enu_m
+
+    run, tc, r0 = DEGRADE.frozen_run_s, DEGRADE.silent_time_constant_s, DEGRADE.silent_reach_min_m
+    heard = HeardPrediction(4, 1.0, 0.2, np.array([[0.0, 0, 10], [0.8, 0, 10]]), np.tile([4.0, 0, 0], (2, 1)),
+                            1.0, tube_m=0.2)
+    t = 1.0 + np.array([0.0, 1.0, run, run + tc, run + 20 * tc])
+    pos, vel, tube = frozen_prediction(heard, t)
+    np.testing.assert_allclose(pos[:3, 0], [0.0, 4.0, 4.0 * run])  # on at 4 m/s until the timeout
+    np.testing.assert_allclose(pos[3, 0], 4.0 * (run + tc * (1 - np.exp(-1))))
+    np.testing.assert_allclose(pos[4, 0], 4.0 * (run + tc), atol=1e-6)  # settled v0·(run + 1/P) on
+    np.testing.assert_allclose(vel[:2, 0], 4.0) and np.testing.assert_allclose(vel[4], 0.0, atol=1e-6)
+    assert tube == pytest.approx(0.2 + r0 + 0.1 * 4.0 * (run + tc))
+    ends, etube = silent_ends_enu_m([0, 0, 10], [4.0, 0, 0])
+    np.testing.assert_allclose(ends[:, 0], [0.0, 4.0 * DEGRADE.silent_settle_s, 4.0 * (run + tc)])
+    assert etube == pytest.approx(r0 + 0.1 * 4.0 * (run + tc))
 
 
 def test_stale_rule_pinned_position_replaces_the_last_datagram():
@@ -224,7 +249,7 @@ def test_a_silent_neighbour_is_avoided_along_its_plan_and_where_its_last_setpoin
     np.testing.assert_allclose(gp[2], [3.0 * T, 0, 10], atol=1e-3)  # settled past its setpoint
     np.testing.assert_allclose(gv[0], [3.0 * T / tc, 0, 0])
     assert gtube == pytest.approx(0.3 + r0 + 0.1 * 3.0 * T)
-    held, ghost, _ = neighbour_views([moving], 2.0, horizon_k=3, h_s=0.2, stale_after_s=1.0)
+    held, ghost, _, _ = neighbour_views([moving], 2.0, horizon_k=3, h_s=0.2, stale_after_s=1.0)
     assert held.stale and held.pred.tube_m == pytest.approx(0.3)  # its plan, its own tube
     assert ghost.vehicle_id == STATIC_ID_BASE + 2 and ghost.pred.tube_m == pytest.approx(gtube)
     np.testing.assert_allclose(ghost.pos_enu_m, silent_prediction(moving, 2.0 + 0.2 * np.arange(4))[0])

@@ -169,7 +169,7 @@ def test_stale_neighbour_follows_last_prediction_then_holds_its_end():
     assert not fresh.stale and fresh.t0_s == 0.0 and ex.stale_ids(0.5) == ()
     clock.t = 0.3 + 1.0  # silent for 1.3 s > 1.0 s
     # Too late to be fresh; still inside the prediction? No: t=1.3 is past its end at 0.8 s.
-    v, ghost, stopped = ex.views(1.3, horizon_k=4, h_s=0.2)
+    v, ghost, stopped, _frozen = ex.views(1.3, horizon_k=4, h_s=0.2)
     assert v.stale and v.t0_s == 1.3 and ex.stale_ids(1.3) == (0,)
     # plus where its last setpoint takes it (core.tick.silent_prediction), from the first sample
     # of its last datagram, at 1 m/s

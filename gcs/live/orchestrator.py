@@ -598,7 +598,7 @@ class Orchestrator:
     def mark_lost(self, vid: int, reason: str, *, may_fly: bool = False) -> None:
         """Vehicle ``vid`` is lost: pin it as an obstacle for the others. ``may_fly``: it may
         still be flying its last setpoint (its agent went silent), so the obstacle gets the
-        segment its last setpoint takes it along (``core.tick.silent_obstacle``) until its telemetry is
+        places its last setpoint or a frozen run along its velocity end (``core.tick.silent_ends_enu_m``) until its telemetry is
         heard again."""
         v = self.vehicles[vid]
         if v.lost:
@@ -614,23 +614,25 @@ class Orchestrator:
     def _pin(self, vid: int, may_fly: bool) -> None:
         """Pin lost vehicle ``vid`` as an obstacle: at its last known position, or, when it may
         still be flying its last setpoint, over the segment it settles along
-        (:func:`core.tick.silent_obstacle`)."""
-        from core.tick import silent_obstacle
+        (:func:`core.tick.silent_ends_enu_m`)."""
+        from core.tick import silent_ends_enu_m
 
         v = self.vehicles[vid]
         if v.pos_enu_m is None:
             return
         pts, tube = v.pos_enu_m.reshape(1, 3), 0.0
         if may_fly and v.vel_enu_mps is not None:
-            pts, tube = silent_obstacle(v.pos_enu_m, v.vel_enu_mps)
+            # silent this long, it has stopped: where it was seen, where its settling or its
+            # frozen computer's run along its velocity ended (core.tick.silent_ends_enu_m)
+            pts, tube = silent_ends_enu_m(v.pos_enu_m, v.vel_enu_mps)
         v.pin_reach_m = tube
         others = [u.vid for u in self.alive()]
         self.broadcast({"type": "obstacle", "vehicle": vid, "pos_enu_m": np.asarray(pts).tolist(), "tube_m": tube},
                        only=others)
         p = v.pos_enu_m
         self.event("warning", f"vehicle {vid}: others avoid its last known position ({p[0]:.1f}, {p[1]:.1f}, {p[2]:.1f}) m"
-                   + (f" and the {len(pts)}-point segment its last setpoint takes it along, {tube:.1f} m wide"
-                      if may_fly else ""), show=False)
+                   + (f" and the {len(pts) - 1} places its last setpoint or a frozen run along its velocity end, "
+                      f"{tube:.1f} m wide" if may_fly else ""), show=False)
 
     def _check_vehicles(self) -> None:
         for ex in self.plan.backend.poll():
