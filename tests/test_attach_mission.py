@@ -67,7 +67,7 @@ def test_bad_mission_file_is_one_line_and_nothing_starts(tmp_path):
 def test_shipped_demo_mission_resolves_by_name_and_path():
     m = load_mission("demo", known_methods=("improved-ga",))
     assert m.n == 13 and [leg.name for leg in m.legs] == ["G", "C", "S"]
-    assert m.legs[1].vel_max_xy_mps == 4.0
+    assert [leg.vel_max_xy_mps for leg in m.legs] == [2.5, 2.5, 2.5]
     assert load_mission(ROOT / "missions" / "demo.toml").legs[2].name == "S"
 
 

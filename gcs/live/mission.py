@@ -80,7 +80,7 @@ def load_mission(path: str | Path, n: int | None = None, *, known_methods: tuple
     """Read and check mission file ``path``; ``n`` overrides its ``vehicles``. Every formation is
     resolved here, so that a bad leg is reported before anything starts."""
     p = Path(path)
-    if not p.exists() and p.suffix == "" and "/" not in str(path):
+    if not p.is_file() and p.suffix == "" and "/" not in str(path):
         from gcs.catalog import missions_dir
 
         shipped = Path(str(missions_dir())) / f"{path}.toml"  # a shipped mission by name ("demo")
