@@ -778,6 +778,20 @@ class DmpcPlanner:
         return "solved", u, slack, iters, name, solve_ms
 
 
+    def rebrake(self, step: MpcStep, pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray) -> MpcStep:
+        """``step`` (a safety brake) re-made to brake from ``pos_enu_m`` [m], ``vel_enu_mps``
+        [m/s] (fleet ENU): the measured state, when the brake was planned from the plan's."""
+        pm = self._pm
+        kn = self.config.horizon_k
+        x0 = np.concatenate([np.asarray(pos_enu_m, float).reshape(3), np.asarray(vel_enu_mps, float).reshape(3)])
+        u = self._brake_inputs(x0[3:])
+        res = dataclasses.replace(step, accel_enu_mps2=u.reshape(kn, 3),
+                                  pred_pos_enu_m=(pm.a0 @ x0 + pm.lam @ u).reshape(kn, 3),
+                                  pred_vel_enu_mps=(pm.b0 @ x0 + pm.lam_v @ u).reshape(kn, 3))
+        self._last = res
+        self._u_last = res.accel_enu_mps2[0].copy()
+        return res
+
     def _brake_inputs(self, v0: np.ndarray) -> np.ndarray:
         """Brake to rest from velocity ``v0`` as hard as the bounds allow, then hold [m/s²]."""
         cfg = self.config

@@ -452,6 +452,12 @@ class ControlTick:
                 self.resets += 1
         tube = self.tube_m(float(t_s), scaled_err)
         step = self.planner.step(t_s, x_pos, x_vel, goal, [v.pred for v in neighbours], own_tube_m=tube)
+        if step.safety == "brake" and source == "plan":
+            # brake from where the vehicle is, not from where its plan is: a copter lagging its
+            # plan kept accelerating towards brake setpoints that started ahead of it (3.0 →
+            # 3.8 m/s over five braking steps, and a neighbour closed to 1.36 m)
+            step = self.planner.rebrake(step, pos, vel)
+            x_pos, x_vel, source = pos, vel, "measured"
         plan = dataclasses.replace(Plan.from_step(step, x_pos, x_vel), brake_mps2=cfg.dmpc.accel_max_mps2)
         self.plan = plan
         self.steps += 1

@@ -301,3 +301,28 @@ def test_a_neighbours_tube_widens_the_berth_beyond_the_budget():
     wide = _closest_pass_m(1.5)
     assert wide >= r_plan + 1.5 - 0.15, wide  # r_plan + tube (the chord allowance aside)
     assert _closest_pass_m(1.5, budget=1.5) == pytest.approx(2.5, abs=0.05)  # the budget absorbs it
+
+
+def test_a_safety_brake_brakes_from_where_the_vehicle_is_not_where_its_plan_is(monkeypatch):
+    """A copter that lags its plan: the brake that the safety check chooses is re-made from the
+    measured state, so its first setpoints are at the vehicle, not ahead of it (ahead, the copter
+    kept accelerating towards them). The safety check's choice is forced here (a squeeze that
+    triggers it is a matter of many neighbours); the re-made brake is the code under test."""
+    tick = ControlTick(0)
+    out = tick.step(0.0, np.array([0.0, 0, 10]), np.array([4.0, 0, 0]), np.array([60.0, 0, 10]))
+    p_ref, v_ref = out.plan.sample(0.2)
+    lag_pos, lag_vel = p_ref - np.array([0.6, 0, 0]), v_ref - np.array([0.5, 0, 0])  # within replan_reset
+    real = tick.planner.step
+    monkeypatch.setattr(tick.planner, "step", lambda *a, **k: dataclasses.replace(real(*a, **k), safety="brake"))
+    out = tick.step(0.2, lag_pos, lag_vel, np.array([60.0, 0, 10]))
+    assert out.step.safety == "brake" and out.x0_source == "measured"
+    np.testing.assert_allclose(out.plan.knots_pos_enu_m[0], lag_pos)
+    np.testing.assert_allclose(out.plan.knots_vel_enu_mps[0], lag_vel)
+    speeds = np.linalg.norm(out.plan.knots_vel_enu_mps, axis=1)
+    assert np.all(np.diff(speeds) <= 1e-9) and speeds[-1] < 1e-6  # braking to rest, from the measurement
+    np.testing.assert_allclose(out.published_pos_enu_m[1:], out.plan.knots_pos_enu_m[1:])  # what it publishes
+    # without a lag (the plan's own state), nothing is re-made: the planner's brake stands
+    tick2 = ControlTick(0)
+    tick2.step(0.0, np.array([0.0, 0, 10]), np.array([4.0, 0, 0]), np.array([60.0, 0, 10]))
+    out2 = tick2.step(0.2, lag_pos, lag_vel + np.array([5.0, 0, 0]), np.array([60.0, 0, 10]))
+    assert out2.x0_source == "measured" and out2.step.safety == ""
