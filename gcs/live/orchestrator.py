@@ -422,47 +422,38 @@ def live_collision_margin_m(goal_enu_m: np.ndarray, base) -> float:
     return float(np.clip(d.min() - base.r_min_m - 0.1, base.collision_margin_m, want))
 
 
-class AttachedBackend:
+class _NoProcessBackend:
+    """A backend that starts no vehicle process (and so has none to stop)."""
+
+    kind = ""
+
+    def __init__(self) -> None:
+        self.procs: list = []
+
+    def preflight(self, specs) -> None:
+        pass
+
+    def start(self, specs, run_dir, wait: bool = True, should_stop=None) -> list:
+        return []
+
+    def poll(self) -> list:
+        return []
+
+    def stop(self, timeout_s: float = 4.0) -> None:
+        pass
+
+
+class AttachedBackend(_NoProcessBackend):
     """Vehicles someone else runs (``--fleet``): nothing to start, and nothing of ours to stop."""
 
     kind = "attached"
 
-    def __init__(self) -> None:
-        self.procs: list = []
 
-    def preflight(self, specs) -> None:
-        pass
-
-    def start(self, specs, run_dir, wait: bool = True, should_stop=None) -> list:
-        return []
-
-    def poll(self) -> list:
-        return []
-
-    def stop(self, timeout_s: float = 4.0) -> None:
-        pass
-
-
-class FakeBackend:
+class FakeBackend(_NoProcessBackend):
     """No vehicle processes: each agent simulates a point mass (``fake://`` links). For tests of
     the orchestration, agents, UDP exchange and log without a simulator."""
 
     kind = "fake"
-
-    def __init__(self) -> None:
-        self.procs: list = []
-
-    def preflight(self, specs) -> None:
-        pass
-
-    def start(self, specs, run_dir, wait: bool = True, should_stop=None) -> list:
-        return []
-
-    def poll(self) -> list:
-        return []
-
-    def stop(self, timeout_s: float = 4.0) -> None:
-        pass
 
 
 # -- per-vehicle state the orchestrator keeps ---------------------------------------------------------
