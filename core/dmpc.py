@@ -489,15 +489,20 @@ class DmpcPlanner:
 
     def __init__(self, vehicle_id: int, config: DmpcConfig | None = None) -> None:
         self.vehicle_id = int(vehicle_id)
-        self.config = config or DmpcConfig()
-        self._pm: PredictionMatrices = _cached_prediction(self.config.h_s, self.config.horizon_k)
-        self._qp = _QpTemplate.get(self.config)
-        self._solvers: dict[Any, Any] = {}  # one PIQP instance per layout (update mode)
+        self.reconfigure(config or DmpcConfig())
         self._last: MpcStep | None = None
         self._u_last = np.zeros(3)
         self.fallback_count = 0
         self.safety_brakes = 0
         self.steps = 0
+
+    def reconfigure(self, config: DmpcConfig) -> None:
+        """Plan with ``config`` from now on (e.g. a leg's speed bound); the last plan, input and
+        counters are kept."""
+        self.config = config
+        self._pm: PredictionMatrices = _cached_prediction(config.h_s, config.horizon_k)
+        self._qp = _QpTemplate.get(config)
+        self._solvers: dict[Any, Any] = {}  # one PIQP instance per layout (update mode)
 
     @property
     def last_step(self) -> MpcStep | None:

@@ -410,13 +410,8 @@ class ControlTick:
         configured one (None: the configured one). The plan and its input are kept."""
         base = self.config.dmpc
         want = base.vel_max_xy_mps if vel_max_xy_mps is None else min(float(vel_max_xy_mps), base.vel_max_xy_mps)
-        if want == self.planner.config.vel_max_xy_mps:
-            return
-        old = self.planner
-        self.planner = DmpcPlanner(self.vehicle_id, dataclasses.replace(base, vel_max_xy_mps=want))
-        self.planner._last, self.planner._u_last = old._last, old._u_last
-        self.planner.fallback_count, self.planner.safety_brakes, self.planner.steps = (
-            old.fallback_count, old.safety_brakes, old.steps)
+        if want != self.planner.config.vel_max_xy_mps:
+            self.planner.reconfigure(dataclasses.replace(base, vel_max_xy_mps=want))
 
     def tube_m(self, t_s: float, error_m: float) -> float:
         """Record the scaled tracking error ``error_m`` at ``t_s`` and return the tube: the

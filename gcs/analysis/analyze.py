@@ -576,6 +576,17 @@ def _transform_window(run: RunData) -> tuple[float, float]:
     return t_start, t_end
 
 
+def _arrival_s(t_s: np.ndarray, err_m: np.ndarray, tol_m: float, t0_s: float) -> float | None:
+    """When a vehicle came within ``tol_m`` of its slot for good [s after ``t0_s``]: 0 when it
+    always was, None when it was not (yet) at the last sample. ``err_m``: its distance at ``t_s``."""
+    outside = np.nonzero(err_m > tol_m)[0]
+    if len(outside) == 0:
+        return 0.0
+    if outside[-1] + 1 < len(err_m):
+        return float(t_s[outside[-1] + 1] - t0_s)
+    return None
+
+
 def _final_pose(tr: Track, t_end: float) -> np.ndarray | None:
     """Last pose at or before ``t_end`` (the end of the transform), None if there is none."""
     k = int(np.searchsorted(tr.t_s, t_end, side="right"))
@@ -609,13 +620,8 @@ def _vehicles(run: RunData, tol_m: float, t_start: float, t_end: float) -> list[
             err = np.linalg.norm(p - goal, axis=1)
             row["goal_enu_m"] = [_r(x) for x in goal]
             row["final_error_m"] = _r(float(np.linalg.norm(final - goal)), 4)
-            outside = np.nonzero(err > tol_m)[0]
-            if len(outside) == 0:
-                row["arrival_time_s"] = 0.0
-            elif outside[-1] + 1 < len(err):
-                row["arrival_time_s"] = _r(tw[outside[-1] + 1] - t_start)
-            else:
-                row["arrival_time_s"] = None  # not (yet) arrived at the end of the log
+            arrival = _arrival_s(tw, err, tol_m, t_start)
+            row["arrival_time_s"] = None if arrival is None else _r(arrival)
         else:
             row["goal_enu_m"] = row["final_error_m"] = row["arrival_time_s"] = None
         # tracking error: setpoint vs pose interpolated at the setpoint times
@@ -982,10 +988,7 @@ def _leg_figures(run: RunData, sep_series: dict[str, Any], r_min: float, lost: s
                 if fin is not None:
                     errs.append(float(np.linalg.norm(fin - goals[j])))
                 w = (tr.t_s >= t0) & (tr.t_s <= t1)
-                e = np.linalg.norm(tr.v[w] - goals[j], axis=1)
-                outside = np.nonzero(e > tol_m)[0]
-                arrivals.append(0.0 if len(outside) == 0 else
-                                (float(tr.t_s[w][outside[-1] + 1] - t0) if outside[-1] + 1 < len(e) else None))
+                arrivals.append(_arrival_s(tr.t_s[w], np.linalg.norm(tr.v[w] - goals[j], axis=1), tol_m, t0))
             row["max_final_error_m"] = _r(max(errs), 4) if errs else None
             row["arrival_time_s"] = (None if not arrivals or any(a is None for a in arrivals)
                                      else _r(max(arrivals)))

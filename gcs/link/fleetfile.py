@@ -62,17 +62,24 @@ def check_url(url: str, where: str) -> str:
     return url
 
 
+def read_toml(path: str | os.PathLike, what: str, missing_hint: str = "") -> dict:
+    """The parsed TOML file ``path``; one-line InputError naming ``what`` it is (a fleet file, a
+    mission file) when it is missing, unreadable or not TOML."""
+    p = Path(path)
+    try:
+        return tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise InputError(f"{what} {p} not found{missing_hint}") from None
+    except OSError as exc:
+        raise InputError(f"cannot read {what} {p}: {exc.strerror or exc}") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(f"{what} {p} is not valid TOML: {exc}") from None
+
+
 def load_fleet_file(path: str | os.PathLike) -> FleetFile:
     """Read and check a fleet file; one-line InputError naming the entry and field."""
     p = Path(path)
-    try:
-        data = tomllib.loads(p.read_text())
-    except FileNotFoundError:
-        raise InputError(f"fleet file {p} not found") from None
-    except OSError as exc:
-        raise InputError(f"cannot read fleet file {p}: {exc.strerror or exc}") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f"fleet file {p} is not valid TOML: {exc}") from None
+    data = read_toml(p, "fleet file")
     unknown = set(data) - {"origin", "vehicle"}
     if unknown:
         raise InputError(f"fleet file {p}: unknown field {sorted(unknown)[0]!r} (known: origin, vehicle)")

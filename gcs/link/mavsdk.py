@@ -280,6 +280,11 @@ class MavsdkLink:
             self._mode_from_heartbeat = True
 
     # -- frames -----------------------------------------------------------------------------
+    @property
+    def home(self) -> GeoPoint | None:
+        """The vehicle's home (HOME_POSITION) [deg, deg, m AMSL], None until heard."""
+        return self._home
+
     async def _ensure_vehicle_frame(self, timeout_s: float = 5.0) -> VehicleFrame:
         """The vehicle's NED frame: its EKF origin (GPS_GLOBAL_ORIGIN), else its home."""
         if self.vehicle_frame is not None:

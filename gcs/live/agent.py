@@ -408,17 +408,14 @@ class _Host:
     several logical agents may share a process (``--vehicles``), each still with its own control
     channel, MAVLink link and UDP endpoint."""
 
-    def __init__(self, count: int, vehicle_ids: "list[int] | None" = None) -> None:
-        self.count = count
-        self.vehicle_ids = list(vehicle_ids or [])
+    def __init__(self, vehicle_ids: list[int]) -> None:
+        self.vehicle_ids = list(vehicle_ids)
         self.stopping: set[int] = set()
         self.queues: list[asyncio.Queue] = []
 
     def slot(self, vehicle_id: int) -> tuple[int, int]:
         """(k, count): where this agent's steps fall in the period among the process's agents."""
-        if vehicle_id in self.vehicle_ids:
-            return self.vehicle_ids.index(vehicle_id), self.count
-        return 0, 1
+        return self.vehicle_ids.index(vehicle_id), len(self.vehicle_ids)
 
     def register(self, commands: "asyncio.Queue[dict]") -> None:
         self.queues.append(commands)
@@ -437,12 +434,12 @@ class _Host:
         if vehicle_id in self.stopping:
             return
         self.stopping.add(vehicle_id)
-        if len(self.stopping) >= self.count:
+        if len(self.stopping) >= len(self.vehicle_ids):
             _exit_after(SHUTDOWN_DEADLINE_S)
 
 
 async def _main_async(control: str, vehicle_id: int, host_ctx: "_Host | None" = None) -> int:
-    host_ctx = host_ctx or _Host(1)
+    host_ctx = host_ctx or _Host([vehicle_id])
     try:
         return await _agent_main(control, vehicle_id, host_ctx)
     finally:
@@ -558,7 +555,7 @@ def _set_parent_death_signal() -> None:
 
 async def _host_async(control: str, vehicle_ids: list[int]) -> int:
     """Several logical agents on one event loop; the worst exit code of theirs."""
-    ctx = _Host(len(vehicle_ids), vehicle_ids)
+    ctx = _Host(vehicle_ids)
     codes = await asyncio.gather(*(_main_async(control, v, ctx) for v in vehicle_ids), return_exceptions=True)
     worst = 0
     for v, c in zip(vehicle_ids, codes):

@@ -21,7 +21,6 @@ ENU metres in the fleet frame.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -86,14 +85,9 @@ def load_mission(path: str | Path, n: int | None = None, *, known_methods: tuple
         shipped = Path(str(missions_dir())) / f"{path}.toml"  # a shipped mission by name ("demo")
         if shipped.is_file():
             p = shipped
-    try:
-        data = tomllib.loads(p.read_text())
-    except FileNotFoundError:
-        raise InputError(f"mission file {p} not found (a TOML file, or a shipped mission: demo)") from None
-    except OSError as exc:
-        raise InputError(f"cannot read mission file {p}: {exc.strerror or exc}") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f"mission file {p} is not valid TOML: {exc}") from None
+    from gcs.link.fleetfile import read_toml
+
+    data = read_toml(p, "mission file", " (a TOML file, or a shipped mission: demo)")
     return mission_from_dict(data, n, source=str(p), known_methods=known_methods)
 
 
@@ -167,10 +161,18 @@ def mission_from_dict(data: dict, n: int | None = None, *, source: str = "missio
                    end, default_method, source, tuple(str(r.get("formation")) for r in legs_raw))
 
 
-def ground_spacing_m(points_enu_m: np.ndarray) -> float:
-    """The smallest horizontal distance between two points [m] (inf for fewer than two)."""
+def closest_ground_pair(points_enu_m: np.ndarray) -> tuple[float, int, int]:
+    """The smallest horizontal distance between two points [m] and their indices (inf, 0, 0
+    for fewer than two)."""
     p = np.asarray(points_enu_m, float)
     if len(p) < 2:
-        return math.inf
+        return math.inf, 0, 0
     d = np.linalg.norm(p[:, None, :2] - p[None, :, :2], axis=-1)
-    return float(d[~np.eye(len(p), dtype=bool)].min())
+    d[np.eye(len(p), dtype=bool)] = np.inf
+    a, b = np.unravel_index(int(np.argmin(d)), d.shape)
+    return float(d[a, b]), int(a), int(b)
+
+
+def ground_spacing_m(points_enu_m: np.ndarray) -> float:
+    """The smallest horizontal distance between two points [m] (inf for fewer than two)."""
+    return closest_ground_pair(points_enu_m)[0]

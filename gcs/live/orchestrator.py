@@ -18,9 +18,9 @@ The orchestrator (this module, one process) does:
    improved GA (``core.assign``) on the **live** positions against the leg's formation and hands
    each agent its goal; agents then plan with DMPC and exchange predictions over UDP; the leg
    ends when every vehicle has been within ``arrive_tol_m`` of its goal for the leg's hold;
-6. lands where they are (when the last formation's ground projection keeps them apart, else
-   they first fly back over their homes, as ``end = "rtl"`` always does) or holds, stops agents
-   and fleet, and returns a summary.
+6. lands where they are (when their slots and positions are r_min apart over the ground, else
+   they first slide level to distinct landing spots; ``end = "rtl"`` flies back over the homes)
+   or holds, stops agents and fleet, and returns a summary.
 
 It is the single MCAP writer (agents report to it); one file per run in ``logs/``. A vehicle that
 is lost (its simulator died, or its agent) is logged, pinned as a static obstacle at its last
@@ -228,7 +228,7 @@ class Plan:
 def preflight(cfg: TransformConfig) -> Plan:
     """Check everything before anything starts; raise InputError/SitlError with one line."""
     from gcs.catalog import resolve_formation
-    from gcs.live.mission import Leg, Mission, ground_spacing_m, load_mission
+    from gcs.live.mission import Leg, Mission, closest_ground_pair, ground_spacing_m, load_mission
     from core.assign import METHODS
     from core.formation import ground_homes_enu_m
     from core.frames import FleetFrame, GeoPoint
@@ -253,15 +253,13 @@ def preflight(cfg: TransformConfig) -> Plan:
     n = mission.n
     base = cfg.dmpc if cfg.dmpc is not None else DmpcConfig()
     r_min_m = base.r_min_m
-    # ground spots the vehicles fly to with the DMPC (a layout, a return) are this far apart, so
-    # that even the full live planning radius lets every vehicle reach its own
-    spot_spacing_m = r_min_m + LIVE.collision_margin_m + 0.1
+    spot_m = spot_spacing_m(r_min_m)
     if cfg.kill_vehicle is not None and not 0 <= cfg.kill_vehicle < n:
         raise ConfigError(f"--fault-kill vehicle {cfg.kill_vehicle} is not in the fleet of {n}")
     # homes respect r_min on the ground: vertical climbs and descents in columns r_min apart keep
     # r_min in both metrics whatever the heights (the landing re-checks where they really are)
-    spacing_m = r_min_m
     legs = list(mission.legs)
+    start_by_dmpc = False  #: the DMPC flies into the start formation (the take-off does not form it)
     link_urls = airborne = probes = None
     specs: list = []
     if cfg.fleet_file is not None:
@@ -288,19 +286,18 @@ def preflight(cfg: TransformConfig) -> Plan:
         # the first leg's formation is flown into by the DMPC from where they climbed to
         if cfg.mission_file is None:
             legs = [Leg(mission.start, mission.start_enu_m.copy(), cfg.hold_s)] + legs
+            start_by_dmpc = True
         ground = [i for i in range(n) if not airborne[i]]
-        if len(ground) > 1 and ground_spacing_m(takeoff[ground]) < r_min_m:
-            d = np.linalg.norm(takeoff[ground][:, None, :2] - takeoff[ground][None, :, :2], axis=-1)
-            d[np.eye(len(ground), dtype=bool)] = np.inf
-            a, b = np.unravel_index(int(np.argmin(d)), d.shape)
-            raise InputError(f"vehicles {ground[a]} and {ground[b]} stand {d[a, b]:.2f} m apart on the ground "
+        d, a, b = closest_ground_pair(takeoff[ground])
+        if d < r_min_m:
+            raise InputError(f"vehicles {ground[a]} and {ground[b]} stand {d:.2f} m apart on the ground "
                              f"(< r_min {r_min_m:g} m): they cannot take off side by side")
         backend, note = AttachedBackend(), f"attached: {n} vehicles of {ff.path}"
         takeoff_note = ("over their own homes" + (f"; {sum(airborne)} already airborne" if any(airborne) else ""))
     else:
         origin_pt = GeoPoint(*cfg.origin)
         frame = FleetFrame(origin_pt)
-        if ground_spacing_m(mission.start_enu_m) >= spacing_m:
+        if ground_spacing_m(mission.start_enu_m) >= r_min_m:
             # straight up into the start formation (ArduCopter's take-off), as the paper's test
             homes = np.column_stack([mission.start_enu_m[:, :2], np.zeros(n)])
             takeoff = mission.start_enu_m.copy()
@@ -308,13 +305,14 @@ def preflight(cfg: TransformConfig) -> Plan:
         else:
             # slots stand above each other (a vertical formation): homes on a ground layout, a
             # vertical climb, then the DMPC flies them into the start formation as a first leg
-            homes, how = ground_homes_enu_m(mission.start_enu_m, spot_spacing_m)
+            homes, how = ground_homes_enu_m(mission.start_enu_m, spot_m)
             if how.startswith("formation laid flat") and cfg.takeoff_alt_m is None:
                 # each climbs to its own slot's altitude, then every row slides level into the
                 # formation, all by the same distance: rows r_min apart in height, vehicles of a
                 # row apart along it, safe by construction (no assignment: vehicle i → slot i)
                 takeoff = np.column_stack([homes[:, :2], mission.start_enu_m[:, 2]])
                 legs = [Leg(mission.start, mission.start_enu_m.copy(), cfg.hold_s, None, "fixed")] + legs
+                start_by_dmpc = True
                 takeoff_note = (f"homes: {how}; each climbs to its slot's altitude, then slides level into "
                                 f"{mission.start}")
             else:
@@ -322,6 +320,7 @@ def preflight(cfg: TransformConfig) -> Plan:
                     3.0, float(np.min(mission.start_enu_m[:, 2])))
                 takeoff = np.column_stack([homes[:, :2], np.full(n, alt)])
                 legs = [Leg(mission.start, mission.start_enu_m.copy(), cfg.hold_s)] + legs
+                start_by_dmpc = True
                 takeoff_note = f"homes: {how}; climb to {alt:.1f} m, then the DMPC flies into {mission.start}"
         geo = []
         for p in homes:
@@ -340,7 +339,7 @@ def preflight(cfg: TransformConfig) -> Plan:
         return cfg.k_tight if name.startswith("paper-") else None
 
     kw = dict(r_min_m=r_min_m, scale_m=tuple(base.scale_m), norm_n=base.norm_n)
-    if not (legs and legs[0].name == mission.start and len(legs) > len(mission.legs)):
+    if not start_by_dmpc:
         check_flyable(Formation(mission.start, mission.start_enu_m), need_m=r_min_m, k_tight=scaled(mission.start),
                       label=f"the start formation {mission.start!r}", **kw)
     for k, leg in enumerate(legs):
@@ -357,9 +356,7 @@ def preflight(cfg: TransformConfig) -> Plan:
         # widen the separation (core.tick, degradation rule)
         dmpc_cfg = dataclasses.replace(base, collision_margin_m=margin,
                                        tube_budget_m=max(0.0, margin - base.collision_margin_m))
-    if end == "hold":
-        pass
-    elif end == "rtl":
+    if end == "rtl":
         back = np.column_stack([homes[:, :2], np.maximum(takeoff[:, 2], homes[:, 2] + 2.0)])
         legs.append(Leg("return", back, 0.0, None, "fixed", fixed=True))
     # else, when the last formation's ground projection would put two vehicles on one spot, a
@@ -389,18 +386,24 @@ def preflight(cfg: TransformConfig) -> Plan:
                 takeoff_note=takeoff_note)
 
 
-def landing_leg(slots_enu_m: np.ndarray, spot_spacing_m: float):
+def spot_spacing_m(r_min_m: float) -> float:
+    """How far apart the ground spots the vehicles fly to with the DMPC (a home layout, landing
+    spots) are [m]: far enough that even the full live planning radius lets each reach its own."""
+    return r_min_m + LIVE.collision_margin_m + 0.1
+
+
+def landing_leg(slots_enu_m: np.ndarray, spot_m: float):
     """The leg to fly before landing when the vehicles' slots ``slots_enu_m`` (row i: vehicle
     i's) [m, fleet ENU] stand too close over the ground. The formation laid flat: each vehicle
     slides level, at its own altitude, to (x, y + z − z_min): a row of the formation (one
     altitude) moves as one, rows are apart in height, so the slide is safe by construction, and
     the spots are apart on the ground (vehicle i to its own). Failing that (spots closer than
-    ``spot_spacing_m``), a grid at the lowest altitude, assigned."""
+    ``spot_m``), a grid at the lowest altitude, assigned."""
     from core.formation import ground_homes_enu_m
     from gcs.live.mission import Leg
 
     slots = np.asarray(slots_enu_m, float)
-    spots, how = ground_homes_enu_m(slots, spot_spacing_m)
+    spots, how = ground_homes_enu_m(slots, spot_m)
     if how.startswith("formation laid flat") or how == "under the formation":  # (under: back onto the slots)
         return Leg("landing spots", np.column_stack([spots[:, :2], slots[:, 2]]), 0.0, None, "fixed", fixed=True)
     alt = max(float(np.min(slots[:, 2])), 3.0)
@@ -565,6 +568,10 @@ class Orchestrator:
         self.phase = phase
         self.event("info", f"phase {phase}")
         self.echo(f"phase {phase} at t = {self.clock():.1f} s")  # progress, also when not a terminal
+
+    def _end_command(self) -> str:
+        """What the agents are told when the run ends or stops: land, or hold."""
+        return "hold" if self.plan.end == "hold" else "land"
 
     def alive(self) -> list[VehicleState]:
         return [v for v in self.vehicles if not v.lost]
@@ -822,7 +829,7 @@ class Orchestrator:
                 self.interrupt.set()
                 # the landing or holding command goes out first, from the handler itself: on a
                 # saturated machine the loop may take a while to get back to the run
-                self.broadcast({"type": "land" if self.plan.end != "hold" else "hold"})
+                self.broadcast({"type": self._end_command()})
             else:  # a second signal: no more waiting for anyone
                 self._kill_everything()
 
@@ -888,15 +895,15 @@ class Orchestrator:
         except Interrupted as exc:
             error = exc
             self.event("warning", f"{exc} during phase {self.phase}: telling vehicles to "
-                       f"{'land' if self.plan.end != 'hold' else 'hold'}")
+                       f"{self._end_command()}")
             self._snapshot_final()
-            self.broadcast({"type": "land" if self.plan.end != "hold" else "hold"})
+            self.broadcast({"type": self._end_command()})
             await asyncio.sleep(0.3)
         except GcsError as exc:
             error = exc
             self.event("error", str(exc))
             self._snapshot_final()
-            self.broadcast({"type": "land" if self.plan.end != "hold" else "hold"})
+            self.broadcast({"type": self._end_command()})
             await asyncio.sleep(0.3)
         except Exception as exc:  # noqa: BLE001 - a bug: still land, stop everything, keep the log
             import traceback
@@ -908,7 +915,7 @@ class Orchestrator:
                 (self.run_dir / "error.txt").write_text(traceback.format_exc())
             except OSError:
                 pass
-            self.broadcast({"type": "land" if self.plan.end != "hold" else "hold"})
+            self.broadcast({"type": self._end_command()})
             await asyncio.sleep(0.3)
         finally:
             if self.t_record_end_s is None:
@@ -1015,15 +1022,14 @@ class Orchestrator:
         alive = self.alive()
         if not alive:
             return
+        slots = np.stack([v.goal_enu_m if v.goal_enu_m is not None else v.pos_enu_m for v in self.vehicles])
         here = np.stack([v.pos_enu_m for v in alive])
-        slots = np.stack([v.goal_enu_m if v.goal_enu_m is not None else v.pos_enu_m for v in alive])
-        d = min(ground_spacing_m(here), ground_spacing_m(slots))
+        d = min(ground_spacing_m(here), ground_spacing_m(slots[[v.vid for v in alive]]))
         if d >= self.plan.dmpc_cfg.r_min_m:
             return
         self.event("info", f"two vehicles stand {d:.2f} m apart over the ground (< r_min): to distinct "
                    "landing spots first")
-        leg = landing_leg(np.stack([v.goal_enu_m if v.goal_enu_m is not None else v.pos_enu_m for v in self.vehicles]),
-                          self.plan.dmpc_cfg.r_min_m + LIVE.collision_margin_m + 0.1)
+        leg = landing_leg(slots, spot_spacing_m(self.plan.dmpc_cfg.r_min_m))
         self.plan.legs = (*legs, leg)
         await self.fly_leg(len(legs), leg)
 

@@ -220,7 +220,7 @@ class MavsdkAgentLink:
         from core.frames import FleetFrame, GeoPoint
 
         link = self.link
-        home = getattr(link, "_home", None)
+        home = link.home
         home_z = 0.0 if home is None else float(FleetFrame(GeoPoint(*self.cfg.origin)).enu_from_geodetic(home)[2])
         await link.set_guided(timeout_s=10.0)
         await link.arm(timeout_s=max(30.0, self.cfg.healthy_timeout_wall_s))
