@@ -24,12 +24,27 @@ Process supervision
   died (exit code and the tail of its output) while the others keep running.
 * Before anything starts (:meth:`preflight`): the vehicle count against ports and system ids, every
   port free, the binary present and executable. Each problem is one line (SitlError/ConfigError).
+
+Packed processes (embedded simulator only)
+------------------------------------------
+:class:`BuiltinBackend` may serve several vehicles from one simulator process
+(``python -m sitl.builtin --fleet``; ``vehicles_per_process``, default about one process per
+core). Each vehicle keeps its own ports, sysid and :class:`VehicleProc` in :attr:`procs` (those
+of one process share its ``popen`` and ``pid``). When such a process dies, :meth:`poll` reports
+every vehicle it carried, each once, naming the process. A vehicle can also die alone inside
+its process (:meth:`kill_vehicle`, or a bug while serving it): the process prints
+``EXIT instance=I code=C ...``, its ports close, and :meth:`poll` reports that vehicle only.
+Use :meth:`vehicle_cpu_s` for CPU per vehicle (a shared process's CPU is split among its
+vehicles, not counted once per vehicle).
 """
 
 from __future__ import annotations
 
 import ctypes
+import json
+import math
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -124,9 +139,88 @@ def make_specs(homes: Sequence[tuple[GeoPoint, float]], *, speedup: float = 1.0,
     return [VehicleSpec(i, instances[i], sysids[i], home, hdg, speedup) for i, (home, hdg) in enumerate(homes)]
 
 
+#: A line a multi-vehicle simulator prints when one of its vehicles dies inside it
+#: (sitl.builtin.host: ``EXIT instance=I code=C why``).
+_EXIT_LINE = re.compile(r"^EXIT instance=(\d+) code=(-?\d+) ?(.*)$")
+
+
+@dataclass
+class SimProcess:
+    """One simulator process that serves several vehicles (``python -m sitl.builtin --fleet``).
+
+    ``indices``: the fleet indices of its vehicles. Its stdout is read incrementally for the
+    ``EXIT instance=I code=C ...`` lines of vehicles that died inside it; its stdin is the
+    control channel (``kill INSTANCE``).
+    """
+
+    argv: list[str]
+    workdir: Path
+    stdout_path: Path
+    stderr_path: Path
+    popen: subprocess.Popen
+    indices: list[int]
+    instances: dict[int, int]              # instance → fleet index
+    started_s: float = field(default_factory=time.monotonic)
+    #: fleet index → (exit code, why, seconds after start) of vehicles that died inside it.
+    exits: dict[int, tuple[int, str, float]] = field(default_factory=dict)
+    _offset: int = 0
+    _partial: bytes = b""
+    _last_read_s: float = 0.0
+    _lock: threading.Lock = field(default_factory=threading.Lock)
+
+    @property
+    def pid(self) -> int:
+        return self.popen.pid
+
+    def refresh(self, min_period_s: float = 0.02) -> None:
+        """Read what the process printed since last time and note the vehicles that died."""
+        with self._lock:
+            now = time.monotonic()
+            if now - self._last_read_s < min_period_s:
+                return
+            self._last_read_s = now
+            try:
+                with open(self.stdout_path, "rb") as f:
+                    f.seek(self._offset)
+                    data = f.read()
+            except OSError:
+                return
+            self._offset += len(data)
+            *lines, self._partial = (self._partial + data).split(b"\n")
+            for raw in lines:
+                m = _EXIT_LINE.match(raw.decode("utf-8", "replace").strip())
+                if m is not None:
+                    index = self.instances.get(int(m.group(1)))
+                    if index is not None and index not in self.exits:
+                        self.exits[index] = (int(m.group(2)), m.group(3), now - self.started_s)
+
+    def vehicle_exit(self, index: int) -> tuple[int, str, float] | None:
+        """(code, why, after_s) if vehicle ``index`` died inside this process, else None."""
+        self.refresh()
+        return self.exits.get(index)
+
+    def control(self, line: str) -> bool:
+        """Send one control line (``kill INSTANCE``); False if the process no longer reads."""
+        stdin = self.popen.stdin
+        if stdin is None or self.popen.poll() is not None:
+            return False
+        try:
+            stdin.write(line.encode() + b"\n")
+            stdin.flush()
+            return True
+        except (BrokenPipeError, OSError, ValueError):
+            return False
+
+    def describe(self) -> str:
+        """``simulator process pid N (vehicles a–b)``."""
+        idx = sorted(self.indices)
+        span = f"{idx[0]}–{idx[-1]}" if idx == list(range(idx[0], idx[-1] + 1)) else ", ".join(map(str, idx))
+        return f"simulator process pid {self.pid} (vehicles {span})"
+
+
 @dataclass
 class VehicleProc:
-    """A running (or finished) vehicle process."""
+    """A running (or finished) vehicle: its process, or its share of a :class:`SimProcess`."""
 
     spec: VehicleSpec
     argv: list[str]
@@ -135,6 +229,8 @@ class VehicleProc:
     stderr_path: Path
     popen: subprocess.Popen
     started_s: float = field(default_factory=time.monotonic)
+    #: The multi-vehicle process serving it, or None when the process is its own.
+    host: SimProcess | None = None
 
     @property
     def pid(self) -> int:
@@ -142,7 +238,12 @@ class VehicleProc:
 
     @property
     def returncode(self) -> int | None:
-        """Exit code (negative: killed by that signal), or None while running."""
+        """Exit code (negative: killed by that signal), or None while running. A vehicle that
+        died inside its multi-vehicle process has the code that process reported for it."""
+        if self.host is not None:
+            ex = self.host.vehicle_exit(self.spec.index)
+            if ex is not None:
+                return ex[0]
         return self.popen.poll()
 
     def tail(self, n_lines: int = 8) -> str:
@@ -159,20 +260,37 @@ class VehicleProc:
 
 @dataclass(frozen=True)
 class VehicleExit:
-    """A vehicle process that ended on its own."""
+    """A vehicle that ended on its own: its process, or itself inside a shared process.
+
+    ``process``: for a vehicle of a multi-vehicle process, how that process is named
+    (:meth:`SimProcess.describe`). ``inside``: the vehicle died alone inside it (the process's
+    reason, e.g. ``killed on request``), its other vehicles keep running.
+    """
 
     spec: VehicleSpec
     pid: int
     returncode: int
     after_s: float
     tail: str
+    process: str = ""
+    inside: str = ""
 
     def message(self) -> str:
         """One line: who died, how, and its last output line(s)."""
-        how = (f"killed by {signal.Signals(-self.returncode).name}" if self.returncode < 0
-               else f"exited with code {self.returncode}")
+        rc = self.returncode
+        try:
+            how = f"killed by {signal.Signals(-rc).name}" if rc < 0 else f"exited with code {rc}"
+        except ValueError:
+            how = f"exited with code {rc}"
         last = " | ".join(line.strip() for line in self.tail.splitlines()[-3:] if line.strip())
-        return f"{self.spec.name} {how} after {self.after_s:.1f} s" + (f"; last output: {last}" if last else "")
+        if self.inside:
+            text = (f"{self.spec.name} died inside its {self.process} after {self.after_s:.1f} s: "
+                    f"{self.inside}; the process's other vehicles keep running")
+        elif self.process:
+            text = f"{self.spec.name} lost: its {self.process} {how} after {self.after_s:.1f} s"
+        else:
+            text = f"{self.spec.name} {how} after {self.after_s:.1f} s"
+        return text + (f"; last output: {last}" if last else "")
 
 
 def _tail_lines(path: Path, n_lines: int) -> list[str]:
@@ -266,6 +384,15 @@ class VehicleBackend(ABC):
         """(port, socket type) pairs the vehicle will bind."""
         return [(spec.port, socket.SOCK_STREAM)]
 
+    def process_groups(self, specs: Sequence[VehicleSpec]) -> list[list[VehicleSpec]]:
+        """Which vehicles share a process: one process per vehicle unless a backend packs."""
+        return [[s] for s in specs]
+
+    def packed_argv(self, specs: Sequence[VehicleSpec], workdir: Path,
+                    vehicle_dirs: Sequence[Path]) -> list[str]:
+        """The command line of one process serving ``specs`` (backends that pack)."""
+        raise NotImplementedError(f"the {self.kind} backend runs one process per vehicle")
+
     def describe(self) -> str:
         return self.kind
 
@@ -303,30 +430,89 @@ class VehicleBackend(ABC):
         run_dir.mkdir(parents=True, exist_ok=True)
         setup = _make_child_setup()
         try:
-            for spec in specs:
+            for group in self.process_groups(specs):
                 if should_stop is not None and should_stop():
                     break
-                workdir = run_dir / f"vehicle-{spec.index}"
-                workdir.mkdir(parents=True, exist_ok=True)
-                argv = self.argv(spec, workdir)
-                out_p, err_p = workdir / "stdout.log", workdir / "stderr.log"
-                with open(out_p, "wb") as out, open(err_p, "wb") as err:
-                    try:
-                        popen = subprocess.Popen(
-                            argv, cwd=workdir, stdin=subprocess.DEVNULL, stdout=out, stderr=err,
-                            start_new_session=True, preexec_fn=setup, close_fds=True,
-                            env=self.child_env(),
-                        )
-                    except OSError as exc:
-                        raise SitlError(f"cannot start {spec.name}: {argv[0]}: {exc.strerror}") from None
-                with self._lock:
-                    self.procs.append(VehicleProc(spec, argv, workdir, out_p, err_p, popen))
+                if len(group) == 1:
+                    self._start_one(group[0], run_dir, setup)
+                else:
+                    self._start_packed(group, run_dir, setup)
             if wait:
                 self.wait_listening(self.start_timeout_s)
         except BaseException:
             self.stop()
             raise
         return list(self.procs)
+
+    def _popen(self, argv: list[str], workdir: Path, what: str, setup: Callable[[], None],
+               stdin: int) -> tuple[subprocess.Popen, Path, Path]:
+        out_p, err_p = workdir / "stdout.log", workdir / "stderr.log"
+        with open(out_p, "wb") as out, open(err_p, "wb") as err:
+            try:
+                popen = subprocess.Popen(
+                    argv, cwd=workdir, stdin=stdin, stdout=out, stderr=err,
+                    start_new_session=True, preexec_fn=setup, close_fds=True,
+                    env=self.child_env(),
+                )
+            except OSError as exc:
+                raise SitlError(f"cannot start {what}: {argv[0]}: {exc.strerror}") from None
+        return popen, out_p, err_p
+
+    def _start_one(self, spec: VehicleSpec, run_dir: Path, setup: Callable[[], None]) -> None:
+        workdir = run_dir / f"vehicle-{spec.index}"
+        workdir.mkdir(parents=True, exist_ok=True)
+        argv = self.argv(spec, workdir)
+        popen, out_p, err_p = self._popen(argv, workdir, spec.name, setup, subprocess.DEVNULL)
+        with self._lock:
+            self.procs.append(VehicleProc(spec, argv, workdir, out_p, err_p, popen))
+
+    def _start_packed(self, group: list[VehicleSpec], run_dir: Path, setup: Callable[[], None]) -> None:
+        vehicle_dirs = [run_dir / f"vehicle-{s.index}" for s in group]
+        for d in vehicle_dirs:
+            d.mkdir(parents=True, exist_ok=True)
+        workdir = run_dir / f"simulator-{group[0].index}-{group[-1].index}"
+        workdir.mkdir(parents=True, exist_ok=True)
+        argv = self.packed_argv(group, workdir, vehicle_dirs)
+        what = f"the simulator of vehicles {group[0].index}–{group[-1].index}"
+        popen, out_p, err_p = self._popen(argv, workdir, what, setup, subprocess.PIPE)
+        host = SimProcess(argv, workdir, out_p, err_p, popen, [s.index for s in group],
+                          {s.instance: s.index for s in group})
+        with self._lock:
+            for s, d in zip(group, vehicle_dirs):
+                self.procs.append(VehicleProc(s, argv, d, out_p, err_p, popen, host.started_s, host))
+
+    def processes(self) -> list[VehicleProc]:
+        """One :class:`VehicleProc` per OS process (the first vehicle of a shared one)."""
+        seen: set[int] = set()
+        out = []
+        for p in self.procs:
+            if p.pid not in seen:
+                seen.add(p.pid)
+                out.append(p)
+        return out
+
+    def vehicle_cpu_s(self) -> list[float | None]:
+        """Per vehicle, in :attr:`procs` order: its simulator's CPU time so far in [s] (user +
+        system), a shared process's split evenly among the vehicles it carries (so the sum is
+        the simulators' total, counted once); None where the process is gone."""
+        share: dict[int, int] = {}
+        for p in self.procs:
+            share[p.pid] = share.get(p.pid, 0) + 1
+        cpu = {pid: proc_cpu_s(pid) for pid in share}
+        return [None if cpu[p.pid] is None else cpu[p.pid] / share[p.pid] for p in self.procs]
+
+    def kill_vehicle(self, index: int) -> None:
+        """Make vehicle ``index`` die as a crashed simulator would (fault injection).
+
+        Its own process: SIGKILL to its process group. A multi-vehicle process: ``kill
+        INSTANCE`` on its control channel closes that vehicle's ports and connection and stops
+        its physics, the others keep running; :meth:`poll` then reports it, once.
+        """
+        proc = self.procs[index]
+        if proc.host is None:
+            _killpg(proc.pid, signal.SIGKILL)
+        else:
+            proc.host.control(f"kill {proc.spec.instance}")
 
     def child_env(self) -> dict[str, str]:
         return dict(os.environ)
@@ -358,16 +544,35 @@ class VehicleBackend(ABC):
             time.sleep(0.05)
 
     def poll(self) -> list[VehicleExit]:
-        """Vehicles that ended on their own since the last poll (not those :meth:`stop` ended)."""
+        """Vehicles that ended on their own since the last poll (not those :meth:`stop` ended),
+        each reported once: every vehicle of a multi-vehicle process that died, and a vehicle
+        that died alone inside one."""
         exits = []
         with self._lock:
             if self._stopping:
                 return []
-            for proc in self.procs:
-                rc = proc.returncode
-                if rc is not None and proc.pid not in self._reported:
-                    self._reported.add(proc.pid)
-                    exits.append(VehicleExit(proc.spec, proc.pid, rc, time.monotonic() - proc.started_s, proc.tail()))
+            procs = list(self.procs)
+        for proc in procs:
+            index = proc.spec.index
+            if index in self._reported:
+                continue
+            rc = proc.popen.poll()
+            host = proc.host
+            inside = host.vehicle_exit(index) if host is not None else None
+            if rc is None and inside is None:
+                continue
+            with self._lock:
+                if self._stopping or index in self._reported:
+                    continue
+                self._reported.add(index)
+            tail = proc.tail()
+            if inside is not None:
+                code, why, after = inside
+                exits.append(VehicleExit(proc.spec, proc.pid, code, after, tail, host.describe(), why or "its simulator died"))
+            else:
+                after = time.monotonic() - proc.started_s
+                exits.append(VehicleExit(proc.spec, proc.pid, rc, after, tail,
+                                         host.describe() if host is not None else ""))
         return exits
 
     def alive(self) -> list[VehicleProc]:
@@ -393,16 +598,16 @@ class VehicleBackend(ABC):
         """Stop every vehicle: SIGTERM to each group, then SIGKILL; all gone within ``timeout_s``."""
         with self._lock:
             self._stopping = True
-            procs = list(self.procs)
+            procs = self.processes()
         self._watch_stop.set()
         for p in procs:
-            if p.returncode is None:
+            if p.popen.poll() is None:
                 _killpg(p.pid, signal.SIGTERM)
         deadline = time.monotonic() + max(0.5, timeout_s - 1.0)
-        while time.monotonic() < deadline and any(p.returncode is None for p in procs):
+        while time.monotonic() < deadline and any(p.popen.poll() is None for p in procs):
             time.sleep(0.05)
         for p in procs:
-            if p.returncode is None:
+            if p.popen.poll() is None:
                 _killpg(p.pid, signal.SIGKILL)
         # one deadline for all (waiting up to a second for each, in turn, took 35 s at 100
         # vehicles on a saturated machine, where a killed process needs CPU to finish exiting)
@@ -414,6 +619,11 @@ class VehicleBackend(ABC):
                 pass
             # The group may hold children of the vehicle (none expected): make sure.
             _killpg(p.pid, signal.SIGKILL)
+            if p.popen.stdin is not None:
+                try:
+                    p.popen.stdin.close()
+                except OSError:
+                    pass
 
     def __enter__(self) -> "VehicleBackend":
         return self
@@ -444,8 +654,50 @@ def _killpg(pgid: int, sig: int) -> None:
         pass
 
 
+#: Environment variable that sets :class:`BuiltinBackend`'s vehicles per process where the
+#: backend is made for you (``gcs transform``, ``gcs sitl up``): ``1`` = one process per vehicle.
+VEHICLES_PER_PROCESS_ENV = "GCS_SIM_VEHICLES_PER_PROCESS"
+#: Most vehicle × speedup one simulator process is given (50 vehicles at speedup 1, 12 at 4):
+#: a packed process is single-threaded, and its physics and telemetry grow with both.
+MAX_VEHICLE_SPEEDUP_PER_PROCESS = 50.0
+
+
+def auto_vehicles_per_process(n: int, speedup: float, cores: int) -> int:
+    """Vehicles per simulator process when not told: about one process per core, at most
+    :data:`MAX_VEHICLE_SPEEDUP_PER_PROCESS` / speedup vehicles in one (at least 1)."""
+    per_core = math.ceil(n / max(cores, 1))
+    cap = max(1, int(MAX_VEHICLE_SPEEDUP_PER_PROCESS / max(speedup, 1e-9)))
+    return max(1, min(per_core, cap))
+
+
+def pack(n: int, per_process: int) -> list[range]:
+    """Split vehicles 0..n-1 into consecutive groups of at most ``per_process``, sizes as even
+    as they can be (13 by 7 → 7 + 6)."""
+    if per_process < 1:
+        raise ConfigError(f"vehicles per process must be >= 1, got {per_process}")
+    k = math.ceil(n / per_process)
+    base, extra = divmod(n, k) if k else (0, 0)
+    out, start = [], 0
+    for g in range(k):
+        size = base + (1 if g < extra else 0)
+        out.append(range(start, start + size))
+        start += size
+    return out
+
+
+def _cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
 class BuiltinBackend(VehicleBackend):
-    """The embedded ArduCopter-compatible simulator, one Python process per vehicle.
+    """The embedded ArduCopter-compatible simulator, several vehicles per Python process.
+
+    ``vehicles_per_process``: 1 runs one process per vehicle (as ``arducopter``); None (default)
+    takes ``$GCS_SIM_VEHICLES_PER_PROCESS``, else :func:`auto_vehicles_per_process` (about one
+    process per core). A group of one vehicle runs the single-vehicle command line.
 
     It gets the same defaults chain as ArduPilot (our params file + the per-vehicle overlay), so
     parameters the simulator models (WP_YAW_BEHAVIOR, GUID_TIMEOUT, ...) match.
@@ -454,23 +706,65 @@ class BuiltinBackend(VehicleBackend):
     kind = "builtin"
 
     def __init__(self, python: str | None = None, extra_args: Sequence[str] = (),
-                 gcs_params: str | os.PathLike = ap.GCS_PARAMS_FILE) -> None:
+                 gcs_params: str | os.PathLike = ap.GCS_PARAMS_FILE,
+                 vehicles_per_process: int | None = None) -> None:
         super().__init__()
         self.python = python or sys.executable
         self.extra_args = list(extra_args)
         self.gcs_params = Path(gcs_params)
+        if vehicles_per_process is None and os.environ.get(VEHICLES_PER_PROCESS_ENV):
+            text = os.environ[VEHICLES_PER_PROCESS_ENV]
+            try:
+                vehicles_per_process = int(text)
+            except ValueError:
+                raise ConfigError(f"${VEHICLES_PER_PROCESS_ENV}={text!r} is not a whole number") from None
+        if vehicles_per_process is not None and vehicles_per_process < 1:
+            raise ConfigError(f"vehicles per process must be >= 1, got {vehicles_per_process}")
+        self.vehicles_per_process = vehicles_per_process
 
     def ports_used(self, spec: VehicleSpec) -> list[tuple[int, int]]:
         # Like arducopter it opens SERIAL1/2 (5762/5763+10·i) after the first client.
         return [(p, socket.SOCK_STREAM) for p in ap.instance_ports(spec.instance).tcp]
 
-    def argv(self, spec: VehicleSpec, workdir: Path) -> list[str]:
+    def per_process(self, specs: Sequence[VehicleSpec]) -> int:
+        """Vehicles per process for this fleet."""
+        if self.vehicles_per_process is not None:
+            return self.vehicles_per_process
+        return auto_vehicles_per_process(len(specs), max(s.speedup for s in specs), _cores())
+
+    def process_groups(self, specs: Sequence[VehicleSpec]) -> list[list[VehicleSpec]]:
+        specs = list(specs)
+        groups: list[list[VehicleSpec]] = []
+        start = 0
+        while start < len(specs):   # runs of one speedup (a process has one clock rate)
+            end = start
+            while end < len(specs) and specs[end].speedup == specs[start].speedup:
+                end += 1
+            run = specs[start:end]
+            groups += [[run[i] for i in r] for r in pack(len(run), self.per_process(run))]
+            start = end
+        return groups
+
+    def _defaults(self, spec: VehicleSpec, workdir: Path) -> str:
         overlay = workdir / "vehicle.parm"
         overlay.write_text(ap.param_overlay_text(spec.sysid))
-        defaults = ",".join(str(p) for p in (self.gcs_params, overlay))
+        return ",".join(str(p) for p in (self.gcs_params, overlay))
+
+    def argv(self, spec: VehicleSpec, workdir: Path) -> list[str]:
+        defaults = self._defaults(spec, workdir)
         return [self.python, "-m", "sitl.builtin", "--instance", str(spec.instance),
                 "--sysid", str(spec.sysid), f"--home={spec.home_arg}",  # "=": argparse takes "-35.3,..." for an option
                 "--speedup", f"{spec.speedup:g}", "--defaults", defaults, *self.extra_args]
+
+    def packed_argv(self, specs: Sequence[VehicleSpec], workdir: Path,
+                    vehicle_dirs: Sequence[Path]) -> list[str]:
+        fleet = {"vehicles": [{"index": s.index, "instance": s.instance, "sysid": s.sysid,
+                               "home": s.home_arg, "defaults": self._defaults(s, d)}
+                              for s, d in zip(specs, vehicle_dirs)]}
+        path = workdir / "fleet.json"
+        path.write_text(json.dumps(fleet, indent=1))
+        return [self.python, "-m", "sitl.builtin", "--fleet", str(path),
+                "--speedup", f"{specs[0].speedup:g}", "--control-stdin", *self.extra_args]
 
     def child_env(self) -> dict[str, str]:
         env = dict(os.environ)
@@ -481,7 +775,10 @@ class BuiltinBackend(VehicleBackend):
         return env
 
     def describe(self) -> str:
-        return "builtin (embedded ArduCopter-compatible simulator)"
+        per = "one process per vehicle" if self.vehicles_per_process == 1 else (
+            f"up to {self.vehicles_per_process} vehicles per process" if self.vehicles_per_process
+            else "vehicles packed about one process per core")
+        return f"builtin (embedded ArduCopter-compatible simulator, {per})"
 
 
 class ArduPilotBackend(VehicleBackend):

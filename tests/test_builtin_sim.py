@@ -3,7 +3,9 @@
 Three layers: the controller and physics without I/O (fast), the MAVLink face driven by
 pymavlink in a real subprocess, and a MAVSDK (mavsdk.asyncio) flight. Expected behaviour comes
 from /work/shared/ardupilot-sitl-facts.md and ArduCopter's source (AC_PosControl, ModeGuided).
-Subprocess tests use instances 40+ (ports 6160+) and speedup 10.
+Subprocess tests use instances 40+ (ports 6160+) and speedup 10. Each runs twice: on the
+single-vehicle process and on a multi-vehicle one (``--fleet``: the vehicle under test and two
+idle companions at instances 380+, stepped by the vectorised physics of sitl/builtin/fleet.py).
 """
 
 from __future__ import annotations
@@ -303,23 +305,58 @@ def _free(port: int) -> bool:
     return True
 
 
+#: Run each process test on a single-vehicle simulator and on a multi-vehicle one.
+PACKED = pytest.mark.parametrize("packed", [False, True], ids=["single", "packed"])
+HOME = "47.397742,8.545594,488,0"
+
+
+def companions(instance: int) -> list[int]:
+    """Instances of the two other vehicles a packed test process serves beside ``instance``."""
+    return [380 + 2 * (instance - 40), 381 + 2 * (instance - 40)]
+
+
+def packed_argv(instance: int, extra: tuple[str, ...], folder: Path) -> list[str]:
+    """``--fleet`` command line: the vehicle under test (instance, ``--sysid`` from ``extra``)
+    plus two idle companions, stepped by the vectorised physics."""
+    extra = list(extra)
+    sysid = None
+    if "--sysid" in extra:
+        k = extra.index("--sysid")
+        sysid = int(extra[k + 1])
+        del extra[k:k + 2]
+    others = companions(instance)
+    vehicles = [{"instance": instance, "sysid": sysid or 1, "home": HOME}]
+    vehicles += [{"instance": i, "sysid": 100 + n, "home": f"47.3978,8.5457{n},488,0"}
+                 for n, i in enumerate(others)]
+    path = folder / f"fleet-{instance}.json"
+    path.write_text(json.dumps({"vehicles": vehicles}))
+    return ["--fleet", str(path), "--physics", "vector", *extra]
+
+
 @contextmanager
-def simulator(instance: int, *extra: str, speedup: float = 10.0):
-    """Run ``python -m sitl.builtin`` and wait for its READY line; yields (proc, port)."""
+def simulator(instance: int, *extra: str, speedup: float = 10.0, packed: bool = False):
+    """Run ``python -m sitl.builtin`` and wait for its READY line; yields (proc, port).
+
+    ``packed``: one multi-vehicle process (``--fleet``) serving this vehicle and two others.
+    """
+    import tempfile
+
     port = serial0_port(instance)
+    ports = [port] + ([serial0_port(i) for i in companions(instance)] if packed else [])
     deadline = time.monotonic() + 30.0  # another run of these tests may still hold it briefly
-    while not _free(port) and time.monotonic() < deadline:
+    while not all(_free(p) for p in ports) and time.monotonic() < deadline:
         time.sleep(0.2)
-    if not _free(port):  # a simulator left running (by us, or another run) is a failure, not a skip
-        pytest.fail(f"TCP port {port} (instance {instance}) still in use after 30 s")
+    if not all(_free(p) for p in ports):  # a simulator left running is a failure, not a skip
+        pytest.fail(f"TCP ports {ports} (instance {instance}) still in use after 30 s")
+    folder = Path(tempfile.mkdtemp(prefix="sim-fleet-"))
+    args = (packed_argv(instance, extra, folder) if packed
+            else ["--instance", str(instance), "--home", HOME, *extra])
     proc = subprocess.Popen(
-        [sys.executable, "-m", "sitl.builtin", "--instance", str(instance),
-         "--home", "47.397742,8.545594,488,0", "--speedup", str(speedup), *extra],
+        [sys.executable, "-m", "sitl.builtin", "--speedup", str(speedup), *args],
         cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         for line in proc.stdout:
-            if line.startswith(READY_PREFIX):
-                assert f"port={port}" in line
+            if line.startswith(READY_PREFIX) and f"port={port}" in line:
                 break
         else:
             pytest.fail(f"simulator exited: {proc.wait()} {proc.stderr.read()}")
@@ -333,6 +370,7 @@ def simulator(instance: int, *extra: str, speedup: float = 10.0):
                 proc.kill()
         proc.stdout.close()
         proc.stderr.close()
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 class Link:
@@ -400,8 +438,9 @@ class Link:
 
 
 # ============================================================== pymavlink against the process
-def test_mavlink_session_like_arducopter() -> None:
-    with simulator(40, "--ready-s", "30", "--sysid", "7") as (proc, port):
+@PACKED
+def test_mavlink_session_like_arducopter(packed: bool) -> None:
+    with simulator(40, "--ready-s", "30", "--sysid", "7", packed=packed) as (proc, port):
         link = Link(port)
         hb = link.hb
         assert (link.sysid, hb.get_srcComponent()) == (7, 1)
@@ -545,8 +584,9 @@ def test_mavlink_session_like_arducopter() -> None:
         link.close()
 
 
-def test_intervals_persist_across_reconnect_and_sigterm_exits_cleanly() -> None:
-    with simulator(41) as (proc, port):
+@PACKED
+def test_intervals_persist_across_reconnect_and_sigterm_exits_cleanly(packed: bool) -> None:
+    with simulator(41, packed=packed) as (proc, port):
         link = Link(port)
         link.interval(mavlink.MAVLINK_MSG_ID_ATTITUDE, 10.0)
         link.m.mav.param_set_send(link.sysid, 1, b"MAV1_EXTRA2", 4.0, mavlink.MAV_PARAM_TYPE_INT16)
@@ -616,8 +656,72 @@ def test_simulator_exits_when_its_parent_dies() -> None:
         parent.stdout.close()
 
 
+def test_packed_bad_fleet_and_busy_port_exit_2_with_one_line(tmp_path: Path) -> None:
+    def run(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-m", "sitl.builtin", *args], cwd=REPO,
+                              capture_output=True, text=True, timeout=20)
+
+    def fleet(*vehicles: dict) -> str:
+        path = tmp_path / "fleet.json"
+        path.write_text(json.dumps({"vehicles": list(vehicles)}))
+        return str(path)
+
+    r = run("--fleet", fleet({"instance": 392, "sysid": 300}))
+    assert r.returncode == 2 and "sysid 300" in r.stderr and "Traceback" not in r.stderr
+    r = run("--fleet", fleet({"instance": 392, "sysid": 1}, {"instance": 392, "sysid": 2}))
+    assert r.returncode == 2 and "the same instance" in r.stderr
+    r = run("--fleet", fleet({"instance": 392}), "--instance", "3")
+    assert r.returncode == 2 and "--instance" in r.stderr
+    r = run("--fleet", str(tmp_path / "missing.json"))
+    assert r.returncode == 2 and "missing.json" in r.stderr
+    with socket.socket() as blocker:
+        blocker.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        blocker.bind(("127.0.0.1", serial0_port(394)))
+        blocker.listen(1)
+        r = run("--fleet", fleet(*({"instance": i, "sysid": i - 391} for i in (392, 393, 394))))
+    assert r.returncode == 2 and str(serial0_port(394)) in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+    assert _free(serial0_port(392)) and _free(serial0_port(393))   # nothing left bound
+
+
+def test_packed_simulator_exits_when_its_parent_dies(tmp_path: Path) -> None:
+    path = tmp_path / "fleet.json"
+    path.write_text(json.dumps({"vehicles": [{"instance": 395, "sysid": 1}, {"instance": 396, "sysid": 2}]}))
+    launcher = ("import subprocess, sys, time\n"
+                f"p = subprocess.Popen([sys.executable, '-m', 'sitl.builtin', '--fleet', {str(path)!r}],"
+                " stdout=subprocess.PIPE, text=True)\n"
+                "print(p.pid, flush=True)\n"
+                "sys.stdout.write(p.stdout.readline()); sys.stdout.flush()\n"
+                "time.sleep(60)\n")
+    parent = subprocess.Popen([sys.executable, "-c", launcher], cwd=REPO,
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        child = int(parent.stdout.readline())
+        assert "SERIAL0" in parent.stdout.readline()
+        parent.kill()
+        parent.wait(5)
+        deadline = time.monotonic() + 3.0
+        while time.monotonic() < deadline:
+            try:
+                os.kill(child, 0)
+            except ProcessLookupError:
+                break
+            try:
+                os.waitpid(child, os.WNOHANG)
+            except ChildProcessError:
+                pass
+            time.sleep(0.05)
+        else:
+            os.kill(child, signal.SIGKILL)
+            pytest.fail("multi-vehicle simulator outlived its parent")
+    finally:
+        parent.kill()
+        parent.stdout.close()
+
+
 # ============================================================== MAVSDK (mavsdk.asyncio)
-def test_mavsdk_connect_health_arm_takeoff_offboard_land() -> None:
+@PACKED
+def test_mavsdk_connect_health_arm_takeoff_offboard_land(packed: bool) -> None:
     import mavsdk.asyncio as mavsdk_asyncio
     from mavsdk.asyncio.plugins.action import ActionAsync
     from mavsdk.asyncio.plugins.offboard import OffboardAsync, PositionNedYaw, VelocityNedYaw
@@ -675,7 +779,7 @@ def test_mavsdk_connect_health_arm_takeoff_offboard_land() -> None:
             drone.destroy()
         return out
 
-    with simulator(44) as (proc, port):
+    with simulator(44, packed=packed) as (proc, port):
         out = asyncio.run(flight(port))
     assert out["wpnav"] == 1000.0
     assert out["mode"] == FlightMode.OFFBOARD                # GUIDED reads as OFFBOARD
@@ -721,11 +825,13 @@ def test_probe_figures_match_real_ardupilot_sitl(tmp_path: Path) -> None:
     assert sim["arm_in_brake"] == real["arm_in_brake"] == mavlink.MAV_RESULT_FAILED
 
 
-def test_truth_log_records_the_true_position_against_the_wall_clock(tmp_path: Path, monkeypatch) -> None:
+@PACKED
+def test_truth_log_records_the_true_position_against_the_wall_clock(tmp_path: Path, monkeypatch,
+                                                                  packed: bool) -> None:
     """$GCS_SIM_TRUTH_DIR: the validation log of where the vehicle really was, and when (wall)."""
     monkeypatch.setenv("GCS_SIM_TRUTH_DIR", str(tmp_path))
     t_before = time.time()
-    with simulator(42) as (proc, port):
+    with simulator(42, packed=packed) as (proc, port):
         link = Link(port)  # the clock starts with the first client
         time.sleep(1.0)
         link.close()

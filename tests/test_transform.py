@@ -565,7 +565,10 @@ def test_signal_stops_everything_within_5s_and_log_is_complete(tmp_path, sig, wa
         p.kill()
         pytest.fail("the run never reached " + wait_for)
     kids |= set(_descendants(p.pid))
-    assert len(kids) >= 8, kids  # 4 simulators + 4 agents
+    cmdlines = [_cmdline(k) for k in kids]
+    # 4 agents, and the simulators: one process per vehicle, or fewer serving several each
+    assert sum("gcs.live.agent" in c for c in cmdlines) == 4, cmdlines
+    assert sum("sitl.builtin" in c for c in cmdlines) >= 1, cmdlines
     t0 = time.monotonic()
     p.send_signal(sig)
     out, err = p.communicate(timeout=10)

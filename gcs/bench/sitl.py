@@ -3,9 +3,12 @@
 * Ready: per vehicle, wall time from its own launch (``Popen``) until MAVSDK reports health OK
   and armable, so boot, port listening and the MAVSDK connection are all inside the figure.
 * CPU: each vehicle process's own accounting (utime + stime, /proc/<pid>/stat), sampled every
-  :data:`CPU_SAMPLE_PERIOD_S` over a window while MAVSDK streams telemetry. A vehicle that exits
+  :data:`CPU_SAMPLE_PERIOD_S` over a window while MAVSDK streams telemetry; a simulator process
+  serving several vehicles is split evenly among them. A vehicle that exits
   during the window is reported (which one, exit code, CPU up to its last reading) and the result
   fails; per-vehicle averages are over the survivors only.
+* ``gcs bench sitl-packing`` (:mod:`gcs.bench.simcpu`) compares one process per vehicle with
+  packed processes at 13/50/100 vehicles under a MAVSDK-like client load.
 """
 
 from __future__ import annotations
@@ -244,7 +247,15 @@ async def _bench(be: VehicleBackend, plan, res: BenchResult, run_dir: Path, wind
         progress(f"measuring CPU for {window_s:g} s while streaming telemetry")
         if on_window_start is not None:
             on_window_start(procs)
-        cpu = CpuWindow([(p.spec.name, p.pid) for p in procs], lambda i: procs[i].returncode)
+        # vehicles packed into one simulator process share its CPU: each is given its part
+        share = {pid: sum(1 for q in procs if q.pid == pid) for pid in {p.pid for p in procs}}
+
+        def read_share_s(pid: int) -> float | None:
+            c = proc_cpu_s(pid)
+            return None if c is None else c / share[pid]
+
+        cpu = CpuWindow([(p.spec.name, p.pid) for p in procs], lambda i: procs[i].returncode,
+                        read_cpu_s=read_share_s)
         me0 = os.times()
         last_t = [getattr(l, "_t_local_s", 0.0) for l in fleet.links]
         n_updates = [0] * len(specs)

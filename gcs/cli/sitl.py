@@ -218,6 +218,45 @@ def _print_bench(res) -> None:
     console.print(table)
 
 
+def bench_sitl_packing(
+    counts: str = typer.Option("13,50,100", "-n", "--counts", help="Fleet sizes, comma separated."),
+    speedup: float = typer.Option(1.0, "--speedup", help="Simulated time / wall time."),
+    window_s: float = typer.Option(20.0, "--window", help="CPU measurement window per phase (s)."),
+    first_instance: int = typer.Option(300, "--first-instance", help="SITL instance of vehicle 0."),
+    json_out: bool = typer.Option(False, "--json", help="Print the figures as JSON."),
+) -> None:
+    """Simulator CPU per vehicle: one process per vehicle against packed processes, idle and
+    hovering, under a MAVSDK-like client load (the client's own CPU apart)."""
+    from gcs.bench.simcpu import run_packing_bench
+
+    try:
+        ns = [int(x) for x in counts.split(",") if x.strip()]
+    except ValueError:
+        raise ConfigError(f"--counts {counts!r}: expected numbers like 13,50,100") from None
+    if not ns or min(ns) < 1:
+        raise ConfigError("--counts: at least one fleet size >= 1")
+    if not 1.0 <= window_s <= 600.0:
+        raise ConfigError(f"--window must be in 1..600 s, got {window_s}")
+    try:
+        rows = run_packing_bench(ns, window_s=window_s, speedup=speedup, first_instance=first_instance,
+                                 progress=_progress)
+    except KeyboardInterrupt:
+        raise fail("interrupted: every vehicle process stopped", 130) from None
+    if json_out:
+        print_json({"speedup": speedup, "rows": [r.to_dict() for r in rows]})
+        return
+    table = Table(title=f"bench sitl-packing: embedded simulator CPU per vehicle, speedup {speedup:g}")
+    for col in ("vehicles", "layout", "processes", "phase", "CPU/vehicle [% core]", "simulators [% core]",
+                "client [% core]", "sim rate min", "load avg"):
+        table.add_column(col)
+    for r in rows:
+        table.add_row(str(r.n), r.layout, str(r.processes), r.phase, f"{r.sim_cpu_pct_per_vehicle:.3f}",
+                      f"{r.sim_cpu_pct_total:.1f}", f"{r.client_cpu_pct:.1f}", f"{r.sim_rate_min:.3f}",
+                      f"{r.load_avg_1min:.1f}")
+    console.print(table)
+
+
 def register(app: typer.Typer, bench_app: typer.Typer) -> None:
     app.add_typer(sitl_app, name="sitl")
     bench_app.command("sitl")(handle_errors(bench_sitl))
+    bench_app.command("sitl-packing")(handle_errors(bench_sitl_packing))

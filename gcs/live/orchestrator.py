@@ -606,10 +606,7 @@ class Orchestrator:
             self._killed = True
             proc = self.plan.backend.procs[c.kill_vehicle]
             self.event("warning", f"fault injection: killing vehicle {c.kill_vehicle}'s simulator (pid {proc.pid})")
-            try:
-                os.killpg(proc.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
+            self.plan.backend.kill_vehicle(c.kill_vehicle)
 
     # -- the run ----------------------------------------------------------------------------------
     async def run(self) -> dict:
@@ -932,7 +929,7 @@ class Orchestrator:
         from sitl.backend import proc_cpu_s
 
         agents = [proc_cpu_s(p.pid) for p in self.agent_procs.values()]
-        sims = [proc_cpu_s(p.pid) for p in self.plan.backend.procs]
+        sims = self.plan.backend.vehicle_cpu_s() if self.plan.backend.procs else []
         try:
             ru = os.times()
             self.cpu["orchestrator_s"] = ru.user + ru.system

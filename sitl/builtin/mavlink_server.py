@@ -1,9 +1,10 @@
-"""MAVLink 2 server of the embedded simulator: one vehicle, ArduCopter's behaviour on the wire.
+"""MAVLink 2 face of one simulated vehicle: ArduCopter's behaviour on the wire.
 
-One single-threaded selector loop serves the vehicle's SERIAL ports (TCP on loopback):
+A :class:`Simulator` serves one vehicle's SERIAL ports (TCP on loopback) on a selector it shares
+with the other vehicles of its process (:class:`sitl.builtin.host.SimHost` runs the loop):
 SERIAL0 = 5760+10·I, and, once a client has connected to SERIAL0 (as ArduPilot SITL does),
 SERIAL1 = 5762+10·I and SERIAL2 = 5763+10·I. Each port takes one client at a time and accepts a
-new one after a disconnect. Like ``arducopter``, the process waits for the first SERIAL0 client
+new one after a disconnect. Like ``arducopter``, the vehicle waits for its first SERIAL0 client
 before its clock starts.
 
 Quirks reproduced from ArduCopter (see /work/shared/ardupilot-sitl-facts.md): a fresh link gets
@@ -28,6 +29,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from core.config import PORTS
 from sitl.builtin import vehicle as vh
 from sitl.builtin.params import STREAM_GROUPS, ParamStore
+from sitl.builtin.wire import FrameReader, Packed, frame, packer
 
 #: Environment variable naming a folder for truth logs (validation; see :meth:`_write_truth`).
 TRUTH_DIR_ENV = "GCS_SIM_TRUTH_DIR"
@@ -110,6 +112,24 @@ GLOBAL_REL_FRAMES = (mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
                      mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
 TERRAIN_FRAMES = (mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT, mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT)
 
+# The messages sent most, packed with one struct call (sitl/builtin/wire.py); the others (with
+# array fields, or rare) go through pymavlink's encoder.
+_HEARTBEAT = packer(mavlink.MAVLink_heartbeat_message)
+_SYS_STATUS = packer(mavlink.MAVLink_sys_status_message)
+_GPS_RAW_INT = packer(mavlink.MAVLink_gps_raw_int_message)
+_GLOBAL_POSITION_INT = packer(mavlink.MAVLink_global_position_int_message)
+_LOCAL_POSITION_NED = packer(mavlink.MAVLink_local_position_ned_message)
+_ATTITUDE = packer(mavlink.MAVLink_attitude_message)
+_VFR_HUD = packer(mavlink.MAVLink_vfr_hud_message)
+_SYSTEM_TIME = packer(mavlink.MAVLink_system_time_message)
+_EKF_STATUS_REPORT = packer(mavlink.MAVLink_ekf_status_report_message)
+_EXTENDED_SYS_STATE = packer(mavlink.MAVLink_extended_sys_state_message)
+_GPS_GLOBAL_ORIGIN = packer(mavlink.MAVLink_gps_global_origin_message)
+_POSITION_TARGET_LOCAL_NED = packer(mavlink.MAVLink_position_target_local_ned_message)
+_POSITION_TARGET_GLOBAL_INT = packer(mavlink.MAVLink_position_target_global_int_message)
+_TIMESYNC = packer(mavlink.MAVLink_timesync_message)
+_COMMAND_ACK = packer(mavlink.MAVLink_command_ack_message)
+
 
 @dataclass(frozen=True)
 class ServerConfig:
@@ -139,8 +159,9 @@ class ServerConfig:
         return base, base + 2, base + 3
 
 
-class _Stop(Exception):
-    """Raised from a signal handler to leave the loop at once."""
+class _Stop(BaseException):
+    """Raised from a signal handler to leave the loop at once (not an Exception: the loop
+    contains each vehicle's errors with ``except Exception``, and a stop is none)."""
 
 
 class _Channel:
@@ -154,10 +175,18 @@ class _Channel:
         self.out = bytearray()
         self.enc = mavlink.MAVLink(self, srcSystem=sysid, srcComponent=COMPID)
         self.dec = self._new_decoder()
+        #: message ids the simulator acts on (others are dropped undecoded)
+        self.wanted: frozenset[int] | None = None
+        self.reader = FrameReader(self.dec)
         self.intervals: dict[int, float] = {}     # explicit intervals [s], <= 0: disabled
         self.next_due: dict[int, float] = {}
         self.gcs: tuple[int, int] = (255, 190)
         self.next_timesync = 0.0
+        #: (msgid, interval [s]) of every message streamed now; None: to be worked out again
+        #: (an interval or a stream-rate parameter changed).
+        self.streams: list[tuple[int, float]] | None = None
+        #: Simulated time [s] the next streamed message (or TIMESYNC) is due on this link.
+        self.next_any_due = 0.0
 
     @staticmethod
     def _new_decoder() -> mavlink.MAVLink:
@@ -170,27 +199,45 @@ class _Channel:
         if self.client is not None and len(self.out) < OUTBUF_LIMIT:
             self.out += buf
 
+    def restart_streams(self) -> None:
+        """Every stream starts again now (intervals changed, or a new client)."""
+        self.next_due.clear()
+        self.streams = None
+        self.next_any_due = 0.0
+
     def reset_client(self) -> None:
         self.client = None
         self.out.clear()
         self.dec = self._new_decoder()
-        self.next_due.clear()
+        self.reader = FrameReader(self.dec, self.wanted)
+        self.restart_streams()
         self.next_timesync = 0.0
 
 
 class Simulator:
-    """The MAVLink face of one :class:`~sitl.builtin.vehicle.Vehicle`."""
+    """The MAVLink face of one :class:`~sitl.builtin.vehicle.Vehicle`: its SERIAL ports,
+    streams, commands and truth log. A :class:`sitl.builtin.host.SimHost` runs the loop (one
+    process may serve many of these); :meth:`run` serves this one vehicle alone."""
 
     def __init__(self, cfg: ServerConfig, vehicle: vh.Vehicle, params: ParamStore,
-                 log: Callable[[str], None] | None = None) -> None:
+                 log: Callable[[str], None] | None = None,
+                 sel: selectors.BaseSelector | None = None) -> None:
         self.cfg = cfg
         self.veh = vehicle
         self.params = params
         self.log = log or _print_line
-        self.sel = selectors.DefaultSelector()
+        self.sel = sel if sel is not None else selectors.DefaultSelector()
         self.channels = [_Channel(i, p, cfg.sysid) for i, p in enumerate(cfg.ports)]
         self.started = False
+        #: False once the vehicle has died (:meth:`kill`): its ports are closed, it is not stepped.
+        self.alive = True
+        #: Called once, when the clock starts (the first SERIAL0 client).
+        self.on_start: Callable[[], None] | None = None
         self._home_sent = 0
+        #: Set by socket activity (accept, read); the host then runs :meth:`tick` this time.
+        self.io = False
+        #: Wall time [s, monotonic] the host should run :meth:`tick` by (a message falls due).
+        self.due_wall = 0.0
         # validation: with $GCS_SIM_TRUTH_DIR set, the true trajectory goes to truth-<I>.csv
         # there, stamped with the wall clock when it was simulated (an observer over MAVLink is
         # itself starved on a saturated machine, and its stamps with it)
@@ -198,10 +245,9 @@ class Simulator:
         self._truth = open(os.path.join(truth_dir, f"truth-{cfg.instance}.csv"), "w") if truth_dir else None
         self._truth_next_s = 0.0
         self._truth_flush_s = 0.0
-        self._wall0 = 0.0
         self._epoch0_us = 0
-        self._ppid = os.getppid()
-        self._last_parent_check = 0.0
+        # coalesce sends due within 2 ms wall (at most 20 ms simulated)
+        self._slack_s = min(0.002 * cfg.speedup, 0.02)
         self._builders: dict[int, Callable[[_Channel], object | None]] = {
             mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat,
             mavlink.MAVLINK_MSG_ID_SYS_STATUS: self._sys_status,
@@ -251,6 +297,10 @@ class Simulator:
             mavlink.MAV_CMD_CONDITION_YAW: self._cmd_condition_yaw,
             mavlink.MAV_CMD_DO_REPOSITION: self._cmd_reposition,
         }
+        wanted = frozenset(self._handlers)
+        for ch in self.channels:
+            ch.wanted = wanted
+            ch.reader = FrameReader(ch.dec, wanted)
 
     # ================================================================== lifecycle
     def open(self) -> None:
@@ -269,9 +319,10 @@ class Simulator:
         s.listen(4)
         s.setblocking(False)
         ch.listener = s
-        self.sel.register(s, selectors.EVENT_READ, ("accept", ch))
+        self.sel.register(s, selectors.EVENT_READ, ("accept", self, ch))
 
     def close(self) -> None:
+        """Close every port and the truth log (the vehicle is no longer served)."""
         for ch in self.channels:
             for s in (ch.client, ch.listener):
                 if s is not None:
@@ -281,24 +332,31 @@ class Simulator:
                         pass
                     s.close()
             ch.client = ch.listener = None
-        self.sel.close()
+            ch.out.clear()
+        if self._truth is not None:
+            self._truth.close()
+            self._truth = None
+
+    def kill(self) -> None:
+        """Die as a crashed simulator would: ports and connections closed, no more physics."""
+        self.alive = False
+        self.close()
 
     def stop(self, *_args: object) -> None:
         """Signal handler: leave the loop now."""
         raise _Stop()
 
-    def run(self) -> None:
-        """Serve until SIGTERM/SIGINT (via :meth:`stop`) or the parent process dies."""
-        try:
-            self._loop()
-        except _Stop:
-            pass
-        finally:
-            self.close()
+    def run(self, watch_parent: bool | None = None, watch_stdin: bool | None = None) -> None:
+        """Serve this vehicle alone until SIGTERM/SIGINT (via :meth:`stop`) or parent death."""
+        from sitl.builtin.host import HostConfig, ScalarPhysics, SimHost
+
+        hcfg = HostConfig(speedup=self.cfg.speedup,
+                          watch_parent=self.cfg.watch_parent if watch_parent is None else watch_parent,
+                          watch_stdin=self.cfg.watch_stdin if watch_stdin is None else watch_stdin)
+        SimHost([self], ScalarPhysics([self.veh]), hcfg, sel=self.sel, log=self.log).run()
 
     def _start_clock(self) -> None:
         self.started = True
-        self._wall0 = time.monotonic()
         self._epoch0_us = int(time.time() * 1e6)
         for ch in self.channels[1:]:
             try:
@@ -310,52 +368,36 @@ class Simulator:
         v.text(vh.SEV_INFO, "ArduCopter V%d.%d.%d-dev (builtin sim)" % AP_VERSION)
         v.text(vh.SEV_INFO, "formation-gcs embedded simulator")
         v.text(vh.SEV_INFO, "Frame: QUAD/PLUS")
+        if self.on_start is not None:
+            self.on_start()
 
-    def _loop(self) -> None:
+    def after_step(self) -> None:
+        """After each physics step: the truth log, when a line is due."""
+        if self._truth is not None and self.veh.t_s >= self._truth_next_s - 1e-9:
+            self._write_truth()
+
+    def tick(self) -> float:
+        """Once per loop tick, after the physics: STATUSTEXTs, home, due telemetry. Returns
+        the simulated seconds until the next message is due on any link."""
         veh = self.veh
-        dt = veh.cfg.dt_s
-        speedup = self.cfg.speedup
-        max_lag_s = 0.25 * speedup + 2 * dt
-        while True:
-            timeout = 0.5
-            if self.started:
-                target = (time.monotonic() - self._wall0) * speedup
-                behind = target - veh.t_s
-                if behind > max_lag_s:
-                    # CPU starved: let simulated time slip, as SITL slows down.
-                    self._wall0 += (behind - max_lag_s) / speedup
-                    target = veh.t_s + max_lag_s
-                while veh.t_s + dt <= target + 1e-9:
-                    veh.step()
-                    if self._truth is not None and veh.t_s >= self._truth_next_s - 1e-9:
-                        self._write_truth()
-                if veh.statustexts:
-                    self._flush_statustexts()
-                if veh.home_set and self._home_sent != veh.home_version:
-                    # AP_AHRS::set_home → GCS::send_home_all(): every link hears it.
-                    self._home_sent = veh.home_version
-                    for ch in self.channels:
-                        if ch.client is not None:
-                            self._send(ch, self._home_position(ch))
-                            self._send(ch, self._gps_global_origin(ch))
-                next_due = self._send_due_telemetry()
-                self._flush_all()
-                timeout = min(0.05, max(0.0, (next_due - veh.t_s) / speedup),
-                              max(0.0, (veh.t_s + dt - target) / speedup) + 0.02)
-            self._check_parent()
-            for key, mask in self.sel.select(timeout):
-                kind, ch = key.data
-                if kind == "accept":
-                    self._accept(ch)
-                elif kind == "stdin":
-                    if not os.read(sys.stdin.fileno(), 4096):
-                        self.log("stdin closed: exiting")
-                        raise _Stop()
-                else:
-                    if mask & selectors.EVENT_READ:
-                        self._read(ch)
-                    if mask & selectors.EVENT_WRITE and ch.client is not None:
-                        self._flush(ch)
+        if veh.statustexts:
+            self._flush_statustexts()
+        if veh.home_set and self._home_sent != veh.home_version:
+            # AP_AHRS::set_home → GCS::send_home_all(): every link hears it.
+            self._home_sent = veh.home_version
+            for ch in self.channels:
+                if ch.client is not None:
+                    self._send(ch, self._home_position(ch))
+                    self._send(ch, self._gps_global_origin(ch))
+        t = veh.t_s + self._slack_s
+        next_due = math.inf
+        for ch in self.channels:
+            if ch.client is not None:
+                if t >= ch.next_any_due:
+                    self._send_due_telemetry(ch)
+                if ch.next_any_due < next_due:
+                    next_due = ch.next_any_due
+        return max(0.0, next_due - veh.t_s)
 
     def _write_truth(self) -> None:
         """One line of the truth log: wall time [s, Unix], simulated time [s], the true
@@ -368,22 +410,9 @@ class Simulator:
             self._truth.flush()
             self._truth_flush_s = v.t_s + 1.0
 
-    def watch_stdin(self) -> None:
-        self.sel.register(sys.stdin.fileno(), selectors.EVENT_READ, ("stdin", None))
-
-    def _check_parent(self) -> None:
-        if not self.cfg.watch_parent:
-            return
-        now = time.monotonic()
-        if now - self._last_parent_check < 1.0:
-            return
-        self._last_parent_check = now
-        if os.getppid() != self._ppid:
-            self.log("parent process died: exiting")
-            raise _Stop()
-
     # ================================================================== sockets
-    def _accept(self, ch: _Channel) -> None:
+    def accept(self, ch: _Channel) -> None:
+        self.io = True
         try:
             sock, addr = ch.listener.accept()
         except (BlockingIOError, InterruptedError):
@@ -393,7 +422,7 @@ class Simulator:
         # One client per SERIAL port: stop accepting until it goes (ArduPilot does the same).
         self.sel.unregister(ch.listener)
         ch.client = sock
-        self.sel.register(sock, selectors.EVENT_READ, ("client", ch))
+        self.sel.register(sock, selectors.EVENT_READ, ("client", self, ch))
         self.log(f"SERIAL{ch.serial}: connection from {addr[0]}:{addr[1]}")
         if not self.started:
             self._start_clock()
@@ -409,9 +438,11 @@ class Simulator:
         ch.reset_client()
         self.log(f"SERIAL{ch.serial}: client disconnected")
         if ch.listener is not None:
-            self.sel.register(ch.listener, selectors.EVENT_READ, ("accept", ch))
+            self.sel.register(ch.listener, selectors.EVENT_READ, ("accept", self, ch))
 
-    def _read(self, ch: _Channel) -> None:
+    def read(self, ch: _Channel) -> None:
+        """Read what the client sent and act on every message in it."""
+        self.io = True
         try:
             data = ch.client.recv(65536)
         except (BlockingIOError, InterruptedError):
@@ -421,20 +452,17 @@ class Simulator:
         if not data:
             self._drop(ch)
             return
-        try:
-            msgs = ch.dec.parse_buffer(data) or ()
-        except mavlink.MAVError:
-            msgs = ()
-        for msg in msgs:
+        for msg in ch.reader.feed(data):
             handler = self._handlers.get(msg.get_msgId())
             if handler is not None:
                 if msg.get_srcSystem() != self.cfg.sysid:
                     ch.gcs = (msg.get_srcSystem(), msg.get_srcComponent())
                 handler(ch, msg)
             if ch.client is None:
-                return
+                break
 
-    def _flush(self, ch: _Channel) -> None:
+    def flush(self, ch: _Channel) -> None:
+        """Send what is queued for the client; watch for writability while some is left."""
         sock = ch.client
         if sock is None:
             return
@@ -452,13 +480,16 @@ class Simulator:
         if key.events != want:
             self.sel.modify(sock, want, key.data)
 
-    def _flush_all(self) -> None:
+    def flush_all(self) -> None:
         for ch in self.channels:
             if ch.client is not None and ch.out:
-                self._flush(ch)
+                self.flush(ch)
 
     def _send(self, ch: _Channel, msg: object) -> None:
-        ch.enc.send(msg)
+        if type(msg) is Packed:
+            ch.write(frame(ch.enc, msg))
+        else:
+            ch.enc.send(msg)
 
     def _broadcast(self, msg_fn: Callable[[_Channel], object]) -> None:
         for ch in self.channels:
@@ -483,37 +514,36 @@ class Simulator:
         rate = self.params.get(f"MAV{ch.serial + 1}_{group}")
         return 1.0 / rate if rate > 0 else None
 
-    def _send_due_telemetry(self) -> float:
-        """Send every message due; returns the simulated time the next one is due."""
+    def _send_due_telemetry(self, ch: _Channel) -> None:
+        """Send every message due on ``ch``; sets when the next one is due."""
         t = self.veh.t_s
-        slack = min(0.002 * self.cfg.speedup, 0.02)   # coalesce sends due within 2 ms wall
-        next_due = t + 1.0
-        for ch in self.channels:
-            if ch.client is None:
-                continue
-            if t >= ch.next_timesync:
-                # GCS_MAVLINK::update_send: a TIMESYNC request every 10 s on every link.
-                self._send(ch, ch.enc.timesync_encode(0, int(t * 1e9)))
-                ch.next_timesync = t + 10.0
-            next_due = min(next_due, ch.next_timesync)
-            due = ch.next_due
-            for msgid in self._builders:
-                iv = self._interval_s(ch, msgid)
-                if iv is None:
-                    due.pop(msgid, None)
-                    continue
-                when = due.get(msgid)
-                if when is None:
-                    when = t
-                if when <= t + slack:
-                    msg = self._builders[msgid](ch)
-                    if msg is not None:
-                        self._send(ch, msg)
-                    when = when + iv if when + iv > t else t + iv
+        slack = self._slack_s
+        if ch.streams is None:
+            ch.streams = [(msgid, iv) for msgid in self._builders
+                          if (iv := self._interval_s(ch, msgid)) is not None]
+            streamed = {m for m, _ in ch.streams}
+            for msgid in [m for m in ch.next_due if m not in streamed]:
+                del ch.next_due[msgid]
+        if t >= ch.next_timesync:
+            # GCS_MAVLINK::update_send: a TIMESYNC request every 10 s on every link.
+            self._send(ch, _TIMESYNC(0, int(t * 1e9)))
+            ch.next_timesync = t + 10.0
+        next_due = ch.next_timesync
+        due = ch.next_due
+        builders = self._builders
+        for msgid, iv in ch.streams:
+            when = due.get(msgid)
+            if when is None:
+                when = t
+            if when <= t + slack:
+                msg = builders[msgid](ch)
+                if msg is not None:
+                    self._send(ch, msg)
+                when = when + iv if when + iv > t else t + iv
                 due[msgid] = when
-                if when < next_due:
-                    next_due = when
-        return next_due
+            if when < next_due:
+                next_due = when
+        ch.next_any_due = next_due
 
     def _flush_statustexts(self) -> None:
         texts, self.veh.statustexts = self.veh.statustexts, []
@@ -536,7 +566,7 @@ class Simulator:
             status = mavlink.MAV_STATE_STANDBY
         else:
             status = mavlink.MAV_STATE_ACTIVE
-        return ch.enc.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR,
+        return _HEARTBEAT(mavlink.MAV_TYPE_QUADROTOR,
                                        mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, base, v.mode, status)
 
     def _sys_status(self, ch: _Channel) -> object:
@@ -548,7 +578,7 @@ class Simulator:
             health &= ~S.MAV_SYS_STATUS_AHRS
         if v.prearm_failure() is not None:
             health &= ~S.MAV_SYS_STATUS_PREARM_CHECK
-        return ch.enc.sys_status_encode(SENSORS_PRESENT, SENSORS_ENABLED, health, 120,
+        return _SYS_STATUS(SENSORS_PRESENT, SENSORS_ENABLED, health, 120,
                                         int(v.batt_voltage_v * 1000),
                                         int(v.batt_current_a * 100), v.battery_remaining_pct,
                                         0, 0, 0, 0, 0, 0)
@@ -557,13 +587,13 @@ class Simulator:
         v = self.veh
         t_us = self._epoch0_us + int(v.t_s * 1e6)
         if not v.gps_fix:
-            return ch.enc.gps_raw_int_encode(t_us, mavlink.GPS_FIX_TYPE_NO_FIX, 0, 0, 0,
+            return _GPS_RAW_INT(t_us, mavlink.GPS_FIX_TYPE_NO_FIX, 0, 0, 0,
                                              9999, 9999, 0, 0, 0)
         lat, lon, alt = v.location(v.pn + v.en, v.pe + v.ee, v.pd + v.ed)
         vel = math.hypot(v.vn, v.ve)
         cog = int(math.degrees(math.atan2(v.ve, v.vn)) % 360.0 * 100) if vel > 0.1 else 0
         # SITL's simulated GPS reports fix type 6 (RTK fixed), 10 satellites, HDOP 1.21.
-        return ch.enc.gps_raw_int_encode(t_us, mavlink.GPS_FIX_TYPE_RTK_FIXED, int(lat * 1e7),
+        return _GPS_RAW_INT(t_us, mavlink.GPS_FIX_TYPE_RTK_FIXED, int(lat * 1e7),
                                          int(lon * 1e7), int(alt * 1000), 121, 200,
                                          int(vel * 100), cog, 10, int(alt * 1000), 300, 500, 40)
 
@@ -573,11 +603,11 @@ class Simulator:
         if not v.gps_fix:
             # ArduPilot sends its (still zero) location until it has one (GPS fallback before
             # the EKF has an origin: real SITL shows lat != 0 from the GPS fix on).
-            return ch.enc.global_position_int_encode(self.time_boot_ms, 0, 0, 0, 0,
+            return _GLOBAL_POSITION_INT(self.time_boot_ms, 0, 0, 0, 0,
                                                      0, 0, 0, hdg)
         n, e, d = v.est_pos_ned_m
         lat, lon, alt = v.location(n, e, d)
-        return ch.enc.global_position_int_encode(
+        return _GLOBAL_POSITION_INT(
             self.time_boot_ms, int(round(lat * 1e7)), int(round(lon * 1e7)),
             int(round(alt * 1000)), int(round((v.home_ned[2] - d) * 1000)),
             int(v.vn * 100), int(v.ve * 100), int(v.vd * 100), hdg)
@@ -588,11 +618,11 @@ class Simulator:
             # Real SITL sends no LOCAL_POSITION_NED until "EKF3 IMU0 is using GPS" (~41 s).
             return None
         n, e, d = v.est_pos_ned_m
-        return ch.enc.local_position_ned_encode(self.time_boot_ms, n, e, d, v.vn, v.ve, v.vd)
+        return _LOCAL_POSITION_NED(self.time_boot_ms, n, e, d, v.vn, v.ve, v.vd)
 
     def _attitude(self, ch: _Channel) -> object:
         v = self.veh
-        return ch.enc.attitude_encode(self.time_boot_ms, v.roll, v.pitch, v.yaw,
+        return _ATTITUDE(self.time_boot_ms, v.roll, v.pitch, v.yaw,
                                       0.0, 0.0, v.yaw_rate)
 
     def _attitude_quaternion(self, ch: _Channel) -> object:
@@ -610,10 +640,10 @@ class Simulator:
         thr = 0 if not v.armed else (10 if v.land_complete else
                                      int(max(0, min(100, 40 * (1 - v.ad / vh.GRAVITY_MSS)))))
         alt = v.cfg.home_alt_m - v.est_pos_ned_m[2]
-        return ch.enc.vfr_hud_encode(gs, gs, int(math.degrees(v.yaw) % 360), thr, alt, -v.vd)
+        return _VFR_HUD(gs, gs, int(math.degrees(v.yaw) % 360), thr, alt, -v.vd)
 
     def _system_time(self, ch: _Channel) -> object:
-        return ch.enc.system_time_encode(self._epoch0_us + int(self.veh.t_s * 1e6),
+        return _SYSTEM_TIME(self._epoch0_us + int(self.veh.t_s * 1e6),
                                          self.time_boot_ms)
 
     def _battery_status(self, ch: _Channel) -> object:
@@ -637,7 +667,7 @@ class Simulator:
         else:   # real SITL until "is using GPS": 0xa7 (const-position mode)
             flags = (S.EKF_ATTITUDE | S.EKF_VELOCITY_HORIZ | S.EKF_VELOCITY_VERT
                      | S.EKF_POS_VERT_ABS | S.EKF_CONST_POS_MODE)
-        return ch.enc.ekf_status_report_encode(flags, 0.02, 0.01, 0.01, 0.02, 0.0, 0.0)
+        return _EKF_STATUS_REPORT(flags, 0.02, 0.01, 0.01, 0.02, 0.0, 0.0)
 
     def _rc_channels(self, ch: _Channel) -> object:
         # SITL's default RC: sticks centred, throttle low.
@@ -659,12 +689,12 @@ class Simulator:
         v = self.veh
         if not v.home_set:
             return None
-        return ch.enc.gps_global_origin_encode(
+        return _GPS_GLOBAL_ORIGIN(
             int(round(v.cfg.home_lat_deg * 1e7)), int(round(v.cfg.home_lon_deg * 1e7)),
             int(round(v.cfg.home_alt_m * 1000)), self._epoch0_us + int(v.t_s * 1e6))
 
     def _extended_sys_state(self, ch: _Channel) -> object:
-        return ch.enc.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_UNDEFINED,
+        return _EXTENDED_SYS_STATE(mavlink.MAV_VTOL_STATE_UNDEFINED,
                                                 self.veh.landed_state)
 
     def _autopilot_version(self, ch: _Channel) -> object:
@@ -691,7 +721,7 @@ class Simulator:
         v = self.veh
         if v.mode != vh.GUIDED:
             return None  # ArduCopter reports guided targets only in GUIDED
-        return ch.enc.position_target_local_ned_encode(
+        return _POSITION_TARGET_LOCAL_NED(
             self.time_boot_ms, mavlink.MAV_FRAME_LOCAL_NED, self._target_mask(),
             v.tp_n, v.tp_e, v.tp_d, v.tv_n, v.tv_e, v.tv_d, v.ta_n, v.ta_e, v.ta_d,
             v.yaw_target or 0.0, v.yaw_rate_target or 0.0)
@@ -701,7 +731,7 @@ class Simulator:
         if v.mode != vh.GUIDED:
             return None
         lat, lon, _ = v.location(v.tp_n, v.tp_e, v.tp_d)
-        return ch.enc.position_target_global_int_encode(
+        return _POSITION_TARGET_GLOBAL_INT(
             self.time_boot_ms, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, self._target_mask(),
             int(lat * 1e7), int(lon * 1e7), -v.tp_d, v.tv_n, v.tv_e, v.tv_d,
             v.ta_n, v.ta_e, v.ta_d, v.yaw_target or 0.0, v.yaw_rate_target or 0.0)
@@ -713,7 +743,7 @@ class Simulator:
         return ts in (0, self.cfg.sysid) and tc in (0, COMPID)
 
     def _ack(self, ch: _Channel, msg: object, command: int, result: int) -> None:
-        self._send(ch, ch.enc.command_ack_encode(command, result, 0, 0, msg.get_srcSystem(),
+        self._send(ch, _COMMAND_ACK(command, result, 0, 0, msg.get_srcSystem(),
                                                  msg.get_srcComponent()))
 
     def _on_command_long(self, ch: _Channel, msg: object) -> None:
@@ -797,6 +827,8 @@ class Simulator:
         else:
             ch.intervals[msgid] = min(interval_us, 60e6) * 1e-6
         ch.next_due.pop(msgid, None)
+        ch.streams = None
+        ch.next_any_due = 0.0
         return ACCEPTED
 
     def _cmd_get_message_interval(self, ch, p, frame, msg) -> int:
@@ -883,7 +915,9 @@ class Simulator:
 
     # ---------------------------------------------------------------- guided targets
     def _on_target_local(self, ch: _Channel, msg: object) -> None:
-        if not self._for_me(msg):
+        # The message MAVSDK re-sends at 20 Hz: written for speed (no closures, one yaw read).
+        ts, tc = msg.target_system, msg.target_component
+        if (ts and ts != self.cfg.sysid) or (tc and tc != COMPID):
             return
         v = self.veh
         if v.mode != vh.GUIDED:
@@ -897,29 +931,28 @@ class Simulator:
             v.stop_guided()          # force inputs unsupported: ModeGuided::init(true)
             return
         body = frame in BODY_FRAMES
-        cy, sy = math.cos(v.yaw), math.sin(v.yaw)
-
-        def rot(x: float, y: float) -> tuple[float, float]:
-            return (x * cy - y * sy, x * sy + y * cy) if body else (x, y)
-
+        yaw_now = v.yaw if body else 0.0
+        cy, sy = (math.cos(yaw_now), math.sin(yaw_now)) if body else (1.0, 0.0)
         pos = vel = acc = None
         if not mask & POS_IGNORE:
-            n, e = rot(msg.x, msg.y)
-            d = msg.z
+            x, y, d = msg.x, msg.y, msg.z
+            n, e = (x * cy - y * sy, x * sy + y * cy) if body else (x, y)
             if frame != mavlink.MAV_FRAME_LOCAL_NED:
                 cn, ce, cd = v.est_pos_ned_m
                 n, e, d = n + cn, e + ce, d + cd
             pos = (n, e, d)
         if not mask & VEL_IGNORE:
-            if not _sane(msg.vx, msg.vy, msg.vz):
+            vx, vy, vz = msg.vx, msg.vy, msg.vz
+            if not _sane(vx, vy, vz):
                 v.stop_guided()
                 return
-            vel = (*rot(msg.vx, msg.vy), msg.vz)
+            vel = (vx * cy - vy * sy, vx * sy + vy * cy, vz) if body else (vx, vy, vz)
         if not mask & ACC_IGNORE:
-            acc = (*rot(msg.afx, msg.afy), msg.afz)
+            ax, ay = msg.afx, msg.afy
+            acc = (ax * cy - ay * sy, ax * sy + ay * cy, msg.afz) if body else (ax, ay, msg.afz)
         yaw = None
         if not mask & YAW_IGNORE:
-            yaw = vh.wrap_pi(msg.yaw + (v.yaw if body else 0.0))
+            yaw = vh.wrap_pi(msg.yaw + yaw_now)
         yaw_rate = None if mask & YAW_RATE_IGNORE else msg.yaw_rate
         v.set_guided_target(mask, pos, vel, acc, yaw, yaw_rate)
 
@@ -1003,7 +1036,7 @@ class Simulator:
         index = self.params.index(name)
         if name.startswith("MAV") and name[3:4].isdigit():
             for c in self.channels:
-                c.next_due.clear()
+                c.restart_streams()
         # ArduPilot reports the new value on every link.
         self._broadcast(lambda c: self._param_value(c, index))
 
@@ -1018,7 +1051,7 @@ class Simulator:
             groups = [g] if g else []
         for g in groups:
             self.params.set(f"MAV{ch.serial + 1}_{g}", rate)
-        ch.next_due.clear()
+        ch.restart_streams()
 
     # ---------------------------------------------------------------- missions, time
     def _on_mission_request_list(self, ch: _Channel, msg: object) -> None:
@@ -1037,12 +1070,12 @@ class Simulator:
     def _on_timesync(self, ch: _Channel, msg: object) -> None:
         if msg.tc1 == 0:
             now_ns = int(self.veh.t_s * 1e9)
-            self._send(ch, ch.enc.timesync_encode(now_ns, msg.ts1))
+            self._send(ch, _TIMESYNC(now_ns, msg.ts1))
 
 
-def _sane(*xs: float) -> bool:
+def _sane(x: float, y: float, z: float) -> bool:
     """GCS_MAVLINK_Copter::sane_vel_or_acc_vector: finite and at most 1000 (m/s, m/s²)."""
-    return all(math.isfinite(x) and abs(x) <= 1000.0 for x in xs)
+    return -1000.0 <= x <= 1000.0 and -1000.0 <= y <= 1000.0 and -1000.0 <= z <= 1000.0
 
 
 def _param_name(raw: object) -> str:

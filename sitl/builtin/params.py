@@ -8,6 +8,7 @@ matter live, so a PARAM_SET changes behaviour at once (as in ArduPilot).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -121,6 +122,8 @@ class ParamStore:
     def __init__(self) -> None:
         self._params: list[Param] = [Param(n, _cast(v, t), t) for n, v, t in _DEFAULTS]
         self._by_name: dict[str, int] = {p.name: i for i, p in enumerate(self._params)}
+        #: Called with the parameter after every :meth:`set` (a vectorised stepper caches values).
+        self.listener: Callable[[Param], None] | None = None
 
     def __len__(self) -> int:
         return len(self._params)
@@ -149,6 +152,8 @@ class ParamStore:
             return None
         p = self._params[i]
         p.value = _cast(value, p.ptype)
+        if self.listener is not None:
+            self.listener(p)
         return p
 
     def load_defaults_file(self, path: Path) -> list[str]:

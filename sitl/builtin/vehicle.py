@@ -486,6 +486,15 @@ class Vehicle:
         self._battery(dt)
 
     def _update_estimator(self, t: float) -> None:
+        self._estimator_events(t)
+        self._turbulence()
+
+    def _estimator_events(self, t: float) -> None:
+        """Boot timeline, pre-arm reports and the GPS-noise process at simulated time ``t``.
+
+        Does nothing before :meth:`next_estimator_event_s` (a vectorised stepper calls it only
+        then).
+        """
         r = self.cfg.ready_s
         if self._boot_stage == 0 and t >= 0.08 * r:
             self._boot_stage = 1
@@ -529,12 +538,38 @@ class Vehicle:
             self.ee = k * self.ee + s * g(0.0, 1.0)
             self.ed = k * self.ed + 0.5 * s * g(0.0, 1.0)   # height is baro-fused: tighter
             self._noise_next_t = t + h
+
+    def _turbulence(self) -> None:
+        """One step of the gust process (two draws per step when ``wind_turb_mps`` > 0)."""
         turb = self.cfg.wind_turb_mps
         if turb > 0.0:
             k = math.exp(-self.cfg.dt_s / 5.0)
             s = turb * math.sqrt(1.0 - k * k)
             self._gn = k * self._gn + s * self.rng.gauss(0.0, 1.0)
             self._ge = k * self._ge + s * self.rng.gauss(0.0, 1.0)
+
+    def next_estimator_event_s(self) -> float:
+        """Earliest simulated time [s] at which :meth:`_estimator_events` may change anything.
+
+        Conservative: the event may turn out to do nothing (then ask again). Once the vehicle is
+        fully ready (EKF using GPS, past 0.55 R) no pre-arm check can fail, so the 30 s report
+        never fires again.
+        """
+        r = self.cfg.ready_s
+        when = math.inf
+        if self._boot_stage < 3:
+            when = (0.08, 0.14, 0.26)[self._boot_stage] * r
+        if not self.gps_fix:
+            when = min(when, self.cfg.gps_fix_s)
+        elif not self.home_set:          # home needs the fix, the EKF needs home
+            when = min(when, 0.46 * r)
+        elif not self.ekf_ready:
+            when = min(when, r)
+        if not (self.ekf_ready and self.gps_fix and self.home_set and self.t_s >= 0.55 * r):
+            when = min(when, self._prearm_report_t)
+        if self.cfg.gps_noise_m > 0.0:
+            when = min(when, self._noise_next_t)
+        return when
 
     def _on_ground(self, dt: float) -> None:
         """Disarmed or landed: motors at most ground idle; ArduCopter's ground handling."""
@@ -823,16 +858,20 @@ class Vehicle:
         if on_ground and self.dv_d >= -0.05:
             self._land_detect_t += dt
             if self._land_detect_t >= LAND_DETECT_S:
-                self.land_complete = True
-                self._landed_since = self.t_s
-                self._land_detect_t = 0.0
-                self.vn = self.ve = self.vd = 0.0
-                if self.mode == GUIDED:
-                    self.sub = SUB_POS
-                if self.mode in (LAND, RTL):
-                    self.disarm(reason="")
+                self._touchdown()
         else:
             self._land_detect_t = 0.0
+
+    def _touchdown(self) -> None:
+        """The land detector has seen the ground for LAND_DETECT_S: landed (LAND/RTL disarm)."""
+        self.land_complete = True
+        self._landed_since = self.t_s
+        self._land_detect_t = 0.0
+        self.vn = self.ve = self.vd = 0.0
+        if self.mode == GUIDED:
+            self.sub = SUB_POS
+        if self.mode in (LAND, RTL):
+            self.disarm(reason="")
 
     def _battery(self, dt: float) -> None:
         """A 3S pack (SIM_BATT_VOLTAGE 12.6 V): idle, ground-idle and flight currents."""
