@@ -28,8 +28,8 @@ Process supervision
 Packed processes (embedded simulator only)
 ------------------------------------------
 :class:`BuiltinBackend` may serve several vehicles from one simulator process
-(``python -m sitl.builtin --fleet``; ``vehicles_per_process``, default about one process per
-core). Each vehicle keeps its own ports, sysid and :class:`VehicleProc` in :attr:`procs` (those
+(``python -m sitl.builtin --fleet``; ``vehicles_per_process``; by default one process per
+vehicle up to one vehicle per core, beyond that as few processes as keep up). Each vehicle keeps its own ports, sysid and :class:`VehicleProc` in :attr:`procs` (those
 of one process share its ``popen`` and ``pid``). When such a process dies, :meth:`poll` reports
 every vehicle it carried, each once, naming the process. A vehicle can also die alone inside
 its process (:meth:`kill_vehicle`, or a bug while serving it): the process prints
@@ -657,17 +657,26 @@ def _killpg(pgid: int, sig: int) -> None:
 #: Environment variable that sets :class:`BuiltinBackend`'s vehicles per process where the
 #: backend is made for you (``gcs transform``, ``gcs sitl up``): ``1`` = one process per vehicle.
 VEHICLES_PER_PROCESS_ENV = "GCS_SIM_VEHICLES_PER_PROCESS"
-#: Most vehicle × speedup one simulator process is given (50 vehicles at speedup 1, 12 at 4):
-#: a packed process is single-threaded, and its physics and telemetry grow with both.
-MAX_VEHICLE_SPEEDUP_PER_PROCESS = 50.0
+#: Most vehicle × speedup one simulator process is given (100 vehicles at speedup 1, 25 at 4):
+#: a packed process is single-threaded; at 100 vehicles hovering at speedup 1 it used a quarter
+#: of a core on the 2-core VM (gcs bench sitl-packing).
+MAX_VEHICLE_SPEEDUP_PER_PROCESS = 100.0
 
 
 def auto_vehicles_per_process(n: int, speedup: float, cores: int) -> int:
-    """Vehicles per simulator process when not told: about one process per core, at most
-    :data:`MAX_VEHICLE_SPEEDUP_PER_PROCESS` / speedup vehicles in one (at least 1)."""
-    per_core = math.ceil(n / max(cores, 1))
+    """Vehicles per simulator process when not told.
+
+    Up to one vehicle per core: one process each (as ``arducopter``). More: as few processes as
+    keep up, at most :data:`MAX_VEHICLE_SPEEDUP_PER_PROCESS` / speedup vehicles in one. A packed
+    process's costs are mostly per tick, not per vehicle (one vectorised physics step, one
+    loop), so fewer processes use less CPU: 100 vehicles hovering took 0.24 % of a core each in
+    one process and 0.32 % in two (one per core) on the 2-core VM, and the one process was far
+    from needing a core of its own.
+    """
+    if n <= max(cores, 1):
+        return 1
     cap = max(1, int(MAX_VEHICLE_SPEEDUP_PER_PROCESS / max(speedup, 1e-9)))
-    return max(1, min(per_core, cap))
+    return max(1, min(n, cap))
 
 
 def pack(n: int, per_process: int) -> list[range]:
@@ -696,8 +705,9 @@ class BuiltinBackend(VehicleBackend):
     """The embedded ArduCopter-compatible simulator, several vehicles per Python process.
 
     ``vehicles_per_process``: 1 runs one process per vehicle (as ``arducopter``); None (default)
-    takes ``$GCS_SIM_VEHICLES_PER_PROCESS``, else :func:`auto_vehicles_per_process` (about one
-    process per core). A group of one vehicle runs the single-vehicle command line.
+    takes ``$GCS_SIM_VEHICLES_PER_PROCESS``, else :func:`auto_vehicles_per_process` (one process
+    per vehicle up to one vehicle per core, beyond that as few processes as keep up). A group of
+    one vehicle runs the single-vehicle command line.
 
     It gets the same defaults chain as ArduPilot (our params file + the per-vehicle overlay), so
     parameters the simulator models (WP_YAW_BEHAVIOR, GUID_TIMEOUT, ...) match.
@@ -777,7 +787,7 @@ class BuiltinBackend(VehicleBackend):
     def describe(self) -> str:
         per = "one process per vehicle" if self.vehicles_per_process == 1 else (
             f"up to {self.vehicles_per_process} vehicles per process" if self.vehicles_per_process
-            else "vehicles packed about one process per core")
+            else "vehicles packed into as few processes as keep up")
         return f"builtin (embedded ArduCopter-compatible simulator, {per})"
 
 

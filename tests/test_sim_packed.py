@@ -73,12 +73,13 @@ def _until(pred, timeout_s: float) -> bool:
     return pred()
 
 
-def test_packing_policy_is_about_one_process_per_core_and_capped_by_speedup() -> None:
+def test_packing_policy_one_per_vehicle_up_to_the_cores_then_as_few_as_keep_up() -> None:
     assert [len(g) for g in pack(13, 7)] == [7, 6] and [len(g) for g in pack(100, 25)] == [25] * 4
-    assert [len(g) for g in pack(5, 2)] == [2, 2, 1]
-    assert auto_vehicles_per_process(100, 1.0, 2) == 50          # one process per core
-    assert auto_vehicles_per_process(2, 1.0, 2) == 1             # as many processes as vehicles
-    assert auto_vehicles_per_process(100, 10.0, 2) == 5          # 50 vehicle·speedup per process
+    assert [len(g) for g in pack(5, 2)] == [2, 2, 1] and [len(g) for g in pack(150, 100)] == [75, 75]
+    assert auto_vehicles_per_process(2, 1.0, 2) == 1             # one per vehicle, one per core
+    assert auto_vehicles_per_process(13, 1.0, 2) == 13           # then all in one process
+    assert auto_vehicles_per_process(100, 1.0, 2) == 100
+    assert auto_vehicles_per_process(100, 4.0, 2) == 25          # 100 vehicle·speedup per process
     be = BuiltinBackend(vehicles_per_process=1)
     frame = FleetFrame(GeoPoint(47.0, 8.0, 400.0))
     specs = make_specs(homes_for_formation(frame, [[5.0 * i, 0, 10] for i in range(4)]), first_instance=400)

@@ -107,6 +107,8 @@ class LoadClient:
             self.vehicles.append(v)
         self._next_hb_s = 0.0
         self.window_open = False
+        #: Hover altitude [m above home] once :meth:`start_hover` was called.
+        self.alt_m = 10.0
 
     # -- sending ------------------------------------------------------------------------------
     def _flush(self, v: ClientVehicle) -> None:

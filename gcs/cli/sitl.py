@@ -245,15 +245,16 @@ def bench_sitl_packing(
     if json_out:
         print_json({"speedup": speedup, "rows": [r.to_dict() for r in rows]})
         return
-    table = Table(title=f"bench sitl-packing: embedded simulator CPU per vehicle, speedup {speedup:g}")
-    for col in ("vehicles", "layout", "processes", "phase", "CPU/vehicle [% core]", "simulators [% core]",
-                "client [% core]", "sim rate min", "load avg"):
-        table.add_column(col)
+    table = Table(title=f"bench sitl-packing: simulator CPU [% of one core], speedup {speedup:g}")
+    for col in ("n", "layout", "procs", "phase", "per vehicle", "all sims", "client", "sim rate", "load"):
+        table.add_column(col, no_wrap=True)
     for r in rows:
-        table.add_row(str(r.n), r.layout, str(r.processes), r.phase, f"{r.sim_cpu_pct_per_vehicle:.3f}",
-                      f"{r.sim_cpu_pct_total:.1f}", f"{r.client_cpu_pct:.1f}", f"{r.sim_rate_min:.3f}",
-                      f"{r.load_avg_1min:.1f}")
+        table.add_row(str(r.n), "1/process" if r.processes == r.n else "packed", str(r.processes), r.phase,
+                      f"{r.sim_cpu_pct_per_vehicle:.3f}", f"{r.sim_cpu_pct_total:.1f}", f"{r.client_cpu_pct:.1f}",
+                      f"{r.sim_rate_min:.3f}", f"{r.load_avg_1min:.1f}")
     console.print(table)
+    console.print("client: this process, the MAVSDK-like load on every vehicle (not the simulators' CPU); "
+                  "sim rate: slowest vehicle's simulated s per wall s; load: 1-min load average", highlight=False)
 
 
 def register(app: typer.Typer, bench_app: typer.Typer) -> None:

@@ -586,8 +586,11 @@ class FleetPhysics:
             return
         # Touching the ground and not asking to climb, for LAND_DETECT_S.
         on_ground = (v.pd >= -0.02) & (v.vd >= -0.05) & (v.dv_d >= -0.05)
-        down = cand & on_ground
         ldt = v._land_detect_t
+        if not _count(on_ground & cand):    # all up in the air: the detectors reset
+            np.copyto(ldt, 0.0, where=cand)
+            return
+        down = cand & on_ground
         np.add(ldt, self.dt_s, out=ldt, where=down)
         np.copyto(ldt, 0.0, where=cand & ~on_ground)
         touched = down & (ldt >= vh.LAND_DETECT_S)

@@ -1,7 +1,7 @@
 """The loop of one simulator process: one or many vehicles, one selector, one shared tick.
 
-Every ``tick_s`` of wall time (10 ms at speedup ≤ 2, shorter at higher speedups so that a tick
-is at most 20 ms simulated) the loop
+At each tick (at least 10 ms of wall time apart and at most 20 ms simulated; otherwise when the
+next message falls due, at most 25 ms wall / 50 ms simulated later) the loop
 
 1. reads every socket that has data (commands apply at the simulated time of the previous
    tick, so batching them adds no simulated latency) and accepts new clients;
@@ -31,9 +31,11 @@ import time
 import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 from sitl.builtin.mavlink_server import Simulator, _print_line, _Stop
-from sitl.builtin.vehicle import Vehicle
+from sitl.builtin.params import ParamStore
+from sitl.builtin.vehicle import Vehicle, VehicleConfig
 
 #: Prefix of the line a process prints on stdout when one of its vehicles dies inside it.
 EXIT_PREFIX = "EXIT "
@@ -78,6 +80,20 @@ class HostConfig:
         return max(self.tick_wall_s, min(0.025, 0.05 / self.speedup))
 
 
+class Physics(Protocol):
+    """Steps the vehicles of one process: :class:`ScalarPhysics` or
+    :class:`~sitl.builtin.fleet.FleetPhysics` (the same behaviour, one by one or all at once)."""
+
+    dt_s: float                                   #: physics step [s, simulated]
+    vehicles: list[Vehicle]
+    failed: list[tuple[int, BaseException]]       #: vehicles whose code raised (not stepped)
+
+    def activate(self, i: int) -> None: ...       # its clock starts
+    def deactivate(self, i: int) -> None: ...     # it died
+    def touch(self, i: int) -> None: ...          # changed by a command
+    def step(self) -> None: ...                   # every active vehicle by dt_s
+
+
 class ScalarPhysics:
     """Vehicles stepped one after the other with :meth:`Vehicle.step` (one or a few vehicles:
     there plain floats beat numpy's per-call overhead)."""
@@ -110,7 +126,8 @@ class ScalarPhysics:
                     self.failed.append((i, exc))
 
 
-def make_physics(configs, params, kind: str = "auto"):
+def make_physics(configs: Sequence[VehicleConfig], params: Sequence[ParamStore],
+                 kind: str = "auto") -> tuple[Physics, list[Vehicle]]:
     """(physics, vehicles) for these vehicles: ``vector`` (numpy, all together), ``scalar``
     (one by one), or ``auto`` (vector from :data:`VECTOR_MIN_VEHICLES` vehicles)."""
     if kind not in ("auto", "scalar", "vector"):
@@ -164,7 +181,7 @@ def _print_err(line: str) -> None:
 class SimHost:
     """Serves ``sims`` (one :class:`Simulator` per vehicle of ``physics``) from one loop."""
 
-    def __init__(self, sims: Sequence[Simulator], physics, cfg: HostConfig,
+    def __init__(self, sims: Sequence[Simulator], physics: Physics, cfg: HostConfig,
                  sel: selectors.BaseSelector | None = None,
                  log: Callable[[str], None] = _print_line,
                  err: Callable[[str], None] = _print_err) -> None:
