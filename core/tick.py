@@ -148,6 +148,8 @@ class HeardPrediction:
     vel_enu_mps: np.ndarray
     recv_s: float
     tube_m: float = 0.0  #: the sender's tracking-error tube [m, scaled metric]
+    #: the sender said it may stay quiet this much longer [s] (a far receiver, core.reach)
+    quiet_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -188,8 +190,9 @@ def _sample_held(pred: HeardPrediction, t_s: np.ndarray) -> tuple[np.ndarray, np
 
 
 def is_stale(heard: HeardPrediction, t_s: float, stale_after_s: float) -> bool:
-    """The stale rule's test: nothing heard from this neighbour for more than ``stale_after_s``."""
-    return t_s - heard.recv_s > stale_after_s
+    """The stale rule's test: nothing heard from this neighbour for more than ``stale_after_s``
+    (plus the quiet time it announced, :mod:`core.reach`)."""
+    return t_s - heard.recv_s > stale_after_s + heard.quiet_s
 
 
 def prefilter_radius_m(cfg: DmpcConfig) -> float:

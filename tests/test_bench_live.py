@@ -55,7 +55,9 @@ def test_row_says_what_the_summary_says(summary):
     assert (r.n, r.backend, r.speedup, r.ok, r.exit_code, r.completed) == (3, "fake", 4.0, True, 0, True)
     assert r.status == "PASS" and r.error is None and r.arrived and r.transform_s == s["transform_s"]
     # prediction datagrams of the fleet over the run's wall duration
-    assert r.datagrams_sent_per_s == pytest.approx(s["udp"]["sent"] / dur)
+    assert r.datagrams_sent_per_s == pytest.approx(s["udp"]["datagrams_sent"] / dur)
+    # three vehicles a few metres apart: each prediction went to both others, every step
+    assert s["udp"]["datagrams_sent"] == 2 * s["udp"]["sent"] and s["udp"]["far_skipped"] == 0
     assert r.datagrams_received_per_s == pytest.approx(s["udp"]["received"] / dur)
     assert r.datagrams_sent_per_s > 0
     # CPU per vehicle: a part's seconds / N / the window's wall seconds × 100, the summary's own %

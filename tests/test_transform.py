@@ -107,7 +107,7 @@ def test_no_overlapping_poses_is_no_verdict():
     assert not v.judged and not v.collision_free and v.failed_metrics() == ["no data"]
 
 
-def _fleet(n_start, n_goal, speedup, loss=None, seed=0):
+def _fleet(n_start, n_goal, speedup, loss=None, seed=0, select_near=False):
     clock = MissionClock(time.time(), speedup)
     net = MemoryNetwork()
     eps = [net.endpoint(i) for i in range(len(n_start))]
@@ -117,6 +117,8 @@ def _fleet(n_start, n_goal, speedup, loss=None, seed=0):
         cfg = AgentConfig(i, ids, f"fake://{s[0]},{s[1]}", (0.0, 0.0, 0.0), "00" * 32, clock.epoch_wall_s, speedup)
         tr = eps[i] if loss is None else LossyTransport(eps[i], loss, random.Random(seed * 100 + i), time.monotonic)
         ex = PredictionExchange(i, b"k" * 32, tr, clock, stale_after_s=1.0)
+        if select_near:
+            ex.select_near(cfg.dmpc.neighbour_range_m(), cfg.dmpc.scale_m)
         link = FakeAgentLink(np.array([s[0], s[1], 0.0]), clock)
         agents.append(Agent(cfg, link, ex, msgs.append, clock))
         queues.append(asyncio.Queue())
@@ -174,6 +176,26 @@ def test_four_agents_swap_diagonals_collision_free_under_loss_delay_duplication(
     steps = [m for m in msgs if m["type"] == "step"]
     assert steps and all(m["status"] == "solved" for m in steps)
     assert {m["x0_source"] for m in steps} <= {"plan", "measured"}
+
+
+def test_two_far_apart_pairs_swap_safely_hearing_each_other_only_every_far_period():
+    """The exchange's neighbour selection (core.reach): two pairs 150 m apart swap places within
+    each pair; within a pair every prediction goes every step, across pairs about once a second
+    (marked far), and no one ever takes a far vehicle for a silent one."""
+    starts = [(0, 0, 10), (12, 0, 10), (150, 0, 10), (162, 0, 10)]
+    goals = [starts[1], starts[0], starts[3], starts[2]]
+    clock, agents, queues, msgs = _fleet(starts, goals, speedup=6.0, select_near=True)
+    min_sep = asyncio.run(_fly(clock, agents, queues, starts, goals))
+    assert min_sep >= agents[0].dmpc_cfg.r_min_m, min_sep
+    for a, g in zip(agents, goals):
+        assert np.linalg.norm(a.link.pos - np.array(g)) < 0.5
+    stats = [a.exchange.stats for a in agents]
+    # per step, each agent sends to its partner; to the far pair about every 5th step
+    for st in stats:
+        assert st.far_skipped > 0 and st.datagrams_sent < 2 * st.sent
+        assert st.datagrams_sent > 1.2 * st.sent
+    steps = [m for m in msgs if m["type"] == "step" and m["step"] > 10]
+    assert steps and not any(m["stale_neighbours"] for m in steps)
 
 
 def test_silent_neighbour_goes_stale_and_is_avoided_at_its_last_position():

@@ -34,7 +34,7 @@ def test_round_trip_keeps_fields_and_float32_values():
 def test_layout_matches_docstring():
     data = wire.encode(dataclasses.replace(_pred(vid=5, step=9, k=2, t0=1.0), tube_m=0.4321), KEY)
     magic, ver, flags, vid, step, t0, h, k, tube_mm = struct.unpack_from("<4sBBHIddHH", data)
-    assert (magic, ver, flags, vid, step, t0, k, tube_mm) == (b"GCSP", 2, 0, 5, 9, 1.0, 2, 433)  # mm, rounded up
+    assert (magic, ver, flags, vid, step, t0, k, tube_mm) == (b"GCSP", 3, 0, 5, 9, 1.0, 2, 433)  # mm, rounded up
     assert wire.decode(data, KEY).tube_m == pytest.approx(0.433)
 
 
@@ -49,7 +49,7 @@ def test_layout_matches_docstring():
         (lambda d: d[:40] + bytes([d[40] ^ 1]) + d[41:], "bad-mac"),
         (lambda d: d[:-1] + bytes([d[-1] ^ 0x80]), "bad-mac"),
         (lambda d: d[:28] + struct.pack("<H", 0) + d[30:], "malformed"),
-        (lambda d: d[:5] + b"\x01" + d[6:], "malformed"),
+        (lambda d: d[:5] + b"\x02" + d[6:], "malformed"),  # a reserved flag bit
         (lambda d: b"", "truncated"),
     ],
 )

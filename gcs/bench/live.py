@@ -63,6 +63,7 @@ class LiveBenchConfig:
     #: before a size, wait this long for the previous size's ports to be released [s, wall]
     port_wait_wall_s: float = 20.0
     agents_per_process: int = 1  #: logical agents per OS process (TransformConfig's)
+    exchange: str = "near"  #: the exchange's neighbour selection (TransformConfig's)
 
     def __post_init__(self) -> None:
         if not self.sizes or any(int(s) < 1 for s in self.sizes):
@@ -81,7 +82,7 @@ class LiveBenchConfig:
         return TransformConfig(start=self.start, goal=self.goal, n=n, backend=self.backend,
                                ardupilot_path=self.ardupilot_path, speedup=self.speedup, log_path=log_path,
                                first_instance=self.first_instance, force=True,
-                               agents_per_process=self.agents_per_process, **extra)
+                               agents_per_process=self.agents_per_process, exchange=self.exchange, **extra)
 
 
 @dataclass(frozen=True)
@@ -174,7 +175,7 @@ def row_from_summary(summary: Mapping[str, Any], *, orchestrator_cpu_before_s: f
         duration_wall_s=dur, transform_s=_num(summary.get("transform_s")),
         arrived=summary.get("transform_s") is not None,
         agent_cpu_pct=agents, simulator_cpu_pct=sims, orchestrator_cpu_pct=orch, total_cpu_pct=total,
-        datagrams_sent_per_s=rate(udp.get("sent")), datagrams_received_per_s=rate(udp.get("received")),
+        datagrams_sent_per_s=rate(udp.get("datagrams_sent", udp.get("sent"))), datagrams_received_per_s=rate(udp.get("received")),
         solve_ms_p50=_num(summary.get("solve_ms_p50")), solve_ms_p99=_num(summary.get("solve_ms_p99")),
         lateness_ms_p99=_num(summary.get("lateness_ms_p99")), late_pct=_num(summary.get("late_pct")),
         min_separation_m=_num(summary.get("min_separation_m")),

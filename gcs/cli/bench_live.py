@@ -28,6 +28,7 @@ def bench_live_cmd(
                                           "(default logs/bench-live-<time>/)"),
     as_json: bool = typer.Option(False, "--json", help="print every row as JSON on stdout"),
     agents_per_process: int = typer.Option(1, "--agents-per-process", help="logical agents per OS process"),
+    exchange: str = typer.Option("near", "--exchange", help="prediction exchange: near (core.reach) or all"),
 ) -> None:
     """The live transform at each fleet size: CPU per vehicle, datagrams, timing, separation, PASS/FAIL.
 
@@ -42,7 +43,7 @@ def bench_live_cmd(
 
     cfg = LiveBenchConfig(sizes=parse_sizes(sizes), start=from_, goal=to, backend=backend, ardupilot_path=ardupilot,
                           speedup=speedup, first_instance=first_instance, transform_timeout_s=timeout_s,
-                          log_dir=log_dir, agents_per_process=agents_per_process)
+                          log_dir=log_dir, agents_per_process=agents_per_process, exchange=exchange)
     cfg.transform_config(cfg.sizes[0])  # its checks (speedup, instance) before the slower preflight
     result = _run(cfg)
     if as_json:

@@ -149,6 +149,8 @@ def transform_cmd(
                                                 "the first formation climb to (m; default its lowest slot)"),
     agents_per_process: int = typer.Option(1, "--agents-per-process", help="logical DMPC agents per OS process "
                                            "on this machine (1: each its own process, as on companion computers)"),
+    exchange: str = typer.Option("near", "--exchange", help="who gets each prediction every step: near (the "
+                                 "vehicles that could come within reach soon; the others every second) or all"),
     k_tight: float = typer.Option(10.0, "--k-tight", help="compactness of paper-N / paper-A (the paper's k_tight: "
                                   "10 sparse, 2 compact)"),
     as_json: bool = typer.Option(False, "--json", help="print the summary as JSON on stdout"),
@@ -166,7 +168,8 @@ def transform_cmd(
                           log_path=log, land=land, seed=seed, assign_method=assign_method, loss_p=loss, first_instance=first_instance,
                           kill_vehicle=kv, kill_after_s=ka, lost_after_wall_s=lost_after, delay_step_p=dp,
                           delay_step_ms=dms, force=force, cores=cores, fleet_file=fleet, live_port=live_port(live, live_port_),
-                          end=end if land else "hold", takeoff_alt_m=takeoff_alt, k_tight=k_tight, agents_per_process=agents_per_process)
+                          end=end if land else "hold", takeoff_alt_m=takeoff_alt, k_tight=k_tight, agents_per_process=agents_per_process,
+                          exchange=exchange)
     run_live(cfg, quiet=quiet, as_json=as_json)
 
 

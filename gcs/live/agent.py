@@ -389,8 +389,9 @@ class Agent:
 # -- process entry point -------------------------------------------------------------------------
 
 
-def build_exchange(cfg: AgentConfig, clock: MissionClock):
-    """The agent's prediction exchange: UDP on the configured addresses, lossy if asked."""
+def build_exchange(cfg: AgentConfig, clock: MissionClock, decoder=None):
+    """The agent's prediction exchange: UDP on the configured addresses, lossy if asked;
+    ``decoder``: a :class:`~gcs.live.wire.DecodeCache` shared by the agents of one process."""
     from gcs.live.exchange import LossyTransport, PredictionExchange, UdpTransport
 
     tcfg = cfg.transport
@@ -399,7 +400,11 @@ def build_exchange(cfg: AgentConfig, clock: MissionClock):
     if loss.active:
         # the wall clock drives delays: the transport knows nothing of the mission clock
         tr = LossyTransport(tr, loss, random.Random(cfg.seed * 1000 + cfg.vehicle_id), time.monotonic)
-    return PredictionExchange(cfg.vehicle_id, bytes.fromhex(cfg.key_hex), tr, clock, tcfg.stale_after_s)
+    ex = PredictionExchange(cfg.vehicle_id, bytes.fromhex(cfg.key_hex), tr, clock, tcfg.stale_after_s,
+                            decoder=decoder, far_period_s=tcfg.far_period_s)
+    if tcfg.select == "near":
+        ex.select_near(cfg.dmpc.neighbour_range_m(), cfg.dmpc.scale_m)
+    return ex
 
 
 class _Host:
@@ -412,6 +417,11 @@ class _Host:
         self.vehicle_ids = list(vehicle_ids)
         self.stopping: set[int] = set()
         self.queues: list[asyncio.Queue] = []
+        self._decoders: dict[bytes, wire.DecodeCache] = {}
+
+    def decoder(self, key: bytes) -> "wire.DecodeCache":
+        """The process's one decoder for the run key ``key`` (shared by its agents)."""
+        return self._decoders.setdefault(key, wire.DecodeCache(key))
 
     def slot(self, vehicle_id: int) -> tuple[int, int]:
         """(k, count): where this agent's steps fall in the period among the process's agents."""
@@ -465,7 +475,7 @@ async def _agent_main(control: str, vehicle_id: int, host_ctx: "_Host") -> int:
     clock = MissionClock(cfg.epoch_wall_s, cfg.speedup)
     commands: asyncio.Queue[dict] = asyncio.Queue()
     try:
-        exchange = build_exchange(cfg, clock)
+        exchange = build_exchange(cfg, clock, host_ctx.decoder(bytes.fromhex(cfg.key_hex)))
 
         link = make_link(cfg, clock)
     except GcsError as exc:

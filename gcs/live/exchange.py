@@ -19,6 +19,7 @@ telemetry position as an obstacle (fresher than its last datagram).
 
 from __future__ import annotations
 
+import dataclasses
 import heapq
 import random
 import socket
@@ -31,6 +32,7 @@ import numpy as np
 
 from core.config import PORTS, TIMING
 from core.errors import ConfigError, TransportError
+from core.reach import ReachConfig, near_mask, quiet_allowance_s
 from core.tick import HeardPrediction, NeighbourView, is_stale, neighbour_views
 from gcs.live import wire
 
@@ -51,12 +53,20 @@ class TransportConfig:
     port_base: int = PORTS.exchange_udp_base
     addresses: tuple[tuple[int, str, int], ...] = ()
     stale_after_s: float = TIMING.stale_after_s
+    #: "near": every step only to the vehicles that could need it soon, the others every
+    #: ``far_period_s`` (core.reach); "all": every step to everyone
+    select: str = "near"
+    far_period_s: float = 1.0
 
     def __post_init__(self) -> None:
         if not 1 <= self.port_base <= 65535:
             raise ConfigError(f"transport port_base {self.port_base} is not a UDP port")
         if self.stale_after_s <= 0:
             raise ConfigError(f"stale_after_s must be > 0, got {self.stale_after_s}")
+        if self.select not in ("near", "all"):
+            raise ConfigError(f"exchange selection must be 'near' or 'all', got {self.select!r}")
+        if not self.far_period_s > 0:
+            raise ConfigError(f"far_period_s must be > 0, got {self.far_period_s}")
         for vid, _host, port in self.addresses:
             if vid < 0 or not 1 <= port <= 65535:
                 raise ConfigError(f"bad transport address for vehicle {vid}: port {port}")
@@ -277,8 +287,10 @@ class _Neighbour:
 class ExchangeStats:
     """Counters of one agent's exchange (JSON-loggable via :meth:`to_dict`)."""
 
-    sent: int = 0
+    sent: int = 0  #: predictions published
     received: int = 0
+    datagrams_sent: int = 0  #: datagrams sent (a prediction goes to several receivers)
+    far_skipped: int = 0  #: datagrams not sent to far receivers (core.reach)
     dropped: dict[str, int] = field(default_factory=lambda: {r: 0 for r in wire.REASONS})
     ages_s: deque = field(default_factory=lambda: deque(maxlen=500))
     #: ages [s] per sending peer since the last :meth:`take_peer_ages`
@@ -294,6 +306,8 @@ class ExchangeStats:
         return {
             "sent": self.sent,
             "received": self.received,
+            "datagrams_sent": self.datagrams_sent,
+            "far_skipped": self.far_skipped,
             "dropped": dict(self.dropped),
             "dropped_total": int(sum(self.dropped.values())),
             "age_s_mean": float(ages.mean()) if ages.size else None,
@@ -310,23 +324,64 @@ class PredictionExchange:
     """
 
     def __init__(self, own_id: int, key: bytes, transport: DatagramTransport,
-                 clock: Callable[[], float], stale_after_s: float = TIMING.stale_after_s) -> None:
+                 clock: Callable[[], float], stale_after_s: float = TIMING.stale_after_s,
+                 decoder: Callable[[bytes], wire.WirePrediction] | None = None,
+                 far_period_s: float = 1.0) -> None:
         self.own_id = own_id
         self.key = key
         self.transport = transport
         self.clock = clock
         self.stale_after_s = stale_after_s
+        self.decode = decoder or (lambda data: wire.decode(data, key))
+        self.reach = ReachConfig(far_period_s=far_period_s, stale_after_s=stale_after_s)
+        self._select: tuple[float, np.ndarray] | None = None
+        self._far_sent_s: dict[int, float] = {}
         self.guard = wire.ReplayGuard(own_id)
         self.stats = ExchangeStats()
         self._latest: dict[int, _Neighbour] = {}
         self._static: dict[int, np.ndarray] = {}
         self._static_tube: dict[int, float] = {}
 
+    def select_near(self, range_m: float, scale: np.ndarray) -> None:
+        """From now on send each prediction every step only to near receivers, the far ones every
+        ``far_period_s`` marked far (:mod:`core.reach`); ``range_m`` [m, scaled]: the planner's
+        neighbour range, ``scale``: its metric's axis scales."""
+        self._select = (float(range_m), np.asarray(scale, float).reshape(3))
+
     def publish(self, pred: wire.WirePrediction) -> None:
-        """Encode ``pred`` once and send it to every peer."""
+        """Send ``pred`` (sample 0: the measured position) to every peer, or, with
+        :meth:`select_near`, to the near ones and, every ``far_period_s``, the far ones."""
+        peers = list(self.transport.peers())
+        near = np.ones(len(peers), dtype=bool)
+        if self._select is not None and peers:
+            range_m, scale = self._select
+            pos = np.full((len(peers), 3), np.nan)
+            age = np.full(len(peers), np.inf)
+            tube = np.zeros(len(peers))
+            for i, peer in enumerate(peers):
+                nb = self._latest.get(peer)
+                if nb is not None and nb.pred.step >= 0:  # heard itself (not a seed)
+                    pos[i] = nb.pred.pos_enu_m[0]
+                    age[i] = pred.t0_s - nb.pred.t0_s
+                    tube[i] = nb.pred.tube_m
+            near = near_mask(pred.pos_enu_m[0], pred.tube_m, pos, age, tube, range_m=range_m, scale=scale,
+                             cfg=self.reach)
         data = wire.encode(pred, self.key)
-        for peer in self.transport.peers():
-            self.transport.send_to(peer, data)
+        far_data = None
+        due = self.reach.far_period_s - 0.5 * pred.h_s
+        for peer, is_near in zip(peers, near):
+            if is_near:
+                self.transport.send_to(peer, data)
+                self._far_sent_s.pop(peer, None)
+            elif pred.t0_s - self._far_sent_s.get(peer, -np.inf) >= due:
+                if far_data is None:
+                    far_data = wire.encode(dataclasses.replace(pred, far=True), self.key)
+                self.transport.send_to(peer, far_data)
+                self._far_sent_s[peer] = pred.t0_s
+            else:
+                self.stats.far_skipped += 1
+                continue
+            self.stats.datagrams_sent += 1
         self.stats.sent += 1
 
     def pump(self) -> int:
@@ -336,7 +391,7 @@ class PredictionExchange:
         now = self.clock()
         for data in self.transport.recv_all():
             try:
-                pred = wire.decode(data, self.key)
+                pred = self.decode(data)
                 self.guard.check(pred)
             except wire.WireError as exc:
                 self.stats.dropped[exc.reason] += 1
@@ -390,7 +445,7 @@ class PredictionExchange:
     def heard(self) -> list[HeardPrediction]:
         """The newest prediction of every neighbour heard from, with its arrival time."""
         return [HeardPrediction(vid, nb.pred.t0_s, nb.pred.h_s, nb.pred.pos_enu_m, nb.pred.vel_enu_mps, nb.recv_s,
-                                nb.pred.tube_m)
+                                nb.pred.tube_m, quiet_allowance_s(nb.pred.far, self.reach))
                 for vid, nb in sorted(self._latest.items())]
 
     def views(self, t_s: float, horizon_k: int, h_s: float) -> list[NeighbourView]:

@@ -128,6 +128,8 @@ class TransformConfig:
     dmpc: DmpcConfig | None = None
     setpoint_lead_s: float = LIVE.setpoint_lead_s  #: setpoints sample the plan this far ahead [s]
     stale_after_s: float = TIMING.stale_after_s
+    #: the exchange's neighbour selection: "near" (core.reach) or "all"
+    exchange: str = "near"
     #: a vehicle silent this long (no telemetry, or its agent silent) is lost [s wall]
     lost_after_wall_s: float = LIVE.link_lost_wall_s
     #: fault injection: each DMPC step of every agent blocks its process for delay_ms with this
@@ -169,6 +171,8 @@ class TransformConfig:
             raise ConfigError(f"--cores must be > 0, got {self.cores}")
         if not self.lost_after_wall_s > 0:
             raise ConfigError(f"--lost-after must be > 0 s, got {self.lost_after_wall_s}")
+        if self.exchange not in ("near", "all"):
+            raise ConfigError(f"--exchange must be near or all, got {self.exchange!r}")
         if self.agents_per_process < 1:
             raise ConfigError(f"--agents-per-process must be >= 1, got {self.agents_per_process}")
         if self.end is not None and self.end not in ("land", "rtl", "hold"):
@@ -707,7 +711,8 @@ class Orchestrator:
             vehicle_id=vid, vehicle_ids=tuple(range(self.n)), link_url=link_url,
             origin=tuple(self.plan.origin), key_hex=self.key.hex(), epoch_wall_s=self.epoch_wall_s,
             speedup=self.cfg.speedup, dmpc=self.plan.dmpc_cfg,
-            transport=TransportConfig(host="127.0.0.1", port_base=self.cfg.udp_base, stale_after_s=self.cfg.stale_after_s),
+            transport=TransportConfig(host="127.0.0.1", port_base=self.cfg.udp_base, stale_after_s=self.cfg.stale_after_s,
+                                      select=self.cfg.exchange),
             loss=loss, seed=self.cfg.seed, arrive_tol_m=self.cfg.arrive_tol_m,
             healthy_timeout_wall_s=self.cfg.ready_timeout_wall_s, setpoint_lead_s=self.cfg.setpoint_lead_s,
             link_lost_wall_s=self.cfg.lost_after_wall_s, delay_step_p=self.cfg.delay_step_p,
@@ -1307,8 +1312,10 @@ class Orchestrator:
         iters = np.concatenate([np.asarray(v.iterations, float) for v in self.vehicles]) if steps else np.zeros(0)
         lat = np.concatenate([np.asarray(v.lateness_s, float) for v in self.vehicles]) if steps else np.zeros(0)
         dropped: dict[str, int] = {}
-        received = sent = injected_lost = 0
+        received = sent = datagrams = far_skipped = injected_lost = 0
         for v in self.vehicles:
+            datagrams += int(v.udp.get("datagrams_sent", 0) or 0)
+            far_skipped += int(v.udp.get("far_skipped", 0) or 0)
             injected_lost += int((v.udp.get("injected") or {}).get("lost", 0) or 0)
             received += int(v.udp.get("received", 0) or 0)
             sent += int(v.udp.get("sent", 0) or 0)
@@ -1348,7 +1355,8 @@ class Orchestrator:
             "takeoff": self.plan.takeoff_note,
             "legs": self.legs_done, "legs_planned": [leg.to_dict() for leg in self.plan.legs],
             "duration_wall_s": wall,
-            "udp": {"sent": sent, "received": received, "dropped": dropped,
+            "udp": {"sent": sent, "datagrams_sent": datagrams, "far_skipped": far_skipped,
+                    "exchange": self.cfg.exchange, "received": received, "dropped": dropped,
                     "loss_injected_p": self.cfg.loss_p, "injected_lost": injected_lost},
             "assignment": None if self.assignment is None else self.assignment.to_dict(),
             "lost_vehicles": lost,

@@ -1,12 +1,15 @@
 """Versioned binary wire format of the DMPC agents' predicted trajectories.
 
 One UDP datagram carries one prediction of one vehicle. All integers and floats are
-little-endian; the layout of version 2 is::
+little-endian; the layout of version 3 is::
 
     offset  size     field
     0       4        magic            b"GCSP"
-    4       1        version          2 (1 had a reserved u16 where ``tube_mm`` is)
-    5       1        flags            0 (reserved; a receiver rejects other values as malformed)
+    4       1        version          3 (2 had no flags; 1 a reserved u16 where ``tube_mm`` is)
+    5       1        flags            bit 0 ``FLAG_FAR``: the sender judged this receiver far
+                                      (:mod:`core.reach`) and may stay quiet towards it for
+                                      ``far_period_s``; other bits reserved (a receiver rejects
+                                      them as malformed)
     6       2        vehicle_id       u16, the sender's fleet index (0-based)
     8       4        step             u32, the sender's DMPC step index (0, 1, 2, ... per run)
     12      8        t0_s             f64, time of the first sample in [s] on the run's shared
@@ -44,7 +47,9 @@ import numpy as np
 from core.errors import TransportError
 
 MAGIC = b"GCSP"
-VERSION = 2
+VERSION = 3
+#: flags bit 0: sent to a receiver the sender judged far (core.reach)
+FLAG_FAR = 0x01
 MAX_K = 256
 #: Header: magic, version, flags, vehicle_id, step, t0_s, h_s, k, tube_mm.
 _HEADER = struct.Struct("<4sBBHIddHH")
@@ -80,6 +85,7 @@ class WirePrediction:
     pos_enu_m: np.ndarray
     vel_enu_mps: np.ndarray
     tube_m: float = 0.0  #: tracking-error tube [m, scaled metric], carried in mm
+    far: bool = False  #: the far mark (``FLAG_FAR``): the sender may stay quiet for a while
 
     @property
     def k(self) -> int:
@@ -111,7 +117,7 @@ def encode(pred: WirePrediction, key: bytes) -> bytes:
     if not (math.isfinite(pred.tube_m) and pred.tube_m >= 0):
         raise TransportError(f"bad tube {pred.tube_m}")
     tube_mm = min(int(math.ceil(pred.tube_m * 1000.0)), 0xFFFF)  # rounded up: never smaller
-    header = _HEADER.pack(MAGIC, VERSION, 0, pred.vehicle_id, pred.step, float(pred.t0_s), float(pred.h_s), pos.shape[0], tube_mm)
+    header = _HEADER.pack(MAGIC, VERSION, FLAG_FAR if pred.far else 0, pred.vehicle_id, pred.step, float(pred.t0_s), float(pred.h_s), pos.shape[0], tube_mm)
     body = header + pos.tobytes() + vel.tobytes()
     return body + hmac.new(key, body, hashlib.sha256).digest()
 
@@ -135,7 +141,7 @@ def decode(data: bytes, key: bytes) -> WirePrediction:
     if len(data) < MIN_LEN:
         raise WireError("truncated", f"{len(data)} bytes < {MIN_LEN}")
     _magic, _ver, flags, vehicle_id, step, t0_s, h_s, k, tube_mm = _HEADER.unpack_from(data)
-    if flags != 0 or not 1 <= k <= MAX_K:
+    if flags & ~FLAG_FAR or not 1 <= k <= MAX_K:
         raise WireError("malformed", f"flags={flags} k={k}")
     need = encoded_length(k)
     if len(data) < need:
@@ -149,9 +155,39 @@ def decode(data: bytes, key: bytes) -> WirePrediction:
     arr = np.frombuffer(body, dtype="<f4", offset=HEADER_LEN).astype(np.float64)
     if not (math.isfinite(t0_s) and math.isfinite(h_s) and h_s > 0 and np.isfinite(arr).all()):
         raise WireError("malformed", "non-finite values")
+    arr.setflags(write=False)  # a decoded prediction may be shared (DecodeCache): read-only
     pos = arr[: 3 * k].reshape(k, 3)
     vel = arr[3 * k :].reshape(k, 3)
-    return WirePrediction(int(vehicle_id), int(step), float(t0_s), float(h_s), pos, vel, tube_mm / 1000.0)
+    return WirePrediction(int(vehicle_id), int(step), float(t0_s), float(h_s), pos, vel, tube_mm / 1000.0,
+                          bool(flags & FLAG_FAR))
+
+
+class DecodeCache:
+    """:func:`decode` under one key, remembering what it decoded: the agents of one process
+    receive the same datagram once each (every sender sends the same bytes to all its near
+    receivers), and the tag check and the parse are the costly part (~26 µs). A byte-equal copy
+    of an authenticated datagram is authentic; replays are still each receiver's
+    :class:`ReplayGuard`'s to refuse. Rejected datagrams are not remembered."""
+
+    def __init__(self, key: bytes, max_entries: int = 4096) -> None:
+        self.key = key
+        self.max_entries = max_entries
+        self._memo: dict[bytes, WirePrediction] = {}
+        self.hits = 0
+        self.misses = 0
+
+    def __call__(self, data: bytes) -> WirePrediction:
+        data = bytes(data)
+        pred = self._memo.get(data)
+        if pred is not None:
+            self.hits += 1
+            return pred
+        pred = decode(data, self.key)
+        self.misses += 1
+        if len(self._memo) >= self.max_entries:
+            self._memo.clear()  # a run's datagrams are all new after a step or two
+        self._memo[data] = pred
+        return pred
 
 
 @dataclass
