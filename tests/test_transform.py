@@ -666,11 +666,14 @@ def test_an_agent_frozen_mid_transform_rejoins_and_everyone_arrives(tmp_path):
     (tmp_path / "s.json").write_text(json.dumps({"points_enu_m": start}))
     (tmp_path / "g.json").write_text(json.dumps({"points_enu_m": goal}))
     log_path = tmp_path / "freeze.mcap"
+    truth = tmp_path / "truth"
+    truth.mkdir()
     proc = subprocess.Popen(
         [*GCS, "transform", *FLY, "--from", str(tmp_path / "s.json"), "--to", str(tmp_path / "g.json"), "--assign", "fixed",
          "--backend", "builtin", "--speedup", "4", "--instance", str(BASE_INSTANCE + 20), "--log", str(log_path),
          "--json", "--no-land", "--quiet"],
-        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        env={**os.environ, "GCS_SIM_TRUTH_DIR": str(truth)})
     stderr_lines = []
     try:
         for line in proc.stderr:  # progress lines: wait for the transform to start
@@ -678,7 +681,7 @@ def test_an_agent_frozen_mid_transform_rejoins_and_everyone_arrives(tmp_path):
             if line.startswith("phase transform"):
                 break
         time.sleep(0.8)  # ~3 s of mission time in: the vehicles are closing on the middle
-        agent = [p for p in _descendants(proc.pid) if "gcs.live.agent" in _cmdline(p) and _cmdline(p).endswith("--vehicle 1")]
+        agent = [p for p in _descendants(proc.pid) if "gcs.live.agent" in _cmdline(p) and " --vehicle 1 " in _cmdline(p) + " "]
         assert agent, "vehicle 1's agent process not found"
         os.kill(agent[0], signal.SIGSTOP)
         time.sleep(1.5)
@@ -693,8 +696,15 @@ def test_an_agent_frozen_mid_transform_rejoins_and_everyone_arrives(tmp_path):
     assert s["missed_steps"] >= 20  # the stall is counted: 6 s of mission time at 5 Hz, less the catch-up
     log, decode = _read(log_path)
     tt, pp = _poses(decode, 4)
-    v = verdict_from_tracks(SAFETY, tt, pp)
-    assert v.collision_free, v  # both metrics, recomputed from the log
+    # both metrics, recomputed from the log; the frozen agent's vehicle is a gap there (it flew
+    # on, unreported), so the simulators' truth log judges the whole flight
+    v = verdict_from_tracks(SAFETY, tt, pp, max_gap_s=0.5)
+    assert v.collision_free, v
+    from gcs.analysis.truth import truth_verdict
+    from core.frames import GeoPoint
+    from gcs.live.orchestrator import DEFAULT_ORIGIN
+    tv = truth_verdict(truth, GeoPoint(*DEFAULT_ORIGIN))
+    assert tv.vehicles == 4 and tv.collision_free, tv
     stale_seen = [m.get("stale_neighbours") or [] for i in (0, 2, 3) for _, m in decode(f"/vehicle/{i}/dmpc")]
     assert any(1 in sn for sn in stale_seen), "the others never saw vehicle 1 go silent"
 

@@ -149,6 +149,11 @@ def transform_cmd(
                                                 "the first formation climb to (m; default its lowest slot)"),
     agents_per_process: int = typer.Option(1, "--agents-per-process", help="logical DMPC agents per OS process "
                                            "on this machine (1: each its own process, as on companion computers)"),
+    fault_clock: Optional[str] = typer.Option(None, "--fault-clock-offset", help="fault injection I@MS: vehicle "
+                                              "I's agent host clock runs MS milliseconds ahead"),
+    clock_sync: bool = typer.Option(True, "--clock-sync/--no-clock-sync", help="give every agent this host's "
+                                    "mission clock, measuring each agent host's clock offset (default), or "
+                                    "trust the hosts' clocks"),
     exchange: str = typer.Option("near", "--exchange", help="who gets each prediction every step: near (the "
                                  "vehicles that could come within reach soon; the others every second) or all"),
     k_tight: float = typer.Option(10.0, "--k-tight", help="compactness of paper-N / paper-A (the paper's k_tight: "
@@ -163,13 +168,15 @@ def transform_cmd(
     from gcs.live.orchestrator import TransformConfig
 
     kv, ka = _pair(kill_vehicle, "--fault-kill", "I@T (vehicle index @ seconds)", int, None, 5.0)
+    fcv, fcms = _pair(fault_clock, "--fault-clock-offset", "I@MS (vehicle index @ milliseconds)", int, None, 0.0)
     dp, dms = _pair(fault_delay, "--fault-delay", "P@MS (probability @ milliseconds)", float, 0.0, 150.0)
     cfg = TransformConfig(start=from_, goal=to, n=n, backend=backend, ardupilot_path=ardupilot, speedup=speedup,
                           log_path=log, land=land, seed=seed, assign_method=assign_method, loss_p=loss, first_instance=first_instance,
                           kill_vehicle=kv, kill_after_s=ka, lost_after_wall_s=lost_after, delay_step_p=dp,
                           delay_step_ms=dms, force=force, cores=cores, fleet_file=fleet, live_port=live_port(live, live_port_),
                           end=end if land else "hold", takeoff_alt_m=takeoff_alt, k_tight=k_tight, agents_per_process=agents_per_process,
-                          exchange=exchange)
+                          exchange=exchange, clock_sync=clock_sync,
+                          fault_clock_offset=None if fcv is None else (fcv, fcms))
     run_live(cfg, quiet=quiet, as_json=as_json)
 
 

@@ -6,7 +6,14 @@ A fleet file (TOML) lists one entry per vehicle, by any MAVSDK connection URL::
                                             # default: the first vehicle's home
     [[vehicle]]
     url = "tcpout://127.0.0.1:5760"         # tcpout://HOST:PORT, udpin://HOST:PORT, serial:///dev/X:BAUD
-    # agent = "10.0.0.2"                    # optional: the host whose agent flies it
+    # agent = "10.0.0.2"                    # optional: the address of the host whose agent
+                                            # flies it (its UDP endpoint for predictions)
+    # launch = "ssh pi@10.0.0.2"            # optional: a command prefix that starts a program
+                                            # there (else gcs prints the agent's command line
+                                            # and waits for it to connect)
+    control = "10.0.0.1"                    # with agents elsewhere: this host's address as
+                                            # they reach it (HOST or HOST:PORT; default port:
+                                            # any free one, printed)
 
 ``gcs sitl up`` writes one for the fleet it started (:func:`write_fleet_file`). Before anything
 is armed, :func:`probe_fleet` asks every vehicle over MAVLink (pymavlink, one-shot
@@ -38,6 +45,7 @@ class FleetEntry:
 
     url: str
     agent: str | None = None
+    launch: str | None = None  #: command prefix that runs a program on the agent's host
 
 
 @dataclass(frozen=True)
@@ -47,6 +55,19 @@ class FleetFile:
     vehicles: tuple[FleetEntry, ...]
     origin: GeoPoint | None = None
     path: str = ""
+    control: str | None = None  #: the orchestrator's control address (HOST or HOST:PORT)
+
+    @property
+    def remote_agents(self) -> bool:
+        """Some vehicle's agent runs on another host."""
+        return any(v.agent for v in self.vehicles)
+
+    def control_address(self) -> tuple[str, int]:
+        """(host, port) the orchestrator listens on for agents (port 0: any free one)."""
+        if self.control is None:
+            return "127.0.0.1", 0
+        host, sep, port = self.control.rpartition(":")
+        return (host, int(port)) if sep else (self.control, 0)
 
 
 def check_url(url: str, where: str) -> str:
@@ -80,9 +101,15 @@ def load_fleet_file(path: str | os.PathLike) -> FleetFile:
     """Read and check a fleet file; one-line InputError naming the entry and field."""
     p = Path(path)
     data = read_toml(p, "fleet file")
-    unknown = set(data) - {"origin", "vehicle"}
+    unknown = set(data) - {"origin", "vehicle", "control"}
     if unknown:
-        raise InputError(f"fleet file {p}: unknown field {sorted(unknown)[0]!r} (known: origin, vehicle)")
+        raise InputError(f"fleet file {p}: unknown field {sorted(unknown)[0]!r} (known: origin, control, vehicle)")
+    control = data.get("control")
+    if control is not None:
+        host, sep, port = str(control).rpartition(":") if isinstance(control, str) else ("", "", "")
+        if not isinstance(control, str) or not control or (sep and not (host and port.isdigit()
+                                                                          and 0 < int(port) < 65536)):
+            raise InputError(f"fleet file {p}: control must be \"HOST\" or \"HOST:PORT\", got {control!r}")
     origin = None
     if "origin" in data:
         o = data["origin"]
@@ -102,9 +129,9 @@ def load_fleet_file(path: str | os.PathLike) -> FleetFile:
         where = f"fleet file {p}: vehicle {i}"
         if not isinstance(v, dict):
             raise InputError(f"{where} is not a table")
-        bad = set(v) - {"url", "agent"}
+        bad = set(v) - {"url", "agent", "launch"}
         if bad:
-            raise InputError(f"{where}: unknown field {sorted(bad)[0]!r} (known: url, agent)")
+            raise InputError(f"{where}: unknown field {sorted(bad)[0]!r} (known: url, agent, launch)")
         url = v.get("url")
         if not isinstance(url, str):
             raise InputError(f"{where}: field 'url' is missing or not a string")
@@ -113,10 +140,18 @@ def load_fleet_file(path: str | os.PathLike) -> FleetFile:
             raise InputError(f"{where}: url {url} is vehicle {seen[url]}'s too")
         seen[url] = i
         agent = v.get("agent")
-        if agent is not None and not isinstance(agent, str):
+        if agent is not None and not (isinstance(agent, str) and agent):
             raise InputError(f"{where}: field 'agent' must be a host name or address")
-        entries.append(FleetEntry(url, agent))
-    return FleetFile(tuple(entries), origin, str(p))
+        launch = v.get("launch")
+        if launch is not None and not (isinstance(launch, str) and launch.strip()):
+            raise InputError(f"{where}: field 'launch' must be a command prefix")
+        if launch is not None and agent is None:
+            raise InputError(f"{where}: 'launch' needs 'agent' (the address its agent listens on)")
+        if agent is not None and control is None:
+            raise InputError(f"{where}: its agent runs on {agent}: the fleet file needs control = "
+                             "\"HOST\" (this host's address as the agents reach it)")
+        entries.append(FleetEntry(url, agent, launch))
+    return FleetFile(tuple(entries), origin, str(p), control)
 
 
 def fleet_file_text(urls: list[str], origin: GeoPoint | None = None, comment: str = "") -> str:

@@ -55,7 +55,7 @@ from core.errors import GcsError
 from core.tick import ControlTick, Plan
 from gcs.live import wire
 from gcs.live.agent_config import AgentConfig
-from gcs.live.clock import MissionClock
+from gcs.live.clock import MissionClock, host_wall_s
 from gcs.live.control import json_default, read_json_lines
 from gcs.live.vehicle_link import AgentLink, make_link
 
@@ -413,8 +413,12 @@ class _Host:
     several logical agents may share a process (``--vehicles``), each still with its own control
     channel, MAVLink link and UDP endpoint."""
 
-    def __init__(self, vehicle_ids: list[int]) -> None:
+    def __init__(self, vehicle_ids: list[int], token: str = "", skew_s: float = 0.0,
+                 connect_timeout_s: float = 0.0) -> None:
         self.vehicle_ids = list(vehicle_ids)
+        self.token = token  #: the run's control token (the orchestrator refuses a hello without it)
+        self.skew_s = skew_s  #: fault injection: this host's clock is off by this much [s]
+        self.connect_timeout_s = connect_timeout_s  #: retry the control connection this long [s]
         self.stopping: set[int] = set()
         self.queues: list[asyncio.Queue] = []
         self._decoders: dict[bytes, wire.DecodeCache] = {}
@@ -456,23 +460,42 @@ async def _main_async(control: str, vehicle_id: int, host_ctx: "_Host | None" = 
         host_ctx.agent_stopping(vehicle_id)
 
 
-async def _agent_main(control: str, vehicle_id: int, host_ctx: "_Host") -> int:
+async def _connect(control: str, timeout_s: float) -> tuple[asyncio.StreamReader, asyncio.StreamWriter]:
+    """Open the control channel, retrying for ``timeout_s`` [s wall] (an agent on a companion
+    computer may start before the orchestrator listens)."""
     host, port = control.rsplit(":", 1)
-    reader, writer = await asyncio.open_connection(host, int(port))
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            return await asyncio.open_connection(host, int(port))
+        except OSError:
+            if time.monotonic() >= deadline:
+                raise
+            await asyncio.sleep(0.5)
+
+
+async def _agent_main(control: str, vehicle_id: int, host_ctx: "_Host") -> int:
+    reader, writer = await _connect(control, host_ctx.connect_timeout_s)
 
     def send(msg: dict) -> None:
         if not writer.is_closing():
             writer.write((json.dumps(msg, default=json_default) + "\n").encode())
 
-    send({"type": "hello", "vehicle": vehicle_id, "pid": os.getpid()})
-    line = await reader.readline()
-    if not line:
-        return 1
-    first = json.loads(line)
+    send({"type": "hello", "vehicle": vehicle_id, "pid": os.getpid(), "token": host_ctx.token})
+    while True:
+        line = await reader.readline()
+        if not line:
+            return 1
+        first = json.loads(line)
+        if first.get("type") != "clock":
+            break
+        # the orchestrator measures this host's clock against its own (gcs.live.orchestrator)
+        send({"type": "clock", "vehicle": vehicle_id, "t_orch_s": first.get("t_orch_s"),
+              "t_agent_s": host_wall_s(host_ctx.skew_s)})
     if first.get("type") != "config":
         return 1
     cfg = AgentConfig.from_dict(first["config"])
-    clock = MissionClock(cfg.epoch_wall_s, cfg.speedup)
+    clock = MissionClock(cfg.epoch_wall_s, cfg.speedup, host_ctx.skew_s)
     commands: asyncio.Queue[dict] = asyncio.Queue()
     try:
         exchange = build_exchange(cfg, clock, host_ctx.decoder(bytes.fromhex(cfg.key_hex)))
@@ -563,9 +586,8 @@ def _set_parent_death_signal() -> None:
         pass
 
 
-async def _host_async(control: str, vehicle_ids: list[int]) -> int:
+async def _host_async(control: str, vehicle_ids: list[int], ctx: "_Host") -> int:
     """Several logical agents on one event loop; the worst exit code of theirs."""
-    ctx = _Host(vehicle_ids)
     codes = await asyncio.gather(*(_main_async(control, v, ctx) for v in vehicle_ids), return_exceptions=True)
     worst = 0
     for v, c in zip(vehicle_ids, codes):
@@ -595,14 +617,21 @@ def main(argv: list[str] | None = None) -> int:
     who.add_argument("--vehicle", type=int, help="vehicle index")
     who.add_argument("--vehicles", type=_vehicle_list, help="vehicle indices I,J,... (one process, many agents)")
     ap.add_argument("--no-pdeathsig", action="store_true", help="keep running if the parent process dies")
+    ap.add_argument("--token", default=os.environ.get("GCS_AGENT_TOKEN", ""),
+                    help="the run's control token (gcs prints it; default $GCS_AGENT_TOKEN)")
+    ap.add_argument("--connect-timeout", type=float, default=0.0,
+                    help="retry the control connection this long [s] (start before the orchestrator)")
+    ap.add_argument("--fault-clock-offset-ms", type=float, default=0.0,
+                    help="fault injection: this host's clock runs this many ms ahead")
     args = ap.parse_args(argv)
     if not args.no_pdeathsig:
         _set_parent_death_signal()
     ids = args.vehicles if args.vehicles is not None else [args.vehicle]
+    ctx = _Host(ids, args.token, args.fault_clock_offset_ms / 1e3, max(args.connect_timeout, 0.0))
     try:
         if len(ids) == 1:
-            return asyncio.run(_main_async(args.control, ids[0]))
-        return asyncio.run(_host_async(args.control, ids))
+            return asyncio.run(_main_async(args.control, ids[0], ctx))
+        return asyncio.run(_host_async(args.control, ids, ctx))
     except (ConnectionError, OSError) as exc:
         print(f"agent {','.join(map(str, ids))}: control channel: {exc}", file=sys.stderr)
         return 1

@@ -47,6 +47,7 @@ import json
 import math
 import os
 import secrets
+import shlex
 import signal
 import socket
 import subprocess
@@ -130,6 +131,11 @@ class TransformConfig:
     stale_after_s: float = TIMING.stale_after_s
     #: the exchange's neighbour selection: "near" (core.reach) or "all"
     exchange: str = "near"
+    #: give each agent the orchestrator's mission clock whatever its host's wall clock says (the
+    #: offset is measured over the control channel); False: trust the hosts' clocks (NTP)
+    clock_sync: bool = True
+    #: fault injection: (vehicle, ms): that vehicle's agent host clock runs this far ahead
+    fault_clock_offset: tuple | None = None
     #: a vehicle silent this long (no telemetry, or its agent silent) is lost [s wall]
     lost_after_wall_s: float = LIVE.link_lost_wall_s
     #: fault injection: each DMPC step of every agent blocks its process for delay_ms with this
@@ -171,6 +177,10 @@ class TransformConfig:
             raise ConfigError(f"--cores must be > 0, got {self.cores}")
         if not self.lost_after_wall_s > 0:
             raise ConfigError(f"--lost-after must be > 0 s, got {self.lost_after_wall_s}")
+        if self.fault_clock_offset is not None:
+            v, ms = self.fault_clock_offset
+            if not (isinstance(v, int) and v >= 0 and math.isfinite(float(ms))):
+                raise ConfigError(f"--fault-clock-offset wants I@MS, got {v}@{ms}")
         if self.exchange not in ("near", "all"):
             raise ConfigError(f"--exchange must be near or all, got {self.exchange!r}")
         if self.agents_per_process < 1:
@@ -219,6 +229,22 @@ class Plan:
     probes: list | None = None  #: attach: what each vehicle said (gcs.link.fleetfile.VehicleProbe)
     origin: tuple = DEFAULT_ORIGIN  #: the fleet ENU origin (lat, lon, alt AMSL)
     takeoff_note: str = ""
+    #: attach: the address of each vehicle's agent host, None: an agent this process starts
+    agent_hosts: list | None = None
+    #: attach: the command prefix that starts each remote agent (None: the user starts it)
+    agent_launch: list | None = None
+    #: where the control channel listens (host, port; 0: any free port)
+    control: tuple = ("127.0.0.1", 0)
+
+    def agent_host(self, vid: int) -> str | None:
+        """The host of vehicle ``vid``'s agent when it is not this process's to start."""
+        return self.agent_hosts[vid] if self.agent_hosts else None
+
+    @property
+    def exchange_host(self) -> str:
+        """The address local agents' UDP endpoints bind: loopback, or with agents elsewhere, the
+        control address (which they can reach)."""
+        return self.control[0] if self.agent_hosts and any(self.agent_hosts) else "127.0.0.1"
 
     @property
     def n(self) -> int:
@@ -260,11 +286,14 @@ def preflight(cfg: TransformConfig) -> Plan:
     spot_m = spot_spacing_m(r_min_m)
     if cfg.kill_vehicle is not None and not 0 <= cfg.kill_vehicle < n:
         raise ConfigError(f"--fault-kill vehicle {cfg.kill_vehicle} is not in the fleet of {n}")
+    if cfg.fault_clock_offset is not None and cfg.fault_clock_offset[0] >= n:
+        raise ConfigError(f"--fault-clock-offset vehicle {cfg.fault_clock_offset[0]} is not in the fleet of {n}")
     # homes respect r_min on the ground: vertical climbs and descents in columns r_min apart keep
     # r_min in both metrics whatever the heights (the landing re-checks where they really are)
     legs = list(mission.legs)
     start_by_dmpc = False  #: the DMPC flies into the start formation (the take-off does not form it)
-    link_urls = airborne = probes = None
+    link_urls = airborne = probes = agent_hosts = agent_launch = None
+    control = ("127.0.0.1", 0)
     specs: list = []
     if cfg.fleet_file is not None:
         if cfg.kill_vehicle is not None:
@@ -278,6 +307,11 @@ def preflight(cfg: TransformConfig) -> Plan:
             raise InputError(f"fleet file {ff.path} lists {len(ff.vehicles)} vehicles, the formations have {n} "
                              "slots (pass -n to resample generated letters)")
         link_urls = [v.url for v in ff.vehicles]
+        agent_hosts = [v.agent for v in ff.vehicles]
+        agent_launch = [v.launch for v in ff.vehicles]
+        control = ff.control_address()
+        if ff.remote_agents and cfg.agents_per_process > 1:
+            raise ConfigError("--agents-per-process packs agents of this machine: not with agents on other hosts")
         probes = probe_fleet(link_urls, home_timeout_s=cfg.probe_timeout_wall_s)
         origin_pt = ff.origin or probes[0].home
         frame = FleetFrame(origin_pt)
@@ -387,7 +421,7 @@ def preflight(cfg: TransformConfig) -> Plan:
                 dmpc_cfg, backend, note, specs, frame, capacity, legs=tuple(legs), takeoff_enu_m=takeoff,
                 homes_enu_m=homes, end="land" if end == "rtl" else end, mission_name=mission.name,
                 link_urls=link_urls, airborne=airborne, probes=probes, origin=origin_pt.as_tuple(),
-                takeoff_note=takeoff_note)
+                takeoff_note=takeoff_note, agent_hosts=agent_hosts, agent_launch=agent_launch, control=control)
 
 
 def spot_spacing_m(r_min_m: float) -> float:
@@ -498,6 +532,10 @@ class VehicleState:
     final_goal_enu_m: np.ndarray | None = None  #: its goal in the last formation leg
 
 
+#: an agent host whose clock is further than this off ours is named in a warning [s]
+CLOCK_WARN_S = 0.02
+
+
 class _AgentConn:
     def __init__(self, vid: int, writer: asyncio.StreamWriter) -> None:
         self.vid = vid
@@ -522,6 +560,11 @@ class Orchestrator:
         self.progress = progress
         self.echo = echo or (lambda s: None)
         self.key = secrets.token_bytes(32)
+        #: an agent's hello must carry this (the control channel may listen beyond loopback)
+        self.token = secrets.token_hex(16)
+        #: each agent host's clock minus ours [s], measured over the control channel
+        self.clock_offsets_s: dict[int, float] = {}
+        self.clock_rtt_s: dict[int, float] = {}
         self.epoch_wall_s = time.time()
         self.clock = MissionClock(self.epoch_wall_s, cfg.speedup)
         self.log_path = Path(cfg.log_path) if cfg.log_path else default_log_path("transform")
@@ -674,13 +717,32 @@ class Orchestrator:
         try:
             async for msg in read_json_batches(reader, conflated, shed=shed):
                 if msg.get("type") == "hello":
-                    vid = int(msg["vehicle"])
-                    if not 0 <= vid < self.n or vid in self.conns:
+                    claimed = int(msg["vehicle"])
+                    peer = writer.get_extra_info("peername")
+                    if not secrets.compare_digest(str(msg.get("token", "")), self.token):
+                        self.event("warning", f"refused an agent hello for vehicle {claimed} from {peer}: wrong token")
                         writer.close()
                         return
+                    if not 0 <= claimed < self.n or claimed in self.conns:
+                        writer.close()
+                        return
+                    vid = claimed
                     conn = _AgentConn(vid, writer)
                     self.conns[vid] = conn
-                    conn.send({"type": "config", "config": self.agent_config(vid).to_dict()})
+                    # its host's clock against ours, before the config that carries the epoch
+                    conn.send({"type": "clock", "t_orch_s": time.time()})
+                    continue
+                if msg.get("type") == "clock" and vid is not None and vid not in self.clock_offsets_s:
+                    now = time.time()
+                    t_orch = float(msg.get("t_orch_s") or now)
+                    rtt = max(now - t_orch, 0.0)
+                    offset = float(msg["t_agent_s"]) - (t_orch + 0.5 * rtt)
+                    self.clock_offsets_s[vid], self.clock_rtt_s[vid] = offset, rtt
+                    if abs(offset) > CLOCK_WARN_S:
+                        self.event("warning", f"vehicle {vid}'s agent host clock is {offset * 1e3:+.0f} ms off ours "
+                                   + ("(corrected: its mission clock is ours)" if self.cfg.clock_sync
+                                      else "(not corrected: --no-clock-sync)"))
+                    self.conns[vid].send({"type": "config", "config": self.agent_config(vid).to_dict()})
                     continue
                 self.on_message(msg)
                 handled += 1
@@ -709,15 +771,23 @@ class Orchestrator:
                           delay_max_s=self.cfg.delay_max_s)
         return AgentConfig(
             vehicle_id=vid, vehicle_ids=tuple(range(self.n)), link_url=link_url,
-            origin=tuple(self.plan.origin), key_hex=self.key.hex(), epoch_wall_s=self.epoch_wall_s,
+            origin=tuple(self.plan.origin), key_hex=self.key.hex(),
+            # in its host's wall clock: the mission clock is ours whatever its host's clock says
+            epoch_wall_s=self.epoch_wall_s + (self.clock_offsets_s.get(vid, 0.0) if self.cfg.clock_sync else 0.0),
             speedup=self.cfg.speedup, dmpc=self.plan.dmpc_cfg,
-            transport=TransportConfig(host="127.0.0.1", port_base=self.cfg.udp_base, stale_after_s=self.cfg.stale_after_s,
-                                      select=self.cfg.exchange),
+            transport=TransportConfig(host=self.plan.exchange_host, port_base=self.cfg.udp_base,
+                                      stale_after_s=self.cfg.stale_after_s, select=self.cfg.exchange,
+                                      addresses=self._exchange_addresses()),
             loss=loss, seed=self.cfg.seed, arrive_tol_m=self.cfg.arrive_tol_m,
             healthy_timeout_wall_s=self.cfg.ready_timeout_wall_s, setpoint_lead_s=self.cfg.setpoint_lead_s,
             link_lost_wall_s=self.cfg.lost_after_wall_s, delay_step_p=self.cfg.delay_step_p,
             delay_step_ms=self.cfg.delay_step_ms,
         )
+
+    def _exchange_addresses(self) -> tuple:
+        """(vehicle, host, UDP port) of every agent on another host."""
+        return tuple((i, self.plan.agent_host(i), self.cfg.udp_base + i) for i in range(self.n)
+                     if self.plan.agent_host(i))
 
     def on_message(self, msg: dict) -> None:
         kind = msg.get("type")
@@ -859,7 +929,11 @@ class Orchestrator:
         ticker = None
         try:
             self.set_phase("starting")
-            self._server = await asyncio.start_server(self._serve_agent, "127.0.0.1", 0)
+            ctl_host, ctl_port = self.plan.control
+            try:
+                self._server = await asyncio.start_server(self._serve_agent, ctl_host, ctl_port)
+            except OSError as exc:
+                raise InputError(f"cannot listen for agents on {ctl_host}:{ctl_port}: {exc.strerror or exc}") from None
             ctl_port = self._server.sockets[0].getsockname()[1]
             if self.cfg.assign_method != "fixed":  # before the fleet: it imports while the machine is idle
                 self.assign_worker = await AssignWorker.start(python_child_env())
@@ -1129,25 +1203,46 @@ class Orchestrator:
 
     def spawn_agents(self, ctl_port: int) -> None:
         """One process per ``agents_per_process`` agents (``python -m gcs.live.agent``); every
-        vehicle of a process that dies is lost (``_check_vehicles``)."""
+        vehicle of a process that dies is lost (``_check_vehicles``). An agent on another host
+        is started with its fleet entry's ``launch`` prefix, or by the user (the command is
+        printed); either way it connects back to the control address with the run's token."""
         self.run_dir.mkdir(parents=True, exist_ok=True)
         env = python_child_env()
         k = self.cfg.agents_per_process
-        groups = [list(range(i, min(i + k, self.n))) for i in range(0, self.n, k)]
+        local = [i for i in range(self.n) if not self.plan.agent_host(i)]
+        groups = [local[i:i + k] for i in range(0, len(local), k)]
+        groups += [[i] for i in range(self.n) if self.plan.agent_host(i)]
+        control = f"{self.plan.control[0]}:{ctl_port}"
         for ids in groups:
             if self.stopping:  # a stop signal while they start: start no more
                 break
             name = f"agent-{ids[0]}" if len(ids) == 1 else f"agents-{ids[0]}-{ids[-1]}"
             who = ["--vehicle", str(ids[0])] if len(ids) == 1 else ["--vehicles", ",".join(map(str, ids))]
+            args = [sys.executable, "-m", "gcs.live.agent", "--control", control, *who, "--token", self.token]
+            fco = self.cfg.fault_clock_offset
+            if fco is not None and fco[0] in ids:
+                args += ["--fault-clock-offset-ms", f"{float(fco[1]):g}"]
+            remote = self.plan.agent_host(ids[0])
+            prefix: list[str] = []
+            if remote:
+                launch = (self.plan.agent_launch or [None] * self.n)[ids[0]]
+                if not launch:
+                    self.echo(f"vehicle {ids[0]}: start its agent on {remote}: "
+                              f"{' '.join(shlex.quote(a) for a in ['python', *args[1:], '--connect-timeout', '60'])}")
+                    continue
+                prefix = shlex.split(launch)
+                args = [*args, "--no-pdeathsig", "--connect-timeout", "30"]
             out = open(self.run_dir / f"{name}.log", "wb")
             try:
                 # Own session: a terminal Ctrl-C reaches only the orchestrator, which then lands
                 # the vehicles through the agents. PR_SET_PDEATHSIG + the control channel end an
                 # agent whose orchestrator died.
                 proc = subprocess.Popen(
-                    [sys.executable, "-m", "gcs.live.agent", "--control", f"127.0.0.1:{ctl_port}", *who],
-                    stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT, start_new_session=True,
-                    env=env, close_fds=True)
+                    [*prefix, *args], stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT,
+                    start_new_session=True, env=env, close_fds=True)
+            except OSError as exc:
+                raise InputError(f"vehicle {ids[0]}: cannot start its agent ({' '.join(prefix[:2])}...): "
+                                 f"{exc.strerror or exc}") from None
             finally:
                 out.close()
             for i in ids:
@@ -1355,6 +1450,9 @@ class Orchestrator:
             "takeoff": self.plan.takeoff_note,
             "legs": self.legs_done, "legs_planned": [leg.to_dict() for leg in self.plan.legs],
             "duration_wall_s": wall,
+            # each agent host's clock minus ours [ms], and whether agents were given ours
+            "clock_offsets_ms": {str(k): round(v * 1e3, 2) for k, v in sorted(self.clock_offsets_s.items())},
+            "clock_sync": self.cfg.clock_sync,
             "udp": {"sent": sent, "datagrams_sent": datagrams, "far_skipped": far_skipped,
                     "exchange": self.cfg.exchange, "received": received, "dropped": dropped,
                     "loss_injected_p": self.cfg.loss_p, "injected_lost": injected_lost},

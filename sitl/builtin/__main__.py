@@ -87,7 +87,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="simulated seconds after first connection until pre-arm passes")
     ap.add_argument("--rate-hz", type=float, default=100.0, help="physics rate [Hz, sim]")
     ap.add_argument("--defaults", default=None, help="ArduPilot .parm file(s), comma separated")
-    ap.add_argument("--bind", default="127.0.0.1", help="loopback address to listen on")
+    ap.add_argument("--bind", default="127.0.0.1", help="address to listen on (loopback unless --allow-remote)")
+    ap.add_argument("--allow-remote", action="store_true", help="allow a non-loopback --bind address")
     ap.add_argument("--no-parent-watch", action="store_true",
                     help="keep running when the parent process dies")
     ap.add_argument("--exit-on-stdin-eof", action="store_true",
@@ -185,7 +186,7 @@ def _setup(v: _VehicleArgs, args: argparse.Namespace, common_defaults: list[str]
             sysid = int(params.get("SYSID_THISMAV"))
     lat, lon, alt, hdg = v.home
     scfg = ServerConfig(instance=v.instance, sysid=sysid, speedup=args.speedup,
-                        bind_host=args.bind, watch_parent=not args.no_parent_watch,
+                        bind_host=args.bind, allow_remote=args.allow_remote, watch_parent=not args.no_parent_watch,
                         watch_stdin=args.exit_on_stdin_eof)
     vcfg = VehicleConfig(home_lat_deg=lat, home_lon_deg=lon, home_alt_m=alt,
                          home_hdg_deg=hdg, ready_s=args.ready_s,

@@ -141,6 +141,9 @@ class ServerConfig:
     bind_host: str = "127.0.0.1"
     watch_parent: bool = True
     watch_stdin: bool = False
+    #: listen on a non-loopback address (a vehicle reached over a network, e.g. in its own
+    #: network namespace); off by default: a simulator is nobody else's business
+    allow_remote: bool = False
 
     def __post_init__(self) -> None:
         if not 0 <= self.instance <= 5000:
@@ -149,8 +152,9 @@ class ServerConfig:
             raise ValueError(f"sysid {self.sysid} out of range 1..255")
         if not 0.01 <= self.speedup <= 1000.0:
             raise ValueError(f"speedup {self.speedup} out of range 0.01..1000")
-        if not self.bind_host.startswith("127."):
-            raise ValueError(f"bind address {self.bind_host} is not loopback (127.0.0.0/8)")
+        if not self.bind_host.startswith("127.") and not self.allow_remote:
+            raise ValueError(f"bind address {self.bind_host} is not loopback (127.0.0.0/8; --allow-remote to "
+                             "listen there)")
 
     @property
     def ports(self) -> tuple[int, int, int]:
