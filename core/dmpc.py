@@ -376,6 +376,52 @@ def resample_prediction(
     return out[0], stale
 
 
+def resample_many(
+    t0_s: np.ndarray,
+    h_s: np.ndarray,
+    pos_enu_m: np.ndarray,
+    vel_enu_mps: np.ndarray | None,
+    times_s: np.ndarray,
+    stale_after_s: float,
+    now_s: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`resample_batch` for J predictions of K samples each on grids of their own
+    (``t0_s`` (J,), ``h_s`` (J,) [s]; live, every agent steps at its own instant): (J, T, 3)
+    [m; ENU] at ``times_s`` (T,), and which were stale (J,). The same rule, in one pass."""
+    pos = pos_enu_m
+    j_n, n = pos.shape[0], pos.shape[1]
+    t0 = np.asarray(t0_s, float).reshape(j_n)
+    h = np.asarray(h_s, float).reshape(j_n)
+    if vel_enu_mps is not None:
+        v_first, v_last = vel_enu_mps[:, 0], vel_enu_mps[:, -1]
+    elif n >= 2:
+        v_first = (pos[:, 1] - pos[:, 0]) / h[:, None]
+        v_last = (pos[:, -1] - pos[:, -2]) / h[:, None]
+    else:
+        v_first = v_last = np.zeros((j_n, 3))
+    t_end = t0 + (n - 1) * h
+    stale = t_end < now_s - stale_after_s
+    tt = np.broadcast_to(np.asarray(times_s, float)[None, :], (j_n, len(times_s))).copy()
+    tt[stale] = now_s - stale_after_s
+    u = (tt - t0[:, None]) / h[:, None]  # (J, T)
+    if n >= 2:
+        i0 = np.clip(np.floor(u).astype(int), 0, n - 2)
+        fr = np.clip(u - i0, 0.0, 1.0)[:, :, None]
+        rows = np.arange(j_n)[:, None]
+        out = pos[rows, i0] * (1.0 - fr) + pos[rows, i0 + 1] * fr
+    else:
+        out = np.repeat(pos[:, :1], len(times_s), axis=1)
+    lo = u <= 0.0
+    hi = u >= n - 1
+    if lo.any():
+        ext = pos[:, :1] + (tt - t0[:, None])[:, :, None] * v_first[:, None, :]
+        out = np.where(lo[:, :, None], ext, out)
+    if hi.any():
+        ext = pos[:, -1:] + (tt - t_end[:, None])[:, :, None] * v_last[:, None, :]
+        out = np.where(hi[:, :, None], ext, out)
+    return out, stale
+
+
 def resample_batch(
     t0_s: float,
     h_s: float,
@@ -558,14 +604,20 @@ class DmpcPlanner:
         nb_ids: list[int] = []
         nb_tube: list[float] = []
         nb_pos: list[np.ndarray] = []
-        # batch the neighbours that share a time grid (offline: all of them) into one resample
+        # batch the neighbours into one resample: those that share a time grid (offline: all of
+        # them) by a whole-sample shift, the others (live: each agent steps at its own instant)
+        # together on grids of their own
         groups: dict[tuple[float, float, int, bool], list[NeighbourPrediction]] = {}
         for nb in neighbours:
             if nb.vehicle_id == self.vehicle_id:
                 continue
             key = (float(nb.t0_s), float(nb.h_s or cfg.h_s), nb.pos_enu_m.shape[0], nb.vel_enu_mps is not None)
             groups.setdefault(key, []).append(nb)
-        for (g_t0, g_h, _, has_vel), members in groups.items():
+        loose: dict[tuple[int, bool], list[NeighbourPrediction]] = {}
+        for (g_t0, g_h, g_k, has_vel), members in groups.items():
+            if len(members) == 1 and len(groups) > 1:
+                loose.setdefault((g_k, has_vel), []).append(members[0])
+                continue
             pos_b = np.stack([m.pos_enu_m for m in members])
             vel_b = np.stack([m.vel_enu_mps for m in members]) if has_vel else None  # type: ignore[misc]
             pj, stale = resample_batch(g_t0, g_h, pos_b, vel_b, times, cfg.stale_after_s, t_s)
@@ -573,6 +625,17 @@ class DmpcPlanner:
             nb_tube.extend(m.tube_m for m in members)
             if stale:
                 stale_ids.extend(ids)
+            nb_ids.extend(ids)
+            nb_pos.append(pj)
+        for (_, has_vel), members in loose.items():
+            pos_b = np.stack([m.pos_enu_m for m in members])
+            vel_b = np.stack([m.vel_enu_mps for m in members]) if has_vel else None  # type: ignore[misc]
+            pj, stale_b = resample_many(np.array([m.t0_s for m in members]),
+                                        np.array([float(m.h_s or cfg.h_s) for m in members]),
+                                        pos_b, vel_b, times, cfg.stale_after_s, t_s)
+            ids = [m.vehicle_id for m in members]
+            nb_tube.extend(m.tube_m for m in members)
+            stale_ids.extend(i for i, st in zip(ids, stale_b) if st)
             nb_ids.extend(ids)
             nb_pos.append(pj)
         act_ids: list[int] = []

@@ -352,3 +352,25 @@ def test_conflict_step_choice(mode: str, expected: int) -> None:
     nb = NeighbourPrediction(9, 0.4, own_prev + np.outer(gap, [0.0, 1.0, 0.0]), None, cfg.h_s)
     r1 = p.step(0.2, r0.pred_pos_enu_m[0], r0.pred_vel_enu_mps[0], [100, 0, 10], [nb])
     assert r1.active_constraints == (9,) and r1.constraint_steps == (expected,)
+
+
+def test_resample_many_is_resample_batch_on_grids_of_their_own():
+    """Live, each neighbour's prediction has its own t0: one vectorised pass must give what the
+    one-by-one resample gives, inside, before, after and for stale predictions."""
+    from core.dmpc import resample_batch, resample_many
+
+    rng = np.random.default_rng(3)
+    j_n, k = 30, 16
+    t0 = rng.uniform(-2.0, 2.0, j_n)  # some stale at now = 2, some ahead of it
+    h = rng.choice([0.2, 0.25], j_n)
+    pos = rng.normal(size=(j_n, k, 3)) * 5
+    vel = rng.normal(size=(j_n, k, 3))
+    for now in (0.0, 2.0, 6.0):
+        times = now + 0.2 * np.arange(1, 16)
+        for v in (vel, None):
+            got, stale = resample_many(t0, h, pos, v, times, 0.5, now)
+            for j in range(j_n):
+                want, st = resample_batch(t0[j], h[j], pos[j:j + 1], None if v is None else v[j:j + 1], times, 0.5, now)
+                np.testing.assert_allclose(got[j], want[0], atol=1e-12)
+                assert stale[j] == st
+    assert stale.any() and not stale.all()
