@@ -408,13 +408,21 @@ class ControlTick:
         self.plan = None
         self.planner.reset()
 
-    def set_speed_bound(self, vel_max_xy_mps: float | None) -> None:
+    def set_speed_bound(self, vel_max_xy_mps: float | None, scale: float = 1.0) -> None:
         """Bound the horizontal speed of the plans from now on [m/s], never above the
-        configured one (None: the configured one). The plan and its input are kept."""
+        configured one (None: the configured one), and every speed bound (horizontal and
+        vertical) by ``scale`` in (0, 1] (the fleet's speed governor, :mod:`core.governor`).
+        The plan and its input are kept."""
         base = self.config.dmpc
-        want = base.vel_max_xy_mps if vel_max_xy_mps is None else min(float(vel_max_xy_mps), base.vel_max_xy_mps)
-        if want != self.planner.config.vel_max_xy_mps:
-            self.planner.reconfigure(dataclasses.replace(base, vel_max_xy_mps=want))
+        if not (0.0 < scale <= 1.0):
+            raise ConfigError(f"speed scale must be in (0, 1], got {scale}")
+        xy = base.vel_max_xy_mps if vel_max_xy_mps is None else min(float(vel_max_xy_mps), base.vel_max_xy_mps)
+        want = dataclasses.replace(base, vel_max_xy_mps=xy * scale, vel_max_up_mps=base.vel_max_up_mps * scale,
+                                   vel_max_down_mps=base.vel_max_down_mps * scale)
+        cur = self.planner.config
+        if (want.vel_max_xy_mps, want.vel_max_up_mps, want.vel_max_down_mps) != (
+                cur.vel_max_xy_mps, cur.vel_max_up_mps, cur.vel_max_down_mps):
+            self.planner.reconfigure(want)
 
     def tube_m(self, t_s: float, error_m: float) -> float:
         """Record the scaled tracking error ``error_m`` at ``t_s`` and return the tube: the

@@ -748,9 +748,9 @@ def test_orchestrator_reads_only_the_newest_of_a_backlog_of_telemetry():
     """A reader that fell behind its agent finds many telemetry lines at once: it parses the
     newest only (and counts the rest), and keeps every other report; the agent's lines start
     with the prefix the reader looks for."""
-    from gcs.live.control import TELEMETRY_PREFIX, json_default, read_json_batches
+    from gcs.live.control import TELEMETRY_PREFIX, encode_line, read_json_batches
 
-    line = lambda m: (json.dumps(m, default=json_default) + "\n").encode()  # noqa: E731 - as the agent sends
+    line = encode_line  # as the agent sends
     tel = [{"type": "telemetry", "vehicle": 0, "t_s": float(k), "pos_enu_m": np.zeros(3)} for k in range(5)]
     assert line(tel[0]).startswith(TELEMETRY_PREFIX)
     backlog = b"".join([line(tel[0]), line({"type": "step", "vehicle": 0, "step": 1}), *map(line, tel[1:]),

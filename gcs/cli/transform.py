@@ -62,12 +62,16 @@ def _print_summary(s: dict) -> None:
     c.print(f"  DMPC steps          {s['dmpc_steps']}, late {s['late_steps']} ({s['late_pct']:.2f} %"
             + (f", {s['missed_steps']} of them missed in stalls" if s.get("missed_steps") else "")
             + f"), fallbacks {s['fallback_steps']}, safety brakes {s.get('safety_brakes', 0)}")
+    if s.get("speed_changes"):
+        c.print(f"  [yellow]fleet slowed[/]        down to {s['min_speed_scale']:.0%} of its speed bounds, "
+                f"{s['slowed_s']:.1f} s wall below full speed, {len(s['speed_changes'])} changes (its steps ran late)")
     c.print(f"  solve+build ms      p50 {f(s['solve_ms_p50'])}, p99 {f(s['solve_ms_p99'])}, "
             f"max {f(s['solve_ms_max'])}; iterations mean {f(s['iterations_mean'], '{:.1f}')}")
     c.print(f"  loop lateness ms    p50 {f(s['lateness_ms_p50'])}, p99 {f(s['lateness_ms_p99'])}")
     u = s["udp"]
     drops = ", ".join(f"{k} {v}" for k, v in u["dropped"].items() if v) or "none"
-    c.print(f"  predictions         sent {u['sent']}, received {u['received']}, dropped: {drops}"
+    c.print(f"  predictions         sent {u['sent']} ({u.get('datagrams_sent', u['sent'])} datagrams, "
+            f"{u.get('far_skipped', 0)} not sent to far vehicles), received {u['received']}, dropped: {drops}"
             + (f"; injected loss {u['loss_injected_p']:.0%} ({u.get('injected_lost', 0)} datagrams dropped)"
                if u["loss_injected_p"] else ""))
     c.print(f"  transform time      {f(s['transform_s'], '{:.1f}')} s (mission clock); "
@@ -154,6 +158,8 @@ def transform_cmd(
     clock_sync: bool = typer.Option(True, "--clock-sync/--no-clock-sync", help="give every agent this host's "
                                     "mission clock, measuring each agent host's clock offset (default), or "
                                     "trust the hosts' clocks"),
+    governor: bool = typer.Option(True, "--governor/--no-governor", help="slow the whole fleet while its DMPC "
+                                  "steps run late (default), or never"),
     exchange: str = typer.Option("near", "--exchange", help="who gets each prediction every step: near (the "
                                  "vehicles that could come within reach soon; the others every second) or all"),
     k_tight: float = typer.Option(10.0, "--k-tight", help="compactness of paper-N / paper-A (the paper's k_tight: "
@@ -175,7 +181,7 @@ def transform_cmd(
                           kill_vehicle=kv, kill_after_s=ka, lost_after_wall_s=lost_after, delay_step_p=dp,
                           delay_step_ms=dms, force=force, cores=cores, fleet_file=fleet, live_port=live_port(live, live_port_),
                           end=end if land else "hold", takeoff_alt_m=takeoff_alt, k_tight=k_tight, agents_per_process=agents_per_process,
-                          exchange=exchange, clock_sync=clock_sync,
+                          exchange=exchange, clock_sync=clock_sync, governor=governor,
                           fault_clock_offset=None if fcv is None else (fcv, fcms))
     run_live(cfg, quiet=quiet, as_json=as_json)
 

@@ -56,7 +56,7 @@ from core.tick import ControlTick, Plan
 from gcs.live import wire
 from gcs.live.agent_config import AgentConfig
 from gcs.live.clock import MissionClock, host_wall_s
-from gcs.live.control import json_default, read_json_lines
+from gcs.live.control import decode_line, encode_line, read_json_lines
 from gcs.live.vehicle_link import AgentLink, make_link
 
 #: Agent phases, in the order a normal run goes through them.
@@ -84,6 +84,8 @@ class Agent:
         self.dmpc_cfg = cfg.dmpc
         #: the control tick: the same object the offline simulator steps (core.tick)
         self.tick = ControlTick(self.vid, cfg.tick_config())
+        self.speed_scale = 1.0  #: the fleet's speed scale (core.governor), from the orchestrator
+        self.leg_vel_max_xy_mps: float | None = None  #: this leg's horizontal speed bound [m/s]
         self.phase = "connecting"
         self.plan: Plan | None = None
         self.goal_enu_m: np.ndarray | None = None
@@ -275,7 +277,8 @@ class Agent:
         heard since (:meth:`PredictionExchange.seed`). ``vel_max_xy_mps``: this leg's horizontal
         speed bound [m/s] (None: the planner's own)."""
         self.goal_enu_m = np.asarray(goal_enu_m, float)
-        self.tick.set_speed_bound(vel_max_xy_mps)
+        self.leg_vel_max_xy_mps = vel_max_xy_mps
+        self.tick.set_speed_bound(vel_max_xy_mps, self.speed_scale)
         if self.exchange is not None:
             for f in fleet or ():
                 if f.get("pos_enu_m") is not None and f.get("t_s") is not None:
@@ -287,6 +290,12 @@ class Agent:
         if self._dmpc_task is None:
             self._dmpc_task = asyncio.create_task(self._dmpc_loop())
             self._dmpc_task.add_done_callback(self._on_dmpc_done)
+
+    def cmd_speed(self, scale: float) -> None:
+        """The fleet's speed scale (core.governor): every speed bound × ``scale`` from the next
+        step on."""
+        self.speed_scale = min(max(float(scale), 1e-3), 1.0)
+        self.tick.set_speed_bound(self.leg_vel_max_xy_mps, self.speed_scale)
 
     def _on_dmpc_done(self, task: "asyncio.Task[None]") -> None:
         """The control loop ended. Cancelled (stop, hold, land, link lost) is normal; an exception
@@ -365,6 +374,8 @@ class Agent:
                                                                             bool(msg.get("airborne")))))
                 elif kind == "goal":
                     self.cmd_goal(msg["goal_enu_m"], msg.get("fleet"), msg.get("vel_max_xy_mps"))
+                elif kind == "speed":
+                    self.cmd_speed(float(msg.get("scale", 1.0)))
                 elif kind == "obstacle":
                     self.exchange.add_static_obstacle(int(msg["vehicle"]), msg["pos_enu_m"], float(msg.get("tube_m", 0.0)))
                 elif kind == "hold":
@@ -479,14 +490,14 @@ async def _agent_main(control: str, vehicle_id: int, host_ctx: "_Host") -> int:
 
     def send(msg: dict) -> None:
         if not writer.is_closing():
-            writer.write((json.dumps(msg, default=json_default) + "\n").encode())
+            writer.write(encode_line(msg))
 
     send({"type": "hello", "vehicle": vehicle_id, "pid": os.getpid(), "token": host_ctx.token})
     while True:
         line = await reader.readline()
         if not line:
             return 1
-        first = json.loads(line)
+        first = decode_line(line)
         if first.get("type") != "clock":
             break
         # the orchestrator measures this host's clock against its own (gcs.live.orchestrator)

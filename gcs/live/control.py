@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import asyncio
-import json
 import math
 from typing import Any, Callable
 
 import numpy as np
+import orjson
+
+_OPTS = orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_NON_STR_KEYS | orjson.OPT_APPEND_NEWLINE
 
 
 def json_default(o: Any) -> Any:
@@ -20,6 +22,17 @@ def json_default(o: Any) -> Any:
     raise TypeError(type(o).__name__)
 
 
+def encode_line(msg: dict) -> bytes:
+    """One control-channel line: compact JSON (orjson; numpy arrays as lists, NaN/inf as null)
+    and a newline."""
+    return orjson.dumps(msg, default=json_default, option=_OPTS)
+
+
+def decode_line(line: bytes) -> Any:
+    """The JSON of one line; ValueError (orjson.JSONDecodeError) when it is not JSON."""
+    return orjson.loads(line)
+
+
 
 async def read_json_lines(reader: asyncio.StreamReader):
     """The control channel's framing, both directions: one JSON object a line; a line that is
@@ -29,16 +42,14 @@ async def read_json_lines(reader: asyncio.StreamReader):
         if not line:
             return
         try:
-            yield json.loads(line)
-        except json.JSONDecodeError:
+            yield orjson.loads(line)
+        except orjson.JSONDecodeError:
             continue
 
 
-
-
-#: How every telemetry report's line begins (the agent's ``json.dumps`` of a dict whose first key
-#: is ``type``): the orchestrator recognises superseded telemetry without parsing it.
-TELEMETRY_PREFIX = b'{"type": "telemetry"'
+#: How every telemetry report's line begins (:func:`encode_line` of a dict whose first key is
+#: ``type``): the orchestrator recognises superseded telemetry without parsing it.
+TELEMETRY_PREFIX = b'{"type":"telemetry"'
 
 
 async def read_json_batches(reader: asyncio.StreamReader, on_conflated: "Callable[[int], None] | None" = None,
@@ -64,14 +75,14 @@ async def read_json_batches(reader: asyncio.StreamReader, on_conflated: "Callabl
             if k in skip or not line.strip() or (shed is not None and shed(line)):
                 continue
             try:
-                yield json.loads(line)
-            except json.JSONDecodeError:
+                yield orjson.loads(line)
+            except orjson.JSONDecodeError:
                 continue
 
 
 #: What a report of each heavy kind contains (not necessarily first): a stopping orchestrator
 #: drops these unparsed.
-HEAVY_MARKERS = (b'"type": "telemetry"', b'"type": "step"', b'"type": "udp"')
+HEAVY_MARKERS = (b'"type":"telemetry"', b'"type":"step"', b'"type":"udp"')
 
 
 def is_heavy(line: bytes) -> bool:

@@ -131,6 +131,8 @@ class TransformConfig:
     stale_after_s: float = TIMING.stale_after_s
     #: the exchange's neighbour selection: "near" (core.reach) or "all"
     exchange: str = "near"
+    #: slow the whole fleet while its DMPC steps run late (core.governor)
+    governor: bool = True
     #: give each agent the orchestrator's mission clock whatever its host's wall clock says (the
     #: offset is measured over the control channel); False: trust the hosts' clocks (NTP)
     clock_sync: bool = True
@@ -534,6 +536,11 @@ class VehicleState:
 
 #: an agent host whose clock is further than this off ours is named in a warning [s]
 CLOCK_WARN_S = 0.02
+#: round trips the clock measurement of an agent host takes (the shortest one counts)
+CLOCK_PINGS = 5
+
+
+from gcs.live.control import encode_line  # noqa: E402
 
 
 class _AgentConn:
@@ -543,7 +550,7 @@ class _AgentConn:
 
     def send(self, msg: dict) -> None:
         if not self.writer.is_closing():
-            self.writer.write((json.dumps(msg) + "\n").encode())
+            self.writer.write(encode_line(msg))
 
 
 class Orchestrator:
@@ -565,6 +572,11 @@ class Orchestrator:
         #: each agent host's clock minus ours [s], measured over the control channel
         self.clock_offsets_s: dict[int, float] = {}
         self.clock_rtt_s: dict[int, float] = {}
+        self._clock_samples: dict[int, list[tuple[float, float]]] = {}
+        from core.governor import SpeedGovernor
+
+        self.governor = SpeedGovernor()
+        self.speed_changes: list[dict] = []
         self.epoch_wall_s = time.time()
         self.clock = MissionClock(self.epoch_wall_s, cfg.speedup)
         self.log_path = Path(cfg.log_path) if cfg.log_path else default_log_path("transform")
@@ -628,14 +640,21 @@ class Orchestrator:
             if only is None or vid in only:
                 c.send(msg)
 
-    async def wait_for(self, cond: Callable[[], bool], timeout_wall_s: float, what: str) -> None:
-        """Wait until ``cond()``; raise Interrupted on a signal, VehicleError on timeout."""
-        deadline = time.monotonic() + timeout_wall_s
+    async def wait_for(self, cond: Callable[[], bool], timeout_wall_s: float, what: str,
+                       stretch: bool = False) -> None:
+        """Wait until ``cond()``; raise Interrupted on a signal, VehicleError on timeout.
+        ``stretch``: time counts at the fleet's speed scale (a slowed fleet needs longer)."""
+        elapsed, last = 0.0, time.monotonic()
         while not cond():
             if self.interrupt.is_set():
                 raise Interrupted(self.signame)
-            if time.monotonic() > deadline:
-                raise VehicleError(f"timed out after {timeout_wall_s:.0f} s waiting for {what}")
+            now = time.monotonic()
+            elapsed += (now - last) * (self.governor.scale if stretch else 1.0)
+            last = now
+            if elapsed > timeout_wall_s:
+                raise VehicleError(f"timed out after {timeout_wall_s:.0f} s waiting for {what}"
+                                   + (" (at full speed; counted slower while the fleet was slowed)"
+                                      if stretch and self.governor.min_scale < 1 else ""))
             self._check_vehicles()
             await asyncio.sleep(0.05)
 
@@ -735,13 +754,22 @@ class Orchestrator:
                 if msg.get("type") == "clock" and vid is not None and vid not in self.clock_offsets_s:
                     now = time.time()
                     t_orch = float(msg.get("t_orch_s") or now)
-                    rtt = max(now - t_orch, 0.0)
-                    offset = float(msg["t_agent_s"]) - (t_orch + 0.5 * rtt)
+                    samples = self._clock_samples.setdefault(vid, [])
+                    samples.append((max(now - t_orch, 0.0), float(msg["t_agent_s"]) - (t_orch + 0.5 * max(now - t_orch, 0.0))))
+                    if len(samples) < CLOCK_PINGS:
+                        self.conns[vid].send({"type": "clock", "t_orch_s": time.time()})
+                        continue
+                    # NTP's choice: the sample with the shortest round trip (the least queueing,
+                    # on a busy machine mostly on our side), its offset good to half of it
+                    rtt, offset = min(samples)
                     self.clock_offsets_s[vid], self.clock_rtt_s[vid] = offset, rtt
-                    if abs(offset) > CLOCK_WARN_S:
+                    applied = self.cfg.clock_sync and bool(self.plan.agent_host(vid))
+                    if applied and abs(offset) > CLOCK_WARN_S:
                         self.event("warning", f"vehicle {vid}'s agent host clock is {offset * 1e3:+.0f} ms off ours "
-                                   + ("(corrected: its mission clock is ours)" if self.cfg.clock_sync
-                                      else "(not corrected: --no-clock-sync)"))
+                                   "(corrected: its mission clock is ours)")
+                    elif abs(offset) > CLOCK_WARN_S + 0.5 * rtt and self.plan.agent_host(vid):
+                        self.event("warning", f"vehicle {vid}'s agent host clock is {offset * 1e3:+.0f} ms off ours "
+                                   "(not corrected: --no-clock-sync)")
                     self.conns[vid].send({"type": "config", "config": self.agent_config(vid).to_dict()})
                     continue
                 self.on_message(msg)
@@ -773,7 +801,10 @@ class Orchestrator:
             vehicle_id=vid, vehicle_ids=tuple(range(self.n)), link_url=link_url,
             origin=tuple(self.plan.origin), key_hex=self.key.hex(),
             # in its host's wall clock: the mission clock is ours whatever its host's clock says
-            epoch_wall_s=self.epoch_wall_s + (self.clock_offsets_s.get(vid, 0.0) if self.cfg.clock_sync else 0.0),
+            # (an agent of this host shares our clock: whatever a busy machine makes the
+            # measurement read, nothing to correct)
+            epoch_wall_s=self.epoch_wall_s + (self.clock_offsets_s.get(vid, 0.0)
+                                              if self.cfg.clock_sync and self.plan.agent_host(vid) else 0.0),
             speedup=self.cfg.speedup, dmpc=self.plan.dmpc_cfg,
             transport=TransportConfig(host=self.plan.exchange_host, port_base=self.cfg.udp_base,
                                       stale_after_s=self.cfg.stale_after_s, select=self.cfg.exchange,
@@ -818,6 +849,8 @@ class Orchestrator:
             if msg.get("sp_pos_enu_m") is not None:
                 lg.log_setpoint(vid, t_ns, msg["sp_pos_enu_m"], msg["sp_vel_enu_mps"])
         elif kind == "step":
+            missed_now = int(msg.get("missed_steps") or 0)
+            self.governor.record(time.monotonic(), 1 + missed_now, int(bool(msg.get("late"))) + missed_now)
             v.steps += 1
             v.missed += int(msg.get("missed_steps") or 0)
             v.late += int(bool(msg.get("late"))) + int(msg.get("missed_steps") or 0)
@@ -871,11 +904,27 @@ class Orchestrator:
                 self._log_scene()
                 self._check_vehicles()
                 self._maybe_kill()
+                self._govern()
                 if self.progress:
                     self.progress(self)
             except Exception as exc:  # noqa: BLE001 - the display must never stop the run
                 self.event("warning", f"progress: {exc}", show=False)
             await asyncio.sleep(0.25)
+
+    def _govern(self) -> None:
+        """The fleet's speed scale from its steps' lateness (core.governor), while the DMPC flies."""
+        if not self.cfg.governor or self.stopping or self.phase not in ("transform", "assign", "forming", "takeoff"):
+            return
+        d = self.governor.update(time.monotonic())
+        if d is None:
+            return
+        self.speed_changes.append({"t_s": self.clock(), "scale": d.scale, "late_fraction": d.late_fraction,
+                                   "steps": d.steps})
+        what = "slowed" if d.scale < (self.speed_changes[-2]["scale"] if len(self.speed_changes) > 1 else 1.0) \
+            else "sped up"
+        self.event("warning" if what == "slowed" else "info",
+                   f"fleet {what} to {d.scale:.0%} of its speed bounds: {d.reason()}")
+        self.broadcast({"type": "speed", "scale": d.scale})
 
     def _maybe_kill(self) -> None:
         c = self.cfg
@@ -1122,6 +1171,7 @@ class Orchestrator:
         for v in self.vehicles:
             v.arrived_since_s = None
         await self.wait_for(lambda: self._all_held(leg.hold_s), self.clock.wall_period(self.cfg.transform_timeout_s),
+                            stretch=True, what=
                             f"every vehicle at its goal of leg {k + 1} ({leg.name})")
         t_end = self.clock()
         t_arrived = max((v.arrived_since_s for v in self.alive() if v.arrived_since_s is not None), default=t_end)
@@ -1451,7 +1501,11 @@ class Orchestrator:
             "legs": self.legs_done, "legs_planned": [leg.to_dict() for leg in self.plan.legs],
             "duration_wall_s": wall,
             # each agent host's clock minus ours [ms], and whether agents were given ours
+            # the fleet's speed governor (core.governor): how long and how far it slowed the fleet
+            "slowed_s": self.governor.slowed_s, "min_speed_scale": self.governor.min_scale,
+            "speed_changes": self.speed_changes,
             "clock_offsets_ms": {str(k): round(v * 1e3, 2) for k, v in sorted(self.clock_offsets_s.items())},
+            "clock_rtt_ms": {str(k): round(v * 1e3, 2) for k, v in sorted(self.clock_rtt_s.items())},
             "clock_sync": self.cfg.clock_sync,
             "udp": {"sent": sent, "datagrams_sent": datagrams, "far_skipped": far_skipped,
                     "exchange": self.cfg.exchange, "received": received, "dropped": dropped,

@@ -69,6 +69,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
+import orjson
 
 from core.errors import LogError
 from gcs.runlog import schemas
@@ -225,13 +226,8 @@ def metadata_record(value: Any) -> dict[str, str]:
 
 
 def _dumps(msg: Any) -> bytes:
-    """Compact JSON; NaN/inf (not JSON) become null rather than failing a live run."""
-    try:
-        return json.dumps(msg, separators=(",", ":"), default=_jsonable,
-                          allow_nan=False).encode()
-    except ValueError:
-        return json.dumps(_finite(json.loads(json.dumps(msg, default=_jsonable))),
-                          separators=(",", ":"), allow_nan=False).encode()
+    """Compact JSON (orjson); NaN/inf (not JSON) become null rather than failing a live run."""
+    return orjson.dumps(msg, default=_jsonable, option=orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_NON_STR_KEYS)
 
 
 def _finite(o: Any) -> Any:
