@@ -62,7 +62,7 @@ class LiveBenchConfig:
     log_dir: str | None = None
     #: before a size, wait this long for the previous size's ports to be released [s, wall]
     port_wait_wall_s: float = 20.0
-    agents_per_process: int = 1  #: logical agents per OS process (TransformConfig's)
+    agents_per_process: int | None = None  #: logical agents per OS process (TransformConfig's)
     exchange: str = "near"  #: the exchange's neighbour selection (TransformConfig's)
 
     def __post_init__(self) -> None:

@@ -27,7 +27,9 @@ def bench_live_cmd(
     log_dir: Optional[str] = typer.Option(None, "--log-dir", help="keep each size's MCAP here "
                                           "(default logs/bench-live-<time>/)"),
     as_json: bool = typer.Option(False, "--json", help="print every row as JSON on stdout"),
-    agents_per_process: int = typer.Option(1, "--agents-per-process", help="logical agents per OS process"),
+    agents_per_process: Optional[int] = typer.Option(None, "--agents-per-process", help="logical agents per OS "
+                                                     "process (default: one each up to 16 vehicles, else one "
+                                                     "process per core)"),
     exchange: str = typer.Option("near", "--exchange", help="prediction exchange: near (core.reach) or all"),
 ) -> None:
     """The live transform at each fleet size: CPU per vehicle, datagrams, timing, separation, PASS/FAIL.

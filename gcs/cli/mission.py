@@ -26,8 +26,9 @@ def run_cmd(
     end: Optional[str] = typer.Option(None, "--end", help="override the mission's end: land, rtl or hold"),
     takeoff_alt: Optional[float] = typer.Option(None, "--takeoff-alt", help="climb altitude of vehicles that "
                                                 "climb before the first formation (m)"),
-    agents_per_process: int = typer.Option(1, "--agents-per-process", help="logical DMPC agents per OS process "
-                                           "on this machine (1: each its own process, as on companion computers)"),
+    agents_per_process: Optional[int] = typer.Option(None, "--agents-per-process", help="logical DMPC agents per OS process "
+                                           "on this machine (1: each its own process, as on companion computers; "
+                                           "default: 1 up to 16 vehicles, else one process per core)"),
     seed: int = typer.Option(0, "--seed", help="seed of the GA"),
     first_instance: int = typer.Option(0, "--instance", help="SITL instance of vehicle 0 (ports 5760+10·i)"),
     lost_after: float = typer.Option(LIVE.link_lost_wall_s, "--lost-after", help="a vehicle silent this long "

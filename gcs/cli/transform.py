@@ -151,8 +151,9 @@ def transform_cmd(
                                       "or hold; --no-land is --end hold"),
     takeoff_alt: Optional[float] = typer.Option(None, "--takeoff-alt", help="altitude vehicles that climb before "
                                                 "the first formation climb to (m; default its lowest slot)"),
-    agents_per_process: int = typer.Option(1, "--agents-per-process", help="logical DMPC agents per OS process "
-                                           "on this machine (1: each its own process, as on companion computers)"),
+    agents_per_process: Optional[int] = typer.Option(None, "--agents-per-process", help="logical DMPC agents per OS process "
+                                           "on this machine (1: each its own process, as on companion computers; "
+                                           "default: 1 up to 16 vehicles, else one process per core)"),
     fault_clock: Optional[str] = typer.Option(None, "--fault-clock-offset", help="fault injection I@MS: vehicle "
                                               "I's agent host clock runs MS milliseconds ahead"),
     clock_sync: bool = typer.Option(True, "--clock-sync/--no-clock-sync", help="give every agent this host's "

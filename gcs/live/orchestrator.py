@@ -162,7 +162,8 @@ class TransformConfig:
     k_tight: float = 10.0  #: the paper's compactness factor: paper-N and paper-A are scaled by it
     #: logical agents per OS process on this machine (1: each its own, as on companion computers);
     #: each agent keeps its own control channel, MAVLink link and UDP endpoint either way
-    agents_per_process: int = 1
+    #: logical agents per OS process on this machine; None: :func:`auto_agents_per_process`
+    agents_per_process: int | None = None
     #: serve the run live to Foxglove on 127.0.0.1:live_port (gcs.runlog.live; 0: any free port)
     live_port: int | None = None
 
@@ -185,7 +186,7 @@ class TransformConfig:
                 raise ConfigError(f"--fault-clock-offset wants I@MS, got {v}@{ms}")
         if self.exchange not in ("near", "all"):
             raise ConfigError(f"--exchange must be near or all, got {self.exchange!r}")
-        if self.agents_per_process < 1:
+        if self.agents_per_process is not None and self.agents_per_process < 1:
             raise ConfigError(f"--agents-per-process must be >= 1, got {self.agents_per_process}")
         if self.end is not None and self.end not in ("land", "rtl", "hold"):
             raise ConfigError(f"--end must be land, rtl or hold, got {self.end!r}")
@@ -312,7 +313,7 @@ def preflight(cfg: TransformConfig) -> Plan:
         agent_hosts = [v.agent for v in ff.vehicles]
         agent_launch = [v.launch for v in ff.vehicles]
         control = ff.control_address()
-        if ff.remote_agents and cfg.agents_per_process > 1:
+        if ff.remote_agents and (cfg.agents_per_process or 1) > 1:
             raise ConfigError("--agents-per-process packs agents of this machine: not with agents on other hosts")
         probes = probe_fleet(link_urls, home_timeout_s=cfg.probe_timeout_wall_s)
         origin_pt = ff.origin or probes[0].home
@@ -534,6 +535,21 @@ class VehicleState:
     final_goal_enu_m: np.ndarray | None = None  #: its goal in the last formation leg
 
 
+#: up to this many vehicles on one machine, each agent has its own process (as on companion
+#: computers); beyond it, one process per core carries them (auto_agents_per_process)
+SOLO_AGENTS_MAX = 16
+
+
+def auto_agents_per_process(n_local: int, cores: int) -> int:
+    """Agents per process when not told: one each up to :data:`SOLO_AGENTS_MAX` vehicles, else
+    as many processes as cores. Every agent process costs a Python interpreter, an event loop and
+    a MAVSDK instance (~3 % of a core at speedup 1 here), the algorithm a fraction of that: at
+    40 vehicles on 2 cores, 40 processes were 86 % late and collided, 2 processes of 20 flew."""
+    if n_local <= SOLO_AGENTS_MAX:
+        return 1
+    return max(1, math.ceil(n_local / max(cores, 1)))
+
+
 #: an agent host whose clock is further than this off ours is named in a warning [s]
 CLOCK_WARN_S = 0.02
 #: round trips the clock measurement of an agent host takes (the shortest one counts)
@@ -564,6 +580,12 @@ class Orchestrator:
         self.cfg = cfg
         self.plan = plan
         self.n = plan.n
+        from gcs.live.capacity import cores_available
+
+        n_local = sum(1 for i in range(self.n) if not plan.agent_host(i))
+        #: logical agents per agent process on this machine (told, or auto_agents_per_process)
+        self.agents_per_process = cfg.agents_per_process or auto_agents_per_process(
+            n_local, int(cfg.cores) if cfg.cores else cores_available())
         self.progress = progress
         self.echo = echo or (lambda s: None)
         self.key = secrets.token_bytes(32)
@@ -987,7 +1009,8 @@ class Orchestrator:
             if self.cfg.assign_method != "fixed":  # before the fleet: it imports while the machine is idle
                 self.assign_worker = await AssignWorker.start(python_child_env())
             self.spawn_agents(ctl_port)
-            self.echo(f"starting {self.n} vehicles ({self.plan.backend_note}), log {self.log_path}")
+            self.echo(f"starting {self.n} vehicles ({self.plan.backend_note}), {len(self._agent_processes())} agent "
+                      f"processes, log {self.log_path}")
             cap = self.plan.capacity
             if cap is not None:
                 self.echo(cap.line() + ("" if cap.fits else " — over capacity, flying anyway (--force)"))
@@ -1258,7 +1281,7 @@ class Orchestrator:
         printed); either way it connects back to the control address with the run's token."""
         self.run_dir.mkdir(parents=True, exist_ok=True)
         env = python_child_env()
-        k = self.cfg.agents_per_process
+        k = self.agents_per_process
         local = [i for i in range(self.n) if not self.plan.agent_host(i)]
         groups = [local[i:i + k] for i in range(0, len(local), k)]
         groups += [[i] for i in range(self.n) if self.plan.agent_host(i)]
@@ -1502,6 +1525,7 @@ class Orchestrator:
             "duration_wall_s": wall,
             # each agent host's clock minus ours [ms], and whether agents were given ours
             # the fleet's speed governor (core.governor): how long and how far it slowed the fleet
+            "agents_per_process": self.agents_per_process,
             "slowed_s": self.governor.slowed_s, "min_speed_scale": self.governor.min_scale,
             "speed_changes": self.speed_changes,
             "clock_offsets_ms": {str(k): round(v * 1e3, 2) for k, v in sorted(self.clock_offsets_s.items())},
