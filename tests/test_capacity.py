@@ -14,21 +14,27 @@ runner = CliRunner()
 
 
 def test_the_reference_machine_fits_what_flew_clean_and_refuses_what_did_not():
-    """On the reference machine (2 cores, speed 1): 13 vehicles at speedup 1 flew with 0 late
-    steps; 25 had 3–5 % late steps; 40 collided with 28 % late."""
+    """On the reference machine (2 cores, speed 1), grid -> O at speedup 1 (gcs bench live, and
+    a --force run at 40): 13 and 25 vehicles flew with 0 late steps; 40 (two agent processes of
+    20) had 3.95 % late; 50 had 29 % late."""
     ref = dict(cores=2, speed_factor=1.0)
     assert estimate(13, 1.0, **ref).fits
-    assert not estimate(25, 1.0, **ref).fits
+    assert estimate(25, 1.0, **ref).fits
     assert not estimate(40, 1.0, **ref).fits
+    assert not estimate(50, 1.0, **ref).fits
     e = estimate(13, 1.0, **ref)
-    assert 13 <= e.max_n < 25
+    assert 25 <= e.max_n < 40
     assert estimate(e.max_n, 1.0, **ref).fits and not estimate(e.max_n + 1, 1.0, **ref).fits
     assert f"fits up to {e.max_n}" in e.line() and "13 vehicles at speedup 1" in e.line()
 
 
 def test_demand_grows_with_fleet_speedup_and_a_slower_machine():
     a = estimate(10, 1.0, cores=2, speed_factor=1.0)
-    assert estimate(20, 1.0, cores=2, speed_factor=1.0).agents_cores > 2 * a.agents_cores  # the exchange grows as N²
+    b = estimate(12, 1.0, cores=2, speed_factor=1.0)
+    assert b.agents_cores > 1.2 * a.agents_cores  # the exchange grows as N²
+    # beyond 16 vehicles the agents share processes: less per vehicle, still more in all
+    assert estimate(17, 1.0, cores=2, speed_factor=1.0).agents_cores < estimate(16, 1.0, cores=2, speed_factor=1.0).agents_cores
+    assert estimate(30, 1.0, cores=2, speed_factor=1.0).agents_cores > estimate(17, 1.0, cores=2, speed_factor=1.0).agents_cores
     assert estimate(10, 4.0, cores=2, speed_factor=1.0).demand_cores > a.demand_cores
     assert estimate(10, 1.0, cores=2, speed_factor=2.0).demand_cores == pytest.approx(2 * a.demand_cores)
     assert estimate(10, 1.0, cores=4, speed_factor=1.0).max_n > a.max_n
@@ -67,4 +73,4 @@ def test_the_calibration_cannot_claim_more_than_the_trusted_slowdown(monkeypatch
     assert est.speed_factor == capacity.SPEED_TRUSTED and est.fits
     monkeypatch.setattr(capacity, "machine_speed", lambda model=capacity.COSTS: 0.8)
     assert capacity.estimate(13, 1.0, "builtin", cores=2).speed_factor == 0.8
-    assert not capacity.estimate(40, 1.0, "builtin", cores=2).fits
+    assert not capacity.estimate(60, 1.0, "builtin", cores=2).fits

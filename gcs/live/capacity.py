@@ -50,11 +50,35 @@ class CostModel:
     orch_per_vehicle_x: float = 0.006  #: ... plus this per vehicle and unit of speedup
     usable_share: float = 0.8  #: of the cores at X = 1; beyond it steps start to be late ...
     usable_drop_per_x: float = 0.025  #: ... less this per unit of speedup above 1 (shorter periods)
+    #: packed agents (gcs.live.orchestrator.auto_agents_per_process: beyond 16 vehicles, one
+    #: process per core): one interpreter, loop and decode cache for many; measured 2.5 % of a core
+    #: per vehicle at 25 and 50 vehicles, speedup 1 (gcs bench live, grid -> O)
+    agent_packed_fixed: float = 0.010
+    datagram_packed_share: float = 0.5  #: ... and each datagram decoded once per process
+    #: the embedded simulator beyond one vehicle per core: one process for many (sitl.backend),
+    #: 0.7 / 0.6 / 0.4 % of a core per vehicle at 13 / 25 / 50 (gcs bench live)
+    builtin_packed_fixed: float = 0.065  #: cores of the packed process at any size ...
+    builtin_packed_per_vehicle_x: float = 0.0027  #: ... plus this per vehicle and unit of speedup
     ref_step_cpu_s: float = 1.2e-3  #: :func:`machine_speed`'s DMPC step, reference machine [CPU s]
     ref_datagram_cpu_s: float = 10.0e-6  #: :func:`machine_speed`'s decode, reference machine [CPU s]
 
 
 COSTS = CostModel()
+
+
+#: up to this many vehicles on one machine, each agent has its own process (as on companion
+#: computers); beyond it, one process per core carries them (auto_agents_per_process)
+SOLO_AGENTS_MAX = 16
+
+
+def auto_agents_per_process(n_local: int, cores: int) -> int:
+    """Agents per process when not told: one each up to :data:`SOLO_AGENTS_MAX` vehicles, else
+    as many processes as cores. Every agent process costs a Python interpreter, an event loop and
+    a MAVSDK instance (~3 % of a core at speedup 1 here), the algorithm a fraction of that: at
+    40 vehicles on 2 cores, 40 processes were 86 % late and collided, 2 processes of 20 flew."""
+    if n_local <= SOLO_AGENTS_MAX:
+        return 1
+    return max(1, math.ceil(n_local / max(cores, 1)))
 
 
 @dataclass(frozen=True)
@@ -132,17 +156,25 @@ def machine_speed(model: CostModel = COSTS, repeats: int = 30) -> float:
     return float(min(max(ratio, 0.25), 20.0))
 
 
-def _demand(n: int, speedup: float, backend: str, speed: float, model: CostModel) -> tuple[float, float, float]:
+def _demand(n: int, speedup: float, backend: str, speed: float, model: CostModel,
+            cores: int = 2) -> tuple[float, float, float]:
+    from sitl.backend import auto_vehicles_per_process
+
     x = speedup
-    agent = model.agent_fixed + model.agent_per_x * x + 5.0 * x * max(n - 1, 0) * model.datagram_cpu_s
+    packed = auto_agents_per_process(n, cores) > 1
+    fixed = model.agent_packed_fixed if packed else model.agent_fixed
+    dgram = model.datagram_cpu_s * (model.datagram_packed_share if packed else 1.0)
+    agent = fixed + model.agent_per_x * x + 5.0 * x * max(n - 1, 0) * dgram
     if backend == "ardupilot":
-        sim = model.ardupilot_fixed + model.ardupilot_per_x * x
+        sims = n * (model.ardupilot_fixed + model.ardupilot_per_x * x)
     elif backend in ("fake", "attached"):  # point masses inside the agents; someone else's vehicles
-        sim = 0.0
+        sims = 0.0
+    elif auto_vehicles_per_process(n, x, cores) > 1:
+        sims = model.builtin_packed_fixed + model.builtin_packed_per_vehicle_x * n * x
     else:
-        sim = model.builtin_fixed + model.builtin_per_x * x
+        sims = n * (model.builtin_fixed + model.builtin_per_x * x)
     orch = model.orch_fixed + n * x * model.orch_per_vehicle_x
-    return n * agent * speed, n * sim * speed, orch * speed
+    return n * agent * speed, sims * speed, orch * speed
 
 
 def estimate(n: int, speedup: float, backend: str = "builtin", *, cores: int | None = None,
@@ -160,13 +192,13 @@ def estimate(n: int, speedup: float, backend: str = "builtin", *, cores: int | N
     else:
         speed = speed_factor
     usable = model.usable(speedup) * cores
-    a, s, o = _demand(n, speedup, backend, speed, model)
+    a, s, o = _demand(n, speedup, backend, speed, model, cores)
     lo, hi = 0, 1
-    while sum(_demand(hi, speedup, backend, speed, model)) <= usable and hi < 100000:
+    while sum(_demand(hi, speedup, backend, speed, model, cores)) <= usable and hi < 100000:
         lo, hi = hi, hi * 2
-    while hi - lo > 1:  # demand grows with n: bisect the largest n that fits
+    while hi - lo > 1:  # demand grows with n (packing can lower it past 16: the largest that fits)
         mid = (lo + hi) // 2
-        if sum(_demand(mid, speedup, backend, speed, model)) <= usable:
+        if sum(_demand(mid, speedup, backend, speed, model, cores)) <= usable:
             lo = mid
         else:
             hi = mid

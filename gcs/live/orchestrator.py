@@ -535,21 +535,6 @@ class VehicleState:
     final_goal_enu_m: np.ndarray | None = None  #: its goal in the last formation leg
 
 
-#: up to this many vehicles on one machine, each agent has its own process (as on companion
-#: computers); beyond it, one process per core carries them (auto_agents_per_process)
-SOLO_AGENTS_MAX = 16
-
-
-def auto_agents_per_process(n_local: int, cores: int) -> int:
-    """Agents per process when not told: one each up to :data:`SOLO_AGENTS_MAX` vehicles, else
-    as many processes as cores. Every agent process costs a Python interpreter, an event loop and
-    a MAVSDK instance (~3 % of a core at speedup 1 here), the algorithm a fraction of that: at
-    40 vehicles on 2 cores, 40 processes were 86 % late and collided, 2 processes of 20 flew."""
-    if n_local <= SOLO_AGENTS_MAX:
-        return 1
-    return max(1, math.ceil(n_local / max(cores, 1)))
-
-
 #: an agent host whose clock is further than this off ours is named in a warning [s]
 CLOCK_WARN_S = 0.02
 #: round trips the clock measurement of an agent host takes (the shortest one counts)
@@ -580,7 +565,7 @@ class Orchestrator:
         self.cfg = cfg
         self.plan = plan
         self.n = plan.n
-        from gcs.live.capacity import cores_available
+        from gcs.live.capacity import auto_agents_per_process, cores_available
 
         n_local = sum(1 for i in range(self.n) if not plan.agent_host(i))
         #: logical agents per agent process on this machine (told, or auto_agents_per_process)
