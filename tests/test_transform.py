@@ -269,6 +269,25 @@ def test_four_agents_swap_safely_while_their_computer_stalls():
     assert max(m["tube_m"] for m in steps) > 0.3
 
 
+def test_a_fleet_whose_steps_run_late_is_slowed_and_still_arrives_apart(tmp_path):
+    """Half of every agent's steps blocked 250 ms (5 periods at speedup 4): the governor
+    (core.governor) slows the whole fleet, says so in the summary, and the swap stays
+    collision-free in both metrics and arrives."""
+    start = [[0, 0, 10], [16, 16, 10], [16, 0, 10], [0, 16, 10]]
+    goal = [start[1], start[0], start[3], start[2]]
+    (tmp_path / "s.json").write_text(json.dumps({"points_enu_m": start}))
+    (tmp_path / "g.json").write_text(json.dumps({"points_enu_m": goal}))
+    r = _run(["transform", *FLY, "--from", str(tmp_path / "s.json"), "--to", str(tmp_path / "g.json"),
+              "--assign", "fixed", "--backend", "fake", "--speedup", "4", "--fault-delay", "0.5@250",
+              "--instance", str(BASE_INSTANCE + 24), "--log", str(tmp_path / "late.mcap"), "--json", "--quiet",
+              "--no-land"], timeout=180)
+    assert r.returncode == 0, r.stderr[-3000:]
+    s = json.loads(r.stdout)
+    assert s["late_pct"] > 10 and s["speed_changes"] and s["min_speed_scale"] < 1 and s["slowed_s"] > 0
+    assert s["collision_free"] and not s["lost_vehicles"] and s["max_final_error_m"] <= 0.5
+    assert "fleet slowed to" in " ".join(r.stderr.split())
+
+
 def test_a_silent_neighbour_that_comes_back_is_avoided_then_rejoins():
     """Vehicle 1's agent goes silent for 2 s (mission) mid-swap: no predictions out, no new
     setpoints (its vehicle flies the last one), as a frozen companion computer. The others avoid
