@@ -160,6 +160,12 @@ def _mavsdk_link(tmp_path, first):
                 await fleet.arm(0.5)
             assert "not armed within 0.5 s" in str(info.value) and "Arm" in str(info.value), str(info.value)
             await fleet.wait_healthy(30)
+            # a parameter set through the link, confirmed by the vehicle, the other's untouched
+            from mavsdk.asyncio.plugins.param import ParamAsync
+
+            await fleet.links[0].set_param_float("GUID_TIMEOUT", 1.0)
+            assert await ParamAsync(fleet.links[0]._system).get_param_float("GUID_TIMEOUT") == pytest.approx(1.0)
+            assert await ParamAsync(fleet.links[1]._system).get_param_float("GUID_TIMEOUT") == pytest.approx(3.0)
             tel = fleet.telemetry()
             # frames: each vehicle reports its own NED about its own home; the fleet frame puts
             # them where their homes are.

@@ -218,6 +218,16 @@ class MavsdkLink:
             return_exceptions=True)
         self.rate_errors = [r for r in results if isinstance(r, BaseException)]
 
+    async def set_param_float(self, name: str, value: float, timeout_s: float = 5.0) -> None:
+        """Set the vehicle's parameter ``name`` (REAL32) to ``value``; VehicleError naming it when
+        the vehicle does not confirm within ``timeout_s`` [s]."""
+        from mavsdk.asyncio.plugins.param import ParamAsync
+
+        try:
+            await asyncio.wait_for(ParamAsync(self._system).set_param_float(name, float(value)), timeout_s)
+        except Exception as exc:  # noqa: BLE001 - MAVSDK's ParamError, a timeout, a dead link
+            raise VehicleError(f"{self.name}: cannot set {name} = {value:g}: {exc or type(exc).__name__}") from None
+
     def _spawn(self, coro: Awaitable) -> None:
         self._tasks.append(asyncio.ensure_future(coro))
 
