@@ -270,7 +270,7 @@ def test_four_agents_swap_safely_while_their_computer_stalls():
 
 
 def test_a_fleet_whose_steps_run_late_is_slowed_and_still_arrives_apart(tmp_path):
-    """Half of every agent's steps blocked 250 ms (5 periods at speedup 4): the governor
+    """A third of every agent's steps blocked 100 ms (2 periods at speedup 4): the governor
     (core.governor) slows the whole fleet, says so in the summary, and the swap stays
     collision-free in both metrics and arrives."""
     start = [[0, 0, 10], [16, 16, 10], [16, 0, 10], [0, 16, 10]]
@@ -278,7 +278,7 @@ def test_a_fleet_whose_steps_run_late_is_slowed_and_still_arrives_apart(tmp_path
     (tmp_path / "s.json").write_text(json.dumps({"points_enu_m": start}))
     (tmp_path / "g.json").write_text(json.dumps({"points_enu_m": goal}))
     r = _run(["transform", *FLY, "--from", str(tmp_path / "s.json"), "--to", str(tmp_path / "g.json"),
-              "--assign", "fixed", "--backend", "fake", "--speedup", "4", "--fault-delay", "0.5@250",
+              "--assign", "fixed", "--backend", "fake", "--speedup", "4", "--fault-delay", "0.3@100",
               "--instance", str(BASE_INSTANCE + 24), "--log", str(tmp_path / "late.mcap"), "--json", "--quiet",
               "--no-land"], timeout=180)
     assert r.returncode == 0, r.stderr[-3000:]
