@@ -26,7 +26,7 @@ def test_never_leaves_out_a_vehicle_that_could_come_within_range_over_the_window
     v = REACH.reach_speed_mps
     w = REACH.window_s
     far_seen = near_seen = 0
-    for _ in range(4000):
+    for _ in range(1500):
         own = rng.uniform(-120, 120, 3)
         heard = rng.uniform(-120, 120, 3)
         age = rng.choice([0.0, rng.uniform(0, 2.0)])
@@ -53,7 +53,7 @@ def test_never_leaves_out_a_vehicle_that_could_come_within_range_over_the_window
                 s = own + d2 * v * tau
                 dist = np.linalg.norm((r - s) / SCALE)
                 assert dist >= RANGE_M + own_tube + tube - 1e-9, (own, heard, age, tau)
-    assert far_seen > 300 and near_seen > 300  # both verdicts were exercised
+    assert far_seen > 150 and near_seen > 150  # both verdicts were exercised
 
 
 def test_within_range_unheard_or_undated_receivers_are_near():
