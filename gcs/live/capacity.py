@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from core.errors import ConfigError
+from sitl.backend import auto_vehicles_per_process
 
 
 @dataclass(frozen=True)
@@ -158,8 +159,6 @@ def machine_speed(model: CostModel = COSTS, repeats: int = 30) -> float:
 
 def _demand(n: int, speedup: float, backend: str, speed: float, model: CostModel,
             cores: int = 2) -> tuple[float, float, float]:
-    from sitl.backend import auto_vehicles_per_process
-
     x = speedup
     packed = auto_agents_per_process(n, cores) > 1
     fixed = model.agent_packed_fixed if packed else model.agent_fixed

@@ -62,6 +62,7 @@ import numpy as np
 from core.config import ARRIVAL, LIVE, PORTS, TIMING, RunConfig
 from core.dmpc import DmpcConfig
 from core.errors import ConfigError, GcsError, InputError, SitlError, VehicleError
+from core.governor import SpeedGovernor
 from gcs.live.assign_worker import AssignWorker
 
 #: Default fleet origin: ArduPilot's CMAC test field (lat, lon, alt AMSL).
@@ -160,9 +161,9 @@ class TransformConfig:
     takeoff_alt_m: float | None = None
     probe_timeout_wall_s: float = 30.0  #: attach: wait this long for a vehicle's home [s wall]
     k_tight: float = 10.0  #: the paper's compactness factor: paper-N and paper-A are scaled by it
-    #: logical agents per OS process on this machine (1: each its own, as on companion computers);
-    #: each agent keeps its own control channel, MAVLink link and UDP endpoint either way
-    #: logical agents per OS process on this machine; None: :func:`auto_agents_per_process`
+    #: logical agents per OS process on this machine (1: each its own, as on companion computers;
+    #: None: :func:`gcs.live.capacity.auto_agents_per_process`); each agent keeps its own control
+    #: channel, MAVLink link and UDP endpoint either way
     agents_per_process: int | None = None
     #: serve the run live to Foxglove on 127.0.0.1:live_port (gcs.runlog.live; 0: any free port)
     live_port: int | None = None
@@ -580,8 +581,6 @@ class Orchestrator:
         self.clock_offsets_s: dict[int, float] = {}
         self.clock_rtt_s: dict[int, float] = {}
         self._clock_samples: dict[int, list[tuple[float, float]]] = {}
-        from core.governor import SpeedGovernor
-
         self.governor = SpeedGovernor()
         self.speed_changes: list[dict] = []
         self.epoch_wall_s = time.time()
@@ -762,7 +761,8 @@ class Orchestrator:
                     now = time.time()
                     t_orch = float(msg.get("t_orch_s") or now)
                     samples = self._clock_samples.setdefault(vid, [])
-                    samples.append((max(now - t_orch, 0.0), float(msg["t_agent_s"]) - (t_orch + 0.5 * max(now - t_orch, 0.0))))
+                    rtt = max(now - t_orch, 0.0)
+                    samples.append((rtt, float(msg["t_agent_s"]) - (t_orch + 0.5 * rtt)))
                     if len(samples) < CLOCK_PINGS:
                         self.conns[vid].send({"type": "clock", "t_orch_s": time.time()})
                         continue
@@ -922,15 +922,15 @@ class Orchestrator:
         """The fleet's speed scale from its steps' lateness (core.governor), while the DMPC flies."""
         if not self.cfg.governor or self.stopping or self.phase not in ("transform", "assign", "forming", "takeoff"):
             return
+        before = self.governor.scale
         d = self.governor.update(time.monotonic())
         if d is None:
             return
         self.speed_changes.append({"t_s": self.clock(), "scale": d.scale, "late_fraction": d.late_fraction,
                                    "steps": d.steps})
-        what = "slowed" if d.scale < (self.speed_changes[-2]["scale"] if len(self.speed_changes) > 1 else 1.0) \
-            else "sped up"
-        self.event("warning" if what == "slowed" else "info",
-                   f"fleet {what} to {d.scale:.0%} of its speed bounds: {d.reason()}")
+        slowed = d.scale < before
+        self.event("warning" if slowed else "info",
+                   f"fleet {'slowed' if slowed else 'sped up'} to {d.scale:.0%} of its speed bounds: {d.reason()}")
         self.broadcast({"type": "speed", "scale": d.scale})
 
     def _maybe_kill(self) -> None:
