@@ -589,7 +589,7 @@ class DmpcPlanner:
 
         # own previous prediction on this grid (eq. (34) uses d_i[k | k_t - 1])
         prev = self._last
-        if prev is not None and abs(prev.t0_s - t_s) < 1e-9:  # stepped on time: shift by one
+        if prev is not None and abs(prev.t0_s - t_s) < 1e-9 and prev.h_s == cfg.h_s:  # on time: shift by one
             own_prev = np.empty((kn, 3))
             own_prev[:-1] = prev.pred_pos_enu_m[1:]
             own_prev[-1] = prev.pred_pos_enu_m[-1] + cfg.h_s * prev.pred_vel_enu_mps[-1]

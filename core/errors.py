@@ -20,6 +20,11 @@ class InputError(GcsError):
     exit_code = 2
 
 
+class BeyondCapacityError(InputError):
+    """A fleet this machine cannot fly safely, not even slowed as far as the governor goes
+    (``--force`` refused too). Raised before anything starts."""
+
+
 class ConfigError(InputError):
     """An invalid configuration value."""
 

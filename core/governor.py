@@ -79,6 +79,16 @@ class SpeedGovernor:
     _last_t_s: float | None = None
     min_scale: float = 1.0
 
+    def start_at(self, scale: float, t_s: float) -> None:
+        """Start slowed at ``scale`` in (0, 1] at wall time ``t_s`` [s] (a fleet over capacity,
+        :func:`gcs.live.capacity.start_scale`); it speeds up only after ``calm_s`` of steps on time."""
+        if not (0.0 < scale <= 1.0):
+            raise ConfigError(f"governor: start scale must be in (0, 1], got {scale}")
+        self.scale = float(scale)
+        self.min_scale = min(self.min_scale, self.scale)
+        self._last_change_s = float(t_s)
+        self._last_t_s = float(t_s)
+
     def record(self, t_s: float, steps: int, late: int) -> None:
         """``steps`` DMPC steps reported at wall time ``t_s`` [s], ``late`` of them late or missed."""
         self._steps.append((float(t_s), int(steps), int(late)))

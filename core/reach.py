@@ -98,3 +98,10 @@ def quiet_allowance_s(far: bool, cfg: ReachConfig = REACH) -> float:
     """Extra time [s] a receiver waits before calling a neighbour stale whose newest prediction
     came marked *far*: it may not hear again for ``far_period_s``."""
     return cfg.far_period_s if far else 0.0
+
+
+def dilation_allowance_s(h_sender_s: float, stale_after_s: float, h_nominal_s: float = TIMING.h_s) -> float:
+    """Extra time [s] a receiver waits before calling stale a neighbour that steps with a step
+    ``h_sender_s`` [s] longer than the nominal ``h_nominal_s`` (its fleet is slowed and its
+    step dilated, :func:`core.tick.dilated_config`): ``stale_after_s`` grows in proportion."""
+    return stale_after_s * max(0.0, h_sender_s / h_nominal_s - 1.0)

@@ -351,6 +351,50 @@ def silent_obstacle(pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray, tube_m: floa
     return pts, tube
 
 
+def dilated_config(base: DmpcConfig, vel_max_xy_mps: float | None, scale: float,
+                   dilate: bool = True) -> DmpcConfig:
+    """``base`` slowed by the fleet's speed ``scale`` in (0, 1]: every speed bound × scale (the
+    horizontal one first capped at ``vel_max_xy_mps`` [m/s], None: none) and, with ``dilate``,
+    the step h and the stale limit ÷ scale. Dilation keeps v·h, the distance a vehicle may
+    travel in one step, and so the chord between knots that the collision margin covers, and the
+    acceleration bound × scale², so that the slowed fleet flies the
+    full-speed fleet's motion in slow motion, p(t) = p_full(scale·t): a stall of T seconds then
+    costs what a stall of scale·T costs at full speed (a vehicle that flies on its last
+    setpoint for T strays ½·a·T² from its curving plan: with a × 0.2 instead of × 0.04 at
+    scale 0.2, a 4-vehicle swap with half of its steps blocked 1 s came to 1.43 m). The
+    horizon K·h grows, K stays. :meth:`ControlTick.step` shortens the step again while the
+    vehicle is faster than the scaled bound (:func:`dilated_step_s`)."""
+    if not (0.0 < scale <= 1.0):
+        raise ConfigError(f"speed scale must be in (0, 1], got {scale}")
+    xy = base.vel_max_xy_mps if vel_max_xy_mps is None else min(float(vel_max_xy_mps), base.vel_max_xy_mps)
+    stretch = 1.0 / scale if dilate else 1.0
+    return dataclasses.replace(base, vel_max_xy_mps=xy * scale, vel_max_up_mps=base.vel_max_up_mps * scale,
+                               vel_max_down_mps=base.vel_max_down_mps * scale, h_s=base.h_s * stretch,
+                               stale_after_s=base.stale_after_s * stretch,
+                               accel_max_mps2=base.accel_max_mps2 * (scale * scale if dilate else 1.0))
+
+
+#: The steps a slowed fleet may plan with, as multiples of the nominal h (few, so that the
+#: planner's matrices and solvers are set up once per level, not per step).
+DILATION_LEVELS = (1.0, 1.25, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0)
+
+
+def dilated_step_s(base: DmpcConfig, scale: float, speed_mps: float) -> float:
+    """The step [s] of a vehicle flying at ``speed_mps`` [m/s] in a fleet slowed to ``scale``:
+    the largest of :data:`DILATION_LEVELS` × h that is at most h / scale and at which the
+    vehicle travels no farther in one step than at the full speed bound in one nominal step
+    (v·h' ≤ v_max·h: the chord between knots stays what the collision margin covers, also
+    while a vehicle slowed by the governor is still braking down to its new bound)."""
+    limit = base.h_s / scale
+    if speed_mps > 1e-9:
+        limit = min(limit, base.h_s * base.vel_max_xy_mps / speed_mps)
+    best = 1.0
+    for m in DILATION_LEVELS:
+        if base.h_s * m <= limit + 1e-9:
+            best = m
+    return base.h_s * best
+
+
 @dataclass(frozen=True)
 class TickConfig:
     """Settings of the control tick (defaults from :mod:`core.config`)."""
@@ -397,6 +441,8 @@ class ControlTick:
         self.vehicle_id = int(vehicle_id)
         self.config = config or TickConfig()
         self.planner = DmpcPlanner(self.vehicle_id, self.config.dmpc)
+        #: (leg's horizontal bound [m/s] or None, the fleet's speed scale, slow motion or not)
+        self._speed: tuple[float | None, float, bool] = (None, 1.0, True)
         self.plan: Plan | None = None  #: the plan of the last tick (None before the first)
         self.resets = 0
         self.steps = 0
@@ -408,21 +454,34 @@ class ControlTick:
         self.plan = None
         self.planner.reset()
 
-    def set_speed_bound(self, vel_max_xy_mps: float | None, scale: float = 1.0) -> None:
+    def set_speed_bound(self, vel_max_xy_mps: float | None, scale: float = 1.0, dilate: bool = True) -> None:
         """Bound the horizontal speed of the plans from now on [m/s], never above the
         configured one (None: the configured one), and every speed bound (horizontal and
         vertical) by ``scale`` in (0, 1] (the fleet's speed governor, :mod:`core.governor`).
-        The plan and its input are kept."""
-        base = self.config.dmpc
+        ``dilate``: the fleet in slow motion (:func:`dilated_config`): the step grows up to
+        ``h / scale``, so that its agent steps that much less often and needs that much less
+        CPU, but never so far that the vehicle's speed carries it farther in one step than at
+        full speed (:meth:`step` picks it, :func:`dilated_step_s`). The plan and its input are kept."""
         if not (0.0 < scale <= 1.0):
             raise ConfigError(f"speed scale must be in (0, 1], got {scale}")
-        xy = base.vel_max_xy_mps if vel_max_xy_mps is None else min(float(vel_max_xy_mps), base.vel_max_xy_mps)
-        want = dataclasses.replace(base, vel_max_xy_mps=xy * scale, vel_max_up_mps=base.vel_max_up_mps * scale,
-                                   vel_max_down_mps=base.vel_max_down_mps * scale)
-        cur = self.planner.config
-        if (want.vel_max_xy_mps, want.vel_max_up_mps, want.vel_max_down_mps) != (
-                cur.vel_max_xy_mps, cur.vel_max_up_mps, cur.vel_max_down_mps):
+        self._speed = (vel_max_xy_mps, float(scale), bool(dilate))
+        speed = 0.0 if self.plan is None else float(np.linalg.norm(self.plan.knots_vel_enu_mps[0]))
+        self._reconfigure(dilated_step_s(self.config.dmpc, float(scale), speed))
+
+    def _reconfigure(self, h_s: float) -> None:
+        xy, scale, dilate = self._speed
+        want = dilated_config(self.config.dmpc, xy, scale, dilate)
+        if dilate:
+            h_s = min(max(h_s, self.config.dmpc.h_s), want.h_s)
+            want = dataclasses.replace(want, h_s=h_s, stale_after_s=self.config.dmpc.stale_after_s * h_s
+                                       / self.config.dmpc.h_s)
+        if want != self.planner.config:
             self.planner.reconfigure(want)
+
+    @property
+    def h_s(self) -> float:
+        """The step the planner plans with now [s, mission time] (dilated when slowed)."""
+        return self.planner.config.h_s
 
     def tube_m(self, t_s: float, error_m: float) -> float:
         """Record the scaled tracking error ``error_m`` at ``t_s`` and return the tube: the
@@ -457,6 +516,8 @@ class ControlTick:
             else:
                 self.resets += 1
         tube = self.tube_m(float(t_s), scaled_err)
+        if self._speed[1] < 1.0 and self._speed[2]:
+            self._reconfigure(dilated_step_s(cfg.dmpc, self._speed[1], float(np.linalg.norm(x_vel))))
         step = self.planner.step(t_s, x_pos, x_vel, goal, [v.pred for v in neighbours], own_tube_m=tube)
         if step.safety == "brake" and source == "plan":
             # brake from where the vehicle is, not from where its plan is: a copter lagging its

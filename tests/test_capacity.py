@@ -47,20 +47,33 @@ def test_machine_speed_is_measured_here():
     assert 0.25 <= f <= 20.0
 
 
-def test_a_fleet_that_does_not_fit_is_refused_in_one_line_and_force_flies_it(tmp_path):
+def test_a_fleet_that_does_not_fit_is_refused_in_one_line_and_force_flies_it(tmp_path, monkeypatch):
+    import gcs.live.capacity as capacity
+
+    monkeypatch.setattr(capacity, "machine_speed", lambda *a, **k: 1.0)  # the reference machine's costs
     log = tmp_path / "x.mcap"
     base = ["transform", "--from", "line", "--to", "V", "-n", "4", "--backend", "fake", "--speedup", "4",
             "--log", str(log), "--quiet", "--no-land", "--instance", "95"]
-    r = runner.invoke(app, [*base, "--cores", "0.2"])
+    r = runner.invoke(app, [*base, "--cores", "0.6"])
     assert r.exit_code == 2, r.output
     lines = [ln for ln in r.output.strip().splitlines() if ln.strip()]
     assert lines[-1].startswith("error:") and "Traceback" not in r.output
     assert "4 vehicles" in lines[-1] and "fits up to" in lines[-1] and "--force" in lines[-1]
     assert not log.exists()  # nothing started
-    r = runner.invoke(app, [*base, "--cores", "0.2", "--force", "--json"])
+    # so far over that even slowed to the governor's floor it would starve: refused with --force too
+    r = runner.invoke(app, [*base, "--cores", "0.2", "--force"])
+    assert r.exit_code == 2, r.output
+    last = [ln for ln in r.output.strip().splitlines() if ln.strip()][-1]
+    assert last.startswith("error:") and "not even with --force" in last and "--force flies up to" in last
+    assert not log.exists()
+    r = runner.invoke(app, [*base, "--cores", "0.6", "--force", "--json"])
     assert r.exit_code == 0, r.output[-3000:]
     s = json.loads(r.stdout)
     assert s["ok"] and s["collision_free"] and s["capacity"]["forced"] and not s["capacity"]["fits"]
+    # over capacity, it starts slowed (in slow motion: speeds, steps and their CPU), and says so
+    first = s["speed_changes"][0]
+    assert first["steps"] == 0 and first["scale"] < 1 and s["min_speed_scale"] <= first["scale"]
+    assert "starts slowed" in " ".join(r.output.split())
 
 
 def test_the_calibration_cannot_claim_more_than_the_trusted_slowdown(monkeypatch):
@@ -74,3 +87,26 @@ def test_the_calibration_cannot_claim_more_than_the_trusted_slowdown(monkeypatch
     monkeypatch.setattr(capacity, "machine_speed", lambda model=capacity.COSTS: 0.8)
     assert capacity.estimate(13, 1.0, "builtin", cores=2).speed_factor == 0.8
     assert not capacity.estimate(60, 1.0, "builtin", cores=2).fits
+
+
+def test_an_over_capacity_fleet_starts_slowed_as_far_as_its_dilated_agents_need():
+    from gcs.live.capacity import start_scale
+
+    def sc(n: int) -> float:
+        return start_scale(estimate(n, 1.0, "builtin", cores=2, speed_factor=1.0), 0.2)
+
+    assert sc(13) == 1.0  # fits: full speed
+    mid = sc(50)
+    assert 0.2 < mid < 1.0
+    assert not estimate(50, 1.0, "builtin", cores=2, speed_factor=1.0).fits
+    assert sc(60) <= mid  # more vehicles, slower
+    assert sc(100) == 0.2  # nothing fits: the floor
+
+
+def test_agents_are_packed_earlier_beside_ardupilot_sitl():
+    from gcs.live.capacity import auto_agents_per_process
+
+    assert auto_agents_per_process(13, 2) == 1  # embedded: one process each, as on companion computers
+    assert auto_agents_per_process(13, 2, "ardupilot") == 7  # beside 13 arducopter processes: two of 7
+    assert auto_agents_per_process(8, 2, "ardupilot") == 1
+    assert auto_agents_per_process(40, 2) == 20

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from core.errors import ConfigError
 from core.governor import GovernorConfig, SpeedGovernor
-from core.tick import ControlTick
+from core.tick import ControlTick, dilated_step_s
 
 
 def _feed(g: SpeedGovernor, t0: float, t1: float, late_fraction: float, rate_hz: float = 50.0) -> list:
@@ -65,3 +66,46 @@ def test_the_speed_scale_bounds_every_speed_of_the_plans():
     assert tick.planner.config.vel_max_xy_mps == base.vel_max_xy_mps
     with pytest.raises(ConfigError):
         tick.set_speed_bound(None, 0.0)
+
+
+def test_a_slowed_tick_steps_less_often_and_travels_as_far_per_step():
+    tick = ControlTick(0)
+    base = tick.config.dmpc
+    tick.set_speed_bound(None, 0.5)
+    cfg = tick.planner.config
+    assert tick.h_s == pytest.approx(2 * base.h_s) and cfg.stale_after_s == pytest.approx(2 * base.stale_after_s)
+    assert cfg.vel_max_xy_mps * cfg.h_s == pytest.approx(base.vel_max_xy_mps * base.h_s)
+    assert cfg.accel_max_mps2 == pytest.approx(0.25 * base.accel_max_mps2)  # slow motion: a × scale²
+    # a plan made at the dilated step: knots h apart, no step longer than at full speed
+    out = tick.step(0.0, [0.0, 0.0, 10.0], [0.0, 0.0, 0.0], [50.0, 0.0, 10.0])
+    assert out.h_s == pytest.approx(2 * base.h_s)
+    hops = np.linalg.norm(np.diff(out.plan.knots_pos_enu_m[:, :2], axis=0), axis=1)
+    assert hops.max() <= base.vel_max_xy_mps * base.h_s + 1e-6 and hops.max() > 0.3 * base.vel_max_xy_mps * base.h_s
+    # back to full speed: the nominal step, and a plan from the dilated one resampled, not shifted
+    tick.set_speed_bound(None, 1.0)
+    assert tick.h_s == base.h_s
+    out2 = tick.step(out.h_s, out.plan.knots_pos_enu_m[1], out.plan.knots_vel_enu_mps[1], [50.0, 0.0, 10.0])
+    assert out2.h_s == base.h_s and out2.step.solved
+    # slowed to 20 % while still at full speed: the step stays short until it has braked (the
+    # chord between knots stays what the margin covers), the bound and the braking are slowed
+    tick.set_speed_bound(None, 0.2)
+    fast = tick.step(2 * out.h_s, out2.plan.knots_pos_enu_m[1], [base.vel_max_xy_mps, 0.0, 0.0], [50.0, 0.0, 10.0])
+    assert fast.h_s == base.h_s
+    assert tick.planner.config.accel_max_mps2 == pytest.approx(0.04 * base.accel_max_mps2)
+    assert dilated_step_s(base, 0.2, 0.5 * base.vel_max_xy_mps) == pytest.approx(2 * base.h_s)
+    assert dilated_step_s(base, 0.2, 0.0) == pytest.approx(5 * base.h_s)
+    tick.set_speed_bound(None, 0.5, dilate=False)  # speed only
+    assert tick.h_s == base.h_s and tick.planner.config.vel_max_xy_mps == pytest.approx(0.5 * base.vel_max_xy_mps)
+    assert tick.planner.config.accel_max_mps2 == base.accel_max_mps2
+
+
+def test_the_governor_can_start_slowed_and_waits_calm_before_speeding_up():
+    g = SpeedGovernor()
+    g.start_at(0.3, 0.0)
+    assert g.scale == 0.3 and g.min_scale == 0.3
+    ups = _feed(g, 0.0, 2.9, 0.0)
+    assert ups == []  # not before calm_s
+    ups = _feed(g, 2.9, 4.5, 0.0)
+    assert ups and ups[0].scale == pytest.approx(0.3 / g.cfg.recover)
+    with pytest.raises(ConfigError):
+        g.start_at(0.0, 0.0)

@@ -141,6 +141,18 @@ def test_a_far_sender_that_stops_goes_stale_after_its_quiet_allowance():
     assert is_stale(h, allowance + 0.01, b.stale_after_s)
 
 
+def test_a_slowed_sender_stepping_every_second_is_not_stale_between_its_steps():
+    net, clock = MemoryNetwork(), Clock()
+    a, b = PredictionExchange(0, KEY, net.endpoint(0), clock), PredictionExchange(1, KEY, net.endpoint(1), clock)
+    h = 0.2 / 0.2  # its fleet slowed to 20 %: a prediction every 1 s of mission time
+    a.publish(_pred(0, 0, 0.0, (0, 0, 10), h=h))
+    b.pump()
+    (heard,) = b.heard()
+    assert not is_stale(heard, 0.99 * h, b.stale_after_s)  # nominal rule: stale after 0.5 s
+    assert not is_stale(heard, 2.4 * h, b.stale_after_s)
+    assert is_stale(heard, 2.6 * h, b.stale_after_s)  # 2.5 of its own steps silent: stale
+
+
 def test_decode_cache_shares_one_decode_and_still_refuses_forgeries_and_replays():
     cache = wire.DecodeCache(KEY)
     data = wire.encode(_pred(3, 1, 0.5, (1, 2, 3)), KEY)

@@ -3,7 +3,9 @@
 Each size is one whole ``gcs transform`` run (:func:`gcs.live.orchestrator.run_transform`: start
 the fleet, take off, assign, fly, land, stop every process), one after the other on the same
 SITL instances, each logged to its own MCAP. A size the preflight capacity estimate refuses is
-flown anyway (``force``), with the estimate next to its row. Every figure of a row comes from
+flown anyway (``force``), with the estimate next to its row, unless it is beyond what even
+``--force`` flies (slowed to the governor's floor it still does not fit): that size's row is a
+FAIL that says so, and it is not flown. Every figure of a row comes from
 the run's summary (:func:`row_from_summary`); a run that did not complete still gives its row,
 as a FAIL with what was measured and its error line.
 
@@ -25,7 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
-from core.errors import ConfigError, GcsError
+from core.errors import BeyondCapacityError, ConfigError, GcsError
 
 #: Fleet sizes flown by default.
 DEFAULT_SIZES = (13, 25, 50, 100)
@@ -287,6 +289,8 @@ def check(cfg: LiveBenchConfig, progress: ProgressFn | None = None) -> dict[int,
             progress(LiveBenchProgress(k, len(cfg.sizes), n, "checking", None, time.monotonic() - t0))
         try:
             plans[n] = preflight(cfg.transform_config(n))
+        except BeyondCapacityError as exc:  # a row that says so; the other sizes still fly
+            plans[n] = exc
         except GcsError as exc:
             if plans:  # a later size fails on its own: say which
                 exc.args = (f"{n} vehicles: {exc}",)
@@ -317,8 +321,12 @@ def run_live_bench(cfg: LiveBenchConfig, *, progress: ProgressFn | None = None, 
 
 def _fly_size(cfg: LiveBenchConfig, k: int, n: int, plan: Any, log_dir: Path, progress: ProgressFn | None,
               echo: EchoFn | None) -> tuple[LiveBenchRow, int | None]:
-    """Fly size ``n``; its row, and the exit code of a signal that stopped it (else None)."""
+    """Fly size ``n``; its row, and the exit code of a signal that stopped it (else None). A size
+    refused as beyond what this machine can fly safely (``plan`` is that error) is not flown."""
     from gcs.live.orchestrator import run_transform
+
+    if isinstance(plan, BeyondCapacityError):
+        return failed_row(n, cfg, plan.exit_code, str(plan)), None
 
     t0 = time.monotonic()
     total = len(cfg.sizes)

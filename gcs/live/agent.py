@@ -179,11 +179,14 @@ class Agent:
             await self._sleep_wall(period)
 
     async def _dmpc_loop(self) -> None:
-        h = self.dmpc_cfg.h_s
+        h = self.tick.h_s
         period_wall = self.clock.wall_period(h)
         k, count = self.step_slot
         t_next = time.monotonic() + period_wall * k / max(count, 1)
         while not self._stop.is_set():
+            # the step, dilated while the fleet is slowed (ControlTick.set_speed_bound)
+            h = self.tick.h_s
+            period_wall = self.clock.wall_period(h)
             now = time.monotonic()
             if now < t_next:
                 await asyncio.sleep(t_next - now)
@@ -215,7 +218,7 @@ class Agent:
             out = self.tick.step(t, pos, vel, self.goal_enu_m, views)
             step = out.step
             self.plan = out.plan
-            self.exchange.publish(wire.WirePrediction(self.vid, self.step_index, t, h, out.published_pos_enu_m,
+            self.exchange.publish(wire.WirePrediction(self.vid, self.step_index, t, out.h_s, out.published_pos_enu_m,
                                                       out.published_vel_enu_mps, out.tube_m))
             finished = time.monotonic()
             late = (finished - t_next) > period_wall
@@ -292,8 +295,8 @@ class Agent:
             self._dmpc_task.add_done_callback(self._on_dmpc_done)
 
     def cmd_speed(self, scale: float) -> None:
-        """The fleet's speed scale (core.governor): every speed bound × ``scale`` from the next
-        step on."""
+        """The fleet's speed scale (core.governor): the fleet in slow motion from the next step
+        on (core.tick.dilated_config)."""
         self.speed_scale = min(max(float(scale), 1e-3), 1.0)
         self.tick.set_speed_bound(self.leg_vel_max_xy_mps, self.speed_scale)
 

@@ -72,12 +72,18 @@ COSTS = CostModel()
 SOLO_AGENTS_MAX = 16
 
 
-def auto_agents_per_process(n_local: int, cores: int) -> int:
-    """Agents per process when not told: one each up to :data:`SOLO_AGENTS_MAX` vehicles, else
-    as many processes as cores. Every agent process costs a Python interpreter, an event loop and
-    a MAVSDK instance (~3 % of a core at speedup 1 here), the algorithm a fraction of that: at
-    40 vehicles on 2 cores, 40 processes were 86 % late and collided, 2 processes of 20 flew."""
-    if n_local <= SOLO_AGENTS_MAX:
+#: ... and beside ArduPilot SITL, whose arducopter processes take ~5.8 % of a core each: 13
+#: agents in 13 processes had a step p99 of 96 ms, in 2 processes of 7 of 13.9 ms (2.01 m apart)
+SOLO_AGENTS_MAX_ARDUPILOT = 8
+
+
+def auto_agents_per_process(n_local: int, cores: int, backend: str = "builtin") -> int:
+    """Agents per process when not told: one each up to :data:`SOLO_AGENTS_MAX` vehicles
+    (:data:`SOLO_AGENTS_MAX_ARDUPILOT` on the ``ardupilot`` backend), else as many processes as
+    cores. Every agent process costs a Python interpreter, an event loop and a MAVSDK instance
+    (~3 % of a core at speedup 1 here), the algorithm a fraction of that: at 40 vehicles on 2
+    cores, 40 processes were 86 % late and collided, 2 processes of 20 flew."""
+    if n_local <= (SOLO_AGENTS_MAX_ARDUPILOT if backend == "ardupilot" else SOLO_AGENTS_MAX):
         return 1
     return max(1, math.ceil(n_local / max(cores, 1)))
 
@@ -158,12 +164,14 @@ def machine_speed(model: CostModel = COSTS, repeats: int = 30) -> float:
 
 
 def _demand(n: int, speedup: float, backend: str, speed: float, model: CostModel,
-            cores: int = 2) -> tuple[float, float, float]:
+            cores: int = 2, scale: float = 1.0) -> tuple[float, float, float]:
+    """(agents, simulators, orchestrator) [cores]; ``scale``: the fleet's speed scale, the
+    agents' steps (and so their per-speedup share and the predictions) dilated by it."""
     x = speedup
-    packed = auto_agents_per_process(n, cores) > 1
+    packed = auto_agents_per_process(n, max(1, int(cores)), backend) > 1
     fixed = model.agent_packed_fixed if packed else model.agent_fixed
     dgram = model.datagram_cpu_s * (model.datagram_packed_share if packed else 1.0)
-    agent = fixed + model.agent_per_x * x + 5.0 * x * max(n - 1, 0) * dgram
+    agent = fixed + scale * (model.agent_per_x * x + 5.0 * x * max(n - 1, 0) * dgram)
     if backend == "ardupilot":
         sims = n * (model.ardupilot_fixed + model.ardupilot_per_x * x)
     elif backend in ("fake", "attached"):  # point masses inside the agents; someone else's vehicles
@@ -202,3 +210,47 @@ def estimate(n: int, speedup: float, backend: str = "builtin", *, cores: int | N
         else:
             hi = mid
     return CapacityEstimate(n, float(speedup), backend, cores, speed, a, s, o, usable, lo)
+
+
+def start_scale(est: CapacityEstimate, scale_min: float, model: CostModel = COSTS) -> float:
+    """The fleet's speed scale to start a run with (:mod:`core.governor`): 1 when ``est`` fits,
+    else the largest scale in [``scale_min``, 1] at which the dilated agents fit (two decimals,
+    rounded down), ``scale_min`` when none does. An over-capacity run (``--force``) then starts
+    slowed instead of running late until the governor catches up: its first seconds at full
+    rate were where starved agents' vehicles flew on unsupervised."""
+    if est.fits:
+        return 1.0
+
+    def fits(sc: float) -> bool:
+        return sum(_demand(est.n, est.speedup, est.backend, est.speed_factor, model, est.cores, sc)) <= est.usable_cores
+
+    if not fits(scale_min):
+        return scale_min
+    lo, hi = scale_min, 1.0
+    for _ in range(30):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if fits(mid) else (lo, mid)
+    return max(scale_min, math.floor(lo * 100) / 100)
+
+
+def slowest_demand_cores(est: CapacityEstimate, scale_min: float, model: CostModel = COSTS) -> float:
+    """Cores the run of ``est`` needs slowed to ``scale_min`` (the slowest the governor goes)."""
+    return sum(_demand(est.n, est.speedup, est.backend, est.speed_factor, model, est.cores, scale_min))
+
+
+def forced_max_n(est: CapacityEstimate, scale_min: float, model: CostModel = COSTS) -> int:
+    """The largest fleet ``--force`` may fly at ``est``'s speedup: slowed to ``scale_min`` it
+    fits (its demand is at most the usable share of the cores). Beyond it the agents starve
+    even in slow motion: 100 vehicles on 2 cores, slowed to 20 % (2.6 cores needed of 1.6
+    usable), came to 1.19 m with 16 % of the steps late and five agents silent for 6 s."""
+    def ok(n: int) -> bool:
+        return sum(_demand(n, est.speedup, est.backend, est.speed_factor, model, est.cores,
+                           scale_min)) <= est.usable_cores
+
+    lo, hi = 0, 1
+    while ok(hi) and hi < 100000:
+        lo, hi = hi, hi * 2
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        lo, hi = (mid, hi) if ok(mid) else (lo, mid)
+    return lo

@@ -32,7 +32,7 @@ import numpy as np
 
 from core.config import PORTS, TIMING
 from core.errors import ConfigError, TransportError
-from core.reach import ReachConfig, near_mask, quiet_allowance_s
+from core.reach import ReachConfig, dilation_allowance_s, near_mask, quiet_allowance_s
 from core.tick import HeardPrediction, NeighbourView, is_stale, neighbour_views
 from gcs.live import wire
 
@@ -445,7 +445,8 @@ class PredictionExchange:
     def heard(self) -> list[HeardPrediction]:
         """The newest prediction of every neighbour heard from, with its arrival time."""
         return [HeardPrediction(vid, nb.pred.t0_s, nb.pred.h_s, nb.pred.pos_enu_m, nb.pred.vel_enu_mps, nb.recv_s,
-                                nb.pred.tube_m, quiet_allowance_s(nb.pred.far, self.reach))
+                                nb.pred.tube_m, quiet_allowance_s(nb.pred.far, self.reach)
+                                + dilation_allowance_s(nb.pred.h_s, self.stale_after_s))
                 for vid, nb in sorted(self._latest.items())]
 
     def views(self, t_s: float, horizon_k: int, h_s: float) -> list[NeighbourView]:

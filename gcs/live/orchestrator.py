@@ -63,6 +63,7 @@ from core.config import ARRIVAL, LIVE, PORTS, TIMING, RunConfig
 from core.dmpc import DmpcConfig
 from core.errors import ConfigError, GcsError, InputError, SitlError, VehicleError
 from core.governor import SpeedGovernor
+from gcs.live.capacity import start_scale
 from gcs.live.assign_worker import AssignWorker
 
 #: Default fleet origin: ArduPilot's CMAC test field (lat, lon, alt AMSL).
@@ -410,6 +411,17 @@ def preflight(cfg: TransformConfig) -> Plan:
         raise InputError(f"{n} vehicles at speedup {cfg.speedup:g} do not fit this machine: they need "
                          f"~{capacity.demand_cores:.1f} cores of {capacity.usable_cores:.1f} usable; it fits up "
                          f"to {capacity.max_n} (fewer vehicles, a lower --speedup, or --force to try anyway)")
+    if not capacity.fits:
+        from core.errors import BeyondCapacityError
+        from core.governor import GOVERNOR
+        from gcs.live.capacity import forced_max_n, slowest_demand_cores
+
+        slowest = slowest_demand_cores(capacity, GOVERNOR.scale_min)
+        if slowest > capacity.usable_cores:
+            raise BeyondCapacityError(f"{n} vehicles at speedup {cfg.speedup:g} cannot be flown safely here, not even with "
+                             f"--force: slowed to {GOVERNOR.scale_min:.0%} they still need ~{slowest:.1f} cores of "
+                             f"{capacity.usable_cores:.1f} usable, and starved agents' vehicles fly on unsupervised; --force flies "
+                             f"up to {forced_max_n(capacity, GOVERNOR.scale_min)} (fewer vehicles or a lower --speedup)")
     backend.preflight(specs)
     for i in range(n):
         port = cfg.udp_base + i
@@ -571,7 +583,7 @@ class Orchestrator:
         n_local = sum(1 for i in range(self.n) if not plan.agent_host(i))
         #: logical agents per agent process on this machine (told, or auto_agents_per_process)
         self.agents_per_process = cfg.agents_per_process or auto_agents_per_process(
-            n_local, int(cfg.cores) if cfg.cores else cores_available())
+            n_local, int(cfg.cores) if cfg.cores else cores_available(), plan.backend.kind)
         self.progress = progress
         self.echo = echo or (lambda s: None)
         self.key = secrets.token_bytes(32)
@@ -778,6 +790,8 @@ class Orchestrator:
                         self.event("warning", f"vehicle {vid}'s agent host clock is {offset * 1e3:+.0f} ms off ours "
                                    "(not corrected: --no-clock-sync)")
                     self.conns[vid].send({"type": "config", "config": self.agent_config(vid).to_dict()})
+                    if self.governor.scale < 1.0:  # started slowed (over capacity), or slowed since
+                        self.conns[vid].send({"type": "speed", "scale": self.governor.scale})
                     continue
                 self.on_message(msg)
                 handled += 1
@@ -1001,6 +1015,12 @@ class Orchestrator:
                 self.echo(cap.line() + ("" if cap.fits else " — over capacity, flying anyway (--force)"))
                 if not cap.fits:
                     self.event("warning", f"over capacity (--force): {cap.line()}", show=False)
+                    if self.cfg.governor:
+                        sc = start_scale(cap, self.governor.cfg.scale_min)
+                        self.governor.start_at(sc, time.monotonic())
+                        self.speed_changes.append({"t_s": self.clock(), "scale": sc, "late_fraction": None, "steps": 0})
+                        self.event("warning", f"fleet starts slowed to {sc:.0%} of its speed bounds and step rate "
+                                   "(over capacity, --force)")
             # Called from the main thread: the vehicles' parent-death signal is tied to it. The
             # wait for their ports is ours (async), so that Ctrl-C is served at once.
             self.plan.backend.start(self.plan.specs, self.run_dir, wait=False, should_stop=lambda: self.stopping)
