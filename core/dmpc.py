@@ -1044,10 +1044,22 @@ class _QpTemplate:
             if box_axes[ax]:
                 parts_l.append(lo_w[ax] - free_p[ax::3])
                 parts_u.append(hi_w[ax] - free_p[ax::3])
-        # velocity rows: bound relaxed by what braking can remove when v0 is already beyond it
+        # velocity rows: when v0 is already beyond the bound (a fleet just slowed, an overshoot),
+        # each face is relaxed to what braking straight along −v0 leaves of its projection, so
+        # that braking is always feasible. Braking along −v0 at a_b = a / max(|u_x|, |u_y|) keeps
+        # every axis within ±a. (Relaxing every face by a·t, as before, asked a face at 45° to v0
+        # to lose more than braking can take from it: v0 = 5 m/s against a 2.5 m/s bound was
+        # PIQP_PRIMAL_INFEASIBLE, and the fallback shifted a plan that was still accelerating.)
         dv_k = self.dv_k
         proj = self.poly_n @ v0[:2]  # (P/2,)
-        lim = np.maximum(self.apothem_mps, np.abs(proj)[:, None] - dv_k[None, :] + 1e-6)  # (P/2, K)
+        speed = float(np.hypot(v0[0], v0[1]))
+        if speed > 1e-9:
+            u = v0[:2] / speed
+            a_b = cfg.accel_max_mps2 / max(abs(float(u[0])), abs(float(u[1])))
+            along = np.maximum(speed - a_b * cfg.h_s * np.arange(1, len(dv_k) + 1), 0.0)  # (K,)
+            lim = np.maximum(self.apothem_mps, np.abs(self.poly_n @ u)[:, None] * along[None, :] + 1e-6)
+        else:
+            lim = np.full((len(proj), len(dv_k)), self.apothem_mps)
         parts_l.append((-lim - proj[:, None]).ravel())
         parts_u.append((lim - proj[:, None]).ravel())
         up = np.maximum(cfg.vel_max_up_mps, v0[2] - dv_k + 1e-6)

@@ -475,6 +475,7 @@ class ControlTick:
             h_s = min(max(h_s, self.config.dmpc.h_s), want.h_s)
             want = dataclasses.replace(want, h_s=h_s, stale_after_s=self.config.dmpc.stale_after_s * h_s
                                        / self.config.dmpc.h_s)
+
         if want != self.planner.config:
             self.planner.reconfigure(want)
 

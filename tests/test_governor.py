@@ -91,6 +91,7 @@ def test_a_slowed_tick_steps_less_often_and_travels_as_far_per_step():
     tick.set_speed_bound(None, 0.2)
     fast = tick.step(2 * out.h_s, out2.plan.knots_pos_enu_m[1], [base.vel_max_xy_mps, 0.0, 0.0], [50.0, 0.0, 10.0])
     assert fast.h_s == base.h_s
+    assert fast.step.status == "solved"  # braking into the new bound is always feasible
     assert tick.planner.config.accel_max_mps2 == pytest.approx(0.04 * base.accel_max_mps2)
     assert dilated_step_s(base, 0.2, 0.5 * base.vel_max_xy_mps) == pytest.approx(2 * base.h_s)
     assert dilated_step_s(base, 0.2, 0.0) == pytest.approx(5 * base.h_s)
@@ -109,3 +110,19 @@ def test_the_governor_can_start_slowed_and_waits_calm_before_speeding_up():
     assert ups and ups[0].scale == pytest.approx(0.3 / g.cfg.recover)
     with pytest.raises(ConfigError):
         g.start_at(0.0, 0.0)
+
+
+@pytest.mark.parametrize("vel", [[5.0, 0.0, 0.0], [3.5, 3.5, 0.0], [4.0, -2.0, 1.0], [-1.0, 4.8, -1.0]])
+@pytest.mark.parametrize("scale,dilate", [(0.5, False), (0.2, True)])
+def test_a_vehicle_above_a_lowered_bound_gets_a_plan_that_brakes_into_it(vel, scale, dilate):
+    """Velocity rows relaxed face by face to what braking along −v leaves: never infeasible
+    (before, any heading off an axis made the QP infeasible and the fallback kept accelerating)."""
+    tick = ControlTick(0)
+    tick.set_speed_bound(None, scale, dilate)
+    out = tick.step(0.0, [0.0, 0.0, 10.0], vel, [50.0, 0.0, 10.0])
+    assert out.step.status == "solved", out.step.solver_status
+    speeds = np.linalg.norm(out.plan.knots_vel_enu_mps[:, :2], axis=1)
+    bound = scale * tick.config.dmpc.vel_max_xy_mps
+    assert speeds[1] < speeds[0] and np.all(speeds <= max(speeds[0], bound) + 1e-6)  # it brakes
+    if not dilate:  # at the full acceleration it is within the bound by the horizon's end
+        assert speeds[-1] <= bound + 1e-3

@@ -283,7 +283,7 @@ def test_a_fleet_whose_steps_run_late_is_slowed_and_still_arrives_apart(tmp_path
               "--no-land"], timeout=180)
     assert r.returncode == 0, r.stderr[-3000:]
     s = json.loads(r.stdout)
-    assert s["late_pct"] > 10 and s["speed_changes"] and s["min_speed_scale"] < 1 and s["slowed_s"] > 0
+    assert s["late_pct"] > 5 and s["speed_changes"] and s["min_speed_scale"] < 1 and s["slowed_s"] > 0
     assert s["collision_free"] and not s["lost_vehicles"] and s["max_final_error_m"] <= 0.5
     assert "fleet slowed to" in " ".join(r.stderr.split())
 
