@@ -1045,9 +1045,9 @@ class _QpTemplate:
                 parts_l.append(lo_w[ax] - free_p[ax::3])
                 parts_u.append(hi_w[ax] - free_p[ax::3])
         # velocity rows: when v0 is already beyond the bound (a fleet just slowed, an overshoot),
-        # each face is relaxed to what braking straight along −v0 leaves of its projection, so
-        # that braking is always feasible. Braking along −v0 at a_b = a / max(|u_x|, |u_y|) keeps
-        # every axis within ±a. (Relaxing every face by a·t, as before, asked a face at 45° to v0
+        # each face is relaxed to what braking straight along −v0 at a leaves of its projection,
+        # so that braking is always feasible (|a·u| ≤ a on every axis), and never tighter than
+        # relaxing it by a·t. (Relaxing every face by a·t, as before, asked a face at 45° to v0
         # to lose more than braking can take from it: v0 = 5 m/s against a 2.5 m/s bound was
         # PIQP_PRIMAL_INFEASIBLE, and the fallback shifted a plan that was still accelerating.)
         dv_k = self.dv_k
@@ -1055,8 +1055,7 @@ class _QpTemplate:
         speed = float(np.hypot(v0[0], v0[1]))
         if speed > 1e-9:
             u = v0[:2] / speed
-            a_b = cfg.accel_max_mps2 / max(abs(float(u[0])), abs(float(u[1])))
-            along = np.maximum(speed - a_b * cfg.h_s * np.arange(1, len(dv_k) + 1), 0.0)  # (K,)
+            along = np.maximum(speed - dv_k, 0.0)  # (K,) speed braking along −v0 at a
             lim = np.maximum(self.apothem_mps, np.abs(self.poly_n @ u)[:, None] * along[None, :] + 1e-6)
         else:
             lim = np.full((len(proj), len(dv_k)), self.apothem_mps)
