@@ -1053,12 +1053,9 @@ class _QpTemplate:
         dv_k = self.dv_k
         proj = self.poly_n @ v0[:2]  # (P/2,)
         speed = float(np.hypot(v0[0], v0[1]))
-        if speed > 1e-9:
-            u = v0[:2] / speed
-            along = np.maximum(speed - dv_k, 0.0)  # (K,) speed braking along −v0 at a
-            lim = np.maximum(self.apothem_mps, np.abs(self.poly_n @ u)[:, None] * along[None, :] + 1e-6)
-        else:
-            lim = np.full((len(proj), len(dv_k)), self.apothem_mps)
+        u = v0[:2] / max(speed, 1e-12)  # at rest: 0, and every face keeps the apothem
+        along = np.maximum(speed - dv_k, 0.0)  # (K,) speed braking along −v0 at a
+        lim = np.maximum(self.apothem_mps, np.abs(self.poly_n @ u)[:, None] * along[None, :] + 1e-6)  # (P/2, K)
         parts_l.append((-lim - proj[:, None]).ravel())
         parts_u.append((lim - proj[:, None]).ravel())
         up = np.maximum(cfg.vel_max_up_mps, v0[2] - dv_k + 1e-6)

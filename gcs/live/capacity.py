@@ -18,6 +18,7 @@ import math
 import os
 import time
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -200,16 +201,26 @@ def estimate(n: int, speedup: float, backend: str = "builtin", *, cores: int | N
         speed = speed_factor
     usable = model.usable(speedup) * cores
     a, s, o = _demand(n, speedup, backend, speed, model, cores)
+    max_n = _largest_fitting(lambda m: sum(_demand(m, speedup, backend, speed, model, cores)) <= usable)
+    return CapacityEstimate(n, float(speedup), backend, cores, speed, a, s, o, usable, max_n)
+
+
+def _largest_fitting(fits: Callable[[int], bool]) -> int:
+    """The largest n ≥ 0 with ``fits(n)``: doubling, then bisection (demand grows with n;
+    packing can lower it past 16, so this is the largest that fits)."""
     lo, hi = 0, 1
-    while sum(_demand(hi, speedup, backend, speed, model, cores)) <= usable and hi < 100000:
+    while fits(hi) and hi < 100000:
         lo, hi = hi, hi * 2
-    while hi - lo > 1:  # demand grows with n (packing can lower it past 16: the largest that fits)
+    while hi - lo > 1:
         mid = (lo + hi) // 2
-        if sum(_demand(mid, speedup, backend, speed, model, cores)) <= usable:
-            lo = mid
-        else:
-            hi = mid
-    return CapacityEstimate(n, float(speedup), backend, cores, speed, a, s, o, usable, lo)
+        lo, hi = (mid, hi) if fits(mid) else (lo, mid)
+    return lo
+
+
+def _demand_of(est: CapacityEstimate, scale: float, model: CostModel, n: int | None = None) -> float:
+    """Cores the run of ``est`` (or of ``n`` vehicles like it) needs at speed ``scale``."""
+    return sum(_demand(est.n if n is None else n, est.speedup, est.backend, est.speed_factor, model, est.cores,
+                       scale))
 
 
 def start_scale(est: CapacityEstimate, scale_min: float, model: CostModel = COSTS) -> float:
@@ -222,7 +233,7 @@ def start_scale(est: CapacityEstimate, scale_min: float, model: CostModel = COST
         return 1.0
 
     def fits(sc: float) -> bool:
-        return sum(_demand(est.n, est.speedup, est.backend, est.speed_factor, model, est.cores, sc)) <= est.usable_cores
+        return _demand_of(est, sc, model) <= est.usable_cores
 
     if not fits(scale_min):
         return scale_min
@@ -235,7 +246,7 @@ def start_scale(est: CapacityEstimate, scale_min: float, model: CostModel = COST
 
 def slowest_demand_cores(est: CapacityEstimate, scale_min: float, model: CostModel = COSTS) -> float:
     """Cores the run of ``est`` needs slowed to ``scale_min`` (the slowest the governor goes)."""
-    return sum(_demand(est.n, est.speedup, est.backend, est.speed_factor, model, est.cores, scale_min))
+    return _demand_of(est, scale_min, model)
 
 
 def forced_max_n(est: CapacityEstimate, scale_min: float, model: CostModel = COSTS) -> int:
@@ -243,14 +254,4 @@ def forced_max_n(est: CapacityEstimate, scale_min: float, model: CostModel = COS
     fits (its demand is at most the usable share of the cores). Beyond it the agents starve
     even in slow motion: 100 vehicles on 2 cores, slowed to 20 % (2.6 cores needed of 1.6
     usable), came to 1.19 m with 16 % of the steps late and five agents silent for 6 s."""
-    def ok(n: int) -> bool:
-        return sum(_demand(n, est.speedup, est.backend, est.speed_factor, model, est.cores,
-                           scale_min)) <= est.usable_cores
-
-    lo, hi = 0, 1
-    while ok(hi) and hi < 100000:
-        lo, hi = hi, hi * 2
-    while hi - lo > 1:
-        mid = (lo + hi) // 2
-        lo, hi = (mid, hi) if ok(mid) else (lo, mid)
-    return lo
+    return _largest_fitting(lambda n: _demand_of(est, scale_min, model, n) <= est.usable_cores)
