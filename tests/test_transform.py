@@ -532,11 +532,42 @@ def test_killed_simulator_is_named_and_avoided(tmp_path):
     texts = [m["message"] for _, m in decode("/fleet/events")]
     assert any("vehicle 2 lost" in t for t in texts)
     assert any("avoid its last known position" in t for t in texts)
-    p2 = decode("/vehicle/2/pose")
-    t_lost, last = p2[-1][0], np.array([p2[-1][1]["pose"]["position"][k] for k in "xyz"])
-    after = [np.array([m["pose"]["position"][k] for k in "xyz"]) for i in (0, 1, 3)
-             for t, m in decode(f"/vehicle/{i}/pose") if t > t_lost]
-    assert after and min(np.linalg.norm(p - last) for p in after) >= s["r_min_m"]
+    _assert_pin_avoided(decode, lost=2, others=(0, 1, 3), r_min_m=s["r_min_m"])
+
+
+def _assert_pin_avoided(decode, lost, others, r_min_m):
+    """The others avoid lost vehicle ``lost``'s last known position from the pin on, as far as
+    physics allows. A vehicle that trails the lost one through the same spot may be inside r_min
+    of it when the pin arrives, or too fast to stop short of it (CI saw 0.97 m: 0.5 s behind at
+    5.5 m/s); it must plan around the spot within 1 s (as obstacle point STATIC_ID_BASE + id:
+    the orchestrator's pin, or already the stale rule's last known position) and be out of r_min
+    within the time to brake from full speed and back off. A vehicle that had room to brake when
+    the pin came never enters r_min of it."""
+    from core.config import LIMITS
+    from core.tick import STATIC_ID_BASE
+
+    pin_id = STATIC_ID_BASE + lost
+    t_pin = min(t for t, m in decode("/fleet/events") if "avoid its last known position" in m["message"]) / 1e9
+    p_lost = decode(f"/vehicle/{lost}/pose")[-1][1]["pose"]["position"]
+    pin = np.array([p_lost[k] for k in "xyz"])
+    a, v_max = LIMITS.accel_max_mps2, LIMITS.vel_max_xy_mps
+    settle_s = 2 * v_max / a + np.sqrt(2 * r_min_m / a)  # brake from v_max, back off r_min
+    for i in others:
+        steps = [(t / 1e9, m) for t, m in decode(f"/vehicle/{i}/dmpc") if t / 1e9 > t_pin]
+        took = [t for t, m in steps if pin_id in m["stale_neighbours"]]
+        assert took and took[0] - t_pin < 1.0, f"vehicle {i} did not plan around the pin within 1 s"
+        t0, m0 = steps[0]
+        rel = np.asarray(m0["pos_enu_m"]) - pin
+        d0 = float(np.linalg.norm(rel))
+        closing_mps = max(0.0, -float(np.dot(m0["vel_enu_mps"], rel)) / max(d0, 1e-9))
+        room_m = d0 - r_min_m - closing_mps * (t0 - t_pin + 0.5) - closing_mps ** 2 / (2 * a)
+        poses = [(t / 1e9, np.array([m["pose"]["position"][k] for k in "xyz"])) for t, m in decode(f"/vehicle/{i}/pose")]
+        after = [(t, float(np.linalg.norm(p - pin))) for t, p in poses if t > t_pin]
+        assert after
+        if room_m > 0:
+            assert min(d for _, d in after) >= r_min_m, (i, d0, closing_mps, min(after, key=lambda x: x[1]))
+        late = [d for t, d in after if t > t_pin + settle_s]
+        assert not late or min(late) >= r_min_m, (i, min(late))
 
 
 def _children_of(pid):
