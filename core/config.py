@@ -55,6 +55,8 @@ class LimitsConfig:
     vel_max_xy_mps: float = 5.0  #: horizontal speed [m/s]
     vel_max_up_mps: float = 2.5  #: climb rate [m/s]
     vel_max_down_mps: float = 1.5  #: descent rate [m/s]
+    #: change of acceleration per axis [m/s³] (ArduCopter's default PSC_JERK_XY = PSC_JERK_Z = 5)
+    jerk_max_mps3: float | None = 5.0
 
 
 @dataclass(frozen=True)
@@ -140,7 +142,12 @@ class LiveConfig:
     #: extra planning margin live: r_plan = r_min + this, capped by the goal formation's tightest
     #: pair (see gcs.live.orchestrator.live_collision_margin_m for what was measured)
     collision_margin_m: float = 1.0
-    setpoint_lead_s: float = 0.2  #: setpoints sample the plan this far ahead (autopilot lag) [s]
+    #: setpoints carry the plan's acceleration as feed-forward (GUIDED pos-vel-accel target), so
+    #: ArduCopter's position controller follows the plan instead of lagging it (docs/architecture.md,
+    #: "Tracking the plan")
+    setpoint_accel_ff: bool = True
+    setpoint_lead_s: float = 0.0  #: setpoints sample the plan this far ahead [s] ...
+    setpoint_lead_no_ff_s: float = 0.2  #: ... and this far without the feed-forward (the autopilot's lag)
     setpoint_hz: float = 10.0  #: setpoint stream rate [Hz, mission time], ≥ 10
     replan_reset_m: float = 1.5  #: plan from the measurement when it is this far from the plan ...
     replan_reset_mps: float = 1.5  #: ... or its velocity this far from the plan's [m/s]

@@ -136,6 +136,11 @@ class DmpcConfig:
     slack_quad_tau: float = 1e5  #: τ of H_ε, eq. (50)
     slack_lin_sigma: float = 1e4  #: ς of f_ε, eq. (50)
     accel_max_mps2: float = LIMITS.accel_max_mps2  #: |a| per axis, eq. (46) [m/s²]
+    #: |Δa| per axis and second between consecutive inputs, the first against the input applied
+    #: last [m/s³] (ArduCopter's PSC_JERK_XY / PSC_JERK_Z: its position controller ramps the
+    #: acceleration feed-forward at this rate, so a plan with steeper steps is not flown);
+    #: None: no jerk rows (the paper's planner)
+    jerk_max_mps3: float | None = LIMITS.jerk_max_mps3
     vel_max_xy_mps: float = LIMITS.vel_max_xy_mps  #: horizontal speed bound [m/s]
     vel_max_up_mps: float = LIMITS.vel_max_up_mps  #: climb rate bound [m/s]
     vel_max_down_mps: float = LIMITS.vel_max_down_mps  #: descent rate bound [m/s]
@@ -185,6 +190,7 @@ class DmpcConfig:
         need(self.scale_z_c > 0, "scale_z_c must be > 0")
         need(self.slack_quad_tau > 0 and self.slack_lin_sigma >= 0, "slack weights must be positive")
         need(self.accel_max_mps2 > 0, "accel_max_mps2 must be > 0")
+        need(self.jerk_max_mps3 is None or self.jerk_max_mps3 > 0, "jerk_max_mps3 must be > 0 (or None)")
         need(self.vel_max_xy_mps > 0, "vel_max_xy_mps must be > 0")
         need(self.vel_max_up_mps > 0 and self.vel_max_down_mps > 0, "vertical speed bounds must be > 0")
         need(
@@ -710,7 +716,7 @@ class DmpcPlanner:
         goal_t = goal if dist <= cfg.track_clip_m else p0 + dgoal * (cfg.track_clip_m / dist)
 
         c_u = qp.linear_cost(pm, x0, goal_t, self._u_last)
-        h_l, h_u, box_axes = qp.bounds(pm, x0)
+        h_l, h_u, box_axes = qp.bounds(pm, x0, self._u_last)
         build_ms = (time.perf_counter() - t_start) * 1e3
 
         status, u, slack, iters, solver_status, solve_ms = self._solve(c_u, h_l, h_u, box_axes, rows_g, rows_lo)
@@ -861,14 +867,9 @@ class DmpcPlanner:
         return res
 
     def _brake_inputs(self, v0: np.ndarray) -> np.ndarray:
-        """Brake to rest from velocity ``v0`` as hard as the bounds allow, then hold [m/s²]."""
-        cfg = self.config
-        acc = np.zeros((cfg.horizon_k, 3))
-        v = np.asarray(v0, float).copy()
-        for k in range(cfg.horizon_k):
-            acc[k] = np.clip(-v / cfg.h_s, -cfg.accel_max_mps2, cfg.accel_max_mps2)
-            v = v + cfg.h_s * acc[k]
-        return acc.reshape(-1)
+        """Brake to rest from velocity ``v0`` as hard as the bounds allow (within the jerk
+        bound from the input applied last), then hold [m/s²]."""
+        return self._qp.brake_inputs(v0, self._u_last)
 
     def _fallback_inputs(self, v0: np.ndarray) -> np.ndarray:
         """Previous plan shifted by one step (last input: brake), else a braking plan [m/s²]."""
@@ -931,10 +932,15 @@ class _QpTemplate:
         ang = np.pi * np.arange(half) / half
         self.poly_n = np.stack([np.cos(ang), np.sin(ang)], axis=1)
         vx, vy, vz = pm.lam_v[0::3], pm.lam_v[1::3], pm.lam_v[2::3]
-        self.dv_k = cfg.accel_max_mps2 * cfg.h_s * np.arange(1, kn + 1)
         self.apothem_mps = cfg.vel_max_xy_mps * math.cos(math.pi / cfg.vel_polygon_sides)
         self.goal_tile = np.tile(np.eye(3), (kn, 1))  # (3K, 3): D_goal = goal_tile @ goal
         self.g_vel = np.vstack([nx * vx + ny * vy for nx, ny in self.poly_n] + [vz])
+        # jerk rows: u_k − u_{k−1} per axis (u_{−1}, the input applied last, goes in the bounds).
+        # ArduCopter limits the change of the horizontal acceleration as a vector (shape_accel_xy:
+        # |Δa_xy| ≤ PSC_JERK_XY·dt), so x and y get 1/√2 of it each; z gets PSC_JERK_Z.
+        self.jerk_step = (None if cfg.jerk_max_mps3 is None else
+                          cfg.jerk_max_mps3 * cfg.h_s * np.array([math.sqrt(0.5), math.sqrt(0.5), 1.0]))  # [m/s²] per step
+        self.g_jerk = np.eye(n_u) - np.eye(n_u, k=-3) if self.jerk_step is not None else np.zeros((0, n_u))
         self._layouts: dict[tuple[tuple[bool, bool, bool], int], _Layout] = {}
 
     @classmethod
@@ -954,7 +960,7 @@ class _QpTemplate:
         cfg, n_u = self.cfg, self.n_u
         pm = _cached_prediction(cfg.h_s, cfg.horizon_k)
         rows = [pm.lam[ax::3] for ax in range(3) if box_axes[ax]]  # positions, eq. (46)
-        g_base = np.vstack(rows + [self.g_vel])
+        g_base = np.vstack(rows + [self.g_vel, self.g_jerk])
         m_base = g_base.shape[0]
         n = n_u + slots
         p_fixed = np.zeros((n, n))
@@ -1017,8 +1023,34 @@ class _QpTemplate:
         err = pm.a0 @ x0 - self.goal_tile @ goal
         return self.lam_q @ err - self.gs_first @ u_last
 
-    def bounds(self, pm: PredictionMatrices, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray, tuple[bool, bool, bool]]:
-        """h_l, h_u of the base rows for initial state x0, and which axes get position-box rows.
+    def brake_inputs(self, v0: np.ndarray, u_prev: np.ndarray | None = None) -> np.ndarray:
+        """Brake to rest from velocity ``v0`` [m/s] as hard as the bounds allow, then hold: per
+        axis the input that stops within a step, clipped to ±a; with a jerk bound j, each input
+        within ``j·h`` of the one before, starting from ``u_prev`` [m/s²] (the input applied
+        last), and easing off early enough that ramping the deceleration u back to 0 (which
+        takes off about u²/2j + u·h/2 more) ends at rest: |u| ≤ j·(√(h²/4 + 2|v|/j) − h/2),
+        the discrete form of AC_PosControl's sqrt_controller shape. (3K,) [m/s², ENU]."""
+        cfg = self.cfg
+        h, a = cfg.h_s, cfg.accel_max_mps2
+        acc = np.zeros((cfg.horizon_k, 3))
+        v = np.asarray(v0, float).copy()
+        u = np.zeros(3) if u_prev is None else np.clip(np.asarray(u_prev, float), -a, a)
+        for k in range(cfg.horizon_k):
+            if self.jerk_step is None:
+                u = np.clip(-v / h, -a, a)
+            else:
+                j = self.jerk_step / h  # [m/s³] per axis
+                ease = j * (np.sqrt(0.25 * h * h + 2.0 * np.abs(v) / j) - 0.5 * h)
+                want = -np.sign(v) * np.minimum(np.minimum(a, ease), np.abs(v) / h)
+                u = u + np.clip(want - u, -self.jerk_step, self.jerk_step)
+            acc[k] = u
+            v = v + h * u
+        return acc.reshape(-1)
+
+    def bounds(self, pm: PredictionMatrices, x0: np.ndarray,
+               u_prev: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, tuple[bool, bool, bool]]:
+        """h_l, h_u of the base rows for initial state x0 (and ``u_prev`` [m/s²], the input
+        applied last, for the jerk rows), and which axes get position-box rows.
 
         A box axis is included only when the box is within reach during the horizon (speed
         bounded by the velocity limits, or the current speed if higher); an axis the vehicle is
@@ -1044,24 +1076,33 @@ class _QpTemplate:
             if box_axes[ax]:
                 parts_l.append(lo_w[ax] - free_p[ax::3])
                 parts_u.append(hi_w[ax] - free_p[ax::3])
-        # velocity rows: when v0 is already beyond the bound (a fleet just slowed, an overshoot),
-        # each face is relaxed to what braking straight along −v0 at a leaves of its projection,
-        # so that braking is always feasible (|a·u| ≤ a on every axis), and never tighter than
-        # relaxing it by a·t. (Relaxing every face by a·t, as before, asked a face at 45° to v0
+        # velocity rows: when the vehicle is already beyond a bound (a fleet just slowed, an
+        # overshoot), or heading out of it while its acceleration can only ramp down at the jerk
+        # bound, each face and the vertical bounds are relaxed to what braking leaves of them
+        # (:meth:`brake_inputs`, the same braking the fallback flies), so that braking is always
+        # feasible. (Relaxing every face by a·t, as before fdb8731, asked a face at 45° to v0
         # to lose more than braking can take from it: v0 = 5 m/s against a 2.5 m/s bound was
         # PIQP_PRIMAL_INFEASIBLE, and the fallback shifted a plan that was still accelerating.)
-        dv_k = self.dv_k
+        u_b = self.brake_inputs(v0, u_prev).reshape(cfg.horizon_k, 3)
+        v_b = v0 + cfg.h_s * np.cumsum(u_b, axis=0)  # (K, 3) velocities at the knots
         proj = self.poly_n @ v0[:2]  # (P/2,)
-        speed = float(np.hypot(v0[0], v0[1]))
-        u = v0[:2] / max(speed, 1e-12)  # at rest: 0, and every face keeps the apothem
-        along = np.maximum(speed - dv_k, 0.0)  # (K,) speed braking along −v0 at a
-        lim = np.maximum(self.apothem_mps, np.abs(self.poly_n @ u)[:, None] * along[None, :] + 1e-6)  # (P/2, K)
+        lim = np.maximum(self.apothem_mps, np.abs(self.poly_n @ v_b[:, :2].T) + 1e-6)  # (P/2, K)
         parts_l.append((-lim - proj[:, None]).ravel())
         parts_u.append((lim - proj[:, None]).ravel())
-        up = np.maximum(cfg.vel_max_up_mps, v0[2] - dv_k + 1e-6)
-        down = np.maximum(cfg.vel_max_down_mps, -v0[2] - dv_k + 1e-6)
+        up = np.maximum(cfg.vel_max_up_mps, v_b[:, 2] + 1e-6)
+        down = np.maximum(cfg.vel_max_down_mps, -v_b[:, 2] + 1e-6)
         parts_l.append(-down - v0[2])
         parts_u.append(up - v0[2])
+        if self.jerk_step is not None:
+            hi = np.tile(self.jerk_step, cfg.horizon_k)
+            lo = -hi
+            # an input applied last beyond ±a (a fleet just slowed: a × s²) counts as at ±a, so
+            # that the rows stay feasible with the box
+            up0 = np.zeros(3) if u_prev is None else np.clip(np.asarray(u_prev, float), -cfg.accel_max_mps2, cfg.accel_max_mps2)
+            lo[:3] += up0
+            hi[:3] += up0
+            parts_l.append(lo)
+            parts_u.append(hi)
         return np.concatenate(parts_l), np.concatenate(parts_u), box_axes
 
 

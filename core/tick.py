@@ -112,16 +112,24 @@ class Plan:
         """Position [m] and velocity [m/s] (ENU) at mission time ``t_s``; before the plan: its
         start; after its last knot: braking to rest along the last velocity at ``brake_mps2``
         (a vehicle whose agent stopped re-planning stops, and stops where it can)."""
+        p, v, _ = self.sample_pva(t_s)
+        return p, v
+
+    def sample_pva(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`sample` with the acceleration [m/s², ENU] the plan applies at ``t_s`` (the
+        feed-forward that lets ArduCopter's position controller follow the plan without lag)."""
         k_n = len(self.accel_enu_mps2)
         tau = t_s - self.t_s
         if tau <= 0:
-            return self.knots_pos_enu_m[0].copy(), self.knots_vel_enu_mps[0].copy()
+            return self.knots_pos_enu_m[0].copy(), self.knots_vel_enu_mps[0].copy(), np.array(self.accel_enu_mps2[0], float)
         k = int(tau // self.h_s)
         if k >= k_n:
-            return self.brake_from_end(t_s - self.end_s)
+            p, v = self.brake_from_end(t_s - self.end_s)
+            speed = float(np.linalg.norm(v))
+            return p, v, (-v / speed * self.brake_mps2 if speed > 1e-9 else np.zeros(3))
         dt = tau - k * self.h_s
         p, v, a = self.knots_pos_enu_m[k], self.knots_vel_enu_mps[k], self.accel_enu_mps2[k]
-        return p + v * dt + 0.5 * a * dt * dt, v + a * dt
+        return p + v * dt + 0.5 * a * dt * dt, v + a * dt, np.array(a, float)
 
     def brake_from_end(self, tau_s: float) -> tuple[np.ndarray, np.ndarray]:
         """State ``tau_s`` [s] after the last knot, braking at ``brake_mps2`` along the last
@@ -356,8 +364,8 @@ def dilated_config(base: DmpcConfig, vel_max_xy_mps: float | None, scale: float,
     """``base`` slowed by the fleet's speed ``scale`` in (0, 1]: every speed bound × scale (the
     horizontal one first capped at ``vel_max_xy_mps`` [m/s], None: none) and, with ``dilate``,
     the step h and the stale limit ÷ scale. Dilation keeps v·h, the distance a vehicle may
-    travel in one step, and so the chord between knots that the collision margin covers, and the
-    acceleration bound × scale², so that the slowed fleet flies the
+    travel in one step, and so the chord between knots that the collision margin covers, the
+    acceleration bound × scale² and the jerk bound × scale³, so that the slowed fleet flies the
     full-speed fleet's motion in slow motion, p(t) = p_full(scale·t): a stall of T seconds then
     costs what a stall of scale·T costs at full speed (a vehicle that flies on its last
     setpoint for T strays ½·a·T² from its curving plan: with a × 0.2 instead of × 0.04 at
@@ -371,7 +379,9 @@ def dilated_config(base: DmpcConfig, vel_max_xy_mps: float | None, scale: float,
     return dataclasses.replace(base, vel_max_xy_mps=xy * scale, vel_max_up_mps=base.vel_max_up_mps * scale,
                                vel_max_down_mps=base.vel_max_down_mps * scale, h_s=base.h_s * stretch,
                                stale_after_s=base.stale_after_s * stretch,
-                               accel_max_mps2=base.accel_max_mps2 * (scale * scale if dilate else 1.0))
+                               accel_max_mps2=base.accel_max_mps2 * (scale * scale if dilate else 1.0),
+                               jerk_max_mps3=(None if base.jerk_max_mps3 is None else
+                                              base.jerk_max_mps3 * (scale ** 3 if dilate else 1.0)))
 
 
 #: The steps a slowed fleet may plan with, as multiples of the nominal h (few, so that the

@@ -134,6 +134,26 @@ def arrival_and_solver(path: Path) -> Known:
                         "fallback_steps": 3, "late_steps": 2, "max_speed_0": 1.0})
 
 
+def setpoints_with_lead(path: Path, lead_s: float = 0.2, speed_mps: float = 2.0) -> Known:
+    """One vehicle flies its plan exactly: x = speed·(t − 2) from t = 2 s. Its agent sends every
+    setpoint ``lead_s`` ahead of the plan, and says so (``plan_t_s``). At the plan time, the
+    tracking error is 0; at the stamps it would read speed·lead (0.4 m)."""
+    def p0(t: float) -> np.ndarray:
+        return np.array([speed_mps * max(t - 2.0, 0.0), 0.0, 10.0])
+
+    with RunLogger(path, _meta()) as log:
+        write_tracks(log, {0: p0}, 20.0)
+        log.log_assignment(T0_NS + 2 * NS, {"method": "fixed", "assignment": [0], "d_sum_m": 20.0,
+                                            "t_max_s": 2.0, "crossings": 0, "cost": 2.0},
+                           start_enu_m=[[0.0, 0.0, 10.0]], goal_enu_m=[[20.0, 0.0, 10.0]])
+        for k in range(80):
+            t = 2.0 + 0.1 * k
+            plan_t = t + lead_s
+            log.log_setpoint(0, T0_NS + round(t * NS), p0(plan_t), (speed_mps, 0, 0), accel_enu_mps2=(0, 0, 0),
+                             plan_t_s=plan_t + T0_NS / NS)
+    return Known(path, {"rms_track_0": 0.0, "rms_track_at_stamps_0": speed_mps * lead_s})
+
+
 def datagram_counts_agent_summaries(path: Path) -> Known:
     """UDP reports in the shape the live agents send (gcs.live.exchange.ExchangeStats.to_dict plus
     the lossy wrapper's ``injected``): per-agent age summaries [s], no per-link samples.

@@ -91,6 +91,22 @@ def test_arrival_final_error_tracking_and_solver_stats(tmp_path):
     assert s["log"]["transform_start_s"] == pytest.approx(2.0)
 
 
+def test_tracking_error_compares_plan_and_pose_at_the_plan_time(tmp_path):
+    """Setpoints that lead the plan (the agent's setpoint lead) are judged at the plan time they
+    sample, not at their stamps; a log without plan times is judged at the stamps."""
+    k = logfactory.setpoints_with_lead(tmp_path / "lead.mcap")
+    v0 = analyze_file(k.path, AnalysisConfig(baselines=False)).summary["vehicles"][0]
+    assert v0["rms_tracking_error_m"] == pytest.approx(k.answers["rms_track_0"], abs=0.02)
+    run = load_run(k.path)
+    sp = run.setpoint[0]
+    assert sp.t_s[0] == pytest.approx(2.2, abs=1e-6)  # the plan time, relative to the log start
+    # each setpoint is the plan's state at its plan time; at its stamp the plan was 0.4 m behind
+    at_plan = [np.linalg.norm(p - np.array([2.0 * max(t - 2.0, 0.0), 0, 10])) for t, p in zip(sp.t_s, sp.v)]
+    at_stamp = [np.linalg.norm(p - np.array([2.0 * max(t - 0.2 - 2.0, 0.0), 0, 10])) for t, p in zip(sp.t_s, sp.v)]
+    assert max(at_plan) < 1e-6
+    assert np.median(at_stamp) == pytest.approx(k.answers["rms_track_at_stamps_0"], abs=1e-6)
+
+
 def test_metrics_cover_the_transform_window_not_the_landing(tmp_path):
     k = logfactory.transform_then_land(tmp_path / "land.mcap")
     s = analyze_file(k.path).summary

@@ -161,6 +161,31 @@ def test_position_velocity_target_with_matching_velocity_tracks_a_ramp() -> None
     assert v.ve == pytest.approx(speed, abs=0.1)
 
 
+def _worst_lag_on_an_accelerating_plan_m(with_accel: bool) -> float:
+    v = airborne()
+    accel, dt = 2.0, 0.05
+    worst = 0.0
+    for k in range(50):                                  # 2.5 s at 2 m/s² east, from rest
+        t = (k + 1) * dt
+        pos, vel = (0.0, 0.5 * accel * t * t, -10.0), (0.0, accel * t, 0.0)
+        if with_accel:
+            v.set_guided_target(0x800, pos, vel, (0.0, accel, 0.0), 0.0, None)
+        else:
+            v.set_guided_target(0x9C0, pos, vel, None, 0.0, None)
+        run_s(v, dt)
+        worst = max(worst, math.hypot(v.pn - pos[0], v.pe - pos[1]))
+    return worst
+
+
+def test_position_velocity_acceleration_target_follows_an_accelerating_plan() -> None:
+    """MAVSDK's pos-vel-accel setpoint (type_mask 0x800) gives AC_PosControl the acceleration
+    as feed-forward; without it the shaper builds the acceleration from a velocity lag, and the
+    vehicle falls behind a plan that accelerates at 2 m/s² (what is left with it: the jerk
+    limit PSC_JERK_XY ramping the acceleration up, and the attitude lag)."""
+    with_ff, without = _worst_lag_on_an_accelerating_plan_m(True), _worst_lag_on_an_accelerating_plan_m(False)
+    assert with_ff < 0.4 and without > 0.6 and with_ff < 0.5 * without, (with_ff, without)
+
+
 def test_position_target_respects_wpnav_speed_and_holds() -> None:
     v = airborne()
     v.params.set("WPNAV_SPEED", 300)

@@ -97,14 +97,14 @@ def test_single_vehicle_arrives_within_all_limits() -> None:
     acc = np.array([r.accel_enu_mps2[0] for r, _, _ in hist])
     assert all(r.status == "solved" for r, _, _ in hist)
     assert np.linalg.norm(vel[:, :2], axis=1).max() <= cfg.vel_max_xy_mps + 1e-6
-    assert vel[:, 2].max() <= cfg.vel_max_up_mps + 1e-6
+    assert vel[:, 2].max() <= cfg.vel_max_up_mps + 1e-5  # PIQP's accuracy with the jerk rows
     assert np.abs(acc).max() <= cfg.accel_max_mps2 + 1e-9
     assert np.linalg.norm(hist[-1][1] - [60.0, 40.0, 25.0]) < 0.1
     # the horizontal speed limit is actually reached (the polygon is not overly conservative)
     assert np.linalg.norm(vel[:, :2], axis=1).max() > 0.9 * cfg.vel_max_xy_mps
     # descent limit
     hist = _fly(DmpcPlanner(1, cfg), [0, 0, 30], [0, 0, 0], [0, 0, 10.0], 120)
-    assert min(v[2] for _, _, v in hist) >= -cfg.vel_max_down_mps - 1e-6
+    assert min(v[2] for _, _, v in hist) >= -cfg.vel_max_down_mps - 1e-5
 
 
 def test_measured_velocity_beyond_limits_stays_feasible() -> None:
@@ -121,7 +121,11 @@ def test_infeasible_qp_falls_back_and_is_reported() -> None:
     p = DmpcPlanner(0, cfg)
     r1 = p.step(0.0, [99.5, 0, 10], [5.0, 0, 0], [50, 0, 10], [])
     assert r1.status == "fallback-brake" and "INFEASIBLE" in r1.solver_status and r1.fallback_count == 1
-    np.testing.assert_allclose(r1.accel_enu_mps2[0], [-2.5, 0, 0])  # braking plan
+    # braking plan: the deceleration ramps up at the jerk bound (x gets 1/√2 of PSC_JERK_XY)
+    # to 2.5 m/s², and the vehicle comes to rest
+    jx = cfg.jerk_max_mps3 * cfg.h_s * np.sqrt(0.5)
+    np.testing.assert_allclose(r1.accel_enu_mps2[:3, 0], [-jx, -2 * jx, -3 * jx])
+    assert r1.accel_enu_mps2[:, 0].min() == pytest.approx(-2.5) and abs(r1.pred_vel_enu_mps[-1, 0]) < 0.1
     r2 = p.step(0.2, [99.9, 0, 10], [4.5, 0, 0], [50, 0, 10], [])
     assert r2.status == "fallback-shift" and r2.fallback_count == 2
     np.testing.assert_allclose(r2.accel_enu_mps2[:-1], r1.accel_enu_mps2[1:])  # previous plan, shifted

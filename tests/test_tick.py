@@ -16,7 +16,7 @@ from core.dmpc import DmpcConfig
 from core.errors import ConfigError
 from core.offline import OfflineConfig, simulate
 from core.scenarios import Scenario
-from core.tick import STATIC_ID_BASE, ControlTick, HeardPrediction, TickConfig, neighbour_views
+from core.tick import STATIC_ID_BASE, ControlTick, HeardPrediction, Plan, TickConfig, neighbour_views
 from gcs.live.agent import Agent
 from gcs.live.agent_config import AgentConfig
 from gcs.live.clock import MissionClock
@@ -319,10 +319,70 @@ def test_a_safety_brake_brakes_from_where_the_vehicle_is_not_where_its_plan_is(m
     np.testing.assert_allclose(out.plan.knots_pos_enu_m[0], lag_pos)
     np.testing.assert_allclose(out.plan.knots_vel_enu_mps[0], lag_vel)
     speeds = np.linalg.norm(out.plan.knots_vel_enu_mps, axis=1)
-    assert np.all(np.diff(speeds) <= 1e-9) and speeds[-1] < 1e-6  # braking to rest, from the measurement
+    # braking to rest from the measurement: the acceleration it had ramps down at the jerk bound
+    # first (so the speed may still rise by u²/2j), then the speed falls to rest
+    j = tick.config.dmpc.jerk_max_mps3 * np.sqrt(0.5)
+    u0 = float(np.abs(tick.planner._u_last).max())  # noqa: SLF001 - the input applied last
+    peak = int(np.argmax(speeds))
+    assert speeds[peak] <= speeds[0] + 2.5 ** 2 / (2 * j) + 1e-6
+    assert np.all(np.diff(speeds[peak:]) <= 0.03) and speeds[-1] < 0.05 and u0 <= 2.5  # 0.02 m/s: the ramp's last step
     np.testing.assert_allclose(out.published_pos_enu_m[1:], out.plan.knots_pos_enu_m[1:])  # what it publishes
     # without a lag (the plan's own state), nothing is re-made: the planner's brake stands
     tick2 = ControlTick(0)
     tick2.step(0.0, np.array([0.0, 0, 10]), np.array([4.0, 0, 0]), np.array([60.0, 0, 10]))
     out2 = tick2.step(0.2, lag_pos, lag_vel + np.array([5.0, 0, 0]), np.array([60.0, 0, 10]))
     assert out2.x0_source == "measured" and out2.step.safety == ""
+
+
+def test_a_plan_gives_the_acceleration_it_applies_and_its_brake_after_the_end():
+    """``Plan.sample_pva``: the piecewise-constant acceleration of eq. (24) at every instant, the
+    state consistent with it (finite differences), and the braking after the last knot."""
+    acc = np.array([[1.0, 0.0, 0.0], [0.0, -2.0, 0.5], [-1.0, 1.0, 0.0]])
+    h = 0.2
+    p0, v0 = np.array([0.0, 0.0, 10.0]), np.array([1.0, 2.0, 0.0])
+    kp, kv = [p0], [v0]
+    for a in acc:
+        kp.append(kp[-1] + kv[-1] * h + 0.5 * a * h * h)
+        kv.append(kv[-1] + a * h)
+    plan = Plan(5.0, h, p0, v0, acc, np.array(kp), np.array(kv))
+    for t, k in ((5.05, 0), (5.2, 1), (5.39, 1), (5.5, 2)):
+        p, v, a = plan.sample_pva(t)
+        assert np.allclose(a, acc[k])
+        p2, v2, _ = plan.sample_pva(t + 1e-4)
+        assert np.allclose((v2 - v) / 1e-4, a, atol=1e-6) and np.allclose((p2 - p) / 1e-4, v, atol=1e-3)
+        assert np.allclose(plan.sample(t)[0], p) and np.allclose(plan.sample(t)[1], v)
+    p, v, a = plan.sample_pva(plan.end_s + 0.1)
+    assert np.allclose(a, -v / np.linalg.norm(v) * plan.brake_mps2)
+    _, v_rest, a_rest = plan.sample_pva(plan.end_s + 100.0)
+    assert np.allclose(v_rest, 0) and np.allclose(a_rest, 0)
+
+
+@pytest.mark.parametrize("accel_ff", [False, True])
+def test_setpoints_carry_the_plans_acceleration_only_when_asked(accel_ff):
+    """With ``setpoint_accel_ff`` every setpoint goes out with the plan's acceleration at the
+    plan time it samples (the link gets pos, vel, accel), and the telemetry report says which
+    plan time that was; without it the link gets no acceleration."""
+    import dataclasses
+
+    msgs: list[dict] = []
+    agent = _lone_agent(msgs.append)
+    agent.cfg = dataclasses.replace(agent.cfg, setpoint_accel_ff=accel_ff, setpoint_lead_s=0.0 if accel_ff else 0.2)
+    sent: list[tuple] = []
+    real = agent.link.setpoint
+
+    async def recording(p, v, a=None):
+        sent.append((agent.last_sp[3], agent.plan, p, v, a))
+        await real(p, v, a)
+
+    agent.link.setpoint = recording  # type: ignore[method-assign]
+    asyncio.run(asyncio.wait_for(_take_off_then_fly(agent, lambda: len(sent) >= 6), 30))
+    assert len(sent) >= 6
+    for t_sp, plan, p, v, a in sent[-4:]:
+        p_plan, v_plan, a_plan = plan.sample_pva(t_sp)
+        assert np.allclose(p, p_plan) and np.allclose(v, v_plan)
+        if accel_ff:
+            assert a is not None and np.allclose(a, a_plan)
+        else:
+            assert a is None
+    reps = [m for m in msgs if m["type"] == "telemetry" and m.get("sp_t_s") is not None]
+    assert reps and all((m["sp_accel_enu_mps2"] is not None) == accel_ff for m in reps)

@@ -122,6 +122,8 @@ class RunData:
     vehicle_ids: list[int]
     pose: dict[int, Track]
     vel: dict[int, Track]
+    #: setpoint positions; ``t_s`` is the plan time each samples (the log's ``plan_t_s``), or its
+    #: stamp in logs without it
     setpoint: dict[int, Track]
     dmpc: dict[int, dict[str, Any]]
     udp: dict[int, list[dict[str, Any]]]
@@ -187,6 +189,7 @@ def _vec_re(key: str) -> re.Pattern[bytes]:
 
 _VEL_RE = _vec_re("vel_enu_mps")
 _SP_RE = _vec_re("pos_enu_m")
+_PLAN_T_RE = re.compile(rb'"plan_t_s":' + _NUMX)
 
 
 def _rel_s(times_ns: list[int], t0_ns: int) -> np.ndarray:
@@ -211,6 +214,26 @@ def _fast_track(log: LogContents, topic: str, pattern: re.Pattern[bytes], t0: in
     except ValueError:
         return None
     t = _rel_s(td.times, t0)
+    order = np.argsort(t, kind="stable")
+    return Track(t[order], v[order])
+
+
+def _at_plan_times(log: LogContents, topic: str, t0: int) -> Track | None:
+    """Setpoints at the plan times they sample (``plan_t_s``, mission time like the log's
+    stamps), so that the tracking error compares the plan with the flown pose at equal times;
+    None when some message lacks it (older logs: their stamps are used)."""
+    td = log.messages.get(topic)
+    if not td:
+        return None
+    blob = b"\n".join(td.datas)
+    found, times = _SP_RE.findall(blob), _PLAN_T_RE.findall(blob)
+    if len(found) != len(td) or len(times) != len(td):
+        return None
+    try:
+        v = np.array(found, dtype=np.bytes_).astype(float).reshape(-1, 3)
+        t = np.array(times, dtype=np.bytes_).astype(float) - t0 / 1e9
+    except ValueError:
+        return None
     order = np.argsort(t, kind="stable")
     return Track(t[order], v[order])
 
@@ -240,7 +263,7 @@ def load_run(path: str | Path) -> RunData:
             [(ts(t), m["vel_enu_mps"]) for t, m in decode(log, topic)
              if _is3(m.get("vel_enu_mps"))])
         topic = writer.vehicle_topic(writer.TOPIC_SETPOINT, i)
-        sp[i] = _fast_track(log, topic, _SP_RE, t0) or _track(
+        sp[i] = _at_plan_times(log, topic, t0) or _fast_track(log, topic, _SP_RE, t0) or _track(
             [(ts(t), m["pos_enu_m"]) for t, m in decode(log, topic)
              if _is3(m.get("pos_enu_m"))])
         topic = writer.vehicle_topic(writer.TOPIC_DMPC, i)
@@ -624,7 +647,7 @@ def _vehicles(run: RunData, tol_m: float, t_start: float, t_end: float) -> list[
             row["arrival_time_s"] = None if arrival is None else _r(arrival)
         else:
             row["goal_enu_m"] = row["final_error_m"] = row["arrival_time_s"] = None
-        # tracking error: setpoint vs pose interpolated at the setpoint times
+        # tracking error: the plan (as setpoints sampled it) vs the pose at the same times
         s = run.setpoint[i]
         sw = ((s.t_s >= max(tr.t_s[0], t_start)) & (s.t_s <= min(tr.t_s[-1], t_end))
               if len(s) else None)

@@ -148,7 +148,7 @@ class FakeLink:
                           f"takeoff altitude {alt_m:.1f} m")
 
     async def set_position_velocity_enu(self, pos_enu_m, vel_enu_mps=(0.0, 0.0, 0.0),
-                                        yaw_deg: float | None = None) -> None:
+                                        yaw_deg: float | None = None, accel_enu_mps2=None) -> None:
         pos, vel = vec3(pos_enu_m, "pos_enu_m"), vec3(vel_enu_mps, "vel_enu_mps")
         self.setpoints.append((pos, vel))
         self._step()

@@ -433,13 +433,16 @@ class MavsdkLink:
                              timeout_s, f"takeoff altitude {alt_m:.1f} m")
 
     async def set_position_velocity_enu(self, pos_enu_m, vel_enu_mps=(0.0, 0.0, 0.0),
-                                        yaw_deg: float | None = None) -> None:
-        """Position+velocity setpoint in the fleet ENU frame (velocity is feed-forward).
+                                        yaw_deg: float | None = None, accel_enu_mps2=None) -> None:
+        """Position+velocity setpoint in the fleet ENU frame (velocity is feed-forward), with
+        acceleration feed-forward ``accel_enu_mps2`` [m/s²] when given (type_mask 0x800:
+        ArduCopter's GUIDED pos-vel-accel target, which its position controller shapes with the
+        acceleration added instead of building it from a velocity lag).
 
         The first call starts offboard (= GUIDED on ArduPilot); MAVSDK then re-sends the last
         setpoint at 20 Hz. Call only after takeoff (see module doc).
         """
-        from mavsdk.asyncio.plugins.offboard import OffboardError, PositionNedYaw, VelocityNedYaw
+        from mavsdk.asyncio.plugins.offboard import AccelerationNed, OffboardError, PositionNedYaw, VelocityNedYaw
 
         pos = vec3(pos_enu_m, "pos_enu_m")
         vel = vec3(vel_enu_mps, "vel_enu_mps")
@@ -448,7 +451,12 @@ class MavsdkLink:
         vn, ve, vd = vf.vel_ned_from_enu(vel)
         yaw = self.config.yaw_deg if yaw_deg is None else float(yaw_deg)
         try:
-            await self._offboard.set_position_velocity_ned(PositionNedYaw(n, e, d, yaw), VelocityNedYaw(vn, ve, vd, yaw))
+            if accel_enu_mps2 is None:
+                await self._offboard.set_position_velocity_ned(PositionNedYaw(n, e, d, yaw), VelocityNedYaw(vn, ve, vd, yaw))
+            else:
+                an, ae, ad = vf.vel_ned_from_enu(vec3(accel_enu_mps2, "accel_enu_mps2"))
+                await self._offboard.set_position_velocity_acceleration_ned(
+                    PositionNedYaw(n, e, d, yaw), VelocityNedYaw(vn, ve, vd, yaw), AccelerationNed(an, ae, ad))
             if not self._offboard_started:
                 await self._offboard.start()
                 self._offboard_started = True

@@ -90,7 +90,9 @@ class Agent:
         self.plan: Plan | None = None
         self.goal_enu_m: np.ndarray | None = None
         self.slot_enu_m: np.ndarray | None = None
-        self.last_sp: tuple[np.ndarray, np.ndarray] | None = None
+        #: the last setpoint sent: position, velocity, acceleration feed-forward (or None) and
+        #: the plan time it stands for [s, mission]
+        self.last_sp: tuple[np.ndarray, np.ndarray, np.ndarray | None, float] | None = None
         self.step_index = 0
         self.late_steps = 0
         self.fallbacks = 0
@@ -145,7 +147,9 @@ class Agent:
                            "mode": tel.mode, "armed": tel.armed, "lat_deg": tel.lat_deg, "lon_deg": tel.lon_deg,
                            "alt_m": tel.alt_m, "phase": self.phase,
                            "sp_pos_enu_m": None if sp is None else sp[0].tolist(),
-                           "sp_vel_enu_mps": None if sp is None else sp[1].tolist()})
+                           "sp_vel_enu_mps": None if sp is None else sp[1].tolist(),
+                           "sp_accel_enu_mps2": None if sp is None or sp[2] is None else sp[2].tolist(),
+                           "sp_t_s": None if sp is None else sp[3]})
             if self.phase not in ("lost", "stopped", "connecting", "failed") and \
                     now_wall - self.link.last_wall_s() > self.cfg.link_lost_wall_s:
                 self.set_phase("lost", f"no telemetry for {now_wall - self.link.last_wall_s():.1f} s")
@@ -170,10 +174,12 @@ class Agent:
         while not self._stop.is_set():
             plan = self.plan
             if plan is not None and self.phase in ("forming", "transform", "arrived", "holding", "lost"):
-                p, v = plan.sample(self.clock() + self.cfg.setpoint_lead_s)
-                self.last_sp = (p, v)
+                t_sp = self.clock() + self.cfg.setpoint_lead_s
+                p, v, a = plan.sample_pva(t_sp)
+                a = a if self.cfg.setpoint_accel_ff else None
+                self.last_sp = (p, v, a, t_sp)
                 try:
-                    await self.link.setpoint(p, v)
+                    await self.link.setpoint(p, v, a)
                 except GcsError as exc:
                     self.event("warning", f"vehicle {self.vid}: setpoint refused: {exc}")
             await self._sleep_wall(period)

@@ -37,6 +37,7 @@ class AgentConfig:
     setpoint_hz: float = LIVE.setpoint_hz  #: setpoint stream rate [Hz, mission time], ≥ 10
     setpoint_wall_max_hz: float = 50.0  #: cap on the wall-clock setpoint rate [Hz]
     setpoint_lead_s: float = LIVE.setpoint_lead_s  #: setpoints sample the plan this far ahead [s]
+    setpoint_accel_ff: bool = LIVE.setpoint_accel_ff  #: send the plan's acceleration as feed-forward
     report_hz: float = 10.0  #: telemetry reports to the orchestrator [Hz, mission time]
     report_wall_max_hz: float = 25.0
     udp_report_s: float = 1.0  #: period of exchange statistics reports [s]

@@ -130,6 +130,7 @@ class TransformConfig:
     #: the planner; None: the defaults with the live planning margin (live_collision_margin_m)
     dmpc: DmpcConfig | None = None
     setpoint_lead_s: float = LIVE.setpoint_lead_s  #: setpoints sample the plan this far ahead [s]
+    setpoint_accel_ff: bool = LIVE.setpoint_accel_ff  #: send the plan's acceleration as feed-forward
     stale_after_s: float = TIMING.stale_after_s
     #: the exchange's neighbour selection: "near" (core.reach) or "all"
     exchange: str = "near"
@@ -832,7 +833,7 @@ class Orchestrator:
                                       addresses=self._exchange_addresses()),
             loss=loss, seed=self.cfg.seed, arrive_tol_m=self.cfg.arrive_tol_m,
             healthy_timeout_wall_s=self.cfg.ready_timeout_wall_s, setpoint_lead_s=self.cfg.setpoint_lead_s,
-            link_lost_wall_s=self.cfg.lost_after_wall_s, delay_step_p=self.cfg.delay_step_p,
+            setpoint_accel_ff=self.cfg.setpoint_accel_ff, link_lost_wall_s=self.cfg.lost_after_wall_s, delay_step_p=self.cfg.delay_step_p,
             delay_step_ms=self.cfg.delay_step_ms,
         )
 
@@ -868,7 +869,8 @@ class Orchestrator:
                 lg.log_location(vid, t_ns, msg["lat_deg"], msg["lon_deg"], msg["alt_m"], v.vel_enu_mps)
             lg.log_state(vid, t_ns, v.vel_enu_mps, v.mode, v.armed, phase=msg.get("phase", ""))
             if msg.get("sp_pos_enu_m") is not None:
-                lg.log_setpoint(vid, t_ns, msg["sp_pos_enu_m"], msg["sp_vel_enu_mps"])
+                lg.log_setpoint(vid, t_ns, msg["sp_pos_enu_m"], msg["sp_vel_enu_mps"],
+                                accel_enu_mps2=msg.get("sp_accel_enu_mps2"), plan_t_s=msg.get("sp_t_s"))
         elif kind == "step":
             missed_now = int(msg.get("missed_steps") or 0)
             self.governor.record(time.monotonic(), 1 + missed_now, int(bool(msg.get("late"))) + missed_now)
@@ -1423,7 +1425,8 @@ class Orchestrator:
                                         final_tol_m=self.cfg.final_tol_m),
             ports=dataclasses.replace(PORTS, exchange_udp_base=self.cfg.udp_base - self.cfg.first_instance),
             live=dataclasses.replace(LIVE, collision_margin_m=d.collision_margin_m,
-                                     setpoint_lead_s=self.cfg.setpoint_lead_s, form_tol_m=self.cfg.form_tol_m),
+                                     setpoint_lead_s=self.cfg.setpoint_lead_s,
+                                     setpoint_accel_ff=self.cfg.setpoint_accel_ff, form_tol_m=self.cfg.form_tol_m),
         )
 
     def metadata(self) -> dict:

@@ -43,7 +43,8 @@ class AgentLink(Protocol):
     async def takeoff(self, alt_m: float) -> None: ...
     async def take_over(self) -> None: ...
     async def start_offboard(self, pos_enu_m: np.ndarray) -> None: ...
-    async def setpoint(self, pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray) -> None: ...
+    async def setpoint(self, pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray,
+                       accel_enu_mps2: np.ndarray | None = None) -> None: ...
     async def hold(self) -> None: ...
     async def land(self) -> None: ...
     def telemetry(self) -> Telemetry | None: ...
@@ -141,7 +142,9 @@ class FakeAgentLink:
     async def start_offboard(self, pos_enu_m: np.ndarray) -> None:
         self.sp = (np.asarray(pos_enu_m, float), np.zeros(3))
 
-    async def setpoint(self, pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray) -> None:
+    async def setpoint(self, pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray,
+                       accel_enu_mps2: np.ndarray | None = None) -> None:
+        # the point mass tracks position and velocity only: acceleration feed-forward is ignored
         if self.dead:
             return
         self.sp = (np.asarray(pos_enu_m, float).copy(), np.asarray(vel_enu_mps, float).copy())
@@ -234,8 +237,9 @@ class MavsdkAgentLink:
     async def start_offboard(self, pos_enu_m: np.ndarray) -> None:
         await self.link.set_position_velocity_enu(pos_enu_m, (0.0, 0.0, 0.0))
 
-    async def setpoint(self, pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray) -> None:
-        await self.link.set_position_velocity_enu(pos_enu_m, vel_enu_mps)
+    async def setpoint(self, pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray,
+                       accel_enu_mps2: np.ndarray | None = None) -> None:
+        await self.link.set_position_velocity_enu(pos_enu_m, vel_enu_mps, accel_enu_mps2=accel_enu_mps2)
 
     async def hold(self) -> None:
         await self.link.hold()

@@ -114,8 +114,10 @@ VEHICLE_STATE = _obj("gcs.VehicleState", {
 
 SETPOINT = _obj("gcs.Setpoint", {
     "timestamp": TIME, "vehicle_id": _INT,
-    "pos_enu_m": VEC3_ARRAY, "vel_enu_mps": VEC3_ARRAY},
-    description="Position [m] + velocity [m/s] setpoint sent to the vehicle, fleet ENU frame")
+    "pos_enu_m": VEC3_ARRAY, "vel_enu_mps": VEC3_ARRAY, "accel_enu_mps2": VEC3_ARRAY, "plan_t_s": _NUM},
+    required=["timestamp", "vehicle_id", "pos_enu_m", "vel_enu_mps"],
+    description="Position [m] + velocity [m/s] (+ acceleration feed-forward [m/s²]) setpoint sent to "
+                "the vehicle, fleet ENU frame; plan_t_s: mission time [s] of the plan state it samples")
 
 DMPC_STEP = _obj("gcs.DmpcStep", {
     "timestamp": TIME, "vehicle_id": _INT, "status": _STR,

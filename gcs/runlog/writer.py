@@ -462,11 +462,18 @@ class RunLogger:
         self.log(vehicle_topic(TOPIC_STATE, vehicle_id), msg, t_ns, "gcs.VehicleState")
 
     def log_setpoint(self, vehicle_id: int, t_ns: int, pos_enu_m: Sequence[float],
-                     vel_enu_mps: Sequence[float]) -> None:
-        """Setpoint sent: position [m] + velocity [m/s], fleet ENU."""
-        self.log(vehicle_topic(TOPIC_SETPOINT, vehicle_id), {
-            "timestamp": stamp(t_ns), "vehicle_id": int(vehicle_id),
-            "pos_enu_m": _vec(pos_enu_m), "vel_enu_mps": _vec(vel_enu_mps)}, t_ns, "gcs.Setpoint")
+                     vel_enu_mps: Sequence[float], accel_enu_mps2: Sequence[float] | None = None,
+                     plan_t_s: float | None = None) -> None:
+        """Setpoint sent: position [m] + velocity [m/s] (+ acceleration feed-forward [m/s²]),
+        fleet ENU; ``plan_t_s``: the mission time of the plan it samples (the setpoint lead ahead
+        of when it was sent)."""
+        msg = {"timestamp": stamp(t_ns), "vehicle_id": int(vehicle_id),
+               "pos_enu_m": _vec(pos_enu_m), "vel_enu_mps": _vec(vel_enu_mps)}
+        if accel_enu_mps2 is not None:
+            msg["accel_enu_mps2"] = _vec(accel_enu_mps2)
+        if plan_t_s is not None:
+            msg["plan_t_s"] = float(plan_t_s)
+        self.log(vehicle_topic(TOPIC_SETPOINT, vehicle_id), msg, t_ns, "gcs.Setpoint")
 
     def log_dmpc_step(self, vehicle_id: int, t_ns: int, step: Any, **extra: Any) -> None:
         """One DMPC step: a ``core.dmpc.MpcStep`` (or its ``to_dict()``), logged as it is, plus
