@@ -100,6 +100,13 @@ class DegradeConfig:
     #: frozen agent's copter flew on 24 m at 4.7 m/s, and a neighbour passed 1.28 m from it in
     #: the ellipsoid metric, when only the settling case was avoided)
     frozen_run_s: float = 3.6
+    #: With acceleration feed-forward, the last setpoint also carries the plan's acceleration
+    #: a0: a frozen computer's target runs on as p0 + v0·t + ½·a0·t² (it may turn back, or
+    #: speed up past the speed bound) until GUID_TIMEOUT zeroes both, and a re-sent one settles
+    #: a0·this [s²] further (1/(K_a·K_v) of AC_PosControl's shaper: 1/(2 s⁻¹ · 1 s⁻¹)). A 10 s
+    #: freeze of a vehicle braking at 2.5 m/s² from 5.9 m/s, whose neighbours avoided only the
+    #: constant-velocity run, came to 0.66 m in the ellipsoid metric.
+    silent_accel_s2: float = 0.5
 
     def __post_init__(self) -> None:
         for f in fields(self):

@@ -295,12 +295,13 @@ def silent_prediction(heard: HeardPrediction, times_s: np.ndarray,
                       degrade: DegradeConfig = DEGRADE) -> tuple[np.ndarray, np.ndarray, float]:
     """Where a neighbour silent since its prediction ``heard`` is at ``times_s`` [s] if it flies
     its last setpoint: from its measured sample 0 (p0, v0 at ``t0_s``) towards
-    ``p0 + v0·silent_settle_s``, approached with time constant ``silent_time_constant_s`` (a
-    copter holding a position+velocity target, P = 1/time constant). Returns positions (T, 3)
+    ``p0 + v0·silent_settle_s + a0·silent_accel_s2`` (a0: :func:`heard_accel_enu_mps2`),
+    approached with time constant ``silent_time_constant_s`` (a copter holding a
+    position+velocity target, P = 1/time constant). Returns positions (T, 3)
     [m; ENU], velocities (T, 3) [m/s] and the tube [m]: its own, plus ``silent_reach_min_m``,
     plus a tenth of the segment (the model's error)."""
     p0, v0 = heard.pos_enu_m[0], heard.vel_enu_mps[0]
-    seg = degrade.silent_settle_s * v0
+    seg = degrade.silent_settle_s * v0 + degrade.silent_accel_s2 * heard_accel_enu_mps2(heard)
     tc = degrade.silent_time_constant_s
     tau = np.maximum(np.asarray(times_s, float) - heard.t0_s, 0.0)[:, None]
     decay = np.exp(-tau / tc)
@@ -312,33 +313,61 @@ def silent_prediction(heard: HeardPrediction, times_s: np.ndarray,
 def frozen_prediction(heard: HeardPrediction, times_s: np.ndarray,
                       degrade: DegradeConfig = DEGRADE) -> tuple[np.ndarray, np.ndarray, float]:
     """Where a neighbour silent since ``heard`` is at ``times_s`` [s] if its whole computer froze
-    (no setpoint re-sent): on along its measured velocity v0 from p0 for ``frozen_run_s``
-    (ArduCopter's position+velocity target moves with its velocity until GUID_TIMEOUT), then
-    settling with time constant ``silent_time_constant_s``, v0·that past. Positions (T, 3) [m;
-    ENU], velocities (T, 3) [m/s], the tube [m]: its own, ``silent_reach_min_m`` and a tenth of
-    the run (the model's error)."""
+    (no setpoint re-sent): on from p0 with its measured velocity v0 and its plan's acceleration
+    a0 (:func:`heard_accel_enu_mps2`) for ``frozen_run_s`` (ArduCopter's pos-vel-accel target
+    moves with both until GUID_TIMEOUT), then settling with time constant
+    ``silent_time_constant_s``, its velocity then times that past. Positions (T, 3) [m; ENU],
+    velocities (T, 3) [m/s], the tube [m]: its own, ``silent_reach_min_m`` and a tenth of the
+    run's length (the model's error)."""
     p0, v0 = heard.pos_enu_m[0], heard.vel_enu_mps[0]
+    return frozen_run(p0, v0, heard_accel_enu_mps2(heard), np.asarray(times_s, float) - heard.t0_s,
+                      heard.tube_m, degrade)
+
+
+def heard_accel_enu_mps2(heard: HeardPrediction) -> np.ndarray:
+    """The acceleration [m/s², ENU] that neighbour ``heard``'s setpoints carried when it was
+    last heard: its plan's second input, (v₂ − v₁)/h (sample 0 is the measurement, so v₁ − v₀
+    would count its tracking error; with the jerk rows the first input differs from the second
+    by at most j·h). Zero for a prediction of fewer than three samples."""
+    v = heard.vel_enu_mps
+    if v is None or len(v) < 3 or not heard.h_s > 0:
+        return np.zeros(3)
+    return (np.asarray(v[2], float) - np.asarray(v[1], float)) / float(heard.h_s)
+
+
+def frozen_run(p0: np.ndarray, v0: np.ndarray, a0: np.ndarray, tau_s: np.ndarray, tube_m: float = 0.0,
+               degrade: DegradeConfig = DEGRADE) -> tuple[np.ndarray, np.ndarray, float]:
+    """A frozen computer's last target, run on from ``p0`` [m], ``v0`` [m/s], ``a0`` [m/s²]
+    (ENU) for ``frozen_run_s``, then settled, at ``tau_s`` [s] after it was measured: positions
+    (T, 3), velocities (T, 3), tube [m] (see :func:`frozen_prediction`)."""
+    p0, v0, a0 = (np.asarray(x, float).reshape(3) for x in (p0, v0, a0))
     t_run, tc = degrade.frozen_run_s, degrade.silent_time_constant_s
-    dt = np.maximum(np.asarray(times_s, float) - heard.t0_s, 0.0)[:, None]
-    after = np.maximum(dt - t_run, 0.0)
-    decay = np.exp(-after / tc)
-    pos = p0 + v0 * (np.minimum(dt, t_run) + tc * (1.0 - decay))
-    vel = v0 * np.where(dt < t_run, 1.0, decay)
-    length = float(np.linalg.norm(v0)) * (t_run + tc)
-    return pos, vel, heard.tube_m + degrade.silent_reach_min_m + 0.1 * length
+    dt = np.maximum(np.asarray(tau_s, float), 0.0)[:, None]
+    run = np.minimum(dt, t_run)
+    v_end = v0 + a0 * t_run
+    decay = np.exp(-np.maximum(dt - t_run, 0.0) / tc)
+    pos = p0 + v0 * run + 0.5 * a0 * run * run + v_end * tc * (1.0 - decay)
+    vel = np.where(dt < t_run, v0 + a0 * run, v_end * decay)
+    # the run's length, sampled (it may turn back)
+    ts = np.linspace(0.0, t_run, 9)[:, None]
+    knots = v0 * ts + 0.5 * a0 * ts * ts
+    length = float(np.linalg.norm(np.diff(knots, axis=0), axis=1).sum()) + float(np.linalg.norm(v_end)) * tc
+    return pos, vel, tube_m + degrade.silent_reach_min_m + 0.1 * length
 
 
 def silent_ends_enu_m(pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray,
-                      degrade: DegradeConfig = DEGRADE) -> tuple[np.ndarray, float]:
+                      degrade: DegradeConfig = DEGRADE,
+                      accel_enu_mps2: np.ndarray | None = None) -> tuple[np.ndarray, float]:
     """Where a vehicle silent long enough to have stopped (lost) may be [m; ENU] (3, 3): where it
     was last seen (``pos_enu_m``), where flying its last setpoint settles it, where a frozen
-    computer's run along ``vel_enu_mps`` [m/s] ends; and the tube of each [m] (a tenth of the
-    run plus ``silent_reach_min_m``)."""
+    computer's run along ``vel_enu_mps`` [m/s] (and its last setpoint's ``accel_enu_mps2``
+    [m/s²]) ends; and the tube of each [m] (a tenth of the run plus ``silent_reach_min_m``)."""
     p0 = np.asarray(pos_enu_m, float).reshape(3)
     v0 = np.asarray(vel_enu_mps, float).reshape(3)
-    tc = degrade.silent_time_constant_s
-    ends = np.stack([p0, p0 + v0 * degrade.silent_settle_s, p0 + v0 * (degrade.frozen_run_s + tc)])
-    return ends, degrade.silent_reach_min_m + 0.1 * float(np.linalg.norm(v0)) * (degrade.frozen_run_s + tc)
+    a0 = np.zeros(3) if accel_enu_mps2 is None else np.asarray(accel_enu_mps2, float).reshape(3)
+    pos, _, tube = frozen_run(p0, v0, a0, np.array([1e6]), 0.0, degrade)
+    ends = np.stack([p0, p0 + v0 * degrade.silent_settle_s + a0 * degrade.silent_accel_s2, pos[0]])
+    return ends, tube
 
 
 def silent_obstacle(pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray, tube_m: float = 0.0,

@@ -386,3 +386,33 @@ def test_setpoints_carry_the_plans_acceleration_only_when_asked(accel_ff):
             assert a is None
     reps = [m for m in msgs if m["type"] == "telemetry" and m.get("sp_t_s") is not None]
     assert reps and all((m["sp_accel_enu_mps2"] is not None) == accel_ff for m in reps)
+
+
+def test_a_frozen_neighbour_with_an_acceleration_feed_forward_runs_on_with_it():
+    """Its last setpoint carried its plan's acceleration a0: ArduCopter's target runs on as
+    p0 + v0·t + ½·a0·t² until GUID_TIMEOUT (a vehicle braking from 5.9 m/s turns back), and a
+    re-sent one settles a0·silent_accel_s2 further. a0 is read from the prediction it published
+    (its plan's second input, not the measured sample 0)."""
+    from core.tick import frozen_prediction, heard_accel_enu_mps2, silent_ends_enu_m, silent_prediction
+
+    run, tc = DEGRADE.frozen_run_s, DEGRADE.silent_time_constant_s
+    h, a = 0.2, np.array([-2.5, 0.0, 0.0])
+    v = np.array([[6.3, 0, 0], [5.9, 0, 0], [5.9 - 2.5 * h, 0, 0], [5.9 - 5.0 * h, 0, 0]])  # sample 0 measured
+    p = np.array([[0.0, 0, 10], [1.2, 0, 10], [2.3, 0, 10], [3.3, 0, 10]])
+    braking = HeardPrediction(7, 1.0, h, p, v, 1.0)
+    np.testing.assert_allclose(heard_accel_enu_mps2(braking), a)
+    t = 1.0 + np.array([0.0, 2.0, run, run + 30 * tc])
+    pos, vel, tube = frozen_prediction(braking, t)
+    v0 = v[0, 0]
+    np.testing.assert_allclose(pos[1, 0], v0 * 2.0 - 1.25 * 4.0)
+    np.testing.assert_allclose(pos[2, 0], v0 * run - 1.25 * run ** 2)  # turned back before the timeout
+    np.testing.assert_allclose(vel[2, 0], v0 - 2.5 * run)
+    np.testing.assert_allclose(pos[3, 0], v0 * run - 1.25 * run ** 2 + (v0 - 2.5 * run) * tc, atol=1e-6)
+    # without the acceleration, the run would have been 6.3·3.6 = 23 m on: far from where it is
+    assert abs(pos[2, 0] - v0 * run) > 15
+    still = HeardPrediction(7, 1.0, h, p, np.tile([5.9, 0, 0], (4, 1)), 1.0)
+    assert tube > DEGRADE.silent_reach_min_m and frozen_prediction(still, t)[0][2, 0] == pytest.approx(5.9 * run)
+    gp, _, _ = silent_prediction(braking, np.array([1.0 + 100.0]))
+    np.testing.assert_allclose(gp[0, 0], v0 * DEGRADE.silent_settle_s - 2.5 * DEGRADE.silent_accel_s2, atol=1e-6)
+    ends, _ = silent_ends_enu_m([0, 0, 10], [v0, 0, 0], accel_enu_mps2=a)
+    np.testing.assert_allclose(ends[2], pos[3], atol=1e-6)

@@ -523,6 +523,8 @@ class VehicleState:
     phase: str = "starting"
     pos_enu_m: np.ndarray | None = None
     vel_enu_mps: np.ndarray | None = None
+    #: acceleration feed-forward of its last setpoint [m/s², ENU] (None: none sent)
+    sp_accel_enu_mps2: np.ndarray | None = None
     t_s: float = math.nan
     mode: str = ""
     armed: bool = False
@@ -707,7 +709,7 @@ class Orchestrator:
         if may_fly and v.vel_enu_mps is not None:
             # silent this long, it has stopped: where it was seen, where its settling or its
             # frozen computer's run along its velocity ended (core.tick.silent_ends_enu_m)
-            pts, tube = silent_ends_enu_m(v.pos_enu_m, v.vel_enu_mps)
+            pts, tube = silent_ends_enu_m(v.pos_enu_m, v.vel_enu_mps, accel_enu_mps2=v.sp_accel_enu_mps2)
         v.pin_reach_m = tube
         others = [u.vid for u in self.alive()]
         self.broadcast({"type": "obstacle", "vehicle": vid, "pos_enu_m": np.asarray(pts).tolist(), "tube_m": tube},
@@ -856,6 +858,8 @@ class Orchestrator:
             self.report_lag_s.append((self.clock() - t_s) / self.cfg.speedup)
             v.pos_enu_m = np.asarray(msg["pos_enu_m"], float)
             v.vel_enu_mps = np.asarray(msg["vel_enu_mps"], float)
+            if msg.get("sp_accel_enu_mps2") is not None:
+                v.sp_accel_enu_mps2 = np.asarray(msg["sp_accel_enu_mps2"], float)
             v.t_s, v.mode, v.armed = t_s, msg.get("mode", ""), bool(msg.get("armed"))
             if v.phase not in ("lost",):
                 v.track_t.append(t_s)
