@@ -149,12 +149,14 @@ class LiveConfig:
     #: extra planning margin live: r_plan = r_min + this, capped by the goal formation's tightest
     #: pair (see gcs.live.orchestrator.live_collision_margin_m for what was measured)
     collision_margin_m: float = 1.0
-    #: setpoints carry the plan's acceleration as feed-forward (GUIDED pos-vel-accel target), so
-    #: ArduCopter's position controller follows the plan instead of lagging it (docs/architecture.md,
-    #: "Tracking the plan")
-    setpoint_accel_ff: bool = True
-    setpoint_lead_s: float = 0.0  #: setpoints sample the plan this far ahead [s] ...
-    setpoint_lead_no_ff_s: float = 0.2  #: ... and this far without the feed-forward (the autopilot's lag)
+    #: setpoints carry the plan's acceleration as feed-forward (GUIDED pos-vel-accel target):
+    #: ArduCopter then follows the plan closer, but a vehicle whose computer freezes keeps
+    #: accelerating until GUID_TIMEOUT (docs/architecture.md, "Tracking the plan"); off by default
+    setpoint_accel_ff: bool = False
+    #: setpoints sample the plan this far ahead [s] (0.2 before the plan was jerk-limited: it
+    #: made up for the lag that the jerk limit now avoids, and with the jerk rows it doubles the
+    #: tracking error)
+    setpoint_lead_s: float = 0.0
     setpoint_hz: float = 10.0  #: setpoint stream rate [Hz, mission time], ≥ 10
     replan_reset_m: float = 1.5  #: plan from the measurement when it is this far from the plan ...
     replan_reset_mps: float = 1.5  #: ... or its velocity this far from the plan's [m/s]

@@ -243,6 +243,7 @@ def neighbour_views(
     pinned_enu_m: Mapping[int, np.ndarray] | None = None,
     degrade: DegradeConfig = DEGRADE,
     pinned_tube_m: Mapping[int, float] | None = None,
+    accel_ff: bool = False,
 ) -> list[NeighbourView]:
     """Apply the stale-neighbour rule (module docstring) at time ``t_s`` [s].
 
@@ -250,7 +251,9 @@ def neighbour_views(
     obstacles for the rest of the run (a lost vehicle's last telemetry, or the segment its last
     setpoint takes it along), with tubes ``pinned_tube_m`` [m] (default 0): a
     pinned vehicle is that obstacle only (the orchestrator's word replaces its last prediction).
-    A stale neighbour's static obstacle is :func:`silent_obstacle`.
+    A stale neighbour's static obstacle is :func:`silent_obstacle`. ``accel_ff``: the fleet's
+    setpoints carry acceleration feed-forward, so a silent neighbour's last target runs on with
+    its plan's acceleration too (:func:`frozen_prediction`).
     """
     out: list[NeighbourView] = []
     tubes = pinned_tube_m or {}
@@ -269,7 +272,7 @@ def neighbour_views(
             # (silent_prediction); a pinned vehicle is the pin only (skipped above)
             pos, vel = _sample_held(nb, grid)
             out.append(NeighbourView(NeighbourPrediction(nb.vehicle_id, float(t_s), pos, vel, h_s, nb.tube_m), True, age_s))
-            gpos, gvel, gtube = silent_prediction(nb, grid, degrade)
+            gpos, gvel, gtube = silent_prediction(nb, grid, degrade, accel_ff)
             out.append(NeighbourView(NeighbourPrediction(STATIC_ID_BASE + nb.vehicle_id, float(t_s), gpos, gvel, h_s,
                                                          gtube), True, age_s))
             # ... or it stopped dead where it was last measured (a frozen or killed vehicle
@@ -280,7 +283,7 @@ def neighbour_views(
                                      True, age_s))
             # ... or its whole computer froze and its target runs on along its velocity until
             # GUID_TIMEOUT (frozen_prediction)
-            fpos, fvel, ftube = frozen_prediction(nb, grid, degrade)
+            fpos, fvel, ftube = frozen_prediction(nb, grid, degrade, accel_ff)
             out.append(NeighbourView(NeighbourPrediction(3 * STATIC_ID_BASE + nb.vehicle_id, float(t_s), fpos, fvel,
                                                          h_s, ftube), True, age_s))
     for vid, (pts, tube) in sorted(static.items()):
@@ -291,17 +294,18 @@ def neighbour_views(
     return out
 
 
-def silent_prediction(heard: HeardPrediction, times_s: np.ndarray,
-                      degrade: DegradeConfig = DEGRADE) -> tuple[np.ndarray, np.ndarray, float]:
+def silent_prediction(heard: HeardPrediction, times_s: np.ndarray, degrade: DegradeConfig = DEGRADE,
+                      accel_ff: bool = False) -> tuple[np.ndarray, np.ndarray, float]:
     """Where a neighbour silent since its prediction ``heard`` is at ``times_s`` [s] if it flies
     its last setpoint: from its measured sample 0 (p0, v0 at ``t0_s``) towards
-    ``p0 + v0·silent_settle_s + a0·silent_accel_s2`` (a0: :func:`heard_accel_enu_mps2`),
+    ``p0 + v0·silent_settle_s`` (+ ``a0·silent_accel_s2`` with ``accel_ff``; a0:
+    :func:`heard_accel_enu_mps2`),
     approached with time constant ``silent_time_constant_s`` (a copter holding a
     position+velocity target, P = 1/time constant). Returns positions (T, 3)
     [m; ENU], velocities (T, 3) [m/s] and the tube [m]: its own, plus ``silent_reach_min_m``,
     plus a tenth of the segment (the model's error)."""
     p0, v0 = heard.pos_enu_m[0], heard.vel_enu_mps[0]
-    seg = degrade.silent_settle_s * v0 + degrade.silent_accel_s2 * heard_accel_enu_mps2(heard)
+    seg = degrade.silent_settle_s * v0 + (degrade.silent_accel_s2 * heard_accel_enu_mps2(heard) if accel_ff else 0.0)
     tc = degrade.silent_time_constant_s
     tau = np.maximum(np.asarray(times_s, float) - heard.t0_s, 0.0)[:, None]
     decay = np.exp(-tau / tc)
@@ -310,18 +314,18 @@ def silent_prediction(heard: HeardPrediction, times_s: np.ndarray,
     return pos, vel, heard.tube_m + degrade.silent_reach_min_m + 0.1 * float(np.linalg.norm(seg))
 
 
-def frozen_prediction(heard: HeardPrediction, times_s: np.ndarray,
-                      degrade: DegradeConfig = DEGRADE) -> tuple[np.ndarray, np.ndarray, float]:
+def frozen_prediction(heard: HeardPrediction, times_s: np.ndarray, degrade: DegradeConfig = DEGRADE,
+                      accel_ff: bool = False) -> tuple[np.ndarray, np.ndarray, float]:
     """Where a neighbour silent since ``heard`` is at ``times_s`` [s] if its whole computer froze
-    (no setpoint re-sent): on from p0 with its measured velocity v0 and its plan's acceleration
-    a0 (:func:`heard_accel_enu_mps2`) for ``frozen_run_s`` (ArduCopter's pos-vel-accel target
-    moves with both until GUID_TIMEOUT), then settling with time constant
+    (no setpoint re-sent): on from p0 with its measured velocity v0 (and, with ``accel_ff``,
+    its plan's acceleration a0, :func:`heard_accel_enu_mps2`) for ``frozen_run_s``
+    (ArduCopter's GUIDED target moves with both until GUID_TIMEOUT), then settling with time constant
     ``silent_time_constant_s``, its velocity then times that past. Positions (T, 3) [m; ENU],
     velocities (T, 3) [m/s], the tube [m]: its own, ``silent_reach_min_m`` and a tenth of the
     run's length (the model's error)."""
     p0, v0 = heard.pos_enu_m[0], heard.vel_enu_mps[0]
-    return frozen_run(p0, v0, heard_accel_enu_mps2(heard), np.asarray(times_s, float) - heard.t0_s,
-                      heard.tube_m, degrade)
+    a0 = heard_accel_enu_mps2(heard) if accel_ff else np.zeros(3)
+    return frozen_run(p0, v0, a0, np.asarray(times_s, float) - heard.t0_s, heard.tube_m, degrade)
 
 
 def heard_accel_enu_mps2(heard: HeardPrediction) -> np.ndarray:

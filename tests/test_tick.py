@@ -389,7 +389,7 @@ def test_setpoints_carry_the_plans_acceleration_only_when_asked(accel_ff):
 
 
 def test_a_frozen_neighbour_with_an_acceleration_feed_forward_runs_on_with_it():
-    """Its last setpoint carried its plan's acceleration a0: ArduCopter's target runs on as
+    """With acceleration feed-forward, its last setpoint carried its plan's acceleration a0: the target runs on as
     p0 + v0·t + ½·a0·t² until GUID_TIMEOUT (a vehicle braking from 5.9 m/s turns back), and a
     re-sent one settles a0·silent_accel_s2 further. a0 is read from the prediction it published
     (its plan's second input, not the measured sample 0)."""
@@ -402,7 +402,7 @@ def test_a_frozen_neighbour_with_an_acceleration_feed_forward_runs_on_with_it():
     braking = HeardPrediction(7, 1.0, h, p, v, 1.0)
     np.testing.assert_allclose(heard_accel_enu_mps2(braking), a)
     t = 1.0 + np.array([0.0, 2.0, run, run + 30 * tc])
-    pos, vel, tube = frozen_prediction(braking, t)
+    pos, vel, tube = frozen_prediction(braking, t, accel_ff=True)
     v0 = v[0, 0]
     np.testing.assert_allclose(pos[1, 0], v0 * 2.0 - 1.25 * 4.0)
     np.testing.assert_allclose(pos[2, 0], v0 * run - 1.25 * run ** 2)  # turned back before the timeout
@@ -410,9 +410,12 @@ def test_a_frozen_neighbour_with_an_acceleration_feed_forward_runs_on_with_it():
     np.testing.assert_allclose(pos[3, 0], v0 * run - 1.25 * run ** 2 + (v0 - 2.5 * run) * tc, atol=1e-6)
     # without the acceleration, the run would have been 6.3·3.6 = 23 m on: far from where it is
     assert abs(pos[2, 0] - v0 * run) > 15
+    # setpoints without the feed-forward: the target runs at v0 whatever the plan did
+    np.testing.assert_allclose(frozen_prediction(braking, t)[0][2, 0], v0 * run)
     still = HeardPrediction(7, 1.0, h, p, np.tile([5.9, 0, 0], (4, 1)), 1.0)
-    assert tube > DEGRADE.silent_reach_min_m and frozen_prediction(still, t)[0][2, 0] == pytest.approx(5.9 * run)
-    gp, _, _ = silent_prediction(braking, np.array([1.0 + 100.0]))
+    assert tube > DEGRADE.silent_reach_min_m
+    assert frozen_prediction(still, t, accel_ff=True)[0][2, 0] == pytest.approx(5.9 * run)
+    gp, _, _ = silent_prediction(braking, np.array([1.0 + 100.0]), accel_ff=True)
     np.testing.assert_allclose(gp[0, 0], v0 * DEGRADE.silent_settle_s - 2.5 * DEGRADE.silent_accel_s2, atol=1e-6)
     ends, _ = silent_ends_enu_m([0, 0, 10], [v0, 0, 0], accel_enu_mps2=a)
     np.testing.assert_allclose(ends[2], pos[3], atol=1e-6)

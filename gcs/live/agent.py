@@ -424,6 +424,7 @@ def build_exchange(cfg: AgentConfig, clock: MissionClock, decoder=None):
                             decoder=decoder, far_period_s=tcfg.far_period_s)
     if tcfg.select == "near":
         ex.select_near(cfg.dmpc.neighbour_range_m(), cfg.dmpc.scale_m)
+    ex.accel_ff = cfg.setpoint_accel_ff
     return ex
 
 

@@ -341,6 +341,9 @@ class PredictionExchange:
         self._latest: dict[int, _Neighbour] = {}
         self._static: dict[int, np.ndarray] = {}
         self._static_tube: dict[int, float] = {}
+        #: the fleet's setpoints carry acceleration feed-forward: a silent neighbour's target runs
+        #: on with its plan's acceleration too (core.tick.frozen_prediction)
+        self.accel_ff = False
 
     def select_near(self, range_m: float, scale: np.ndarray) -> None:
         """From now on send each prediction every step only to near receivers, the far ones every
@@ -454,7 +457,7 @@ class PredictionExchange:
         (:func:`core.tick.neighbour_views`), with the pinned obstacles."""
         return neighbour_views(self.heard(), t_s, horizon_k=horizon_k, h_s=h_s,
                                stale_after_s=self.stale_after_s, pinned_enu_m=self._static,
-                               pinned_tube_m=self._static_tube)
+                               pinned_tube_m=self._static_tube, accel_ff=self.accel_ff)
 
     def stale_ids(self, t_s: float) -> tuple[int, ...]:
         """Neighbours stale at mission time ``t_s`` (the tick's rule, :func:`core.tick.is_stale`)."""
