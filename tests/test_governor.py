@@ -126,3 +126,33 @@ def test_a_vehicle_above_a_lowered_bound_gets_a_plan_that_brakes_into_it(vel, sc
     assert speeds[1] < speeds[0] and np.all(speeds <= max(speeds[0], bound) + 1e-6)  # it brakes
     if not dilate:  # at the full acceleration it is within the bound by the horizon's end
         assert speeds[-1] <= bound + 1e-3
+
+
+@pytest.mark.parametrize("lost", [True, False])
+def test_a_lost_vehicles_backlog_does_not_slow_the_fleet(lost, tmp_path):
+    """A vehicle frozen past --lost-after comes back reporting every step it missed (49 for a
+    10 s freeze): that is its stall, not this machine's load, so the governor leaves it out. The
+    same backlog from a vehicle still in the fleet does slow it."""
+    import time
+
+    from gcs.live.orchestrator import Orchestrator, Plan, TransformConfig
+
+    plan = Plan(start_enu_m=np.zeros((2, 3)), goal_enu_m=np.zeros((2, 3)), start_name="s", goal_name="g",
+                dmpc_cfg=None, backend=None, backend_note="", specs=[None, None], frame=None,
+                takeoff_enu_m=np.zeros((2, 3)))
+    orch = Orchestrator(TransformConfig(agents_per_process=1, log_path=str(tmp_path / "run.mcap")), plan)
+
+    class Sink:
+        def __getattr__(self, name):
+            return lambda *a, **k: None
+
+    orch.logger = Sink()
+    orch.vehicles[1].lost = lost
+    for k in range(20):
+        orch.on_message({"type": "step", "vehicle": 1, "t_s": 1.0 + 0.2 * k, "missed_steps": 49 if k == 0 else 0})
+        orch.on_message({"type": "step", "vehicle": 0, "t_s": 1.0 + 0.2 * k, "missed_steps": 0})
+    decision = orch.governor.update(time.monotonic())
+    if lost:
+        assert decision is None and orch.governor.scale == 1.0
+    else:
+        assert decision is not None and orch.governor.scale < 1.0

@@ -877,7 +877,11 @@ class Orchestrator:
                                 accel_enu_mps2=msg.get("sp_accel_enu_mps2"), plan_t_s=msg.get("sp_t_s"))
         elif kind == "step":
             missed_now = int(msg.get("missed_steps") or 0)
-            self.governor.record(time.monotonic(), 1 + missed_now, int(bool(msg.get("late"))) + missed_now)
+            if not v.lost:
+                # a lost vehicle's steps say nothing of this machine's load: one frozen for 10 s
+                # came back reporting 49 missed steps, and the governor slowed the whole fleet to
+                # 22 % (its neighbours then came to 1.55 m while they slowed)
+                self.governor.record(time.monotonic(), 1 + missed_now, int(bool(msg.get("late"))) + missed_now)
             v.steps += 1
             v.missed += int(msg.get("missed_steps") or 0)
             v.late += int(bool(msg.get("late"))) + int(msg.get("missed_steps") or 0)
