@@ -55,8 +55,10 @@ class LimitsConfig:
     vel_max_xy_mps: float = 5.0  #: horizontal speed [m/s]
     vel_max_up_mps: float = 2.5  #: climb rate [m/s]
     vel_max_down_mps: float = 1.5  #: descent rate [m/s]
-    #: change of acceleration per axis [m/s³] (ArduCopter's default PSC_JERK_XY = PSC_JERK_Z = 5)
-    jerk_max_mps3: float | None = 5.0
+    #: change of acceleration [m/s³] the planner allows, None: any (ArduCopter's default
+    #: PSC_JERK_XY = PSC_JERK_Z = 5; `gcs transform --jerk-limit 5` plans within it, which
+    #: tracks 2-3x closer, but swerves slower: docs/architecture.md, "Tracking the plan")
+    jerk_max_mps3: float | None = None
 
 
 @dataclass(frozen=True)
@@ -153,10 +155,9 @@ class LiveConfig:
     #: ArduCopter then follows the plan closer, but a vehicle whose computer freezes keeps
     #: accelerating until GUID_TIMEOUT (docs/architecture.md, "Tracking the plan"); off by default
     setpoint_accel_ff: bool = False
-    #: setpoints sample the plan this far ahead [s] (0.2 before the plan was jerk-limited: it
-    #: made up for the lag that the jerk limit now avoids, and with the jerk rows it doubles the
-    #: tracking error)
-    setpoint_lead_s: float = 0.0
+    #: setpoints sample the plan this far ahead [s]: the autopilot's lag behind a plan it cannot
+    #: follow; with a jerk-limited plan (--jerk-limit) none, since there it doubles the error
+    setpoint_lead_s: float = 0.2
     setpoint_hz: float = 10.0  #: setpoint stream rate [Hz, mission time], ≥ 10
     replan_reset_m: float = 1.5  #: plan from the measurement when it is this far from the plan ...
     replan_reset_mps: float = 1.5  #: ... or its velocity this far from the plan's [m/s]

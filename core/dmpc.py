@@ -1083,10 +1083,22 @@ class _QpTemplate:
         # feasible. (Relaxing every face by a·t, as before fdb8731, asked a face at 45° to v0
         # to lose more than braking can take from it: v0 = 5 m/s against a 2.5 m/s bound was
         # PIQP_PRIMAL_INFEASIBLE, and the fallback shifted a plan that was still accelerating.)
-        u_b = self.brake_inputs(v0, u_prev).reshape(cfg.horizon_k, 3)
-        v_b = v0 + cfg.h_s * np.cumsum(u_b, axis=0)  # (K, 3) velocities at the knots
+        # Without a jerk bound the horizontal brake is taken along −v0 at a (so the planner keeps
+        # the freedom to steer that per-axis braking would take away); with one, the brake that
+        # ramps at the bound.
         proj = self.poly_n @ v0[:2]  # (P/2,)
-        lim = np.maximum(self.apothem_mps, np.abs(self.poly_n @ v_b[:, :2].T) + 1e-6)  # (P/2, K)
+        if self.jerk_step is None:
+            dv_k = cfg.accel_max_mps2 * cfg.h_s * np.arange(1, cfg.horizon_k + 1)
+            speed = float(np.hypot(v0[0], v0[1]))
+            u_xy = v0[:2] / max(speed, 1e-12)  # at rest: 0, and every face keeps the apothem
+            along = np.maximum(speed - dv_k, 0.0)  # (K,) speed braking along −v0 at a
+            v_b = np.zeros((cfg.horizon_k, 3))
+            v_b[:, 2] = np.sign(v0[2]) * np.maximum(abs(v0[2]) - dv_k, 0.0)
+            lim = np.maximum(self.apothem_mps, np.abs(self.poly_n @ u_xy)[:, None] * along[None, :] + 1e-6)
+        else:
+            u_b = self.brake_inputs(v0, u_prev).reshape(cfg.horizon_k, 3)
+            v_b = v0 + cfg.h_s * np.cumsum(u_b, axis=0)  # (K, 3) velocities at the knots
+            lim = np.maximum(self.apothem_mps, np.abs(self.poly_n @ v_b[:, :2].T) + 1e-6)  # (P/2, K)
         parts_l.append((-lim - proj[:, None]).ravel())
         parts_u.append((lim - proj[:, None]).ravel())
         up = np.maximum(cfg.vel_max_up_mps, v_b[:, 2] + 1e-6)

@@ -121,11 +121,7 @@ def test_infeasible_qp_falls_back_and_is_reported() -> None:
     p = DmpcPlanner(0, cfg)
     r1 = p.step(0.0, [99.5, 0, 10], [5.0, 0, 0], [50, 0, 10], [])
     assert r1.status == "fallback-brake" and "INFEASIBLE" in r1.solver_status and r1.fallback_count == 1
-    # braking plan: the deceleration ramps up at the jerk bound (x gets 1/√2 of PSC_JERK_XY)
-    # to 2.5 m/s², and the vehicle comes to rest
-    jx = cfg.jerk_max_mps3 * cfg.h_s * np.sqrt(0.5)
-    np.testing.assert_allclose(r1.accel_enu_mps2[:3, 0], [-jx, -2 * jx, -3 * jx])
-    assert r1.accel_enu_mps2[:, 0].min() == pytest.approx(-2.5) and abs(r1.pred_vel_enu_mps[-1, 0]) < 0.1
+    np.testing.assert_allclose(r1.accel_enu_mps2[0], [-2.5, 0, 0])  # braking plan
     r2 = p.step(0.2, [99.9, 0, 10], [4.5, 0, 0], [50, 0, 10], [])
     assert r2.status == "fallback-shift" and r2.fallback_count == 2
     np.testing.assert_allclose(r2.accel_enu_mps2[:-1], r1.accel_enu_mps2[1:])  # previous plan, shifted
@@ -133,6 +129,25 @@ def test_infeasible_qp_falls_back_and_is_reported() -> None:
     # back inside a reachable situation, it solves again
     r3 = p.step(0.4, [90.0, 0, 10], [0.0, 0, 0], [50, 0, 10], [])
     assert r3.solved
+
+
+def test_a_jerk_limited_planner_brakes_at_its_jerk_bound() -> None:
+    """With ``jerk_max_mps3`` the fallback's brake ramps its deceleration at the bound (x gets
+    1/√2 of it: ArduCopter limits the horizontal jerk as a vector) up to 2.5 m/s², then eases off
+    so that the vehicle comes to rest."""
+    cfg = DmpcConfig(workspace_max_enu_m=(100.0, 100.0, 100.0), jerk_max_mps3=5.0)
+    r1 = DmpcPlanner(0, cfg).step(0.0, [99.5, 0, 10], [5.0, 0, 0], [50, 0, 10], [])
+    assert r1.status == "fallback-brake"
+    jx = cfg.jerk_max_mps3 * cfg.h_s * np.sqrt(0.5)
+    np.testing.assert_allclose(r1.accel_enu_mps2[:3, 0], [-jx, -2 * jx, -3 * jx])
+    assert r1.accel_enu_mps2[:, 0].min() == pytest.approx(-2.5) and abs(r1.pred_vel_enu_mps[-1, 0]) < 0.1
+    assert np.all(np.abs(np.diff(r1.accel_enu_mps2[:, 0])) <= jx + 1e-9)
+    # and a planned flight keeps every input change within it
+    hist = _fly(DmpcPlanner(1, cfg), [0, 0, 10], [0, 0, 0], [40.0, -20.0, 20.0], 120)
+    acc = np.array([r.accel_enu_mps2[0] for r, _, _ in hist])
+    step = cfg.jerk_max_mps3 * cfg.h_s * np.array([np.sqrt(0.5), np.sqrt(0.5), 1.0])
+    assert np.all(np.abs(np.diff(acc, axis=0)) <= step + 1e-4) and np.abs(acc[0]).max() <= step.max() + 1e-4
+    assert np.linalg.norm(hist[-1][1] - [40.0, -20.0, 20.0]) < 0.1
 
 
 def test_solver_failure_never_raises(monkeypatch: pytest.MonkeyPatch) -> None:

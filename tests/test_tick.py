@@ -319,13 +319,7 @@ def test_a_safety_brake_brakes_from_where_the_vehicle_is_not_where_its_plan_is(m
     np.testing.assert_allclose(out.plan.knots_pos_enu_m[0], lag_pos)
     np.testing.assert_allclose(out.plan.knots_vel_enu_mps[0], lag_vel)
     speeds = np.linalg.norm(out.plan.knots_vel_enu_mps, axis=1)
-    # braking to rest from the measurement: the acceleration it had ramps down at the jerk bound
-    # first (so the speed may still rise by u²/2j), then the speed falls to rest
-    j = tick.config.dmpc.jerk_max_mps3 * np.sqrt(0.5)
-    u0 = float(np.abs(tick.planner._u_last).max())  # noqa: SLF001 - the input applied last
-    peak = int(np.argmax(speeds))
-    assert speeds[peak] <= speeds[0] + 2.5 ** 2 / (2 * j) + 1e-6
-    assert np.all(np.diff(speeds[peak:]) <= 0.03) and speeds[-1] < 0.05 and u0 <= 2.5  # 0.02 m/s: the ramp's last step
+    assert np.all(np.diff(speeds) <= 1e-9) and speeds[-1] < 1e-6  # braking to rest, from the measurement
     np.testing.assert_allclose(out.published_pos_enu_m[1:], out.plan.knots_pos_enu_m[1:])  # what it publishes
     # without a lag (the plan's own state), nothing is re-made: the planner's brake stands
     tick2 = ControlTick(0)

@@ -299,7 +299,7 @@ def test_a_silent_neighbour_that_comes_back_is_avoided_then_rejoins():
     real_publish, real_setpoint = a1.exchange.publish, a1.link.setpoint
     state = {"seps": [np.inf, np.inf], "stale_seen": False}
 
-    async def no_setpoint(p, v):
+    async def no_setpoint(p, v, a=None):
         return None
 
     def on_tick(t, agents, queues):

@@ -59,7 +59,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from core.config import ARRIVAL, LIVE, PORTS, TIMING, RunConfig
+from core.config import ARRIVAL, LIMITS, LIVE, PORTS, TIMING, RunConfig
 from core.dmpc import DmpcConfig
 from core.errors import ConfigError, GcsError, InputError, SitlError, VehicleError
 from core.governor import SpeedGovernor
@@ -131,6 +131,8 @@ class TransformConfig:
     dmpc: DmpcConfig | None = None
     setpoint_lead_s: float = LIVE.setpoint_lead_s  #: setpoints sample the plan this far ahead [s]
     setpoint_accel_ff: bool = LIVE.setpoint_accel_ff  #: send the plan's acceleration as feed-forward
+    #: the planner's jerk bound [m/s³] (None: none; core.dmpc.DmpcConfig.jerk_max_mps3)
+    jerk_max_mps3: float | None = LIMITS.jerk_max_mps3
     stale_after_s: float = TIMING.stale_after_s
     #: the exchange's neighbour selection: "near" (core.reach) or "all"
     exchange: str = "near"
@@ -183,6 +185,11 @@ class TransformConfig:
             raise ConfigError(f"--cores must be > 0, got {self.cores}")
         if not self.lost_after_wall_s > 0:
             raise ConfigError(f"--lost-after must be > 0 s, got {self.lost_after_wall_s}")
+        if self.jerk_max_mps3 is not None and not (math.isfinite(self.jerk_max_mps3) and self.jerk_max_mps3 > 0):
+            raise ConfigError(f"--jerk-limit must be a positive number of m/s³, got {self.jerk_max_mps3}")
+        if self.setpoint_accel_ff and self.jerk_max_mps3 is None and self.dmpc is None:
+            raise ConfigError("--accel-ff needs --jerk-limit: the feed-forward of a plan that is not "
+                              "jerk-limited flew 13 vehicles to 0.60 m")
         if self.fault_clock_offset is not None:
             v, ms = self.fault_clock_offset
             if not (isinstance(v, int) and v >= 0 and math.isfinite(float(ms))):
@@ -287,7 +294,7 @@ def preflight(cfg: TransformConfig) -> Plan:
                           "land" if cfg.land else "hold", cfg.assign_method)
     end = cfg.end or (mission.end if cfg.land else "hold")
     n = mission.n
-    base = cfg.dmpc if cfg.dmpc is not None else DmpcConfig()
+    base = cfg.dmpc if cfg.dmpc is not None else DmpcConfig(jerk_max_mps3=cfg.jerk_max_mps3)
     r_min_m = base.r_min_m
     spot_m = spot_spacing_m(r_min_m)
     if cfg.kill_vehicle is not None and not 0 <= cfg.kill_vehicle < n:
