@@ -413,3 +413,40 @@ def test_a_frozen_neighbour_with_an_acceleration_feed_forward_runs_on_with_it():
     np.testing.assert_allclose(gp[0, 0], v0 * DEGRADE.silent_settle_s - 2.5 * DEGRADE.silent_accel_s2, atol=1e-6)
     ends, _ = silent_ends_enu_m([0, 0, 10], [v0, 0, 0], accel_enu_mps2=a)
     np.testing.assert_allclose(ends[2], pos[3], atol=1e-6)
+
+
+def test_a_crashing_setpoint_loop_fails_the_agent_loudly():
+    """A setpoint task that dies (here: a link stub that takes the wrong arguments) must not leave
+    the vehicle flying its last setpoint while the agent publishes plans it no longer follows:
+    the agent says so, holds the vehicle and reports itself failed."""
+    msgs: list[dict] = []
+    agent = _lone_agent(msgs.append)
+    held: list[bool] = []
+    real_hold = agent.link.hold
+
+    async def broken(p, v):  # the old two-argument stub: TypeError once a setpoint goes out
+        return None
+
+    async def hold():
+        held.append(True)
+        await real_hold()
+
+    agent.link.setpoint = broken  # type: ignore[method-assign]
+    agent.link.hold = hold  # type: ignore[method-assign]
+
+    async def fly() -> None:  # take off; the first setpoint of the forming phase crashes the loop
+        q: asyncio.Queue = asyncio.Queue()
+        task = asyncio.create_task(agent.run(q))
+        q.put_nowait({"type": "takeoff", "slot_enu_m": [0.0, 0.0, 5.0]})
+        for _ in range(2000):
+            if agent.phase == "failed":
+                break
+            await asyncio.sleep(0.01)
+        q.put_nowait({"type": "stop"})
+        await task
+
+    asyncio.run(asyncio.wait_for(fly(), 30))
+    assert held and any(m["type"] == "phase" and m["phase"] == "forming" for m in msgs)
+    failed = [m for m in msgs if m["type"] == "phase" and m["phase"] == "failed"]
+    assert failed and "setpoint loop crashed: TypeError" in failed[0]["detail"]
+    assert any(m["type"] == "event" and m["level"] == "error" and "setpoint loop crashed" in m["text"] for m in msgs)

@@ -321,6 +321,30 @@ class Agent:
         self._hold_here()
         self.set_phase("failed", f"control loop crashed: {type(exc).__name__}: {exc}")
 
+    def _on_periodic_done(self, task: "asyncio.Task[None]") -> None:
+        """A periodic task (setpoints, reports) ended. Cancelled is normal; an exception leaves the
+        vehicle without new setpoints (it would fly on the last one while the agent kept
+        publishing plans it does not follow) or its telemetry unreported: say so, stop planning,
+        hold where the vehicle is, and report the agent failed (the orchestrator then treats the
+        vehicle as lost and pins it as an obstacle)."""
+        if task.cancelled() or self._stop.is_set():
+            return
+        exc = task.exception()
+        if exc is None:
+            return
+        what = f"{task.get_name()} crashed: {type(exc).__name__}: {exc}"
+        self.event("error", f"vehicle {self.vid}: {what}")
+        self._tasks.append(asyncio.create_task(self._fail_after_crash(what)))
+
+    async def _fail_after_crash(self, what: str) -> None:
+        await self._stop_dmpc()
+        self._hold_here()
+        try:
+            await self.link.hold()
+        except GcsError as exc:
+            self.event("error", f"vehicle {self.vid}: hold after the crash refused: {exc}")
+        self.set_phase("failed", what)
+
     async def _stop_dmpc(self) -> None:
         if self._dmpc_task is not None:
             self._dmpc_task.cancel()
@@ -369,7 +393,10 @@ class Agent:
             self.event("error", str(exc))
         else:
             self.set_phase("ready")
-        self._tasks = [asyncio.create_task(self._report_loop()), asyncio.create_task(self._setpoint_loop())]
+        self._tasks = [asyncio.create_task(self._report_loop(), name="report loop"),
+                       asyncio.create_task(self._setpoint_loop(), name="setpoint loop")]
+        for task in self._tasks:
+            task.add_done_callback(self._on_periodic_done)
         try:
             while True:
                 msg = await commands.get()
