@@ -933,6 +933,7 @@ class _QpTemplate:
         self.poly_n = np.stack([np.cos(ang), np.sin(ang)], axis=1)
         vx, vy, vz = pm.lam_v[0::3], pm.lam_v[1::3], pm.lam_v[2::3]
         self.apothem_mps = cfg.vel_max_xy_mps * math.cos(math.pi / cfg.vel_polygon_sides)
+        self.dv_k = cfg.accel_max_mps2 * cfg.h_s * np.arange(1, kn + 1)  # speed shed braking at a [m/s]
         self.goal_tile = np.tile(np.eye(3), (kn, 1))  # (3K, 3): D_goal = goal_tile @ goal
         self.g_vel = np.vstack([nx * vx + ny * vy for nx, ny in self.poly_n] + [vz])
         # jerk rows: u_k − u_{k−1} per axis (u_{−1}, the input applied last, goes in the bounds).
@@ -1088,7 +1089,7 @@ class _QpTemplate:
         # ramps at the bound.
         proj = self.poly_n @ v0[:2]  # (P/2,)
         if self.jerk_step is None:
-            dv_k = cfg.accel_max_mps2 * cfg.h_s * np.arange(1, cfg.horizon_k + 1)
+            dv_k = self.dv_k
             speed = float(np.hypot(v0[0], v0[1]))
             u_xy = v0[:2] / max(speed, 1e-12)  # at rest: 0, and every face keeps the apothem
             along = np.maximum(speed - dv_k, 0.0)  # (K,) speed braking along −v0 at a

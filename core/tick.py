@@ -305,7 +305,7 @@ def silent_prediction(heard: HeardPrediction, times_s: np.ndarray, degrade: Degr
     [m; ENU], velocities (T, 3) [m/s] and the tube [m]: its own, plus ``silent_reach_min_m``,
     plus a tenth of the segment (the model's error)."""
     p0, v0 = heard.pos_enu_m[0], heard.vel_enu_mps[0]
-    seg = degrade.silent_settle_s * v0 + (degrade.silent_accel_s2 * heard_accel_enu_mps2(heard) if accel_ff else 0.0)
+    seg = _settle_offset_m(v0, heard_accel_enu_mps2(heard) if accel_ff else np.zeros(3), degrade)
     tc = degrade.silent_time_constant_s
     tau = np.maximum(np.asarray(times_s, float) - heard.t0_s, 0.0)[:, None]
     decay = np.exp(-tau / tc)
@@ -326,6 +326,12 @@ def frozen_prediction(heard: HeardPrediction, times_s: np.ndarray, degrade: Degr
     p0, v0 = heard.pos_enu_m[0], heard.vel_enu_mps[0]
     a0 = heard_accel_enu_mps2(heard) if accel_ff else np.zeros(3)
     return frozen_run(p0, v0, a0, np.asarray(times_s, float) - heard.t0_s, heard.tube_m, degrade)
+
+
+def _settle_offset_m(v0: np.ndarray, a0: np.ndarray, degrade: DegradeConfig) -> np.ndarray:
+    """How far past where it was measured a copter holding its last (re-sent) target with
+    velocity ``v0`` [m/s] and acceleration feed-forward ``a0`` [m/s²] settles [m, ENU]."""
+    return degrade.silent_settle_s * v0 + degrade.silent_accel_s2 * a0
 
 
 def heard_accel_enu_mps2(heard: HeardPrediction) -> np.ndarray:
@@ -370,7 +376,7 @@ def silent_ends_enu_m(pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray,
     v0 = np.asarray(vel_enu_mps, float).reshape(3)
     a0 = np.zeros(3) if accel_enu_mps2 is None else np.asarray(accel_enu_mps2, float).reshape(3)
     pos, _, tube = frozen_run(p0, v0, a0, np.array([1e6]), 0.0, degrade)
-    ends = np.stack([p0, p0 + v0 * degrade.silent_settle_s + a0 * degrade.silent_accel_s2, pos[0]])
+    ends = np.stack([p0, p0 + _settle_offset_m(v0, a0, degrade), pos[0]])
     return ends, tube
 
 
@@ -393,7 +399,7 @@ def silent_obstacle(pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray, tube_m: floa
 
 
 def dilated_config(base: DmpcConfig, vel_max_xy_mps: float | None, scale: float,
-                   dilate: bool = True) -> DmpcConfig:
+                   dilate: bool = True, step_s: float | None = None) -> DmpcConfig:
     """``base`` slowed by the fleet's speed ``scale`` in (0, 1]: every speed bound × scale (the
     horizontal one first capped at ``vel_max_xy_mps`` [m/s], None: none) and, with ``dilate``,
     the step h and the stale limit ÷ scale. Dilation keeps v·h, the distance a vehicle may
@@ -403,12 +409,15 @@ def dilated_config(base: DmpcConfig, vel_max_xy_mps: float | None, scale: float,
     costs what a stall of scale·T costs at full speed (a vehicle that flies on its last
     setpoint for T strays ½·a·T² from its curving plan: with a × 0.2 instead of × 0.04 at
     scale 0.2, a 4-vehicle swap with half of its steps blocked 1 s came to 1.43 m). The
-    horizon K·h grows, K stays. :meth:`ControlTick.step` shortens the step again while the
-    vehicle is faster than the scaled bound (:func:`dilated_step_s`)."""
+    horizon K·h grows, K stays. ``step_s`` [s]: a shorter dilated step, kept within
+    [h, h / scale] (:meth:`ControlTick.step` shortens it while the vehicle is faster than the
+    scaled bound, :func:`dilated_step_s`); the stale limit stretches with it."""
     if not (0.0 < scale <= 1.0):
         raise ConfigError(f"speed scale must be in (0, 1], got {scale}")
     xy = base.vel_max_xy_mps if vel_max_xy_mps is None else min(float(vel_max_xy_mps), base.vel_max_xy_mps)
     stretch = 1.0 / scale if dilate else 1.0
+    if dilate and step_s is not None:
+        stretch = min(max(float(step_s) / base.h_s, 1.0), stretch)
     return dataclasses.replace(base, vel_max_xy_mps=xy * scale, vel_max_up_mps=base.vel_max_up_mps * scale,
                                vel_max_down_mps=base.vel_max_down_mps * scale, h_s=base.h_s * stretch,
                                stale_after_s=base.stale_after_s * stretch,
@@ -513,12 +522,7 @@ class ControlTick:
 
     def _reconfigure(self, h_s: float) -> None:
         xy, scale, dilate = self._speed
-        want = dilated_config(self.config.dmpc, xy, scale, dilate)
-        if dilate:
-            h_s = min(max(h_s, self.config.dmpc.h_s), want.h_s)
-            want = dataclasses.replace(want, h_s=h_s, stale_after_s=self.config.dmpc.stale_after_s * h_s
-                                       / self.config.dmpc.h_s)
-
+        want = dilated_config(self.config.dmpc, xy, scale, dilate, step_s=h_s)
         if want != self.planner.config:
             self.planner.reconfigure(want)
 

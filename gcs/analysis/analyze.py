@@ -200,38 +200,23 @@ def _rel_s(times_ns: list[int], t0_ns: int) -> np.ndarray:
         return (np.array(times_ns, dtype=np.float64) - float(t0_ns)) / 1e9
 
 
-def _fast_track(log: LogContents, topic: str, pattern: re.Pattern[bytes], t0: int) -> Track | None:
+def _fast_track(log: LogContents, topic: str, pattern: re.Pattern[bytes], t0: int,
+                times: re.Pattern[bytes] | None = None) -> Track | None:
     """Fast path: pull one 3-vector per message out of the raw JSON with a regex (the writer's
-    compact layout); None if any message does not match (then the caller parses JSON)."""
+    compact layout); None if any message does not match (then the caller parses JSON).
+    ``times``: a regex for each message's time [s, the log's clock] instead of its stamp."""
     td = log.messages.get(topic)
     if not td:
         return Track(np.zeros(0), np.zeros((0, 3)))
-    found = pattern.findall(b"\n".join(td.datas))
-    if len(found) != len(td):
-        return None
-    try:
-        v = np.array(found, dtype=np.bytes_).astype(float).reshape(-1, 3)
-    except ValueError:
-        return None
-    t = _rel_s(td.times, t0)
-    order = np.argsort(t, kind="stable")
-    return Track(t[order], v[order])
-
-
-def _at_plan_times(log: LogContents, topic: str, t0: int) -> Track | None:
-    """Setpoints at the plan times they sample (``plan_t_s``, mission time like the log's
-    stamps), so that the tracking error compares the plan with the flown pose at equal times;
-    None when some message lacks it (older logs: their stamps are used)."""
-    td = log.messages.get(topic)
-    if not td:
-        return None
     blob = b"\n".join(td.datas)
-    found, times = _SP_RE.findall(blob), _PLAN_T_RE.findall(blob)
-    if len(found) != len(td) or len(times) != len(td):
+    found = pattern.findall(blob)
+    stamps = times.findall(blob) if times is not None else None
+    if len(found) != len(td) or (stamps is not None and len(stamps) != len(td)):
         return None
     try:
         v = np.array(found, dtype=np.bytes_).astype(float).reshape(-1, 3)
-        t = np.array(times, dtype=np.bytes_).astype(float) - t0 / 1e9
+        t = (_rel_s(td.times, t0) if stamps is None
+             else np.array(stamps, dtype=np.bytes_).astype(float) - t0 / 1e9)
     except ValueError:
         return None
     order = np.argsort(t, kind="stable")
@@ -263,7 +248,9 @@ def load_run(path: str | Path) -> RunData:
             [(ts(t), m["vel_enu_mps"]) for t, m in decode(log, topic)
              if _is3(m.get("vel_enu_mps"))])
         topic = writer.vehicle_topic(writer.TOPIC_SETPOINT, i)
-        sp[i] = _at_plan_times(log, topic, t0) or _fast_track(log, topic, _SP_RE, t0) or _track(
+        # at the plan times they sample (plan_t_s, mission time like the stamps), so that the
+        # tracking error compares plan and flight at equal times; older logs: at their stamps
+        sp[i] = _fast_track(log, topic, _SP_RE, t0, times=_PLAN_T_RE) or _fast_track(log, topic, _SP_RE, t0) or _track(
             [(ts(t), m["pos_enu_m"]) for t, m in decode(log, topic)
              if _is3(m.get("pos_enu_m"))])
         topic = writer.vehicle_topic(writer.TOPIC_DMPC, i)
