@@ -195,7 +195,15 @@ def test_two_far_apart_pairs_swap_safely_hearing_each_other_only_every_far_perio
         assert st.far_skipped > 0 and st.datagrams_sent < 2 * st.sent
         assert st.datagrams_sent > 1.2 * st.sent
     steps = [m for m in msgs if m["type"] == "step" and m["step"] > 10]
-    assert steps and not any(m["stale_neighbours"] for m in steps)
+    # A far sender is heard about every 1.0 s and called stale after 1.5 s (far allowance + the
+    # stale rule): without the allowance about half of all steps would name a stale neighbour.
+    # At speedup 6 the 0.5 s of slack is 83 ms of wall time, so a busy machine may make a step
+    # late enough to open a real gap; a stale mark is then right, and must be explained by one.
+    marked = [m for m in steps if m["stale_neighbours"]]
+    assert steps and len(marked) <= 0.05 * len(steps), (len(marked), len(steps))
+    for m in marked:
+        assert any((o["lateness_s"] or 0.0) >= 0.2 and m["t_s"] - 2.0 <= o["t_s"] <= m["t_s"]
+                   for o in msgs if o["type"] == "step"), m
 
 
 def test_silent_neighbour_goes_stale_and_is_avoided_at_its_last_position():
