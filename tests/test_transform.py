@@ -107,7 +107,7 @@ def test_no_overlapping_poses_is_no_verdict():
     assert not v.judged and not v.collision_free and v.failed_metrics() == ["no data"]
 
 
-def _fleet(n_start, n_goal, speedup, loss=None, seed=0, select_near=False):
+def _fleet(n_start, n_goal, speedup, loss=None, seed=0, select_near=False, far_period_s=1.0):
     clock = MissionClock(time.time(), speedup)
     net = MemoryNetwork()
     eps = [net.endpoint(i) for i in range(len(n_start))]
@@ -116,7 +116,7 @@ def _fleet(n_start, n_goal, speedup, loss=None, seed=0, select_near=False):
     for i, s in enumerate(n_start):
         cfg = AgentConfig(i, ids, f"fake://{s[0]},{s[1]}", (0.0, 0.0, 0.0), "00" * 32, clock.epoch_wall_s, speedup)
         tr = eps[i] if loss is None else LossyTransport(eps[i], loss, random.Random(seed * 100 + i), time.monotonic)
-        ex = PredictionExchange(i, b"k" * 32, tr, clock, stale_after_s=1.0)
+        ex = PredictionExchange(i, b"k" * 32, tr, clock, stale_after_s=1.0, far_period_s=far_period_s)
         if select_near:
             ex.select_near(cfg.dmpc.neighbour_range_m(), cfg.dmpc.scale_m)
         link = FakeAgentLink(np.array([s[0], s[1], 0.0]), clock)
@@ -180,25 +180,27 @@ def test_four_agents_swap_diagonals_collision_free_under_loss_delay_duplication(
 
 def test_two_far_apart_pairs_swap_safely_hearing_each_other_only_every_far_period():
     """The exchange's neighbour selection (core.reach): two pairs 150 m apart swap places within
-    each pair; within a pair every prediction goes every step, across pairs about once a second
+    each pair; within a pair every prediction goes every step, across pairs every far period
     (marked far), and no one ever takes a far vehicle for a silent one."""
     starts = [(0, 0, 10), (12, 0, 10), (150, 0, 10), (162, 0, 10)]
     goals = [starts[1], starts[0], starts[3], starts[2]]
-    clock, agents, queues, msgs = _fleet(starts, goals, speedup=6.0, select_near=True)
+    # far every 2.5 s, stale after 1.0 s: without the far allowance most steps would name a
+    # far vehicle stale
+    clock, agents, queues, msgs = _fleet(starts, goals, speedup=6.0, select_near=True, far_period_s=2.5)
     min_sep = asyncio.run(_fly(clock, agents, queues, starts, goals))
     assert min_sep >= agents[0].dmpc_cfg.r_min_m, min_sep
     for a, g in zip(agents, goals):
         assert np.linalg.norm(a.link.pos - np.array(g)) < 0.5
     stats = [a.exchange.stats for a in agents]
-    # per step, each agent sends to its partner; to the far pair about every 5th step
+    # per step, each agent sends to its partner; to the far pair about every 12th step
     for st in stats:
         assert st.far_skipped > 0 and st.datagrams_sent < 2 * st.sent
-        assert st.datagrams_sent > 1.2 * st.sent
+        assert st.datagrams_sent > 1.05 * st.sent  # the far ones still hear it
     steps = [m for m in msgs if m["type"] == "step" and m["step"] > 10]
-    # A far sender is heard about every 1.0 s and called stale after 1.5 s (far allowance + the
-    # stale rule): without the allowance about half of all steps would name a stale neighbour.
-    # At speedup 6 the 0.5 s of slack is 83 ms of wall time, so a busy machine may make a step
-    # late enough to open a real gap; a stale mark is then right, and must be explained by one.
+    # A far sender is heard about every 2.4-2.6 s and called stale after 3.5 s (far allowance +
+    # the stale rule). At speedup 6 the slack is about 150 ms of wall time, so a busy machine
+    # may make a step late enough to open a real gap (CI did); a stale mark is then right, and
+    # must be explained by a late step.
     marked = [m for m in steps if m["stale_neighbours"]]
     assert steps and len(marked) <= 0.05 * len(steps), (len(marked), len(steps))
     for m in marked:
