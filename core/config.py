@@ -55,10 +55,11 @@ class LimitsConfig:
     vel_max_xy_mps: float = 5.0  #: horizontal speed [m/s]
     vel_max_up_mps: float = 2.5  #: climb rate [m/s]
     vel_max_down_mps: float = 1.5  #: descent rate [m/s]
-    #: change of acceleration [m/s³] the planner allows, None: any (ArduCopter's default
-    #: PSC_JERK_XY = PSC_JERK_Z = 5; `gcs transform --jerk-limit 5` plans within it, which
-    #: tracks 2-3x closer, but swerves slower: docs/architecture.md, "Tracking the plan")
-    jerk_max_mps3: float | None = None
+    #: change of acceleration [m/s³] the planner allows, None: any (the paper's planner).
+    #: ArduCopter's default PSC_JERK_XY = PSC_JERK_Z = 5: a plan within it is tracked 2-3x
+    #: closer (docs/architecture.md, "Tracking the plan"); `gcs transform --jerk-limit 0` plans
+    #: without it
+    jerk_max_mps3: float | None = 5.0
 
 
 @dataclass(frozen=True)
@@ -109,6 +110,16 @@ class DegradeConfig:
     #: freeze of a vehicle braking at 2.5 m/s² from 5.9 m/s, whose neighbours avoided only the
     #: constant-velocity run, came to 0.66 m in the ellipsoid metric.
     silent_accel_s2: float = 0.5
+    #: A neighbour heard from later than expected (one of its steps, plus what it announced it
+    #: may stay quiet, plus this grace for jitter [s]) ...
+    quiet_grace_s: float = 0.1
+    #: ... may already fly something else than the prediction it last sent: its link or its
+    #: agent stalled, and it flies its last setpoint (constant velocity) or newer plans, while
+    #: the plan held here accelerates. The two part by at most ½·a·q² after q seconds of quiet,
+    #: a [m/s²] the plan's acceleration bound as a vector in the scaled metric (2.5 m/s² per
+    #: axis, c = 2: 2.5·√(2 + 1/4) = 3.75), so its tube grows by that, on top of the tube
+    #: budget, until the stale rule takes over
+    quiet_accel_mps2: float = 3.75
 
     def __post_init__(self) -> None:
         for f in fields(self):

@@ -84,6 +84,17 @@ left to the next re-plans: checking the whole horizon braked so often that fleet
 offline); one that fails is replaced by braking to rest as hard as the bounds allow when
 that keeps more clearance (``MpcStep.safety == "brake"``). The vehicle publishes the braking
 plan, so its neighbours plan around a vehicle that is stopping.
+Jerk bound (beyond the paper, ``jerk_max_mps3``, default 5 m/s³ = ArduCopter's PSC_JERK_XY/Z):
+jerk rows |u_k − u_{k−1}| ≤ j·h per axis (x and y j/√2 each: ArduCopter limits the horizontal
+jerk as a vector), the first against the input applied last, so that the plan is one the
+autopilot's position controller can fly; the brakes ramp at the bound and ease off to end at
+rest (``_QpTemplate.brake_inputs``), and the velocity rows are relaxed by what that brake leaves
+of them. **Jerk release**: a jerk-limited plan also swerves slower, so when it cannot keep a
+collision row (slack below −``jerk_release_slack_m``) or does not solve, the step is planned
+again without the jerk rows and that plan is taken when its total slack is smaller
+(``MpcStep.jerk_released``; its safety brake is then the unlimited one too). The autopilot flies
+that swerve at its own jerk limit, as it flies every plan of the paper's planner; the release
+only stops the planner from waiting for room it does not have.
 A failed or infeasible solve never raises: the step falls back to the previous plan shifted by
 one step (or a braking plan when there is none) and says so in ``MpcStep.status``. Only PIQP's
 own outcome counts as a failed solve (its status, or a ValueError/RuntimeError it raises); any
@@ -141,6 +152,12 @@ class DmpcConfig:
     #: acceleration feed-forward at this rate, so a plan with steeper steps is not flown);
     #: None: no jerk rows (the paper's planner)
     jerk_max_mps3: float | None = LIMITS.jerk_max_mps3
+    #: with a jerk bound: when the jerk-limited plan cannot keep a neighbour at r_plan (a
+    #: collision row's slack below −this [m]) or does not solve, the step is planned again
+    #: without the jerk rows and that plan is taken if it keeps more clearance (a swerve the
+    #: autopilot then flies at its own jerk limit, as the paper's planner's always are); None:
+    #: never (see the module docstring, "Jerk release")
+    jerk_release_slack_m: float | None = 0.05
     vel_max_xy_mps: float = LIMITS.vel_max_xy_mps  #: horizontal speed bound [m/s]
     vel_max_up_mps: float = LIMITS.vel_max_up_mps  #: climb rate bound [m/s]
     vel_max_down_mps: float = LIMITS.vel_max_down_mps  #: descent rate bound [m/s]
@@ -191,6 +208,8 @@ class DmpcConfig:
         need(self.slack_quad_tau > 0 and self.slack_lin_sigma >= 0, "slack weights must be positive")
         need(self.accel_max_mps2 > 0, "accel_max_mps2 must be > 0")
         need(self.jerk_max_mps3 is None or self.jerk_max_mps3 > 0, "jerk_max_mps3 must be > 0 (or None)")
+        need(self.jerk_release_slack_m is None or self.jerk_release_slack_m >= 0,
+             "jerk_release_slack_m must be >= 0 (or None)")
         need(self.vel_max_xy_mps > 0, "vel_max_xy_mps must be > 0")
         need(self.vel_max_up_mps > 0 and self.vel_max_down_mps > 0, "vertical speed bounds must be > 0")
         need(
@@ -340,6 +359,8 @@ class MpcStep:
     fallback_count: int = 0  #: fallbacks so far on this planner
     #: "brake" when the safety check replaced the plan by braking to a stop (see DmpcPlanner.step)
     safety: str = ""
+    #: True when this step's plan is the one planned without the jerk rows (jerk release)
+    jerk_released: bool = False
 
     @property
     def solved(self) -> bool:
@@ -544,6 +565,7 @@ class DmpcPlanner:
         self.reconfigure(config or DmpcConfig())
         self._last: MpcStep | None = None
         self._u_last = np.zeros(3)
+        self._u_before = np.zeros(3)  # the input applied before the last step's (rebrake)
         self.fallback_count = 0
         self.safety_brakes = 0
         self.steps = 0
@@ -554,6 +576,9 @@ class DmpcPlanner:
         self.config = config
         self._pm: PredictionMatrices = _cached_prediction(config.h_s, config.horizon_k)
         self._qp = _QpTemplate.get(config)
+        # the same QP without the jerk rows, for the jerk release (None: no release)
+        self._qp_free = (None if config.jerk_max_mps3 is None or config.jerk_release_slack_m is None
+                         else _QpTemplate.get(dataclasses.replace(config, jerk_max_mps3=None)))
         self._solvers: dict[Any, Any] = {}  # one PIQP instance per layout (update mode)
 
     @property
@@ -565,6 +590,7 @@ class DmpcPlanner:
         """Forget the previous plan and input (e.g. after a vehicle was repositioned)."""
         self._last = None
         self._u_last = np.zeros(3)
+        self._u_before = np.zeros(3)
 
     def step(
         self,
@@ -719,7 +745,18 @@ class DmpcPlanner:
         h_l, h_u, box_axes = qp.bounds(pm, x0, self._u_last)
         build_ms = (time.perf_counter() - t_start) * 1e3
 
-        status, u, slack, iters, solver_status, solve_ms = self._solve(c_u, h_l, h_u, box_axes, rows_g, rows_lo)
+        status, u, slack, iters, solver_status, solve_ms = self._solve(qp, c_u, h_l, h_u, box_axes, rows_g, rows_lo)
+        released = False
+        free = self._qp_free
+        if free is not None and rows_g and (status != "solved" or float(slack.min(initial=0.0)) < -cfg.jerk_release_slack_m):
+            # jerk release: the jerk-limited plan cannot swerve in time; plan as the paper's
+            # planner does and take that plan when it keeps more clearance (less total slack:
+            # a violation both plans share, at the first steps, does not decide it)
+            f_hl, f_hu, f_axes = free.bounds(pm, x0, self._u_last)
+            f_status, f_u, f_slack, f_iters, f_name, f_ms = self._solve(free, c_u, f_hl, f_hu, f_axes, rows_g, rows_lo)
+            solve_ms += f_ms
+            if f_status == "solved" and (status != "solved" or float(f_slack.sum()) > float(slack.sum())):
+                status, u, slack, iters, solver_status, released = f_status, f_u, f_slack, f_iters, f_name, True
         t_after = time.perf_counter()
         if status != "solved":
             u = self._fallback_inputs(v0)
@@ -737,7 +774,8 @@ class DmpcPlanner:
             near = nbp_all[:, :ks]
             clear = float((scaled_norm(pos_pred[None, :ks] - near, scale, cfg.norm_n) - r_safe[:, None]).min())
             if clear < 0.0:
-                u_b = self._brake_inputs(v0)
+                # brake as hard as the planner does now (released: without the jerk bound)
+                u_b = free.brake_inputs(v0) if released and free is not None else self._brake_inputs(v0)
                 pos_b = (pm.a0 @ x0 + pm.lam @ u_b).reshape(kn, 3)
                 clear_b = float((scaled_norm(pos_b[None, :ks] - near, scale, cfg.norm_n) - r_safe[:, None]).min())
                 if clear_b > clear:
@@ -767,8 +805,10 @@ class DmpcPlanner:
             solver_status=solver_status,
             fallback_count=self.fallback_count,
             safety=safety,
+            jerk_released=released,
         )
         self._last = res
+        self._u_before = self._u_last
         self._u_last = acc[0].copy()
         self.steps += 1
         return res
@@ -777,6 +817,7 @@ class DmpcPlanner:
 
     def _solve(
         self,
+        qp: "_QpTemplate",
         c_u: np.ndarray,
         h_l: np.ndarray,
         h_u: np.ndarray,
@@ -784,8 +825,9 @@ class DmpcPlanner:
         rows_g: list[np.ndarray],
         rows_lo: list[float],
     ) -> tuple[str, np.ndarray, np.ndarray, int, str, float]:
-        """Solve the QP; return (status, U, slacks, iterations, solver status name, solve_ms)."""
-        cfg, qp = self.config, self._qp
+        """Solve the QP of template ``qp`` (the planner's, or the one without jerk rows); return
+        (status, U, slacks, iterations, solver status name, solve_ms)."""
+        cfg = self.config
         n_u = qp.n_u
         n_c = len(rows_g)
         t0 = time.perf_counter()
@@ -798,7 +840,7 @@ class DmpcPlanner:
             # _SMALL_SLOTS and with max_neighbour_slots rows; unused slots are inert
             # (0·U − ε ≥ −1000)
             slots = 0 if n_c == 0 else (_SMALL_SLOTS if n_c <= _SMALL_SLOTS < cfg.max_neighbour_slots else cfg.max_neighbour_slots)
-            key: Any = (box_axes, slots)
+            key: Any = (qp is self._qp, box_axes, slots)
             layout = qp.layout(box_axes, slots)
             m0 = layout.m_base
             hl = np.concatenate([h_l, np.full(slots, _UNUSED_SLOT_LO)])
@@ -818,7 +860,7 @@ class DmpcPlanner:
             solver = self._solvers.get(key)
             g0m = qp.as_solver_matrix(g_arg if g_arg is not None else layout.g_fixed, layout.g_pattern)
         else:
-            key = (box_axes, -1)
+            key = (qp is self._qp, box_axes, -1)
             layout = qp.layout(box_axes, 0)
             p_mat, g_mat, x_l, x_u = qp.exact(layout, rows_g)
             c = np.concatenate([c_u, np.full(n_c, -cfg.slack_lin_sigma)])
@@ -853,12 +895,15 @@ class DmpcPlanner:
 
 
     def rebrake(self, step: MpcStep, pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray) -> MpcStep:
-        """``step`` (a safety brake) re-made to brake from ``pos_enu_m`` [m], ``vel_enu_mps``
-        [m/s] (fleet ENU): the measured state, when the brake was planned from the plan's."""
+        """``step`` (a safety brake, the planner's last) re-made to brake from ``pos_enu_m``
+        [m], ``vel_enu_mps`` [m/s] (fleet ENU): the measured state, when the brake was planned
+        from the plan's. With a jerk bound it ramps from the input applied before ``step``, as
+        the brake it replaces did."""
         pm = self._pm
         kn = self.config.horizon_k
         x0 = np.concatenate([np.asarray(pos_enu_m, float).reshape(3), np.asarray(vel_enu_mps, float).reshape(3)])
-        u = self._brake_inputs(x0[3:])
+        free = self._qp_free if step.jerk_released else None
+        u = free.brake_inputs(x0[3:]) if free is not None else self._qp.brake_inputs(x0[3:], self._u_before)
         res = dataclasses.replace(step, accel_enu_mps2=u.reshape(kn, 3),
                                   pred_pos_enu_m=(pm.a0 @ x0 + pm.lam @ u).reshape(kn, 3),
                                   pred_vel_enu_mps=(pm.b0 @ x0 + pm.lam_v @ u).reshape(kn, 3))

@@ -29,7 +29,10 @@ Degradation rule (tubes, silence, lateness)
   ``degrade.tube_window_s``. A planner keeps neighbour j at ``r_plan + max(0, e_i + e_j −
   tube_budget_m)`` (the budget is the part of the live margin that already covers nominal
   tracking error), so the separation it plans for covers what both vehicles have shown they
-  deviate by. A neighbour that falls **silent** (stale) is avoided along its last prediction (it
+  deviate by. A neighbour heard from **later than expected** (past its step and 0.1 s) may
+  already fly something else than what it last said: its tube grows by ½·a·q² over the q
+  seconds of quiet, beyond the budget, until it goes stale (:func:`quiet_tube_m`). A neighbour
+  that falls **silent** (stale) is avoided along its last prediction (it
   may still fly its plan: its link died, not its agent) and along the segment it settles along
   while it flies its last setpoint (its agent froze; :func:`silent_obstacle`).
   An agent that **cannot re-plan in time** keeps streaming its last plan, the one it published;
@@ -197,6 +200,17 @@ def _sample_held(pred: HeardPrediction, t_s: np.ndarray) -> tuple[np.ndarray, np
     return pos, vel
 
 
+def quiet_tube_m(heard: HeardPrediction, t_s: float, stale_after_s: float, degrade: DegradeConfig = DEGRADE) -> float:
+    """How far [m, scaled metric] neighbour ``heard`` may have strayed from its last prediction
+    by ``t_s`` [s] because it was not heard from when expected (:class:`DegradeConfig`, quiet):
+    ½·a·q², q the time past its next expected prediction (its step, its announced quiet time,
+    the grace), up to when it went stale (then the silent obstacles of the stale rule cover
+    what it may do, and its last prediction keeps the tube it had)."""
+    heard_s = min(t_s - heard.recv_s, stale_after_s + heard.quiet_s)
+    q = heard_s - heard.h_s - heard.quiet_s - degrade.quiet_grace_s
+    return 0.5 * degrade.quiet_accel_mps2 * q * q if q > 0.0 else 0.0
+
+
 def is_stale(heard: HeardPrediction, t_s: float, stale_after_s: float) -> bool:
     """The stale rule's test: nothing heard from this neighbour for more than ``stale_after_s``
     (plus the quiet time it announced, :mod:`core.reach`)."""
@@ -244,6 +258,7 @@ def neighbour_views(
     degrade: DegradeConfig = DEGRADE,
     pinned_tube_m: Mapping[int, float] | None = None,
     accel_ff: bool = False,
+    tube_budget_m: float = 0.0,
 ) -> list[NeighbourView]:
     """Apply the stale-neighbour rule (module docstring) at time ``t_s`` [s].
 
@@ -253,7 +268,10 @@ def neighbour_views(
     pinned vehicle is that obstacle only (the orchestrator's word replaces its last prediction).
     A stale neighbour's static obstacle is :func:`silent_obstacle`. ``accel_ff``: the fleet's
     setpoints carry acceleration feed-forward, so a silent neighbour's last target runs on with
-    its plan's acceleration too (:func:`frozen_prediction`).
+    its plan's acceleration too (:func:`frozen_prediction`). A neighbour heard from later than
+    expected has its last prediction's tube grown by :func:`quiet_tube_m`, on top of
+    ``tube_budget_m`` [m] (the planner's, ``DmpcConfig.tube_budget_m``, which the planner takes
+    off every tube), so that the growth is fully planned for.
     """
     out: list[NeighbourView] = []
     tubes = pinned_tube_m or {}
@@ -264,14 +282,16 @@ def neighbour_views(
         age_s = t_s - nb.t0_s
         if nb.vehicle_id in static and is_stale(nb, t_s, stale_after_s):
             continue
+        grow = quiet_tube_m(nb, t_s, stale_after_s, degrade)
+        tube = nb.tube_m if grow <= 0.0 else min(max(nb.tube_m, tube_budget_m) + grow, degrade.tube_max_m)
         if not is_stale(nb, t_s, stale_after_s):
             out.append(NeighbourView(NeighbourPrediction(nb.vehicle_id, nb.t0_s, nb.pos_enu_m, nb.vel_enu_mps, nb.h_s,
-                                                         nb.tube_m), False, age_s))
+                                                         tube), False, age_s))
         else:
-            # still flying its last plan (held, its own tube), or flying its last setpoint
-            # (silent_prediction); a pinned vehicle is the pin only (skipped above)
+            # still flying its last plan (held, its tube grown by the quiet time), or flying its
+            # last setpoint (silent_prediction); a pinned vehicle is the pin only (skipped above)
             pos, vel = _sample_held(nb, grid)
-            out.append(NeighbourView(NeighbourPrediction(nb.vehicle_id, float(t_s), pos, vel, h_s, nb.tube_m), True, age_s))
+            out.append(NeighbourView(NeighbourPrediction(nb.vehicle_id, float(t_s), pos, vel, h_s, tube), True, age_s))
             gpos, gvel, gtube = silent_prediction(nb, grid, degrade, accel_ff)
             out.append(NeighbourView(NeighbourPrediction(STATIC_ID_BASE + nb.vehicle_id, float(t_s), gpos, gvel, h_s,
                                                          gtube), True, age_s))

@@ -116,8 +116,9 @@ def test_measured_velocity_beyond_limits_stays_feasible() -> None:
 
 
 def test_infeasible_qp_falls_back_and_is_reported() -> None:
-    # 0.5 m from the workspace wall at 5 m/s: cannot stop (needs 5 m at 2.5 m/s²) -> infeasible
-    cfg = DmpcConfig(workspace_max_enu_m=(100.0, 100.0, 100.0))
+    # 0.5 m from the workspace wall at 5 m/s: cannot stop (needs 5 m at 2.5 m/s²) -> infeasible;
+    # the paper's planner (no jerk bound: its brake is at full deceleration from the first input)
+    cfg = DmpcConfig(workspace_max_enu_m=(100.0, 100.0, 100.0), jerk_max_mps3=None)
     p = DmpcPlanner(0, cfg)
     r1 = p.step(0.0, [99.5, 0, 10], [5.0, 0, 0], [50, 0, 10], [])
     assert r1.status == "fallback-brake" and "INFEASIBLE" in r1.solver_status and r1.fallback_count == 1
@@ -148,6 +149,29 @@ def test_a_jerk_limited_planner_brakes_at_its_jerk_bound() -> None:
     step = cfg.jerk_max_mps3 * cfg.h_s * np.array([np.sqrt(0.5), np.sqrt(0.5), 1.0])
     assert np.all(np.abs(np.diff(acc, axis=0)) <= step + 1e-4) and np.abs(acc[0]).max() <= step.max() + 1e-4
     assert np.linalg.norm(hist[-1][1] - [40.0, -20.0, 20.0]) < 0.1
+
+
+def test_a_jerk_limited_planner_that_cannot_swerve_in_time_plans_without_the_jerk_rows() -> None:
+    """Jerk release: a neighbour appears head-on 8 m ahead (closing at 7.5 m/s). Within the
+    jerk bound the plan cannot keep r_plan (slack −0.56 m); planned as the paper's planner
+    plans, it can, and that plan is taken and marked. With room to swerve, no release."""
+    cfg = DmpcConfig(jerk_max_mps3=5.0)
+    k = np.arange(cfg.horizon_k + 1)[:, None]
+
+    def second_step(planner: DmpcPlanner, dist_m: float) -> MpcStep:
+        r = planner.step(0.0, [0.0, 0, 10], [4.5, 0, 0], [100, 0, 10], [])
+        nb = NeighbourPrediction(1, 0.2, np.array([dist_m, 0.0, 10.0]) + k * 0.2 * np.array([-3.0, 0, 0]),
+                                 np.tile([-3.0, 0, 0], (cfg.horizon_k + 1, 1)), cfg.h_s)
+        return planner.step(0.2, r.pred_pos_enu_m[0], r.pred_vel_enu_mps[0], [100, 0, 10], [nb])
+
+    held = second_step(DmpcPlanner(0, dataclasses.replace(cfg, jerk_release_slack_m=None)), 8.0)
+    released = second_step(DmpcPlanner(0, cfg), 8.0)
+    assert not held.jerk_released and min(held.slack) < -cfg.jerk_release_slack_m
+    assert released.jerk_released and released.solved and sum(released.slack) > sum(held.slack) + 0.1
+    roomy = second_step(DmpcPlanner(0, cfg), 14.0)
+    assert not roomy.jerk_released and min(roomy.slack) > -1e-6
+    # the paper's planner never releases (it has no jerk rows)
+    assert not second_step(DmpcPlanner(0, dataclasses.replace(cfg, jerk_max_mps3=None)), 8.0).jerk_released
 
 
 def test_solver_failure_never_raises(monkeypatch: pytest.MonkeyPatch) -> None:

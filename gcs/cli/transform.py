@@ -107,6 +107,12 @@ def _print_summary(s: dict) -> None:
     c.print(f"  log                 {s['log']}")
 
 
+def _jerk(value: float) -> float | None:
+    """--jerk-limit: 0 means no jerk bound (None); a negative or non-finite value is the
+    orchestrator's one-line error."""
+    return None if value == 0 else value
+
+
 def _pair(text: str | None, option: str, shape: str, first: type, first_default, second_default: float):
     """``A@B`` of a fault-injection option → (first(A), float(B)); B defaults; one-line error."""
     from core.errors import ConfigError
@@ -161,15 +167,14 @@ def transform_cmd(
                                     "trust the hosts' clocks"),
     governor: bool = typer.Option(True, "--governor/--no-governor", help="slow the whole fleet while its DMPC "
                                   "steps run late (default), or never"),
-    jerk_limit: Optional[float] = typer.Option(None, "--jerk-limit", help="plan within this jerk [m/s³], "
-                                               "e.g. 5, ArduCopter's PSC_JERK_XY/Z, with setpoints at the "
-                                               "plan's own time (tracking RMS 0.19-0.30 m instead of "
-                                               "0.61-0.77 m); default: none, setpoints 0.2 s ahead (a "
-                                               "jerk-limited plan swerves slower: docs/architecture.md)"),
-    accel_ff: bool = typer.Option(False, "--accel-ff/--no-accel-ff", help="with --jerk-limit, also send the "
-                                  "plan's acceleration as feed-forward with each setpoint (RMS 0.11-0.15 m); "
-                                  "default off: a vehicle whose computer freezes keeps accelerating for "
-                                  "GUID_TIMEOUT (one 10 s freeze came to 1.23 m)"),
+    jerk_limit: float = typer.Option(5.0, "--jerk-limit", help="plan within this jerk [m/s³] (default 5, "
+                                     "ArduCopter's PSC_JERK_XY/Z), setpoints at the plan's own time; 0: the "
+                                     "paper's planner, no jerk bound, setpoints 0.2 s ahead (tracks 2-3x "
+                                     "worse: docs/architecture.md, 'Tracking the plan')"),
+    accel_ff: bool = typer.Option(False, "--accel-ff/--no-accel-ff", help="also send the plan's acceleration "
+                                  "as feed-forward with each setpoint (tracking RMS 0.11-0.15 m instead of "
+                                  "0.19-0.30 m); default off: a vehicle whose computer freezes keeps "
+                                  "accelerating for GUID_TIMEOUT (one 10 s freeze came to 1.23 m)"),
     exchange: str = typer.Option("near", "--exchange", help="who gets each prediction every step: near (the "
                                  "vehicles that could come within reach soon; the others every second) or all"),
     k_tight: float = typer.Option(10.0, "--k-tight", help="compactness of paper-N / paper-A (the paper's k_tight: "
@@ -181,7 +186,6 @@ def transform_cmd(
 ) -> None:
     """Fly the fleet from formation FROM to formation TO: GA assignment on live positions, one DMPC
     agent process per vehicle exchanging predictions over UDP, everything logged to one MCAP."""
-    from core.config import LIVE
     from gcs.live.orchestrator import TransformConfig
 
     kv, ka = _pair(kill_vehicle, "--fault-kill", "I@T (vehicle index @ seconds)", int, None, 5.0)
@@ -193,8 +197,7 @@ def transform_cmd(
                           delay_step_ms=dms, force=force, cores=cores, fleet_file=fleet, live_port=live_port(live, live_port_),
                           end=end if land else "hold", takeoff_alt_m=takeoff_alt, k_tight=k_tight, agents_per_process=agents_per_process,
                           exchange=exchange, clock_sync=clock_sync, governor=governor,
-                          setpoint_accel_ff=accel_ff, jerk_max_mps3=jerk_limit,
-                          setpoint_lead_s=LIVE.setpoint_lead_s if jerk_limit is None else 0.0,
+                          setpoint_accel_ff=accel_ff, jerk_max_mps3=_jerk(jerk_limit),
                           fault_clock_offset=None if fcv is None else (fcv, fcms))
     run_live(cfg, quiet=quiet, as_json=as_json)
 

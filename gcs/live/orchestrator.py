@@ -129,7 +129,9 @@ class TransformConfig:
     kill_after_s: float = 5.0  #: ... this long after the goals were sent [s]
     #: the planner; None: the defaults with the live planning margin (live_collision_margin_m)
     dmpc: DmpcConfig | None = None
-    setpoint_lead_s: float = LIVE.setpoint_lead_s  #: setpoints sample the plan this far ahead [s]
+    #: setpoints sample the plan this far ahead [s]; None: at its own time with a jerk-limited
+    #: planner, LIVE.setpoint_lead_s ahead without (lead_s)
+    setpoint_lead_s: float | None = None
     setpoint_accel_ff: bool = LIVE.setpoint_accel_ff  #: send the plan's acceleration as feed-forward
     #: the planner's jerk bound [m/s³] (None: none; core.dmpc.DmpcConfig.jerk_max_mps3)
     jerk_max_mps3: float | None = LIMITS.jerk_max_mps3
@@ -172,6 +174,16 @@ class TransformConfig:
     #: serve the run live to Foxglove on 127.0.0.1:live_port (gcs.runlog.live; 0: any free port)
     live_port: int | None = None
 
+    @property
+    def lead_s(self) -> float:
+        """How far ahead of the plan the setpoints sample it [s]: a jerk-limited plan is flown
+        closest at its own time (a lead doubled the tracking error), the paper's planner 0.2 s
+        ahead (the autopilot's lag)."""
+        if self.setpoint_lead_s is not None:
+            return self.setpoint_lead_s
+        jerk = self.dmpc.jerk_max_mps3 if self.dmpc is not None else self.jerk_max_mps3
+        return LIVE.setpoint_lead_s if jerk is None else 0.0
+
     def __post_init__(self) -> None:
         if not 0 < self.speedup <= 100:
             raise ConfigError(f"--speedup must be in (0, 100], got {self.speedup}")
@@ -186,10 +198,10 @@ class TransformConfig:
         if not self.lost_after_wall_s > 0:
             raise ConfigError(f"--lost-after must be > 0 s, got {self.lost_after_wall_s}")
         if self.jerk_max_mps3 is not None and not (math.isfinite(self.jerk_max_mps3) and self.jerk_max_mps3 > 0):
-            raise ConfigError(f"--jerk-limit must be a positive number of m/s³, got {self.jerk_max_mps3}")
+            raise ConfigError(f"--jerk-limit must be a positive number of m/s³ (0: none), got {self.jerk_max_mps3}")
         if self.setpoint_accel_ff and self.jerk_max_mps3 is None and self.dmpc is None:
-            raise ConfigError("--accel-ff needs --jerk-limit: the feed-forward of a plan that is not "
-                              "jerk-limited flew 13 vehicles to 0.60 m")
+            raise ConfigError("--accel-ff needs the jerk bound (not --jerk-limit 0): the feed-forward of a plan "
+                              "that is not jerk-limited flew 13 vehicles to 0.60 m")
         if self.fault_clock_offset is not None:
             v, ms = self.fault_clock_offset
             if not (isinstance(v, int) and v >= 0 and math.isfinite(float(ms))):
@@ -546,6 +558,7 @@ class VehicleState:
     late: int = 0  #: late DMPC steps, and periods missed without a step (a stall)
     missed: int = 0  #: periods missed without a step
     safety_brakes: int = 0  #: steps whose plan the safety check replaced by braking
+    jerk_releases: int = 0  #: steps planned without the jerk rows (core.dmpc, jerk release)
     fallbacks: int = 0
     solve_ms: list = field(default_factory=list)
     iterations: list = field(default_factory=list)
@@ -841,7 +854,7 @@ class Orchestrator:
                                       stale_after_s=self.cfg.stale_after_s, select=self.cfg.exchange,
                                       addresses=self._exchange_addresses()),
             loss=loss, seed=self.cfg.seed, arrive_tol_m=self.cfg.arrive_tol_m,
-            healthy_timeout_wall_s=self.cfg.ready_timeout_wall_s, setpoint_lead_s=self.cfg.setpoint_lead_s,
+            healthy_timeout_wall_s=self.cfg.ready_timeout_wall_s, setpoint_lead_s=self.cfg.lead_s,
             setpoint_accel_ff=self.cfg.setpoint_accel_ff, link_lost_wall_s=self.cfg.lost_after_wall_s, delay_step_p=self.cfg.delay_step_p,
             delay_step_ms=self.cfg.delay_step_ms,
         )
@@ -893,6 +906,7 @@ class Orchestrator:
             v.missed += int(msg.get("missed_steps") or 0)
             v.late += int(bool(msg.get("late"))) + int(msg.get("missed_steps") or 0)
             v.safety_brakes += int(msg.get("safety") == "brake")
+            v.jerk_releases += int(bool(msg.get("jerk_released")))
             v.fallbacks += int(msg.get("status") != "solved")
             v.solve_ms.append(float(msg.get("solve_ms", 0.0)) + float(msg.get("build_ms", 0.0)))
             v.iterations.append(int(msg.get("iterations", 0)))
@@ -1440,7 +1454,7 @@ class Orchestrator:
                                         final_tol_m=self.cfg.final_tol_m),
             ports=dataclasses.replace(PORTS, exchange_udp_base=self.cfg.udp_base - self.cfg.first_instance),
             live=dataclasses.replace(LIVE, collision_margin_m=d.collision_margin_m,
-                                     setpoint_lead_s=self.cfg.setpoint_lead_s,
+                                     setpoint_lead_s=self.cfg.lead_s,
                                      setpoint_accel_ff=self.cfg.setpoint_accel_ff, form_tol_m=self.cfg.form_tol_m),
         )
 
@@ -1532,6 +1546,7 @@ class Orchestrator:
             "max_final_error_m": max(errs.values()) if errs else None,
             "final_tol_m": self.cfg.final_tol_m,
             "dmpc_steps": steps, "late_steps": late, "missed_steps": missed, "safety_brakes": brakes,
+            "jerk_releases": sum(v.jerk_releases for v in self.vehicles),
             "late_pct": (100.0 * late / (steps + missed)) if steps + missed else 0.0,
             "fallback_steps": sum(v.fallbacks for v in self.vehicles),
             "solve_ms_p50": float(np.percentile(solve, 50)) if solve.size else None,
