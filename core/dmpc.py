@@ -92,9 +92,14 @@ rest (``_QpTemplate.brake_inputs``), and the velocity rows are relaxed by what t
 of them. **Jerk release**: a jerk-limited plan also swerves slower, so when it cannot keep a
 collision row (slack below −``jerk_release_slack_m``) or does not solve, the step is planned
 again without the jerk rows and that plan is taken when its total slack is smaller
-(``MpcStep.jerk_released``; its safety brake is then the unlimited one too). The autopilot flies
-that swerve at its own jerk limit, as it flies every plan of the paper's planner; the release
-only stops the planner from waiting for room it does not have.
+(``MpcStep.jerk_released``; its safety brake is then the unlimited one too). It is off by
+default: the autopilot flies that swerve at its own jerk limit, so the plan published is one
+the vehicle does not fly, at the moment it matters. Measured on the 4-vehicle swap with a
+neighbour silent 2 s (point masses, which fly any plan), 8 runs each: 2.13–2.77 m with the
+release, 1.92–2.72 m without (the quiet tubes of core.tick did most of the work: with the
+release but without them, 1.34–2.11 m); on 13 ArduCopter-like vehicles with one agent frozen 10 s, one run in four with
+it came to 1.47 m (ellipsoid) between two healthy vehicles whose released plans jumped, none
+of three without it.
 A failed or infeasible solve never raises: the step falls back to the previous plan shifted by
 one step (or a braking plan when there is none) and says so in ``MpcStep.status``. Only PIQP's
 own outcome counts as a failed solve (its status, or a ValueError/RuntimeError it raises); any
@@ -154,10 +159,10 @@ class DmpcConfig:
     jerk_max_mps3: float | None = LIMITS.jerk_max_mps3
     #: with a jerk bound: when the jerk-limited plan cannot keep a neighbour at r_plan (a
     #: collision row's slack below −this [m]) or does not solve, the step is planned again
-    #: without the jerk rows and that plan is taken if it keeps more clearance (a swerve the
-    #: autopilot then flies at its own jerk limit, as the paper's planner's always are); None:
-    #: never (see the module docstring, "Jerk release")
-    jerk_release_slack_m: float | None = 0.05
+    #: without the jerk rows and that plan is taken if it keeps more clearance; None (default):
+    #: never, because the autopilot cannot fly that plan, so neighbours are told a swerve that
+    #: will not happen (see the module docstring, "Jerk release")
+    jerk_release_slack_m: float | None = None
     vel_max_xy_mps: float = LIMITS.vel_max_xy_mps  #: horizontal speed bound [m/s]
     vel_max_up_mps: float = LIMITS.vel_max_up_mps  #: climb rate bound [m/s]
     vel_max_down_mps: float = LIMITS.vel_max_down_mps  #: descent rate bound [m/s]

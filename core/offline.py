@@ -11,6 +11,13 @@ so no plan changes (``filter_neighbours=False`` hands every tick everything, as 
 both metrics (:mod:`core.separation`): acceleration is piecewise constant, so positions between
 steps are exact quadratics, sampled every ``check_dt_s`` (default 0.01 s) inside each step.
 
+A **vehicle model** (``model=``, :class:`VehicleModel`) replaces the exact double integrator by
+vehicles that fly the plans as the live ones do: ``sitl.builtin.model.ArduCopterModel`` flies the
+embedded simulator's copters in process, with setpoints streamed between ticks as the live agent
+streams them, and hands each tick the measured state (so the tick re-plans from the plan or the
+measurement, as live). Separation is then checked on the vehicles' true positions at every
+physics step of the model.
+
 The run ends when every vehicle has been arrived (:class:`core.config.ArrivalConfig`: within
 ``tol_m`` and slower than ``speed_mps``) for ``hold_s``, as the live run does; ``arrival_time_s``
 is the first instant all had arrived.
@@ -21,7 +28,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
+from typing import Callable, Protocol, Sequence
 
 import numpy as np
 
@@ -30,13 +37,40 @@ from core.dmpc import DmpcConfig, MpcStep
 from core.errors import ConfigError
 from core.scenarios import Scenario
 from core.separation import SeparationVerdict, pairwise_distances, verdict_from_minima
-from core.tick import ControlTick, HeardPrediction, TickConfig, near_pairs, neighbour_views, prefilter_radius_m
+from core.tick import ControlTick, HeardPrediction, Plan, TickConfig, near_pairs, neighbour_views, prefilter_radius_m
 
 #: Progress callback: (sim time [s], time limit [s], vehicles within tolerance of their goal).
 ProgressFn = Callable[[float, float, int], None]
 #: Per-step callback: (sim time [s], positions (N, 3) [m], velocities (N, 3) [m/s] at that time,
 #: this step's results, one per vehicle).
 StepFn = Callable[[float, np.ndarray, np.ndarray, Sequence[MpcStep]], None]
+
+
+@dataclass(frozen=True)
+class ModelFlight:
+    """What a :class:`VehicleModel` flew over one tick: true positions ``pos_enu_m`` (M, N, 3)
+    [m, ENU] at ``times_s`` (M,) [s], and the measured state at the tick's end (N, 3) [m, m/s]."""
+
+    times_s: np.ndarray
+    pos_enu_m: np.ndarray
+    end_pos_enu_m: np.ndarray
+    end_vel_enu_mps: np.ndarray
+
+
+class VehicleModel(Protocol):
+    """How the vehicles fly their plans between two ticks (default: the exact double integrator
+    of the planner itself, eq. (24))."""
+
+    name: str
+
+    def reset(self, start_enu_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Hover every vehicle at ``start_enu_m`` (N, 3) [m]; return measured positions [m] and
+        velocities [m/s] (N, 3)."""
+        ...
+
+    def fly(self, t_s: float, h_s: float, plans: Sequence[Plan]) -> ModelFlight:
+        """Fly [t_s, t_s + h_s) [s] following one plan per vehicle."""
+        ...
 
 
 @dataclass(frozen=True)
@@ -96,6 +130,11 @@ class OfflineResult:
     cpu_s: float  #: process CPU time of the whole simulation [s] (unaffected by other load)
     status_counts: dict[str, int] = field(default_factory=dict)
     resets: int = 0  #: ticks that planned from the measurement instead of the plan
+    vehicle_model: str = "double-integrator"  #: how the vehicles flew the plans (VehicleModel)
+    #: largest distance between a vehicle's measured position and its plan at a tick [m]
+    #: (0 for the double integrator, which flies its plan exactly)
+    max_tracking_error_m: float = 0.0
+    jerk_releases: int = 0  #: steps planned without the jerk rows (core.dmpc, jerk release)
 
     @property
     def min_separation_m(self) -> float:
@@ -158,6 +197,9 @@ class OfflineResult:
             "cpu_s": round(self.cpu_s, 3),
             "status_counts": dict(self.status_counts),
             "resets": self.resets,
+            "vehicle_model": self.vehicle_model,
+            "max_tracking_error_m": round(self.max_tracking_error_m, 4),
+            "jerk_releases": self.jerk_releases,
         }
 
 
@@ -190,6 +232,22 @@ def _dense_check(
     return ms, de.min(axis=1), (int(ii[p]), int(jj[p])), k
 
 
+def _sample_check(pos_t: np.ndarray, scale: np.ndarray) -> tuple[np.ndarray, np.ndarray, tuple[int, int], int,
+                                                                  tuple[int, int], int]:
+    """Smallest scaled and Euclidean pair distances at each of M samples of true positions
+    ``pos_t`` (M, N, 3) [m]: (scaled (M,), Euclidean (M,), scaled-closest pair, its sample,
+    Euclidean-closest pair, its sample)."""
+    m, n = pos_t.shape[0], pos_t.shape[1]
+    ii, jj = np.triu_indices(n, 1)
+    rel = pos_t[:, ii] - pos_t[:, jj]  # (M, P, 3)
+    de = np.sqrt(np.sum(rel * rel, axis=2))
+    rs = rel / scale
+    ds = np.sqrt(np.sum(rs * rs, axis=2))
+    ks, ke = np.unravel_index(int(np.argmin(ds)), ds.shape), np.unravel_index(int(np.argmin(de)), de.shape)
+    return (ds.min(axis=1), de.min(axis=1), (int(ii[ks[1]]), int(jj[ks[1]])), int(ks[0]),
+            (int(ii[ke[1]]), int(jj[ke[1]])), int(ke[0]))
+
+
 def estimate_time_limit_s(scenario: Scenario, cfg: DmpcConfig) -> float:
     """A generous time limit for a transition [s]: straight-line time at the speed limits ×1.5
     plus 30 s."""
@@ -207,10 +265,12 @@ def simulate(
     progress: ProgressFn | None = None,
     on_step: StepFn | None = None,
     tick_config: TickConfig | None = None,
+    model: VehicleModel | None = None,
 ) -> OfflineResult:
     """Fly ``scenario`` with one control tick per vehicle; see the module docstring.
 
-    ``tick_config`` (default: ``config`` and the shared arrival rule) is the live agent's."""
+    ``tick_config`` (default: ``config`` and the shared arrival rule) is the live agent's;
+    ``model`` (default: the exact double integrator) how the vehicles fly the plans."""
     cfg = config or DmpcConfig()
     sim = sim or OfflineConfig()
     tcfg = tick_config or TickConfig(dmpc=cfg, arrival=sim.arrival)
@@ -228,6 +288,10 @@ def simulate(
     ticks = [ControlTick(i, tcfg) for i in range(n)]
     pos = scenario.start_enu_m.copy()
     vel = np.zeros((n, 3))
+    if model is not None:
+        pos, vel = model.reset(scenario.start_enu_m.copy())
+    max_track = 0.0
+    releases = 0
     # before the first step every vehicle is known to hover at its start
     heard = [HeardPrediction(j, 0.0, h, np.repeat(pos[j][None], kn + 1, axis=0), np.zeros((kn + 1, 3)), 0.0)
              for j in range(n)]
@@ -275,11 +339,26 @@ def simulate(
                 infeasible += 1
             if r.slack and min(r.slack) < -1e-3:
                 slack_steps += 1
+            releases += int(r.jerk_released)
         if on_step is not None:
             on_step(t, pos, vel, results)
         acc = np.stack([o.plan.accel_enu_mps2[0] for o in outs])
+        max_track = max(max_track, max(o.tracking_error_m for o in outs))
+        if model is not None:
+            # the model flies [t, t + h); separation on its true positions at every physics step
+            flight = model.fly(t, h, [o.plan for o in outs])
+            if n > 1:
+                ms, me, pair_s, k, pair_e, ke = _sample_check(flight.pos_enu_m, scale)
+                dense_t.append(flight.times_s)
+                dense_s.append(ms)
+                dense_e.append(me)
+                if ms[k] < best_s[0]:
+                    best_s = (float(ms[k]), pair_s, float(flight.times_s[k]))
+                if me[ke] < best_e[0]:
+                    best_e = (float(me[ke]), pair_e, float(flight.times_s[ke]))
+            pos, vel = flight.end_pos_enu_m.copy(), flight.end_vel_enu_mps.copy()
         # continuous separation check on [t, t + h): exact quadratic positions
-        if n > 1:
+        elif n > 1:
             ms, me, pair, k = _dense_check(pos, vel, acc, tau, scale, check_r)
             dense_t.append(t + tau)
             dense_s.append(ms)
@@ -289,8 +368,9 @@ def simulate(
             ke = int(np.argmin(me))
             if me[ke] < best_e[0]:
                 best_e = (float(me[ke]), _closest_pair(pos, vel, acc, float(tau[ke])), float(t + tau[ke]))
-        pos = pos + h * vel + 0.5 * h * h * acc
-        vel = vel + h * acc
+        if model is None:
+            pos = pos + h * vel + 0.5 * h * h * acc
+            vel = vel + h * acc
         heard = [HeardPrediction(o.vehicle_id, o.t_s, o.h_s, o.published_pos_enu_m, o.published_vel_enu_mps, t + h, o.tube_m)
                  for o in outs]
         times.append(t + h)
@@ -358,6 +438,9 @@ def simulate(
         cpu_s=time.process_time() - t_cpu,
         status_counts=status_counts,
         resets=sum(t_.resets for t_ in ticks),
+        vehicle_model="double-integrator" if model is None else model.name,
+        max_tracking_error_m=max_track,
+        jerk_releases=releases,
     )
 
 

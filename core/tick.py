@@ -217,6 +217,29 @@ def is_stale(heard: HeardPrediction, t_s: float, stale_after_s: float) -> bool:
     return t_s - heard.recv_s > stale_after_s + heard.quiet_s
 
 
+def live_collision_margin_m(goal_enu_m: np.ndarray, base: DmpcConfig) -> float:
+    """The live planning margin [m]: ``core.config.LIVE``'s, but never so wide that two goal
+    slots sit inside each other's planning radius (they could not both arrive): at most the goal
+    formation's tightest pair, in the DMPC's scaled metric, minus r_min and 0.1 m, and never
+    below the offline default (which covers the chords between samples)."""
+    from core.separation import pairwise_distances
+
+    want = LIVE.collision_margin_m
+    if len(goal_enu_m) < 2:
+        return want
+    d = pairwise_distances(np.asarray(goal_enu_m, float), base.scale_m, base.norm_n)
+    return float(np.clip(d.min() - base.r_min_m - 0.1, base.collision_margin_m, want))
+
+
+def live_dmpc_config(base: DmpcConfig, goal_sets_enu_m: Sequence[np.ndarray]) -> DmpcConfig:
+    """The planner a live fleet flies to the formations ``goal_sets_enu_m`` with: ``base`` with
+    the live margin (:func:`live_collision_margin_m`, the tightest over the formations), of
+    which the part beyond ``base``'s own margin (the chord's share) budgets nominal tracking
+    error; tubes beyond it widen the separation (degradation rule)."""
+    margin = min((live_collision_margin_m(g, base) for g in goal_sets_enu_m), default=LIVE.collision_margin_m)
+    return dataclasses.replace(base, collision_margin_m=margin, tube_budget_m=max(0.0, margin - base.collision_margin_m))
+
+
 def prefilter_radius_m(cfg: DmpcConfig) -> float:
     """Radius [m, scaled metric] of :func:`near_pairs`: the planner's detection radius (r_plan +
     detect margin, eq. (36)) plus what two vehicles can close in one step, plus 0.5 m. The planner

@@ -154,8 +154,9 @@ def test_a_jerk_limited_planner_brakes_at_its_jerk_bound() -> None:
 def test_a_jerk_limited_planner_that_cannot_swerve_in_time_plans_without_the_jerk_rows() -> None:
     """Jerk release: a neighbour appears head-on 8 m ahead (closing at 7.5 m/s). Within the
     jerk bound the plan cannot keep r_plan (slack −0.56 m); planned as the paper's planner
-    plans, it can, and that plan is taken and marked. With room to swerve, no release."""
-    cfg = DmpcConfig(jerk_max_mps3=5.0)
+    plans, it can, and that plan is taken and marked. With room to swerve, no release. (Off by
+    default: DmpcConfig.jerk_release_slack_m.)"""
+    cfg = DmpcConfig(jerk_max_mps3=5.0, jerk_release_slack_m=0.05)
     k = np.arange(cfg.horizon_k + 1)[:, None]
 
     def second_step(planner: DmpcPlanner, dist_m: float) -> MpcStep:

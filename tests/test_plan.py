@@ -103,6 +103,7 @@ def test_plan_refuses_an_impossible_spacing_up_front() -> None:
         (("--scenario", "swap4", "--r-min", "0"), "r-min"),
         (("--scenario", "swap4", "--max-time", "-3"), "max-time"),
         (("--scenario", "swap4", "--solver", "osqp"), "solver"),
+        (("--scenario", "swap4", "--vehicle-model", "quadrotor"), "vehicle-model"),
     ],
 )
 def test_plan_bad_input_exits_2_with_one_line(args: tuple[str, ...], needle: str) -> None:
@@ -143,3 +144,47 @@ def test_bench_dmpc_small_json() -> None:
 def test_bench_dmpc_bad_input(args: tuple[str, ...]) -> None:
     res = _run("bench", "dmpc", *args)
     assert res.exit_code == 2 and res.stderr.startswith("error:")
+
+
+def test_plan_with_the_arducopter_model_flies_the_embedded_copters() -> None:
+    """``--vehicle-model arducopter``: the same ticks fly the embedded simulator's copters in
+    process, planned as a live fleet plans (its margin). The copters lag and shape their
+    acceleration, so the ticks see tracking errors (the double integrator has none) and the
+    fleet arrives later; it stays apart in both metrics and arrives."""
+    ideal = json.loads(_run("plan", "--scenario", "swap4", "--json").stdout)
+    res = _run("plan", "--scenario", "swap4", "--json", "--vehicle-model", "arducopter")
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.stdout)
+    assert out["vehicle_model"] == "arducopter" and ideal["vehicle_model"] == "double-integrator"
+    assert out["collision_free"] is True and out["all_arrived"] is True and out["max_final_error_m"] <= 0.3
+    assert out["min_scaled_separation_m"] >= 1.5 and out["separation"]["collision_free"] is True
+    assert ideal["max_tracking_error_m"] == 0.0 and out["max_tracking_error_m"] > 0.1
+    assert out["collision_margin_m"] == pytest.approx(1.0) and ideal["collision_margin_m"] == pytest.approx(0.35)
+    assert out["arrival_time_s"] > ideal["arrival_time_s"] + 1.0
+
+
+def test_the_arducopter_model_takes_off_to_the_start_and_flies_a_plan() -> None:
+    """sitl.builtin.model: every copter hovers at its start slot after reset; fed a plan that
+    flies 10 m east, it gets there, lagging the plan on the way (its controller shapes the
+    acceleration at PSC_JERK_XY) and never faster than the plan's speed by much."""
+    from core.tick import ControlTick
+    from sitl.builtin.model import ArduCopterModel
+
+    model = ArduCopterModel()
+    start = np.array([[0.0, 0.0, 10.0], [0.0, 8.0, 14.0]])
+    pos, vel = model.reset(start)
+    np.testing.assert_allclose(pos, start, atol=0.05)
+    assert np.abs(vel).max() < 0.05
+    ticks = [ControlTick(i) for i in range(2)]
+    goal = start + [10.0, 0.0, 0.0]
+    lag, speed = 0.0, 0.0
+    for k in range(100):
+        t = 0.2 * k
+        outs = [tick.step(t, pos[i], vel[i], goal[i]) for i, tick in enumerate(ticks)]
+        lag = max(lag, max(o.tracking_error_m for o in outs))
+        flight = model.fly(t, 0.2, [o.plan for o in outs])
+        assert flight.pos_enu_m.shape == (20, 2, 3)
+        pos, vel = flight.end_pos_enu_m, flight.end_vel_enu_mps
+        speed = max(speed, float(np.linalg.norm(vel, axis=1).max()))
+    np.testing.assert_allclose(pos, goal, atol=0.3)
+    assert 0.02 < lag < 1.5 and speed <= 5.0 * 1.1

@@ -710,7 +710,7 @@ def test_kill9_of_gcs_leaves_readable_log_and_no_orphans(tmp_path):
 def test_live_margin_never_puts_two_goal_slots_inside_each_others_planning_radius():
     from core.dmpc import DmpcConfig
     from core.config import LIVE
-    from gcs.live.orchestrator import live_collision_margin_m
+    from core.tick import live_collision_margin_m
 
     base = DmpcConfig()
     wide = np.array([[0, 0, 10], [10, 0, 10], [0, 10, 10]], dtype=float)

@@ -76,9 +76,16 @@ def plan_cmd(
     solver: str = typer.Option(DmpcConfig.solver, "--solver", help="PIQP backend: dense|sparse."),
     qp_mode: str = typer.Option(DmpcConfig.qp_mode, "--qp-mode", help="update (fixed dimensions) | rebuild."),
     max_time: Optional[float] = typer.Option(None, "--max-time", help="Time limit of the simulation in seconds (default: estimated)."),
+    vehicle_model: str = typer.Option(
+        "double-integrator", "--vehicle-model", help="How the vehicles fly the plans: double-integrator (the "
+        "planner's own model, the paper's study) | arducopter (the embedded simulator's copters, in process, "
+        "planned and streamed as a live fleet is: the offline prediction of `gcs transform`)."),
 ) -> None:
     """Plan a formation transition offline with the DMPC (paper §3–4) and print the figures of merit."""
-    from gcs.plan.run import build_scenario, run_plan
+    from gcs.plan.run import VEHICLE_MODELS, build_scenario, run_plan
+
+    if vehicle_model not in VEHICLE_MODELS:
+        raise InputError(f"--vehicle-model must be one of {', '.join(VEHICLE_MODELS)}, got {vehicle_model!r}")
 
     cfg = _dmpc_config(r_min, scale_c, conflict_steps, right_hand, solver, qp_mode)
     if max_time is not None and not (math.isfinite(max_time) and max_time > 0):
@@ -97,7 +104,7 @@ def plan_cmd(
             def cb(t_s: float, t_lim: float, arrived: int) -> None:
                 prog.update(task, total=t_lim, completed=t_s, info=f"t={t_s:6.1f} s  arrived {arrived}/{sc.n}")
 
-        out = run_plan(sc, cfg, sim, log_path=log, plots_dir=plots, progress=cb)
+        out = run_plan(sc, cfg, sim, log_path=log, plots_dir=plots, progress=cb, vehicle_model=vehicle_model)
     summary = dict(out.summary)
     summary["separation_metric"] = f"||diag(1,1,{cfg.scale_z_c:g})^-1 d||_2 >= r_min"
     summary["conflict_steps"] = cfg.conflict_steps
@@ -113,7 +120,7 @@ def plan_cmd(
     for key in (
         "collision_free", "min_separation_m", "min_scaled_separation_m", "start_min_scaled_separation_m",
         "all_arrived", "arrival_time_s", "max_final_error_m", "steps", "vehicle_steps", "infeasible_steps",
-        "slack_steps", "solve_ms_p50", "solve_ms_p99", "wall_s",
+        "slack_steps", "solve_ms_p50", "solve_ms_p99", "vehicle_model", "max_tracking_error_m", "wall_s",
     ):
         table.add_row(key, str(summary[key]))
     console.print(table)

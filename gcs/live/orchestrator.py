@@ -63,6 +63,7 @@ from core.config import ARRIVAL, LIMITS, LIVE, PORTS, TIMING, RunConfig
 from core.dmpc import DmpcConfig
 from core.errors import ConfigError, GcsError, InputError, SitlError, VehicleError
 from core.governor import SpeedGovernor
+from core.tick import live_dmpc_config
 from gcs.live.capacity import start_scale
 from gcs.live.assign_worker import AssignWorker
 
@@ -412,13 +413,8 @@ def preflight(cfg: TransformConfig) -> Plan:
     if cfg.dmpc is not None:
         dmpc_cfg = cfg.dmpc
     else:
-        margin = min(live_collision_margin_m(leg.goal_enu_m, base) for leg in legs)
-        if end == "rtl":  # it flies back to the homes as they are
-            margin = min(margin, live_collision_margin_m(homes, base))
-        # the live margin beyond the chord's share budgets nominal tracking error; tubes beyond it
-        # widen the separation (core.tick, degradation rule)
-        dmpc_cfg = dataclasses.replace(base, collision_margin_m=margin,
-                                       tube_budget_m=max(0.0, margin - base.collision_margin_m))
+        # the formations it flies to, and the homes when it flies back to them as they are
+        dmpc_cfg = live_dmpc_config(base, [leg.goal_enu_m for leg in legs] + ([homes] if end == "rtl" else []))
     if end == "rtl":
         back = np.column_stack([homes[:, :2], np.maximum(takeoff[:, 2], homes[:, 2] + 2.0)])
         legs.append(Leg("return", back, 0.0, None, "fixed", fixed=True))
@@ -485,18 +481,6 @@ def landing_leg(slots_enu_m: np.ndarray, spot_m: float):
                fixed=True)
 
 
-def live_collision_margin_m(goal_enu_m: np.ndarray, base) -> float:
-    """The live planning margin [m]: ``core.config.LIVE``'s, but never so wide that two goal
-    slots sit inside each other's planning radius (they could not both arrive): at most the goal
-    formation's tightest pair, in the DMPC's scaled metric, minus r_min and 0.1 m, and never
-    below the offline default (which covers the chords between samples)."""
-    from core.separation import pairwise_distances
-
-    want = LIVE.collision_margin_m
-    if len(goal_enu_m) < 2:
-        return want
-    d = pairwise_distances(goal_enu_m, base.scale_m, base.norm_n)
-    return float(np.clip(d.min() - base.r_min_m - 0.1, base.collision_margin_m, want))
 
 
 class _NoProcessBackend:

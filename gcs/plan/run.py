@@ -3,7 +3,8 @@
 The library half of the command (the CLI in ``gcs/cli/plan.py`` only parses options):
 :func:`build_scenario` picks the scenario, :func:`run_plan` runs ``core.offline.simulate``,
 streams every step into a :class:`gcs.runlog.writer.RunLogger` when a log path is given, and writes the
-figures of :mod:`gcs.analysis.plots` when a folder is given.
+figures of :mod:`gcs.analysis.plots` when a folder is given. With ``vehicle_model="arducopter"``
+the vehicles are the embedded simulator's copters, flown in process (``sitl.builtin.model``).
 """
 
 from __future__ import annotations
@@ -16,14 +17,18 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from core.config import LIVE
 from core.dmpc import DmpcConfig, MpcStep
 from core.errors import InputError, LogError
 from core.offline import OfflineConfig, OfflineResult, simulate
 from core.scenarios import SCENARIO_NAMES, Scenario, from_formations, get_scenario
+from core.tick import live_dmpc_config
 from gcs.catalog import library, resolve_formation
 
 #: Progress callback (sim time [s], time limit [s], vehicles arrived).
 ProgressFn = Callable[[float, float, int], None]
+#: How the vehicles fly the plans offline (``gcs plan --vehicle-model``)
+VEHICLE_MODELS = ("double-integrator", "arducopter")
 
 
 def build_scenario(
@@ -124,12 +129,26 @@ def run_plan(
     log_path: str | Path | None = None,
     plots_dir: str | Path | None = None,
     progress: ProgressFn | None = None,
+    vehicle_model: str = "double-integrator",
 ) -> PlanOutcome:
     """Simulate ``scenario`` offline; log to ``log_path`` (MCAP) and plot into ``plots_dir``.
+
+    ``vehicle_model`` (:data:`VEHICLE_MODELS`): "double-integrator", the planner's own model
+    (the paper's study); "arducopter", the embedded simulator's copters flying the plans as the
+    live ones do (``sitl.builtin.model``), planned as a live fleet plans (its margin and tube
+    budget, :func:`core.tick.live_dmpc_config`; setpoints at the live rate and lead).
 
     Raises LogError when the log cannot be written (checked before the run starts)."""
     cfg = config or DmpcConfig()
     sim = sim or OfflineConfig()
+    if vehicle_model not in VEHICLE_MODELS:
+        raise InputError(f"--vehicle-model must be one of {', '.join(VEHICLE_MODELS)}, got {vehicle_model!r}")
+    model = None
+    if vehicle_model == "arducopter":
+        from sitl.builtin.model import ArduCopterModel
+
+        cfg = live_dmpc_config(cfg, [scenario.goal_enu_m])
+        model = ArduCopterModel(lead_s=LIVE.setpoint_lead_s if cfg.jerk_max_mps3 is None else 0.0)
     logger = None
     on_step = None
     if log_path is not None:
@@ -143,7 +162,8 @@ def run_plan(
                 "mission": {"kind": "plan", **scenario.to_dict()},
                 "config": {"dmpc": dataclasses.asdict(cfg), "offline": dataclasses.asdict(sim),
                            "run": cfg.run_config(arrival=sim.arrival).to_dict()},
-                "backend": {"name": "offline", "model": "double integrator, eq. (24)"},
+                "backend": {"name": "offline", "model": "double integrator, eq. (24)" if model is None else
+                            "the embedded simulator's copters (sitl.builtin.model.ArduCopterModel)"},
             },
         )
         on_step = _StepLogger(logger, cfg, scene_every=max(1, int(round(0.5 / cfg.h_s))))
@@ -158,8 +178,9 @@ def run_plan(
                 if scenario.assignment
                 else scenario.goal_enu_m,
             )
-        result = simulate(scenario, cfg, sim, progress=progress, on_step=on_step)
+        result = simulate(scenario, cfg, sim, progress=progress, on_step=on_step, model=model)
         summary = result.summary()
+        summary["collision_margin_m"] = cfg.collision_margin_m
         if logger is not None:
             t_end = _t_ns(float(result.times_s[-1]))
             for i in range(scenario.n):
