@@ -21,7 +21,9 @@ so a step can run in any process. A step, every ``h_s`` seconds:
    * ``"urgent"`` (default) — each conflicting neighbour at one step: the first step where the
      predictions are closer than r_plan (a real predicted violation), else — only inside the
      detection margin — the step of predicted closest approach (a pre-emptive, usually inactive
-     row that stops this step's plan from jumping into the neighbour);
+     row that stops this step's plan from jumping into the neighbour); a neighbour marked
+     ``every_step`` (a stale neighbour's moving obstacles) also at each further violating step,
+     after every neighbour's first row;
    * ``"closest"`` — each conflicting neighbour at its predicted closest approach;
    * ``"each"`` (each neighbour at its own first step), ``"first+closest"``, ``"all"`` (every
      conflicting step; slowest) for comparison.
@@ -293,6 +295,10 @@ class NeighbourPrediction:
     vel_enu_mps: np.ndarray | None = None
     h_s: float | None = None
     tube_m: float = 0.0
+    #: constrained at every horizon step it conflicts at, not at one: a stale neighbour's
+    #: moving obstacles (core.tick.neighbour_views), which may run fast and off any plan, so
+    #: that the plan cannot slip between two sampled steps of one row
+    every_step: bool = False
 
     def __post_init__(self) -> None:
         pos = np.asarray(self.pos_enu_m, dtype=float)
@@ -639,6 +645,7 @@ class DmpcPlanner:
         scale = cfg.scale_m
         stale_ids: list[int] = []
         nb_ids: list[int] = []
+        nb_every: list[bool] = []
         nb_tube: list[float] = []
         nb_pos: list[np.ndarray] = []
         # batch the neighbours into one resample: those that share a time grid (offline: all of
@@ -660,6 +667,7 @@ class DmpcPlanner:
             pj, stale = resample_batch(g_t0, g_h, pos_b, vel_b, times, cfg.stale_after_s, t_s)
             ids = [m.vehicle_id for m in members]
             nb_tube.extend(m.tube_m for m in members)
+            nb_every.extend(m.every_step for m in members)
             if stale:
                 stale_ids.extend(ids)
             nb_ids.extend(ids)
@@ -672,6 +680,7 @@ class DmpcPlanner:
                                         pos_b, vel_b, times, cfg.stale_after_s, t_s)
             ids = [m.vehicle_id for m in members]
             nb_tube.extend(m.tube_m for m in members)
+            nb_every.extend(m.every_step for m in members)
             stale_ids.extend(i for i, st in zip(ids, stale_b) if st)
             nb_ids.extend(ids)
             nb_pos.append(pj)
@@ -713,6 +722,18 @@ class DmpcPlanner:
                     viol = theta[cands] < r_j[cands, None]
                     ks = np.where(viol.any(axis=1), np.argmax(viol, axis=1), np.argmin(theta[cands], axis=1))
                     order = np.argsort(theta[cands, ks], kind="stable")
+                    every = np.asarray(nb_every, bool)[cands]
+                    if every.any():
+                        # a stale neighbour's moving obstacles: a row at every further violating
+                        # step too (after every neighbour's first row, closest first)
+                        xc, xk = np.nonzero(viol & every[:, None])
+                        keep_x = xk != ks[xc]
+                        xc, xk = cands[xc[keep_x]], xk[keep_x]
+                        if xc.size:
+                            n1 = len(cands)
+                            cands = np.concatenate([cands, xc])
+                            ks = np.concatenate([ks, xk])
+                            order = np.concatenate([order, n1 + np.argsort(theta[xc, xk], kind="stable")])
                 elif cfg.conflict_steps == "all":  # every conflicting (neighbour, step) pair
                     cands, ks = np.nonzero(conflict)
                     order = np.lexsort((theta[cands, ks], ks))

@@ -52,7 +52,10 @@ Stale-neighbour rule (:func:`neighbour_views`)
   on along its velocity until GUID_TIMEOUT when its whole computer froze
   (:func:`frozen_prediction`, id ``3·STATIC_ID_BASE + vehicle_id``). A vehicle the orchestrator
   pinned (lost) is the pinned points only, ids ``STATIC_ID_BASE·(k + 1) + vehicle_id``. A stale
-  neighbour is never forgotten during a run.
+  neighbour is never forgotten during a run. Its three moving obstacles are constrained at
+  every horizon step they conflict at (``NeighbourPrediction.every_step``), not at one: they
+  follow no plan the others re-plan against, and a fast one slipped between the one row's step
+  and the next (one plan passing 0.6 m inside it; a row at each step keeps r_plan).
 """
 
 from __future__ import annotations
@@ -314,10 +317,11 @@ def neighbour_views(
             # still flying its last plan (held, its tube grown by the quiet time), or flying its
             # last setpoint (silent_prediction); a pinned vehicle is the pin only (skipped above)
             pos, vel = _sample_held(nb, grid)
-            out.append(NeighbourView(NeighbourPrediction(nb.vehicle_id, float(t_s), pos, vel, h_s, tube), True, age_s))
+            out.append(NeighbourView(NeighbourPrediction(nb.vehicle_id, float(t_s), pos, vel, h_s, tube, every_step=True),
+                                     True, age_s))
             gpos, gvel, gtube = silent_prediction(nb, grid, degrade, accel_ff)
             out.append(NeighbourView(NeighbourPrediction(STATIC_ID_BASE + nb.vehicle_id, float(t_s), gpos, gvel, h_s,
-                                                         gtube), True, age_s))
+                                                         gtube, every_step=True), True, age_s))
             # ... or it stopped dead where it was last measured (a frozen or killed vehicle
             # stopped short of both: neighbours passed 1.1–1.5 m from it)
             p0 = np.tile(nb.pos_enu_m[0], (len(grid), 1))
@@ -328,7 +332,7 @@ def neighbour_views(
             # GUID_TIMEOUT (frozen_prediction)
             fpos, fvel, ftube = frozen_prediction(nb, grid, degrade, accel_ff)
             out.append(NeighbourView(NeighbourPrediction(3 * STATIC_ID_BASE + nb.vehicle_id, float(t_s), fpos, fvel,
-                                                         h_s, ftube), True, age_s))
+                                                         h_s, ftube, every_step=True), True, age_s))
     for vid, (pts, tube) in sorted(static.items()):
         for k, p in enumerate(pts):
             pos = np.tile(p, (horizon_k + 1, 1))

@@ -175,6 +175,23 @@ def test_a_jerk_limited_planner_that_cannot_swerve_in_time_plans_without_the_jer
     assert not second_step(DmpcPlanner(0, dataclasses.replace(cfg, jerk_max_mps3=None)), 8.0).jerk_released
 
 
+def test_a_neighbour_marked_every_step_is_kept_off_at_every_step_it_conflicts() -> None:
+    """A stale neighbour's moving obstacle (``every_step``, core.tick.neighbour_views) passing at
+    3 m/s, 0.5 m off a hovering vehicle: one row at its first violation (the default for live
+    neighbours, who re-plan too) leaves the plan's later steps inside it (0.6 m); a row at every
+    violating step keeps the whole plan at r_plan."""
+    cfg = DmpcConfig()
+    k = np.arange(cfg.horizon_k)[:, None]
+    obs = np.array([-6.0, 0.5, 10.0]) + k * 0.2 * np.array([3.0, 0.0, 0.0])
+    dmin = {}
+    for every in (False, True):
+        nb = NeighbourPrediction(10001, 0.2, obs, np.tile([3.0, 0, 0], (cfg.horizon_k, 1)), 0.2, every_step=every)
+        r = DmpcPlanner(0, cfg).step(0.0, [0, 0, 10], [0, 0, 0], [0, 0, 10], [nb])
+        assert r.solved and (len(r.constraint_steps) > 1) == every
+        dmin[every] = float(np.linalg.norm(r.pred_pos_enu_m - obs, axis=1).min())
+    assert dmin[False] < 1.0 and dmin[True] >= cfg.r_plan_m - 0.01, dmin
+
+
 def test_solver_failure_never_raises(monkeypatch: pytest.MonkeyPatch) -> None:
     p = DmpcPlanner(0, DmpcConfig())
     p.step(0.0, [0, 0, 10], [0, 0, 0], [10, 0, 10], [])

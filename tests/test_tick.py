@@ -108,6 +108,9 @@ def test_stale_rule_silent_neighbour_is_its_last_plan_held_plus_its_last_positio
     assert stopped.pred.tube_m == pytest.approx(heard.tube_m + DEGRADE.silent_reach_min_m)
     # ... and running on at its velocity (its whole computer froze: no setpoint re-sent)
     assert frozen.vehicle_id == 3 * STATIC_ID_BASE + 2 and frozen.stale
+    # the moving ones are constrained at every step they conflict at (they may run fast)
+    assert along.pred.every_step and ghost.pred.every_step and frozen.pred.every_step
+    assert not stopped.pred.every_step
     np.testing.assert_allclose(frozen.pos_enu_m[:, 0], 5.0 * (2.0 + 0.2 * np.arange(4)))
     np.testing.assert_allclose(frozen.vel_enu_mps, np.tile([5.0, 0, 0], (4, 1)))
 

@@ -135,11 +135,14 @@ def cores_available() -> int:
 
 def machine_speed(model: CostModel = COSTS, repeats: int = 30) -> float:
     """This machine's cost per event relative to the reference machine (1.0 = as fast; 2.0 =
-    twice as slow): the DMPC step and the datagram decode, timed in CPU time, best of five (~0.3 s)."""
+    twice as slow): the DMPC step and the datagram decode, timed in CPU time, best of nine (~0.5 s)."""
     from core.dmpc import DmpcConfig, DmpcPlanner, NeighbourPrediction
     from gcs.live import wire
 
-    planner = DmpcPlanner(0, DmpcConfig())
+    # the yardstick is the machine, not the planner: the reference figure was timed on the
+    # paper's planner, and the jerk rows (the default since stop 20) cost ~40 % more per step,
+    # which would read as a machine 1.4-2x slower (13 vehicles on ArduPilot SITL were refused)
+    planner = DmpcPlanner(0, DmpcConfig(jerk_max_mps3=None))
     k = planner.config.horizon_k
     nbs = [NeighbourPrediction(j, 0.0, np.tile([6.0, 2.0 * j - 3.0, 10.0], (k, 1)), None, 0.2) for j in range(4)]
     key = b"k" * 32
@@ -158,8 +161,8 @@ def machine_speed(model: CostModel = COSTS, repeats: int = 30) -> float:
         return (time.process_time() - t0) / (20 * repeats)
 
     steps()  # warm-up: solver set-up, caches
-    step_s = min(steps() for _ in range(5))  # the best of five: the least disturbed by other work
-    dgram_s = min(decodes() for _ in range(5))
+    step_s = min(steps() for _ in range(9))  # the best of nine: the least disturbed by other work
+    dgram_s = min(decodes() for _ in range(9))
     ratio = 0.5 * (step_s / model.ref_step_cpu_s + dgram_s / model.ref_datagram_cpu_s)
     return float(min(max(ratio, 0.25), 20.0))
 
