@@ -117,8 +117,8 @@ class DegradeConfig:
     #: agent stalled, and it flies its last setpoint (constant velocity) or newer plans, while
     #: the plan held here accelerates. The two part by at most ½·a·q² after q seconds of quiet,
     #: a [m/s²] the plan's acceleration bound as a vector in the scaled metric (2.5 m/s² per
-    #: axis, c = 2: 2.5·√(2 + 1/4) = 3.75), so its tube grows by that, on top of the tube
-    #: budget, until the stale rule takes over
+    #: axis, c = 2: 2.5·√(2 + 1/4) = 3.75), so the planner keeps it that much farther off,
+    #: beyond the tube budget, until the stale rule takes over
     quiet_accel_mps2: float = 3.75
 
     def __post_init__(self) -> None:
@@ -160,7 +160,7 @@ class LiveConfig:
     """Live-run settings beyond the planner (mission-clock seconds unless ``_wall_s``)."""
 
     #: extra planning margin live: r_plan = r_min + this, capped by the goal formation's tightest
-    #: pair (see gcs.live.orchestrator.live_collision_margin_m for what was measured)
+    #: pair (see core.tick.live_collision_margin_m for what was measured)
     collision_margin_m: float = 1.0
     #: setpoints carry the plan's acceleration as feed-forward (GUIDED pos-vel-accel target):
     #: ArduCopter then follows the plan closer, but a vehicle whose computer freezes keeps

@@ -99,9 +99,9 @@ default: the autopilot flies that swerve at its own jerk limit, so the plan publ
 the vehicle does not fly, at the moment it matters. Measured on the 4-vehicle swap with a
 neighbour silent 2 s (point masses, which fly any plan), 8 runs each: 2.13–2.77 m with the
 release, 1.92–2.72 m without (the quiet tubes of core.tick did most of the work: with the
-release but without them, 1.34–2.11 m); on 13 ArduCopter-like vehicles with one agent frozen 10 s, one run in four with
-it came to 1.47 m (ellipsoid) between two healthy vehicles whose released plans jumped, none
-of three without it.
+release but without them, 1.34–2.11 m); on 13 ArduCopter-like vehicles with one agent frozen
+10 s, one run in four with it came to 1.47 m (ellipsoid) between two healthy vehicles whose
+released plans jumped, none of three without it.
 A failed or infeasible solve never raises: the step falls back to the previous plan shifted by
 one step (or a braking plan when there is none) and says so in ``MpcStep.status``. Only PIQP's
 own outcome counts as a failed solve (its status, or a ValueError/RuntimeError it raises); any
@@ -295,6 +295,9 @@ class NeighbourPrediction:
     vel_enu_mps: np.ndarray | None = None
     h_s: float | None = None
     tube_m: float = 0.0
+    #: [m, scaled metric] added to this neighbour's planning and safety radius beyond the tube
+    #: budget: how far it may have strayed while it was not heard from (core.tick.quiet_tube_m)
+    quiet_m: float = 0.0
     #: constrained at every horizon step it conflicts at, not at one: a stale neighbour's
     #: moving obstacles (core.tick.neighbour_views), which may run fast and off any plan, so
     #: that the plan cannot slip between two sampled steps of one row
@@ -647,6 +650,7 @@ class DmpcPlanner:
         nb_ids: list[int] = []
         nb_every: list[bool] = []
         nb_tube: list[float] = []
+        nb_quiet: list[float] = []
         nb_pos: list[np.ndarray] = []
         # batch the neighbours into one resample: those that share a time grid (offline: all of
         # them) by a whole-sample shift, the others (live: each agent steps at its own instant)
@@ -667,6 +671,7 @@ class DmpcPlanner:
             pj, stale = resample_batch(g_t0, g_h, pos_b, vel_b, times, cfg.stale_after_s, t_s)
             ids = [m.vehicle_id for m in members]
             nb_tube.extend(m.tube_m for m in members)
+            nb_quiet.extend(m.quiet_m for m in members)
             nb_every.extend(m.every_step for m in members)
             if stale:
                 stale_ids.extend(ids)
@@ -680,6 +685,7 @@ class DmpcPlanner:
                                         pos_b, vel_b, times, cfg.stale_after_s, t_s)
             ids = [m.vehicle_id for m in members]
             nb_tube.extend(m.tube_m for m in members)
+            nb_quiet.extend(m.quiet_m for m in members)
             nb_every.extend(m.every_step for m in members)
             stale_ids.extend(i for i, st in zip(ids, stale_b) if st)
             nb_ids.extend(ids)
@@ -697,11 +703,12 @@ class DmpcPlanner:
             nbp_all = nbp
             # what separation must really hold (the safety check below): r_min, widened by the
             # tubes beyond the budget, no chord or planning margin
-            r_safe = cfg.r_min_m + np.maximum(0.0, float(own_tube_m) + np.asarray(nb_tube) - cfg.tube_budget_m)
+            quiet = np.asarray(nb_quiet)
+            r_safe = cfg.r_min_m + np.maximum(0.0, float(own_tube_m) + np.asarray(nb_tube) - cfg.tube_budget_m) + quiet
             theta = scaled_norm(own_prev[None, :, :] - nbp, scale, cfg.norm_n)  # (J, K)
             min_sep = float(theta.min())
             # per-neighbour planning radius: r_plan widened by the tubes beyond the budget
-            r_j = cfg.r_plan_m + np.maximum(0.0, float(own_tube_m) + np.asarray(nb_tube) - cfg.tube_budget_m)
+            r_j = cfg.r_plan_m + np.maximum(0.0, float(own_tube_m) + np.asarray(nb_tube) - cfg.tube_budget_m) + quiet
             conflict = theta < (r_j + cfg.detect_margin_m)[:, None]
             if conflict.any():
                 k_c = int(np.argmax(conflict.any(axis=0)))

@@ -30,7 +30,7 @@ Degradation rule (tubes, silence, lateness)
   tube_budget_m)`` (the budget is the part of the live margin that already covers nominal
   tracking error), so the separation it plans for covers what both vehicles have shown they
   deviate by. A neighbour heard from **later than expected** (past its step and 0.1 s) may
-  already fly something else than what it last said: its tube grows by ½·a·q² over the q
+  already fly something else than what it last said: it is kept ½·a·q² farther off after q
   seconds of quiet, beyond the budget, until it goes stale (:func:`quiet_tube_m`). A neighbour
   that falls **silent** (stale) is avoided along its last prediction (it
   may still fly its plan: its link died, not its agent) and along the segment it settles along
@@ -284,7 +284,6 @@ def neighbour_views(
     degrade: DegradeConfig = DEGRADE,
     pinned_tube_m: Mapping[int, float] | None = None,
     accel_ff: bool = False,
-    tube_budget_m: float = 0.0,
 ) -> list[NeighbourView]:
     """Apply the stale-neighbour rule (module docstring) at time ``t_s`` [s].
 
@@ -295,9 +294,8 @@ def neighbour_views(
     A stale neighbour's static obstacle is :func:`silent_obstacle`. ``accel_ff``: the fleet's
     setpoints carry acceleration feed-forward, so a silent neighbour's last target runs on with
     its plan's acceleration too (:func:`frozen_prediction`). A neighbour heard from later than
-    expected has its last prediction's tube grown by :func:`quiet_tube_m`, on top of
-    ``tube_budget_m`` [m] (the planner's, ``DmpcConfig.tube_budget_m``, which the planner takes
-    off every tube), so that the growth is fully planned for.
+    expected carries :func:`quiet_tube_m` as ``quiet_m``, which the planner adds to its radius
+    beyond the tube budget, so that all of it is planned for.
     """
     out: list[NeighbourView] = []
     tubes = pinned_tube_m or {}
@@ -308,17 +306,16 @@ def neighbour_views(
         age_s = t_s - nb.t0_s
         if nb.vehicle_id in static and is_stale(nb, t_s, stale_after_s):
             continue
-        grow = quiet_tube_m(nb, t_s, stale_after_s, degrade)
-        tube = nb.tube_m if grow <= 0.0 else min(max(nb.tube_m, tube_budget_m) + grow, degrade.tube_max_m)
+        quiet = min(quiet_tube_m(nb, t_s, stale_after_s, degrade), degrade.tube_max_m)
         if not is_stale(nb, t_s, stale_after_s):
             out.append(NeighbourView(NeighbourPrediction(nb.vehicle_id, nb.t0_s, nb.pos_enu_m, nb.vel_enu_mps, nb.h_s,
-                                                         tube), False, age_s))
+                                                         nb.tube_m, quiet_m=quiet), False, age_s))
         else:
             # still flying its last plan (held, its tube grown by the quiet time), or flying its
             # last setpoint (silent_prediction); a pinned vehicle is the pin only (skipped above)
             pos, vel = _sample_held(nb, grid)
-            out.append(NeighbourView(NeighbourPrediction(nb.vehicle_id, float(t_s), pos, vel, h_s, tube, every_step=True),
-                                     True, age_s))
+            out.append(NeighbourView(NeighbourPrediction(nb.vehicle_id, float(t_s), pos, vel, h_s, nb.tube_m,
+                                                         quiet_m=quiet, every_step=True), True, age_s))
             gpos, gvel, gtube = silent_prediction(nb, grid, degrade, accel_ff)
             out.append(NeighbourView(NeighbourPrediction(STATIC_ID_BASE + nb.vehicle_id, float(t_s), gpos, gvel, h_s,
                                                          gtube, every_step=True), True, age_s))

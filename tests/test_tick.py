@@ -148,27 +148,44 @@ def test_stale_rule_pinned_position_replaces_the_last_datagram():
     assert [v.vehicle_id for v in views] == [1, STATIC_ID_BASE + 1]
 
 
-def test_a_neighbour_heard_later_than_expected_grows_its_tube_until_it_goes_stale():
-    """core.tick.quiet_tube_m: on time (within its step and the grace), as published; later, the
-    tube grows by ½·a·q² on top of the planner's tube budget; after it went stale, no more
-    (the silent obstacles take over); a far sender's announced quiet time is not lateness."""
+def test_a_neighbour_heard_later_than_expected_is_given_a_growing_berth_until_it_goes_stale():
+    """core.tick.quiet_tube_m: on time (within its step and the grace), nothing; later,
+    ½·a·q², which the planner adds to the radius beyond the tube budget; after it went stale, no
+    more (the silent obstacles take over); a far sender's announced quiet time is not lateness."""
+    from core.dmpc import DmpcPlanner
     from core.tick import quiet_tube_m
 
     a, grace = DEGRADE.quiet_accel_mps2, DEGRADE.quiet_grace_s
     heard = HeardPrediction(5, 1.0, 0.2, np.tile([3.0, 0, 10], (3, 1)), np.zeros((3, 3)), 1.0, tube_m=0.1)
 
-    def tube(t, nb=heard, budget=0.0):
-        return neighbour_views([nb], t, horizon_k=2, h_s=0.2, stale_after_s=1.0, tube_budget_m=budget)[0].pred.tube_m
+    def quiet(t, nb=heard):
+        (v,) = neighbour_views([nb], t, horizon_k=2, h_s=0.2, stale_after_s=1.0)[:1]
+        assert v.pred.tube_m == pytest.approx(0.1)  # the published tube is left as it is
+        return v.pred.quiet_m
 
-    assert tube(1.0 + 0.2 + grace) == pytest.approx(0.1)  # on time
+    assert quiet(1.0 + 0.2 + grace) == pytest.approx(0.0)  # on time
     assert quiet_tube_m(heard, 1.5, 1.0) == pytest.approx(0.5 * a * 0.2 ** 2)
-    assert tube(1.5) == pytest.approx(0.1 + 0.5 * a * 0.2 ** 2)
-    assert tube(1.5, budget=0.65) == pytest.approx(0.65 + 0.5 * a * 0.2 ** 2)  # beyond the budget
+    assert quiet(1.5) == pytest.approx(0.5 * a * 0.2 ** 2) and quiet(1.9) == pytest.approx(0.5 * a * 0.6 ** 2)
     at_stale = 0.5 * a * (1.0 - 0.2 - grace) ** 2
-    assert tube(1.9) == pytest.approx(0.1 + 0.5 * a * 0.6 ** 2)
-    assert tube(2.5) == pytest.approx(0.1 + at_stale) and tube(9.0) == pytest.approx(0.1 + at_stale)
+    assert quiet(2.5) == pytest.approx(at_stale) and quiet(9.0) == pytest.approx(at_stale)
     far = dataclasses.replace(heard, quiet_s=1.0)  # marked far: may stay quiet 1 s more
-    assert tube(2.2, far) == pytest.approx(0.1) and tube(2.5, far) == pytest.approx(0.1 + 0.5 * a * 0.2 ** 2)
+    assert quiet(2.2, far) == pytest.approx(0.0) and quiet(2.5, far) == pytest.approx(0.5 * a * 0.2 ** 2)
+    # the planner keeps the neighbour at r_plan + max(0, e_i + e_j - budget) + quiet: a vehicle
+    # flying at it stops that much farther off
+    cfg = DmpcConfig(tube_budget_m=0.65)
+
+    def closest_pass(quiet_m):  # fly past a hovering neighbour on the way to a goal behind it
+        p, pos, vel, closest = DmpcPlanner(0, cfg), np.array([0.0, 0, 10]), np.zeros(3), np.inf
+        for k in range(80):
+            nb = tick_mod.NeighbourPrediction(5, 0.2 * (k + 1), np.tile([6.0, 0.3, 10], (16, 1)), np.zeros((16, 3)),
+                                              0.2, tube_m=0.1, quiet_m=quiet_m)
+            r = p.step(0.2 * k, pos, vel, [12, 0, 10], [nb])
+            pos, vel = r.pred_pos_enu_m[0], r.pred_vel_enu_mps[0]
+            closest = min(closest, float(np.linalg.norm(pos - [6.0, 0.3, 10])))
+        return closest
+
+    assert cfg.r_plan_m - 0.1 <= closest_pass(0.0) < cfg.r_plan_m + 0.5
+    assert closest_pass(1.0) >= cfg.r_plan_m + 1.0 - 0.1
 
 
 def test_tick_avoids_a_stale_neighbour_parked_on_its_path():
@@ -276,14 +293,16 @@ def test_a_silent_neighbour_is_avoided_along_its_plan_and_where_its_last_setpoin
     np.testing.assert_allclose(gv[0], [3.0 * T / tc, 0, 0])
     assert gtube == pytest.approx(0.3 + r0 + 0.1 * 3.0 * T)
     held, ghost, _, _ = neighbour_views([moving], 2.0, horizon_k=3, h_s=0.2, stale_after_s=1.0)
-    # its plan, its own tube grown by the 0.7 s it was quiet before it went stale (quiet_tube_m)
+    # its plan, its own tube, and what it may have strayed in the 0.7 s it was quiet before it
+    # went stale (quiet_tube_m)
     quiet = 0.5 * DEGRADE.quiet_accel_mps2 * (1.0 - 0.2 - DEGRADE.quiet_grace_s) ** 2
-    assert held.stale and held.pred.tube_m == pytest.approx(0.3 + quiet)
+    assert held.stale and held.pred.tube_m == pytest.approx(0.3) and held.pred.quiet_m == pytest.approx(quiet)
     assert ghost.vehicle_id == STATIC_ID_BASE + 2 and ghost.pred.tube_m == pytest.approx(gtube)
     np.testing.assert_allclose(ghost.pos_enu_m, silent_prediction(moving, 2.0 + 0.2 * np.arange(4))[0])
     fresh = neighbour_views([dataclasses.replace(moving, recv_s=1.5)], 2.0, horizon_k=3, h_s=0.2, stale_after_s=1.0)
-    # heard 0.5 s ago, 0.2 s later than its next step and the grace: grown by ½·a·0.2²
-    assert [v.pred.tube_m for v in fresh] == [pytest.approx(0.3 + 0.5 * DEGRADE.quiet_accel_mps2 * 0.2 ** 2)]
+    # heard 0.5 s ago, 0.2 s later than its next step and the grace: ½·a·0.2² of quiet
+    assert [(v.pred.tube_m, v.pred.quiet_m) for v in fresh] == [
+        (pytest.approx(0.3), pytest.approx(0.5 * DEGRADE.quiet_accel_mps2 * 0.2 ** 2))]
     # the lost vehicle's pin: a chain with no hole in it
     pts, tube = silent_obstacle([0, 0, 10], [3.0, 0, 0])
     assert pts[0] == pytest.approx([0, 0, 10]) and pts[-1] == pytest.approx([3.0 * T, 0, 10])

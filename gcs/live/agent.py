@@ -220,7 +220,7 @@ class Agent:
                 continue
             pos, vel = state
             self.exchange.pump()
-            views = self.exchange.views(t, self.dmpc_cfg.horizon_k, h, self.dmpc_cfg.tube_budget_m)
+            views = self.exchange.views(t, self.dmpc_cfg.horizon_k, h)
             out = self.tick.step(t, pos, vel, self.goal_enu_m, views)
             step = out.step
             self.plan = out.plan

@@ -452,14 +452,12 @@ class PredictionExchange:
                                 + dilation_allowance_s(nb.pred.h_s, self.stale_after_s))
                 for vid, nb in sorted(self._latest.items())]
 
-    def views(self, t_s: float, horizon_k: int, h_s: float, tube_budget_m: float = 0.0) -> list[NeighbourView]:
+    def views(self, t_s: float, horizon_k: int, h_s: float) -> list[NeighbourView]:
         """Neighbours for a tick at mission time ``t_s`` [s], after the stale rule
-        (:func:`core.tick.neighbour_views`, ``tube_budget_m`` [m] the planner's), with the
-        pinned obstacles."""
+        (:func:`core.tick.neighbour_views`), with the pinned obstacles."""
         return neighbour_views(self.heard(), t_s, horizon_k=horizon_k, h_s=h_s,
                                stale_after_s=self.stale_after_s, pinned_enu_m=self._static,
-                               pinned_tube_m=self._static_tube, accel_ff=self.accel_ff,
-                               tube_budget_m=tube_budget_m)
+                               pinned_tube_m=self._static_tube, accel_ff=self.accel_ff)
 
     def stale_ids(self, t_s: float) -> tuple[int, ...]:
         """Neighbours stale at mission time ``t_s`` (the tick's rule, :func:`core.tick.is_stale`)."""

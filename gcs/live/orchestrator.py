@@ -128,7 +128,7 @@ class TransformConfig:
     land_timeout_s: float = 60.0
     kill_vehicle: int | None = None  #: fault injection: SIGKILL this vehicle's simulator ...
     kill_after_s: float = 5.0  #: ... this long after the goals were sent [s]
-    #: the planner; None: the defaults with the live planning margin (live_collision_margin_m)
+    #: the planner; None: the defaults with the live planning margin (core.tick.live_dmpc_config)
     dmpc: DmpcConfig | None = None
     #: setpoints sample the plan this far ahead [s]; None: at its own time with a jerk-limited
     #: planner, LIVE.setpoint_lead_s ahead without (lead_s)
@@ -479,8 +479,6 @@ def landing_leg(slots_enu_m: np.ndarray, spot_m: float):
     alt = max(float(np.min(slots[:, 2])), 3.0)
     return Leg("landing spots", np.column_stack([spots[:, :2], np.full(len(spots), alt)]), 0.0, None, "hungarian",
                fixed=True)
-
-
 
 
 class _NoProcessBackend:
