@@ -62,7 +62,10 @@ class CostModel:
     builtin_packed_fixed: float = 0.065  #: cores of the packed process at any size ...
     builtin_packed_per_vehicle_x: float = 0.0027  #: ... plus this per vehicle and unit of speedup
     ref_step_cpu_s: float = 1.2e-3  #: :func:`machine_speed`'s DMPC step, reference machine [CPU s]
-    ref_datagram_cpu_s: float = 10.0e-6  #: :func:`machine_speed`'s decode, reference machine [CPU s]
+    #: :func:`machine_speed`'s decode, reference machine [CPU s]: 14.5 µs since the wire format
+    #: grew (tubes, the far flag); 10 µs before, which read this VM as ×1.4-1.5 while its DMPC
+    #: step read ×0.92-0.99, and refused 13 vehicles on ArduPilot SITL that flew on 1.24 cores
+    ref_datagram_cpu_s: float = 14.5e-6
 
 
 COSTS = CostModel()
