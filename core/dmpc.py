@@ -100,7 +100,7 @@ the vehicle does not fly, at the moment it matters. Measured on the 4-vehicle sw
 neighbour silent 2 s (point masses, which fly any plan), 8 runs each: 2.13–2.77 m with the
 release, 1.92–2.72 m without (the quiet tubes of core.tick did most of the work: with the
 release but without them, 1.34–2.11 m); on 13 ArduCopter-like vehicles with one agent frozen
-10 s, one run in four with it came to 1.47 m (ellipsoid) between two healthy vehicles whose
+10 s, one run in three with it came to 1.47 m (ellipsoid) between two healthy vehicles whose
 released plans jumped, none of three without it.
 A failed or infeasible solve never raises: the step falls back to the previous plan shifted by
 one step (or a braking plan when there is none) and says so in ``MpcStep.status``. Only PIQP's
