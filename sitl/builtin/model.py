@@ -51,7 +51,7 @@ class ArduCopterModel:
 
     def __init__(self, *, setpoint_hz: float = LIVE.setpoint_hz, lead_s: float = 0.0, accel_ff: bool = False,
                  dt_s: float = 0.01, params_file: Path | None = GCS_PARAMS,
-                 params: Mapping[str, float] | None = None, settle_timeout_s: float = 60.0) -> None:
+                 params: Mapping[str, float] | None = None, settle_timeout_s: float | None = None) -> None:
         if not (math.isfinite(setpoint_hz) and setpoint_hz > 0):
             raise ConfigError(f"setpoint_hz must be > 0, got {setpoint_hz}")
         if not (math.isfinite(lead_s) and lead_s >= 0):
@@ -64,7 +64,9 @@ class ArduCopterModel:
         self.dt_s = float(dt_s)
         self.params_file = params_file
         self.params = dict(params or {})
-        self.settle_timeout_s = float(settle_timeout_s)
+        #: how long the take-off into the start may take [s]; None: 30 s plus twice the climb to
+        #: the highest slot at WPNAV_SPEED_UP
+        self.settle_timeout_s = settle_timeout_s
         self.vehicles: list[Vehicle] = []
         self._next_sp_s = 0.0
         self._n_sub = 1
@@ -92,7 +94,11 @@ class ArduCopterModel:
             v.step()  # boot (ready_s = 0: position estimate at once)
             if not (v.set_mode(GUIDED)[0] and v.arm()[0] and v.takeoff(max(float(p[2]), 1.0))[0]):
                 raise ConfigError(f"the embedded vehicle under {p.tolist()} did not take off")
-        steps = int(math.ceil(self.settle_timeout_s / self.dt_s))
+        timeout_s = self.settle_timeout_s
+        if timeout_s is None:
+            climb_mps = max(self.vehicles[0].params.get("WPNAV_SPEED_UP") / 100.0, 0.1) if self.vehicles else 2.5
+            timeout_s = 30.0 + 2.0 * float(np.max(start[:, 2], initial=0.0)) / climb_mps
+        steps = int(math.ceil(timeout_s / self.dt_s))
         for k in range(steps):
             for v in self.vehicles:
                 v.step()
@@ -101,7 +107,7 @@ class ArduCopterModel:
                 if np.all(np.linalg.norm(pos - start, axis=1) < 0.05) and np.all(np.linalg.norm(vel, axis=1) < 0.05):
                     break
         else:
-            raise ConfigError(f"the embedded vehicles did not settle at their start within {self.settle_timeout_s:g} s")
+            raise ConfigError(f"the embedded vehicles did not settle at their start within {timeout_s:g} s")
         for v, p in zip(self.vehicles, start):  # hold the slot itself, not the takeoff target
             v.set_guided_target(_MASK_PV, _ned(p), (0.0, 0.0, 0.0), None, None, None)
         self._next_sp_s = 0.0
