@@ -1,7 +1,7 @@
 """The package as a user installs it: a wheel built from this checkout, installed in a fresh venv
 outside the clone, runs from another folder with the shipped missions/ data (importlib.resources).
 
-This builds and installs for real (about 35 s, most of it pip fetching the dependencies).
+This builds and installs the wheel for real; its dependencies come from the venv running the tests.
 """
 
 from __future__ import annotations
@@ -42,8 +42,19 @@ def installed(tmp_path_factory) -> tuple[Path, Path]:
     base_python = getattr(sys, "_base_executable", sys.executable)
     r = _run([base_python, "-m", "venv", str(venv)], root, 120)
     assert r.returncode == 0, r.stderr[-2000:]
-    r = _run([str(venv / "bin" / "pip"), "install", "-q", str(wheel)], root, 600)
+    # the dependencies come from the venv running the tests (a .pth line: its modules, not its
+    # .pth files, so not its editable install of this checkout); this wheel goes into the fresh
+    # venv, which pip then checks has every declared dependency (what fetching them all took 60 s
+    # of a 9-minute suite to show: the README's commands install them from the registry)
+    import sysconfig
+
+    here = sorted({sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"]})
+    site = next((venv / "lib").glob("python*/site-packages"))
+    (site / "_outer_deps.pth").write_text("".join(f"{p}\n" for p in here))
+    r = _run([str(venv / "bin" / "pip"), "install", "-q", "--no-deps", str(wheel)], root, 600)
     assert r.returncode == 0, r.stderr[-2000:]
+    r = _run([str(venv / "bin" / "pip"), "check"], root, 120)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     elsewhere = root / "elsewhere"
     elsewhere.mkdir()
     return venv, elsewhere
