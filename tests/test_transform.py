@@ -279,6 +279,18 @@ def test_four_agents_swap_safely_while_their_computer_stalls():
     assert max(m["tube_m"] for m in steps) > 0.3
 
 
+def _verdict(r: subprocess.CompletedProcess) -> str:
+    """What a failed ``--json`` run said: the summary's verdict fields, then its stderr's tail."""
+    try:
+        s = json.loads(r.stdout)
+        keys = ("exit_code", "ok", "collision_free", "min_separation_m", "min_scaled_separation_m",
+                "min_separation_pair", "max_final_error_m", "record_tail_missing_s", "late_pct", "lost_vehicles")
+        head = json.dumps({k: s.get(k) for k in keys})
+    except ValueError:
+        head = "no JSON summary: " + r.stdout[-500:]
+    return head + "\n" + r.stderr[-2500:]
+
+
 def test_a_fleet_whose_steps_run_late_is_slowed_and_still_arrives_apart(tmp_path):
     """A third of every agent's steps blocked 100 ms (2 periods at speedup 4): the governor
     (core.governor) slows the whole fleet, says so in the summary, and the swap stays
@@ -291,7 +303,7 @@ def test_a_fleet_whose_steps_run_late_is_slowed_and_still_arrives_apart(tmp_path
               "--assign", "fixed", "--backend", "fake", "--speedup", "4", "--fault-delay", "0.3@100",
               "--instance", str(BASE_INSTANCE + 24), "--log", str(tmp_path / "late.mcap"), "--json", "--quiet",
               "--no-land"], timeout=180)
-    assert r.returncode == 0, r.stderr[-3000:]
+    assert r.returncode == 0, _verdict(r)
     s = json.loads(r.stdout)
     assert s["late_pct"] > 5 and s["speed_changes"] and s["min_speed_scale"] < 1 and s["slowed_s"] > 0
     assert s["collision_free"] and not s["lost_vehicles"] and s["max_final_error_m"] <= 0.5
