@@ -115,10 +115,11 @@ class DegradeConfig:
     quiet_grace_s: float = 0.1
     #: ... may already fly something else than the prediction it last sent: its link or its
     #: agent stalled, and it flies its last setpoint (constant velocity) or newer plans, while
-    #: the plan held here accelerates. The two part by at most ½·a·q² after q seconds of quiet,
-    #: a [m/s²] the plan's acceleration bound as a vector in the scaled metric (2.5 m/s² per
-    #: axis, c = 2: 2.5·√(2 + 1/4) = 3.75), so the planner keeps it that much farther off,
-    #: beyond the tube budget, until the stale rule takes over
+    #: the plan held here accelerates. The two part by at most ½·a·q², q the time since it was
+    #: heard (it may have stopped when it sent), a [m/s²] the plan's acceleration bound as a
+    #: vector in the scaled metric (2.5 m/s² per axis, c = 2: 2.5·√(2 + 1/4) = 3.75), so the
+    #: planner keeps it that much farther off, beyond the tube budget, and off its frozen run,
+    #: until the stale rule takes over
     quiet_accel_mps2: float = 3.75
 
     def __post_init__(self) -> None:

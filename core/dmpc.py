@@ -122,6 +122,9 @@ from core.config import LIMITS, SAFETY, TIMING, LimitsConfig, RunConfig, SafetyC
 from core.dmpc_model import PredictionMatrices, build_prediction
 from core.errors import ConfigError
 
+#: a neighbour's contingency rows carry the id ``CONTINGENCY_ID_BASE + its id`` (beyond
+#: core.tick's synthetic obstacle ids)
+CONTINGENCY_ID_BASE = 1_000_000
 #: Where the collision constraints go, see DmpcConfig.conflict_steps.
 CONFLICT_STEP_MODES = ("first", "each", "closest", "urgent", "first+closest", "all")
 _INF = 1e30  # PIQP treats |bound| >= 1e30 as infinite
@@ -165,6 +168,17 @@ class DmpcConfig:
     #: never, because the autopilot cannot fly that plan, so neighbours are told a swerve that
     #: will not happen (see the module docstring, "Jerk release")
     jerk_release_slack_m: float | None = None
+    #: a neighbour violating r_plan already within this many steps (which the inputs can barely
+    #: move) also gets a row at its predicted closest approach
+    unfixable_steps: int = 2
+    #: a ``contingency`` neighbour is also kept off where it goes if its computer froze now (on
+    #: from its sample 0 at its velocity), over this long [s]: by then it is late, and avoided
+    #: as frozen (core.tick); these rows come after every other and are not safety-checked;
+    #: None: off
+    contingency_s: float | None = 1.0
+    #: ... at r_min, the tubes beyond the budget and this [m] (not r_plan: it is what happens
+    #: only if that neighbour freezes)
+    contingency_margin_m: float = 0.5
     vel_max_xy_mps: float = LIMITS.vel_max_xy_mps  #: horizontal speed bound [m/s]
     vel_max_up_mps: float = LIMITS.vel_max_up_mps  #: climb rate bound [m/s]
     vel_max_down_mps: float = LIMITS.vel_max_down_mps  #: descent rate bound [m/s]
@@ -215,6 +229,9 @@ class DmpcConfig:
         need(self.slack_quad_tau > 0 and self.slack_lin_sigma >= 0, "slack weights must be positive")
         need(self.accel_max_mps2 > 0, "accel_max_mps2 must be > 0")
         need(self.jerk_max_mps3 is None or self.jerk_max_mps3 > 0, "jerk_max_mps3 must be > 0 (or None)")
+        need(self.unfixable_steps >= 0, "unfixable_steps must be >= 0")
+        need(self.contingency_s is None or self.contingency_s > 0, "contingency_s must be > 0 (or None)")
+        need(self.contingency_margin_m >= 0, "contingency_margin_m must be >= 0 m")
         need(self.jerk_release_slack_m is None or self.jerk_release_slack_m >= 0,
              "jerk_release_slack_m must be >= 0 (or None)")
         need(self.vel_max_xy_mps > 0, "vel_max_xy_mps must be > 0")
@@ -302,6 +319,10 @@ class NeighbourPrediction:
     #: moving obstacles (core.tick.neighbour_views), which may run fast and off any plan, so
     #: that the plan cannot slip between two sampled steps of one row
     every_step: bool = False
+    #: also kept off its contingency, where it goes if its computer froze now (on from its
+    #: sample 0 at its velocity: ArduCopter runs the last GUIDED target on), over the planner's
+    #: ``contingency_s``: a neighbour heard on time (core.tick.neighbour_views)
+    contingency: bool = False
 
     def __post_init__(self) -> None:
         pos = np.asarray(self.pos_enu_m, dtype=float)
@@ -651,6 +672,7 @@ class DmpcPlanner:
         nb_every: list[bool] = []
         nb_tube: list[float] = []
         nb_quiet: list[float] = []
+        nb_first: list[NeighbourPrediction] = []  # in the order of nb_ids
         nb_pos: list[np.ndarray] = []
         # batch the neighbours into one resample: those that share a time grid (offline: all of
         # them) by a whole-sample shift, the others (live: each agent steps at its own instant)
@@ -673,6 +695,7 @@ class DmpcPlanner:
             nb_tube.extend(m.tube_m for m in members)
             nb_quiet.extend(m.quiet_m for m in members)
             nb_every.extend(m.every_step for m in members)
+            nb_first.extend(members)
             if stale:
                 stale_ids.extend(ids)
             nb_ids.extend(ids)
@@ -687,6 +710,7 @@ class DmpcPlanner:
             nb_tube.extend(m.tube_m for m in members)
             nb_quiet.extend(m.quiet_m for m in members)
             nb_every.extend(m.every_step for m in members)
+            nb_first.extend(members)
             stale_ids.extend(i for i, st in zip(ids, stale_b) if st)
             nb_ids.extend(ids)
             nb_pos.append(pj)
@@ -709,6 +733,21 @@ class DmpcPlanner:
             min_sep = float(theta.min())
             # per-neighbour planning radius: r_plan widened by the tubes beyond the budget
             r_j = cfg.r_plan_m + np.maximum(0.0, float(own_tube_m) + np.asarray(nb_tube) - cfg.tube_budget_m) + quiet
+            n_real = len(nb_ids)
+            cont = [j for j, m in enumerate(nb_first) if m.contingency and m.vel_enu_mps is not None]
+            if cfg.contingency_s is not None and cont:
+                # contingencies: each on from its sample 0 at its velocity, over contingency_s only
+                p_c = np.stack([nb_first[j].pos_enu_m[0] for j in cont])
+                v_c = np.stack([nb_first[j].vel_enu_mps[0] for j in cont])  # type: ignore[index]
+                dt_c = times[None, :] - np.array([nb_first[j].t0_s for j in cont])[:, None]
+                line = p_c[:, None, :] + v_c[:, None, :] * dt_c[:, :, None]  # (C, K, 3)
+                th_c = scaled_norm(own_prev[None, :, :] - line, scale, cfg.norm_n)
+                th_c[:, max(1, min(kn, int(math.ceil(cfg.contingency_s / cfg.h_s - 1e-9)))):] = np.inf
+                nbp = np.concatenate([nbp, line])
+                theta = np.concatenate([theta, th_c])
+                r_j = np.concatenate([r_j, r_j[cont] - cfg.collision_margin_m + cfg.contingency_margin_m])
+                nb_ids = nb_ids + [CONTINGENCY_ID_BASE + nb_ids[j] for j in cont]
+                nb_every = nb_every + [False] * len(cont)
             conflict = theta < (r_j + cfg.detect_margin_m)[:, None]
             if conflict.any():
                 k_c = int(np.argmax(conflict.any(axis=0)))
@@ -741,6 +780,20 @@ class DmpcPlanner:
                             cands = np.concatenate([cands, xc])
                             ks = np.concatenate([ks, xk])
                             order = np.concatenate([order, n1 + np.argsort(theta[xc, xk], kind="stable")])
+                    # violated already at the first steps (a tube grew, a neighbour turned in):
+                    # that row cannot be kept and says nothing of later steps, so a second row
+                    # at the predicted closest approach keeps the plan from closing in further
+                    c0 = np.nonzero(conflict.any(axis=1))[0]
+                    viol0 = theta[c0] < r_j[c0, None]
+                    k_first = np.argmax(viol0, axis=1)
+                    k_near = np.argmin(theta[c0], axis=1)
+                    two = (viol0.any(axis=1) & (k_first < cfg.unfixable_steps) & (k_near > k_first)
+                           & ~np.asarray(nb_every, bool)[c0])  # every_step ones have that row already
+                    if two.any():
+                        n1 = len(cands)
+                        cands = np.concatenate([cands, c0[two]])
+                        ks = np.concatenate([ks, k_near[two]])
+                        order = np.concatenate([order, n1 + np.argsort(theta[c0[two], k_near[two]], kind="stable")])
                 elif cfg.conflict_steps == "all":  # every conflicting (neighbour, step) pair
                     cands, ks = np.nonzero(conflict)
                     order = np.lexsort((theta[cands, ks], ks))
@@ -752,6 +805,8 @@ class DmpcPlanner:
                     cands = np.concatenate([c1, c1[two]])
                     ks = np.concatenate([k1, k2[two]])
                     order = np.lexsort((theta[cands, ks], ks))
+                if len(nb_ids) > n_real:  # contingency rows only after every other row
+                    order = np.concatenate([order[cands[order] < n_real], order[cands[order] >= n_real]])
                 keep = order[: cfg.max_neighbour_slots]
                 jj, kk = cands[keep], ks[keep]
                 rel = own_prev[kk] - nbp[jj, kk]  # (C, 3) own − neighbour at the constraint step

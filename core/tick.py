@@ -29,9 +29,15 @@ Degradation rule (tubes, silence, lateness)
   ``degrade.tube_window_s``. A planner keeps neighbour j at ``r_plan + max(0, e_i + e_j −
   tube_budget_m)`` (the budget is the part of the live margin that already covers nominal
   tracking error), so the separation it plans for covers what both vehicles have shown they
-  deviate by. A neighbour heard from **later than expected** (past its step and 0.1 s) may
-  already fly something else than what it last said: it is kept ½·a·q² farther off after q
-  seconds of quiet, beyond the budget, until it goes stale (:func:`quiet_tube_m`). A neighbour
+  deviate by. A neighbour heard **on time** is also kept off its *contingency*: where it would
+  go if its computer froze now, on from where it was measured at its velocity (ArduCopter runs
+  a GUIDED target on until GUID_TIMEOUT), over the next ``DmpcConfig.contingency_s`` (1 s) at
+  r_min + tubes + ``contingency_margin_m`` (``NeighbourPrediction.contingency``): a plan that
+  relies on a neighbour turning or braking away stays safe if it does not, until its silence
+  shows. A neighbour heard from **later than expected** (past its step and 0.1 s) may
+  already fly something else than what it last said: it is kept ½·a·q² farther off, q the time
+  since it was heard, beyond the budget, until it goes stale (:func:`quiet_tube_m`), and along
+  its frozen run (:func:`frozen_prediction`, at every step) from then on. A neighbour
   that falls **silent** (stale) is avoided along its last prediction (it
   may still fly its plan: its link died, not its agent) and along the segment it settles along
   while it flies its last setpoint (its agent froze; :func:`silent_obstacle`).
@@ -206,12 +212,17 @@ def _sample_held(pred: HeardPrediction, t_s: np.ndarray) -> tuple[np.ndarray, np
 def quiet_tube_m(heard: HeardPrediction, t_s: float, stale_after_s: float, degrade: DegradeConfig = DEGRADE) -> float:
     """How far [m, scaled metric] neighbour ``heard`` may have strayed from its last prediction
     by ``t_s`` [s] because it was not heard from when expected (:class:`DegradeConfig`, quiet):
-    ½·a·q², q the time past its next expected prediction (its step, its announced quiet time,
-    the grace), up to when it went stale (then the silent obstacles of the stale rule cover
-    what it may do, and its last prediction keeps the tube it had)."""
+    nothing until its next expected prediction is late (its step, its announced quiet time, the
+    grace), then ½·a·q², q the time since it was heard beyond its announced quiet time (it may
+    have stopped flying that prediction any time since it sent it: counted only from the
+    lateness, q gave a neighbour that froze as it sent at most 0.075 m before it went stale),
+    up to when it went stale (then the silent obstacles of the stale rule cover what it may do,
+    and its last prediction keeps the tube it had)."""
     heard_s = min(t_s - heard.recv_s, stale_after_s + heard.quiet_s)
-    q = heard_s - heard.h_s - heard.quiet_s - degrade.quiet_grace_s
-    return 0.5 * degrade.quiet_accel_mps2 * q * q if q > 0.0 else 0.0
+    if heard_s - heard.h_s - heard.quiet_s - degrade.quiet_grace_s <= 0.0:
+        return 0.0
+    q = heard_s - heard.quiet_s
+    return 0.5 * degrade.quiet_accel_mps2 * q * q
 
 
 def is_stale(heard: HeardPrediction, t_s: float, stale_after_s: float) -> bool:
@@ -309,7 +320,14 @@ def neighbour_views(
         quiet = min(quiet_tube_m(nb, t_s, stale_after_s, degrade), degrade.tube_max_m)
         if not is_stale(nb, t_s, stale_after_s):
             out.append(NeighbourView(NeighbourPrediction(nb.vehicle_id, nb.t0_s, nb.pos_enu_m, nb.vel_enu_mps, nb.h_s,
-                                                         nb.tube_m, quiet_m=quiet), False, age_s))
+                                                         nb.tube_m, quiet_m=quiet, contingency=quiet == 0.0),
+                                     False, age_s))
+            if quiet > 0.0:
+                # late: its computer may have frozen when it last sent, its target running on
+                # along its velocity (frozen_prediction); kept clear of from now, not from stale
+                fpos, fvel, ftube = frozen_prediction(nb, grid, degrade, accel_ff)
+                out.append(NeighbourView(NeighbourPrediction(3 * STATIC_ID_BASE + nb.vehicle_id, float(t_s), fpos,
+                                                             fvel, h_s, ftube, every_step=True), False, age_s))
         else:
             # still flying its last plan (held, its tube grown by the quiet time), or flying its
             # last setpoint (silent_prediction); a pinned vehicle is the pin only (skipped above)

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from core.dmpc import (
+    CONTINGENCY_ID_BASE,
     DmpcConfig,
     DmpcPlanner,
     MpcStep,
@@ -190,6 +191,46 @@ def test_a_neighbour_marked_every_step_is_kept_off_at_every_step_it_conflicts() 
         assert r.solved and (len(r.constraint_steps) > 1) == every
         dmin[every] = float(np.linalg.norm(r.pred_pos_enu_m - obs, axis=1).min())
     assert dmin[False] < 1.0 and dmin[True] >= cfg.r_plan_m - 0.01, dmin
+
+
+def test_a_neighbour_violated_at_the_first_steps_is_also_kept_off_at_its_closest_approach() -> None:
+    """A neighbour already inside r_plan at the first step (the tubes grew), parked 1.8 m beside
+    the path 4.5 m ahead (1.5 s on): the row at its first violation cannot be kept and says nothing of later
+    steps: with it alone the plan passed 2.6 m off; the second row, at the closest approach, kept
+    it 3.4 m off (``DmpcConfig.unfixable_steps``)."""
+    nb = NeighbourPrediction(4, 0.2, np.tile([4.5, 1.8, 10.0], (15, 1)), np.zeros((15, 3)), 0.2, tube_m=1.5)
+    dmin, rows = {}, {}
+    for n in (0, 2):
+        cfg = DmpcConfig(unfixable_steps=n, right_hand_rad=0.0)
+        r = DmpcPlanner(0, cfg).step(0.0, [0, 0, 10], [3.0, 0, 0], [30, 0, 10], [nb], own_tube_m=1.5)
+        assert r.solved
+        rows[n] = r.constraint_steps
+        dmin[n] = float(np.linalg.norm(r.pred_pos_enu_m - nb.pos_enu_m[0], axis=1).min())
+    assert rows[0] == (0,) and rows[2][0] == 0 and len(rows[2]) == 2 and rows[2][1] > 0, rows
+    assert dmin[2] > dmin[0] + 0.5, dmin
+
+
+def test_a_neighbour_that_turns_away_is_also_kept_off_where_it_would_run_on_if_it_froze() -> None:
+    """A neighbour coming at 3 m/s whose plan brakes to a stop 2.7 m short of a hovering vehicle:
+    its plan alone needs nothing, but if its computer froze now ArduCopter would run its target
+    on at 3 m/s to 1.5 m off within 1 s. With the contingency rows (``contingency_s``) the
+    hovering vehicle backs off to r_min + ``contingency_margin_m`` of that run, as far as 1 s of
+    jerk-limited flight allows; without them it stays."""
+    t = 0.2 * np.arange(15)[:, None]
+    stop = np.minimum(t, 1.2)
+    pos = np.array([-4.5, 0.0, 10.0]) + np.array([1.0, 0, 0]) * (3.0 * stop - 1.25 * stop ** 2)
+    vel = np.array([1.0, 0, 0]) * np.maximum(3.0 - 2.5 * t, 0.0)
+    nb = NeighbourPrediction(7, 0.0, pos, vel, 0.2, contingency=True)
+    line = np.array([-4.5, 0.0, 10.0]) + np.array([3.0, 0, 0]) * (0.2 * np.arange(1, 16))[:, None]
+    dmin, ids = {}, {}
+    for cs in (None, 1.0):
+        cfg = DmpcConfig(contingency_s=cs)
+        r = DmpcPlanner(0, cfg).step(0.0, [0, 0, 10], [0, 0, 0], [0, 0, 10], [nb])
+        assert r.solved and r.safety == ""
+        ids[cs] = r.active_constraints
+        dmin[cs] = float(np.linalg.norm(r.pred_pos_enu_m[:5] - line[:5], axis=1).min())
+    assert CONTINGENCY_ID_BASE + 7 not in ids[None] and CONTINGENCY_ID_BASE + 7 in ids[1.0], ids
+    assert dmin[None] < 1.6 and dmin[1.0] > dmin[None] + 0.4, dmin
 
 
 def test_solver_failure_never_raises(monkeypatch: pytest.MonkeyPatch) -> None:

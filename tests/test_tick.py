@@ -87,8 +87,9 @@ def test_tick_arrival_is_the_shared_rule():
 
 
 def test_stale_rule_fresh_neighbour_unchanged():
-    (v,) = neighbour_views([_hover(3, [5, 0, 10], t0=1.0, recv=1.0)], 1.5, horizon_k=4, h_s=0.2, stale_after_s=1.0)
-    assert v.vehicle_id == 3 and not v.stale and v.t0_s == 1.0 and v.age_s == pytest.approx(0.5)
+    (v,) = neighbour_views([_hover(3, [5, 0, 10], t0=1.0, recv=1.0)], 1.25, horizon_k=4, h_s=0.2, stale_after_s=1.0)
+    assert v.vehicle_id == 3 and not v.stale and v.t0_s == 1.0 and v.age_s == pytest.approx(0.25)
+    assert v.pred.contingency  # heard on time: also kept off where it would run on if it froze now
 
 
 def test_stale_rule_silent_neighbour_is_its_last_plan_held_plus_its_last_position():
@@ -150,8 +151,10 @@ def test_stale_rule_pinned_position_replaces_the_last_datagram():
 
 def test_a_neighbour_heard_later_than_expected_is_given_a_growing_berth_until_it_goes_stale():
     """core.tick.quiet_tube_m: on time (within its step and the grace), nothing; later,
-    ½·a·q², which the planner adds to the radius beyond the tube budget; after it went stale, no
-    more (the silent obstacles take over); a far sender's announced quiet time is not lateness."""
+    ½·a·q², q the time since it was heard (it may have stopped flying that prediction any time
+    since), which the planner adds to the radius beyond the tube budget; after it went stale, no
+    more (the silent obstacles take over); a far sender's announced quiet time is not lateness.
+    A late neighbour is also kept clear of along its frozen run (its computer may have frozen)."""
     from core.dmpc import DmpcPlanner
     from core.tick import quiet_tube_m
 
@@ -163,13 +166,20 @@ def test_a_neighbour_heard_later_than_expected_is_given_a_growing_berth_until_it
         assert v.pred.tube_m == pytest.approx(0.1)  # the published tube is left as it is
         return v.pred.quiet_m
 
-    assert quiet(1.0 + 0.2 + grace) == pytest.approx(0.0)  # on time
-    assert quiet_tube_m(heard, 1.5, 1.0) == pytest.approx(0.5 * a * 0.2 ** 2)
-    assert quiet(1.5) == pytest.approx(0.5 * a * 0.2 ** 2) and quiet(1.9) == pytest.approx(0.5 * a * 0.6 ** 2)
-    at_stale = 0.5 * a * (1.0 - 0.2 - grace) ** 2
+    assert quiet(1.0 + 0.2 + grace - 1e-9) == pytest.approx(0.0)  # on time
+    assert len(neighbour_views([heard], 1.0 + 0.2 + grace - 1e-9, horizon_k=2, h_s=0.2, stale_after_s=1.0)) == 1
+    assert quiet_tube_m(heard, 1.5, 1.0) == pytest.approx(0.5 * a * 0.5 ** 2)
+    assert quiet(1.5) == pytest.approx(0.5 * a * 0.5 ** 2) and quiet(1.9) == pytest.approx(0.5 * a * 0.9 ** 2)
+    at_stale = 0.5 * a * 1.0 ** 2
     assert quiet(2.5) == pytest.approx(at_stale) and quiet(9.0) == pytest.approx(at_stale)
     far = dataclasses.replace(heard, quiet_s=1.0)  # marked far: may stay quiet 1 s more
-    assert quiet(2.2, far) == pytest.approx(0.0) and quiet(2.5, far) == pytest.approx(0.5 * a * 0.2 ** 2)
+    assert quiet(2.2, far) == pytest.approx(0.0) and quiet(2.5, far) == pytest.approx(0.5 * a * 0.5 ** 2)
+    late = neighbour_views([heard], 1.5, horizon_k=2, h_s=0.2, stale_after_s=1.0)
+    assert [v.vehicle_id for v in late] == [5, 3 * STATIC_ID_BASE + 5] and not late[1].stale
+    assert not late[0].pred.contingency  # its frozen run is an obstacle of its own now
+    fpos, _, ftube = tick_mod.frozen_prediction(heard, 1.5 + 0.2 * np.arange(3))
+    np.testing.assert_allclose(late[1].pos_enu_m, fpos)
+    assert late[1].pred.every_step and late[1].pred.tube_m == pytest.approx(ftube)
     # the planner keeps the neighbour at r_plan + max(0, e_i + e_j - budget) + quiet: a vehicle
     # flying at it stops that much farther off
     cfg = DmpcConfig(tube_budget_m=0.65)
@@ -295,14 +305,16 @@ def test_a_silent_neighbour_is_avoided_along_its_plan_and_where_its_last_setpoin
     held, ghost, _, _ = neighbour_views([moving], 2.0, horizon_k=3, h_s=0.2, stale_after_s=1.0)
     # its plan, its own tube, and what it may have strayed in the 0.7 s it was quiet before it
     # went stale (quiet_tube_m)
-    quiet = 0.5 * DEGRADE.quiet_accel_mps2 * (1.0 - 0.2 - DEGRADE.quiet_grace_s) ** 2
+    quiet = 0.5 * DEGRADE.quiet_accel_mps2 * 1.0 ** 2
     assert held.stale and held.pred.tube_m == pytest.approx(0.3) and held.pred.quiet_m == pytest.approx(quiet)
     assert ghost.vehicle_id == STATIC_ID_BASE + 2 and ghost.pred.tube_m == pytest.approx(gtube)
     np.testing.assert_allclose(ghost.pos_enu_m, silent_prediction(moving, 2.0 + 0.2 * np.arange(4))[0])
     fresh = neighbour_views([dataclasses.replace(moving, recv_s=1.5)], 2.0, horizon_k=3, h_s=0.2, stale_after_s=1.0)
-    # heard 0.5 s ago, 0.2 s later than its next step and the grace: ½·a·0.2² of quiet
-    assert [(v.pred.tube_m, v.pred.quiet_m) for v in fresh] == [
-        (pytest.approx(0.3), pytest.approx(0.5 * DEGRADE.quiet_accel_mps2 * 0.2 ** 2))]
+    # heard 0.5 s ago, later than its next step and the grace: ½·a·0.5² of quiet, and its
+    # frozen run
+    assert [(v.vehicle_id, v.pred.tube_m, v.pred.quiet_m) for v in fresh][:1] == [
+        (2, pytest.approx(0.3), pytest.approx(0.5 * DEGRADE.quiet_accel_mps2 * 0.5 ** 2))]
+    assert [v.vehicle_id for v in fresh][1:] == [3 * STATIC_ID_BASE + 2]
     # the lost vehicle's pin: a chain with no hole in it
     pts, tube = silent_obstacle([0, 0, 10], [3.0, 0, 0])
     assert pts[0] == pytest.approx([0, 0, 10]) and pts[-1] == pytest.approx([3.0 * T, 0, 10])

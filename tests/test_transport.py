@@ -164,9 +164,13 @@ def test_stale_neighbour_follows_last_prediction_then_holds_its_end():
     ex = PredictionExchange(1, KEY, rx, clock, stale_after_s=1.0)
     tx.send_to(1, wire.encode(_pred(0, 1, 0.0, k=5, vel=(1.0, 0, 0)), KEY))  # x = 0 .. 0.8 over 0.8 s
     ex.pump()
-    clock.t = 0.5
+    clock.t = 0.25
     (fresh,) = ex.views(clock.t, horizon_k=4, h_s=0.2)
-    assert not fresh.stale and fresh.t0_s == 0.0 and ex.stale_ids(0.5) == ()
+    assert not fresh.stale and fresh.t0_s == 0.0 and ex.stale_ids(0.25) == ()
+    clock.t = 0.5  # late (past its step and the grace): also its frozen run, not yet stale
+    late, frozen = ex.views(clock.t, horizon_k=4, h_s=0.2)
+    assert not late.stale and late.pred.quiet_m > 0 and frozen.vehicle_id == 3 * STATIC_ID_BASE + 0
+    assert ex.stale_ids(0.5) == ()
     clock.t = 0.3 + 1.0  # silent for 1.3 s > 1.0 s
     # Too late to be fresh; still inside the prediction? No: t=1.3 is past its end at 0.8 s.
     v, ghost, stopped, _frozen = ex.views(1.3, horizon_k=4, h_s=0.2)
@@ -218,7 +222,7 @@ def test_seeded_neighbour_is_an_obstacle_until_heard_and_never_replaces_newer_ne
     assert ex.views(2.0, horizon_k=4, h_s=0.2) == []  # never heard: no obstacle at all
     assert not ex.seed(1, 2.0, (0, 0, 0), (0, 0, 0), 4, 0.2)  # not itself
     assert ex.seed(0, 2.0, (5.0, 0, 10), (0, 0, 0), 4, 0.2)
-    (v,) = ex.views(2.5, horizon_k=4, h_s=0.2)
+    (v,) = ex.views(2.25, horizon_k=4, h_s=0.2)
     assert v.vehicle_id == 0 and not v.stale
     np.testing.assert_allclose(v.pos_enu_m, np.tile([5.0, 0, 10], (5, 1)))
     # silent past stale_after_s: the stale rule applies to the seed as to a datagram
