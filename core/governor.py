@@ -32,7 +32,11 @@ class GovernorConfig:
 
     window_s: float = 3.0  #: judge the steps reported over this long
     late_high: float = 0.10  #: more late than this: slow down ...
-    slow: float = 0.6  #: ... by this factor
+    #: ... by this factor: no faster than the vehicles can follow. The bound v_max·s falls by
+    #: v_max·(1 − slow)·s a second while a vehicle brakes at a_max·s² (slow motion); at 0.6 a
+    #: 4-vehicle swap with a third of its steps blocked came to 1.21 and 1.38 m in 2 of 11 runs,
+    #: vehicles still at 3–4 m/s with the fleet at 36 %; at 0.85, 8 of 8 kept ≥ 1.93 m
+    slow: float = 0.85
     late_low: float = 0.02  #: at most this late ...
     calm_s: float = 3.0  #: ... for this long since the last change: speed up ...
     recover: float = 0.8  #: ... dividing by this

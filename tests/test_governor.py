@@ -26,12 +26,13 @@ def _feed(g: SpeedGovernor, t0: float, t1: float, late_fraction: float, rate_hz:
 
 def test_sustained_lateness_slows_the_fleet_down_to_the_floor_and_calm_brings_it_back():
     g = SpeedGovernor()
-    slow = _feed(g, 0.0, 10.0, 0.5)
-    assert [round(d.scale, 3) for d in slow] == [0.6, 0.36, 0.216, 0.2]  # ×0.6 a second, floor 0.2
+    slow = _feed(g, 0.0, 15.0, 0.5)
+    want = [round(max(0.85 ** (k + 1), 0.2), 3) for k in range(10)]  # ×0.85 a second, floor 0.2
+    assert [round(d.scale, 3) for d in slow] == want
     assert all(d.late_fraction > 0.4 for d in slow) and g.min_scale == pytest.approx(0.2)
-    assert g.slowed_s == pytest.approx(10.0 - slow[0].t_s, abs=0.05)
-    back = _feed(g, 10.0, 40.0, 0.0)
-    assert back[0].t_s >= 10.0 + 3.0  # the late steps leave the window, then calm_s
+    assert g.slowed_s == pytest.approx(15.0 - slow[0].t_s, abs=0.05)
+    back = _feed(g, 15.0, 60.0, 0.0)
+    assert back[0].t_s >= 15.0 + 3.0  # the late steps leave the window, then calm_s
     assert back[-1].scale == 1.0 and all(b.scale > a.scale for a, b in zip(back, back[1:]))
     gaps = [b.t_s - a.t_s for a, b in zip(back, back[1:])]
     assert min(gaps) >= g.cfg.calm_s - 1e-9
