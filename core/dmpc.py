@@ -727,12 +727,12 @@ class DmpcPlanner:
             nbp_all = nbp
             # what separation must really hold (the safety check below): r_min, widened by the
             # tubes beyond the budget, no chord or planning margin
-            quiet = np.asarray(nb_quiet)
-            r_safe = cfg.r_min_m + np.maximum(0.0, float(own_tube_m) + np.asarray(nb_tube) - cfg.tube_budget_m) + quiet
+            widen = np.maximum(0.0, float(own_tube_m) + np.asarray(nb_tube) - cfg.tube_budget_m) + np.asarray(nb_quiet)
+            r_safe = cfg.r_min_m + widen
             theta = scaled_norm(own_prev[None, :, :] - nbp, scale, cfg.norm_n)  # (J, K)
             min_sep = float(theta.min())
             # per-neighbour planning radius: r_plan widened by the tubes beyond the budget
-            r_j = cfg.r_plan_m + np.maximum(0.0, float(own_tube_m) + np.asarray(nb_tube) - cfg.tube_budget_m) + quiet
+            r_j = cfg.r_plan_m + widen
             n_real = len(nb_ids)
             cont = [j for j, m in enumerate(nb_first) if m.contingency and m.vel_enu_mps is not None]
             if cfg.contingency_s is not None and cont:
@@ -766,9 +766,16 @@ class DmpcPlanner:
                 elif cfg.conflict_steps == "urgent":  # first real violation, else closest approach
                     cands = np.nonzero(conflict.any(axis=1))[0]
                     viol = theta[cands] < r_j[cands, None]
-                    ks = np.where(viol.any(axis=1), np.argmax(viol, axis=1), np.argmin(theta[cands], axis=1))
+                    k_near = np.argmin(theta[cands], axis=1)
+                    ks = np.where(viol.any(axis=1), np.argmax(viol, axis=1), k_near)
                     order = np.argsort(theta[cands, ks], kind="stable")
                     every = np.asarray(nb_every, bool)[cands]
+                    # violated already at the first steps (a tube grew, a neighbour turned in):
+                    # that row cannot be kept and says nothing of later steps, so a second row
+                    # at the predicted closest approach keeps the plan from closing in further
+                    # (every_step ones get a row there anyway)
+                    two = viol.any(axis=1) & (ks < cfg.unfixable_steps) & (k_near > ks) & ~every
+                    c_two, k_two = cands[two], k_near[two]
                     if every.any():
                         # a stale neighbour's moving obstacles: a row at every further violating
                         # step too (after every neighbour's first row, closest first)
@@ -780,20 +787,11 @@ class DmpcPlanner:
                             cands = np.concatenate([cands, xc])
                             ks = np.concatenate([ks, xk])
                             order = np.concatenate([order, n1 + np.argsort(theta[xc, xk], kind="stable")])
-                    # violated already at the first steps (a tube grew, a neighbour turned in):
-                    # that row cannot be kept and says nothing of later steps, so a second row
-                    # at the predicted closest approach keeps the plan from closing in further
-                    c0 = np.nonzero(conflict.any(axis=1))[0]
-                    viol0 = theta[c0] < r_j[c0, None]
-                    k_first = np.argmax(viol0, axis=1)
-                    k_near = np.argmin(theta[c0], axis=1)
-                    two = (viol0.any(axis=1) & (k_first < cfg.unfixable_steps) & (k_near > k_first)
-                           & ~np.asarray(nb_every, bool)[c0])  # every_step ones have that row already
-                    if two.any():
+                    if c_two.size:
                         n1 = len(cands)
-                        cands = np.concatenate([cands, c0[two]])
-                        ks = np.concatenate([ks, k_near[two]])
-                        order = np.concatenate([order, n1 + np.argsort(theta[c0[two], k_near[two]], kind="stable")])
+                        cands = np.concatenate([cands, c_two])
+                        ks = np.concatenate([ks, k_two])
+                        order = np.concatenate([order, n1 + np.argsort(theta[c_two, k_two], kind="stable")])
                 elif cfg.conflict_steps == "all":  # every conflicting (neighbour, step) pair
                     cands, ks = np.nonzero(conflict)
                     order = np.lexsort((theta[cands, ks], ks))

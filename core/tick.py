@@ -324,10 +324,8 @@ def neighbour_views(
                                      False, age_s))
             if quiet > 0.0:
                 # late: its computer may have frozen when it last sent, its target running on
-                # along its velocity (frozen_prediction); kept clear of from now, not from stale
-                fpos, fvel, ftube = frozen_prediction(nb, grid, degrade, accel_ff)
-                out.append(NeighbourView(NeighbourPrediction(3 * STATIC_ID_BASE + nb.vehicle_id, float(t_s), fpos,
-                                                             fvel, h_s, ftube, every_step=True), False, age_s))
+                # along its velocity; kept clear of from now, not from stale
+                out.append(_frozen_view(nb, grid, h_s, degrade, accel_ff, False, age_s))
         else:
             # still flying its last plan (held, its tube grown by the quiet time), or flying its
             # last setpoint (silent_prediction); a pinned vehicle is the pin only (skipped above)
@@ -345,15 +343,22 @@ def neighbour_views(
                                      True, age_s))
             # ... or its whole computer froze and its target runs on along its velocity until
             # GUID_TIMEOUT (frozen_prediction)
-            fpos, fvel, ftube = frozen_prediction(nb, grid, degrade, accel_ff)
-            out.append(NeighbourView(NeighbourPrediction(3 * STATIC_ID_BASE + nb.vehicle_id, float(t_s), fpos, fvel,
-                                                         h_s, ftube, every_step=True), True, age_s))
+            out.append(_frozen_view(nb, grid, h_s, degrade, accel_ff, True, age_s))
     for vid, (pts, tube) in sorted(static.items()):
         for k, p in enumerate(pts):
             pos = np.tile(p, (horizon_k + 1, 1))
             out.append(NeighbourView(NeighbourPrediction(STATIC_ID_BASE * (k + 1) + vid, float(t_s), pos,
                                                          np.zeros_like(pos), h_s, tube), True, 0.0))
     return out
+
+
+def _frozen_view(nb: HeardPrediction, grid: np.ndarray, h_s: float, degrade: DegradeConfig, accel_ff: bool,
+                 stale: bool, age_s: float) -> NeighbourView:
+    """Neighbour ``nb``'s frozen run (:func:`frozen_prediction`) on the tick's ``grid`` [s] as an
+    obstacle of its own (id ``3·STATIC_ID_BASE + vehicle_id``), constrained at every step."""
+    fpos, fvel, ftube = frozen_prediction(nb, grid, degrade, accel_ff)
+    return NeighbourView(NeighbourPrediction(3 * STATIC_ID_BASE + nb.vehicle_id, float(grid[0]), fpos, fvel, h_s,
+                                             ftube, every_step=True), stale, age_s)
 
 
 def silent_prediction(heard: HeardPrediction, times_s: np.ndarray, degrade: DegradeConfig = DEGRADE,
