@@ -98,11 +98,14 @@ class DegradeConfig:
     silent_spacing_m: float = 1.0
     #: A neighbour whose whole computer froze (agent and MAVSDK: no setpoint is re-sent) flies
     #: on: ArduCopter's position+velocity target moves with its velocity until GUID_TIMEOUT
-    #: (3 s), then stops, and the copter settles 1/P past it. So it runs along v0 for this long
-    #: [s]: a step h since p0 was published, the setpoint lead, GUID_TIMEOUT, 0.2 s of lag (a
-    #: frozen agent's copter flew on 24 m at 4.7 m/s, and a neighbour passed 1.28 m from it in
-    #: the ellipsoid metric, when only the settling case was avoided)
-    frozen_run_s: float = 3.6
+    #: (LiveConfig.guid_timeout_s, 1 s; ArduCopter's default is 3 s), then stops, and the
+    #: copter settles 1/P past it. So its target runs on for this long [s]: a step h since p0
+    #: was published, the setpoint lead, GUID_TIMEOUT, 0.2 s of lag (a frozen agent's copter flew
+    #: on 24 m at 4.7 m/s with GUID_TIMEOUT 3 s, and a neighbour passed 1.28 m from it in the
+    #: ellipsoid metric, when only the settling case was avoided; 20 vehicles of a stopped agent
+    #: process flew on 3 s at up to 5 m/s, and one came to 0.99–1.09 m of a neighbour hemmed in
+    #: by four of their runs)
+    frozen_run_s: float = 1.6
     #: With acceleration feed-forward, the last setpoint also carries the plan's acceleration
     #: a0: a frozen computer's target runs on as p0 + v0·t + ½·a0·t² (it may turn back, or
     #: speed up past the speed bound) until GUID_TIMEOUT zeroes both, and a re-sent one settles
@@ -121,6 +124,10 @@ class DegradeConfig:
     #: planner keeps it that much farther off, beyond the tube budget, and off its frozen run,
     #: until the stale rule takes over
     quiet_accel_mps2: float = 3.75
+    #: A tick that comes more than this many of its steps after its last one stalled: it
+    #: re-plans from the measurement, and how far the vehicle strayed from the plan meanwhile
+    #: does not enter its tube (core.tick.ControlTick.step)
+    stall_steps: float = 2.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -181,6 +188,14 @@ class LiveConfig:
     takeoff_timeout_s: float = 60.0  #: takeoff to the slot altitude [s]
     healthy_timeout_wall_s: float = 120.0  #: vehicle healthy (EKF, home) [s wall]
     form_tol_m: float = 0.6  #: start formation reached when every vehicle is this close [m]
+    #: GUID_TIMEOUT each agent sets on its vehicle [s] (sitl/params/copter-gcs.parm too): a
+    #: frozen computer's vehicle stops its target this long after its last setpoint
+    #: (DegradeConfig.frozen_run_s = h + lead + this + 0.2 s)
+    guid_timeout_s: float = 1.0
+    #: the live planner's floor [m, fleet ENU z]: never planned lower, and never above 0.5 m below
+    #: the lowest goal (core.tick.live_dmpc_config). At z = 0 a vehicle descending at 0.9 m/s on
+    #: a shifted plan (fallback) came down to the ground and sat there for the rest of the run
+    floor_m: float = 2.0
 
 
 #: The defaults, as instances (read these; do not repeat their numbers elsewhere).

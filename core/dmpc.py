@@ -84,8 +84,11 @@ are therefore checked against every neighbour's resampled prediction at
 ``r_min + max(0, e_i + e_j − tube_budget_m)`` (no planning or chord margin; later conflicts are
 left to the next re-plans: checking the whole horizon braked so often that fleets deadlocked
 offline); one that fails is replaced by braking to rest as hard as the bounds allow when
-that keeps more clearance (``MpcStep.safety == "brake"``). The vehicle publishes the braking
-plan, so its neighbours plan around a vehicle that is stopping.
+that keeps more clearance (``MpcStep.safety == "brake"``), r_min itself first: a plan that
+comes inside r_min is braked when braking comes less far inside, and a plan that keeps r_min is
+never replaced by a brake that does not (when the tubes widen every radius beyond reach, the
+widened clearances of both are deep below zero and do not tell them apart). The vehicle
+publishes the braking plan, so its neighbours plan around a vehicle that is stopping.
 Jerk bound (beyond the paper, ``jerk_max_mps3``, default 5 m/s³ = ArduCopter's PSC_JERK_XY/Z):
 jerk rows |u_k − u_{k−1}| ≤ j·h per axis (x and y j/√2 each: ArduCopter limits the horizontal
 jerk as a vector), the first against the input applied last, so that the plan is one the
@@ -169,7 +172,8 @@ class DmpcConfig:
     #: will not happen (see the module docstring, "Jerk release")
     jerk_release_slack_m: float | None = None
     #: a neighbour violating r_plan already within this many steps (which the inputs can barely
-    #: move) also gets a row at its predicted closest approach
+    #: move) also gets a row at its predicted closest approach after them, while that is inside
+    #: its radius too
     unfixable_steps: int = 2
     #: a ``contingency`` neighbour is also kept off where it goes if its computer froze now (on
     #: from its sample 0 at its velocity), over this long [s]: by then it is late, and avoided
@@ -557,6 +561,21 @@ def scaled_norm(delta: np.ndarray, scale: np.ndarray, n: int) -> np.ndarray:
     return np.sum(w**n, axis=-1) ** (1.0 / n)
 
 
+def brake_is_safer(dist_plan_m: np.ndarray, dist_brake_m: np.ndarray, r_safe_m: np.ndarray, r_min_m: float) -> bool:
+    """The safety check's choice: whether braking replaces the plan. ``dist_*_m`` (J, k):
+    scaled distance to each neighbour at each checked step along the plan and along the brake;
+    ``r_safe_m`` (J,): the radius each must keep (r_min + tubes) [m]. r_min comes first: a plan
+    inside r_min is braked when the brake comes less far inside; otherwise a plan inside r_safe
+    is braked when the brake keeps more clearance to r_safe and keeps r_min."""
+    hard = float(dist_plan_m.min()) - r_min_m
+    hard_b = float(dist_brake_m.min()) - r_min_m
+    if hard < 0.0:
+        return hard_b > hard
+    clear = float((dist_plan_m - r_safe_m[:, None]).min())
+    clear_b = float((dist_brake_m - r_safe_m[:, None]).min())
+    return clear < 0.0 and clear_b > clear and hard_b >= 0.0
+
+
 def constraint_normal(rel_enu_m: np.ndarray, scale: np.ndarray, n: int, right_hand_rad: float) -> np.ndarray:
     """Gradient g of ``f(d) = ||M⁻¹(d − d_j)||_n`` at ``d − d_j = rel_enu_m`` (eq. 38), its
     horizontal part rotated counter-clockwise by ``right_hand_rad`` (symmetry breaker).
@@ -597,6 +616,10 @@ class DmpcPlanner:
 
     def __init__(self, vehicle_id: int, config: DmpcConfig | None = None) -> None:
         self.vehicle_id = int(vehicle_id)
+        #: the vehicle's own acceleration and jerk bounds [m/s², m/s³]: its brakes use them
+        #: whatever a slowed fleet plans with (:meth:`reconfigure`)
+        self.brake_limits: tuple[float, float | None] = ((config or DmpcConfig()).accel_max_mps2,
+                                                         (config or DmpcConfig()).jerk_max_mps3)
         self.reconfigure(config or DmpcConfig())
         self._last: MpcStep | None = None
         self._u_last = np.zeros(3)
@@ -614,6 +637,13 @@ class DmpcPlanner:
         # the same QP without the jerk rows, for the jerk release (None: no release)
         self._qp_free = (None if config.jerk_max_mps3 is None or config.jerk_release_slack_m is None
                          else _QpTemplate.get(dataclasses.replace(config, jerk_max_mps3=None)))
+        # brakes (safety check, fallback, rebrake) at the vehicle's own bounds: a fleet slowed
+        # to s plans with a·s² and j·s³ (core.tick.dilated_config), 0.18 m/s² at s = 0.27, and a
+        # vehicle still at 2 m/s then had no brake that could stop it short of a neighbour
+        # 3.2 m ahead (40 vehicles --force with a hog: 1.55 m)
+        a_b, j_b = self.brake_limits
+        self._qp_brake = (self._qp if (a_b, j_b) == (config.accel_max_mps2, config.jerk_max_mps3) else
+                          _QpTemplate.get(dataclasses.replace(config, accel_max_mps2=a_b, jerk_max_mps3=j_b)))
         self._solvers: dict[Any, Any] = {}  # one PIQP instance per layout (update mode)
 
     @property
@@ -772,10 +802,16 @@ class DmpcPlanner:
                     every = np.asarray(nb_every, bool)[cands]
                     # violated already at the first steps (a tube grew, a neighbour turned in):
                     # that row cannot be kept and says nothing of later steps, so a second row
-                    # at the predicted closest approach keeps the plan from closing in further
-                    # (every_step ones get a row there anyway)
-                    two = viol.any(axis=1) & (ks < cfg.unfixable_steps) & (k_near > ks) & ~every
-                    c_two, k_two = cands[two], k_near[two]
+                    # at the closest approach among the steps the inputs can move keeps the plan
+                    # from closing in further, and opens the gap there (every_step ones get a
+                    # row there anyway). Also when the prediction already parts (closest at step
+                    # 0): two vehicles that did not follow their parting plans kept closing at
+                    # 0.7 m/s, each with one row at step 0 only, to 1.52 m
+                    u0 = min(max(cfg.unfixable_steps, 1), kn - 1)
+                    k_late = u0 + np.argmin(theta[cands, u0:], axis=1)
+                    late_viol = theta[cands, k_late] < r_j[cands]
+                    two = viol.any(axis=1) & (ks < cfg.unfixable_steps) & late_viol & ~every
+                    c_two, k_two = cands[two], k_late[two]
                     if every.any():
                         # a stale neighbour's moving obstacles: a row at every further violating
                         # step too (after every neighbour's first row, closest first)
@@ -856,15 +892,19 @@ class DmpcPlanner:
             # Safety check (the soft collision rows can be outweighed in a squeeze, or miss a
             # neighbour the new plan jumped into): a plan that would bring a neighbour inside
             # r_safe is kept only if braking to a stop now would be worse.
+            # r_min itself comes first: when the tubes widen every radius past what any plan can
+            # keep, the widened clearances of plan and brake are both deep below zero and say
+            # little; a plan that comes inside r_min is braked whenever braking comes less far
+            # inside, and braking never replaces a plan that keeps r_min by one that does not
             ks = min(cfg.safety_check_steps, kn)
             near = nbp_all[:, :ks]
-            clear = float((scaled_norm(pos_pred[None, :ks] - near, scale, cfg.norm_n) - r_safe[:, None]).min())
-            if clear < 0.0:
+            d_plan = scaled_norm(pos_pred[None, :ks] - near, scale, cfg.norm_n)
+            if float((d_plan - r_safe[:, None]).min()) < 0.0:
                 # brake as hard as the planner does now (released: without the jerk bound)
                 u_b = free.brake_inputs(v0) if released and free is not None else self._brake_inputs(v0)
                 pos_b = (pm.a0 @ x0 + pm.lam @ u_b).reshape(kn, 3)
-                clear_b = float((scaled_norm(pos_b[None, :ks] - near, scale, cfg.norm_n) - r_safe[:, None]).min())
-                if clear_b > clear:
+                d_b = scaled_norm(pos_b[None, :ks] - near, scale, cfg.norm_n)
+                if brake_is_safer(d_plan, d_b, r_safe, cfg.r_min_m):
                     u, pos_pred, safety = u_b, pos_b, "brake"
                     vel_pred = (pm.b0 @ x0 + pm.lam_v @ u).reshape(kn, 3)
                     self.safety_brakes += 1
@@ -989,7 +1029,7 @@ class DmpcPlanner:
         kn = self.config.horizon_k
         x0 = np.concatenate([np.asarray(pos_enu_m, float).reshape(3), np.asarray(vel_enu_mps, float).reshape(3)])
         free = self._qp_free if step.jerk_released else None
-        u = free.brake_inputs(x0[3:]) if free is not None else self._qp.brake_inputs(x0[3:], self._u_before)
+        u = free.brake_inputs(x0[3:]) if free is not None else self._qp_brake.brake_inputs(x0[3:], self._u_before)
         res = dataclasses.replace(step, accel_enu_mps2=u.reshape(kn, 3),
                                   pred_pos_enu_m=(pm.a0 @ x0 + pm.lam @ u).reshape(kn, 3),
                                   pred_vel_enu_mps=(pm.b0 @ x0 + pm.lam_v @ u).reshape(kn, 3))
@@ -998,9 +1038,9 @@ class DmpcPlanner:
         return res
 
     def _brake_inputs(self, v0: np.ndarray) -> np.ndarray:
-        """Brake to rest from velocity ``v0`` as hard as the bounds allow (within the jerk
-        bound from the input applied last), then hold [m/s²]."""
-        return self._qp.brake_inputs(v0, self._u_last)
+        """Brake to rest from velocity ``v0`` as hard as the vehicle's own bounds allow
+        (``brake_limits``; within the jerk bound from the input applied last), then hold [m/s²]."""
+        return self._qp_brake.brake_inputs(v0, self._u_last)
 
     def _fallback_inputs(self, v0: np.ndarray) -> np.ndarray:
         """Previous plan shifted by one step (last input: brake), else a braking plan [m/s²]."""

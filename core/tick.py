@@ -54,8 +54,9 @@ Stale-neighbour rule (:func:`neighbour_views`)
   *stale* neighbour is four obstacles: one along its last prediction, holding the last sample
   (never extrapolated further), one where its last setpoint takes it when MAVSDK keeps re-sending
   it (:func:`silent_prediction`, id ``STATIC_ID_BASE + vehicle_id``), one still where it was
-  last measured (id ``2·STATIC_ID_BASE + vehicle_id``: it may have stopped dead), and one running
-  on along its velocity until GUID_TIMEOUT when its whole computer froze
+  last measured (id ``2·STATIC_ID_BASE + vehicle_id``: it may have stopped dead), and one where its
+  last target runs on (from its plan, at the plan's velocity) until GUID_TIMEOUT when its whole
+  computer froze
   (:func:`frozen_prediction`, id ``3·STATIC_ID_BASE + vehicle_id``). A vehicle the orchestrator
   pinned (lost) is the pinned points only, ids ``STATIC_ID_BASE·(k + 1) + vehicle_id``. A stale
   neighbour is never forgotten during a run. Its three moving obstacles are constrained at
@@ -249,9 +250,14 @@ def live_dmpc_config(base: DmpcConfig, goal_sets_enu_m: Sequence[np.ndarray]) ->
     """The planner a live fleet flies to the formations ``goal_sets_enu_m`` with: ``base`` with
     the live margin (:func:`live_collision_margin_m`, the tightest over the formations), of
     which the part beyond ``base``'s own margin (the chord's share) budgets nominal tracking
-    error; tubes beyond it widen the separation (degradation rule)."""
+    error; tubes beyond it widen the separation (degradation rule). Its floor is
+    ``LIVE.floor_m``, never above 0.5 m below the lowest goal, never below ``base``'s."""
     margin = min((live_collision_margin_m(g, base) for g in goal_sets_enu_m), default=LIVE.collision_margin_m)
-    return dataclasses.replace(base, collision_margin_m=margin, tube_budget_m=max(0.0, margin - base.collision_margin_m))
+    lowest = min((float(np.asarray(g, float)[:, 2].min()) for g in goal_sets_enu_m if len(g)), default=math.inf)
+    lo = base.workspace_min_enu_m
+    floor = max(lo[2], min(LIVE.floor_m, lowest - 0.5))
+    return dataclasses.replace(base, collision_margin_m=margin, tube_budget_m=max(0.0, margin - base.collision_margin_m),
+                               workspace_min_enu_m=(lo[0], lo[1], floor))
 
 
 def prefilter_radius_m(cfg: DmpcConfig) -> float:
@@ -324,7 +330,7 @@ def neighbour_views(
                                      False, age_s))
             if quiet > 0.0:
                 # late: its computer may have frozen when it last sent, its target running on
-                # along its velocity; kept clear of from now, not from stale
+                # (frozen_prediction); kept clear of from now, not from stale
                 out.append(_frozen_view(nb, grid, h_s, degrade, accel_ff, False, age_s))
         else:
             # still flying its last plan (held, its tube grown by the quiet time), or flying its
@@ -341,7 +347,7 @@ def neighbour_views(
             out.append(NeighbourView(NeighbourPrediction(2 * STATIC_ID_BASE + nb.vehicle_id, float(t_s), p0,
                                                          np.zeros_like(p0), h_s, nb.tube_m + degrade.silent_reach_min_m),
                                      True, age_s))
-            # ... or its whole computer froze and its target runs on along its velocity until
+            # ... or its whole computer froze and its target runs on (from its plan) until
             # GUID_TIMEOUT (frozen_prediction)
             out.append(_frozen_view(nb, grid, h_s, degrade, accel_ff, True, age_s))
     for vid, (pts, tube) in sorted(static.items()):
@@ -384,15 +390,25 @@ def silent_prediction(heard: HeardPrediction, times_s: np.ndarray, degrade: Degr
 def frozen_prediction(heard: HeardPrediction, times_s: np.ndarray, degrade: DegradeConfig = DEGRADE,
                       accel_ff: bool = False) -> tuple[np.ndarray, np.ndarray, float]:
     """Where a neighbour silent since ``heard`` is at ``times_s`` [s] if its whole computer froze
-    (no setpoint re-sent): on from p0 with its measured velocity v0 (and, with ``accel_ff``,
-    its plan's acceleration a0, :func:`heard_accel_enu_mps2`) for ``frozen_run_s``
-    (ArduCopter's GUIDED target moves with both until GUID_TIMEOUT), then settling with time constant
-    ``silent_time_constant_s``, its velocity then times that past. Positions (T, 3) [m; ENU],
+    (no setpoint re-sent): its last target runs on from where its plan was then (sample 1 less
+    one step of its velocity) at the plan's velocity there (and, with ``accel_ff``, its plan's
+    acceleration a0, :func:`heard_accel_enu_mps2`) for ``frozen_run_s`` (ArduCopter's GUIDED
+    target moves with both until GUID_TIMEOUT), then settles with time constant
+    ``silent_time_constant_s``, its velocity then times that past; the vehicle, measured at p0,
+    closes on that target with the same time constant (a prediction of one sample: on from p0
+    at its measured velocity v0). Positions (T, 3) [m; ENU],
     velocities (T, 3) [m/s], the tube [m]: its own, ``silent_reach_min_m`` and a tenth of the
     run's length (the model's error)."""
     p0, v0 = heard.pos_enu_m[0], heard.vel_enu_mps[0]
     a0 = heard_accel_enu_mps2(heard) if accel_ff else np.zeros(3)
-    return frozen_run(p0, v0, a0, np.asarray(times_s, float) - heard.t0_s, heard.tube_m, degrade)
+    target = None
+    if heard.vel_enu_mps is not None and len(heard.pos_enu_m) >= 2 and heard.h_s > 0:
+        # the target runs on from the setpoint its agent was streaming, its plan one step on
+        # (sample 1), not from the measurement: a vehicle lagging a plan that braked and
+        # climbed flew 4.6 m off its measured velocity's run in 2.4 s, and a neighbour that
+        # avoided that run came to 0.99 m of it (ellipsoid)
+        target = (heard.pos_enu_m[1] - heard.vel_enu_mps[1] * heard.h_s, heard.vel_enu_mps[1])
+    return frozen_run(p0, v0, a0, np.asarray(times_s, float) - heard.t0_s, heard.tube_m, degrade, target)
 
 
 def _settle_offset_m(v0: np.ndarray, a0: np.ndarray, degrade: DegradeConfig) -> np.ndarray:
@@ -413,18 +429,25 @@ def heard_accel_enu_mps2(heard: HeardPrediction) -> np.ndarray:
 
 
 def frozen_run(p0: np.ndarray, v0: np.ndarray, a0: np.ndarray, tau_s: np.ndarray, tube_m: float = 0.0,
-               degrade: DegradeConfig = DEGRADE) -> tuple[np.ndarray, np.ndarray, float]:
-    """A frozen computer's last target, run on from ``p0`` [m], ``v0`` [m/s], ``a0`` [m/s²]
-    (ENU) for ``frozen_run_s``, then settled, at ``tau_s`` [s] after it was measured: positions
-    (T, 3), velocities (T, 3), tube [m] (see :func:`frozen_prediction`)."""
+               degrade: DegradeConfig = DEGRADE,
+               target: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray, float]:
+    """A frozen computer's last target, run on with acceleration ``a0`` [m/s²] (ENU) for
+    ``frozen_run_s``, then settled, at ``tau_s`` [s] after the vehicle was measured at ``p0``
+    [m] with ``v0`` [m/s]: positions (T, 3), velocities (T, 3), tube [m] (see
+    :func:`frozen_prediction`). ``target``: where the target was at that instant [m] and its
+    velocity [m/s]; the vehicle closes on it with the copter's time constant (a position loop
+    with velocity feed-forward: the offset decays as exp(−τ/tc)). None: from ``p0`` at ``v0``."""
     p0, v0, a0 = (np.asarray(x, float).reshape(3) for x in (p0, v0, a0))
+    pt, vt = (p0, v0) if target is None else (np.asarray(target[0], float).reshape(3), np.asarray(target[1], float).reshape(3))
     t_run, tc = degrade.frozen_run_s, degrade.silent_time_constant_s
     dt = np.maximum(np.asarray(tau_s, float), 0.0)[:, None]
     run = np.minimum(dt, t_run)
-    v_end = v0 + a0 * t_run
+    v_end = vt + a0 * t_run
     decay = np.exp(-np.maximum(dt - t_run, 0.0) / tc)
-    pos = p0 + v0 * run + 0.5 * a0 * run * run + v_end * tc * (1.0 - decay)
-    vel = np.where(dt < t_run, v0 + a0 * run, v_end * decay)
+    close = np.exp(-dt / tc)
+    pos = pt + vt * run + 0.5 * a0 * run * run + v_end * tc * (1.0 - decay) + (p0 - pt) * close
+    vel = np.where(dt < t_run, vt + a0 * run, v_end * decay) - (p0 - pt) * close / tc
+    v0 = vt
     # the run's length, sampled (it may turn back)
     ts = np.linspace(0.0, t_run, 9)[:, None]
     knots = v0 * ts + 0.5 * a0 * ts * ts
@@ -434,17 +457,24 @@ def frozen_run(p0: np.ndarray, v0: np.ndarray, a0: np.ndarray, tau_s: np.ndarray
 
 def silent_ends_enu_m(pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray,
                       degrade: DegradeConfig = DEGRADE,
-                      accel_enu_mps2: np.ndarray | None = None) -> tuple[np.ndarray, float]:
-    """Where a vehicle silent long enough to have stopped (lost) may be [m; ENU] (3, 3): where it
-    was last seen (``pos_enu_m``), where flying its last setpoint settles it, where a frozen
-    computer's run along ``vel_enu_mps`` [m/s] (and its last setpoint's ``accel_enu_mps2``
-    [m/s²]) ends; and the tube of each [m] (a tenth of the run plus ``silent_reach_min_m``)."""
+                      accel_enu_mps2: np.ndarray | None = None,
+                      target: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, float]:
+    """Where a vehicle silent long enough to have stopped (lost) may be [m; ENU] (3, 3), or
+    (4, 3) with ``target``: where it was last seen (``pos_enu_m``), where flying its last
+    setpoint settles it, where a frozen computer's run along ``vel_enu_mps`` [m/s] (and its last
+    setpoint's ``accel_enu_mps2`` [m/s²]) ends, and where that run ends when it runs on from its
+    last setpoint ``target`` (position then [m], velocity [m/s]; :func:`frozen_run`); and the
+    tube of each [m] (a tenth of the longest run plus ``silent_reach_min_m``)."""
     p0 = np.asarray(pos_enu_m, float).reshape(3)
     v0 = np.asarray(vel_enu_mps, float).reshape(3)
     a0 = np.zeros(3) if accel_enu_mps2 is None else np.asarray(accel_enu_mps2, float).reshape(3)
     pos, _, tube = frozen_run(p0, v0, a0, np.array([1e6]), 0.0, degrade)
-    ends = np.stack([p0, p0 + _settle_offset_m(v0, a0, degrade), pos[0]])
-    return ends, tube
+    ends = [p0, p0 + _settle_offset_m(v0, a0, degrade), pos[0]]
+    if target is not None:
+        pos_t, _, tube_t = frozen_run(p0, v0, a0, np.array([1e6]), 0.0, degrade, target)
+        ends.append(pos_t[0])
+        tube = max(tube, tube_t)
+    return np.stack(ends), tube
 
 
 def silent_obstacle(pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray, tube_m: float = 0.0,
@@ -550,6 +580,7 @@ class TickOutput:
     resets: int  #: resets to the measured state so far
     neighbours: int
     stale_neighbours: tuple[int, ...]
+    stalled: bool = False  #: this tick came after a stall of the tick (:meth:`ControlTick.stalled`)
 
 
 class ControlTick:
@@ -565,6 +596,8 @@ class ControlTick:
         self.plan: Plan | None = None  #: the plan of the last tick (None before the first)
         self.resets = 0
         self.steps = 0
+        self.stalls = 0  #: ticks that came after a stall of this tick (see :meth:`step`)
+        self._last_t_s: float | None = None  # mission time of the last tick [s]
         self._errors: deque[tuple[float, float]] = deque()  # (t_s, scaled tracking error [m])
 
     def reset(self) -> None:
@@ -598,14 +631,23 @@ class ControlTick:
         """The step the planner plans with now [s, mission time] (dilated when slowed)."""
         return self.planner.config.h_s
 
-    def tube_m(self, t_s: float, error_m: float) -> float:
-        """Record the scaled tracking error ``error_m`` at ``t_s`` and return the tube: the
-        largest error over the last ``tube_window_s``, at most ``tube_max_m`` [m]."""
+    def tube_m(self, t_s: float, error_m: float | None) -> float:
+        """Record the scaled tracking error ``error_m`` at ``t_s`` (None: nothing to record) and
+        return the tube: the largest error over the last ``tube_window_s``, at most
+        ``tube_max_m`` [m] (0 with none in the window)."""
         dg = self.config.degrade
-        self._errors.append((t_s, error_m))
+        if error_m is not None:
+            self._errors.append((t_s, error_m))
         while self._errors and self._errors[0][0] < t_s - dg.tube_window_s:
             self._errors.popleft()
-        return min(max(e for _, e in self._errors), dg.tube_max_m)
+        return min(max((e for _, e in self._errors), default=0.0), dg.tube_max_m)
+
+    def stalled(self, t_s: float) -> bool:
+        """Whether a tick at ``t_s`` [s] comes after a stall of this tick: more than
+        ``degrade.stall_steps`` steps (of the last plan) since the last one."""
+        last = self._last_t_s
+        h = self.plan.h_s if self.plan is not None else self.h_s
+        return last is not None and t_s - last > self.config.degrade.stall_steps * h + 1e-9
 
     def step(
         self,
@@ -621,12 +663,26 @@ class ControlTick:
         vel = np.asarray(vel_enu_mps, float).reshape(3)
         goal = np.asarray(goal_enu_m, float).reshape(3)
         x_pos, x_vel, source = pos, vel, "measured"
-        track_err = scaled_err = 0.0
+        track_err = 0.0
+        scaled_err: float | None = 0.0
+        stalled = self.stalled(float(t_s))
+        self._last_t_s = float(t_s)
         if self.plan is not None:
             p_ref, v_ref = self.plan.sample(t_s)
             track_err = float(np.linalg.norm(pos - p_ref))
             scaled_err = float(scaled_norm(pos - p_ref, cfg.dmpc.scale_m, cfg.dmpc.norm_n))
-            if track_err <= cfg.replan_reset_m and float(np.linalg.norm(vel - v_ref)) <= cfg.replan_reset_mps:
+            if stalled:
+                # this tick stalled (its process was starved or stopped): the vehicle flew its
+                # last setpoint on, and how far that took it from the plan is no tracking error
+                # of the next plan, which starts from the measurement. In the tube it widened
+                # every radius by up to 4 m for 2 s (40 vehicles, a 2.5 s stall of one agent
+                # process): no plan could keep them, and the least-violation plans drove two
+                # vehicles to 1.05 m. While it was silent its neighbours avoided it as late,
+                # then stale (its frozen run).
+                scaled_err = None
+                self.stalls += 1
+                self.resets += 1
+            elif track_err <= cfg.replan_reset_m and float(np.linalg.norm(vel - v_ref)) <= cfg.replan_reset_mps:
                 x_pos, x_vel, source = p_ref, v_ref, "plan"
             else:
                 self.resets += 1
@@ -662,4 +718,5 @@ class ControlTick:
             resets=self.resets,
             neighbours=len(neighbours),
             stale_neighbours=tuple(v.vehicle_id for v in neighbours if v.stale),
+            stalled=stalled,
         )

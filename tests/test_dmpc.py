@@ -17,6 +17,7 @@ from core.dmpc import (
     NeighbourPrediction,
     _QpTemplate,
     _cached_prediction,
+    brake_is_safer,
     constraint_normal,
     resample_prediction,
     scaled_norm,
@@ -210,6 +211,25 @@ def test_a_neighbour_violated_at_the_first_steps_is_also_kept_off_at_its_closest
     assert dmin[2] > dmin[0] + 0.5, dmin
 
 
+def test_a_neighbour_inside_its_radius_whose_prediction_parts_still_gets_a_row_later_on() -> None:
+    """A neighbour 3 m off, inside the radius the tubes widened to, whose prediction already
+    parts from this vehicle's (closest at step 0): one row at step 0 cannot be kept and says
+    nothing of later steps, so the plan did nothing to open the gap. The second row, at the
+    closest approach among the steps the inputs can move, does."""
+    t = 0.2 * np.arange(15)[:, None]
+    nb = NeighbourPrediction(4, 0.2, np.array([3.0, 0.0, 10.0]) + [0.3, 0.0, 0.0] * t,
+                             np.tile([0.3, 0.0, 0.0], (15, 1)), 0.2, tube_m=0.9)
+    gap, rows = {}, {}
+    for n in (0, 2):
+        cfg = DmpcConfig(unfixable_steps=n, right_hand_rad=0.0)
+        r = DmpcPlanner(0, cfg).step(0.0, [0, 0, 10], [0.0, 0, 0], [0, 0, 10], [nb], own_tube_m=0.9)
+        assert r.solved
+        rows[n] = r.constraint_steps
+        gap[n] = float(np.linalg.norm(r.pred_pos_enu_m[5] - nb.pos_enu_m[5]))  # 1.2 s on
+    assert rows[0] == (0,) and rows[2][0] == 0 and len(rows[2]) == 2 and rows[2][1] >= 2, rows
+    assert gap[2] > gap[0] + 0.5, gap  # 4.19 m against 3.47 m
+
+
 def test_a_neighbour_that_turns_away_is_also_kept_off_where_it_would_run_on_if_it_froze() -> None:
     """A neighbour coming at 3 m/s whose plan brakes to a stop 2.7 m short of a hovering vehicle:
     its plan alone needs nothing, but if its computer froze now ArduCopter would run its target
@@ -231,6 +251,57 @@ def test_a_neighbour_that_turns_away_is_also_kept_off_where_it_would_run_on_if_i
         dmin[cs] = float(np.linalg.norm(r.pred_pos_enu_m[:5] - line[:5], axis=1).min())
     assert CONTINGENCY_ID_BASE + 7 not in ids[None] and CONTINGENCY_ID_BASE + 7 in ids[1.0], ids
     assert dmin[None] < 1.6 and dmin[1.0] > dmin[None] + 0.4, dmin
+
+
+def test_the_safety_check_puts_r_min_before_the_widened_radii() -> None:
+    """Hand cases of the safety check's choice (``brake_is_safer``): r_min first, then the
+    radii widened by the tubes."""
+    r_safe = np.array([3.5, 7.5])  # neighbour 0 with a small tube, neighbour 1 with a wide one
+    inside = np.array([[2.0, 1.2], [4.0, 4.0]])  # the plan: 1.2 m from neighbour 0
+    keeps = np.array([[2.0, 1.8], [3.6, 3.4]])  # braking: r_min kept, neighbour 1 closer
+    # the widened clearances prefer the plan (−3.5 against −4.1): r_min decides
+    assert brake_is_safer(inside, keeps, r_safe, 1.5)
+    assert not brake_is_safer(inside, inside - 0.1, r_safe, 1.5)  # a brake deeper inside
+    wide = np.array([[3.0, 3.0], [6.0, 6.0]])  # the plan keeps r_min, not r_safe
+    assert brake_is_safer(wide, wide + 0.2, r_safe, 1.5)
+    assert not brake_is_safer(wide, np.array([[3.4, 1.4], [7.0, 7.0]]), r_safe, 1.5)  # not by breaking r_min
+    assert not brake_is_safer(wide + 5.0, wide + 6.0, r_safe, 1.5)  # nothing to brake for
+
+
+def test_a_squeeze_between_wide_radii_brakes_rather_than_fly_into_a_neighbour() -> None:
+    """A neighbour hovers 3 m ahead; one with a 4 m tube closes from 5 m behind at 3 m/s (the
+    vehicle's own tube 2 m: as after a stall). No plan keeps the widened radii; the
+    least-violation plan flew to 1.22 m of the one ahead, and the widened clearances alone kept
+    it (that of the wide one is worse when braking). Braking keeps both beyond r_min."""
+    t = 0.2 * np.arange(1, 16)[:, None]
+    ahead = NeighbourPrediction(1, 0.2, np.tile([3.0, 0.0, 10.0], (15, 1)), np.zeros((15, 3)), 0.2)
+    behind = NeighbourPrediction(2, 0.2, np.array([-5.0, 0.0, 10.0]) + [3.0, 0.0, 0.0] * t,
+                                 np.tile([3.0, 0.0, 0.0], (15, 1)), 0.2, tube_m=4.0)
+    r = DmpcPlanner(0, DmpcConfig()).step(0.0, [0, 0, 10], [2.0, 0, 0], [30, 0, 10], [ahead, behind], own_tube_m=2.0)
+    assert r.safety == "brake"
+    first = r.pred_pos_enu_m[:5]
+    for nb in (ahead, behind):
+        assert float(np.linalg.norm(first - nb.pos_enu_m[:5], axis=1).min()) > 1.5
+
+
+def test_a_slowed_planner_still_brakes_at_the_vehicles_own_bounds() -> None:
+    """A fleet slowed to s plans with a·s² and j·s³ (slow motion): at s = 0.3, 0.23 m/s². Its
+    brakes (here the safety check's, for a neighbour hovering 3.5 m ahead of a vehicle still at
+    2 m/s) use the vehicle's own bounds: it stops within a few metres, not after 9 m."""
+    from core.tick import dilated_config
+
+    base = DmpcConfig()
+    slowed = dilated_config(base, None, 0.3)
+    assert slowed.accel_max_mps2 < 0.25
+    ahead = NeighbourPrediction(1, 0.0, np.tile([3.5, 0.0, 10.0], (15, 1)), np.zeros((15, 3)), slowed.h_s)
+    planner = DmpcPlanner(0, base)
+    planner.reconfigure(slowed)
+    r = planner.step(0.0, [0, 0, 10], [2.0, 0, 0], [30, 0, 10], [ahead])
+    assert r.safety == "brake", r
+    assert float(np.abs(r.accel_enu_mps2).max()) > 4 * slowed.accel_max_mps2
+    stop = int(np.argmax(np.linalg.norm(r.pred_vel_enu_mps, axis=1) < 0.05))
+    assert stop > 0 and r.pred_pos_enu_m[stop, 0] < 2.0, r.pred_pos_enu_m[:, 0]
+    assert float(np.linalg.norm(r.pred_pos_enu_m - ahead.pos_enu_m, axis=1).min()) > base.r_min_m
 
 
 def test_solver_failure_never_raises(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -163,9 +163,10 @@ def _mavsdk_link(tmp_path, first):
             # a parameter set through the link, confirmed by the vehicle, the other's untouched
             from mavsdk.asyncio.plugins.param import ParamAsync
 
-            await fleet.links[0].set_param_float("GUID_TIMEOUT", 1.0)
-            assert await ParamAsync(fleet.links[0]._system).get_param_float("GUID_TIMEOUT") == pytest.approx(1.0)
-            assert await ParamAsync(fleet.links[1]._system).get_param_float("GUID_TIMEOUT") == pytest.approx(3.0)
+            other = await ParamAsync(fleet.links[1]._system).get_param_float("GUID_TIMEOUT")
+            await fleet.links[0].set_param_float("GUID_TIMEOUT", other + 1.5)
+            assert await ParamAsync(fleet.links[0]._system).get_param_float("GUID_TIMEOUT") == pytest.approx(other + 1.5)
+            assert await ParamAsync(fleet.links[1]._system).get_param_float("GUID_TIMEOUT") == pytest.approx(other)
             tel = fleet.telemetry()
             # frames: each vehicle reports its own NED about its own home; the fleet frame puts
             # them where their homes are.
@@ -193,3 +194,30 @@ def _mavsdk_link(tmp_path, first):
     finally:
         backend.stop()
     assert all(p.returncode is not None for p in backend.procs)
+
+
+def test_mavsdk_telemetry_is_live_only_once_updates_come_a_stream_period_apart(monkeypatch):
+    """After its process stalled, the LOCAL_POSITION_NED updates queued meanwhile arrive
+    microseconds apart, each stamped on arrival: seconds old. The stream is live again only
+    once one comes at least half a stream period after the one before."""
+    from types import SimpleNamespace
+
+    from core.frames import FleetFrame, GeoPoint
+    from gcs.link import mavsdk as link_mod
+
+    link = link_mod.MavsdkLink("v0", 5760, FleetFrame(GeoPoint(47.0, 8.0, 400.0)), LinkConfig(rate_local_hz=10.0))
+    now = {"t": 100.0}
+    monkeypatch.setattr(link_mod.time, "monotonic", lambda: now["t"])
+    pv = SimpleNamespace(position=SimpleNamespace(north_m=1.0, east_m=2.0, down_m=-10.0),
+                         velocity=SimpleNamespace(north_m_s=0.0, east_m_s=0.0, down_m_s=0.0))
+
+    def update(after_s: float) -> bool:
+        now["t"] += after_s
+        link._on_local(pv)
+        return link.local_streaming()
+
+    assert not link.local_streaming()  # nothing heard yet
+    assert update(0.0)  # the first one: no backlog before it
+    assert update(0.1) and update(0.06)  # 10 Hz, with jitter
+    assert not update(2.5e-5) and not update(3e-5)  # a backlog draining
+    assert update(0.09)  # live again

@@ -112,8 +112,12 @@ def test_stale_rule_silent_neighbour_is_its_last_plan_held_plus_its_last_positio
     # the moving ones are constrained at every step they conflict at (they may run fast)
     assert along.pred.every_step and ghost.pred.every_step and frozen.pred.every_step
     assert not stopped.pred.every_step
-    np.testing.assert_allclose(frozen.pos_enu_m[:, 0], 5.0 * (2.0 + 0.2 * np.arange(4)))
-    np.testing.assert_allclose(frozen.vel_enu_mps, np.tile([5.0, 0, 0], (4, 1)))
+    # ... on at 5 m/s until GUID_TIMEOUT (frozen_run_s), then settling past where it stopped
+    run, tc = DEGRADE.frozen_run_s, DEGRADE.silent_time_constant_s
+    tt = 2.0 + 0.2 * np.arange(4)
+    after = np.maximum(tt - run, 0.0)
+    np.testing.assert_allclose(frozen.pos_enu_m[:, 0], 5.0 * np.minimum(tt, run) + 5.0 * tc * (1 - np.exp(-after / tc)))
+    np.testing.assert_allclose(frozen.vel_enu_mps[:, 0], np.where(tt < run, 5.0, 5.0 * np.exp(-after / tc)))
 
 
 def test_a_frozen_neighbour_runs_on_until_guided_times_out_then_settles():
@@ -135,6 +139,27 @@ def test_a_frozen_neighbour_runs_on_until_guided_times_out_then_settles():
     ends, etube = silent_ends_enu_m([0, 0, 10], [4.0, 0, 0])
     np.testing.assert_allclose(ends[:, 0], [0.0, 4.0 * DEGRADE.silent_settle_s, 4.0 * (run + tc)])
     assert etube == pytest.approx(r0 + 0.1 * 4.0 * (run + tc))
+
+
+def test_a_frozen_neighbour_lagging_its_plan_runs_on_with_its_plans_target_not_its_velocity():
+    """A frozen computer's vehicle flies on towards its last target, which runs on from its plan
+    (the setpoints it streamed), not from its measured state. Here it lagged a plan that slowed
+    its northward run and climbed (measured 4.3 m/s north, 1.1 m/s up; plan 2.0 and 2.5): 2.4 s
+    on it was 4.6 m off the run along its measured velocity, and a neighbour that avoided that
+    run came to 0.99 m of it (40 vehicles, an agent process stopped 3 s)."""
+    from core.tick import frozen_prediction
+
+    tc = DEGRADE.silent_time_constant_s
+    h = 0.2
+    p = np.array([[1.0, 28.0, 4.8], [0.9, 28.6, 5.4], [0.8, 29.0, 5.9]])
+    v = np.array([[-0.4, 4.3, 1.1], [-0.5, 2.0, 2.5], [-0.5, 2.0, 2.5]])  # sample 0 measured, then the plan
+    heard = HeardPrediction(15, 26.9, h, p, v, 26.9)
+    pos, vel, tube = frozen_prediction(heard, np.array([26.9, 26.9 + 1.2]))  # within GUID_TIMEOUT
+    np.testing.assert_allclose(pos[0], p[0], atol=1e-9)
+    target = p[1] - v[1] * h + v[1] * 1.2
+    np.testing.assert_allclose(pos[1], target + (p[0] - (p[1] - v[1] * h)) * np.exp(-1.2 / tc), atol=1e-9)
+    assert np.linalg.norm(pos[1] - target) < 0.1  # closed on the target, ...
+    assert np.linalg.norm(pos[1] - (p[0] + v[0] * 1.2)) > 2 * tube  # ... far beyond the old run's tube
 
 
 def test_stale_rule_pinned_position_replaces_the_last_datagram():
@@ -271,6 +296,19 @@ def test_defaults_are_defined_once():
         SafetyConfig(r_min_m=0.0)
 
 
+def test_the_frozen_run_lasts_what_guid_timeout_lets_a_frozen_computers_vehicle_fly():
+    """The planners assume a frozen computer's vehicle stops its target GUID_TIMEOUT after its
+    last setpoint: the vehicles we start load that value, the agents set it on theirs."""
+    from pathlib import Path
+
+    from core.config import LIVE
+
+    assert DEGRADE.frozen_run_s == pytest.approx(TIMING.h_s + LIVE.setpoint_lead_s + LIVE.guid_timeout_s + 0.2)
+    parm = Path(__file__).resolve().parent.parent / "sitl" / "params" / "copter-gcs.parm"
+    rows = [ln.split() for ln in parm.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
+    assert float(dict((r[0], r[1]) for r in rows)["GUID_TIMEOUT"]) == LIVE.guid_timeout_s
+
+
 def test_the_offline_neighbour_prefilter_changes_no_plan():
     """core.tick.near_pairs is a speed-up only: with and without it the flown paths agree."""
     from core.scenarios import random_transition
@@ -334,6 +372,37 @@ def test_the_tube_is_the_largest_tracking_error_of_the_window():
     assert tick.tube_m(0.4, 0.3) == pytest.approx(0.8)  # the worst of the window
     assert tick.tube_m(0.2 + window + 0.01, 0.3) == pytest.approx(0.3)  # ... and only of the window
     assert tick.tube_m(10.0, 99.0) == tick.config.degrade.tube_max_m
+
+
+def test_a_tick_after_a_stall_replans_from_the_measurement_and_keeps_the_stray_out_of_its_tube():
+    """A stalled tick (its process starved or stopped): the vehicle flew its last setpoint on,
+    away from the plan. That stray is no tracking error of the next plan, which starts from the
+    measurement; in the tube it widened every neighbour's radius by metres."""
+    goal = [20.0, 0.0, 10.0]
+    h = TIMING.h_s
+    stray = np.array([0.0, 0.6, 0.0])  # within replan_reset_m: on time, the tick keeps its plan
+
+    def after(gap_steps: float) -> tuple[ControlTick, object]:
+        tick = ControlTick(0)
+        first = tick.step(0.0, [0.0, 0.0, 10.0], [0.0, 0.0, 0.0], goal)
+        t = gap_steps * h
+        p_ref, v_ref = first.plan.sample(t)
+        return tick, tick.step(t, p_ref + stray, v_ref, goal)
+
+    _, on_time = after(1.0)
+    assert not on_time.stalled and on_time.x0_source == "plan"
+    assert on_time.tube_m == pytest.approx(0.6)
+    _, late = after(1.9)  # late, not stalled: the error is the vehicle's
+    assert not late.stalled and late.tube_m == pytest.approx(0.6)
+    tick, stalled = after(2.5)
+    assert stalled.stalled and stalled.x0_source == "measured" and tick.stalls == 1
+    assert stalled.tracking_error_m == pytest.approx(0.6)  # reported, ...
+    assert stalled.tube_m == 0.0  # ... not published as the tube
+    np.testing.assert_allclose(stalled.plan.knots_pos_enu_m[0], stalled.published_pos_enu_m[0])
+    # the errors before the stall stay in the window; the ticks after it measure again
+    p_ref, v_ref = stalled.plan.sample(2.5 * h + h)
+    nxt = tick.step(3.5 * h, p_ref + [0.0, 0.0, 0.1], v_ref, goal)
+    assert not nxt.stalled and nxt.tube_m == pytest.approx(0.05)  # 0.1 m up: 0.1 / c, c = 2
 
 
 def _closest_pass_m(tube_nb: float, budget: float = 0.0) -> float:
@@ -443,10 +512,11 @@ def test_setpoints_carry_the_plans_acceleration_only_when_asked(accel_ff):
 
 
 def test_a_frozen_neighbour_with_an_acceleration_feed_forward_runs_on_with_it():
-    """With acceleration feed-forward, its last setpoint carried its plan's acceleration a0: the target runs on as
-    p0 + v0·t + ½·a0·t² until GUID_TIMEOUT (a vehicle braking from 5.9 m/s turns back), and a
-    re-sent one settles a0·silent_accel_s2 further. a0 is read from the prediction it published
-    (its plan's second input, not the measured sample 0)."""
+    """With acceleration feed-forward, its last setpoint carried its plan's acceleration a0: the
+    target runs on as p_t + v_t·t + ½·a0·t² until GUID_TIMEOUT (a vehicle braking from 5.9 m/s
+    turns back), and a re-sent one settles a0·silent_accel_s2 further. a0 is read from the
+    prediction it published (its plan's second input, not the measured sample 0); the target
+    (p_t, v_t) is its plan then (sample 1, one step back), which the vehicle closes on."""
     from core.tick import frozen_prediction, heard_accel_enu_mps2, silent_ends_enu_m, silent_prediction
 
     run, tc = DEGRADE.frozen_run_s, DEGRADE.silent_time_constant_s
@@ -455,24 +525,33 @@ def test_a_frozen_neighbour_with_an_acceleration_feed_forward_runs_on_with_it():
     p = np.array([[0.0, 0, 10], [1.2, 0, 10], [2.3, 0, 10], [3.3, 0, 10]])
     braking = HeardPrediction(7, 1.0, h, p, v, 1.0)
     np.testing.assert_allclose(heard_accel_enu_mps2(braking), a)
-    t = 1.0 + np.array([0.0, 2.0, run, run + 30 * tc])
+    t = 1.0 + np.array([0.0, 1.0, run, run + 30 * tc])
     pos, vel, tube = frozen_prediction(braking, t, accel_ff=True)
-    v0 = v[0, 0]
-    np.testing.assert_allclose(pos[1, 0], v0 * 2.0 - 1.25 * 4.0)
-    np.testing.assert_allclose(pos[2, 0], v0 * run - 1.25 * run ** 2)  # turned back before the timeout
-    np.testing.assert_allclose(vel[2, 0], v0 - 2.5 * run)
-    np.testing.assert_allclose(pos[3, 0], v0 * run - 1.25 * run ** 2 + (v0 - 2.5 * run) * tc, atol=1e-6)
-    # without the acceleration, the run would have been 6.3·3.6 = 23 m on: far from where it is
-    assert abs(pos[2, 0] - v0 * run) > 15
-    # setpoints without the feed-forward: the target runs at v0 whatever the plan did
-    np.testing.assert_allclose(frozen_prediction(braking, t)[0][2, 0], v0 * run)
+    v0, vt = v[0, 0], v[1, 0]
+    pt = p[1, 0] - vt * h
+    np.testing.assert_allclose(pos[0, 0], 0.0, atol=1e-9)  # where it was measured
+    np.testing.assert_allclose(pos[1, 0], pt + vt * 1.0 - 1.25 * 1.0 - pt * np.exp(-1.0 / tc))
+    far = pt + vt * run - 1.25 * run ** 2
+    np.testing.assert_allclose(pos[2, 0], far - pt * np.exp(-run / tc))  # braked to 1.9 m/s by the timeout
+    np.testing.assert_allclose(vel[2, 0], vt - 2.5 * run + pt * np.exp(-run / tc) / tc)
+    np.testing.assert_allclose(pos[3, 0], far + (vt - 2.5 * run) * tc, atol=1e-6)
+    # without the acceleration, the run would have been 5.9·1.6 = 9.4 m on: 3 m past where it is
+    assert abs(pos[2, 0] - vt * run) > 3.0
+    # setpoints without the feed-forward: the target runs at the plan's velocity whatever it did next
+    np.testing.assert_allclose(frozen_prediction(braking, t)[0][2, 0], pt + vt * run - pt * np.exp(-run / tc))
     still = HeardPrediction(7, 1.0, h, p, np.tile([5.9, 0, 0], (4, 1)), 1.0)
     assert tube > DEGRADE.silent_reach_min_m
-    assert frozen_prediction(still, t, accel_ff=True)[0][2, 0] == pytest.approx(5.9 * run)
+    pt_still = p[1, 0] - 5.9 * h
+    assert frozen_prediction(still, t, accel_ff=True)[0][2, 0] == pytest.approx(pt_still + 5.9 * run - pt_still * np.exp(-run / tc))
     gp, _, _ = silent_prediction(braking, np.array([1.0 + 100.0]), accel_ff=True)
     np.testing.assert_allclose(gp[0, 0], v0 * DEGRADE.silent_settle_s - 2.5 * DEGRADE.silent_accel_s2, atol=1e-6)
+    # a lost vehicle's pin: the end of the run from its measurement, and of the run from its
+    # last setpoint, which is where the frozen run above ends
     ends, _ = silent_ends_enu_m([0, 0, 10], [v0, 0, 0], accel_enu_mps2=a)
-    np.testing.assert_allclose(ends[2], pos[3], atol=1e-6)
+    np.testing.assert_allclose(ends[2, 0], v0 * run - 1.25 * run ** 2 + (v0 - 2.5 * run) * tc, atol=1e-6)
+    ends, _ = silent_ends_enu_m([0, 0, 10], [v0, 0, 0], accel_enu_mps2=a, target=(p[1] - v[1] * h, v[1]))
+    assert ends.shape == (4, 3)
+    np.testing.assert_allclose(ends[3], pos[3], atol=1e-6)
 
 
 def test_a_crashing_setpoint_loop_fails_the_agent_loudly():
@@ -510,3 +589,72 @@ def test_a_crashing_setpoint_loop_fails_the_agent_loudly():
     failed = [m for m in msgs if m["type"] == "phase" and m["phase"] == "failed"]
     assert failed and "setpoint loop crashed: TypeError" in failed[0]["detail"]
     assert any(m["type"] == "event" and m["level"] == "error" and "setpoint loop crashed" in m["text"] for m in msgs)
+
+
+def test_after_a_stall_the_agent_holds_the_stale_plan_and_plans_from_live_telemetry():
+    """A stall of the agent's process (here: its event loop blocked 0.5 s wall, 5 s of mission
+    time at speedup 10). Meanwhile the vehicle flew its last setpoint on and the plan became
+    history: no setpoint of that plan goes out after the stall (it would pull the vehicle back),
+    and the next step waits until the telemetry queued meanwhile has drained
+    (``AgentLink.caught_up``), then plans from the measurement, with the stray out of the tube."""
+    msgs: list[dict] = []
+    agent = _lone_agent(msgs.append)
+    link = agent.link
+    sent: list[object] = []  # the plan each setpoint came from
+    real_setpoint = link.setpoint
+
+    async def recording(p, v, a=None):
+        sent.append(agent.plan)
+        await real_setpoint(p, v, a)
+
+    link.setpoint = recording
+    live = {"ok": True, "asked_while_queued": 0}
+
+    def caught_up() -> bool:
+        live["asked_while_queued"] += int(not live["ok"])
+        return live["ok"]
+
+    link.caught_up = caught_up
+    marks: dict[str, object] = {}
+
+    async def stall_mid_flight() -> bool:
+        steps = [m for m in msgs if m.get("type") == "step"]
+        if len(steps) >= 5 and "stalled_plan" not in marks:
+            marks["stalled_plan"] = agent.plan
+            marks["steps_before"] = len(steps)
+            live["ok"] = False
+            time.sleep(0.5)  # the whole loop stops: no step, no setpoint, no telemetry
+            marks["sent_before"] = len(sent)
+            asyncio.get_running_loop().call_later(0.2, lambda: live.update(ok=True))
+        return False
+
+    def until() -> bool:
+        asyncio.ensure_future(stall_mid_flight())
+        after = [m for m in msgs if m.get("type") == "step"][marks.get("steps_before", 10 ** 9):]
+        return len(after) >= 3
+
+    asyncio.run(_take_off_then_fly(agent, until))
+    steps = [m for m in msgs if m.get("type") == "step"]
+    first = steps[marks["steps_before"]]
+    assert first["stalled"] and first["x0_source"] == "measured" and first["missed_steps"] > 0
+    assert first["tube_m"] < 0.3, first["tube_m"]  # the stray stayed out of it
+    assert live["asked_while_queued"] > 0  # it waited for the telemetry to catch up
+    stale = [p for p in sent[marks["sent_before"]:] if p is marks["stalled_plan"]]
+    assert not stale, f"{len(stale)} setpoints of the stale plan after the stall"
+    assert len(sent) > marks["sent_before"]  # ... and the new plan's setpoints went out
+
+
+def test_the_live_planner_has_a_floor_below_every_goal():
+    """Live, the planner never plans below ``LIVE.floor_m`` (2 m), nor above 0.5 m below the
+    lowest goal: at z = 0 a vehicle on a shifted plan came down to the ground and sat there."""
+    from core.config import LIVE
+    from core.tick import live_dmpc_config
+
+    base = DmpcConfig()
+    high = [np.array([[0.0, 0.0, 10.0], [5.0, 0.0, 6.0]])]
+    assert live_dmpc_config(base, high).workspace_min_enu_m[2] == LIVE.floor_m == 2.0
+    low = high + [np.array([[0.0, 0.0, 1.5], [5.0, 0.0, 3.0]])]
+    assert live_dmpc_config(base, low).workspace_min_enu_m[2] == pytest.approx(1.0)
+    ground = [np.array([[0.0, 0.0, 0.0], [5.0, 0.0, 0.0]])]  # homes (RTL)
+    assert live_dmpc_config(base, ground).workspace_min_enu_m[2] == base.workspace_min_enu_m[2]
+    assert live_dmpc_config(base, high).workspace_min_enu_m[:2] == base.workspace_min_enu_m[:2]

@@ -61,7 +61,8 @@ def _print_summary(s: dict) -> None:
     c.print(f"  final formation err max {f(s['max_final_error_m'])} m (target ≤ {s['final_tol_m']:.2f} m)")
     c.print(f"  DMPC steps          {s['dmpc_steps']}, late {s['late_steps']} ({s['late_pct']:.2f} %"
             + (f", {s['missed_steps']} of them missed in stalls" if s.get("missed_steps") else "")
-            + f"), fallbacks {s['fallback_steps']}, safety brakes {s.get('safety_brakes', 0)}")
+            + f"), fallbacks {s['fallback_steps']}, safety brakes {s.get('safety_brakes', 0)}"
+            + (f", re-planned after a stall {s['stalled_steps']}" if s.get("stalled_steps") else ""))
     if s.get("speed_changes"):
         c.print(f"  [yellow]fleet slowed[/]        down to {s['min_speed_scale']:.0%} of its speed bounds, "
                 f"{s['slowed_s']:.1f} s wall below full speed, {len(s['speed_changes'])} changes (its steps ran late)")

@@ -137,6 +137,7 @@ class MavsdkLink:
         self._pos_ned_m: np.ndarray | None = None
         self._vel_ned_mps = np.zeros(3)
         self._t_local_s = 0.0
+        self._local_gap_s = math.inf  # between the last two LOCAL_POSITION_NED updates [s, monotonic]
         self._global: tuple[float, float, float, float] | None = None  # lat, lon, amsl, rel
         self._t_global_s = 0.0
         self._home: GeoPoint | None = None
@@ -246,7 +247,16 @@ class MavsdkLink:
         p, v = pv.position, pv.velocity
         self._pos_ned_m = np.array([p.north_m, p.east_m, p.down_m])
         self._vel_ned_mps = np.array([v.north_m_s, v.east_m_s, v.down_m_s])
-        self._t_local_s = time.monotonic()
+        now = time.monotonic()
+        self._local_gap_s = now - self._t_local_s if self._t_local_s else math.inf
+        self._t_local_s = now
+
+    def local_streaming(self) -> bool:
+        """Whether the newest LOCAL_POSITION_NED came at least half a stream period after the
+        one before it: the stream is live. After this process stalled, the updates queued
+        meanwhile arrive microseconds apart, each stamped on arrival: the first ones are
+        seconds old (a process stopped 2.5 s planned from positions 5 m behind its vehicles)."""
+        return self._t_local_s > 0.0 and self._local_gap_s >= 0.5 / max(self.config.rate_local_hz, 1e-3)
 
     def _on_global(self, p) -> None:
         self._global = (p.latitude_deg, p.longitude_deg, p.absolute_altitude_m, p.relative_altitude_m)

@@ -101,6 +101,9 @@ class Agent:
         self.missed_pending = 0  #: periods missed since the last reported step
         self._tasks: list[asyncio.Task] = []
         self._dmpc_task: asyncio.Task | None = None
+        #: the plan that was current when this process stalled: no setpoint of it is sent
+        #: until the step after the stall replaces it (_setpoint_loop)
+        self._stall_plan: Plan | None = None
         self._stop = asyncio.Event()
         self._op_lock = asyncio.Lock()
         self._fault_rng = random.Random(cfg.seed * 7919 + cfg.vehicle_id)
@@ -169,11 +172,25 @@ class Agent:
                 self.send(st)
             await self._sleep_wall(period)
 
+    def _planning(self) -> bool:
+        return self._dmpc_task is not None and not self._dmpc_task.done()
+
     async def _setpoint_loop(self) -> None:
         period = max(self.clock.wall_period(1.0 / self.cfg.setpoint_hz), 1.0 / self.cfg.setpoint_wall_max_hz)
+        last_wall = time.monotonic()
         while not self._stop.is_set():
             plan = self.plan
-            if plan is not None and self.phase in ("forming", "transform", "arrived", "holding", "lost"):
+            now = time.monotonic()
+            if now - last_wall > 2.0 * self.clock.wall_period(self.tick.h_s) and plan is not None and self._planning():
+                # this process stalled: the vehicle flew its last setpoint on, as its neighbours
+                # assume (its frozen run), and the plan is now history. Its setpoints would pull
+                # the vehicle back to where the plan is now; the next step re-plans from the
+                # measurement (_dmpc_loop), and the setpoints resume with that plan
+                self._stall_plan = plan
+            last_wall = now
+            if plan is not None and plan is self._stall_plan:
+                pass
+            elif plan is not None and self.phase in ("forming", "transform", "arrived", "holding", "lost"):
                 t_sp = self.clock() + self.cfg.setpoint_lead_s
                 p, v, a = plan.sample_pva(t_sp)
                 a = a if self.cfg.setpoint_accel_ff else None
@@ -206,6 +223,15 @@ class Agent:
                 self.late_steps += missed
                 self.missed_pending += missed
                 t_next += missed * period_wall
+                if self.plan is not None:
+                    # a stall: hold the stale plan's setpoints and let the telemetry queued
+                    # meanwhile drain, so that the next step plans from where the vehicle is
+                    self._stall_plan = self.plan
+                    deadline = time.monotonic() + self.cfg.stall_catch_up_wall_s
+                    while not self.link.caught_up() and time.monotonic() < deadline and not self._stop.is_set():
+                        await asyncio.sleep(0.01)
+                    t_next = time.monotonic()
+                    continue
             lateness_wall = started - t_next
             t = self.clock()
             state = self.state_at(t)
@@ -240,6 +266,7 @@ class Agent:
             d.pop("accel_enu_mps2", None)
             d.update(type="step", vehicle=self.vid, step=self.step_index, pos_enu_m=pos.tolist(),
                      x0_source=out.x0_source, tracking_error_m=out.tracking_error_m, tube_m=out.tube_m, resets=out.resets,
+                     stalled=out.stalled,
                      skipped_steps=self.skipped_steps, vel_enu_mps=vel.tolist(), goal_dist_m=out.goal_dist_m,
                      lateness_s=lateness_wall * self.cfg.speedup, lateness_wall_s=lateness_wall,
                      cycle_wall_ms=(finished - started) * 1e3, late=late, missed_steps=missed,

@@ -48,6 +48,9 @@ class AgentConfig:
     telemetry_timeout_s: float = LIVE.telemetry_timeout_s  #: own telemetry older than this ...
     telemetry_timeout_wall_s: float = LIVE.telemetry_timeout_wall_s  #: ... and this [wall]: skip
     link_lost_wall_s: float = LIVE.link_lost_wall_s  #: no telemetry this long [s wall]: lost
+    #: after this process stalled, wait at most this long [s wall] for the telemetry queued
+    #: meanwhile to drain before the next step (AgentLink.caught_up)
+    stall_catch_up_wall_s: float = 1.0
     takeoff_timeout_s: float = LIVE.takeoff_timeout_s  #: takeoff to the slot altitude [s]
     healthy_timeout_wall_s: float = LIVE.healthy_timeout_wall_s
     #: fault injection: a DMPC step blocks the whole agent process for delay_step_ms [wall] with

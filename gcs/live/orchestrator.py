@@ -526,6 +526,9 @@ class VehicleState:
     vel_enu_mps: np.ndarray | None = None
     #: acceleration feed-forward of its last setpoint [m/s², ENU] (None: none sent)
     sp_accel_enu_mps2: np.ndarray | None = None
+    #: its last setpoint as of its last telemetry: the target's position then [m] and velocity
+    #: [m/s] (ENU), None until reported (core.tick.frozen_run)
+    sp_target: tuple[np.ndarray, np.ndarray] | None = None
     t_s: float = math.nan
     mode: str = ""
     armed: bool = False
@@ -540,6 +543,7 @@ class VehicleState:
     late: int = 0  #: late DMPC steps, and periods missed without a step (a stall)
     missed: int = 0  #: periods missed without a step
     safety_brakes: int = 0  #: steps whose plan the safety check replaced by braking
+    stalled: int = 0  #: steps after a stall of the vehicle's tick (core.tick.ControlTick.stalled)
     jerk_releases: int = 0  #: steps planned without the jerk rows (core.dmpc, jerk release)
     fallbacks: int = 0
     solve_ms: list = field(default_factory=list)
@@ -711,7 +715,8 @@ class Orchestrator:
         if may_fly and v.vel_enu_mps is not None:
             # silent this long, it has stopped: where it was seen, where its settling or its
             # frozen computer's run along its velocity ended (core.tick.silent_ends_enu_m)
-            pts, tube = silent_ends_enu_m(v.pos_enu_m, v.vel_enu_mps, accel_enu_mps2=v.sp_accel_enu_mps2)
+            pts, tube = silent_ends_enu_m(v.pos_enu_m, v.vel_enu_mps, accel_enu_mps2=v.sp_accel_enu_mps2,
+                                          target=v.sp_target)
         v.pin_reach_m = tube
         others = [u.vid for u in self.alive()]
         self.broadcast({"type": "obstacle", "vehicle": vid, "pos_enu_m": np.asarray(pts).tolist(), "tube_m": tube},
@@ -862,6 +867,10 @@ class Orchestrator:
             v.vel_enu_mps = np.asarray(msg["vel_enu_mps"], float)
             if msg.get("sp_accel_enu_mps2") is not None:
                 v.sp_accel_enu_mps2 = np.asarray(msg["sp_accel_enu_mps2"], float)
+            if msg.get("sp_pos_enu_m") is not None and msg.get("sp_vel_enu_mps") is not None:
+                sp_v = np.asarray(msg["sp_vel_enu_mps"], float)
+                back = float(msg.get("sp_t_s") or t_s) - t_s  # the setpoint's plan time, ahead of the telemetry
+                v.sp_target = (np.asarray(msg["sp_pos_enu_m"], float) - sp_v * back, sp_v)
             v.t_s, v.mode, v.armed = t_s, msg.get("mode", ""), bool(msg.get("armed"))
             if v.phase not in ("lost",):
                 v.track_t.append(t_s)
@@ -888,6 +897,7 @@ class Orchestrator:
             v.missed += int(msg.get("missed_steps") or 0)
             v.late += int(bool(msg.get("late"))) + int(msg.get("missed_steps") or 0)
             v.safety_brakes += int(msg.get("safety") == "brake")
+            v.stalled += int(bool(msg.get("stalled")))
             v.jerk_releases += int(bool(msg.get("jerk_released")))
             v.fallbacks += int(msg.get("status") != "solved")
             v.solve_ms.append(float(msg.get("solve_ms", 0.0)) + float(msg.get("build_ms", 0.0)))
@@ -1528,6 +1538,7 @@ class Orchestrator:
             "max_final_error_m": max(errs.values()) if errs else None,
             "final_tol_m": self.cfg.final_tol_m,
             "dmpc_steps": steps, "late_steps": late, "missed_steps": missed, "safety_brakes": brakes,
+            "stalled_steps": sum(v.stalled for v in self.vehicles),
             "jerk_releases": sum(v.jerk_releases for v in self.vehicles),
             "late_pct": (100.0 * late / (steps + missed)) if steps + missed else 0.0,
             "fallback_steps": sum(v.fallbacks for v in self.vehicles),

@@ -16,6 +16,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from core.config import LIVE
 from gcs.live.agent_config import AgentConfig
 from gcs.live.clock import MissionClock
 
@@ -49,6 +50,7 @@ class AgentLink(Protocol):
     async def land(self) -> None: ...
     def telemetry(self) -> Telemetry | None: ...
     def last_wall_s(self) -> float: ...
+    def caught_up(self) -> bool: ...
     async def close(self) -> None: ...
 
 
@@ -162,6 +164,10 @@ class FakeAgentLink:
     def last_wall_s(self) -> float:
         return self._last_wall
 
+    def caught_up(self) -> bool:
+        """Always: the point mass runs in this process and queues nothing while it stalls."""
+        return True
+
     def kill(self) -> None:
         self.dead = True
 
@@ -198,6 +204,9 @@ class MavsdkAgentLink:
         self.link = await MavsdkLink.connect(self.port, GeoPoint(*self.cfg.origin), name=f"vehicle {self.cfg.vehicle_id}",
                                              timeout_s=min(30.0, timeout_wall_s), host=self.host, url=self.url)
         await self.link.wait_healthy(timeout_wall_s)
+        # a frozen computer's vehicle must stop its target when the planners assume it does
+        # (core.config.DegradeConfig.frozen_run_s); VehicleError naming the parameter if refused
+        await self.link.set_param_float("GUID_TIMEOUT", LIVE.guid_timeout_s)
 
     def _tel(self):
         return None if self.link is None else self.link.telemetry()
@@ -210,6 +219,11 @@ class MavsdkAgentLink:
         return Telemetry(self.clock() - age_wall * self.clock.speedup, np.asarray(tel.pos_enu_m, float),
                          np.nan_to_num(np.asarray(tel.vel_enu_mps, float)), tel.mode, tel.armed,
                          tel.lat_deg, tel.lon_deg, tel.alt_amsl_m)
+
+    def caught_up(self) -> bool:
+        """Whether the telemetry is live again, not a backlog queued while this process stalled
+        (``MavsdkLink.local_streaming``)."""
+        return self.link is not None and self.link.local_streaming()
 
     def last_wall_s(self) -> float:
         tel = self._tel()
