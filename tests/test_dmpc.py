@@ -194,19 +194,26 @@ def test_a_neighbour_marked_every_step_is_kept_off_at_every_step_it_conflicts() 
     assert dmin[False] < 1.0 and dmin[True] >= cfg.r_plan_m - 0.01, dmin
 
 
+def _without_and_with_a_second_row(nb: NeighbourPrediction, vel0, goal, tube_m: float) -> dict[int, MpcStep]:
+    """One step from (0, 0, 10) at ``vel0`` with ``unfixable_steps`` 0 (no second row) and 2."""
+    out = {}
+    for n in (0, 2):
+        r = DmpcPlanner(0, DmpcConfig(unfixable_steps=n, right_hand_rad=0.0)).step(
+            0.0, [0, 0, 10], vel0, goal, [nb], own_tube_m=tube_m)
+        assert r.solved
+        out[n] = r
+    return out
+
+
 def test_a_neighbour_violated_at_the_first_steps_is_also_kept_off_at_its_closest_approach() -> None:
     """A neighbour already inside r_plan at the first step (the tubes grew), parked 1.8 m beside
     the path 4.5 m ahead (1.5 s on): the row at its first violation cannot be kept and says nothing of later
     steps: with it alone the plan passed 2.6 m off; the second row, at the closest approach, kept
     it 3.4 m off (``DmpcConfig.unfixable_steps``)."""
     nb = NeighbourPrediction(4, 0.2, np.tile([4.5, 1.8, 10.0], (15, 1)), np.zeros((15, 3)), 0.2, tube_m=1.5)
-    dmin, rows = {}, {}
-    for n in (0, 2):
-        cfg = DmpcConfig(unfixable_steps=n, right_hand_rad=0.0)
-        r = DmpcPlanner(0, cfg).step(0.0, [0, 0, 10], [3.0, 0, 0], [30, 0, 10], [nb], own_tube_m=1.5)
-        assert r.solved
-        rows[n] = r.constraint_steps
-        dmin[n] = float(np.linalg.norm(r.pred_pos_enu_m - nb.pos_enu_m[0], axis=1).min())
+    plans = _without_and_with_a_second_row(nb, [3.0, 0, 0], [30, 0, 10], 1.5)
+    rows = {n: r.constraint_steps for n, r in plans.items()}
+    dmin = {n: float(np.linalg.norm(r.pred_pos_enu_m - nb.pos_enu_m[0], axis=1).min()) for n, r in plans.items()}
     assert rows[0] == (0,) and rows[2][0] == 0 and len(rows[2]) == 2 and rows[2][1] > 0, rows
     assert dmin[2] > dmin[0] + 0.5, dmin
 
@@ -219,13 +226,9 @@ def test_a_neighbour_inside_its_radius_whose_prediction_parts_still_gets_a_row_l
     t = 0.2 * np.arange(15)[:, None]
     nb = NeighbourPrediction(4, 0.2, np.array([3.0, 0.0, 10.0]) + [0.3, 0.0, 0.0] * t,
                              np.tile([0.3, 0.0, 0.0], (15, 1)), 0.2, tube_m=0.9)
-    gap, rows = {}, {}
-    for n in (0, 2):
-        cfg = DmpcConfig(unfixable_steps=n, right_hand_rad=0.0)
-        r = DmpcPlanner(0, cfg).step(0.0, [0, 0, 10], [0.0, 0, 0], [0, 0, 10], [nb], own_tube_m=0.9)
-        assert r.solved
-        rows[n] = r.constraint_steps
-        gap[n] = float(np.linalg.norm(r.pred_pos_enu_m[5] - nb.pos_enu_m[5]))  # 1.2 s on
+    plans = _without_and_with_a_second_row(nb, [0.0, 0, 0], [0, 0, 10], 0.9)
+    rows = {n: r.constraint_steps for n, r in plans.items()}
+    gap = {n: float(np.linalg.norm(r.pred_pos_enu_m[5] - nb.pos_enu_m[5])) for n, r in plans.items()}  # 1.2 s on
     assert rows[0] == (0,) and rows[2][0] == 0 and len(rows[2]) == 2 and rows[2][1] >= 2, rows
     assert gap[2] > gap[0] + 0.5, gap  # 4.19 m against 3.47 m
 

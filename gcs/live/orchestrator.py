@@ -869,8 +869,9 @@ class Orchestrator:
                 v.sp_accel_enu_mps2 = np.asarray(msg["sp_accel_enu_mps2"], float)
             if msg.get("sp_pos_enu_m") is not None and msg.get("sp_vel_enu_mps") is not None:
                 sp_v = np.asarray(msg["sp_vel_enu_mps"], float)
-                back = float(msg.get("sp_t_s") or t_s) - t_s  # the setpoint's plan time, ahead of the telemetry
-                v.sp_target = (np.asarray(msg["sp_pos_enu_m"], float) - sp_v * back, sp_v)
+                # sent at its plan time less the setpoint lead; the target has run on since
+                sent = float(msg.get("sp_t_s") or t_s) - self.cfg.lead_s
+                v.sp_target = (np.asarray(msg["sp_pos_enu_m"], float) + sp_v * (t_s - sent), sp_v)
             v.t_s, v.mode, v.armed = t_s, msg.get("mode", ""), bool(msg.get("armed"))
             if v.phase not in ("lost",):
                 v.track_t.append(t_s)
