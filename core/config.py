@@ -124,10 +124,6 @@ class DegradeConfig:
     #: planner keeps it that much farther off, beyond the tube budget, and off its frozen run,
     #: until the stale rule takes over
     quiet_accel_mps2: float = 3.75
-    #: A tick that comes more than this many of its steps after its last one stalled: it
-    #: re-plans from the measurement, and how far the vehicle strayed from the plan meanwhile
-    #: does not enter its tube (core.tick.ControlTick.step)
-    stall_steps: float = 2.0
 
     def __post_init__(self) -> None:
         for f in fields(self):

@@ -643,11 +643,14 @@ class ControlTick:
         return min(max((e for _, e in self._errors), default=0.0), dg.tube_max_m)
 
     def stalled(self, t_s: float) -> bool:
-        """Whether a tick at ``t_s`` [s] comes after a stall of this tick: more than
-        ``degrade.stall_steps`` steps (of the last plan) since the last one."""
+        """Whether a tick at ``t_s`` [s] comes after a stall of this tick long enough that its
+        neighbours held it stale: more than the planner's stale limit (``stale_after_s``,
+        dilated with the step) since the last one. A shorter stall left it late only: its
+        neighbours kept trusting its plan (with a quiet tube), and how far it strayed from that
+        plan is what its tube must show (four point masses stalled 0.1–0.9 s every 0.1–0.5 s
+        came to 0.71 m when every stall's stray was left out)."""
         last = self._last_t_s
-        h = self.plan.h_s if self.plan is not None else self.h_s
-        return last is not None and t_s - last > self.config.degrade.stall_steps * h + 1e-9
+        return last is not None and t_s - last > self.planner.config.stale_after_s + 1e-9
 
     def step(
         self,
