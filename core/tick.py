@@ -644,13 +644,16 @@ class ControlTick:
 
     def stalled(self, t_s: float) -> bool:
         """Whether a tick at ``t_s`` [s] comes after a stall of this tick long enough that its
-        neighbours held it stale: more than the planner's stale limit (``stale_after_s``,
-        dilated with the step) since the last one. A shorter stall left it late only: its
-        neighbours kept trusting its plan (with a quiet tube), and how far it strayed from that
-        plan is what its tube must show (four point masses stalled 0.1–0.9 s every 0.1–0.5 s
-        came to 0.71 m when every stall's stray was left out)."""
+        neighbours held it stale and its vehicle's target stopped: more than the planner's stale
+        limit (``stale_after_s``, dilated with the step) and the frozen run
+        (``degrade.frozen_run_s``, GUID_TIMEOUT) since the last one. After a shorter stall its
+        neighbours trusted its plan, or its vehicle was still running on, and how far it strayed
+        from that plan is what its tube must show (four point masses stalled 0.1–0.9 s every
+        0.1–0.5 s came to 0.71 m when every stall's stray was left out, and to 1.15–1.48 m in
+        3 of about 20 runs when strays past the stale limit were)."""
         last = self._last_t_s
-        return last is not None and t_s - last > self.planner.config.stale_after_s + 1e-9
+        limit = max(self.planner.config.stale_after_s, self.config.degrade.frozen_run_s)
+        return last is not None and t_s - last > limit + 1e-9
 
     def step(
         self,

@@ -392,16 +392,16 @@ def test_a_tick_after_a_stall_replans_from_the_measurement_and_keeps_the_stray_o
     _, on_time = after(1.0)
     assert not on_time.stalled and on_time.x0_source == "plan"
     assert on_time.tube_m == pytest.approx(0.6)
-    _, late = after(2.4)  # late, within the stale limit (0.5 s): its neighbours trusted the plan
+    _, late = after(7.5)  # 1.5 s: within the frozen run (GUID_TIMEOUT): its stray is its own
     assert not late.stalled and late.tube_m == pytest.approx(0.6)
-    tick, stalled = after(3.0)
+    tick, stalled = after(9.0)
     assert stalled.stalled and stalled.x0_source == "measured" and tick.stalls == 1
     assert stalled.tracking_error_m == pytest.approx(0.6)  # reported, ...
     assert stalled.tube_m == 0.0  # ... not published as the tube
     np.testing.assert_allclose(stalled.plan.knots_pos_enu_m[0], stalled.published_pos_enu_m[0])
     # the errors before the stall stay in the window; the ticks after it measure again
-    p_ref, v_ref = stalled.plan.sample(3.0 * h + h)
-    nxt = tick.step(4.0 * h, p_ref + [0.0, 0.0, 0.1], v_ref, goal)
+    p_ref, v_ref = stalled.plan.sample(9.0 * h + h)
+    nxt = tick.step(10.0 * h, p_ref + [0.0, 0.0, 0.1], v_ref, goal)
     assert not nxt.stalled and nxt.tube_m == pytest.approx(0.05)  # 0.1 m up: 0.1 / c, c = 2
 
 
