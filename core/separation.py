@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
@@ -188,17 +187,3 @@ def unobserved_intervals(track_t_s: np.ndarray, max_gap_s: float) -> list[tuple[
         return []
     d = np.diff(t)
     return [(float(t[k]), float(t[k + 1])) for k in np.nonzero(d > max_gap_s)[0]]
-
-
-def record_coverage(tracks_t_s: Sequence[np.ndarray], max_gap_s: float) -> float:
-    """The share of the vehicles' flight time the record observed: 1 − (time in gaps longer
-    than ``max_gap_s`` [s], :func:`unobserved_intervals`) / (time from each track's first sample
-    to its last), over all tracks. 1.0 when no track spans any time."""
-    span = gaps = 0.0
-    for t in tracks_t_s:
-        t = np.asarray(t, float)
-        if len(t) < 2:
-            continue
-        span += float(t[-1] - t[0])
-        gaps += sum(b - a for a, b in unobserved_intervals(t, max_gap_s))
-    return 1.0 if span <= 0.0 else max(0.0, 1.0 - gaps / span)

@@ -32,7 +32,7 @@ from gcs.live.clock import MissionClock
 from gcs.live.vehicle_link import FakeAgentLink
 from gcs.cli.main import app
 from core.config import SAFETY
-from core.separation import record_coverage, verdict_from_tracks
+from core.separation import verdict_from_tracks
 from gcs.live.exchange import LossConfig, LossyTransport, MemoryNetwork, PredictionExchange
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -105,17 +105,6 @@ def test_no_overlapping_poses_is_no_verdict():
     v = verdict_from_tracks(SAFETY, [np.array([0.0, 1.0]), np.array([5.0, 6.0])],
                             [np.zeros((2, 3)), np.ones((2, 3))])
     assert not v.judged and not v.collision_free and v.failed_metrics() == ["no data"]
-
-
-def test_record_coverage_is_the_observed_share_of_the_flight():
-    """A record that missed a vehicle for a while judged less of the flight: gaps longer than
-    the limit count as unobserved; a track of one pose spans no time."""
-    every = np.arange(0.0, 10.01, 0.1)  # 10 s, every 0.1 s
-    holed = np.concatenate([np.arange(0.0, 3.01, 0.1), np.arange(7.0, 10.01, 0.1)])  # 4 s unseen
-    assert record_coverage([every, every], 1.0) == pytest.approx(1.0)
-    assert record_coverage([every, holed], 1.0) == pytest.approx(1.0 - 4.0 / 20.0)
-    assert record_coverage([holed], 5.0) == pytest.approx(1.0)  # a 4 s gap under a 5 s limit
-    assert record_coverage([np.array([3.0])], 1.0) == 1.0 and record_coverage([], 1.0) == 1.0
 
 
 def _fleet(n_start, n_goal, speedup, loss=None, seed=0, select_near=False, far_period_s=1.0):

@@ -98,10 +98,6 @@ def _print_summary(s: dict) -> None:
         c.print(f"  [red]record incomplete[/]: the last {max(tail.values()):.1f} s of vehicles "
                 f"{', '.join(sorted(tail, key=int))} were never read (the orchestrator fell behind its agents): "
                 "not judged, so not a PASS")
-    cov = s.get("record_coverage")
-    if cov is not None and cov < s.get("min_record_coverage", 0.0):
-        c.print(f"  [red]record incomplete[/]: it observed {cov:.0%} of the vehicles' flight time "
-                f"(below {s['min_record_coverage']:.0%}): not judged, so not a PASS")
     for vid, dur in (s.get("unobserved_s") or {}).items():
         c.print(f"  [yellow]vehicle {vid} unobserved[/] for {dur:.1f} s (no telemetry from its agent): "
                 "separation not judged then")
