@@ -616,11 +616,11 @@ class DmpcPlanner:
 
     def __init__(self, vehicle_id: int, config: DmpcConfig | None = None) -> None:
         self.vehicle_id = int(vehicle_id)
+        config = config or DmpcConfig()
         #: the vehicle's own acceleration and jerk bounds [m/s², m/s³]: its brakes use them
         #: whatever a slowed fleet plans with (:meth:`reconfigure`)
-        self.brake_limits: tuple[float, float | None] = ((config or DmpcConfig()).accel_max_mps2,
-                                                         (config or DmpcConfig()).jerk_max_mps3)
-        self.reconfigure(config or DmpcConfig())
+        self.brake_limits: tuple[float, float | None] = (config.accel_max_mps2, config.jerk_max_mps3)
+        self.reconfigure(config)
         self._last: MpcStep | None = None
         self._u_last = np.zeros(3)
         self._u_before = np.zeros(3)  # the input applied before the last step's (rebrake)

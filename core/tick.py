@@ -447,10 +447,9 @@ def frozen_run(p0: np.ndarray, v0: np.ndarray, a0: np.ndarray, tau_s: np.ndarray
     close = np.exp(-dt / tc)
     pos = pt + vt * run + 0.5 * a0 * run * run + v_end * tc * (1.0 - decay) + (p0 - pt) * close
     vel = np.where(dt < t_run, vt + a0 * run, v_end * decay) - (p0 - pt) * close / tc
-    v0 = vt
-    # the run's length, sampled (it may turn back)
+    # the target's run's length, sampled (it may turn back)
     ts = np.linspace(0.0, t_run, 9)[:, None]
-    knots = v0 * ts + 0.5 * a0 * ts * ts
+    knots = vt * ts + 0.5 * a0 * ts * ts
     length = float(np.linalg.norm(np.diff(knots, axis=0), axis=1).sum()) + float(np.linalg.norm(v_end)) * tc
     return pos, vel, tube_m + degrade.silent_reach_min_m + 0.1 * length
 

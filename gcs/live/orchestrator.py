@@ -526,9 +526,10 @@ class VehicleState:
     vel_enu_mps: np.ndarray | None = None
     #: acceleration feed-forward of its last setpoint [m/s², ENU] (None: none sent)
     sp_accel_enu_mps2: np.ndarray | None = None
-    #: its last setpoint as of its last telemetry: the target's position then [m] and velocity
-    #: [m/s] (ENU), None until reported (core.tick.frozen_run)
-    sp_target: tuple[np.ndarray, np.ndarray] | None = None
+    #: its last setpoint as of its last telemetry report, as reported: position [m], velocity
+    #: [m/s] (ENU), its plan time and the report's time [s]; None until reported (read only
+    #: when the vehicle is pinned: :meth:`Orchestrator._pin`)
+    sp_report: tuple[list, list, float | None, float] | None = None
     t_s: float = math.nan
     mode: str = ""
     armed: bool = False
@@ -715,8 +716,15 @@ class Orchestrator:
         if may_fly and v.vel_enu_mps is not None:
             # silent this long, it has stopped: where it was seen, where its settling or its
             # frozen computer's run along its velocity ended (core.tick.silent_ends_enu_m)
+            target = None
+            if v.sp_report is not None:
+                sp_p, sp_v, sp_t, tel_t = v.sp_report
+                sp_v = np.asarray(sp_v, float)
+                # sent at its plan time less the setpoint lead; the target has run on since
+                sent = (tel_t if sp_t is None else float(sp_t)) - self.cfg.lead_s
+                target = (np.asarray(sp_p, float) + sp_v * (tel_t - sent), sp_v)
             pts, tube = silent_ends_enu_m(v.pos_enu_m, v.vel_enu_mps, accel_enu_mps2=v.sp_accel_enu_mps2,
-                                          target=v.sp_target)
+                                          target=target)
         v.pin_reach_m = tube
         others = [u.vid for u in self.alive()]
         self.broadcast({"type": "obstacle", "vehicle": vid, "pos_enu_m": np.asarray(pts).tolist(), "tube_m": tube},
@@ -868,10 +876,7 @@ class Orchestrator:
             if msg.get("sp_accel_enu_mps2") is not None:
                 v.sp_accel_enu_mps2 = np.asarray(msg["sp_accel_enu_mps2"], float)
             if msg.get("sp_pos_enu_m") is not None and msg.get("sp_vel_enu_mps") is not None:
-                sp_v = np.asarray(msg["sp_vel_enu_mps"], float)
-                # sent at its plan time less the setpoint lead; the target has run on since
-                sent = float(msg.get("sp_t_s") or t_s) - self.cfg.lead_s
-                v.sp_target = (np.asarray(msg["sp_pos_enu_m"], float) + sp_v * (t_s - sent), sp_v)
+                v.sp_report = (msg["sp_pos_enu_m"], msg["sp_vel_enu_mps"], msg.get("sp_t_s") or None, t_s)
             v.t_s, v.mode, v.armed = t_s, msg.get("mode", ""), bool(msg.get("armed"))
             if v.phase not in ("lost",):
                 v.track_t.append(t_s)
