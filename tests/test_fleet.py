@@ -221,3 +221,5 @@ def test_mavsdk_telemetry_is_live_only_once_updates_come_a_stream_period_apart(m
     assert update(0.1) and update(0.06)  # 10 Hz, with jitter
     assert not update(2.5e-5) and not update(3e-5)  # a backlog draining
     assert update(0.09)  # live again
+    # a simulator at speedup 6 streams 10 Hz of its time at 60 Hz of wall time
+    assert not update(1.0 / 60.0) and link.local_streaming(6.0)

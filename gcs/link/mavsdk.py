@@ -251,12 +251,16 @@ class MavsdkLink:
         self._local_gap_s = now - self._t_local_s if self._t_local_s else math.inf
         self._t_local_s = now
 
-    def local_streaming(self) -> bool:
+    def local_streaming(self, speedup: float = 1.0) -> bool:
         """Whether the newest LOCAL_POSITION_NED came at least half a stream period after the
         one before it: the stream is live. After this process stalled, the updates queued
         meanwhile arrive microseconds apart, each stamped on arrival: the first ones are
-        seconds old (a process stopped 2.5 s planned from positions 5 m behind its vehicles)."""
-        return self._t_local_s > 0.0 and self._local_gap_s >= 0.5 / max(self.config.rate_local_hz, 1e-3)
+        seconds old (a process stopped 2.5 s planned from positions 5 m behind its vehicles).
+        ``speedup``: the vehicle's simulated time runs this much faster than the wall clock, and
+        its streams with it (at 6, 10 Hz is 60 Hz of wall time: against the 10 Hz period no update
+        ever counted as live, and every stall cost the agent the whole 1 s catch-up wait)."""
+        period_s = 1.0 / max(self.config.rate_local_hz * max(speedup, 1e-3), 1e-3)
+        return self._t_local_s > 0.0 and self._local_gap_s >= 0.5 * period_s
 
     def _on_global(self, p) -> None:
         self._global = (p.latitude_deg, p.longitude_deg, p.absolute_altitude_m, p.relative_altitude_m)

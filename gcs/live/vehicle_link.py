@@ -223,7 +223,7 @@ class MavsdkAgentLink:
     def caught_up(self) -> bool:
         """Whether the telemetry is live again, not a backlog queued while this process stalled
         (``MavsdkLink.local_streaming``)."""
-        return self.link is not None and self.link.local_streaming()
+        return self.link is not None and self.link.local_streaming(self.clock.speedup)
 
     def last_wall_s(self) -> float:
         tel = self._tel()
