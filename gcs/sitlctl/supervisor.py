@@ -420,9 +420,10 @@ def supervise(run_dir: Path, state_dir: Path) -> int:
     def on_exit(ex: VehicleExit) -> None:
         v = state["vehicles"][ex.spec.index]
         v.update(process="exited", exit_code=ex.returncode, tail=ex.tail)
-        store.write(state)
+        # the event first: whoever reads the state's "exited" finds the event already written
         event("vehicle-exited", index=ex.spec.index, sysid=ex.spec.sysid, exit_code=ex.returncode,
               message=ex.message())
+        store.write(state)
         print(ex.message(), flush=True)
 
     backend.watch(on_exit, period_s=0.2)
