@@ -554,13 +554,67 @@ def test_killed_simulator_is_named_and_avoided(tmp_path):
     assert s["collision_free"]
     # from its last pose on, the lost vehicle was unobserved: said, not judged
     assert s["unobserved_s"].get("2", 0) > 1.0, s["unobserved_s"]
-    assert set(s["final_error_m"]) == {"0", "1", "3"} and s["max_final_error_m"] <= 0.5
+    assert set(s["final_error_m"]) == {"0", "1", "3"}
     log, decode = _read(log_path)
     assert log.complete
     texts = [m["message"] for _, m in decode("/fleet/events")]
     assert any("vehicle 2 lost" in t for t in texts)
     assert any("avoid its last known position" in t for t in texts)
+    # killed before it left, vehicle 2 sits on vehicle 3's goal (its start): that goal is named
+    # as blocked and not waited for; every other vehicle arrives
+    pin = np.array([float(x) for x in next(t for t in texts if "avoid its last known position" in t)
+                    .split("position (")[1].split(")")[0].split(",")])
+    blocked = {int(k) for k in s["blocked_goals"]}
+    scale = np.array([1.0, 1.0, 0.5])
+    for i in (0, 1, 3):
+        clear = float(np.linalg.norm((np.asarray(goal[i]) - pin) * scale))
+        if clear < s["r_min_m"]:
+            assert i in blocked, (i, clear, s["blocked_goals"])
+        if i not in blocked:
+            assert s["final_error_m"][str(i)] <= 0.5, (i, s["final_error_m"])
+    assert all(b["by_vehicle"] == 2 for b in s["blocked_goals"].values())
     _assert_pin_avoided(decode, lost=2, others=(0, 1, 3), r_min_m=s["r_min_m"])
+
+
+def test_a_goal_under_a_lost_vehicles_pin_is_named_and_not_waited_for(tmp_path):
+    """A vehicle lost where another's goal is (killed before it left its start, the other's goal
+    in a swap) blocks that goal: its agents keep the planning radius from the pin, so the leg
+    would wait out its timeout. The orchestrator names the goal as blocked and waits for the
+    others only; a goal just clear of the pin is still waited for."""
+    import dataclasses
+    import types
+
+    from core.dmpc import DmpcConfig
+    from gcs.live.orchestrator import Orchestrator, Plan, TransformConfig
+
+    cfg = dataclasses.replace(DmpcConfig(), r_min_m=1.5, collision_margin_m=1.0)
+    plan = Plan(start_enu_m=np.zeros((3, 3)), goal_enu_m=np.zeros((3, 3)), start_name="s", goal_name="g",
+                dmpc_cfg=cfg, backend=types.SimpleNamespace(kind="builtin"), backend_note="", specs=[None] * 3, frame=None,
+                takeoff_enu_m=np.zeros((3, 3)))
+    orch = Orchestrator(TransformConfig(agents_per_process=1, log_path=str(tmp_path / "run.mcap")), plan)
+
+    class Sink:
+        def __getattr__(self, name):
+            return lambda *a, **k: None
+
+    orch.logger = Sink()
+    wreck = np.array([16.5, 1.0, 9.2])
+    goals = {0: [16.0, 0.0, 10.0], 1: [16.5, 1.0 + 2.3, 9.2]}  # inside 2.5 - 0.5 m, and 2.3 m clear
+    for vid, g in goals.items():
+        orch.vehicles[vid].goal_enu_m = np.asarray(g)
+        orch.vehicles[vid].pos_enu_m = np.asarray(g) + [0.0, -3.0, 0.0]
+    orch.vehicles[2].pos_enu_m = wreck
+    orch.vehicles[2].goal_enu_m = np.zeros(3)
+    orch.mark_lost(2, "killed")
+    clear_m = float(np.linalg.norm((np.asarray(goals[0]) - wreck) * [1, 1, 0.5]))  # 1.19 m (ellipsoid)
+    assert orch.vehicles[0].goal_blocked == (2, pytest.approx(clear_m))
+    assert orch.vehicles[1].goal_blocked is None
+    assert any(f"vehicle 0: its goal is {clear_m:.1f} m from lost vehicle 2" in t for _, _, t in orch.events)
+    assert not orch._all_held(0.0)  # vehicle 1 is 3 m off its goal
+    orch.vehicles[1].pos_enu_m = np.asarray(goals[1])
+    assert orch._all_held(0.0)  # vehicle 0, 3 m off its blocked goal, is not waited for
+    s = orch.summary(None)
+    assert s["blocked_goals"] == {"0": {"by_vehicle": 2, "clearance_m": round(orch.vehicles[0].goal_blocked[1], 3)}}
 
 
 def _assert_pin_avoided(decode, lost, others, r_min_m):

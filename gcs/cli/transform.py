@@ -103,6 +103,9 @@ def _print_summary(s: dict) -> None:
                 "separation not judged then")
     for lv in s["lost_vehicles"]:
         c.print(f"  [red]lost vehicle {lv['vehicle']}[/]: {lv['reason']}")
+    for vid, b in (s.get("blocked_goals") or {}).items():
+        c.print(f"  [yellow]vehicle {vid} could not reach its goal[/]: lost vehicle {b['by_vehicle']} is pinned "
+                f"{b['clearance_m']:.1f} m from it")
     if s.get("error"):
         c.print(f"  [red]error[/]: {s['error']}")
     c.print(f"  log                 {s['log']}")

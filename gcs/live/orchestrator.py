@@ -539,6 +539,10 @@ class VehicleState:
     lost_reason: str = ""
     last_msg_wall_s: float = 0.0  #: monotonic time of the last message from its agent [s]
     pin_reach_m: float = 0.0  #: tube of its pinned obstacle while lost (it may still fly) [m]
+    pin_enu_m: np.ndarray | None = None  #: its pinned obstacle's points while lost [m, ENU, (P, 3)]
+    #: its goal lies inside the planning radius of a lost vehicle's pin: that vehicle's id and
+    #: the goal's clearance from the pin [m, ellipsoid metric]; it cannot arrive, is not waited for
+    goal_blocked: tuple[int, float] | None = None
     arrived_since_s: float | None = None
     steps: int = 0
     late: int = 0  #: late DMPC steps, and periods missed without a step (a stall)
@@ -726,6 +730,7 @@ class Orchestrator:
             pts, tube = silent_ends_enu_m(v.pos_enu_m, v.vel_enu_mps, accel_enu_mps2=v.sp_accel_enu_mps2,
                                           target=target)
         v.pin_reach_m = tube
+        v.pin_enu_m = np.asarray(pts, float).reshape(-1, 3)
         others = [u.vid for u in self.alive()]
         self.broadcast({"type": "obstacle", "vehicle": vid, "pos_enu_m": np.asarray(pts).tolist(), "tube_m": tube},
                        only=others)
@@ -733,6 +738,31 @@ class Orchestrator:
         self.event("warning", f"vehicle {vid}: others avoid its last known position ({p[0]:.1f}, {p[1]:.1f}, {p[2]:.1f}) m"
                    + (f" and the {len(pts) - 1} places its last setpoint or a frozen run along its velocity end, "
                       f"{tube:.1f} m wide" if may_fly else ""), show=False)
+        self._check_blocked_goals()
+
+    def _check_blocked_goals(self) -> None:
+        """Mark each live vehicle whose goal a lost vehicle's pin blocks: its agents keep the
+        planning radius (r_min + margin, plus the pin's tube, ellipsoid metric) from the pin, so
+        a goal closer than that less the arrival tolerance cannot be reached. Such a vehicle
+        keeps clear of the pin and is not waited for; the event and the summary name it."""
+        d = self.plan.dmpc_cfg
+        scale = np.array([1.0, 1.0, 1.0 / d.scale_z_c])
+        for u in self.alive():
+            u.goal_blocked = None
+            if u.goal_enu_m is None:
+                continue
+            for w in self.vehicles:
+                if not w.lost or w.pin_enu_m is None:
+                    continue
+                clear_m = float(np.min(np.linalg.norm((w.pin_enu_m - u.goal_enu_m) * scale, axis=1)))
+                r_m = d.r_min_m + d.collision_margin_m + w.pin_reach_m
+                if clear_m < r_m - self.cfg.arrive_tol_m and (u.goal_blocked is None or clear_m < u.goal_blocked[1]):
+                    u.goal_blocked = (w.vid, clear_m)
+            if u.goal_blocked is not None:
+                w_id, clear_m = u.goal_blocked
+                self.event("warning", f"vehicle {u.vid}: its goal is {clear_m:.1f} m from lost vehicle {w_id}'s "
+                           f"pinned position (planning radius {d.r_min_m + d.collision_margin_m:.1f} m): it "
+                           "cannot arrive there, keeps clear of it and is not waited for")
 
     def _check_vehicles(self) -> None:
         for ex in self.plan.backend.poll():
@@ -1170,6 +1200,8 @@ class Orchestrator:
             raise VehicleError("every vehicle was lost")
         ok = True
         for v in alive:
+            if v.goal_blocked is not None:  # a lost vehicle's pin sits on its goal
+                continue
             inside = v.pos_enu_m is not None and np.linalg.norm(v.pos_enu_m - v.goal_enu_m) <= self.cfg.arrive_tol_m
             if inside:
                 if v.arrived_since_s is None:
@@ -1282,6 +1314,8 @@ class Orchestrator:
             if v.vid in self.conns:
                 self.conns[v.vid].send({"type": "goal", "goal_enu_m": v.goal_enu_m.tolist(), "fleet": fleet,
                                         "vel_max_xy_mps": leg.vel_max_xy_mps, "leg": self.leg_index})
+        if any(v.lost for v in self.vehicles):
+            self._check_blocked_goals()
 
     async def finish_flight(self, end: str) -> None:
         """``end``: land (where they are) or hold."""
@@ -1573,6 +1607,9 @@ class Orchestrator:
                     "loss_injected_p": self.cfg.loss_p, "injected_lost": injected_lost},
             "assignment": None if self.assignment is None else self.assignment.to_dict(),
             "lost_vehicles": lost,
+            # goals a lost vehicle's pin sits on: not reachable, not waited for (in final_error_m)
+            "blocked_goals": {str(v.vid): {"by_vehicle": v.goal_blocked[0], "clearance_m": round(v.goal_blocked[1], 3)}
+                              for v in self.vehicles if v.goal_blocked is not None and not v.lost},
             "unobserved_s": unobserved,
             # the record ends early for these vehicles [s before the run's end]
             "record_tail_missing_s": tail,
