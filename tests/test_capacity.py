@@ -51,6 +51,7 @@ def test_a_fleet_that_does_not_fit_is_refused_in_one_line_and_force_flies_it(tmp
     import gcs.live.capacity as capacity
 
     monkeypatch.setattr(capacity, "machine_speed", lambda *a, **k: 1.0)  # the reference machine's costs
+    monkeypatch.setattr(capacity, "other_load", lambda *a, **k: capacity.NO_OTHER_LOAD)  # an idle machine
     log = tmp_path / "x.mcap"
     base = ["transform", "--from", "line", "--to", "V", "-n", "4", "--backend", "fake", "--speedup", "4",
             "--log", str(log), "--quiet", "--no-land", "--instance", "95"]
@@ -81,6 +82,7 @@ def test_the_calibration_cannot_claim_more_than_the_trusted_slowdown(monkeypatch
     machine that flies them with 1.0 core: the estimate trusts it up to ×1.5."""
     from gcs.live import capacity
 
+    monkeypatch.setattr(capacity, "other_load", lambda *a, **k: capacity.NO_OTHER_LOAD)  # an idle machine
     monkeypatch.setattr(capacity, "machine_speed", lambda model=capacity.COSTS: 3.0)
     est = capacity.estimate(13, 1.0, "builtin", cores=2)
     assert est.speed_factor == capacity.SPEED_TRUSTED and est.fits
@@ -110,3 +112,53 @@ def test_agents_are_packed_earlier_beside_ardupilot_sitl():
     assert auto_agents_per_process(13, 2, "ardupilot") == 7  # beside 13 arducopter processes: two of 7
     assert auto_agents_per_process(8, 2, "ardupilot") == 1
     assert auto_agents_per_process(40, 2) == 20
+
+
+def test_fair_shares_water_fill_the_cores():
+    from gcs.live.capacity import fair_shares
+
+    assert fair_shares([0.2, 0.3], 1.6) == [0.2, 0.3]  # room for all: what each needs
+    got = fair_shares([0.5, 0.5, 1.0, 1.0, 0.2], 1.6)  # two agent processes, two hogs, a simulator
+    assert got[4] == pytest.approx(0.2) and got[:4] == pytest.approx([0.35] * 4)
+    assert sum(got) == pytest.approx(1.6)
+    assert fair_shares([3.0], 2.0) == [1.0]  # one process runs on one core at most
+
+
+def test_cpu_hogs_count_against_few_big_processes_not_many_small_ones():
+    """Two busy loops on the 2 cores (measured: 13 vehicles in 27 small processes flew with 0
+    late steps beside them; 40 in two agent processes of 20 ran 6–14 % late and 2 runs in 7
+    came below r_min, while the estimate, blind to the load, passed them)."""
+    from gcs.live.capacity import OtherLoad, forced_max_n, start_scale
+
+    ref = dict(cores=2, speed_factor=0.85)  # this VM's reading in those runs: x0.84-0.98
+    hogs = OtherLoad(2, 2.0, saturated=True)
+    assert estimate(40, 1.0, **ref).fits  # idle: fits (it flew safely so)
+    busy = estimate(40, 1.0, **ref, others=hogs)
+    assert not busy.fits and busy.max_n < 40 and "2 busy tasks" in busy.line()
+    assert 0.2 < start_scale(busy, 0.2) < 1.0  # --force starts it slowed, its agents fitting
+    assert forced_max_n(busy, 0.2) >= 40
+    assert estimate(13, 1.0, **ref, others=hogs).fits  # 13 small processes get what they need
+    # light tasks (0.1 core each) take only what they use: 40 (1.36 cores) fits beside two of
+    # them, not beside three (1.66 of the 1.6 usable)
+    assert estimate(40, 1.0, **ref, others=OtherLoad(2, 0.2)).fits
+    assert not estimate(40, 1.0, **ref, others=OtherLoad(3, 0.3)).fits
+
+
+def test_other_load_sees_busy_loops_and_an_idle_machine(monkeypatch):
+    import subprocess
+    import sys
+    import time
+
+    from gcs.live.capacity import cores_available, other_load
+
+    idle = other_load()
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(cores_available())]
+    try:
+        time.sleep(0.3)
+        busy = other_load()
+    finally:
+        for p in hogs:
+            p.kill()
+            p.wait()
+    assert busy.tasks >= max(1, idle.tasks) and busy.cores >= 0.8 * cores_available() and busy.saturated
+    assert busy.cores > idle.cores + 0.5

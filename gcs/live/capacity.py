@@ -10,6 +10,15 @@ ratio to the reference machine's (trusted up to ×1.5, see :func:`estimate`). A 
 demand is at most the usable share of the cores (:meth:`CostModel.usable`): above that,
 measured on the reference machine, DMPC steps start to be late (13 vehicles at speedup 1: 1.0
 cores, 0 late steps; 25: 2.0 cores, 3–5 % late; 40: 3.2 cores, 28 % late and a collision).
+
+Other work on the machine counts too (:func:`other_load`: the runnable tasks and the cores they
+use while this process sleeps, ~0.25 s). The cores are shared out as Linux's fair scheduler
+does, by water-filling (:func:`fair_shares`): a process that needs less than an equal share gets
+what it needs, the others split the rest. A fleet fits when every one of its processes gets
+what it needs. So many small processes fit beside CPU hogs where a few big ones do not: with
+two busy loops on the 2 cores, 13 vehicles (27 small processes) flew with 0 late steps, while
+40 (two agent processes of 20, which the estimate passed as 1.4–1.6 cores of 1.6 when it did
+not look at the load) ran 6–14 % late, and 2 runs in 7 came to 1.14 and 1.38 m.
 """
 
 from __future__ import annotations
@@ -106,6 +115,10 @@ class CapacityEstimate:
     orchestrator_cores: float
     usable_cores: float
     max_n: int  #: the largest fleet that fits at this speedup
+    #: other work on the machine (:func:`other_load`); none when not measured
+    others: "OtherLoad | None" = None
+    #: every process of the run gets what it needs beside ``others`` (:func:`fair_shares`)
+    fits_beside_others: bool = True
 
     @property
     def demand_cores(self) -> float:
@@ -113,15 +126,16 @@ class CapacityEstimate:
 
     @property
     def fits(self) -> bool:
-        return self.demand_cores <= self.usable_cores
+        return self.demand_cores <= self.usable_cores and self.fits_beside_others
 
     def line(self) -> str:
         """One line for the terminal."""
         return (f"capacity: {self.n} vehicles at speedup {self.speedup:g} need ~{self.demand_cores:.1f} cores "
                 f"(agents {self.agents_cores:.1f}, simulators {self.simulators_cores:.1f}, orchestrator "
                 f"{self.orchestrator_cores:.1f}) of {self.usable_cores:.1f} usable ({self.cores} cores × "
-                f"{self.usable_cores / self.cores:.0%}, machine speed ×{self.speed_factor:.2f}); this machine fits up to "
-                f"{self.max_n}")
+                f"{self.usable_cores / self.cores:.0%}, machine speed ×{self.speed_factor:.2f})"
+                + (f", beside other work ({self.others.describe()})" if self.others is not None and self.others.busy else "")
+                + f"; this machine fits up to {self.max_n}")
 
 
 #: The largest slow-down the calibration may claim (see :func:`estimate`).
@@ -170,6 +184,134 @@ def machine_speed(model: CostModel = COSTS, repeats: int = 30) -> float:
     return float(min(max(ratio, 0.25), 20.0))
 
 
+@dataclass(frozen=True)
+class OtherLoad:
+    """Work on the machine that is not this run's: ``tasks`` runnable tasks (median over the
+    samples) using ``cores`` cores [cores] while this process slept."""
+
+    tasks: int
+    cores: float
+    saturated: bool = False  #: they used (nearly) every core: each may want more than it got
+
+    @property
+    def busy(self) -> bool:
+        return self.tasks > 0
+
+    def demands(self) -> list[float]:
+        """Each task's demand [cores]: a whole core each when the cores were saturated (a busy
+        loop takes all it gets), else the measured use shared among them (at most 1 each)."""
+        if self.tasks <= 0:
+            return []
+        each = 1.0 if self.saturated else min(1.0, self.cores / self.tasks)
+        return [each] * self.tasks
+
+    def describe(self) -> str:
+        return f"{self.tasks} busy task{'s' if self.tasks != 1 else ''} using {self.cores:.1f} cores"
+
+
+NO_OTHER_LOAD = OtherLoad(0, 0.0)
+
+
+def _cpu_jiffies(cpus: set[int] | None) -> tuple[int, int] | None:
+    """(busy, total) jiffies of the given CPUs from /proc/stat (all when None); None off Linux."""
+    try:
+        lines = open("/proc/stat").read().splitlines()
+    except OSError:
+        return None
+    busy = total = 0
+    for ln in lines:
+        name, *vals = ln.split()
+        if not name.startswith("cpu") or name == "cpu":
+            continue
+        if cpus is not None and int(name[3:]) not in cpus:
+            continue
+        v = [int(x) for x in vals[:8]]  # user nice system idle iowait irq softirq steal
+        total += sum(v)
+        busy += sum(v) - v[3] - v[4]
+    return busy, total
+
+
+def other_load(window_s: float = 0.25, samples: int = 10) -> OtherLoad:
+    """What other work uses this machine now: the runnable tasks (``/proc/loadavg``'s running
+    count less this reader, median of ``samples``) and the cores busy while this process sleeps
+    over ``window_s`` [s] (``/proc/stat``, the CPUs this process may use). No load off Linux."""
+    try:
+        cpus: set[int] | None = set(os.sched_getaffinity(0))
+    except AttributeError:
+        cpus = None
+    first = _cpu_jiffies(cpus)
+    if first is None:
+        return NO_OTHER_LOAD
+    running = []
+    for _ in range(max(1, samples)):
+        time.sleep(window_s / max(1, samples))
+        try:
+            running.append(int(open("/proc/loadavg").read().split()[3].split("/")[0]) - 1)
+        except (OSError, ValueError, IndexError):
+            return NO_OTHER_LOAD
+    last = _cpu_jiffies(cpus)
+    if last is None or last[1] <= first[1]:
+        return NO_OTHER_LOAD
+    n_cpu = len(cpus) if cpus is not None else (os.cpu_count() or 1)
+    share = (last[0] - first[0]) / (last[1] - first[1])  # busy share of the CPUs' time
+    cores = share * n_cpu
+    tasks = int(np.median(running)) if running else 0
+    if cores < 0.1 or tasks <= 0:  # idle: the odd daemon waking up
+        return OtherLoad(0, round(cores, 2))
+    return OtherLoad(tasks, round(cores, 2), saturated=share >= 0.9)
+
+
+def fair_shares(demands: list[float], cores: float) -> list[float]:
+    """What each of ``demands`` [cores] gets of ``cores`` [cores] under a fair scheduler:
+    water-filling (no task gets more than it needs; the tasks that need more than the level
+    all get the level; no task more than one core)."""
+    d = [min(max(x, 0.0), 1.0) for x in demands]
+    if sum(d) <= cores:
+        return d
+    order = sorted(range(len(d)), key=lambda i: d[i])
+    out = [0.0] * len(d)
+    left, k = cores, len(d)
+    for idx, i in enumerate(order):
+        level = left / (k - idx)
+        if d[i] <= level:
+            out[i] = d[i]
+            left -= d[i]
+        else:
+            for j in order[idx:]:
+                out[j] = level
+            break
+    return out
+
+
+def _process_demands(n: int, speedup: float, backend: str, speed: float, model: CostModel,
+                     cores: int, scale: float) -> list[float]:
+    """Each of the run's processes' demand [cores]: agent processes, simulator processes, the
+    orchestrator (as :func:`_demand`, split the way the run packs them)."""
+    from sitl.backend import pack
+
+    a, s, o = _demand(n, speedup, backend, speed, model, cores, scale)
+    app = auto_agents_per_process(n, max(1, int(cores)), backend)
+    agents = [a * len(g) / n for g in pack(n, app)]
+    if backend in ("fake", "attached"):
+        sims: list[float] = []
+    elif backend == "ardupilot":
+        sims = [s / n] * n
+    else:
+        groups = pack(n, auto_vehicles_per_process(n, speedup, max(1, int(cores))))
+        sims = [s * len(g) / n for g in groups]
+    return agents + sims + [o]
+
+
+def _fits_beside(n: int, speedup: float, backend: str, speed: float, model: CostModel, cores: int,
+                 usable: float, others: OtherLoad, scale: float = 1.0) -> bool:
+    """Every process of the run gets what it needs of the usable cores beside ``others``."""
+    if not others.busy:
+        return True
+    ours = _process_demands(n, speedup, backend, speed, model, cores, scale)
+    got = fair_shares(ours + others.demands(), usable)
+    return all(g >= d - 1e-9 for g, d in zip(got, [min(x, 1.0) for x in ours])) and max(ours) <= 1.0
+
+
 def _demand(n: int, speedup: float, backend: str, speed: float, model: CostModel,
             cores: int = 2, scale: float = 1.0) -> tuple[float, float, float]:
     """(agents, simulators, orchestrator) [cores]; ``scale``: the fleet's speed scale, the
@@ -192,9 +334,11 @@ def _demand(n: int, speedup: float, backend: str, speed: float, model: CostModel
 
 
 def estimate(n: int, speedup: float, backend: str = "builtin", *, cores: int | None = None,
-             speed_factor: float | None = None, model: CostModel = COSTS) -> CapacityEstimate:
+             speed_factor: float | None = None, model: CostModel = COSTS,
+             others: OtherLoad | None = None) -> CapacityEstimate:
     """The CPU a run of ``n`` vehicles at ``speedup`` needs on this machine (``cores`` and
-    ``speed_factor`` default to this machine's)."""
+    ``speed_factor`` default to this machine's; ``others``, the machine's other work, is
+    measured (:func:`other_load`) when ``speed_factor`` is not given, else none)."""
     if n < 1 or not (speedup > 0 and math.isfinite(speedup)):
         raise ConfigError(f"capacity: need n >= 1 and speedup > 0, got {n}, {speedup}")
     cores = cores_available() if cores is None else cores
@@ -202,13 +346,23 @@ def estimate(n: int, speedup: float, backend: str = "builtin", *, cores: int | N
         # the calibration is a 0.3 s micro-benchmark: on the reference VM it read ×1.2 to ×3.1
         # within minutes while the 13-vehicle runs it judged used 0.96–1.06 cores each, as the
         # model says at ×1.0; it is trusted to say a machine is slower only up to SPEED_TRUSTED
+        if others is None:
+            others = other_load()
         speed = min(machine_speed(model), SPEED_TRUSTED)
     else:
         speed = speed_factor
+    others = NO_OTHER_LOAD if others is None else others
     usable = model.usable(speedup) * cores
     a, s, o = _demand(n, speedup, backend, speed, model, cores)
-    max_n = _largest_fitting(lambda m: sum(_demand(m, speedup, backend, speed, model, cores)) <= usable)
-    return CapacityEstimate(n, float(speedup), backend, cores, speed, a, s, o, usable, max_n)
+
+    def fits(m: int) -> bool:
+        return (sum(_demand(m, speedup, backend, speed, model, cores)) <= usable
+                and _fits_beside(m, speedup, backend, speed, model, cores, usable, others))
+
+    max_n = _largest_fitting(fits)
+    beside = _fits_beside(n, speedup, backend, speed, model, cores, usable, others)
+    return CapacityEstimate(n, float(speedup), backend, cores, speed, a, s, o, usable, max_n,
+                            others if others.busy else None, beside)
 
 
 def _largest_fitting(fits: Callable[[int], bool]) -> int:
@@ -229,6 +383,15 @@ def _demand_of(est: CapacityEstimate, scale: float, model: CostModel, n: int | N
                        scale))
 
 
+def _fits_at(est: CapacityEstimate, scale: float, model: CostModel, n: int | None = None) -> bool:
+    """The run of ``est`` (or of ``n`` vehicles like it) fits at speed ``scale``, beside the
+    machine's other work."""
+    m = est.n if n is None else n
+    return (_demand_of(est, scale, model, m) <= est.usable_cores
+            and _fits_beside(m, est.speedup, est.backend, est.speed_factor, model, est.cores, est.usable_cores,
+                             est.others or NO_OTHER_LOAD, scale))
+
+
 def start_scale(est: CapacityEstimate, scale_min: float, model: CostModel = COSTS) -> float:
     """The fleet's speed scale to start a run with (:mod:`core.governor`): 1 when ``est`` fits,
     else the largest scale in [``scale_min``, 1] at which the dilated agents fit (two decimals,
@@ -239,7 +402,7 @@ def start_scale(est: CapacityEstimate, scale_min: float, model: CostModel = COST
         return 1.0
 
     def fits(sc: float) -> bool:
-        return _demand_of(est, sc, model) <= est.usable_cores
+        return _fits_at(est, sc, model)
 
     if not fits(scale_min):
         return scale_min
@@ -250,6 +413,11 @@ def start_scale(est: CapacityEstimate, scale_min: float, model: CostModel = COST
     return max(scale_min, math.floor(lo * 100) / 100)
 
 
+def fits_slowest(est: CapacityEstimate, scale_min: float, model: CostModel = COSTS) -> bool:
+    """Whether the run of ``est`` fits slowed to ``scale_min`` (the slowest the governor goes)."""
+    return _fits_at(est, scale_min, model)
+
+
 def slowest_demand_cores(est: CapacityEstimate, scale_min: float, model: CostModel = COSTS) -> float:
     """Cores the run of ``est`` needs slowed to ``scale_min`` (the slowest the governor goes)."""
     return _demand_of(est, scale_min, model)
@@ -257,7 +425,8 @@ def slowest_demand_cores(est: CapacityEstimate, scale_min: float, model: CostMod
 
 def forced_max_n(est: CapacityEstimate, scale_min: float, model: CostModel = COSTS) -> int:
     """The largest fleet ``--force`` may fly at ``est``'s speedup: slowed to ``scale_min`` it
-    fits (its demand is at most the usable share of the cores). Beyond it the agents starve
-    even in slow motion: 100 vehicles on 2 cores, slowed to 20 % (2.6 cores needed of 1.6
-    usable), came to 1.19 m with 16 % of the steps late and five agents silent for 6 s."""
-    return _largest_fitting(lambda n: _demand_of(est, scale_min, model, n) <= est.usable_cores)
+    fits (its demand is at most the usable share of the cores, beside the machine's other work).
+    Beyond it the agents starve even in slow motion: 100 vehicles on 2 cores, slowed to 20 %
+    (2.6 cores needed of 1.6 usable), came to 1.19 m with 16 % of the steps late and five agents
+    silent for 6 s."""
+    return _largest_fitting(lambda n: _fits_at(est, scale_min, model, n))

@@ -423,21 +423,23 @@ def preflight(cfg: TransformConfig) -> Plan:
     from gcs.live.capacity import estimate
 
     capacity = estimate(n, cfg.speedup, backend.kind, cores=cfg.cores)
+    beside = (f" beside other work ({capacity.others.describe()}, their fair share of the cores)"
+              if capacity.others is not None else "")
     if not capacity.fits and not cfg.force:
         raise InputError(f"{n} vehicles at speedup {cfg.speedup:g} do not fit this machine: they need "
-                         f"~{capacity.demand_cores:.1f} cores of {capacity.usable_cores:.1f} usable; it fits up "
+                         f"~{capacity.demand_cores:.1f} cores of {capacity.usable_cores:.1f} usable{beside}; it fits up "
                          f"to {capacity.max_n} (fewer vehicles, a lower --speedup, or --force to try anyway)")
     if not capacity.fits:
         from core.errors import BeyondCapacityError
         from core.governor import GOVERNOR
-        from gcs.live.capacity import forced_max_n, slowest_demand_cores
+        from gcs.live.capacity import fits_slowest, forced_max_n, slowest_demand_cores
 
-        slowest = slowest_demand_cores(capacity, GOVERNOR.scale_min)
-        if slowest > capacity.usable_cores:
+        if not fits_slowest(capacity, GOVERNOR.scale_min):
+            slowest = slowest_demand_cores(capacity, GOVERNOR.scale_min)
             raise BeyondCapacityError(f"{n} vehicles at speedup {cfg.speedup:g} cannot be flown safely here, not even with "
                              f"--force: slowed to {GOVERNOR.scale_min:.0%} they still need ~{slowest:.1f} cores of "
-                             f"{capacity.usable_cores:.1f} usable, and starved agents' vehicles fly on unsupervised; --force flies "
-                             f"up to {forced_max_n(capacity, GOVERNOR.scale_min)} (fewer vehicles or a lower --speedup)")
+                             f"{capacity.usable_cores:.1f} usable{beside}, and starved agents' vehicles fly on unsupervised; "
+                             f"--force flies up to {forced_max_n(capacity, GOVERNOR.scale_min)} (fewer vehicles or a lower --speedup)")
     backend.preflight(specs)
     for i in range(n):
         port = cfg.udp_base + i
@@ -1620,7 +1622,9 @@ class Orchestrator:
                 "fits": self.plan.capacity.fits, "forced": bool(self.cfg.force and not self.plan.capacity.fits),
                 "demand_cores": round(self.plan.capacity.demand_cores, 2),
                 "usable_cores": round(self.plan.capacity.usable_cores, 2), "max_n": self.plan.capacity.max_n,
-                "speed_factor": round(self.plan.capacity.speed_factor, 2)},
+                "speed_factor": round(self.plan.capacity.speed_factor, 2),
+                "other_load": None if self.plan.capacity.others is None else {
+                    "tasks": self.plan.capacity.others.tasks, "cores": self.plan.capacity.others.cores}},
             "error": None if error is None else str(error),
             "cpu_s": dict(self.cpu),
             "log": str(self.log_path),
