@@ -12,10 +12,10 @@ measured on the reference machine, DMPC steps start to be late (13 vehicles at s
 cores, 0 late steps; 25: 2.0 cores, 3–5 % late; 40: 3.2 cores, 28 % late and a collision).
 
 Other work on the machine counts too (:func:`other_load`: the runnable tasks and the cores they
-use while this process sleeps, ~0.25 s). The cores are shared out as Linux's fair scheduler
-does, by water-filling (:func:`fair_shares`): a process that needs less than an equal share gets
-what it needs, the others split the rest. A fleet fits when every one of its processes gets
-what it needs. So many small processes fit beside CPU hogs where a few big ones do not: with
+use while this process sleeps, ~0.25 s). The usable cores are shared out as Linux's fair
+scheduler shares the cores, by water-filling (:func:`fair_shares`): a process that needs less
+than an equal share gets what it needs, the others split the rest (a busy loop wants a whole
+core). A fleet fits when every one of its agent and simulator processes gets what it needs. So many small processes fit beside CPU hogs where a few big ones do not: with
 two busy loops on the 2 cores, 13 vehicles (27 small processes) flew with 0 late steps, while
 40 (two agent processes of 20, which the estimate passed as 1.4–1.6 cores of 1.6 when it did
 not look at the load) ran 6–14 % late, and 2 runs in 7 came to 1.14 and 1.38 m.
@@ -304,12 +304,16 @@ def _process_demands(n: int, speedup: float, backend: str, speed: float, model: 
 
 def _fits_beside(n: int, speedup: float, backend: str, speed: float, model: CostModel, cores: int,
                  usable: float, others: OtherLoad, scale: float = 1.0) -> bool:
-    """Every process of the run gets what it needs of the usable cores beside ``others``."""
+    """The run fits beside ``others``: its processes and the other tasks share the usable cores
+    as the fair scheduler shares the cores (:func:`fair_shares`), and every agent and simulator
+    process gets what it needs (the orchestrator takes its share: when it falls behind, its
+    record has gaps, said in the summary, and no vehicle waits for it)."""
     if not others.busy:
         return True
     ours = _process_demands(n, speedup, backend, speed, model, cores, scale)
     got = fair_shares(ours + others.demands(), usable)
-    return all(g >= d - 1e-9 for g, d in zip(got, [min(x, 1.0) for x in ours])) and max(ours) <= 1.0
+    vehicles = range(len(ours) - 1)  # the last is the orchestrator
+    return max(ours) <= 1.0 and all(got[i] >= ours[i] - 1e-9 for i in vehicles)
 
 
 def _demand(n: int, speedup: float, backend: str, speed: float, model: CostModel,
