@@ -223,3 +223,57 @@ def test_mavsdk_telemetry_is_live_only_once_updates_come_a_stream_period_apart(m
     assert update(0.09)  # live again
     # a simulator at speedup 6 streams 10 Hz of its time at 60 Hz of wall time
     assert not update(1.0 / 60.0) and link.local_streaming(6.0)
+
+
+@pytest.mark.parametrize("before_s", [3.0, 1.0])
+def test_the_agent_sets_guid_timeout_and_puts_the_vehicles_own_value_back(before_s, monkeypatch):
+    """Every agent sets GUID_TIMEOUT = 1 s on its vehicle (its frozen run assumes it); a vehicle
+    it did not start gets its own value back when the agent closes (nothing is written when the
+    vehicle already has 1 s)."""
+    import asyncio
+
+    from core.config import LIVE
+    from gcs.link import mavsdk as mv
+    from gcs.live.agent_config import AgentConfig
+    from gcs.live.clock import MissionClock
+    from gcs.live.vehicle_link import MavsdkAgentLink
+
+    class ParamLink:
+        def __init__(self):
+            self.params, self.writes = {"GUID_TIMEOUT": before_s}, []
+
+        async def wait_healthy(self, timeout_s):
+            pass
+
+        async def get_param_float(self, name, timeout_s=5.0):
+            return self.params[name]
+
+        async def set_param_float(self, name, value, timeout_s=5.0):
+            self.params[name] = value
+            self.writes.append((name, value))
+
+        async def close(self):
+            pass
+
+    fake = ParamLink()
+
+    async def connect(*a, **k):
+        return fake
+
+    monkeypatch.setattr(mv.MavsdkLink, "connect", staticmethod(connect))
+    clock = MissionClock(time.time(), 1.0)
+    cfg = AgentConfig(0, (0,), "tcpout://127.0.0.1:5760", (0.0, 0.0, 0.0), "00" * 32, clock.epoch_wall_s, 1.0)
+
+    async def go():
+        link = MavsdkAgentLink(cfg, clock)
+        await link.start(5.0)
+        during = fake.params["GUID_TIMEOUT"]
+        await link.close()
+        return during
+
+    assert asyncio.run(go()) == pytest.approx(LIVE.guid_timeout_s)
+    assert fake.params["GUID_TIMEOUT"] == pytest.approx(before_s)
+    if before_s == LIVE.guid_timeout_s:
+        assert fake.writes == []
+    else:
+        assert fake.writes == [("GUID_TIMEOUT", LIVE.guid_timeout_s), ("GUID_TIMEOUT", before_s)]

@@ -189,7 +189,9 @@ def transform_cmd(
     live_port_: Optional[int] = live_port_option(),
 ) -> None:
     """Fly the fleet from formation FROM to formation TO: GA assignment on live positions, one DMPC
-    agent process per vehicle exchanging predictions over UDP, everything logged to one MCAP."""
+    agent process per vehicle exchanging predictions over UDP, everything logged to one MCAP.
+    Each agent sets GUID_TIMEOUT = 1 s on its vehicle for the run and puts the vehicle's own
+    value back at the end."""
     from gcs.live.orchestrator import TransformConfig
 
     kv, ka = _pair(kill_vehicle, "--fault-kill", "I@T (vehicle index @ seconds)", int, None, 5.0)

@@ -229,6 +229,16 @@ class MavsdkLink:
         except Exception as exc:  # noqa: BLE001 - MAVSDK's ParamError, a timeout, a dead link
             raise VehicleError(f"{self.name}: cannot set {name} = {value:g}: {exc or type(exc).__name__}") from None
 
+    async def get_param_float(self, name: str, timeout_s: float = 5.0) -> float:
+        """The vehicle's parameter ``name`` (REAL32); VehicleError naming it when the vehicle
+        does not answer within ``timeout_s`` [s]."""
+        from mavsdk.asyncio.plugins.param import ParamAsync
+
+        try:
+            return float(await asyncio.wait_for(ParamAsync(self._system).get_param_float(name), timeout_s))
+        except Exception as exc:  # noqa: BLE001 - MAVSDK's ParamError, a timeout, a dead link
+            raise VehicleError(f"{self.name}: cannot read {name}: {exc or type(exc).__name__}") from None
+
     def _spawn(self, coro: Awaitable) -> None:
         self._tasks.append(asyncio.ensure_future(coro))
 

@@ -17,6 +17,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from core.config import LIVE
+from core.errors import GcsError
 from gcs.live.agent_config import AgentConfig
 from gcs.live.clock import MissionClock
 
@@ -188,6 +189,8 @@ class MavsdkAgentLink:
         self.cfg = cfg
         self.clock = clock
         self.link: Any = None
+        #: the vehicle's GUID_TIMEOUT before the agent set its own [s], put back at close
+        self.guid_timeout_restore_s: float | None = None
         self._started_wall = time.time()
         scheme, _, rest = cfg.link_url.partition("://")
         host, _, port = rest.rpartition(":")
@@ -205,8 +208,16 @@ class MavsdkAgentLink:
                                              timeout_s=min(30.0, timeout_wall_s), host=self.host, url=self.url)
         await self.link.wait_healthy(timeout_wall_s)
         # a frozen computer's vehicle must stop its target when the planners assume it does
-        # (core.config.DegradeConfig.frozen_run_s); VehicleError naming the parameter if refused
-        await self.link.set_param_float("GUID_TIMEOUT", LIVE.guid_timeout_s)
+        # (core.config.DegradeConfig.frozen_run_s); VehicleError naming the parameter if refused.
+        # The vehicle's own value is put back when the agent closes (a vehicle this tool did not
+        # start keeps its settings)
+        try:
+            before = await self.link.get_param_float("GUID_TIMEOUT")
+        except GcsError:
+            before = None  # unread: set it all the same, nothing to put back
+        if before is None or abs(before - LIVE.guid_timeout_s) > 1e-6:
+            await self.link.set_param_float("GUID_TIMEOUT", LIVE.guid_timeout_s)
+            self.guid_timeout_restore_s = before
 
     def _tel(self):
         return None if self.link is None else self.link.telemetry()
@@ -263,4 +274,10 @@ class MavsdkAgentLink:
 
     async def close(self) -> None:
         if self.link is not None:
+            if self.guid_timeout_restore_s is not None:
+                value, self.guid_timeout_restore_s = self.guid_timeout_restore_s, None
+                try:
+                    await self.link.set_param_float("GUID_TIMEOUT", value, timeout_s=1.0)
+                except GcsError:
+                    pass  # a dead link: the vehicle keeps 1 s (said in docs/architecture.md)
             await self.link.close()
