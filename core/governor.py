@@ -10,7 +10,15 @@ lateness costs shrinks with the speed; it raises the scale again once the steps 
 The rule (:meth:`SpeedGovernor.update`), over the DMPC steps reported in the last
 ``window_s`` [s, wall]: more than ``late_high`` of them late (or missed) → the scale × ``slow``
 (never below ``scale_min``); at most ``late_low`` late and ``calm_s`` since the last change →
-the scale ÷ ``recover`` (never above 1). One decision per ``decide_s``. The same scale for every
+the scale ÷ ``recover``, never above 1 nor above the *ceiling*. One decision per ``decide_s``.
+
+The ceiling keeps the fleet from climbing back into the load it just slowed out of. A slow-down
+sets it to the new scale; the scale preflight started the fleet at (over capacity, ``--force``)
+is one too. It rises ÷ ``recover`` (to 1 at most) after ``ceiling_relax_s`` of judged calm
+windows (≥ ``min_steps`` steps, at most ``late_low`` late). Without it the fleet cycled: 40
+vehicles beside two CPU hogs, started at 27 %, sped up to 34 % and 42 % on the transform's first
+calm windows (18 steps), ran 14–27 % late within 4 s and came to 1.56 m (ellipsoid) as it
+slowed again; over the run it went up and down ten times. The same scale for every
 vehicle keeps their plans consistent: each agent's next plan, made under the new bound, is
 checked against its neighbours' latest predictions as any plan is (the velocity rows of the QP
 let a vehicle above the new bound brake at its acceleration limit, so the bound never makes a
@@ -43,9 +51,11 @@ class GovernorConfig:
     scale_min: float = 0.2  #: never slower than this share of the speed bounds
     decide_s: float = 1.0  #: one decision per this long
     min_steps: int = 5  #: no decision on fewer steps than this in the window
+    ceiling_relax_s: float = 10.0  #: the ceiling rises after this much judged calm [s]
 
     def __post_init__(self) -> None:
-        for name in ("window_s", "late_high", "slow", "late_low", "calm_s", "recover", "scale_min", "decide_s"):
+        for name in ("window_s", "late_high", "slow", "late_low", "calm_s", "recover", "scale_min", "decide_s",
+                     "ceiling_relax_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"GovernorConfig.{name} must be finite and > 0, got {v}")
@@ -82,6 +92,10 @@ class SpeedGovernor:
     slowed_s: float = 0.0
     _last_t_s: float | None = None
     min_scale: float = 1.0
+    #: the scale never rises above this (module docstring): the last slow-down's scale, or the
+    #: start scale, raised ÷ recover per ``ceiling_relax_s`` of judged calm
+    ceiling: float = 1.0
+    _calm_judged_s: float = 0.0
 
     def start_at(self, scale: float, t_s: float) -> None:
         """Start slowed at ``scale`` in (0, 1] at wall time ``t_s`` [s] (a fleet over capacity,
@@ -89,6 +103,8 @@ class SpeedGovernor:
         if not (0.0 < scale <= 1.0):
             raise ConfigError(f"governor: start scale must be in (0, 1], got {scale}")
         self.scale = float(scale)
+        self.ceiling = self.scale  # preflight's word: no faster until the run has shown it can
+        self._calm_judged_s = 0.0
         self.min_scale = min(self.min_scale, self.scale)
         self._last_change_s = float(t_s)
         self._last_t_s = float(t_s)
@@ -106,17 +122,26 @@ class SpeedGovernor:
             self._steps.popleft()
         if t_s - self._last_decision_s < self.cfg.decide_s:
             return None
+        since_s = min(t_s - self._last_decision_s, 2.0 * self.cfg.decide_s)
         self._last_decision_s = t_s
         steps = sum(s for _, s, _ in self._steps)
         late = sum(x for _, _, x in self._steps)
         if steps < self.cfg.min_steps:
             return None
         frac = late / steps
+        if frac <= self.cfg.late_low:
+            self._calm_judged_s += since_s
+            if self._calm_judged_s >= self.cfg.ceiling_relax_s and self.ceiling < 1.0:
+                self.ceiling = min(1.0, self.ceiling / self.cfg.recover)
+                self._calm_judged_s = 0.0
+        elif frac > self.cfg.late_high:
+            self._calm_judged_s = 0.0
         new = self.scale
         if frac > self.cfg.late_high:
             new = max(self.cfg.scale_min, self.scale * self.cfg.slow)
+            self.ceiling = new
         elif frac <= self.cfg.late_low and t_s - self._last_change_s >= self.cfg.calm_s:
-            new = min(1.0, self.scale / self.cfg.recover)
+            new = max(self.scale, min(1.0, self.ceiling, self.scale / self.cfg.recover))
         if new == self.scale:
             return None
         self.scale = new

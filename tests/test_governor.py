@@ -31,11 +31,31 @@ def test_sustained_lateness_slows_the_fleet_down_to_the_floor_and_calm_brings_it
     assert [round(d.scale, 3) for d in slow] == want
     assert all(d.late_fraction > 0.4 for d in slow) and g.min_scale == pytest.approx(0.2)
     assert g.slowed_s == pytest.approx(15.0 - slow[0].t_s, abs=0.05)
-    back = _feed(g, 15.0, 60.0, 0.0)
-    assert back[0].t_s >= 15.0 + 3.0  # the late steps leave the window, then calm_s
+    back = _feed(g, 15.0, 120.0, 0.0)
+    # the late steps leave the window, then the ceiling (the last slow-down's 20 %) rises
+    # ÷ 0.8 per 10 s of calm windows, and the scale with it: not back into the load at once
+    assert back[0].t_s >= 15.0 + g.cfg.ceiling_relax_s
+    assert back[0].scale == pytest.approx(0.2 / g.cfg.recover)
     assert back[-1].scale == 1.0 and all(b.scale > a.scale for a, b in zip(back, back[1:]))
     gaps = [b.t_s - a.t_s for a, b in zip(back, back[1:])]
-    assert min(gaps) >= g.cfg.calm_s - 1e-9
+    assert min(gaps) >= g.cfg.ceiling_relax_s - g.cfg.decide_s - 1e-9
+
+
+def test_after_slowing_the_fleet_does_not_climb_straight_back_into_the_load():
+    """The cycle measured at 40 vehicles beside two CPU hogs: late at 42 %, slowed to 20 %, calm
+    there, back to 42 % within 10 s, late again. The ceiling holds it at the scale it slowed to."""
+    g = SpeedGovernor()
+    g.start_at(0.42, 0.0)
+    slowed = _feed(g, 0.0, 4.0, 0.3)  # late at 42 %
+    slowed += _feed(g, 4.0, 4.0 + g.cfg.window_s, 0.0)  # on time again: the late steps leave the window
+    low = g.scale
+    assert slowed and low < 0.42 and g.ceiling == pytest.approx(low)
+    t1 = slowed[-1].t_s + g.cfg.ceiling_relax_s - 1.0
+    calm = _feed(g, 4.0 + g.cfg.window_s, t1, 0.0)
+    assert calm == [] and g.scale == low  # calm, but not yet for long enough
+    later = _feed(g, t1, 60.0, 0.0)
+    assert later and later[0].scale == pytest.approx(low / g.cfg.recover)
+    assert later[0].t_s >= slowed[-1].t_s + g.cfg.ceiling_relax_s - g.cfg.decide_s
 
 
 def test_on_time_steps_and_blips_leave_the_speed_alone():
@@ -104,10 +124,10 @@ def test_a_slowed_tick_steps_less_often_and_travels_as_far_per_step():
 def test_the_governor_can_start_slowed_and_waits_calm_before_speeding_up():
     g = SpeedGovernor()
     g.start_at(0.3, 0.0)
-    assert g.scale == 0.3 and g.min_scale == 0.3
-    ups = _feed(g, 0.0, 2.9, 0.0)
-    assert ups == []  # not before calm_s
-    ups = _feed(g, 2.9, 4.5, 0.0)
+    assert g.scale == 0.3 and g.min_scale == 0.3 and g.ceiling == 0.3
+    ups = _feed(g, 0.0, g.cfg.ceiling_relax_s - 0.5, 0.0)
+    assert ups == []  # preflight's scale is a ceiling until the run has been calm that long
+    ups = _feed(g, g.cfg.ceiling_relax_s - 0.5, g.cfg.ceiling_relax_s + 1.5, 0.0)
     assert ups and ups[0].scale == pytest.approx(0.3 / g.cfg.recover)
     with pytest.raises(ConfigError):
         g.start_at(0.0, 0.0)
