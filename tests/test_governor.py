@@ -177,3 +177,40 @@ def test_a_lost_vehicles_backlog_does_not_slow_the_fleet(lost, tmp_path):
         assert decision is None and orch.governor.scale == 1.0
     else:
         assert decision is not None and orch.governor.scale < 1.0
+
+
+@pytest.mark.parametrize("fits", [False, True])
+def test_an_over_capacity_fleet_starts_each_leg_at_the_floor(fits, tmp_path):
+    """New goals are the heaviest steps: a fleet flying over capacity (--force) starts each leg
+    at the governor's floor and tells its agents; a fleet that fits keeps its speed."""
+    import types
+
+    from gcs.live.orchestrator import Orchestrator, Plan, TransformConfig
+
+    plan = Plan(start_enu_m=np.zeros((2, 3)), goal_enu_m=np.zeros((2, 3)), start_name="s", goal_name="g",
+                dmpc_cfg=None, backend=None, backend_note="", specs=[None, None], frame=None,
+                takeoff_enu_m=np.zeros((2, 3)), capacity=types.SimpleNamespace(fits=fits))
+    orch = Orchestrator(TransformConfig(agents_per_process=1, log_path=str(tmp_path / "run.mcap")), plan)
+
+    class Sink:
+        def __getattr__(self, name):
+            return lambda *a, **k: None
+
+    sent = []
+
+    class Conn:
+        def send(self, msg):
+            sent.append(msg)
+
+    orch.logger = Sink()
+    orch.conns = {0: Conn(), 1: Conn()}
+    orch.governor.start_at(0.45, 0.0)
+    orch._slow_start_leg(0)
+    if fits:
+        assert orch.governor.scale == 0.45 and sent == []
+    else:
+        floor = orch.governor.cfg.scale_min
+        assert orch.governor.scale == floor and orch.governor.ceiling == floor
+        assert sent == [{"type": "speed", "scale": floor}] * 2
+        assert orch.speed_changes[-1]["scale"] == floor
+        assert any("leg 1 starts slowed to 20%" in t for _, _, t in orch.events)

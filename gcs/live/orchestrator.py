@@ -1254,6 +1254,7 @@ class Orchestrator:
         wait until every vehicle has held its goal for the leg's hold; record the leg."""
         self.leg_index = k
         self.event("info", f"leg {k + 1}/{len(self.plan.legs)}: {leg.name}")
+        self._slow_start_leg(k)
         self.set_phase("assign")
         await self.assign(leg)
         t_goals = self.t_goals_s
@@ -1283,6 +1284,22 @@ class Orchestrator:
         self.logger.log_leg(self.t_ns(t_end), k, leg.name, "end", t_goals, rec)
         self.event("info", f"leg {k + 1} ({leg.name}): every vehicle arrived in {t_arrived - t_goals:.1f} s and held "
                    f"{leg.hold_s:.0f} s; final error max {rec['max_final_error_m']:.2f} m")
+
+    def _slow_start_leg(self, k: int) -> None:
+        """An over-capacity fleet (``--force``) starts each leg at the governor's floor: the
+        first steps after new goals are the run's heaviest (every agent re-plans against every
+        conflict at once), and the scale preflight chose was not slow enough there: 36 vehicles
+        beside two CPU hogs, at 41 %, ran late at once and came to 0.96 m before the governor got
+        down. Calm windows raise it again under the governor's ceiling (core.governor)."""
+        cap = self.plan.capacity
+        floor = self.governor.cfg.scale_min
+        if cap is None or cap.fits or not self.cfg.governor or self.governor.scale <= floor:
+            return
+        self.governor.start_at(floor, time.monotonic())
+        self.speed_changes.append({"t_s": self.clock(), "scale": floor, "late_fraction": None, "steps": 0})
+        self.event("warning", f"leg {k + 1} starts slowed to {floor:.0%} of its speed bounds (over capacity, "
+                   "--force: new goals are the heaviest steps)")
+        self.broadcast({"type": "speed", "scale": floor})
 
     async def assign(self, leg) -> None:
         """The GA on the live positions, off the event loop and out of its process (it takes
