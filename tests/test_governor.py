@@ -156,18 +156,9 @@ def test_a_lost_vehicles_backlog_does_not_slow_the_fleet(lost, tmp_path):
     same backlog from a vehicle still in the fleet does slow it."""
     import time
 
-    from gcs.live.orchestrator import Orchestrator, Plan, TransformConfig
+    from orchfactory import bare_orchestrator
 
-    plan = Plan(start_enu_m=np.zeros((2, 3)), goal_enu_m=np.zeros((2, 3)), start_name="s", goal_name="g",
-                dmpc_cfg=None, backend=None, backend_note="", specs=[None, None], frame=None,
-                takeoff_enu_m=np.zeros((2, 3)))
-    orch = Orchestrator(TransformConfig(agents_per_process=1, log_path=str(tmp_path / "run.mcap")), plan)
-
-    class Sink:
-        def __getattr__(self, name):
-            return lambda *a, **k: None
-
-    orch.logger = Sink()
+    orch = bare_orchestrator(tmp_path, 2)
     orch.vehicles[1].lost = lost
     for k in range(20):
         orch.on_message({"type": "step", "vehicle": 1, "t_s": 1.0 + 0.2 * k, "missed_steps": 49 if k == 0 else 0})
@@ -185,24 +176,15 @@ def test_an_over_capacity_fleet_starts_each_leg_at_the_floor(fits, tmp_path):
     at the governor's floor and tells its agents; a fleet that fits keeps its speed."""
     import types
 
-    from gcs.live.orchestrator import Orchestrator, Plan, TransformConfig
+    from orchfactory import bare_orchestrator
 
-    plan = Plan(start_enu_m=np.zeros((2, 3)), goal_enu_m=np.zeros((2, 3)), start_name="s", goal_name="g",
-                dmpc_cfg=None, backend=None, backend_note="", specs=[None, None], frame=None,
-                takeoff_enu_m=np.zeros((2, 3)), capacity=types.SimpleNamespace(fits=fits))
-    orch = Orchestrator(TransformConfig(agents_per_process=1, log_path=str(tmp_path / "run.mcap")), plan)
-
-    class Sink:
-        def __getattr__(self, name):
-            return lambda *a, **k: None
-
+    orch = bare_orchestrator(tmp_path, 2, capacity=types.SimpleNamespace(fits=fits))
     sent = []
 
     class Conn:
         def send(self, msg):
             sent.append(msg)
 
-    orch.logger = Sink()
     orch.conns = {0: Conn(), 1: Conn()}
     orch.governor.start_at(0.45, 0.0)
     orch._slow_start_leg(0)

@@ -582,22 +582,11 @@ def test_a_goal_under_a_lost_vehicles_pin_is_named_and_not_waited_for(tmp_path):
     would wait out its timeout. The orchestrator names the goal as blocked and waits for the
     others only; a goal just clear of the pin is still waited for."""
     import dataclasses
-    import types
 
     from core.dmpc import DmpcConfig
-    from gcs.live.orchestrator import Orchestrator, Plan, TransformConfig
+    from orchfactory import bare_orchestrator
 
-    cfg = dataclasses.replace(DmpcConfig(), r_min_m=1.5, collision_margin_m=1.0)
-    plan = Plan(start_enu_m=np.zeros((3, 3)), goal_enu_m=np.zeros((3, 3)), start_name="s", goal_name="g",
-                dmpc_cfg=cfg, backend=types.SimpleNamespace(kind="builtin"), backend_note="", specs=[None] * 3, frame=None,
-                takeoff_enu_m=np.zeros((3, 3)))
-    orch = Orchestrator(TransformConfig(agents_per_process=1, log_path=str(tmp_path / "run.mcap")), plan)
-
-    class Sink:
-        def __getattr__(self, name):
-            return lambda *a, **k: None
-
-    orch.logger = Sink()
+    orch = bare_orchestrator(tmp_path, 3, dmpc_cfg=dataclasses.replace(DmpcConfig(), r_min_m=1.5, collision_margin_m=1.0))
     wreck = np.array([16.5, 1.0, 9.2])
     goals = {0: [16.0, 0.0, 10.0], 1: [16.5, 1.0 + 2.3, 9.2]}  # inside 2.5 - 0.5 m, and 2.3 m clear
     for vid, g in goals.items():
