@@ -15,10 +15,11 @@ Other work on the machine counts too (:func:`other_load`: the runnable tasks and
 use while this process sleeps, ~0.25 s). The usable cores are shared out as Linux's fair
 scheduler shares the cores, by water-filling (:func:`fair_shares`): a process that needs less
 than an equal share gets what it needs, the others split the rest (a busy loop wants a whole
-core). A fleet fits when every one of its agent and simulator processes gets what it needs. So many small processes fit beside CPU hogs where a few big ones do not: with
-two busy loops on the 2 cores, 13 vehicles (27 small processes) flew with 0 late steps, while
-40 (two agent processes of 20, which the estimate passed as 1.4–1.6 cores of 1.6 when it did
-not look at the load) ran 6–14 % late, and 2 runs in 7 came to 1.14 and 1.38 m.
+core). A fleet fits when every one of its agent and simulator processes gets what it needs. So
+many small processes fit beside CPU hogs where a few big ones do not: with two busy loops on the
+2 cores, 13 vehicles (27 small processes) flew with 0 late steps, while 40 (two agent processes
+of 20, which the estimate passed as 1.4–1.6 cores of 1.6 when it did not look at the load) ran
+6–14 % late, and 2 runs in 7 came to 1.14 and 1.38 m.
 """
 
 from __future__ import annotations
@@ -316,6 +317,14 @@ def _fits_beside(n: int, speedup: float, backend: str, speed: float, model: Cost
     return max(ours) <= 1.0 and all(got[i] >= ours[i] - 1e-9 for i in vehicles)
 
 
+def _fits(n: int, speedup: float, backend: str, speed: float, model: CostModel, cores: int,
+          usable: float, others: OtherLoad, scale: float = 1.0) -> bool:
+    """``n`` vehicles at speed ``scale`` fit: their demand is at most the usable cores, and
+    every agent and simulator process gets what it needs beside ``others``."""
+    return (sum(_demand(n, speedup, backend, speed, model, cores, scale)) <= usable
+            and _fits_beside(n, speedup, backend, speed, model, cores, usable, others, scale))
+
+
 def _demand(n: int, speedup: float, backend: str, speed: float, model: CostModel,
             cores: int = 2, scale: float = 1.0) -> tuple[float, float, float]:
     """(agents, simulators, orchestrator) [cores]; ``scale``: the fleet's speed scale, the
@@ -359,11 +368,7 @@ def estimate(n: int, speedup: float, backend: str = "builtin", *, cores: int | N
     usable = model.usable(speedup) * cores
     a, s, o = _demand(n, speedup, backend, speed, model, cores)
 
-    def fits(m: int) -> bool:
-        return (sum(_demand(m, speedup, backend, speed, model, cores)) <= usable
-                and _fits_beside(m, speedup, backend, speed, model, cores, usable, others))
-
-    max_n = _largest_fitting(fits)
+    max_n = _largest_fitting(lambda m: _fits(m, speedup, backend, speed, model, cores, usable, others))
     beside = _fits_beside(n, speedup, backend, speed, model, cores, usable, others)
     return CapacityEstimate(n, float(speedup), backend, cores, speed, a, s, o, usable, max_n,
                             others if others.busy else None, beside)
@@ -390,10 +395,8 @@ def _demand_of(est: CapacityEstimate, scale: float, model: CostModel, n: int | N
 def _fits_at(est: CapacityEstimate, scale: float, model: CostModel, n: int | None = None) -> bool:
     """The run of ``est`` (or of ``n`` vehicles like it) fits at speed ``scale``, beside the
     machine's other work."""
-    m = est.n if n is None else n
-    return (_demand_of(est, scale, model, m) <= est.usable_cores
-            and _fits_beside(m, est.speedup, est.backend, est.speed_factor, model, est.cores, est.usable_cores,
-                             est.others or NO_OTHER_LOAD, scale))
+    return _fits(est.n if n is None else n, est.speedup, est.backend, est.speed_factor, model, est.cores,
+                 est.usable_cores, est.others or NO_OTHER_LOAD, scale)
 
 
 def start_scale(est: CapacityEstimate, scale_min: float, model: CostModel = COSTS) -> float:

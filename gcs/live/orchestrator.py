@@ -747,8 +747,11 @@ class Orchestrator:
         planning radius (r_min + margin, plus the pin's tube, ellipsoid metric) from the pin, so
         a goal closer than that less the arrival tolerance cannot be reached. Such a vehicle
         keeps clear of the pin and is not waited for; the event and the summary name it."""
+        from core.dmpc import scaled_norm
+
         d = self.plan.dmpc_cfg
-        scale = np.array([1.0, 1.0, 1.0 / d.scale_z_c])
+        metric = np.array([1.0, 1.0, d.scale_z_c])
+        r_plan_m = d.r_min_m + d.collision_margin_m
         for u in self.alive():
             u.goal_blocked = None
             if u.goal_enu_m is None:
@@ -756,14 +759,13 @@ class Orchestrator:
             for w in self.vehicles:
                 if not w.lost or w.pin_enu_m is None:
                     continue
-                clear_m = float(np.min(np.linalg.norm((w.pin_enu_m - u.goal_enu_m) * scale, axis=1)))
-                r_m = d.r_min_m + d.collision_margin_m + w.pin_reach_m
-                if clear_m < r_m - self.cfg.arrive_tol_m and (u.goal_blocked is None or clear_m < u.goal_blocked[1]):
+                clear_m = float(np.min(scaled_norm(w.pin_enu_m - u.goal_enu_m, metric, d.norm_n)))
+                if clear_m < r_plan_m + w.pin_reach_m - self.cfg.arrive_tol_m and (u.goal_blocked is None or clear_m < u.goal_blocked[1]):
                     u.goal_blocked = (w.vid, clear_m)
             if u.goal_blocked is not None:
                 w_id, clear_m = u.goal_blocked
                 self.event("warning", f"vehicle {u.vid}: its goal is {clear_m:.1f} m from lost vehicle {w_id}'s "
-                           f"pinned position (planning radius {d.r_min_m + d.collision_margin_m:.1f} m): it "
+                           f"pinned position (planning radius {r_plan_m:.1f} m): it "
                            "cannot arrive there, keeps clear of it and is not waited for")
 
     def _check_vehicles(self) -> None:
@@ -1077,11 +1079,9 @@ class Orchestrator:
                 if not cap.fits:
                     self.event("warning", f"over capacity (--force): {cap.line()}", show=False)
                     if self.cfg.governor:
-                        sc = start_scale(cap, self.governor.cfg.scale_min)
-                        self.governor.start_at(sc, time.monotonic())
-                        self.speed_changes.append({"t_s": self.clock(), "scale": sc, "late_fraction": None, "steps": 0})
-                        self.event("warning", f"fleet starts slowed to {sc:.0%} of its speed bounds and step rate "
-                                   "(over capacity, --force)")
+                        self._start_slowed(start_scale(cap, self.governor.cfg.scale_min),
+                                           "fleet starts slowed to {:.0%} of its speed bounds and step rate "
+                                           "(over capacity, --force)")
             # Called from the main thread: the vehicles' parent-death signal is tied to it. The
             # wait for their ports is ours (async), so that Ctrl-C is served at once.
             self.plan.backend.start(self.plan.specs, self.run_dir, wait=False, should_stop=lambda: self.stopping)
@@ -1295,11 +1295,16 @@ class Orchestrator:
         floor = self.governor.cfg.scale_min
         if cap is None or cap.fits or not self.cfg.governor or self.governor.scale <= floor:
             return
-        self.governor.start_at(floor, time.monotonic())
-        self.speed_changes.append({"t_s": self.clock(), "scale": floor, "late_fraction": None, "steps": 0})
-        self.event("warning", f"leg {k + 1} starts slowed to {floor:.0%} of its speed bounds (over capacity, "
-                   "--force: new goals are the heaviest steps)")
-        self.broadcast({"type": "speed", "scale": floor})
+        self._start_slowed(floor, f"leg {k + 1} starts slowed to {{:.0%}} of its speed bounds (over capacity, "
+                           "--force: new goals are the heaviest steps)")
+
+    def _start_slowed(self, scale: float, why: str) -> None:
+        """Set the fleet's speed scale to ``scale`` as a fresh start (core.governor: it is the
+        ceiling too), record and say it (``why`` formatted with the scale), tell the agents."""
+        self.governor.start_at(scale, time.monotonic())
+        self.speed_changes.append({"t_s": self.clock(), "scale": scale, "late_fraction": None, "steps": 0})
+        self.event("warning", why.format(scale))
+        self.broadcast({"type": "speed", "scale": scale})
 
     async def assign(self, leg) -> None:
         """The GA on the live positions, off the event loop and out of its process (it takes
