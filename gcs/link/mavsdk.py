@@ -6,6 +6,10 @@
 * :class:`MavsdkLink` implements it with the ``mavsdk`` 4.x native binding (``mavsdk.asyncio``):
   one ``Mavsdk`` instance per vehicle (usable standalone in an agent process:
   ``link = await MavsdkLink.connect(port, fleet_origin)``).
+* Telemetry arrives on MAVSDK's callback thread and is only stored there (one tuple per
+  stream, replaced whole); setpoints go through the binding's synchronous Offboard call, which
+  queues the message and returns. Neither wakes the event loop per message, which with many
+  links in one agent host was most of the link's cost.
 * :class:`FakeLink` implements it in-process (kinematic point mass) for tests of the logic above.
 * :class:`Fleet` runs an operation over N links in parallel; a timeout or refusal names the
   vehicle and its last STATUSTEXT (:class:`FleetError` carries every per-vehicle failure).
@@ -41,7 +45,7 @@ import json
 import logging
 import math
 import time
-from typing import Awaitable, Callable
+from typing import Callable
 
 import numpy as np
 
@@ -114,6 +118,17 @@ def ensure_executor(max_workers: int = 64) -> None:
         _EXECUTOR_LOOPS.add(id(loop))
 
 
+def _sync_plugin(async_plugin):
+    """The synchronous plugin inside one of ``mavsdk.asyncio``'s wrappers (its ``_plugin``; the
+    wrappers are thin over it in mavsdk 4.x). ConfigError naming the wrapper when a version
+    of the binding no longer has it."""
+    plugin = getattr(async_plugin, "_plugin", None)
+    if plugin is None:
+        raise ConfigError(f"this mavsdk binding's {type(async_plugin).__name__} has no synchronous plugin "
+                          "(_plugin): formation-gcs needs mavsdk 4.x")
+    return plugin
+
+
 class MavsdkLink:
     """A VehicleLink over MAVSDK: ``tcpout://127.0.0.1:PORT``, one Mavsdk instance per vehicle."""
 
@@ -130,16 +145,17 @@ class MavsdkLink:
         self._action = None
         self._offboard = None
         self._direct = None
-        self._tasks: list[asyncio.Task] = []
         self._offboard_started = False
         self._closed = False
-        # telemetry cache (written by subscription tasks on the loop)
-        self._pos_ned_m: np.ndarray | None = None
-        self._vel_ned_mps = np.zeros(3)
-        self._t_local_s = 0.0
-        self._local_gap_s = math.inf  # between the last two LOCAL_POSITION_NED updates [s, monotonic]
-        self._global: tuple[float, float, float, float] | None = None  # lat, lon, amsl, rel
-        self._t_global_s = 0.0
+        # telemetry cache, written by MAVSDK's callback thread (see _start_plugins): each stream
+        # is one tuple, replaced whole, so a reader on the loop never sees half an update
+        #: LOCAL_POSITION_NED: (pos [m, NED], vel [m/s, NED], received [s, monotonic], gap to the
+        #: update before [s]), None until heard
+        self._local: tuple[np.ndarray, np.ndarray, float, float] | None = None
+        #: GLOBAL_POSITION_INT: (lat, lon [deg], amsl, relative alt [m], received [s, monotonic])
+        self._global_t: tuple[float, float, float, float, float] | None = None
+        self._subscriptions: list[tuple[Callable[[object], None], object]] = []
+        self._loop: asyncio.AbstractEventLoop | None = None
         self._home: GeoPoint | None = None
         self._mode = ""
         self._mode_from_heartbeat = False
@@ -197,21 +213,32 @@ class MavsdkLink:
         self._action = ActionAsync(self._system)
         self._offboard = OffboardAsync(self._system)
         self._direct = MavlinkDirectAsync(self._system)
-        tel = self._telemetry
-        spawn = self._spawn
-        spawn(self._watch(tel.subscribe_position_velocity_ned(), self._on_local))
-        spawn(self._watch(tel.subscribe_position(), self._on_global))
-        spawn(self._watch(tel.subscribe_home(), self._on_home))
-        spawn(self._watch(tel.subscribe_armed(), self._on_armed))
-        spawn(self._watch(tel.subscribe_in_air(), self._on_in_air))
-        spawn(self._watch(tel.subscribe_health(), self._on_health))
-        spawn(self._watch(tel.subscribe_status_text(), self._on_statustext))
-        spawn(self._watch(tel.subscribe_flight_mode(), self._on_flight_mode))
-        spawn(self._watch(self._direct.subscribe_message("HEARTBEAT"), self._on_heartbeat))
+        self._loop = asyncio.get_running_loop()
+        # Subscriptions on the binding's synchronous plugins (the async wrappers' ``_plugin``):
+        # the handlers run on MAVSDK's callback thread and only store the newest value. The
+        # async generators instead woke the event loop for every message (a self-pipe write
+        # and a task switch each): with 40 links in one agent host that was ~1,200 wake-ups a
+        # second. Waiters (_wait_for) are woken only by the rare state messages, and poll.
+        sync_tel = _sync_plugin(self._telemetry)
+        direct = _sync_plugin(self._direct)
+        for plugin, stream, handler, wake in (
+                (sync_tel, "position_velocity_ned", self._on_local, False),
+                (sync_tel, "position", self._on_global, False),
+                (sync_tel, "home", self._on_home, True),
+                (sync_tel, "armed", self._on_armed, True),
+                (sync_tel, "in_air", self._on_in_air, True),
+                (sync_tel, "health", self._on_health, False),
+                (sync_tel, "status_text", self._on_statustext, True),
+                (sync_tel, "flight_mode", self._on_flight_mode, True)):
+            handle = getattr(plugin, f"subscribe_{stream}")(self._on_thread(handler, wake))
+            self._subscriptions.append((getattr(plugin, f"unsubscribe_{stream}"), handle))
+        handle = direct.subscribe_message("HEARTBEAT", self._on_thread(self._on_heartbeat, True))
+        self._subscriptions.append((direct.unsubscribe_message, handle))
         # Ask for the streams (ArduCopter sends nothing else by itself). In parallel: each is a
         # command round trip. A stream the vehicle refuses is not fatal here; wait_healthy
         # reports what is missing.
         c = self.config
+        tel = self._telemetry
         results = await asyncio.gather(
             tel.set_rate_position_velocity_ned(c.rate_local_hz), tel.set_rate_position(c.rate_global_hz),
             tel.set_rate_health(c.rate_health_hz), tel.set_rate_home(c.rate_home_hz),
@@ -239,27 +266,43 @@ class MavsdkLink:
         except Exception as exc:  # noqa: BLE001 - MAVSDK's ParamError, a timeout, a dead link
             raise VehicleError(f"{self.name}: cannot read {name}: {exc or type(exc).__name__}") from None
 
-    def _spawn(self, coro: Awaitable) -> None:
-        self._tasks.append(asyncio.ensure_future(coro))
+    def _on_thread(self, handler: Callable[[object], None], wake: bool) -> Callable[[object, object], None]:
+        """A MAVSDK callback (run on its callback thread) that hands each update to
+        ``handler`` and, when ``wake``, wakes the waiters on the loop."""
+        def callback(data, _user_data) -> None:
+            if self._closed:
+                return
+            try:
+                handler(data)
+            except Exception:  # noqa: BLE001 - a bad message must not silence the stream
+                log.debug("%s: telemetry handler failed", self.name, exc_info=True)
+                return
+            if wake and self._loop is not None:
+                try:
+                    self._loop.call_soon_threadsafe(self._events.set)
+                except RuntimeError:  # the loop is closed: the process is ending
+                    pass
+        return callback
 
-    async def _watch(self, gen, handler: Callable) -> None:
-        try:
-            async for item in gen:
-                handler(item)
-                self._events.set()
-        except asyncio.CancelledError:
-            pass
-        finally:
-            await gen.aclose()
+    # -- telemetry handlers (on MAVSDK's callback thread) ----------------------------------------
+    @property
+    def _t_local_s(self) -> float:
+        """When the newest LOCAL_POSITION_NED arrived [s, monotonic]; 0 before the first."""
+        local = self._local
+        return 0.0 if local is None else local[2]
 
-    # -- telemetry handlers (on the loop) --------------------------------------------------------
+    @property
+    def _global(self) -> tuple[float, float, float, float] | None:
+        """(lat, lon [deg], amsl, relative alt [m]) of the newest GLOBAL_POSITION_INT."""
+        g = self._global_t
+        return None if g is None else g[:4]
+
     def _on_local(self, pv) -> None:
         p, v = pv.position, pv.velocity
-        self._pos_ned_m = np.array([p.north_m, p.east_m, p.down_m])
-        self._vel_ned_mps = np.array([v.north_m_s, v.east_m_s, v.down_m_s])
         now = time.monotonic()
-        self._local_gap_s = now - self._t_local_s if self._t_local_s else math.inf
-        self._t_local_s = now
+        before = self._local
+        self._local = (np.array([p.north_m, p.east_m, p.down_m]), np.array([v.north_m_s, v.east_m_s, v.down_m_s]),
+                       now, math.inf if before is None else now - before[2])
 
     def local_streaming(self, speedup: float = 1.0) -> bool:
         """Whether the newest LOCAL_POSITION_NED came at least half a stream period after the
@@ -270,11 +313,12 @@ class MavsdkLink:
         its streams with it (at 6, 10 Hz is 60 Hz of wall time: against the 10 Hz period no update
         ever counted as live, and every stall cost the agent the whole 1 s catch-up wait)."""
         period_s = 1.0 / max(self.config.rate_local_hz * max(speedup, 1e-3), 1e-3)
-        return self._t_local_s > 0.0 and self._local_gap_s >= 0.5 * period_s
+        local = self._local
+        return local is not None and local[3] >= 0.5 * period_s
 
     def _on_global(self, p) -> None:
-        self._global = (p.latitude_deg, p.longitude_deg, p.absolute_altitude_m, p.relative_altitude_m)
-        self._t_global_s = time.monotonic()
+        self._global_t = (p.latitude_deg, p.longitude_deg, p.absolute_altitude_m, p.relative_altitude_m,
+                          time.monotonic())
 
     def _on_home(self, h) -> None:
         if math.isfinite(h.latitude_deg) and math.isfinite(h.longitude_deg):
@@ -340,23 +384,24 @@ class MavsdkLink:
 
     # -- VehicleLink ------------------------------------------------------------------------
     def telemetry(self) -> Telemetry:
+        local, glob = self._local, self._global_t  # one snapshot of each stream
         pos = np.full(3, np.nan)
-        vel = np.zeros(3) if self._pos_ned_m is not None else np.full(3, np.nan)
+        vel = np.zeros(3) if local is not None else np.full(3, np.nan)
         t = 0.0
-        if self.vehicle_frame is not None and self._pos_ned_m is not None:
-            pos = self.vehicle_frame.enu_from_ned(self._pos_ned_m)
-            vel = enu_from_ned_vector(self._vel_ned_mps)
-            t = self._t_local_s
-        elif self._global is not None and math.isfinite(self._global[0]):
-            lat, lon, amsl, _ = self._global
+        if self.vehicle_frame is not None and local is not None:
+            pos = self.vehicle_frame.enu_from_ned(local[0])
+            vel = enu_from_ned_vector(local[1])
+            t = local[2]
+        elif glob is not None and math.isfinite(glob[0]):
+            lat, lon, amsl = glob[:3]
             try:
                 pos = self.frame.enu_from_geodetic(GeoPoint(lat, lon, amsl))
-                t = self._t_global_s
+                t = glob[4]
             except ConfigError:
                 pass
-            if self._pos_ned_m is not None:
-                vel = enu_from_ned_vector(self._vel_ned_mps)
-        lat, lon, amsl, rel = self._global if self._global else (math.nan,) * 4
+            if local is not None:
+                vel = enu_from_ned_vector(local[1])
+        lat, lon, amsl, rel = glob[:4] if glob else (math.nan,) * 4
         local_ok, global_ok, home_ok, armable = self._health
         return Telemetry(self.name, self.sysid, pos, vel, lat, lon, amsl, rel, self._mode, self._armed,
                          self._in_air, local_ok, global_ok, home_ok, armable,
@@ -371,7 +416,8 @@ class MavsdkLink:
                                      + statustext_suffix(self))
             self._events.clear()
             try:
-                await asyncio.wait_for(self._events.wait(), min(remaining, 0.25))
+                # woken by state messages; positions (a takeoff's altitude) are polled
+                await asyncio.wait_for(self._events.wait(), min(remaining, 0.1))
             except asyncio.TimeoutError:
                 pass
 
@@ -474,12 +520,16 @@ class MavsdkLink:
         n, e, d = vf.ned_from_enu(pos)
         vn, ve, vd = vf.vel_ned_from_enu(vel)
         yaw = self.config.yaw_deg if yaw_deg is None else float(yaw_deg)
+        # The synchronous plugin: MAVSDK stores the setpoint and queues its message without
+        # waiting for anything, so a call on the loop costs microseconds, where the async
+        # wrapper sent every setpoint through the thread pool and back.
+        offboard = _sync_plugin(self._offboard)
         try:
             if accel_enu_mps2 is None:
-                await self._offboard.set_position_velocity_ned(PositionNedYaw(n, e, d, yaw), VelocityNedYaw(vn, ve, vd, yaw))
+                offboard.set_position_velocity_ned(PositionNedYaw(n, e, d, yaw), VelocityNedYaw(vn, ve, vd, yaw))
             else:
                 an, ae, ad = vf.vel_ned_from_enu(vec3(accel_enu_mps2, "accel_enu_mps2"))
-                await self._offboard.set_position_velocity_acceleration_ned(
+                offboard.set_position_velocity_acceleration_ned(
                     PositionNedYaw(n, e, d, yaw), VelocityNedYaw(vn, ve, vd, yaw), AccelerationNed(an, ae, ad))
             if not self._offboard_started:
                 await self._offboard.start()
@@ -530,11 +580,12 @@ class MavsdkLink:
         if self._closed:
             return
         self._closed = True
-        for t in self._tasks:
-            t.cancel()
-        if self._tasks:
-            await asyncio.gather(*self._tasks, return_exceptions=True)
-        self._tasks.clear()
+        for unsubscribe, handle in self._subscriptions:
+            try:
+                unsubscribe(handle)
+            except Exception:  # noqa: BLE001 - the instance may already be gone
+                pass
+        self._subscriptions.clear()
         for plugin in (self._telemetry, self._action, self._offboard, self._direct):
             if plugin is not None:
                 try:
