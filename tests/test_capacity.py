@@ -98,10 +98,10 @@ def test_an_over_capacity_fleet_starts_slowed_as_far_as_its_dilated_agents_need(
         return start_scale(estimate(n, 1.0, "builtin", cores=2, speed_factor=1.0), 0.2)
 
     assert sc(13) == 1.0  # fits: full speed
-    mid = sc(50)
+    mid = sc(40)
     assert 0.2 < mid < 1.0
-    assert not estimate(50, 1.0, "builtin", cores=2, speed_factor=1.0).fits
-    assert sc(60) <= mid  # more vehicles, slower
+    assert not estimate(40, 1.0, "builtin", cores=2, speed_factor=1.0).fits
+    assert sc(45) < mid  # more vehicles, slower
     assert sc(100) == 0.2  # nothing fits: the floor
 
 
@@ -132,16 +132,17 @@ def test_cpu_hogs_count_against_few_big_processes_not_many_small_ones():
 
     ref = dict(cores=2, speed_factor=0.85)  # this VM's reading in those runs: x0.84-0.98
     hogs = OtherLoad(2, 2.0, saturated=True)
-    assert estimate(40, 1.0, **ref).fits  # idle: fits (it flew safely so)
-    busy = estimate(40, 1.0, **ref, others=hogs)
-    assert not busy.fits and busy.max_n < 40 and "2 busy tasks" in busy.line()
+    assert estimate(32, 1.0, **ref).fits  # idle: fits (it flew safely so)
+    busy = estimate(32, 1.0, **ref, others=hogs)
+    assert not busy.fits and busy.max_n < 32 and "2 busy tasks" in busy.line()
     assert 0.2 < start_scale(busy, 0.2) < 1.0  # --force starts it slowed, its agents fitting
-    assert forced_max_n(busy, 0.2) >= 40
+    assert forced_max_n(busy, 0.2) >= 32
+    assert forced_max_n(busy, 0.2) < forced_max_n(estimate(32, 1.0, **ref), 0.2)  # the hogs count at the floor too
     assert estimate(13, 1.0, **ref, others=hogs).fits  # 13 small processes get what they need
-    # light tasks (0.1 core each) take only what they use: 40 (1.36 cores) fits beside two of
-    # them, not beside three (1.66 of the 1.6 usable)
-    assert estimate(40, 1.0, **ref, others=OtherLoad(2, 0.2)).fits
-    assert not estimate(40, 1.0, **ref, others=OtherLoad(3, 0.3)).fits
+    # light tasks (0.1 core each) take only what they use: 32 (1.37 cores) fits beside two of
+    # them, not beside three (1.67 of the 1.6 usable)
+    assert estimate(32, 1.0, **ref, others=OtherLoad(2, 0.2)).fits
+    assert not estimate(32, 1.0, **ref, others=OtherLoad(3, 0.3)).fits
 
 
 def test_other_load_sees_busy_loops_and_an_idle_machine(monkeypatch):

@@ -63,14 +63,17 @@ class CostModel:
     usable_share: float = 0.8  #: of the cores at X = 1; beyond it steps start to be late ...
     usable_drop_per_x: float = 0.025  #: ... less this per unit of speedup above 1 (shorter periods)
     #: packed agents (gcs.live.orchestrator.auto_agents_per_process: beyond 16 vehicles, one
-    #: process per core): one interpreter, loop and decode cache for many; measured 2.5 % of a core
-    #: per vehicle at 25 and 50 vehicles, speedup 1 (gcs bench live, grid -> O)
-    agent_packed_fixed: float = 0.010
+    #: process per core): one interpreter, loop and decode cache for many. The fixed share is
+    #: what does not slow down with the fleet (setpoints, telemetry, reports, MAVSDK's threads):
+    #: 0.010 had a fleet forced to the governor's floor read as fitting that did not (90
+    #: vehicles at 20 % used 1.52 % of a core per agent, 1.83 cores in all, 7.7 % late, 1.42 m);
+    #: fitted to that run and to 40 at full speed (2.23 %/vehicle), machine ×0.61
+    agent_packed_fixed: float = 0.019
     datagram_packed_share: float = 0.5  #: ... and each datagram decoded once per process
     #: the embedded simulator beyond one vehicle per core: one process for many (sitl.backend),
-    #: 0.7 / 0.6 / 0.4 % of a core per vehicle at 13 / 25 / 50 (gcs bench live)
+    #: 0.7 / 0.6 / 0.4 % of a core per vehicle at 13 / 25 / 50 (gcs bench live), 0.31 at 90
     builtin_packed_fixed: float = 0.065  #: cores of the packed process at any size ...
-    builtin_packed_per_vehicle_x: float = 0.0027  #: ... plus this per vehicle and unit of speedup
+    builtin_packed_per_vehicle_x: float = 0.0040  #: ... plus this per vehicle and unit of speedup
     ref_step_cpu_s: float = 1.2e-3  #: :func:`machine_speed`'s DMPC step, reference machine [CPU s]
     #: :func:`machine_speed`'s decode, reference machine [CPU s]: 14.5 µs since the wire format
     #: grew (tubes, the far flag); 10 µs before, which read this VM as ×1.4-1.5 while its DMPC
