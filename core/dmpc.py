@@ -128,6 +128,8 @@ from core.errors import ConfigError
 #: a neighbour's contingency rows carry the id ``CONTINGENCY_ID_BASE + its id`` (beyond
 #: core.tick's synthetic obstacle ids)
 CONTINGENCY_ID_BASE = 1_000_000
+#: ... and its co-freeze rows (DmpcConfig.co_freeze_s) ``CO_FREEZE_ID_BASE + its id``
+CO_FREEZE_ID_BASE = 2_000_000
 #: Where the collision constraints go, see DmpcConfig.conflict_steps.
 CONFLICT_STEP_MODES = ("first", "each", "closest", "urgent", "first+closest", "all")
 _INF = 1e30  # PIQP treats |bound| >= 1e30 as infinite
@@ -183,6 +185,14 @@ class DmpcConfig:
     #: ... at r_min, the tubes beyond the budget and this [m] (not r_plan: it is what happens
     #: only if that neighbour freezes)
     contingency_margin_m: float = 0.5
+    #: a ``co_frozen`` neighbour (one stall stops both agents) is also kept apart where both
+    #: go if the stall came now: this vehicle on from its plan's step 1 at that step's velocity,
+    #: the neighbour from its sample at that time at its velocity, for this long [s] (a stalled
+    #: computer's target runs on: DegradeConfig.frozen_run_s). One row per such neighbour, at
+    #: the half or the whole run, whichever is closer, at r_min + tubes + contingency_margin_m,
+    #: after every other row. Without it, 20 agents of one process stopped 3 s at full speed:
+    #: two of them, both stalled, came to 1.09 / 0.72 m. None: off
+    co_freeze_s: float | None = 1.6
     vel_max_xy_mps: float = LIMITS.vel_max_xy_mps  #: horizontal speed bound [m/s]
     vel_max_up_mps: float = LIMITS.vel_max_up_mps  #: climb rate bound [m/s]
     vel_max_down_mps: float = LIMITS.vel_max_down_mps  #: descent rate bound [m/s]
@@ -236,6 +246,7 @@ class DmpcConfig:
         need(self.unfixable_steps >= 0, "unfixable_steps must be >= 0")
         need(self.contingency_s is None or self.contingency_s > 0, "contingency_s must be > 0 (or None)")
         need(self.contingency_margin_m >= 0, "contingency_margin_m must be >= 0 m")
+        need(self.co_freeze_s is None or self.co_freeze_s > 0, "co_freeze_s must be > 0 (or None)")
         need(self.jerk_release_slack_m is None or self.jerk_release_slack_m >= 0,
              "jerk_release_slack_m must be >= 0 (or None)")
         need(self.vel_max_xy_mps > 0, "vel_max_xy_mps must be > 0")
@@ -327,6 +338,10 @@ class NeighbourPrediction:
     #: sample 0 at its velocity: ArduCopter runs the last GUIDED target on), over the planner's
     #: ``contingency_s``: a neighbour heard on time (core.tick.neighbour_views)
     contingency: bool = False
+    #: its agent runs in this vehicle's agent process (an agent host), so one stall stops both
+    #: computers: neither would turn away, both targets run on straight. Kept apart along both
+    #: straight runs too (``DmpcConfig.co_freeze_s``)
+    co_frozen: bool = False
 
     def __post_init__(self) -> None:
         pos = np.asarray(self.pos_enu_m, dtype=float)
@@ -857,6 +872,42 @@ class DmpcPlanner:
                 rows_lo = list(r_j[jj] + np.einsum("cd,cd->c", g, nbp[jj, kk] - free_k))
                 act_ids = [int(nb_ids[j]) for j in jj]
                 act_steps = [int(k) for k in kk]
+            mutual = [j for j in range(n_real) if nb_first[j].co_frozen]
+            if cfg.co_freeze_s is not None and mutual and len(rows_g) < cfg.max_neighbour_slots and kn >= 2:
+                # both computers stall now: own target on from step 1 at its velocity, the
+                # neighbour's from its sample there at its velocity; a row at the closer of the
+                # run's half and end (the lines may cross in between)
+                mj = np.asarray(mutual)
+                v_own = (own_prev[1] - own_prev[0]) / cfg.h_s
+                q0 = nbp_all[mj, 0]
+                w0 = (nbp_all[mj, 1] - nbp_all[mj, 0]) / cfg.h_s
+                taus = np.array([0.5, 1.0]) * cfg.co_freeze_s
+                rel_t = (own_prev[0][None, None, :] + taus[None, :, None] * v_own[None, None, :]
+                         - (q0[:, None, :] + taus[None, :, None] * w0[:, None, :]))  # (M, 2, 3)
+                th_t = scaled_norm(rel_t, scale, cfg.norm_n)  # (M, 2)
+                pick = np.argmin(th_t, axis=1)
+                th_m = th_t[np.arange(len(mj)), pick]
+                r_c = cfg.r_min_m + widen[mj] + cfg.contingency_margin_m
+                hit = np.nonzero(th_m < r_c + cfg.detect_margin_m)[0]
+                if hit.size:
+                    hit = hit[np.argsort(th_m[hit], kind="stable")][: cfg.max_neighbour_slots - len(rows_g)]
+                    tau_h = taus[pick[hit]]
+                    rel = rel_t[hit, pick[hit]]
+                    for c in np.nonzero(th_m[hit] <= 1e-6)[0]:
+                        ang = 2.399963 * (self.vehicle_id + 1)
+                        rel[c] = np.array([math.cos(ang), math.sin(ang), 0.0])
+                    g = constraint_normals(rel, scale, cfg.norm_n, cfg.right_hand_rad)  # (C, 3)
+                    lam0 = pm.lam.reshape(kn, 3, -1)[0]
+                    lamv0 = pm.lam_v.reshape(kn, 3, -1)[0]
+                    free_p = (pm.a0 @ x0).reshape(kn, 3)[0]
+                    free_v = (pm.b0 @ x0).reshape(kn, 3)[0]
+                    lam_c = lam0[None] + tau_h[:, None, None] * lamv0[None]  # (C, 3, 3K)
+                    free_c = free_p[None] + tau_h[:, None] * free_v[None]  # (C, 3)
+                    d_c = q0[hit] + tau_h[:, None] * w0[hit]
+                    rows_g = list(rows_g) + list(np.einsum("cd,cdn->cn", g, lam_c))
+                    rows_lo = list(rows_lo) + list(r_c[hit] + np.einsum("cd,cd->c", g, d_c - free_c))
+                    act_ids = act_ids + [CO_FREEZE_ID_BASE + int(nb_ids[mj[h]]) for h in hit]
+                    act_steps = act_steps + [0] * len(hit)
 
         # tracking goal, clipped for conditioning (the plan is speed-limited anyway)
         dgoal = goal - p0

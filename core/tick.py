@@ -596,6 +596,11 @@ class ControlTick:
         self.resets = 0
         self.steps = 0
         self.stalls = 0  #: ticks that came after a stall of this tick (see :meth:`step`)
+        #: vehicles whose agents run in this tick's process (an agent host): one stall stops
+        #: them all, so each is also kept apart along both straight runs
+        #: (``DmpcConfig.co_freeze_s``, ``NeighbourPrediction.co_frozen``); empty offline and
+        #: for an agent alone in its process, as on a companion computer
+        self.co_frozen_ids: frozenset[int] = frozenset()
         self._last_t_s: float | None = None  # mission time of the last tick [s]
         self._errors: deque[tuple[float, float]] = deque()  # (t_s, scaled tracking error [m])
 
@@ -694,7 +699,12 @@ class ControlTick:
         tube = self.tube_m(float(t_s), scaled_err)
         if self._speed[1] < 1.0 and self._speed[2]:
             self._reconfigure(dilated_step_s(cfg.dmpc, self._speed[1], float(np.linalg.norm(x_vel))))
-        step = self.planner.step(t_s, x_pos, x_vel, goal, [v.pred for v in neighbours], own_tube_m=tube)
+        preds = [v.pred for v in neighbours]
+        if self.co_frozen_ids:
+            # heard on time (a stale or late one is avoided as frozen already)
+            preds = [dataclasses.replace(p, co_frozen=True) if p.contingency and p.vehicle_id in self.co_frozen_ids
+                     else p for p in preds]
+        step = self.planner.step(t_s, x_pos, x_vel, goal, preds, own_tube_m=tube)
         if step.safety == "brake" and source == "plan":
             # brake from where the vehicle is, not from where its plan is: a copter lagging its
             # plan kept accelerating towards brake setpoints that started ahead of it (3.0 →

@@ -550,3 +550,33 @@ def test_resample_many_is_resample_batch_on_grids_of_their_own():
                 np.testing.assert_allclose(got[j], want[0], atol=1e-12)
                 assert stale[j] == st
     assert stale.any() and not stale.all()
+
+
+def test_a_co_frozen_neighbour_is_kept_apart_along_both_straight_runs():
+    """Two agents of one process stall together: neither turns away, both targets run on
+    straight from their last setpoints. Here the neighbour's plan turns back, so the usual rows
+    see nothing, but the two straight runs cross 1.3 m apart 1.6 s ahead. Marked co-frozen, the
+    plan's step 1 bends its own run away to r_min and beyond; unmarked it does not."""
+    from core.dmpc import CO_FREEZE_ID_BASE
+
+    cfg = DmpcConfig()
+    h, kn = cfg.h_s, cfg.horizon_k
+    w = np.array([0.0, 4.0, 0.0])
+    pj0 = np.array([4.0 * (1.6 + h) + 1.3, -4.0 * 1.6, 10.0])
+    pos = [pj0, pj0 + w * h]
+    for _ in range(2, kn):
+        pos.append(pos[-1] + np.array([0.0, -3.0, 0.0]) * h)  # its plan turns back
+    vel = np.vstack([np.tile(w, (2, 1)), np.tile([0.0, -3.0, 0.0], (kn - 2, 1))])
+
+    def straight_runs_min_m(co_frozen: bool) -> tuple[float, tuple[int, ...]]:
+        nb = NeighbourPrediction(1, h, np.array(pos), vel, h, contingency=True, co_frozen=co_frozen)
+        st = DmpcPlanner(0, cfg).step(0.0, [0.0, 0.0, 10.0], [4.0, 0.0, 0.0], [100.0, 0.0, 10.0], [nb])
+        taus = np.linspace(0.0, cfg.co_freeze_s, 33)[:, None]
+        mine = st.pred_pos_enu_m[0] + taus * st.pred_vel_enu_mps[0]
+        theirs = nb.pos_enu_m[0] + taus * (nb.pos_enu_m[1] - nb.pos_enu_m[0]) / h
+        return float(scaled_norm(mine - theirs, cfg.scale_m, cfg.norm_n).min()), st.active_constraints
+
+    apart_m, rows = straight_runs_min_m(False)
+    assert apart_m < cfg.r_min_m and not rows
+    apart_m, rows = straight_runs_min_m(True)
+    assert apart_m >= cfg.r_min_m and rows == (CO_FREEZE_ID_BASE + 1,)
