@@ -189,8 +189,8 @@ class DmpcConfig:
     #: go if the stall came now: this vehicle on from its plan's step 1 at that step's velocity,
     #: the neighbour from its sample at that time at its velocity, for this long [s] (a stalled
     #: computer's target runs on: DegradeConfig.frozen_run_s). One row per such neighbour, at
-    #: the half or the whole run, whichever is closer, at r_min + tubes + contingency_margin_m,
-    #: after every other row. Without it, 20 agents of one process stopped 3 s at full speed:
+    #: the half or the whole run, whichever is closer, while the runs close in, at r_min + tubes
+    #: + contingency_margin_m but never more than they are apart now, after every other row. Without it, 20 agents of one process stopped 3 s at full speed:
     #: two of them, both stalled, came to 1.09 / 0.72 m. None: off
     co_freeze_s: float | None = 1.6
     vel_max_xy_mps: float = LIMITS.vel_max_xy_mps  #: horizontal speed bound [m/s]
@@ -887,8 +887,13 @@ class DmpcPlanner:
                 th_t = scaled_norm(rel_t, scale, cfg.norm_n)  # (M, 2)
                 pick = np.argmin(th_t, axis=1)
                 th_m = th_t[np.arange(len(mj)), pick]
-                r_c = cfg.r_min_m + widen[mj] + cfg.contingency_margin_m
-                hit = np.nonzero(th_m < r_c + cfg.detect_margin_m)[0]
+                # never more than they are apart now: two agents flying side by side closer
+                # than r_c (a dense formation, a grown tube) are asked not to close in, not to
+                # part at once, which no step can do and whose slack pulled the plans off their
+                # real rows (50 vehicles grid -> O: 1.29 / 1.25 m between two such agents)
+                th_now = scaled_norm(own_prev[0][None] - q0, scale, cfg.norm_n)
+                r_c = np.minimum(cfg.r_min_m + widen[mj] + cfg.contingency_margin_m, th_now)
+                hit = np.nonzero((th_m < r_c + cfg.detect_margin_m) & (th_m < th_now))[0]
                 if hit.size:
                     hit = hit[np.argsort(th_m[hit], kind="stable")][: cfg.max_neighbour_slots - len(rows_g)]
                     tau_h = taus[pick[hit]]
