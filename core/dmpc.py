@@ -190,8 +190,9 @@ class DmpcConfig:
     #: the neighbour from its sample at that time at its velocity, for this long [s] (a stalled
     #: computer's target runs on: DegradeConfig.frozen_run_s). One row per such neighbour, at
     #: the half or the whole run, whichever is closer, while the runs close in, at r_min + tubes
-    #: + contingency_margin_m but never more than they are apart now, after every other row. Without it, 20 agents of one process stopped 3 s at full speed:
-    #: two of them, both stalled, came to 1.09 / 0.72 m. None: off
+    #: + contingency_margin_m but never more than they are apart now, after every other row.
+    #: Without it, 20 agents of one process stopped 3 s at full speed: two of them, both
+    #: stalled, came to 1.09 / 0.72 m. None: off
     co_freeze_s: float | None = 1.6
     vel_max_xy_mps: float = LIMITS.vel_max_xy_mps  #: horizontal speed bound [m/s]
     vel_max_up_mps: float = LIMITS.vel_max_up_mps  #: climb rate bound [m/s]
@@ -891,7 +892,7 @@ class DmpcPlanner:
                 # than r_c (a dense formation, a grown tube) are asked not to close in, not to
                 # part at once, which no step can do and whose slack pulled the plans off their
                 # real rows (50 vehicles grid -> O: 1.29 / 1.25 m between two such agents)
-                th_now = scaled_norm(own_prev[0][None] - q0, scale, cfg.norm_n)
+                th_now = theta[mj, 0]  # apart now (step 1 of the previous plan)
                 r_c = np.minimum(cfg.r_min_m + widen[mj] + cfg.contingency_margin_m, th_now)
                 hit = np.nonzero((th_m < r_c + cfg.detect_margin_m) & (th_m < th_now))[0]
                 if hit.size:
@@ -902,12 +903,9 @@ class DmpcPlanner:
                         ang = 2.399963 * (self.vehicle_id + 1)
                         rel[c] = np.array([math.cos(ang), math.sin(ang), 0.0])
                     g = constraint_normals(rel, scale, cfg.norm_n, cfg.right_hand_rad)  # (C, 3)
-                    lam0 = pm.lam.reshape(kn, 3, -1)[0]
-                    lamv0 = pm.lam_v.reshape(kn, 3, -1)[0]
-                    free_p = (pm.a0 @ x0).reshape(kn, 3)[0]
-                    free_v = (pm.b0 @ x0).reshape(kn, 3)[0]
-                    lam_c = lam0[None] + tau_h[:, None, None] * lamv0[None]  # (C, 3, 3K)
-                    free_c = free_p[None] + tau_h[:, None] * free_v[None]  # (C, 3)
+                    # step 1's position and velocity rows: x = Λ U + A0 x0, v = Λv U + B0 x0
+                    lam_c = pm.lam[None, :3] + tau_h[:, None, None] * pm.lam_v[None, :3]  # (C, 3, 3K)
+                    free_c = (pm.a0[:3] @ x0)[None] + tau_h[:, None] * (pm.b0[:3] @ x0)[None]  # (C, 3)
                     d_c = q0[hit] + tau_h[:, None] * w0[hit]
                     rows_g = list(rows_g) + list(np.einsum("cd,cdn->cn", g, lam_c))
                     rows_lo = list(rows_lo) + list(r_c[hit] + np.einsum("cd,cd->c", g, d_c - free_c))

@@ -301,6 +301,7 @@ def neighbour_views(
     degrade: DegradeConfig = DEGRADE,
     pinned_tube_m: Mapping[int, float] | None = None,
     accel_ff: bool = False,
+    co_frozen_ids: frozenset[int] = frozenset(),
 ) -> list[NeighbourView]:
     """Apply the stale-neighbour rule (module docstring) at time ``t_s`` [s].
 
@@ -312,7 +313,10 @@ def neighbour_views(
     setpoints carry acceleration feed-forward, so a silent neighbour's last target runs on with
     its plan's acceleration too (:func:`frozen_prediction`). A neighbour heard from later than
     expected carries :func:`quiet_tube_m` as ``quiet_m``, which the planner adds to its radius
-    beyond the tube budget, so that all of it is planned for.
+    beyond the tube budget, so that all of it is planned for. ``co_frozen_ids``: the vehicles
+    whose agents run in this process (an agent host; empty offline and for an agent alone in
+    its process): one stall stops them together, so each heard on time is also kept apart
+    along both straight runs (``NeighbourPrediction.co_frozen``, ``DmpcConfig.co_freeze_s``).
     """
     out: list[NeighbourView] = []
     tubes = pinned_tube_m or {}
@@ -326,7 +330,8 @@ def neighbour_views(
         quiet = min(quiet_tube_m(nb, t_s, stale_after_s, degrade), degrade.tube_max_m)
         if not is_stale(nb, t_s, stale_after_s):
             out.append(NeighbourView(NeighbourPrediction(nb.vehicle_id, nb.t0_s, nb.pos_enu_m, nb.vel_enu_mps, nb.h_s,
-                                                         nb.tube_m, quiet_m=quiet, contingency=quiet == 0.0),
+                                                         nb.tube_m, quiet_m=quiet, contingency=quiet == 0.0,
+                                                         co_frozen=quiet == 0.0 and nb.vehicle_id in co_frozen_ids),
                                      False, age_s))
             if quiet > 0.0:
                 # late: its computer may have frozen when it last sent, its target running on
@@ -596,11 +601,6 @@ class ControlTick:
         self.resets = 0
         self.steps = 0
         self.stalls = 0  #: ticks that came after a stall of this tick (see :meth:`step`)
-        #: vehicles whose agents run in this tick's process (an agent host): one stall stops
-        #: them all, so each is also kept apart along both straight runs
-        #: (``DmpcConfig.co_freeze_s``, ``NeighbourPrediction.co_frozen``); empty offline and
-        #: for an agent alone in its process, as on a companion computer
-        self.co_frozen_ids: frozenset[int] = frozenset()
         self._last_t_s: float | None = None  # mission time of the last tick [s]
         self._errors: deque[tuple[float, float]] = deque()  # (t_s, scaled tracking error [m])
 
@@ -699,12 +699,7 @@ class ControlTick:
         tube = self.tube_m(float(t_s), scaled_err)
         if self._speed[1] < 1.0 and self._speed[2]:
             self._reconfigure(dilated_step_s(cfg.dmpc, self._speed[1], float(np.linalg.norm(x_vel))))
-        preds = [v.pred for v in neighbours]
-        if self.co_frozen_ids:
-            # heard on time (a stale or late one is avoided as frozen already)
-            preds = [dataclasses.replace(p, co_frozen=True) if p.contingency and p.vehicle_id in self.co_frozen_ids
-                     else p for p in preds]
-        step = self.planner.step(t_s, x_pos, x_vel, goal, preds, own_tube_m=tube)
+        step = self.planner.step(t_s, x_pos, x_vel, goal, [v.pred for v in neighbours], own_tube_m=tube)
         if step.safety == "brake" and source == "plan":
             # brake from where the vehicle is, not from where its plan is: a copter lagging its
             # plan kept accelerating towards brake setpoints that started ahead of it (3.0 →

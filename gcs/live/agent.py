@@ -585,7 +585,7 @@ async def _agent_main(control: str, vehicle_id: int, host_ctx: "_Host") -> int:
     agent = Agent(cfg, link, exchange, send, clock)
     agent.step_slot = host_ctx.slot(vehicle_id)
     # the agents of this process stall together (DmpcConfig.co_freeze_s)
-    agent.tick.co_frozen_ids = frozenset(v for v in host_ctx.vehicle_ids if v != vehicle_id)
+    exchange.co_frozen_ids = frozenset(v for v in host_ctx.vehicle_ids if v != vehicle_id)
     # The orchestrator may be gone (kill -9) and the vehicle with it: MAVSDK calls on a dead link
     # block in executor threads that asyncio.run() would then wait for. Bound the whole shutdown
     # so no agent process outlives its run by more than a few seconds.

@@ -344,6 +344,8 @@ class PredictionExchange:
         #: the fleet's setpoints carry acceleration feed-forward: a silent neighbour's target runs
         #: on with its plan's acceleration too (core.tick.frozen_prediction)
         self.accel_ff = False
+        #: the vehicles whose agents share this agent's process (core.tick.neighbour_views)
+        self.co_frozen_ids: frozenset[int] = frozenset()
 
     def select_near(self, range_m: float, scale: np.ndarray) -> None:
         """From now on send each prediction every step only to near receivers, the far ones every
@@ -457,7 +459,8 @@ class PredictionExchange:
         (:func:`core.tick.neighbour_views`), with the pinned obstacles."""
         return neighbour_views(self.heard(), t_s, horizon_k=horizon_k, h_s=h_s,
                                stale_after_s=self.stale_after_s, pinned_enu_m=self._static,
-                               pinned_tube_m=self._static_tube, accel_ff=self.accel_ff)
+                               pinned_tube_m=self._static_tube, accel_ff=self.accel_ff,
+                               co_frozen_ids=self.co_frozen_ids)
 
     def stale_ids(self, t_s: float) -> tuple[int, ...]:
         """Neighbours stale at mission time ``t_s`` (the tick's rule, :func:`core.tick.is_stale`)."""
