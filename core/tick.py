@@ -688,8 +688,12 @@ class ControlTick:
                 # every radius by up to 4 m for 2 s (40 vehicles, a 2.5 s stall of one agent
                 # process): no plan could keep them, and the least-violation plans drove two
                 # vehicles to 1.05 m. While it was silent its neighbours avoided it as late,
-                # then stale (its frozen run).
+                # then stale (its frozen run). Nor is that plan, or its last input, what this
+                # one starts from: the planner forgets both (its rows were linearised about the
+                # stale plan run on, seconds off, and its jerk rows held the first input near one
+                # applied seconds ago)
                 scaled_err = None
+                self.planner.reset()
                 self.stalls += 1
                 self.resets += 1
             elif track_err <= cfg.replan_reset_m and float(np.linalg.norm(vel - v_ref)) <= cfg.replan_reset_mps:

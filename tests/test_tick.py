@@ -405,6 +405,27 @@ def test_a_tick_after_a_stall_replans_from_the_measurement_and_keeps_the_stray_o
     assert not nxt.stalled and nxt.tube_m == pytest.approx(0.05)  # 0.1 m up: 0.1 / c, c = 2
 
 
+def test_a_tick_after_a_stall_plans_as_a_new_tick_from_the_measurement():
+    """After a stall the old plan, run on seconds past its horizon, and its last input are no
+    place to start from: the rows were linearised about that plan, and the jerk rows held the
+    first input near one applied seconds ago. A stalled tick plans as a new tick would from
+    the same measurement (its vehicle, flying its frozen setpoint, came back the other way)."""
+    goal = [20.0, 0.0, 10.0]
+    h = TIMING.h_s
+    tick = ControlTick(0)
+    out = None
+    for k in range(8):  # accelerating towards the goal, +x
+        p_ref, v_ref = (np.array([0.0, 0.0, 10.0]), np.zeros(3)) if out is None else out.plan.sample(k * h)
+        out = tick.step(k * h, p_ref, v_ref, goal)
+    assert out is not None and out.step.accel_enu_mps2[0][0] > 1.0
+    t, pos, vel = 8 * h + 3.0, np.array([6.0, 1.0, 10.0]), np.array([-2.0, 0.0, 0.0])
+    stalled = tick.step(t, pos, vel, goal)
+    fresh = ControlTick(0).step(t, pos, vel, goal)
+    assert stalled.stalled and not fresh.stalled
+    np.testing.assert_allclose(stalled.step.pred_pos_enu_m, fresh.step.pred_pos_enu_m, atol=1e-6)
+    np.testing.assert_allclose(stalled.step.accel_enu_mps2, fresh.step.accel_enu_mps2, atol=1e-6)
+
+
 def _closest_pass_m(tube_nb: float, budget: float = 0.0) -> float:
     """Fly past a hovering neighbour 2.5 m beside the straight line; closest approach [m]."""
     cfg = dataclasses.replace(DmpcConfig(), tube_budget_m=budget)
