@@ -200,7 +200,7 @@ def test_mavsdk_telemetry_is_live_only_once_updates_come_a_stream_period_apart(m
     """After its process stalled, the LOCAL_POSITION_NED updates queued meanwhile arrive
     microseconds apart, each stamped on arrival, the first of them as long after the last one
     before the stall as the stall lasted: all are seconds old. The stream is live again only
-    once two in a row come about one stream period after the one before."""
+    once one comes about one stream period after the one before."""
     from types import SimpleNamespace
 
     from core.frames import FleetFrame, GeoPoint
@@ -218,17 +218,15 @@ def test_mavsdk_telemetry_is_live_only_once_updates_come_a_stream_period_apart(m
         return link.local_streaming()
 
     assert not link.local_streaming()  # nothing heard yet
-    assert not update(0.0) and not update(0.1)  # one gap known, not two
-    assert update(0.1) and update(0.06) and update(0.14)  # 10 Hz, with jitter
+    assert not update(0.0) and update(0.1)  # the first one has no gap; then 10 Hz ...
+    assert update(0.06) and update(0.14)  # ... with jitter
     assert not update(3.3)  # the head of a backlog queued over a 3.3 s stall
     assert not update(2.5e-5) and not update(3e-5)  # ... draining
-    assert not update(0.09)  # the first live one, after the last of the backlog
-    assert update(0.1)  # live again
-    assert not update(0.4)  # a gap of four periods (a link that came back): not yet
-    assert not update(0.1) and update(0.1)
+    assert update(0.09)  # live again
+    assert not update(0.4)  # four periods (a link that came back): not yet ...
+    assert update(0.1)  # ... but the next one
     # a simulator at speedup 6 streams 10 Hz of its time at 60 Hz of wall time
-    assert not update(1.0 / 60.0) and not update(1.0 / 60.0)
-    assert link.local_streaming(6.0)
+    assert not update(1.0 / 60.0) and link.local_streaming(6.0)
 
 
 @pytest.mark.parametrize("before_s", [3.0, 1.0])

@@ -150,8 +150,8 @@ class MavsdkLink:
         # telemetry cache, written by MAVSDK's callback thread (see _start_plugins): each stream
         # is one tuple, replaced whole, so a reader on the loop never sees half an update
         #: LOCAL_POSITION_NED: (pos [m, NED], vel [m/s, NED], received [s, monotonic], gap to the
-        #: update before [s], the gap before that [s]), None until heard
-        self._local: tuple[np.ndarray, np.ndarray, float, float, float] | None = None
+        #: update before [s]), None until heard
+        self._local: tuple[np.ndarray, np.ndarray, float, float] | None = None
         #: GLOBAL_POSITION_INT: (lat, lon [deg], amsl, relative alt [m], received [s, monotonic])
         self._global_t: tuple[float, float, float, float, float] | None = None
         self._subscriptions: list[tuple[Callable[[object], None], object]] = []
@@ -302,23 +302,23 @@ class MavsdkLink:
         now = time.monotonic()
         before = self._local
         self._local = (np.array([p.north_m, p.east_m, p.down_m]), np.array([v.north_m_s, v.east_m_s, v.down_m_s]),
-                       now, math.inf if before is None else now - before[2], math.inf if before is None else before[3])
+                       now, math.inf if before is None else now - before[2])
 
     def local_streaming(self, speedup: float = 1.0) -> bool:
-        """Whether the newest two LOCAL_POSITION_NED updates each came about one stream period
-        (0.5 to 2.5 periods) after the one before: the stream is live. After this process
-        stalled, the updates queued meanwhile arrive microseconds apart, each stamped on
-        arrival, and the first of them seconds after the last one before the stall: all are
-        seconds old (a process stopped 2.5 s planned from positions 5 m behind its vehicles;
-        one stopped 3.3 s took the queue's first update, which came 3.3 s after the one before,
-        for live, and planned from 4.5 m behind, towards a neighbour: 1.43 m in the ellipsoid
-        metric). ``speedup``: the vehicle's simulated time runs this much faster than the wall
-        clock, and its streams with it (at 6, 10 Hz is 60 Hz of wall time: against the 10 Hz
-        period no update ever counted as live, and every stall cost the agent the whole 1 s
-        catch-up wait)."""
+        """Whether the newest LOCAL_POSITION_NED came about one stream period (0.5 to 2.5) after
+        the one before: the stream is live. After this process stalled, the updates queued
+        meanwhile arrive microseconds apart, each stamped on arrival, and the first of them as
+        long after the last one before the stall as the stall lasted: all are seconds old (a
+        process stopped 2.5 s planned from positions 5 m behind its vehicles; one stopped 3.3 s
+        took the queue's first update for live, and one of its agents planned from 4.5 m behind
+        its vehicle, towards a neighbour: 1.43 m in the ellipsoid metric). One such update is
+        enough: two in a row would keep a starved agent, whose updates come in bursts, waiting
+        longer while no setpoint of its goes out. ``speedup``: the vehicle's simulated time runs this much faster than the wall clock, and
+        its streams with it (at 6, 10 Hz is 60 Hz of wall time: against the 10 Hz period no update
+        ever counted as live, and every stall cost the agent the whole 1 s catch-up wait)."""
         period_s = 1.0 / max(self.config.rate_local_hz * max(speedup, 1e-3), 1e-3)
         local = self._local
-        return local is not None and all(0.5 * period_s <= gap <= 2.5 * period_s for gap in local[3:5])
+        return local is not None and 0.5 * period_s <= local[3] <= 2.5 * period_s
 
     def _on_global(self, p) -> None:
         self._global_t = (p.latitude_deg, p.longitude_deg, p.absolute_altitude_m, p.relative_altitude_m,
