@@ -176,6 +176,13 @@ class LiveConfig:
     setpoint_hz: float = 10.0  #: setpoint stream rate [Hz, mission time], ≥ 10
     replan_reset_m: float = 1.5  #: plan from the measurement when it is this far from the plan ...
     replan_reset_mps: float = 1.5  #: ... or its velocity this far from the plan's [m/s]
+    #: ... both times the fleet's speed scale (core.governor), but never below these [m, m/s]:
+    #: a vehicle lagging its plan by 1.3 m chases it at ~1.3 m/s past the setpoint's velocity,
+    #: while its neighbours, slowed to 20 %, plan with 1 m/s and 0.1 m/s² (72 vehicles
+    #: --force: starved agents' vehicles flew up to 2.4 times the slowed bound, and one of them
+    #: into a neighbour: 1.23 m in the ellipsoid metric)
+    replan_reset_floor_m: float = 0.3
+    replan_reset_floor_mps: float = 0.3
     telemetry_timeout_s: float = 0.6  #: own telemetry older than this: skip the step [s]
     telemetry_timeout_wall_s: float = 0.1  #: ... and older than this [s wall]
     #: silent this long (no telemetry, or no word from its agent): vehicle lost [s wall]. Shorter

@@ -9,7 +9,8 @@ telemetry and setpoints, the UDP exchange, the mission clock).
 One tick at time ``t_s`` [s]:
 
 1. **initial state** ``x0``: the current plan's state at ``t_s`` while the vehicle tracks it
-   (within ``replan_reset_m`` / ``replan_reset_mps``), else the measurement (a *reset*, counted).
+   (within ``replan_reset_m`` / ``replan_reset_mps``, times the fleet's speed scale down to a
+   floor), else the measurement (a *reset*, counted).
    Re-planning from the measurement every step would command the vehicle's own current state
    (position error ~0, velocity feed-forward = its current velocity): the autopilot's lag would
    never be corrected and a vehicle could coast past its goal. Offline the model is exact, so the
@@ -556,11 +557,23 @@ class TickConfig:
     arrival: ArrivalConfig = ARRIVAL
     replan_reset_m: float = LIVE.replan_reset_m  #: plan from the measurement beyond this [m] ...
     replan_reset_mps: float = LIVE.replan_reset_mps  #: ... or this velocity difference [m/s]
+    #: ... times the fleet's speed scale (:meth:`ControlTick.set_speed_bound`), but never below
+    #: these [m, m/s] (``LiveConfig.replan_reset_floor_m``)
+    replan_reset_floor_m: float = LIVE.replan_reset_floor_m
+    replan_reset_floor_mps: float = LIVE.replan_reset_floor_mps
     degrade: DegradeConfig = DEGRADE  #: tubes and silent neighbours
 
     def __post_init__(self) -> None:
         if not (self.replan_reset_m > 0 and self.replan_reset_mps > 0):
             raise ConfigError("replan_reset_m and replan_reset_mps must be > 0")
+        if not (self.replan_reset_floor_m > 0 and self.replan_reset_floor_mps > 0):
+            raise ConfigError("replan_reset_floor_m and replan_reset_floor_mps must be > 0")
+
+    def replan_reset_at(self, speed_scale: float) -> tuple[float, float]:
+        """How far [m] and how much faster or slower [m/s] a vehicle may be off its plan and
+        still plan from the plan, with the fleet slowed to ``speed_scale`` in (0, 1]."""
+        return (max(min(self.replan_reset_floor_m, self.replan_reset_m), self.replan_reset_m * speed_scale),
+                max(min(self.replan_reset_floor_mps, self.replan_reset_mps), self.replan_reset_mps * speed_scale))
 
 
 @dataclass(frozen=True)
@@ -677,6 +690,8 @@ class ControlTick:
         scaled_err: float | None = 0.0
         stalled = self.stalled(float(t_s))
         self._last_t_s = float(t_s)
+        # slowed, a vehicle behind its plan would chase it faster than its neighbours plan for
+        reset_m, reset_mps = cfg.replan_reset_at(self._speed[1])
         if self.plan is not None:
             p_ref, v_ref = self.plan.sample(t_s)
             track_err = float(np.linalg.norm(pos - p_ref))
@@ -696,7 +711,7 @@ class ControlTick:
                 self.planner.reset()
                 self.stalls += 1
                 self.resets += 1
-            elif track_err <= cfg.replan_reset_m and float(np.linalg.norm(vel - v_ref)) <= cfg.replan_reset_mps:
+            elif track_err <= reset_m and float(np.linalg.norm(vel - v_ref)) <= reset_mps:
                 x_pos, x_vel, source = p_ref, v_ref, "plan"
             else:
                 self.resets += 1

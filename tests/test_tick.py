@@ -405,6 +405,34 @@ def test_a_tick_after_a_stall_replans_from_the_measurement_and_keeps_the_stray_o
     assert not nxt.stalled and nxt.tube_m == pytest.approx(0.05)  # 0.1 m up: 0.1 / c, c = 2
 
 
+@pytest.mark.parametrize("scale", [1.0, 0.2])
+def test_a_slowed_tick_plans_from_the_measurement_sooner(scale):
+    """A vehicle behind its plan chases it at about its lag per second past the setpoint's
+    velocity. Slowed to 20 % its neighbours plan with a fifth of the speed and a 25th of the
+    acceleration, so the tick re-plans from the measurement at the bounds times the speed
+    scale (down to a floor), and the vehicle is never sent after a plan it fell behind."""
+    goal = [20.0, 0.0, 10.0]
+    cfg = TickConfig()
+    tick = ControlTick(0, cfg)
+    tick.set_speed_bound(None, scale)
+    out = tick.step(0.0, [0.0, 0.0, 10.0], [0.0, 0.0, 0.0], goal)
+    reset_m, reset_mps = cfg.replan_reset_at(scale)
+    assert reset_m == pytest.approx(max(cfg.replan_reset_floor_m, cfg.replan_reset_m * scale))
+    assert reset_mps == pytest.approx(max(cfg.replan_reset_floor_mps, cfg.replan_reset_mps * scale))
+    t = out.h_s
+    p_ref, v_ref = out.plan.sample(t)
+    behind = p_ref - np.array([0.6, 0.0, 0.0])  # 0.6 m behind the plan, at its velocity
+    nxt = tick.step(t, behind, v_ref, goal)
+    assert nxt.tracking_error_m == pytest.approx(0.6)
+    assert nxt.x0_source == ("plan" if scale == 1.0 else "measured")
+    if scale < 1.0:  # the new plan starts where the vehicle is
+        np.testing.assert_allclose(nxt.plan.knots_pos_enu_m[0], behind, atol=1e-9)
+        assert cfg.replan_reset_at(0.01) == (cfg.replan_reset_floor_m, cfg.replan_reset_floor_mps)
+    assert cfg.replan_reset_at(1.0) == (cfg.replan_reset_m, cfg.replan_reset_mps)
+    with pytest.raises(ConfigError):
+        TickConfig(replan_reset_floor_m=0.0)
+
+
 def test_a_tick_after_a_stall_plans_as_a_new_tick_from_the_measurement():
     """After a stall the old plan, run on seconds past its horizon, and its last input are no
     place to start from: the rows were linearised about that plan, and the jerk rows held the
