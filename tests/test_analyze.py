@@ -323,3 +323,56 @@ def test_check_flag_fails_a_run_that_broke_r_min(tmp_path):
     s = analyze_file(bad.path).summary
     assert s["ok"] is False and s["checks"]["separation"]["ok"] is False
     assert s["checks"]["final_error"]["ok"] is None  # no goals logged: not judged
+
+
+def _write_dataflash(path, t_us, lat_lon_alt) -> None:
+    """A minimal ArduPilot dataflash log: the POS format (FMT) and POS messages."""
+    import struct
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fmt = struct.pack("<BBB", 0xA3, 0x95, 0x80) + struct.pack(
+        "<BB4s16s64s", 0xB0, 23, b"POS", b"QLLf", b"TimeUS,Lat,Lng,Alt")
+    body = b"".join(struct.pack("<BBBQiif", 0xA3, 0x95, 0xB0, int(t), int(round(la * 1e7)), int(round(lo * 1e7)), al)
+                    for t, (la, lo, al) in zip(t_us, lat_lon_alt))
+    path.write_bytes(fmt + body)
+
+
+def test_dataflash_truth_puts_each_log_on_the_records_clock_and_judges_both_metrics(tmp_path):
+    """Real ArduPilot's truth is each vehicle's own dataflash log (POS), on its boot clock. Its
+    offset to the record is found from the vehicle's own recorded positions, and the separation
+    is judged on the logs: here two vehicles whose record misses their closest pass (a stalled
+    agent reports nothing) came 1.2 m apart vertically (ellipsoid 0.6 m)."""
+    from core.config import SAFETY
+    from core.errors import InputError
+    from core.frames import FleetFrame, GeoPoint
+    from gcs.analysis.truth import dataflash_tracks, truth_summary
+
+    origin = GeoPoint(-35.363261, 149.16523, 584.0)
+    frame = FleetFrame(origin)
+    t = np.arange(0.0, 40.0, 0.1)  # record clock [s]
+    climb = np.clip(t - 2.0, 0.0, 8.0)  # take off to 10 m over the 2 m ground (z above the lowest)
+    paths = {0: np.stack([3.0 * np.sin(0.2 * t), 2.0 * t - 40.0, 2.0 + climb], 1),
+             1: np.stack([3.0 * np.sin(0.2 * t), 40.0 - 2.0 * t, 2.0 + climb + 1.2], 1)}
+    boot_s = {0: 37.3, 1: 12.85}  # the log's clock: seconds since its vehicle booted
+    record = {}
+    for vid, p in paths.items():
+        geo = [frame.geodetic_from_enu(q) for q in p]
+        _write_dataflash(tmp_path / f"vehicle-{vid}" / "logs" / "00000001.BIN", (t + boot_s[vid]) * 1e6,
+                         [(g.lat_deg, g.lon_deg, g.alt_m) for g in geo])
+        gap = (t > 18.0) & (t < 22.0)  # the record misses the pass
+        record[vid] = (t[~gap], p[~gap])
+    ids, tt, pp, fits = dataflash_tracks(tmp_path, origin, record)
+    assert ids == [0, 1] and max(fits.values()) < 0.02
+    for tr in tt:  # on the record's clock (the logs' own ran 37.3 s and 12.85 s ahead)
+        assert tr[-1] == pytest.approx(t[-1], abs=0.01)
+    s = truth_summary(tmp_path, origin, record, SAFETY)
+    assert s["source"] == "ArduPilot dataflash logs" and s["min_pair"] == [0, 1]
+    assert s["min_separation_m"] == pytest.approx(1.2, abs=0.02)
+    assert s["min_separation_ellipsoid_m"] == pytest.approx(0.6, abs=0.02)
+    assert s["collision_free"] is False
+    # another run's log does not fit this record at any offset: refused, named
+    record_other = {0: (t, paths[0] + [0.0, 0.0, 5.0]), 1: record[1]}
+    with pytest.raises(InputError, match="vehicle-0.*no better than"):
+        dataflash_tracks(tmp_path, origin, record_other)
+    with pytest.raises(InputError, match="no dataflash log"):
+        dataflash_tracks(tmp_path / "nothing", origin, record)

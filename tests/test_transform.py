@@ -826,6 +826,15 @@ def test_an_agent_frozen_mid_transform_rejoins_and_everyone_arrives(tmp_path):
     from gcs.live.orchestrator import DEFAULT_ORIGIN
     tv = truth_verdict(truth, GeoPoint(*DEFAULT_ORIGIN))
     assert tv.vehicles == 4 and tv.collision_free, tv
+    # ... as `gcs analyze --truth` does, naming vehicles by id (their instances start at 20 + base)
+    res = subprocess.run([*GCS, "analyze", str(log_path), "--truth", str(truth), "--json", "--no-baselines"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr[-2000:]
+    at = json.loads(res.stdout)
+    assert sorted(at["truth"]["vehicles"]) == [0, 1, 2, 3]
+    assert at["truth"]["min_separation_m"] == pytest.approx(tv.min_euclidean_m, abs=1e-3)
+    assert at["truth"]["min_separation_ellipsoid_m"] == pytest.approx(tv.min_scaled_m, abs=1e-3)
+    assert at["checks"]["truth_separation"]["ok"] is True
     stale_seen = [m.get("stale_neighbours") or [] for i in (0, 2, 3) for _, m in decode(f"/vehicle/{i}/dmpc")]
     assert any(1 in sn for sn in stale_seen), "the others never saw vehicle 1 go silent"
 

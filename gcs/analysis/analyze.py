@@ -42,6 +42,7 @@ import numpy as np
 
 from core.config import ARRIVAL, SAFETY, TIMING, RunConfig, SafetyConfig
 from core.errors import InputError
+from core.frames import GeoPoint
 from core.separation import unobserved_intervals, verdict_from_minima
 from gcs.runlog import writer
 from gcs.runlog.reader import LogContents, check_ours, decode, read_log
@@ -91,6 +92,9 @@ class AnalysisConfig:
     max_pose_gap_s: float = 1.0  #: poses further apart than this [s]: unobserved in between
     max_final_error_m: float = 0.5  #: check: every vehicle ends within this of its slot
     max_late_fraction: float = 0.01  #: check: at most this fraction of DMPC steps late
+    #: also judge separation by the vehicles' own trajectories in this directory: the embedded
+    #: simulator's truth log or a real ArduPilot run's dataflash logs (gcs.analysis.truth)
+    truth_dir: str | Path | None = None
 
     def __post_init__(self) -> None:
         if not self.dt_s > 0:
@@ -959,12 +963,40 @@ def analyze(run: RunData, cfg: AnalysisConfig | None = None) -> Analysis:
                    "messages": [{"t_s": _r(e["t_s"]), "level": e["level"],
                                  "message": e["message"]} for e in run.events[:200]]},
     }
+    if cfg.truth_dir is not None:
+        from gcs.analysis.truth import truth_summary
+
+        summary["truth"] = truth_summary(cfg.truth_dir, _fleet_origin(run),
+                                         {i: (run.pose[i].t_s, run.pose[i].v) for i in run.vehicle_ids if len(run.pose[i])},
+                                         SafetyConfig(r_min, c), _first_instance(run))
     summary["checks"] = checks(summary, cfg)
     summary["ok"] = all(c["ok"] for c in summary["checks"].values())
     series = {"separation": sep_series, "formation": form_series, "t_start_s": t_start,
               "t_end_s": t_end,
               "r_min_m": r_min}
     return Analysis(summary=summary, series=series, run=run)
+
+
+def _fleet_origin(run: RunData) -> GeoPoint:
+    """The fleet frame's origin the run flew in (its logged config), else the default one."""
+    cfg = run.metadata.get("config")
+    for part in (cfg.get("transform"), cfg.get("mission"), cfg) if isinstance(cfg, dict) else ():
+        o = part.get("origin") if isinstance(part, dict) else None
+        if isinstance(o, (list, tuple)) and len(o) == 3:
+            return GeoPoint(*(float(x) for x in o))
+    from gcs.sitlctl.supervisor import DEFAULT_ORIGIN
+
+    return DEFAULT_ORIGIN
+
+
+def _first_instance(run: RunData) -> int:
+    """The simulator instance of vehicle 0 in the run's logged config (0 if not logged)."""
+    cfg = run.metadata.get("config")
+    part = cfg.get("transform") if isinstance(cfg, dict) else None
+    try:
+        return int(part.get("first_instance") or 0) if isinstance(part, dict) else 0
+    except (TypeError, ValueError):
+        return 0
 
 
 def _leg_figures(run: RunData, sep_series: dict[str, Any], r_min: float, lost: set[int],
@@ -1023,7 +1055,7 @@ def checks(summary: dict[str, Any], cfg: AnalysisConfig) -> dict[str, dict[str, 
     n = summary["log"]["n_vehicles"]
     lost = summary["lost_vehicles"]
     have_goals = summary["formation"].get("available", False)
-    return {
+    out = {
         # both metrics (core.separation); with two or more vehicles, no data is no pass
         "separation": chk({"euclidean_m": sep, "ellipsoid_m": sep_e},
                           (n < 2) if sep is None or sep_e is None else verdict_from_minima(
@@ -1039,6 +1071,12 @@ def checks(summary: dict[str, Any], cfg: AnalysisConfig) -> dict[str, dict[str, 
         "late_steps": chk(late, None if late is None else late <= cfg.max_late_fraction,
                           f"<= {100 * cfg.max_late_fraction:g} %"),
     }
+    truth = summary.get("truth")
+    if truth is not None:  # the vehicles' own trajectories (--truth), both metrics
+        out["truth_separation"] = chk({"euclidean_m": truth["min_separation_m"],
+                                       "ellipsoid_m": truth["min_separation_ellipsoid_m"]},
+                                      bool(truth["collision_free"]), f">= {r_min:g} m in both metrics")
+    return out
 
 
 def analyze_file(path: str | Path, cfg: AnalysisConfig | None = None) -> Analysis:

@@ -299,6 +299,8 @@ SUMMARY_ROWS: list[tuple[str, Any, str]] = [
      if s["min_pair"] else None, ""),
     ("min separation (ellipsoid)", "min_separation_ellipsoid_m", "m"),
     ("time below r_min", "time_below_r_min_s", "s"),
+    ("truth min separation (Eucl. / ellipsoid)", lambda s: None if not s.get("truth") else
+     f"{s['truth']['min_separation_m']} / {s['truth']['min_separation_ellipsoid_m']} ({s['truth']['source']})", "m"),
     ("near misses", "near_misses", ""),
     ("unobserved (not judged)", lambda s: ", ".join(
         f"vehicle {k}: {sum(b - a for a, b in v):.1f} s" for k, v in (s.get("unobserved") or {}).items()) or "none", ""),

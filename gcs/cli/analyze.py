@@ -100,13 +100,19 @@ def analyze_cmd(
     check: bool = typer.Option(False, "--check", help="Exit 1 unless every run meets its targets (separation >= r_min, final error, arrival, none lost, late steps)."),
     max_final_error_m: float = typer.Option(0.5, "--max-final-error", help="Target of --check: final error per vehicle (m)."),
     max_late_pct: float = typer.Option(1.0, "--max-late-pct", help="Target of --check: late DMPC steps (%)."),
+    truth: Optional[Path] = typer.Option(None, "--truth", help="Also judge separation by the vehicles' own "
+                                         "trajectories: the embedded simulator's truth log (GCS_SIM_TRUTH_DIR) or "
+                                         "a real ArduPilot run's directory (vehicle-<I>/logs/*.BIN); one log only."),
 ) -> None:
     """Analyse run logs: separation, arrival, errors, solver and exchange stats, assignment."""
     if r_min_m is not None and not r_min_m > 0:
         raise InputError(f"--r-min must be > 0 m, got {r_min_m}")
+    if truth is not None and len(logs) != 1:
+        raise InputError(f"--truth judges one run: give one log, not {len(logs)}")
     cfg = AnalysisConfig(dt_s=dt_s, arrive_tol_m=arrive_tol_m, near_miss_factor=near_miss_factor,
                          late_ms=late_ms, r_min_m=r_min_m, baselines=baselines,
-                         max_final_error_m=max_final_error_m, max_late_fraction=max_late_pct / 100)
+                         max_final_error_m=max_final_error_m, max_late_fraction=max_late_pct / 100,
+                         truth_dir=truth)
     analyses = []
     for p in logs:
         with err_console.status(f"analysing {escape(str(p))}"):
