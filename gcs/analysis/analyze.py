@@ -978,15 +978,14 @@ def analyze(run: RunData, cfg: AnalysisConfig | None = None) -> Analysis:
 
 
 def _fleet_origin(run: RunData) -> GeoPoint:
-    """The fleet frame's origin the run flew in (its logged config), else the default one."""
+    """The fleet frame's origin the run flew in (its logged config); InputError if not logged."""
     cfg = run.metadata.get("config")
     for part in (cfg.get("transform"), cfg.get("mission"), cfg) if isinstance(cfg, dict) else ():
         o = part.get("origin") if isinstance(part, dict) else None
         if isinstance(o, (list, tuple)) and len(o) == 3:
             return GeoPoint(*(float(x) for x in o))
-    from gcs.sitlctl.supervisor import DEFAULT_ORIGIN
-
-    return DEFAULT_ORIGIN
+    raise InputError(f"{run.path}: the log names no fleet origin (config.transform.origin), so --truth "
+                     "cannot place the vehicles' own positions")
 
 
 def _first_instance(run: RunData) -> int:
