@@ -313,9 +313,10 @@ class MavsdkLink:
         took the queue's first update for live, and one of its agents planned from 4.5 m behind
         its vehicle, towards a neighbour: 1.43 m in the ellipsoid metric). One such update is
         enough: two in a row would keep a starved agent, whose updates come in bursts, waiting
-        longer while no setpoint of its goes out. ``speedup``: the vehicle's simulated time runs this much faster than the wall clock, and
-        its streams with it (at 6, 10 Hz is 60 Hz of wall time: against the 10 Hz period no update
-        ever counted as live, and every stall cost the agent the whole 1 s catch-up wait)."""
+        longer while no setpoint of its goes out. ``speedup``: the vehicle's simulated time runs
+        this much faster than the wall clock, and its streams with it (at 6, 10 Hz is 60 Hz of
+        wall time: against the 10 Hz period no update ever counted as live, and every stall cost
+        the agent the whole 1 s catch-up wait)."""
         period_s = 1.0 / max(self.config.rate_local_hz * max(speedup, 1e-3), 1e-3)
         local = self._local
         return local is not None and 0.5 * period_s <= local[3] <= 2.5 * period_s
