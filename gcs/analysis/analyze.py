@@ -977,23 +977,27 @@ def analyze(run: RunData, cfg: AnalysisConfig | None = None) -> Analysis:
     return Analysis(summary=summary, series=series, run=run)
 
 
+def _logged_transform(run: RunData) -> dict[str, Any]:
+    """The run's logged transform config (the orchestrator writes it for transforms and
+    missions alike); empty if not logged."""
+    cfg = run.metadata.get("config")
+    part = cfg.get("transform") if isinstance(cfg, dict) else None
+    return part if isinstance(part, dict) else {}
+
+
 def _fleet_origin(run: RunData) -> GeoPoint:
     """The fleet frame's origin the run flew in (its logged config); InputError if not logged."""
-    cfg = run.metadata.get("config")
-    for part in (cfg.get("transform"), cfg.get("mission"), cfg) if isinstance(cfg, dict) else ():
-        o = part.get("origin") if isinstance(part, dict) else None
-        if isinstance(o, (list, tuple)) and len(o) == 3:
-            return GeoPoint(*(float(x) for x in o))
-    raise InputError(f"{run.path}: the log names no fleet origin (config.transform.origin), so --truth "
-                     "cannot place the vehicles' own positions")
+    o = _logged_transform(run).get("origin")
+    if not (isinstance(o, (list, tuple)) and len(o) == 3):
+        raise InputError(f"{run.path}: the log names no fleet origin (config.transform.origin), so --truth "
+                         "cannot place the vehicles' own positions")
+    return GeoPoint(*(float(x) for x in o))
 
 
 def _first_instance(run: RunData) -> int:
     """The simulator instance of vehicle 0 in the run's logged config (0 if not logged)."""
-    cfg = run.metadata.get("config")
-    part = cfg.get("transform") if isinstance(cfg, dict) else None
     try:
-        return int(part.get("first_instance") or 0) if isinstance(part, dict) else 0
+        return int(_logged_transform(run).get("first_instance") or 0)
     except (TypeError, ValueError):
         return 0
 
