@@ -1,4 +1,4 @@
-"""``gcs sitl up|status|down|smoke`` and ``gcs bench sitl``: simulated fleets."""
+"""``gcs sitl up|status|down|smoke|identify`` and ``gcs bench sitl``: simulated fleets."""
 
 from __future__ import annotations
 
@@ -166,6 +166,54 @@ def sitl_smoke(
     if not res.passed:
         failed = sum(1 for v in res.vehicles if not v.passed)
         raise fail(f"smoke failed on {failed} of {res.n} vehicles", 1)
+
+
+@sitl_app.command("identify")
+@handle_errors
+def sitl_identify(
+    backend: str = typer.Option("auto", "--backend", help=_BACKEND_HELP),
+    ardupilot: Optional[str] = typer.Option(None, "--ardupilot", help=_ARDUPILOT_HELP),
+    out: Optional[Path] = typer.Option(None, "--out", help="Run folder for the model and the data (default: a new one under logs/sitl)."),
+    accel_ff: bool = typer.Option(False, "--accel-ff", help="Send each setpoint's acceleration too (as `gcs transform --accel-ff`)."),
+    in_process: bool = typer.Option(False, "--in-process", help="Fly the embedded copter in this process (no MAVLink; builtin only)."),
+    maneuvers: str = typer.Option("all", "--maneuvers", help="all (7 fitted + 4 held out, about 2 min of flight) or quick (2 + 1)."),
+    alt: float = typer.Option(10.0, "--alt", help="Height of the maneuvers above home [m]."),
+    settle: float = typer.Option(2.0, "--settle", help="Hover before each maneuver [s]."),
+    first_instance: int = typer.Option(0, "--first-instance", help="SITL instance of the vehicle (ports 5760+10*I)."),
+    json_out: bool = typer.Option(False, "--json", help="Print the fit as JSON."),
+) -> None:
+    """Fly one vehicle through step, ramp, plan-like and sweep references and fit ArduCopter's
+    closed loop (shaping, tracking, lag, telemetry delay); writes autopilot-model.json and the data."""
+    from gcs.sitlctl.identify import run_identify
+
+    try:
+        res = run_identify(backend=backend, ardupilot_path=ardupilot, out=out, accel_ff=accel_ff, in_process=in_process,
+                           alt_m=alt, settle_s=settle, which=maneuvers, first_instance=first_instance,
+                           progress=_progress)
+    except KeyboardInterrupt:
+        raise fail("interrupted: every vehicle process stopped", 130) from None
+    fit = res.fit
+    if json_out:
+        print_json({"backend": res.backend, "model_path": res.model_path, "data_path": res.data_path, **fit.to_dict()})
+        return
+    table = Table(title=f"autopilot model of {res.backend}: position error against the flown pose [m]")
+    for col in ("maneuver", "set", "samples", "model RMS", "model max", "plan RMS", "plan max"):
+        table.add_column(col)
+    for m in fit.maneuvers:
+        table.add_row(escape(m.name), "held out" if m.held_out else "fit", str(m.samples), f"{m.model_rms_m:.3f}",
+                      f"{m.model_max_m:.3f}", f"{m.plan_rms_m:.3f}", f"{m.plan_max_m:.3f}")
+    console.print(table)
+    console.print("'plan' is the planner's own assumption: the vehicle is where its setpoint is.", highlight=False)
+    for name, g in (("horizontal", fit.model.horizontal), ("vertical", fit.model.vertical)):
+        console.print(f"{name}: shaping {g.shape_vel_gain_per_s:.2f}/{g.shape_pos_gain_per_s:.2f} 1/s, "
+                      f"accel {g.accel_max_mps2:.2f} m/s² (jerk {g.jerk_max_mps3:.1f} m/s³), "
+                      f"P {g.pos_gain_per_s:.2f}/{g.vel_gain_per_s:.2f} 1/s, lag {g.lag_s * 1e3:.0f} ms, "
+                      f"delay {g.delay_s * 1e3:.0f} ms", highlight=False)
+    for ho in (False, True):
+        rms, mx, prms, pmx = fit.summary(ho)
+        console.print(f"{'held out' if ho else 'fitted'}: model {rms:.3f} m RMS, {mx:.3f} m max; "
+                      f"plan {prms:.3f} m RMS, {pmx:.3f} m max", highlight=False)
+    console.print(f"model: {res.model_path}\ndata: {res.data_path}", highlight=False)
 
 
 def bench_sitl(

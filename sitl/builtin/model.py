@@ -26,6 +26,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from core.autopilot import Recording, Reference
 from core.config import LIVE
 from core.errors import ConfigError
 from core.offline import ModelFlight
@@ -146,3 +147,54 @@ class ArduCopterModel:
                 v.step()
         pos, vel = self.measured()
         return ModelFlight(times_s=times, pos_enu_m=truth, end_pos_enu_m=pos, end_vel_enu_mps=vel)
+
+
+def record_maneuvers(refs: Sequence[Reference], *, accel_ff: bool = False, telemetry_hz: float = 10.0,
+                     settle_s: float = 2.0, alt_m: float = 10.0, dt_s: float = 0.01,
+                     params_file: Path | None = GCS_PARAMS, params: Mapping[str, float] | None = None,
+                     seed: int = 1) -> list[Recording]:
+    """Fly one embedded copter through ``refs`` in process (no MAVLink, no clock) and record its
+    measured response, as ``gcs sitl identify`` does over MAVLink: take off to ``alt_m``, and
+    before each maneuver hold its start for ``settle_s``; setpoints at the references' own
+    times, the position estimate and velocity sampled at ``telemetry_hz``. Positions are ENU
+    [m] from each maneuver's start point."""
+    ps = ParamStore()
+    if params_file is not None:
+        ps.load_defaults_file(params_file)
+    for name, value in (params or {}).items():
+        if ps.set(name, value) is None:
+            raise ConfigError(f"the embedded simulator has no parameter {name}")
+    v = Vehicle(VehicleConfig(-35.363262, 149.165237, 584.0, ready_s=0.0, gps_fix_s=0.0, seed=seed, dt_s=dt_s), ps)
+    v.step()
+    if not (v.set_mode(GUIDED)[0] and v.arm()[0] and v.takeoff(alt_m)[0]):
+        raise ConfigError("the embedded vehicle did not take off")
+    for _ in range(int(round((alt_m / 2.5 + 10.0) / dt_s))):
+        v.step()
+    mask = _MASK_PVA if accel_ff else _MASK_PV
+    start = np.array([v.est_pos_ned_m[1], v.est_pos_ned_m[0], alt_m])
+    out: list[Recording] = []
+    tel_every = max(1, int(round(1.0 / (telemetry_hz * dt_s))))
+    for ref in refs:
+        for _ in range(int(round(settle_s / dt_s))):
+            if _ % 10 == 0:
+                v.set_guided_target(_MASK_PV, _ned(start), (0.0, 0.0, 0.0), None, None, None)
+            v.step()
+        ts, ps_, vs = [], [], []
+        n_steps = int(round(ref.duration_s / dt_s)) + 1
+        next_sp = 0
+        for k in range(n_steps):
+            t = k * dt_s
+            while next_sp < ref.t_s.size and t >= ref.t_s[next_sp] - 1e-9:
+                a = _ned(ref.accel_enu_mps2[next_sp]) if accel_ff else None
+                v.set_guided_target(mask, _ned(start + ref.pos_enu_m[next_sp]), _ned(ref.vel_enu_mps[next_sp]), a,
+                                    None, None)
+                next_sp += 1
+            if k % tel_every == 0:
+                n, e, d = v.est_pos_ned_m
+                ts.append(t)
+                ps_.append((e - start[0], n - start[1], -d - start[2]))
+                vs.append((v.ve, v.vn, -v.vd))
+            v.step()
+        out.append(Recording(ref, np.array(ts), np.array(ps_), np.array(vs)))
+        start = start + ref.pos_enu_m[-1]
+    return out

@@ -1,0 +1,477 @@
+"""A closed-loop model of ArduCopter's GUIDED position control, and its identification. Pure.
+
+The DMPC predicts a double integrator that flies its own plan exactly. ArduCopter does not: its
+position controller (AC_PosControl) *shapes* each position+velocity target into a desired
+trajectory with its own acceleration and jerk limits, tracks that with position and velocity
+loops, and the airframe's attitude lags the acceleration it is asked for. This module models
+that chain per axis group (horizontal x–y, vertical z), with ArduCopter's own structure:
+
+* **guided target**: the last setpoint, run on with its own velocity (and acceleration, when
+  the setpoints carry it) between setpoints, as ``ModeGuided`` does;
+* **shaping** (``shape_pos_vel_accel``): desired acceleration
+  ``a_d = sqrt_ctl(k_sv · (v_t + sqrt_ctl(k_sp · (p_t − p_d)) − v_d)) + a_t``, its norm at most
+  ``accel_max_mps2`` and its change at most ``k_sv · accel_max_mps2`` [m/s³] (ArduCopter's
+  kpa = PSC_JERK/WPNAV_ACCEL, kpv = kpa/2), integrated into the desired ``p_d, v_d``;
+* **tracking**: ``a_cmd = a_d + k_v · (v_d + k_p · (p_d − p) − v)`` (PSC_POS*_P, PSC_VEL*_P);
+* **airframe**: the acceleration follows ``a_cmd`` with a first-order lag ``lag_s``;
+* **telemetry**: the measured pose is ``delay_s`` old.
+
+:func:`fit_model` identifies the seven numbers of each group from recorded responses to the
+test references of :func:`maneuvers` (steps, ramps, minimum-jerk moves like the planner's, a
+sweep), starting from ArduCopter's parameters (:func:`prior_model`). :func:`simulate` predicts a
+response. Frames: positions and velocities are fleet ENU [m, m/s], relative to the point each
+maneuver starts from; times are seconds since the maneuver started.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from core.errors import ConfigError, InputError
+
+#: the seven numbers of one axis group, in the order the fit uses them
+GROUP_FIELDS = ("shape_vel_gain_per_s", "shape_pos_gain_per_s", "pos_gain_per_s", "vel_gain_per_s",
+                "lag_s", "accel_max_mps2", "delay_s")
+#: bounds of the fit, per field (low, high)
+_BOUNDS = {"shape_vel_gain_per_s": (0.2, 20.0), "shape_pos_gain_per_s": (0.1, 10.0), "pos_gain_per_s": (0.05, 10.0),
+           "vel_gain_per_s": (0.1, 20.0), "lag_s": (0.005, 1.0), "accel_max_mps2": (0.2, 20.0), "delay_s": (0.0, 0.5)}
+
+
+@dataclass(frozen=True)
+class AxisGroupModel:
+    """One axis group's closed loop (module docstring); gains [1/s], times [s], accel [m/s²]."""
+
+    shape_vel_gain_per_s: float  #: kpa: the shaper's acceleration per m/s of velocity error
+    shape_pos_gain_per_s: float  #: kpv: the shaper's velocity per m of position error
+    pos_gain_per_s: float  #: PSC_POS*_P
+    vel_gain_per_s: float  #: PSC_VEL*_P
+    lag_s: float  #: attitude/thrust lag of the delivered acceleration
+    accel_max_mps2: float  #: the shaper's acceleration bound (WPNAV_ACCEL, WPNAV_ACCEL_Z)
+    delay_s: float = 0.0  #: age of the measured pose
+
+    def __post_init__(self) -> None:
+        for name in GROUP_FIELDS:
+            v = getattr(self, name)
+            lo, _hi = _BOUNDS[name]
+            if not (math.isfinite(v) and v >= (0.0 if name == "delay_s" else lo * 0.5)):
+                raise ConfigError(f"autopilot model: {name} must be a finite number >= {lo * 0.5:g}, got {v}")
+
+    def vector(self) -> np.ndarray:
+        return np.array([getattr(self, f) for f in GROUP_FIELDS])
+
+    @classmethod
+    def from_vector(cls, x: Sequence[float]) -> "AxisGroupModel":
+        return cls(**{f: float(v) for f, v in zip(GROUP_FIELDS, x)})
+
+    @property
+    def jerk_max_mps3(self) -> float:
+        """The shaper's jerk bound [m/s³] (ArduCopter: kpa = PSC_JERK / WPNAV_ACCEL)."""
+        return self.shape_vel_gain_per_s * self.accel_max_mps2
+
+
+@dataclass(frozen=True)
+class AutopilotModel:
+    """ArduCopter's closed loop under GUIDED position+velocity setpoints (module docstring)."""
+
+    horizontal: AxisGroupModel
+    vertical: AxisGroupModel
+    #: where the numbers come from ("prior: ..." or "fit: <backend>, <n> maneuvers")
+    source: str = "prior"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"horizontal": dataclasses.asdict(self.horizontal), "vertical": dataclasses.asdict(self.vertical),
+                "source": self.source}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "AutopilotModel":
+        try:
+            return cls(AxisGroupModel(**{f: float(d["horizontal"][f]) for f in GROUP_FIELDS}),
+                       AxisGroupModel(**{f: float(d["vertical"][f]) for f in GROUP_FIELDS}),
+                       str(d.get("source", "")))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputError(f"autopilot model: missing or bad field ({exc})") from None
+
+
+def prior_model(params: Mapping[str, float] | None = None) -> AutopilotModel:
+    """The model ArduCopter's parameters imply (its defaults for names not in ``params``; cm
+    units as ArduCopter stores them), with a guessed lag and delay: the fit's starting point."""
+    p = {"PSC_JERK_XY": 5.0, "PSC_JERK_Z": 5.0, "WPNAV_ACCEL": 250.0, "WPNAV_ACCEL_Z": 100.0,
+         "PSC_POSXY_P": 1.0, "PSC_VELXY_P": 2.0, "PSC_POSZ_P": 1.0, "PSC_VELZ_P": 5.0}
+    p.update({k: float(v) for k, v in (params or {}).items() if k in p})
+    a_xy, a_z = max(p["WPNAV_ACCEL"], 10.0) / 100.0, max(p["WPNAV_ACCEL_Z"], 10.0) / 100.0
+    kpa_xy, kpa_z = p["PSC_JERK_XY"] / a_xy, p["PSC_JERK_Z"] / a_z
+    return AutopilotModel(
+        AxisGroupModel(kpa_xy, 0.5 * kpa_xy, p["PSC_POSXY_P"], p["PSC_VELXY_P"], 0.1, a_xy, 0.05),
+        AxisGroupModel(kpa_z, 0.5 * kpa_z, p["PSC_POSZ_P"], p["PSC_VELZ_P"], 0.05, a_z, 0.05),
+        "prior: ArduCopter parameters")
+
+
+# -- test references -----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Reference:
+    """Setpoints of one maneuver: at ``t_s`` (M,) [s since its start], position (M, 3) [m, ENU,
+    from the start point], velocity (M, 3) [m/s] and acceleration (M, 3) [m/s²]."""
+
+    name: str
+    t_s: np.ndarray
+    pos_enu_m: np.ndarray
+    vel_enu_mps: np.ndarray
+    accel_enu_mps2: np.ndarray
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.t_s[-1]) if self.t_s.size else 0.0
+
+
+def _from_function(name: str, duration_s: float, setpoint_hz: float, fn) -> Reference:  # noqa: ANN001
+    t = np.arange(0.0, duration_s + 1e-9, 1.0 / setpoint_hz)
+    p, v, a = (np.array(x, float) for x in zip(*(fn(float(ti)) for ti in t)))
+    return Reference(name, t, p.reshape(-1, 3), v.reshape(-1, 3), a.reshape(-1, 3))
+
+
+def _step(offset: Sequence[float], at_s: float = 0.5):  # noqa: ANN202
+    off = np.asarray(offset, float)
+    return lambda t: (off if t >= at_s else np.zeros(3), np.zeros(3), np.zeros(3))
+
+
+def _ramp(vel: Sequence[float], start_s: float, for_s: float):  # noqa: ANN202
+    v = np.asarray(vel, float)
+
+    def fn(t: float):  # noqa: ANN202
+        tau = min(max(t - start_s, 0.0), for_s)
+        moving = start_s <= t < start_s + for_s
+        return v * tau, (v if moving else np.zeros(3)), np.zeros(3)
+    return fn
+
+
+def _min_jerk(offset: Sequence[float], start_s: float, for_s: float):  # noqa: ANN202
+    """The quintic rest-to-rest move (peak speed 1.875·d/T, peak acceleration 5.77·d/T²)."""
+    d = np.asarray(offset, float)
+
+    def fn(t: float):  # noqa: ANN202
+        s = min(max((t - start_s) / for_s, 0.0), 1.0)
+        pos = d * (10 * s**3 - 15 * s**4 + 6 * s**5)
+        vel = d * (30 * s**2 - 60 * s**3 + 30 * s**4) / for_s
+        acc = d * (60 * s - 180 * s**2 + 120 * s**3) / for_s**2
+        return pos, vel, acc
+    return fn
+
+
+def _sweep(amp: Sequence[float], start_s: float, for_s: float, f0_hz: float, f1_hz: float):  # noqa: ANN202
+    """A linear chirp from f0 to f1 [Hz], faded in and out over its first and last second."""
+    amp_v = np.asarray(amp, float)
+    k = (f1_hz - f0_hz) / for_s
+
+    def fn(t: float):  # noqa: ANN202
+        tau = t - start_s
+        if tau <= 0 or tau >= for_s:
+            return np.zeros(3), np.zeros(3), np.zeros(3)
+        ph = 2 * math.pi * (f0_hz * tau + 0.5 * k * tau * tau)
+        w = 2 * math.pi * (f0_hz + k * tau)
+        dw = 2 * math.pi * k
+        # envelope e(τ) = sin²(π·min(τ, T−τ, 1)/2) keeps the chirp's ends at rest
+        edge = min(tau, for_s - tau, 1.0)
+        sgn = 1.0 if tau < for_s - tau else -1.0
+        e = math.sin(0.5 * math.pi * edge) ** 2
+        de = (0.5 * math.pi * math.sin(math.pi * edge)) * sgn if edge < 1.0 else 0.0
+        dde = (0.5 * math.pi**2 * math.cos(math.pi * edge)) if edge < 1.0 else 0.0
+        s, c = math.sin(ph), math.cos(ph)
+        pos = e * s
+        vel = de * s + e * w * c
+        acc = dde * s + 2 * de * w * c + e * (dw * c - w * w * s)
+        return amp_v * pos, amp_v * vel, amp_v * acc
+    return fn
+
+
+def maneuvers(which: str = "train", setpoint_hz: float = 10.0) -> list[Reference]:
+    """The test references: ``"train"`` (fitted) or ``"test"`` (held out: other axes, sizes and
+    speeds). Each starts and ends at rest and lasts 4–9 s. The moves are as smooth as the
+    planner's plans (jerk ≤ 4.5 m/s³, acceleration ≤ 2.5 m/s²): a rougher move sent with its
+    acceleration outruns ArduCopter's jerk-limited shaping, which then overshoots by metres."""
+    if which == "train":
+        spec = [
+            ("step x 2 m", 5.0, _step((2.0, 0.0, 0.0))),
+            ("step z 1 m", 4.0, _step((0.0, 0.0, 1.0))),
+            ("ramp x 2 m/s", 6.0, _ramp((2.0, 0.0, 0.0), 0.5, 3.0)),
+            ("min-jerk x-y 6 m in 4.3 s", 6.0, _min_jerk((5.0, 3.3, 0.0), 0.5, 4.3)),
+            ("min-jerk z 3 m in 3.5 s", 5.0, _min_jerk((0.0, 0.0, 3.0), 0.5, 3.5)),
+            ("sweep y 1 m 0.1-0.25 Hz", 9.0, _sweep((0.0, 1.0, 0.0), 0.5, 8.0, 0.1, 0.25)),
+            ("sweep z 0.5 m 0.1-0.35 Hz", 7.0, _sweep((0.0, 0.0, 0.5), 0.5, 6.0, 0.1, 0.35)),
+        ]
+    elif which == "test":
+        spec = [
+            ("step y -3 m", 6.0, _step((0.0, -3.0, 0.0))),
+            ("ramp z -1 m/s", 5.0, _ramp((0.0, 0.0, -1.0), 0.5, 2.5)),
+            ("min-jerk -x+y+z 5 m in 4.1 s", 6.0, _min_jerk((-3.5, 3.5, 1.0), 0.5, 4.1)),
+            ("min-jerk y 10 m in 5.2 s", 7.0, _min_jerk((0.0, 10.0, 0.0), 0.5, 5.2)),
+        ]
+    else:
+        raise InputError(f"maneuvers: which must be 'train' or 'test', got {which!r}")
+    return [_from_function(name, dur, setpoint_hz, fn) for name, dur, fn in spec]
+
+
+# -- simulation ----------------------------------------------------------------------------------
+
+
+def _sqrt_ctl(err: np.ndarray, p: np.ndarray, lim: np.ndarray, dt: float) -> np.ndarray:
+    """ArduPilot's sqrt_controller on the norm of ``err`` (..., A): linear near zero, √(2·lim·e)
+    beyond lim/p², never past the error in one step."""
+    n = np.linalg.norm(err, axis=-1, keepdims=True)
+    lin = lim / (p * p)
+    rate = np.where(n > lin, np.sqrt(2.0 * lim * np.maximum(n - 0.5 * lin, 0.0)), n * p)
+    rate = np.minimum(rate, n / dt)
+    return np.where(n > 1e-12, err * (rate / np.maximum(n, 1e-12)), 0.0)
+
+
+def _limit(v: np.ndarray, lim: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    return np.where(n > lim, v * (lim / np.maximum(n, 1e-12)), v)
+
+
+def _simulate_group(theta: np.ndarray, refs: Sequence[Reference], axes: slice, start_pos: np.ndarray,
+                    start_vel: np.ndarray, dt_s: float, n_steps: int, accel_ff: bool) -> np.ndarray:
+    """Positions (P, M, n_steps + 1, A) of every maneuver (M) under every parameter row of
+    ``theta`` (P, 7), one axis group (``axes`` of x, y, z), from ``start_pos/vel`` (M, 3)."""
+    p_n, m_n = theta.shape[0], len(refs)
+    kpa, kpv, kp, kv, lag, amax = (theta[:, i].reshape(p_n, 1, 1) for i in range(6))
+    jerk = kpa * amax
+    a_n = axes.stop - axes.start
+    sp_period = float(refs[0].t_s[1] - refs[0].t_s[0]) if refs[0].t_s.size > 1 else 0.1
+    max_sp = max(r.t_s.size for r in refs)
+
+    def padded(attr: str, hold: bool) -> np.ndarray:
+        out = np.zeros((m_n, max_sp, a_n))
+        for m, r in enumerate(refs):
+            x = getattr(r, attr)[:, axes]
+            out[m, : x.shape[0]] = x
+            if hold:
+                out[m, x.shape[0]:] = x[-1]
+        return out
+
+    sp_p, sp_v, sp_a = padded("pos_enu_m", True), padded("vel_enu_mps", False), padded("accel_enu_mps2", False)
+    if not accel_ff:
+        sp_a = np.zeros_like(sp_a)
+    shape = (p_n, m_n, a_n)
+    p = np.broadcast_to(start_pos[None, :, axes], shape).copy()
+    v = np.broadcast_to(start_vel[None, :, axes], shape).copy()
+    a = np.zeros(shape)
+    dp, dv, da = p.copy(), np.zeros(shape), np.zeros(shape)
+    tp, tv, ta = np.zeros(shape), np.zeros(shape), np.zeros(shape)
+    out = np.empty((p_n, m_n, n_steps + 1, a_n))
+    out[:, :, 0] = p
+    k_lag = np.minimum(1.0, dt_s / lag)
+    next_sp = 0
+    for k in range(n_steps):
+        t = k * dt_s
+        while next_sp < max_sp and t >= next_sp * sp_period - 1e-9:
+            tp[:] = sp_p[None, :, next_sp]
+            tv[:] = sp_v[None, :, next_sp]
+            ta[:] = sp_a[None, :, next_sp]
+            next_sp += 1
+        # the guided target runs on with its velocity (and acceleration) between setpoints
+        tp += tv * dt_s + 0.5 * ta * dt_s * dt_s
+        tv += ta * dt_s
+        # shaping (shape_pos_vel_accel): desired acceleration, bounded, jerk-limited
+        vt = tv + _sqrt_ctl(tp - dp, kpv, 0.5 * amax, dt_s)
+        want = _limit(_sqrt_ctl(vt - dv, kpa, jerk, dt_s), amax) + ta
+        da += _limit(want - da, jerk * dt_s)
+        dp += dv * dt_s + 0.5 * da * dt_s * dt_s
+        dv += da * dt_s
+        # tracking, then the airframe's lag
+        a_cmd = da + kv * (dv + kp * (dp - p) - v)
+        a += (a_cmd - a) * k_lag
+        v += a * dt_s
+        p += v * dt_s
+        out[:, :, k + 1] = p
+    return out
+
+
+def simulate(model: AutopilotModel, ref: Reference, *, start_pos_enu_m: Sequence[float] = (0.0, 0.0, 0.0),
+             start_vel_enu_mps: Sequence[float] = (0.0, 0.0, 0.0), t_s: np.ndarray | None = None,
+             dt_s: float = 0.01, accel_ff: bool = False) -> np.ndarray:
+    """Predicted measured positions (T, 3) [m, ENU] at ``t_s`` (default: the setpoint times) of a
+    vehicle at rest at the reference's start that is sent ``ref``'s setpoints (with their
+    accelerations when ``accel_ff``). The measured pose is ``delay_s`` old."""
+    times = ref.t_s if t_s is None else np.asarray(t_s, float)
+    n_steps = int(math.ceil((float(np.max(times, initial=0.0)) + 0.01) / dt_s)) + 1
+    sp = np.asarray(start_pos_enu_m, float).reshape(1, 3)
+    sv = np.asarray(start_vel_enu_mps, float).reshape(1, 3)
+    out = np.empty((times.size, 3))
+    grid = dt_s * np.arange(n_steps + 1)
+    for group, axes in ((model.horizontal, slice(0, 2)), (model.vertical, slice(2, 3))):
+        pos = _simulate_group(group.vector()[None], [ref], axes, sp, sv, dt_s, n_steps, accel_ff)[0, 0]
+        for j in range(pos.shape[1]):
+            out[:, axes.start + j] = np.interp(times - group.delay_s, grid, pos[:, j])
+    return out
+
+
+# -- identification -----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Recording:
+    """A vehicle's measured response to one reference: at ``t_s`` (N,) [s since the maneuver
+    started], position (N, 3) [m, ENU, from the start point] and velocity (N, 3) [m/s]."""
+
+    ref: Reference
+    t_s: np.ndarray
+    pos_enu_m: np.ndarray
+    vel_enu_mps: np.ndarray
+
+    def __post_init__(self) -> None:
+        if self.t_s.size < 5:
+            raise InputError(f"recording of {self.ref.name!r}: {self.t_s.size} samples, too few to fit")
+
+
+@dataclass(frozen=True)
+class ManeuverFit:
+    """How well the model and the planner's own assumption predict one recorded maneuver [m]."""
+
+    name: str
+    held_out: bool
+    samples: int
+    #: RMS / max of |model − flown| (3-D, at equal times)
+    model_rms_m: float
+    model_max_m: float
+    #: RMS / max of |guided target − flown|: the planner's assumption that the vehicle is where
+    #: its setpoint is
+    plan_rms_m: float
+    plan_max_m: float
+
+
+@dataclass(frozen=True)
+class FitResult:
+    model: AutopilotModel
+    prior: AutopilotModel
+    maneuvers: tuple[ManeuverFit, ...]
+    accel_ff: bool
+    evaluations: int = 0
+    notes: tuple[str, ...] = field(default_factory=tuple)
+
+    def summary(self, held_out: bool) -> tuple[float, float, float, float]:
+        """(model RMS, model max, plan RMS, plan max) [m] over the train or held-out maneuvers."""
+        rows = [m for m in self.maneuvers if m.held_out == held_out]
+        if not rows:
+            return (math.nan,) * 4  # type: ignore[return-value]
+        w = np.array([m.samples for m in rows], float)
+        rms = lambda xs: float(np.sqrt(np.sum(w * np.square(xs)) / w.sum()))  # noqa: E731
+        return (rms([m.model_rms_m for m in rows]), max(m.model_max_m for m in rows),
+                rms([m.plan_rms_m for m in rows]), max(m.plan_max_m for m in rows))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"model": self.model.to_dict(), "prior": self.prior.to_dict(), "accel_ff": self.accel_ff,
+                "evaluations": self.evaluations, "notes": list(self.notes),
+                "maneuvers": [dataclasses.asdict(m) for m in self.maneuvers]}
+
+
+def _target_track(ref: Reference, t_s: np.ndarray, accel_ff: bool) -> np.ndarray:
+    """Where the guided target is at ``t_s`` (the last setpoint run on with its velocity)."""
+    idx = np.clip(np.searchsorted(ref.t_s, t_s, side="right") - 1, 0, ref.t_s.size - 1)
+    tau = (t_s - ref.t_s[idx])[:, None]
+    pos = ref.pos_enu_m[idx] + ref.vel_enu_mps[idx] * tau
+    if accel_ff:
+        pos = pos + 0.5 * ref.accel_enu_mps2[idx] * tau * tau
+    return pos
+
+
+def _residuals(theta: np.ndarray, recs: Sequence[Recording], axes: slice, dt_s: float, accel_ff: bool) -> np.ndarray:
+    """Position errors model − flown of every recorded sample, per parameter row (P, S)."""
+    t_max = max(float(r.t_s[-1]) for r in recs)
+    n_steps = int(math.ceil(t_max / dt_s)) + 2
+    sp = np.array([r.pos_enu_m[0] for r in recs])
+    sv = np.array([r.vel_enu_mps[0] for r in recs])
+    pos = _simulate_group(theta, [r.ref for r in recs], axes, sp, sv, dt_s, n_steps, accel_ff)
+    grid = dt_s * np.arange(n_steps + 1)
+    out = []
+    for pi in range(theta.shape[0]):
+        parts = []
+        for m, r in enumerate(recs):
+            tq = r.t_s - theta[pi, 6]
+            for j in range(axes.stop - axes.start):
+                parts.append(np.interp(tq, grid, pos[pi, m, :, j]) - r.pos_enu_m[:, axes.start + j])
+        out.append(np.concatenate(parts))
+    return np.array(out)
+
+
+def _fit_group(prior: AxisGroupModel, recs: Sequence[Recording], axes: slice, dt_s: float,
+               accel_ff: bool) -> tuple[AxisGroupModel, int]:
+    from scipy.optimize import least_squares
+
+    lo = np.array([_BOUNDS[f][0] for f in GROUP_FIELDS])
+    hi = np.array([_BOUNDS[f][1] for f in GROUP_FIELDS])
+    x0 = np.clip(prior.vector(), lo + 1e-6, hi - 1e-6)
+    # fit in log space for the positive numbers (gains span decades); the delay linearly
+    scale = np.array([True] * 6 + [False])
+    enc = lambda x: np.where(scale, np.log(np.maximum(x, 1e-12)), x)  # noqa: E731
+    dec = lambda z: np.where(scale, np.exp(z), z)  # noqa: E731
+    evals = [0]
+
+    def fun(z: np.ndarray) -> np.ndarray:
+        evals[0] += 1
+        return _residuals(dec(z)[None], recs, axes, dt_s, accel_ff)[0]
+
+    def jac(z: np.ndarray) -> np.ndarray:
+        # every column of the finite-difference Jacobian in one batched simulation
+        h = np.where(scale, 1e-3, 2e-3)
+        zs = np.vstack([z] + [z + h * e for e in np.eye(z.size)])
+        evals[0] += 1
+        r = _residuals(dec(zs), recs, axes, dt_s, accel_ff)
+        return ((r[1:] - r[0]) / h[:, None]).T
+
+    res = least_squares(fun, enc(x0), jac=jac, bounds=(enc(lo), enc(hi)), x_scale=1.0, max_nfev=60,
+                        xtol=1e-4, ftol=1e-6)
+    return AxisGroupModel.from_vector(dec(res.x)), evals[0]
+
+
+def _uses(rec: Recording, axes: slice) -> bool:
+    """Whether a maneuver moves any axis of the group (the others only hold)."""
+    span = np.ptp(rec.ref.pos_enu_m[:, axes], axis=0) if rec.ref.pos_enu_m.size else np.zeros(1)
+    return bool(np.max(span, initial=0.0) > 0.05)
+
+
+def evaluate(model: AutopilotModel, recs: Sequence[Recording], held_out: Sequence[bool],
+             accel_ff: bool, dt_s: float = 0.01) -> tuple[ManeuverFit, ...]:
+    """Per maneuver: the model's and the planner's assumption's errors against the flown pose."""
+    out = []
+    for rec, ho in zip(recs, held_out):
+        pred = np.empty_like(rec.pos_enu_m)
+        for group, axes in ((model.horizontal, slice(0, 2)), (model.vertical, slice(2, 3))):
+            theta = group.vector()[None]
+            pred[:, axes] = _residuals(theta, [rec], axes, dt_s, accel_ff)[0].reshape(axes.stop - axes.start, -1).T \
+                + rec.pos_enu_m[:, axes]
+        e = np.linalg.norm(pred - rec.pos_enu_m, axis=1)
+        e_plan = np.linalg.norm(_target_track(rec.ref, rec.t_s, accel_ff) - rec.pos_enu_m, axis=1)
+        out.append(ManeuverFit(rec.ref.name, bool(ho), int(rec.t_s.size), float(np.sqrt(np.mean(e**2))),
+                               float(e.max()), float(np.sqrt(np.mean(e_plan**2))), float(e_plan.max())))
+    return tuple(out)
+
+
+def fit_model(train: Sequence[Recording], held_out: Sequence[Recording] = (), *, prior: AutopilotModel | None = None,
+              accel_ff: bool = False, dt_s: float = 0.01, source: str = "fit") -> FitResult:
+    """Identify the model from ``train`` recordings (least squares on the measured positions,
+    each axis group from the maneuvers that move it) and score it on ``train`` and ``held_out``."""
+    if not train:
+        raise InputError("fit_model: no recordings to fit")
+    prior = prior or prior_model()
+    groups = {}
+    evals = 0
+    notes = []
+    for name, g, axes in (("horizontal", prior.horizontal, slice(0, 2)), ("vertical", prior.vertical, slice(2, 3))):
+        recs = [r for r in train if _uses(r, axes)]
+        if not recs:
+            groups[name] = g
+            notes.append(f"no maneuver moves the {name} axes: the prior is kept")
+            continue
+        groups[name], n_ev = _fit_group(g, recs, axes, dt_s, accel_ff)
+        evals += n_ev
+    model = AutopilotModel(groups["horizontal"], groups["vertical"],
+                           f"{source}: {len(train)} maneuvers{', acceleration sent' if accel_ff else ''}")
+    scores = evaluate(model, list(train) + list(held_out), [False] * len(train) + [True] * len(held_out), accel_ff, dt_s)
+    return FitResult(model, prior, scores, accel_ff, evals, tuple(notes))

@@ -1,0 +1,150 @@
+"""The autopilot model (core.autopilot) and `gcs sitl identify`.
+
+The embedded simulator's copters are flown in process (sitl.builtin.model.record_maneuvers) for
+the model tests, and over MAVLink by the command for the end-to-end test; real ArduPilot SITL
+only with ARDUPILOT_SITL set.
+"""
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from core.autopilot import AutopilotModel, fit_model, maneuvers, prior_model, simulate
+from core.errors import InputError
+from gcs.cli.main import app
+from sitl.builtin.model import record_maneuvers
+from sitl_instances import lease
+
+runner = CliRunner()
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def embedded_pv():
+    """Fitted and held-out responses of an embedded copter under position+velocity setpoints."""
+    return record_maneuvers(maneuvers("train")), record_maneuvers(maneuvers("test"), seed=7)
+
+
+def test_the_identified_model_reproduces_held_out_responses_of_the_embedded_simulator(embedded_pv):
+    train, test = embedded_pv
+    fit = fit_model(train, test)
+    held = [m for m in fit.maneuvers if m.held_out]
+    assert len(held) == 4
+    for m in held:
+        # stated bounds: 5 cm RMS and 15 cm at worst on every held-out maneuver (steps of 3 m,
+        # a 1 m/s climb ramp, plan-like moves of 5 and 10 m), where the planner's own assumption
+        # (the vehicle is at its setpoint) is 0.4-1.4 m RMS off
+        assert m.model_rms_m <= 0.05 and m.model_max_m <= 0.15, m
+        assert m.plan_rms_m >= 5 * m.model_rms_m, m
+    # the shaping it found is ArduCopter's: kpa = PSC_JERK_XY / WPNAV_ACCEL = 5 / 2.5
+    assert fit.model.horizontal.shape_vel_gain_per_s == pytest.approx(2.0, rel=0.15)
+    assert fit.model.horizontal.accel_max_mps2 == pytest.approx(2.5, rel=0.1)
+    assert fit.model.vertical.accel_max_mps2 == pytest.approx(1.0, rel=0.1)
+
+
+def test_a_fit_from_a_wrong_prior_finds_the_vehicle(embedded_pv):
+    train, test = embedded_pv
+    good = prior_model()
+    wrong = AutopilotModel(dataclasses.replace(good.horizontal, lag_s=0.4, vel_gain_per_s=0.8, accel_max_mps2=1.2),
+                           dataclasses.replace(good.vertical, shape_vel_gain_per_s=1.5, lag_s=0.3), "wrong")
+    before = fit_model(train[:1], test, prior=wrong)  # one step only: the vertical stays the prior
+    assert any("vertical" in n for n in before.notes)
+    after = fit_model(train, test, prior=wrong)
+    worst_before = max(m.model_rms_m for m in before.maneuvers if m.held_out)
+    worst_after = max(m.model_rms_m for m in after.maneuvers if m.held_out)
+    assert worst_before > 0.2
+    assert worst_after < 0.08  # from about 0.3 m
+
+
+def test_the_model_predicts_the_lag_the_planner_ignores(embedded_pv):
+    """A 10 m plan-like move: the vehicle lags its setpoint by about a metre mid-move, which the
+    model predicts to a few centimetres (at the recorded times)."""
+    train, test = embedded_pv
+    fit = fit_model(train, [])
+    rec = next(r for r in test if r.ref.name.startswith("min-jerk y 10 m"))
+    pred = simulate(fit.model, rec.ref, start_pos_enu_m=rec.pos_enu_m[0], t_s=rec.t_s)
+    mid = (rec.t_s > 2.0) & (rec.t_s < 4.0)
+    target_y = np.interp(rec.t_s[mid], rec.ref.t_s, rec.ref.pos_enu_m[:, 1])
+    assert np.max(target_y - rec.pos_enu_m[mid, 1]) > 0.5
+    assert np.max(np.abs(pred[mid] - rec.pos_enu_m[mid])) < 0.1
+
+
+def test_with_the_acceleration_sent_the_model_still_fits():
+    train = record_maneuvers(maneuvers("train"), accel_ff=True)
+    test = record_maneuvers(maneuvers("test"), accel_ff=True, seed=3)
+    fit = fit_model(train, test, accel_ff=True)
+    for m in fit.maneuvers:
+        assert m.model_rms_m <= 0.06, m
+
+
+def test_model_file_round_trip_and_bad_files():
+    m = prior_model({"PSC_JERK_XY": 8.0, "WPNAV_ACCEL": 400.0})
+    assert m.horizontal.shape_vel_gain_per_s == pytest.approx(2.0)
+    assert m.horizontal.accel_max_mps2 == pytest.approx(4.0)
+    assert AutopilotModel.from_dict(json.loads(json.dumps(m.to_dict()))) == m
+    with pytest.raises(InputError, match="missing or bad field"):
+        AutopilotModel.from_dict({"horizontal": {"lag_s": 0.1}})
+    with pytest.raises(InputError, match="lag_s"):
+        AutopilotModel.from_dict({**m.to_dict(), "vertical": {**m.to_dict()["vertical"], "lag_s": float("nan")}})
+
+
+def test_identify_in_process_writes_the_model_and_the_data(tmp_path):
+    out = tmp_path / "id"
+    r = runner.invoke(app, ["sitl", "identify", "--in-process", "--maneuvers", "quick", "--out", str(out), "--json"])
+    assert r.exit_code == 0, r.output
+    doc = json.loads((out / "autopilot-model.json").read_text())
+    model = AutopilotModel.from_dict(doc["model"])
+    assert model.source.startswith("fit: builtin")
+    rows = (out / "responses.csv").read_text().splitlines()
+    assert rows[0].startswith("maneuver,held_out,t_s")
+    assert len(rows) > 120
+    assert [m["held_out"] for m in doc["maneuvers"]] == [False, False, True]
+
+
+@pytest.mark.parametrize("args, msg", [
+    (["--in-process", "--alt", "0"], "--alt must be in"),
+    (["--in-process", "--maneuvers", "some"], "--maneuvers must be"),
+    (["--in-process", "--backend", "ardupilot"], "--in-process flies the embedded simulator only"),
+])
+def test_identify_bad_input_is_one_line(args, msg, tmp_path):
+    r = runner.invoke(app, ["sitl", "identify", *args, "--out", str(tmp_path / "x")])
+    assert r.exit_code != 0
+    assert msg in r.output
+    assert "Traceback" not in r.output
+
+
+def _identify_over_mavlink(backend_args, tmp_path, first):
+    env = {**os.environ, "GCS_SITL_DIR": str(tmp_path / "sitl")}
+    out = tmp_path / "id"
+    p = subprocess.run([sys.executable, "-m", "gcs", "sitl", "identify", *backend_args, "--maneuvers", "quick",
+                        "--settle", "1", "--alt", "5", "--first-instance", str(first), "--out", str(out), "--json"],
+                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=280)
+    assert p.returncode == 0, p.stderr[-2000:]
+    doc = json.loads(p.stdout)
+    return doc, out
+
+
+def test_identify_over_mavlink_on_the_embedded_simulator(tmp_path):
+    with lease(1) as first:
+        doc, out = _identify_over_mavlink(["--backend", "builtin"], tmp_path, first)
+    held = [m for m in doc["maneuvers"] if m["held_out"]]
+    # two fitted maneuvers only (the full set: 3 cm RMS held out, by hand)
+    assert held and all(m["model_rms_m"] < 0.15 and m["model_rms_m"] * 3 < m["plan_rms_m"] for m in held), held
+    # the telemetry the agents get is about a stream period old; the fit says how old
+    assert 0.0 <= doc["model"]["horizontal"]["delay_s"] < 0.2
+    assert (out / "responses.csv").exists()
+
+
+@pytest.mark.skipif(not os.environ.get("ARDUPILOT_SITL"), reason="ARDUPILOT_SITL is not set: no real ArduPilot binary")
+def test_identify_over_mavlink_on_real_ardupilot(tmp_path):
+    with lease(1) as first:
+        doc, _ = _identify_over_mavlink(["--backend", "ardupilot"], tmp_path, first)
+    held = [m for m in doc["maneuvers"] if m["held_out"]]
+    assert held and all(m["model_rms_m"] < 0.15 and m["model_rms_m"] * 2 < m["plan_rms_m"] for m in held), held
