@@ -117,12 +117,13 @@ import dataclasses
 import math
 import time
 from dataclasses import dataclass, fields
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
 from core.config import LIMITS, SAFETY, TIMING, LimitsConfig, RunConfig, SafetyConfig, TimingConfig
-from core.dmpc_model import PredictionMatrices, build_prediction
+from core.autopilot import AutopilotModel
+from core.dmpc_model import PredictionMatrices, build_closed_loop_prediction, build_prediction
 from core.errors import ConfigError
 
 #: a neighbour's contingency rows carry the id ``CONTINGENCY_ID_BASE + its id`` (beyond
@@ -219,11 +220,23 @@ class DmpcConfig:
     solver: str = "dense"  #: PIQP backend: "dense" or "sparse"
     qp_mode: str = "update"  #: "update" (fixed slots, setup once) or "rebuild" (setup each step)
     max_iter: int = 60  #: PIQP iteration limit
+    #: plan with this model of the autopilot's closed loop (core.autopilot; ``gcs sitl
+    #: identify``): the rows, the cost and the published prediction are the *vehicle's*
+    #: predicted positions and velocities, the plan only its setpoints. None: the vehicle is
+    #: assumed to fly its plan exactly (the paper's double integrator)
+    autopilot: AutopilotModel | None = None
+    #: the setpoints carry the plan's acceleration (the model's feed-forward term)
+    autopilot_accel_ff: bool = False
 
     def __post_init__(self) -> None:
         def need(cond: bool, msg: str) -> None:
             if not cond:
                 raise ConfigError(f"DmpcConfig: {msg}")
+
+        if isinstance(self.autopilot, Mapping):  # rebuilt from JSON (an agent's config message)
+            object.__setattr__(self, "autopilot", AutopilotModel.from_dict(self.autopilot))
+        need(self.autopilot is None or isinstance(self.autopilot, AutopilotModel),
+             "autopilot must be an AutopilotModel (or None)")
 
         for f in fields(self):
             v = getattr(self, f.name)
@@ -299,6 +312,15 @@ class DmpcConfig:
             dmpc=dataclasses.asdict(self),
             **sections,
         )
+
+    def accel_axes_mps2(self) -> np.ndarray:
+        """|a| per axis (x, y, z) [m/s²]: ``accel_max_mps2``, and with an autopilot model never
+        above what its shaper delivers vertically (WPNAV_ACCEL_Z: ArduCopter caps the vertical
+        acceleration of a GUIDED target there, so a plan steeper than that is not flown)."""
+        a = self.accel_max_mps2
+        if self.autopilot is None:
+            return np.full(3, a)
+        return np.array([a, a, min(a, self.autopilot.vertical.accel_max_mps2)])
 
     @property
     def horizon_s(self) -> float:
@@ -416,6 +438,10 @@ class MpcStep:
     safety: str = ""
     #: True when this step's plan is the one planned without the jerk rows (jerk release)
     jerk_released: bool = False
+    #: with an autopilot model: the plan (the setpoints) at the same times; ``pred_*`` are then
+    #: the vehicle's predicted flight. None: the vehicle is predicted to fly the plan
+    plan_pos_enu_m: np.ndarray | None = None
+    plan_vel_enu_mps: np.ndarray | None = None
 
     @property
     def solved(self) -> bool:
@@ -640,6 +666,9 @@ class DmpcPlanner:
         self._last: MpcStep | None = None
         self._u_last = np.zeros(3)
         self._u_before = np.zeros(3)  # the input applied before the last step's (rebrake)
+        self._ap_state: np.ndarray | None = None  # the last step's autopilot state (rebrake)
+        #: with an autopilot model: the closed-loop state (21,) the last plan starts from
+        self.closed_loop_z0: np.ndarray | None = None
         self.fallback_count = 0
         self.safety_brakes = 0
         self.steps = 0
@@ -648,7 +677,9 @@ class DmpcPlanner:
         """Plan with ``config`` from now on (e.g. a leg's speed bound); the last plan, input and
         counters are kept."""
         self.config = config
-        self._pm: PredictionMatrices = _cached_prediction(config.h_s, config.horizon_k)
+        self._pm: PredictionMatrices = _cached_prediction(config)
+        #: the plan's own (double-integrator) matrices: the setpoints, with an autopilot model
+        self._pm_plan: PredictionMatrices = _cached_prediction(config, plan=True)
         self._qp = _QpTemplate.get(config)
         # the same QP without the jerk rows, for the jerk release (None: no release)
         self._qp_free = (None if config.jerk_max_mps3 is None or config.jerk_release_slack_m is None
@@ -681,11 +712,17 @@ class DmpcPlanner:
         goal_enu_m: Sequence[float] | np.ndarray,
         neighbours: Sequence[NeighbourPrediction] = (),
         own_tube_m: float = 0.0,
+        autopilot_state: np.ndarray | None = None,
     ) -> MpcStep:
         """Plan from the measured state at time ``t_s`` [s] towards ``goal_enu_m`` [m; ENU].
 
         ``own_tube_m`` [m, scaled]: this vehicle's tracking-error tube; each neighbour j is kept
         at ``r_plan + max(0, own_tube_m + j.tube_m − tube_budget_m)`` (detection likewise).
+
+        With an autopilot model (``config.autopilot``), ``pos/vel`` are where the plan (the
+        setpoints) starts and ``autopilot_state`` (15,) is the rest of the closed-loop state
+        (core.dmpc_model: the shaper's desired position and velocity, the vehicle's position,
+        velocity and acceleration [ENU]; None: the vehicle at rest on its plan's start).
 
         Never raises on solver trouble (falls back); raises ConfigError on malformed input
         (non-finite state or goal)."""
@@ -698,6 +735,11 @@ class DmpcPlanner:
         if not (np.all(np.isfinite(p0)) and np.all(np.isfinite(v0)) and np.all(np.isfinite(goal))):
             raise ConfigError(f"vehicle {self.vehicle_id}: non-finite state or goal")
         x0 = np.concatenate([p0, v0])
+        if cfg.autopilot is not None:
+            x0 = self._closed_loop_x0(p0, v0, autopilot_state)
+            p_veh = x0[12:15]
+        else:
+            p_veh = p0
         times = t_s + cfg.h_s * np.arange(1, kn + 1)
 
         # own previous prediction on this grid (eq. (34) uses d_i[k | k_t - 1])
@@ -709,7 +751,7 @@ class DmpcPlanner:
         elif prev is not None:
             own_prev, _ = resample_prediction(prev.prediction(), times, cfg.h_s, math.inf, t_s)
         else:
-            own_prev = p0 + np.outer(times - t_s, v0)
+            own_prev = p_veh + np.outer(times - t_s, v0)
 
         # neighbours on this grid; conflicts, eq. (36)
         scale = cfg.scale_m
@@ -861,7 +903,7 @@ class DmpcPlanner:
                 jj, kk = cands[keep], ks[keep]
                 rel = own_prev[kk] - nbp[jj, kk]  # (C, 3) own − neighbour at the constraint step
                 for c in np.nonzero(theta[jj, kk] <= 1e-6)[0]:  # own plan on top of theirs
-                    rel[c] = p0 - nbp[jj[c], 0]  # use the current offset
+                    rel[c] = p_veh - nbp[jj[c], 0]  # use the current offset
                     if scaled_norm(rel[c], scale, cfg.norm_n) <= 1e-6:
                         ang = 2.399963 * (self.vehicle_id + 1)  # golden angle: distinct per id
                         rel[c] = np.array([math.cos(ang), math.sin(ang), 0.0])
@@ -963,6 +1005,11 @@ class DmpcPlanner:
                     vel_pred = (pm.b0 @ x0 + pm.lam_v @ u).reshape(kn, 3)
                     self.safety_brakes += 1
         acc = u.reshape(kn, 3)
+        plan_pos = plan_vel = None
+        if cfg.autopilot is not None:
+            pp = self._pm_plan
+            plan_pos = (pp.a0 @ x0[:6] + pp.lam @ u).reshape(kn, 3)
+            plan_vel = (pp.b0 @ x0[:6] + pp.lam_v @ u).reshape(kn, 3)
         build_ms += (time.perf_counter() - t_after) * 1e3
         res = MpcStep(
             vehicle_id=self.vehicle_id,
@@ -986,6 +1033,8 @@ class DmpcPlanner:
             fallback_count=self.fallback_count,
             safety=safety,
             jerk_released=released,
+            plan_pos_enu_m=plan_pos,
+            plan_vel_enu_mps=plan_vel,
         )
         self._last = res
         self._u_before = self._u_last
@@ -1069,7 +1118,8 @@ class DmpcPlanner:
         solve_ms = (time.perf_counter() - t0) * 1e3
         if not ok or x is None or not np.all(np.isfinite(x)):
             return "failed", np.zeros(n_u), np.zeros(0), iters, name, solve_ms
-        u = np.clip(x[:n_u], -cfg.accel_max_mps2, cfg.accel_max_mps2)
+        a_u = qp.accel_u
+        u = np.clip(x[:n_u], -a_u, a_u)
         slack = np.minimum(x[n_u : n_u + n_c], 0.0)
         return "solved", u, slack, iters, name, solve_ms
 
@@ -1084,12 +1134,32 @@ class DmpcPlanner:
         x0 = np.concatenate([np.asarray(pos_enu_m, float).reshape(3), np.asarray(vel_enu_mps, float).reshape(3)])
         free = self._qp_free if step.jerk_released else None
         u = free.brake_inputs(x0[3:]) if free is not None else self._qp_brake.brake_inputs(x0[3:], self._u_before)
+        extra: dict[str, Any] = {}
+        if self.config.autopilot is not None:
+            # the plan restarts at the vehicle; the autopilot's shaper and the airframe go on
+            x0 = self._closed_loop_x0(x0[:3], x0[3:], self._ap_state)
+            pp = self._pm_plan
+            extra = {"plan_pos_enu_m": (pp.a0 @ x0[:6] + pp.lam @ u).reshape(kn, 3),
+                     "plan_vel_enu_mps": (pp.b0 @ x0[:6] + pp.lam_v @ u).reshape(kn, 3)}
         res = dataclasses.replace(step, accel_enu_mps2=u.reshape(kn, 3),
                                   pred_pos_enu_m=(pm.a0 @ x0 + pm.lam @ u).reshape(kn, 3),
-                                  pred_vel_enu_mps=(pm.b0 @ x0 + pm.lam_v @ u).reshape(kn, 3))
+                                  pred_vel_enu_mps=(pm.b0 @ x0 + pm.lam_v @ u).reshape(kn, 3), **extra)
         self._last = res
         self._u_last = res.accel_enu_mps2[0].copy()
         return res
+
+    def _closed_loop_x0(self, p0: np.ndarray, v0: np.ndarray, state: np.ndarray | None) -> np.ndarray:
+        """z0 (21,) of the closed loop: the plan from (p0, v0), the autopilot's state (15,)
+        (None: at rest on the plan's start). Remembered for :meth:`rebrake`."""
+        if state is None:
+            st = np.concatenate([p0, v0, p0, v0, np.zeros(3)])
+        else:
+            st = np.asarray(state, float).reshape(15)
+            if not np.all(np.isfinite(st)):
+                raise ConfigError(f"vehicle {self.vehicle_id}: non-finite autopilot state")
+        self._ap_state = st
+        self.closed_loop_z0 = np.concatenate([p0, v0, st])
+        return self.closed_loop_z0
 
     def _brake_inputs(self, v0: np.ndarray) -> np.ndarray:
         """Brake to rest from velocity ``v0`` as hard as the vehicle's own bounds allow
@@ -1107,15 +1177,18 @@ class DmpcPlanner:
         return acc.reshape(-1)
 
 
-_PRED_CACHE: dict[tuple[float, int], PredictionMatrices] = {}
+_PRED_CACHE: dict[tuple[float, int, Any, bool], PredictionMatrices] = {}
 
 
-def _cached_prediction(h_s: float, horizon_k: int) -> PredictionMatrices:
-    """A0, Λ, ... built once per (h, K) (read-only, safe to share within a process)."""
-    key = (float(h_s), int(horizon_k))
+def _cached_prediction(cfg: DmpcConfig, plan: bool = False) -> PredictionMatrices:
+    """A0, Λ, ... of the vehicle (with ``cfg.autopilot``: its closed loop; ``plan``: the
+    plan's double integrator) built once per (h, K, model) (read-only, shared in a process)."""
+    model = None if plan else cfg.autopilot
+    key = (float(cfg.h_s), int(cfg.horizon_k), model, bool(cfg.autopilot_accel_ff) if model is not None else False)
     pm = _PRED_CACHE.get(key)
     if pm is None:
-        pm = build_prediction(h_s, horizon_k)
+        pm = (build_prediction(cfg.h_s, cfg.horizon_k) if model is None else
+              build_closed_loop_prediction(cfg.h_s, cfg.horizon_k, model, cfg.autopilot_accel_ff))
         _PRED_CACHE[key] = pm
     return pm
 
@@ -1139,7 +1212,7 @@ class _QpTemplate:
     """The constant parts of the QP for one configuration (built once, shared read-only)."""
 
     def __init__(self, cfg: DmpcConfig) -> None:
-        pm = _cached_prediction(cfg.h_s, cfg.horizon_k)
+        pm = _cached_prediction(cfg)
         kn = cfg.horizon_k
         n_u = 3 * kn
         self.cfg = cfg
@@ -1159,6 +1232,7 @@ class _QpTemplate:
         vx, vy, vz = pm.lam_v[0::3], pm.lam_v[1::3], pm.lam_v[2::3]
         self.apothem_mps = cfg.vel_max_xy_mps * math.cos(math.pi / cfg.vel_polygon_sides)
         self.dv_k = cfg.accel_max_mps2 * cfg.h_s * np.arange(1, kn + 1)  # speed shed braking at a [m/s]
+        self.accel_u = np.tile(cfg.accel_axes_mps2(), kn)  #: |u| bound of every input (3K,) [m/s²]
         self.goal_tile = np.tile(np.eye(3), (kn, 1))  # (3K, 3): D_goal = goal_tile @ goal
         self.g_vel = np.vstack([nx * vx + ny * vy for nx, ny in self.poly_n] + [vz])
         # jerk rows: u_k − u_{k−1} per axis (u_{−1}, the input applied last, goes in the bounds).
@@ -1184,7 +1258,7 @@ class _QpTemplate:
         if lay is not None:
             return lay
         cfg, n_u = self.cfg, self.n_u
-        pm = _cached_prediction(cfg.h_s, cfg.horizon_k)
+        pm = _cached_prediction(cfg)
         rows = [pm.lam[ax::3] for ax in range(3) if box_axes[ax]]  # positions, eq. (46)
         g_base = np.vstack(rows + [self.g_vel, self.g_jerk])
         m_base = g_base.shape[0]
@@ -1195,8 +1269,8 @@ class _QpTemplate:
         g_fixed = np.zeros((m_base + slots, n), order="F")
         g_fixed[:m_base, :n_u] = g_base
         g_fixed[m_base:, n_u:] = -np.eye(slots)  # g·d − ε ≥ ..., eq. (49)
-        x_l = np.concatenate([np.full(n_u, -cfg.accel_max_mps2), np.full(slots, -_INF)])
-        x_u = np.concatenate([np.full(n_u, cfg.accel_max_mps2), np.zeros(slots)])
+        x_l = np.concatenate([-self.accel_u, np.full(slots, -_INF)])
+        x_u = np.concatenate([self.accel_u, np.zeros(slots)])
         pattern = g_fixed != 0
         pattern[m_base:, :n_u] = True
         lay = _Layout(box_axes, m_base, g_base, self.as_solver_matrix(p_fixed), g_fixed, x_l, x_u, pattern)
@@ -1240,8 +1314,8 @@ class _QpTemplate:
         for s, row in enumerate(rows_g):
             g[layout.m_base + s, :n_u] = row
             g[layout.m_base + s, n_u + s] = -1.0
-        x_l = np.concatenate([np.full(n_u, -cfg.accel_max_mps2), np.full(n_c, -_INF)])
-        x_u = np.concatenate([np.full(n_u, cfg.accel_max_mps2), np.zeros(n_c)])
+        x_l = np.concatenate([-self.accel_u, np.full(n_c, -_INF)])
+        x_u = np.concatenate([self.accel_u, np.zeros(n_c)])
         return p, g, x_l, x_u
 
     def linear_cost(self, pm: PredictionMatrices, x0: np.ndarray, goal: np.ndarray, u_last: np.ndarray) -> np.ndarray:
@@ -1257,7 +1331,7 @@ class _QpTemplate:
         takes off about u²/2j + u·h/2 more) ends at rest: |u| ≤ j·(√(h²/4 + 2|v|/j) − h/2),
         the discrete form of AC_PosControl's sqrt_controller shape. (3K,) [m/s², ENU]."""
         cfg = self.cfg
-        h, a = cfg.h_s, cfg.accel_max_mps2
+        h, a = cfg.h_s, (cfg.accel_max_mps2 if cfg.autopilot is None else cfg.accel_axes_mps2())
         acc = np.zeros((cfg.horizon_k, 3))
         v = np.asarray(v0, float).copy()
         u = np.zeros(3) if u_prev is None else np.clip(np.asarray(u_prev, float), -a, a)
@@ -1283,7 +1357,7 @@ class _QpTemplate:
         already outside of is left out (live overshoot) rather than making the QP infeasible.
         Rows that cannot bind cost solve time (measured: 45 box rows double it)."""
         cfg = self.cfg
-        p0, v0 = x0[:3], x0[3:]
+        p0, v0 = x0[:3], x0[3:6]
         t_h = cfg.horizon_s
         lo_w = cfg.workspace_min_enu_m
         hi_w = cfg.workspace_max_enu_m
@@ -1312,6 +1386,21 @@ class _QpTemplate:
         # Without a jerk bound the horizontal brake is taken along −v0 at a (so the planner keeps
         # the freedom to steer that per-axis braking would take away); with one, the brake that
         # ramps at the bound.
+        if cfg.autopilot is not None:
+            # the rows bound the vehicle's velocities: its free response varies along the
+            # horizon, and so does what the brake (of the plan) leaves of each bound
+            free_v = (pm.b0 @ x0).reshape(cfg.horizon_k, 3)
+            proj_k = self.poly_n @ free_v[:, :2].T  # (P/2, K)
+            u_b = self.brake_inputs(v0, u_prev)
+            v_b = free_v + (pm.lam_v @ u_b).reshape(cfg.horizon_k, 3)
+            lim = np.maximum(self.apothem_mps, np.abs(self.poly_n @ v_b[:, :2].T) + 1e-6)
+            parts_l.append((-lim - proj_k).ravel())
+            parts_u.append((lim - proj_k).ravel())
+            up = np.maximum(cfg.vel_max_up_mps, v_b[:, 2] + 1e-6)
+            down = np.maximum(cfg.vel_max_down_mps, -v_b[:, 2] + 1e-6)
+            parts_l.append(-down - free_v[:, 2])
+            parts_u.append(up - free_v[:, 2])
+            return self._jerk_bounds(parts_l, parts_u, u_prev, box_axes)
         proj = self.poly_n @ v0[:2]  # (P/2,)
         if self.jerk_step is None:
             dv_k = self.dv_k
@@ -1331,12 +1420,18 @@ class _QpTemplate:
         down = np.maximum(cfg.vel_max_down_mps, -v_b[:, 2] + 1e-6)
         parts_l.append(-down - v0[2])
         parts_u.append(up - v0[2])
+        return self._jerk_bounds(parts_l, parts_u, u_prev, box_axes)
+
+    def _jerk_bounds(self, parts_l: list[np.ndarray], parts_u: list[np.ndarray], u_prev: np.ndarray | None,
+                     box_axes: tuple[bool, bool, bool]) -> tuple[np.ndarray, np.ndarray, tuple[bool, bool, bool]]:
+        cfg = self.cfg
         if self.jerk_step is not None:
             hi = np.tile(self.jerk_step, cfg.horizon_k)
             lo = -hi
             # an input applied last beyond ±a (a fleet just slowed: a × s²) counts as at ±a, so
             # that the rows stay feasible with the box
-            up0 = np.zeros(3) if u_prev is None else np.clip(np.asarray(u_prev, float), -cfg.accel_max_mps2, cfg.accel_max_mps2)
+            a_ax = cfg.accel_axes_mps2()
+            up0 = np.zeros(3) if u_prev is None else np.clip(np.asarray(u_prev, float), -a_ax, a_ax)
             lo[:3] += up0
             hi[:3] += up0
             parts_l.append(lo)

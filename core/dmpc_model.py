@@ -71,3 +71,107 @@ def rollout(
         out_d[k] = d
         out_v[k] = v
     return out_d, out_v
+
+
+# -- the closed loop of ArduCopter (core.autopilot) as a linear prediction model ------------------
+
+#: closed-loop state ``z`` (21,): plan position d, plan velocity (the setpoints), the shaper's
+#: desired position and velocity, the vehicle's position, velocity and delivered acceleration;
+#: each a 3-vector [ENU]
+Z_PLAN_POS, Z_PLAN_VEL, Z_DES_POS, Z_DES_VEL, Z_POS, Z_VEL, Z_ACC = (slice(3 * i, 3 * i + 3) for i in range(7))
+Z_SIZE = 21
+
+
+def closed_loop_system(model, accel_ff: bool) -> tuple[np.ndarray, np.ndarray]:  # noqa: ANN001
+    """Continuous-time ``ż = A z + B u`` (u: the plan's acceleration [m/s²; ENU]) of a vehicle
+    whose autopilot (``core.autopilot.AutopilotModel``, its unsaturated part: sqrt controllers
+    linear, no acceleration or jerk bound) follows the plan's position+velocity setpoints (and
+    its acceleration with ``accel_ff``)."""
+    a = np.zeros((Z_SIZE, Z_SIZE))
+    b = np.zeros((Z_SIZE, 3))
+    for ax in range(3):
+        g = model.horizontal if ax < 2 else model.vertical
+        d, vp, dp, dv, p, v, ac = (3 * i + ax for i in range(7))
+        kpa, kpv, kp, kv, lag = (g.shape_vel_gain_per_s, g.shape_pos_gain_per_s, g.pos_gain_per_s,
+                                 g.vel_gain_per_s, g.lag_s)
+        a[d, vp] = 1.0
+        b[vp, ax] = 1.0
+        a[dp, dv] = 1.0
+        # shaper: s = kpa·(vp − dv) + kpa·kpv·(d − dp) (+ u)
+        s_row = np.zeros(Z_SIZE)
+        s_row[vp] += kpa
+        s_row[dv] -= kpa
+        s_row[d] += kpa * kpv
+        s_row[dp] -= kpa * kpv
+        s_u = 1.0 if accel_ff else 0.0
+        a[dv] = s_row
+        b[dv, ax] = s_u
+        a[p, v] = 1.0
+        a[v, ac] = 1.0
+        # airframe: ȧ = (s + kv·(dv − v) + kv·kp·(dp − p) − a) / lag
+        row = s_row.copy()
+        row[dv] += kv
+        row[v] -= kv
+        row[dp] += kv * kp
+        row[p] -= kv * kp
+        row[ac] -= 1.0
+        a[ac] = row / lag
+        b[ac, ax] = s_u / lag
+    return a, b
+
+
+def discretise(a_c: np.ndarray, b_c: np.ndarray, tau_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact zero-order-hold discretisation over ``tau_s`` [s]: z⁺ = Ad z + Bd u."""
+    from scipy.linalg import expm
+
+    n, m = b_c.shape
+    blk = np.zeros((n + m, n + m))
+    blk[:n, :n] = a_c
+    blk[:n, n:] = b_c
+    e = expm(blk * float(tau_s))
+    return e[:n, :n], e[:n, n:]
+
+
+def build_closed_loop_prediction(h_s: float, horizon_k: int, model, accel_ff: bool) -> PredictionMatrices:  # noqa: ANN001
+    """The horizon matrices of the vehicle flying the plan: ``D = A0 z0 + Λ U`` are the
+    *vehicle's* positions after each input (3K), ``V = B0 z0 + Λv U`` its velocities, z0 the
+    closed-loop state (21,); Γ as for the double integrator. ``a_step``, ``b_step``: one step."""
+    k_n = int(horizon_k)
+    ad, bd = discretise(*closed_loop_system(model, accel_ff), h_s)
+    pick_p = np.zeros((3, Z_SIZE))
+    pick_p[:, Z_POS] = np.eye(3)
+    pick_v = np.zeros((3, Z_SIZE))
+    pick_v[:, Z_VEL] = np.eye(3)
+    a_pows = [np.eye(Z_SIZE)]
+    for _ in range(k_n):
+        a_pows.append(ad @ a_pows[-1])
+    a0 = np.vstack([pick_p @ a_pows[k + 1] for k in range(k_n)])
+    b0 = np.vstack([pick_v @ a_pows[k + 1] for k in range(k_n)])
+    lam = np.zeros((3 * k_n, 3 * k_n))
+    lam_v = np.zeros((3 * k_n, 3 * k_n))
+    for row in range(k_n):
+        for col in range(row + 1):
+            blk = a_pows[row - col] @ bd
+            lam[3 * row : 3 * row + 3, 3 * col : 3 * col + 3] = pick_p @ blk
+            lam_v[3 * row : 3 * row + 3, 3 * col : 3 * col + 3] = pick_v @ blk
+    gamma = np.eye(3 * k_n) - np.eye(3 * k_n, k=-3)
+    return PredictionMatrices(h_s, k_n, ad, bd, a0, lam, b0, lam_v, gamma)
+
+
+def closed_loop_run(model, accel_ff: bool, z0: np.ndarray, accel_enu_mps2: np.ndarray, h_s: float,  # noqa: ANN001
+                    tau_s: float) -> np.ndarray:
+    """The closed-loop state (21,) ``tau_s`` [s] after ``z0``, the plan's inputs ``(K, 3)``
+    [m/s²] piecewise constant over steps of ``h_s`` (past the last: the last)."""
+    a_c, b_c = closed_loop_system(model, accel_ff)
+    z = np.asarray(z0, float).copy()
+    acc = np.asarray(accel_enu_mps2, float).reshape(-1, 3)
+    whole = int(max(0.0, tau_s) // h_s)
+    rest = max(0.0, tau_s) - whole * h_s
+    if whole:
+        ad, bd = discretise(a_c, b_c, h_s)
+        for k in range(whole):
+            z = ad @ z + bd @ acc[min(k, len(acc) - 1)]
+    if rest > 1e-9:
+        ad, bd = discretise(a_c, b_c, rest)
+        z = ad @ z + bd @ acc[min(whole, len(acc) - 1)]
+    return z

@@ -79,6 +79,7 @@ from collections import deque
 
 from core.config import ARRIVAL, DEGRADE, LIMITS, LIVE, TIMING, ArrivalConfig, DegradeConfig
 from core.dmpc import DmpcConfig, DmpcPlanner, MpcStep, NeighbourPrediction, scaled_norm
+from core.dmpc_model import Z_ACC, Z_DES_POS, Z_DES_VEL, Z_POS, Z_VEL, closed_loop_run
 from core.errors import ConfigError
 
 #: Synthetic neighbour ids of static obstacles: ``STATIC_ID_BASE·(k + 1) + vehicle_id`` for the
@@ -106,8 +107,12 @@ class Plan:
         """The plan of a planner step that started from ``(pos0, vel0)`` at ``step.t_s``."""
         pos0 = np.asarray(pos0_enu_m, float)
         vel0 = np.asarray(vel0_enu_mps, float)
-        kp = np.vstack([pos0, step.pred_pos_enu_m])
-        kv = np.vstack([vel0, step.pred_vel_enu_mps])
+        if getattr(step, "plan_pos_enu_m", None) is not None:  # planned with an autopilot model: pred_* is the vehicle
+            kp = np.vstack([pos0, step.plan_pos_enu_m])
+            kv = np.vstack([vel0, step.plan_vel_enu_mps])
+        else:
+            kp = np.vstack([pos0, step.pred_pos_enu_m])
+            kv = np.vstack([vel0, step.pred_vel_enu_mps])
         return cls(step.t_s, step.h_s, pos0, vel0, np.asarray(step.accel_enu_mps2, float), kp, kv)
 
     @classmethod
@@ -616,11 +621,23 @@ class ControlTick:
         self.stalls = 0  #: ticks that came after a stall of this tick (see :meth:`step`)
         self._last_t_s: float | None = None  # mission time of the last tick [s]
         self._errors: deque[tuple[float, float]] = deque()  # (t_s, scaled tracking error [m])
+        #: with an autopilot model: (t_s, closed-loop state, inputs (K, 3), step [s]) of the last plan
+        self._loop: tuple[float, np.ndarray, np.ndarray, float] | None = None
+
+    def predicted_loop_state(self, t_s: float) -> np.ndarray | None:
+        """With an autopilot model: the closed-loop state (21,) the last plan predicts for
+        ``t_s`` [s] (None before the first plan, or without a model)."""
+        model = self.planner.config.autopilot
+        if model is None or self._loop is None:
+            return None
+        t0, z0, acc, h = self._loop
+        return closed_loop_run(model, self.planner.config.autopilot_accel_ff, z0, acc, h, float(t_s) - t0)
 
     def reset(self) -> None:
         """Forget the plan (e.g. the vehicle was flown by something else meanwhile). The tube's
         history is kept: how far the vehicle strayed stays part of what it publishes."""
         self.plan = None
+        self._loop = None
         self.planner.reset()
 
     def set_speed_bound(self, vel_max_xy_mps: float | None, scale: float = 1.0, dilate: bool = True) -> None:
@@ -685,7 +702,16 @@ class ControlTick:
         pos = np.asarray(pos_enu_m, float).reshape(3)
         vel = np.asarray(vel_enu_mps, float).reshape(3)
         goal = np.asarray(goal_enu_m, float).reshape(3)
+        model = self.planner.config.autopilot
+        z_now = self.predicted_loop_state(float(t_s)) if model is not None and self.plan is not None else None
+        if model is not None:
+            # the measured pose is the model's delay old: where the vehicle is now
+            a_est = z_now[Z_ACC] if z_now is not None else np.zeros(3)
+            dly = np.array([model.horizontal.delay_s, model.horizontal.delay_s, model.vertical.delay_s])
+            pos = pos + vel * dly + 0.5 * a_est * dly * dly
+            vel = vel + a_est * dly
         x_pos, x_vel, source = pos, vel, "measured"
+        loop_state: np.ndarray | None = None
         track_err = 0.0
         scaled_err: float | None = 0.0
         stalled = self.stalled(float(t_s))
@@ -694,8 +720,11 @@ class ControlTick:
         reset_m, reset_mps = cfg.replan_reset_at(self._speed[1])
         if self.plan is not None:
             p_ref, v_ref = self.plan.sample(t_s)
-            track_err = float(np.linalg.norm(pos - p_ref))
-            scaled_err = float(scaled_norm(pos - p_ref, cfg.dmpc.scale_m, cfg.dmpc.norm_n))
+            # how far the vehicle is from what was published: the plan, or with an autopilot
+            # model the vehicle's predicted flight
+            p_pub, v_pub = (p_ref, v_ref) if z_now is None else (z_now[Z_POS], z_now[Z_VEL])
+            track_err = float(np.linalg.norm(pos - p_pub))
+            scaled_err = float(scaled_norm(pos - p_pub, cfg.dmpc.scale_m, cfg.dmpc.norm_n))
             if stalled:
                 # this tick stalled (its process was starved or stopped): the vehicle flew its
                 # last setpoint on, and how far that took it from the plan is no tracking error
@@ -711,14 +740,17 @@ class ControlTick:
                 self.planner.reset()
                 self.stalls += 1
                 self.resets += 1
-            elif track_err <= reset_m and float(np.linalg.norm(vel - v_ref)) <= reset_mps:
+            elif track_err <= reset_m and float(np.linalg.norm(vel - v_pub)) <= reset_mps:
                 x_pos, x_vel, source = p_ref, v_ref, "plan"
+                if z_now is not None:  # the plan goes on; the shaper as predicted, the vehicle as measured
+                    loop_state = np.concatenate([z_now[Z_DES_POS], z_now[Z_DES_VEL], pos, vel, z_now[Z_ACC]])
             else:
                 self.resets += 1
         tube = self.tube_m(float(t_s), scaled_err)
         if self._speed[1] < 1.0 and self._speed[2]:
             self._reconfigure(dilated_step_s(cfg.dmpc, self._speed[1], float(np.linalg.norm(x_vel))))
-        step = self.planner.step(t_s, x_pos, x_vel, goal, [v.pred for v in neighbours], own_tube_m=tube)
+        step = self.planner.step(t_s, x_pos, x_vel, goal, [v.pred for v in neighbours], own_tube_m=tube,
+                                 autopilot_state=loop_state)
         if step.safety == "brake" and source == "plan":
             # brake from where the vehicle is, not from where its plan is: a copter lagging its
             # plan kept accelerating towards brake setpoints that started ahead of it (3.0 →
@@ -727,6 +759,8 @@ class ControlTick:
             x_pos, x_vel, source = pos, vel, "measured"
         plan = dataclasses.replace(Plan.from_step(step, x_pos, x_vel), brake_mps2=cfg.dmpc.accel_max_mps2)
         self.plan = plan
+        if model is not None and self.planner.closed_loop_z0 is not None:
+            self._loop = (float(t_s), self.planner.closed_loop_z0.copy(), np.asarray(step.accel_enu_mps2, float), step.h_s)
         self.steps += 1
         dist = float(np.linalg.norm(pos - goal))
         speed = float(np.linalg.norm(vel))
@@ -736,8 +770,8 @@ class ControlTick:
             h_s=step.h_s,
             step=step,
             plan=plan,
-            published_pos_enu_m=np.vstack([pos, plan.knots_pos_enu_m[1:]]),
-            published_vel_enu_mps=np.vstack([vel, plan.knots_vel_enu_mps[1:]]),
+            published_pos_enu_m=np.vstack([pos, step.pred_pos_enu_m]),
+            published_vel_enu_mps=np.vstack([vel, step.pred_vel_enu_mps]),
             x0_source=source,
             tracking_error_m=track_err,
             tube_m=tube,

@@ -86,3 +86,27 @@ def list_formations() -> list[FormationInfo]:
 def known_names() -> list[str]:
     """Names for error messages."""
     return _core.known_names(library())
+
+
+def load_autopilot_model(spec: str | Path):  # noqa: ANN201
+    """An autopilot model (``core.autopilot.AutopilotModel``) for the planner: ``"prior"`` (the
+    one ArduCopter's default parameters imply), or a JSON file: ``gcs sitl identify``'s
+    ``autopilot-model.json`` (its ``model``) or a bare model. Raises InputError in one line."""
+    from core.autopilot import AutopilotModel, prior_model
+    from core.errors import InputError
+
+    if str(spec) == "prior":
+        return prior_model()
+    path = Path(spec)
+    try:
+        doc = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise InputError(f"autopilot model file not found: {path}") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InputError(f"autopilot model file {path} is not readable JSON ({exc})") from None
+    if not isinstance(doc, dict):
+        raise InputError(f"autopilot model file {path}: expected a JSON object")
+    try:
+        return AutopilotModel.from_dict(doc.get("model", doc))
+    except InputError as exc:
+        raise InputError(f"autopilot model file {path}: {exc}") from None

@@ -148,3 +148,95 @@ def test_identify_over_mavlink_on_real_ardupilot(tmp_path):
         doc, _ = _identify_over_mavlink(["--backend", "ardupilot"], tmp_path, first)
     held = [m for m in doc["maneuvers"] if m["held_out"]]
     assert held and all(m["model_rms_m"] < 0.15 and m["model_rms_m"] * 2 < m["plan_rms_m"] for m in held), held
+
+
+# -- planning with the model ---------------------------------------------------------------------
+
+from core.autopilot import Reference  # noqa: E402
+from core.dmpc import DmpcConfig, DmpcPlanner  # noqa: E402
+from core.dmpc_model import closed_loop_run  # noqa: E402
+from core.offline import simulate as simulate_fleet  # noqa: E402
+from core.scenarios import get_scenario  # noqa: E402
+from core.tick import Plan, live_dmpc_config  # noqa: E402
+from gcs.catalog import library, load_autopilot_model  # noqa: E402
+from gcs.live.agent_config import AgentConfig  # noqa: E402
+from sitl.builtin.model import ArduCopterModel  # noqa: E402
+
+
+def _plan_reference(plan: Plan, until_s: float, hz: float = 10.0) -> Reference:
+    t = np.arange(0.0, until_s + 1e-9, 1.0 / hz)
+    pva = [plan.sample_pva(plan.t_s + ti) for ti in t]
+    return Reference("plan", t, np.array([x[0] for x in pva]), np.array([x[1] for x in pva]),
+                     np.array([x[2] for x in pva]))
+
+
+def test_a_planner_with_the_model_publishes_where_the_vehicle_will_fly():
+    model = prior_model()
+    cfg = DmpcConfig(autopilot=model)
+    step = DmpcPlanner(0, cfg).step(0.0, [0, 0, 10], [0, 0, 0], [12.0, 5.0, 12.0])
+    assert step.solved and step.plan_pos_enu_m is not None
+    plan = Plan.from_step(step, np.array([0, 0, 10.0]), np.zeros(3))
+    # the setpoints run ahead of the vehicle while it speeds up: the lag the planner now knows
+    lag = np.linalg.norm(step.plan_pos_enu_m - step.pred_pos_enu_m, axis=1)
+    assert lag.max() > 0.3
+    # the matrices are the model's own closed loop: stepping it gives the same prediction
+    z0 = np.concatenate([[0, 0, 10.0], np.zeros(3), [0, 0, 10.0], np.zeros(3), [0, 0, 10.0], np.zeros(6)])
+    for k in range(cfg.horizon_k):
+        z = closed_loop_run(model, False, z0, step.accel_enu_mps2, cfg.h_s, (k + 1) * cfg.h_s)
+        np.testing.assert_allclose(z[12:15], step.pred_pos_enu_m[k], atol=1e-6)
+    # ... and it is ArduCopter's while the autopilot stays linear (its lag under ~1.2 m, its
+    # acceleration under its bound): the autopilot model (sqrt controllers, bounds, the guided
+    # target run on between 10 Hz setpoints) flying a gentler plan's setpoints lands within cm.
+    # (From rest to 13 m away the plan asks 2.5 m/s² on x and y at once, 3.5 m/s² in all,
+    # beyond WPNAV_ACCEL: the two part by up to 0.9 m at the end of the horizon.)
+    step = DmpcPlanner(0, cfg).step(0.0, [0, 0, 10], [0, 0, 0], [4.0, 2.0, 11.0])
+    plan = Plan.from_step(step, np.array([0, 0, 10.0]), np.zeros(3))
+    ref = _plan_reference(plan, cfg.horizon_s)
+    knots = cfg.h_s * np.arange(1, cfg.horizon_k + 1)
+    flown = simulate(dataclasses.replace(model, horizontal=dataclasses.replace(model.horizontal, delay_s=0.0),
+                                         vertical=dataclasses.replace(model.vertical, delay_s=0.0)),
+                     ref, start_pos_enu_m=(0, 0, 10.0), t_s=knots) + np.array([0, 0, 0.0])
+    assert np.max(np.linalg.norm(flown - step.pred_pos_enu_m, axis=1)) < 0.1
+    # without the model the planner predicts the vehicle on its plan
+    plain = DmpcPlanner(0, DmpcConfig()).step(0.0, [0, 0, 10], [0, 0, 0], [12.0, 5.0, 12.0])
+    assert plain.plan_pos_enu_m is None
+
+
+def test_offline_the_embedded_copters_fly_what_a_planner_with_the_model_publishes(embedded_pv):
+    train, _ = embedded_pv
+    model = fit_model(train).model
+    sc = get_scenario("m-to-a", library=library())
+    base = live_dmpc_config(DmpcConfig(), [sc.goal_enu_m])
+    plain = simulate_fleet(sc, base, model=ArduCopterModel())
+    with_model = simulate_fleet(sc, dataclasses.replace(base, autopilot=model), model=ArduCopterModel())
+    for res in (plain, with_model):
+        assert res.collision_free and res.all_arrived
+    # the tick's tracking error: the measured state against what was published for it
+    assert plain.max_tracking_error_m > 1.0
+    assert with_model.max_tracking_error_m < 0.4
+    assert with_model.arrival_time_s < plain.arrival_time_s
+
+
+def test_the_model_travels_to_the_agents_and_loads_from_files(tmp_path):
+    model = prior_model()
+    cfg = AgentConfig(vehicle_id=0, vehicle_ids=(0, 1), link_url="tcpout://127.0.0.1:5760", origin=(0.0, 0.0, 0.0),
+                      key_hex="00", epoch_wall_s=0.0, dmpc=DmpcConfig(autopilot=model, autopilot_accel_ff=True))
+    back = AgentConfig.from_dict(json.loads(json.dumps(cfg.to_dict())))
+    assert back.dmpc.autopilot == model and back.dmpc.autopilot_accel_ff
+    f = tmp_path / "m.json"
+    f.write_text(json.dumps({"backend": "x", "model": model.to_dict()}))
+    assert load_autopilot_model(f) == model
+    assert load_autopilot_model("prior") == model
+    with pytest.raises(InputError, match="not found"):
+        load_autopilot_model(tmp_path / "none.json")
+    f.write_text("{")
+    with pytest.raises(InputError, match="not readable JSON"):
+        load_autopilot_model(f)
+
+
+def test_plan_with_the_autopilot_model_and_a_bad_file(tmp_path):
+    r = runner.invoke(app, ["plan", "-s", "swap4", "--vehicle-model", "arducopter", "--autopilot-model", "prior",
+                            "--json"])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["plan", "-s", "swap4", "--autopilot-model", str(tmp_path / "nope.json")])
+    assert r.exit_code != 0 and "autopilot model file not found" in r.output and "Traceback" not in r.output

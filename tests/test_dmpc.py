@@ -60,7 +60,7 @@ def _direct_cost(cfg: DmpcConfig, x0: np.ndarray, goal: np.ndarray, u_last: np.n
 def test_qp_cost_equals_direct_cost_up_to_a_constant() -> None:
     cfg = DmpcConfig()
     qp = _QpTemplate.get(cfg)
-    pm = _cached_prediction(cfg.h_s, cfg.horizon_k)
+    pm = _cached_prediction(cfg)
     x0 = np.array([1.0, -2.0, 10.0, 0.5, 0.2, -0.1])
     goal = np.array([20.0, 5.0, 12.0])
     u_last = np.array([0.3, -0.2, 0.1])

@@ -48,7 +48,7 @@ from gcs.runlog import writer
 from gcs.runlog.reader import LogContents, check_ours, decode, read_log
 
 #: per-vehicle topic suffixes the analysis decodes (the others are skipped unread)
-_NEEDED = ("pose", "state", "setpoint", "dmpc", "udp")
+_NEEDED = ("pose", "state", "setpoint", "dmpc", "udp", "prediction")
 _FLEET_NEEDED = (writer.TOPIC_ASSIGNMENT, writer.TOPIC_GOALS, writer.TOPIC_EVENTS, writer.TOPIC_LEG)
 
 #: Logs without a logged configuration are read with the tool's defaults (core.config).
@@ -144,6 +144,53 @@ class RunData:
     #: mission legs (``/mission/leg``): ``index``, ``name``, ``fixed``, ``t_start_s``, ``t_end_s``
     #: [s since log start; end None while unfinished] and ``goals_enu_m`` (row per vehicle id)
     legs: list[dict[str, Any]] = field(default_factory=list)
+    #: published predictions per vehicle: first-sample times (P,) [s since log start], steps
+    #: (P,) [s] and positions (P, K, 3) [m, fleet ENU] (all predictions share K)
+    prediction: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=dict)
+
+
+def _predictions(log: LogContents, topic: str, t0: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A vehicle's logged predictions (see RunData.prediction); the ones of another length
+    than the first (a re-configured horizon) are left out."""
+    t0s, hs, pos = [], [], []
+    for _t, m in decode(log, topic):
+        p = m.get("pos_enu_m")
+        if not isinstance(p, list) or not p:
+            continue
+        a = np.asarray(p, float)
+        if a.ndim != 2 or a.shape[1] != 3 or (pos and a.shape != pos[0].shape):
+            continue
+        t0s.append(_num(m.get("t0_s")) - t0 / 1e9)
+        hs.append(_num(m.get("h_s")))
+        pos.append(a)
+    if not pos:
+        return np.zeros(0), np.zeros(0), np.zeros((0, 1, 3))
+    return np.array(t0s), np.array(hs), np.stack(pos)
+
+
+def prediction_errors(pred: tuple[np.ndarray, np.ndarray, np.ndarray], t_s: np.ndarray, p_enu_m: np.ndarray,
+                      t_lo: float, t_hi: float, max_gap_s: float = 0.3) -> np.ndarray:
+    """|published − flown| [m] at equal times: each prediction's samples from its first until the
+    next prediction's first (while it is the newest one its neighbours hold; on time that is one
+    sample, a step ahead), against the track (``t_s``, ``p_enu_m``) interpolated there (within
+    ``max_gap_s`` of a sample on both sides), inside [t_lo, t_hi]."""
+    t0, h, pos = pred
+    if len(t0) == 0 or len(t_s) < 2:
+        return np.zeros(0)
+    order = np.argsort(t0, kind="stable")
+    t0, h, pos = t0[order], h[order], pos[order]
+    k_n = pos.shape[1]
+    times = t0[:, None] + h[:, None] * np.arange(k_n)[None, :]  # (P, K)
+    nxt = np.append(t0[1:], np.inf)
+    keep = (times <= nxt[:, None] + 1e-6) & (times >= t_lo) & (times <= t_hi)
+    tq = times[keep]
+    pq = pos[keep]
+    if tq.size == 0:
+        return np.zeros(0)
+    j = np.clip(np.searchsorted(t_s, tq), 1, len(t_s) - 1)
+    ok = (tq >= t_s[0]) & (tq <= t_s[-1]) & (tq - t_s[j - 1] <= max_gap_s) & (t_s[j] - tq <= max_gap_s)
+    flown = np.stack([np.interp(tq, t_s, p_enu_m[:, ax]) for ax in range(3)], axis=1)
+    return np.linalg.norm(pq[ok] - flown[ok], axis=1)
 
 
 @dataclass
@@ -232,7 +279,7 @@ def load_run(path: str | Path) -> RunData:
     log = read_log(path, topics=_wanted)
     check_ours(log)
     ids = log.vehicle_ids
-    pose, vel, sp, dmpc, udp = {}, {}, {}, {}, {}
+    pose, vel, sp, dmpc, udp, preds = {}, {}, {}, {}, {}, {}
     firsts = [min(td.times) for i in ids
               if (td := log.messages.get(writer.vehicle_topic(writer.TOPIC_POSE, i)))]
     if not firsts:
@@ -262,6 +309,7 @@ def load_run(path: str | Path) -> RunData:
             decode(log, topic, drop_matrices=True), ts)
         udp[i] = [dict(m, t_s=ts(t)) for t, m in
                   decode(log, writer.vehicle_topic(writer.TOPIC_UDP, i))]
+        preds[i] = _predictions(log, writer.vehicle_topic(writer.TOPIC_PREDICTION, i), t0)
 
     if not any(len(tr) for tr in pose.values()):
         raise InputError(f"{log.path} has no readable vehicle pose messages: nothing to analyse")
@@ -297,7 +345,7 @@ def load_run(path: str | Path) -> RunData:
     return RunData(
         path=log.path, log=log, t0_ns=t0, vehicle_ids=ids, pose=pose, vel=vel, setpoint=sp,
         dmpc=dmpc, udp=udp, assignment=assignment, assignment_t_s=a_t, goals_enu_m=goals,
-        events=events, metadata=meta, legs=legs,
+        events=events, metadata=meta, legs=legs, prediction=preds,
         **_logged_config(meta))
 
 
@@ -649,6 +697,10 @@ def _vehicles(run: RunData, tol_m: float, t_start: float, t_end: float) -> list[
             row["max_tracking_error_m"] = _r(float(e.max()))
         else:
             row["rms_tracking_error_m"] = row["max_tracking_error_m"] = None
+        # prediction error: what it published (its neighbours avoid that) vs the pose then
+        e = prediction_errors(run.prediction.get(i, (np.zeros(0),) * 3), tr.t_s, tr.v, t_start, t_end)
+        row["rms_prediction_error_m"] = _r(float(np.sqrt(np.mean(e ** 2)))) if e.size else None
+        row["max_prediction_error_m"] = _r(float(e.max())) if e.size else None
         # speed and acceleration: from the logged velocity, else from the poses
         v = run.vel[i]
         vw = (v.t_s >= t_start) & (v.t_s <= t_end) if len(v) else np.zeros(0, bool)
@@ -966,9 +1018,19 @@ def analyze(run: RunData, cfg: AnalysisConfig | None = None) -> Analysis:
     if cfg.truth_dir is not None:
         from gcs.analysis.truth import truth_summary
 
-        summary["truth"] = truth_summary(cfg.truth_dir, _fleet_origin(run),
-                                         {i: (run.pose[i].t_s, run.pose[i].v) for i in run.vehicle_ids if len(run.pose[i])},
-                                         SafetyConfig(r_min, c), _first_instance(run))
+        cfg_md = run.metadata.get("config")
+        clock = cfg_md.get("clock") if isinstance(cfg_md, dict) else None
+        epoch = _num(clock.get("epoch_wall_s")) if isinstance(clock, dict) else math.nan
+        speedup = _num(clock.get("speedup")) if isinstance(clock, dict) else math.nan
+        of_wall = ((lambda w: (w - epoch) * speedup - run.t0_ns / 1e9)
+                   if math.isfinite(epoch) and math.isfinite(speedup) else None)
+        summary["truth"] = truth_summary(
+            cfg.truth_dir, _fleet_origin(run),
+            {i: (run.pose[i].t_s, run.pose[i].v) for i in run.vehicle_ids if len(run.pose[i])},
+            SafetyConfig(r_min, c), _first_instance(run),
+            prediction_error=lambda vid, t, p: prediction_errors(run.prediction.get(vid, (np.zeros(0),) * 3), t, p,
+                                                               t_start, t_end),
+            record_s_of_wall=of_wall)
     summary["checks"] = checks(summary, cfg)
     summary["ok"] = all(c["ok"] for c in summary["checks"].values())
     series = {"separation": sep_series, "formation": form_series, "t_start_s": t_start,

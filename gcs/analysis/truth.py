@@ -13,6 +13,8 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+from typing import Any, Callable
+
 import numpy as np
 
 from core.config import SAFETY, SafetyConfig
@@ -119,11 +121,19 @@ def _fit_clock(t_b: np.ndarray, p_b: np.ndarray, t_r: np.ndarray, p_r: np.ndarra
 
 
 def truth_summary(path: str | Path, origin: GeoPoint, record: dict[int, tuple[np.ndarray, np.ndarray]],
-                  safety: SafetyConfig = SAFETY, first_instance: int = 0) -> dict:
+                  safety: SafetyConfig = SAFETY, first_instance: int = 0, *,
+                  prediction_error: Callable[[int, np.ndarray, np.ndarray], np.ndarray] | None = None,
+                  record_s_of_wall: Callable[[np.ndarray], np.ndarray] | None = None) -> dict:
     """The separation verdict over the vehicles' own trajectories in ``path``: the embedded
     simulator's truth log (``truth-<instance>.csv``, ``GCS_SIM_TRUTH_DIR``; vehicle id =
     instance − ``first_instance``) or a real ArduPilot run's directory
-    (``vehicle-<id>/logs/*.BIN``, :func:`dataflash_tracks`). Pairs are vehicle ids."""
+    (``vehicle-<id>/logs/*.BIN``, :func:`dataflash_tracks`). Pairs are vehicle ids.
+
+    ``prediction_error(id, times, positions)``: the vehicle's published-prediction errors [m]
+    against a track on the record's clock; given, the summary also has them against the
+    vehicles' own trajectories (``prediction_error``): the simulator's wall clock goes on the
+    record's by ``record_s_of_wall`` (the run's mission clock: exact); a dataflash log's clock
+    is the one fitted to the record, which carries the telemetry's delay."""
     path = Path(path)
     if not path.is_dir():
         raise InputError(f"--truth {path}: not a directory")
@@ -136,10 +146,23 @@ def truth_summary(path: str | Path, origin: GeoPoint, record: dict[int, tuple[np
         source = "ArduPilot dataflash logs"
     v = verdict_from_tracks(safety, tt, pp, max_gap_s=0.5)
     pair = (lambda p: None if p is None else [ids[p[0]], ids[p[1]]])
+    pred: dict[str, Any] | None = None
+    if prediction_error is not None and (record_s_of_wall is not None or source != "simulator truth log"):
+        per = {}
+        for vid, t, p in zip(ids, tt, pp):
+            t_r = record_s_of_wall(t) if source == "simulator truth log" else t  # type: ignore[misc]
+            e = prediction_error(vid, t_r, p)
+            if e.size:
+                per[str(vid)] = {"rms_m": round(float(np.sqrt(np.mean(e ** 2))), 4), "max_m": round(float(e.max()), 4),
+                                 "samples": int(e.size)}
+        pred = {"clock": "mission clock" if source == "simulator truth log" else "fitted to the record",
+                "worst_rms_m": max((r["rms_m"] for r in per.values()), default=None),
+                "max_m": max((r["max_m"] for r in per.values()), default=None), "vehicles": per}
     return {"source": source, "path": str(path), "vehicles": ids,
             "min_separation_m": round(v.min_euclidean_m, 4) if math.isfinite(v.min_euclidean_m) else None,
             "min_pair": pair(v.pair_euclidean),
             "min_separation_ellipsoid_m": round(v.min_scaled_m, 4) if math.isfinite(v.min_scaled_m) else None,
             "min_pair_ellipsoid": pair(v.pair_scaled),
             "collision_free": v.collision_free,
-            "clock_fit_error_m_max": round(max(fits.values()), 4) if fits else None}
+            "clock_fit_error_m_max": round(max(fits.values()), 4) if fits else None,
+            "prediction_error": pred}

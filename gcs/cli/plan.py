@@ -80,6 +80,9 @@ def plan_cmd(
         "double-integrator", "--vehicle-model", help="How the vehicles fly the plans: double-integrator (the "
         "planner's own model, the paper's study) | arducopter (the embedded simulator's copters, in process, "
         "planned and streamed as a live fleet is: the offline prediction of `gcs transform`)."),
+    autopilot_model: Optional[str] = typer.Option(
+        None, "--autopilot-model", help="Plan with this model of the autopilot's closed loop (a `gcs sitl "
+        "identify` autopilot-model.json, or 'prior'); use with --vehicle-model arducopter."),
 ) -> None:
     """Plan a formation transition offline with the DMPC (paper §3–4) and print the figures of merit."""
     from gcs.plan.run import VEHICLE_MODELS, build_scenario, run_plan
@@ -88,6 +91,10 @@ def plan_cmd(
         raise InputError(f"--vehicle-model must be one of {', '.join(VEHICLE_MODELS)}, got {vehicle_model!r}")
 
     cfg = _dmpc_config(r_min, scale_c, conflict_steps, right_hand, solver, qp_mode)
+    if autopilot_model is not None:
+        from gcs.catalog import load_autopilot_model
+
+        cfg = dataclasses.replace(cfg, autopilot=load_autopilot_model(autopilot_model))
     if max_time is not None and not (math.isfinite(max_time) and max_time > 0):
         raise InputError(f"--max-time must be a positive number of seconds, got {max_time}")
     if log is not None:

@@ -183,6 +183,11 @@ def transform_cmd(
                                  "vehicles that could come within reach soon; the others every second) or all"),
     k_tight: float = typer.Option(10.0, "--k-tight", help="compactness of paper-N / paper-A (the paper's k_tight: "
                                   "10 sparse, 2 compact)"),
+    autopilot_model: Optional[str] = typer.Option(None, "--autopilot-model", help="plan with this model of "
+                                                  "the autopilot's closed loop: a `gcs sitl identify` "
+                                                  "autopilot-model.json, or 'prior' (ArduCopter's default "
+                                                  "parameters); neighbours then avoid where each vehicle "
+                                                  "will fly, not its setpoints"),
     as_json: bool = typer.Option(False, "--json", help="print the summary as JSON on stdout"),
     quiet: bool = typer.Option(False, "--quiet", help="no live table"),
     live: bool = live_option(),
@@ -203,7 +208,7 @@ def transform_cmd(
                           delay_step_ms=dms, force=force, cores=cores, fleet_file=fleet, live_port=live_port(live, live_port_),
                           end=end if land else "hold", takeoff_alt_m=takeoff_alt, k_tight=k_tight, agents_per_process=agents_per_process,
                           exchange=exchange, clock_sync=clock_sync, governor=governor,
-                          setpoint_accel_ff=accel_ff, jerk_max_mps3=_jerk(jerk_limit),
+                          setpoint_accel_ff=accel_ff, jerk_max_mps3=_jerk(jerk_limit), autopilot_model=autopilot_model,
                           fault_clock_offset=None if fcv is None else (fcv, fcms))
     run_live(cfg, quiet=quiet, as_json=as_json)
 

@@ -263,7 +263,8 @@ class Agent:
             elif self.phase == "arrived" and out.goal_dist_m > 2 * self.cfg.arrive_tol_m:
                 self.set_phase("transform", "left the goal")
             d = step.to_dict()
-            d.pop("accel_enu_mps2", None)
+            for k in ("accel_enu_mps2", "plan_pos_enu_m", "plan_vel_enu_mps"):  # the setpoints carry the plan
+                d.pop(k, None)
             d.update(type="step", vehicle=self.vid, step=self.step_index, pos_enu_m=pos.tolist(),
                      x0_source=out.x0_source, tracking_error_m=out.tracking_error_m, tube_m=out.tube_m, resets=out.resets,
                      stalled=out.stalled,

@@ -174,6 +174,9 @@ class TransformConfig:
     agents_per_process: int | None = None
     #: serve the run live to Foxglove on 127.0.0.1:live_port (gcs.runlog.live; 0: any free port)
     live_port: int | None = None
+    #: plan with this model of the autopilot (core.autopilot): a ``gcs sitl identify`` model file
+    #: or "prior" (gcs.catalog.load_autopilot_model); None: the vehicles fly their plans exactly
+    autopilot_model: str | None = None
 
     @property
     def lead_s(self) -> float:
@@ -308,6 +311,11 @@ def preflight(cfg: TransformConfig) -> Plan:
     end = cfg.end or (mission.end if cfg.land else "hold")
     n = mission.n
     base = cfg.dmpc if cfg.dmpc is not None else DmpcConfig(jerk_max_mps3=cfg.jerk_max_mps3)
+    if cfg.autopilot_model is not None:
+        from gcs.catalog import load_autopilot_model
+
+        base = dataclasses.replace(base, autopilot=load_autopilot_model(cfg.autopilot_model),
+                                   autopilot_accel_ff=cfg.setpoint_accel_ff)
     r_min_m = base.r_min_m
     spot_m = spot_spacing_m(r_min_m)
     if cfg.kill_vehicle is not None and not 0 <= cfg.kill_vehicle < n:
@@ -411,7 +419,7 @@ def preflight(cfg: TransformConfig) -> Plan:
                       k_tight=scaled(leg.name), label=f"leg {k + 1} formation {leg.name!r}", **kw)
     # the DMPC's margin: from the formations it flies to (not the one the take-off forms)
     if cfg.dmpc is not None:
-        dmpc_cfg = cfg.dmpc
+        dmpc_cfg = base
     else:
         # the formations it flies to, and the homes when it flies back to them as they are
         dmpc_cfg = live_dmpc_config(base, [leg.goal_enu_m for leg in legs] + ([homes] if end == "rtl" else []))
