@@ -14,7 +14,11 @@ that chain per axis group (horizontal x–y, vertical z), with ArduCopter's own 
   kpa = PSC_JERK/WPNAV_ACCEL, kpv = kpa/2), integrated into the desired ``p_d, v_d``;
 * **tracking**: ``a_cmd = a_d + k_v · (v_d + k_p · (p_d − p) − v)`` (PSC_POS*_P, PSC_VEL*_P);
 * **airframe**: the acceleration follows ``a_cmd`` with a first-order lag ``lag_s``;
-* **telemetry**: the measured pose is ``delay_s`` old.
+* **delay**: the vehicle responds ``delay_s`` later than the setpoints are sent (their way
+  through MAVSDK and the link to the autopilot's loop). A fit cannot tell that from a
+  telemetry delay; flown against the vehicles' own trajectories (embedded and real SITL), the
+  telemetry the agents extrapolate to their tick is current, so a live fleet sends its
+  setpoints ``delay_s`` ahead instead.
 
 :func:`fit_model` identifies the seven numbers of each group from recorded responses to the
 test references of :func:`maneuvers` (steps, ramps, minimum-jerk moves like the planner's, a
@@ -52,7 +56,7 @@ class AxisGroupModel:
     vel_gain_per_s: float  #: PSC_VEL*_P
     lag_s: float  #: attitude/thrust lag of the delivered acceleration
     accel_max_mps2: float  #: the shaper's acceleration bound (WPNAV_ACCEL, WPNAV_ACCEL_Z)
-    delay_s: float = 0.0  #: age of the measured pose
+    delay_s: float = 0.0  #: how much later the vehicle responds than its setpoints are sent [s]
 
     def __post_init__(self) -> None:
         for name in GROUP_FIELDS:
@@ -298,7 +302,7 @@ def simulate(model: AutopilotModel, ref: Reference, *, start_pos_enu_m: Sequence
              dt_s: float = 0.01, accel_ff: bool = False) -> np.ndarray:
     """Predicted measured positions (T, 3) [m, ENU] at ``t_s`` (default: the setpoint times) of a
     vehicle at rest at the reference's start that is sent ``ref``'s setpoints (with their
-    accelerations when ``accel_ff``). The measured pose is ``delay_s`` old."""
+    accelerations when ``accel_ff``), ``delay_s`` late."""
     times = ref.t_s if t_s is None else np.asarray(t_s, float)
     n_steps = int(math.ceil((float(np.max(times, initial=0.0)) + 0.01) / dt_s)) + 1
     sp = np.asarray(start_pos_enu_m, float).reshape(1, 3)

@@ -320,7 +320,8 @@ class DmpcConfig:
         a = self.accel_max_mps2
         if self.autopilot is None:
             return np.full(3, a)
-        return np.array([a, a, min(a, self.autopilot.vertical.accel_max_mps2)])
+        xy = min(a, self.autopilot.horizontal.accel_max_mps2 / math.sqrt(2.0))
+        return np.array([xy, xy, min(a, self.autopilot.vertical.accel_max_mps2)])
 
     @property
     def horizon_s(self) -> float:

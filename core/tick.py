@@ -703,13 +703,12 @@ class ControlTick:
         vel = np.asarray(vel_enu_mps, float).reshape(3)
         goal = np.asarray(goal_enu_m, float).reshape(3)
         model = self.planner.config.autopilot
+        # the model's delay is not put on the measurement: measured against the embedded
+        # simulator's own trajectory, the telemetry (extrapolated to the tick by the agent) is
+        # current, and advancing it by the fitted 40 ms put every prediction 40 ms ahead of the
+        # vehicle (0.17 m along its track at cruise). The delay is the setpoints' way to the
+        # autopilot's loop: the live fleet sends them that far ahead (TransformConfig.lead_s)
         z_now = self.predicted_loop_state(float(t_s)) if model is not None and self.plan is not None else None
-        if model is not None:
-            # the measured pose is the model's delay old: where the vehicle is now
-            a_est = z_now[Z_ACC] if z_now is not None else np.zeros(3)
-            dly = np.array([model.horizontal.delay_s, model.horizontal.delay_s, model.vertical.delay_s])
-            pos = pos + vel * dly + 0.5 * a_est * dly * dly
-            vel = vel + a_est * dly
         x_pos, x_vel, source = pos, vel, "measured"
         loop_state: np.ndarray | None = None
         track_err = 0.0

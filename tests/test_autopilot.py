@@ -240,3 +240,17 @@ def test_plan_with_the_autopilot_model_and_a_bad_file(tmp_path):
     assert r.exit_code == 0, r.output
     r = runner.invoke(app, ["plan", "-s", "swap4", "--autopilot-model", str(tmp_path / "nope.json")])
     assert r.exit_code != 0 and "autopilot model file not found" in r.output and "Traceback" not in r.output
+
+
+def test_a_transform_with_the_model_sends_its_setpoints_ahead_by_the_model_delay(tmp_path):
+    from gcs.live.orchestrator import TransformConfig
+
+    model = prior_model()
+    f = tmp_path / "m.json"
+    f.write_text(json.dumps({"model": model.to_dict()}))
+    cfg = TransformConfig(start="M", goal="A", autopilot_model=str(f))
+    assert cfg.autopilot == model and cfg.lead_s == pytest.approx(model.horizontal.delay_s)
+    assert TransformConfig(start="M", goal="A", autopilot_model=str(f), setpoint_lead_s=0.0).lead_s == 0.0
+    assert TransformConfig(start="M", goal="A").autopilot is None
+    with pytest.raises(InputError, match="not found"):
+        TransformConfig(start="M", goal="A", autopilot_model=str(tmp_path / "none.json"))

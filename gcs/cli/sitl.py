@@ -183,7 +183,7 @@ def sitl_identify(
     json_out: bool = typer.Option(False, "--json", help="Print the fit as JSON."),
 ) -> None:
     """Fly one vehicle through step, ramp, plan-like and sweep references and fit ArduCopter's
-    closed loop (shaping, tracking, lag, telemetry delay); writes autopilot-model.json and the data."""
+    closed loop (shaping, tracking, lag, setpoint delay); writes autopilot-model.json and the data."""
     from gcs.sitlctl.identify import run_identify
 
     try:

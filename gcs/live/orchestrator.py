@@ -185,10 +185,23 @@ class TransformConfig:
         ahead (the autopilot's lag)."""
         if self.setpoint_lead_s is not None:
             return self.setpoint_lead_s
+        if self.autopilot is not None:
+            # the setpoints reach the autopilot's loop that much later (core.autopilot delay_s):
+            # sent that far ahead, the vehicle flies the plan the model predicts it from
+            return self.autopilot.horizontal.delay_s
         jerk = self.dmpc.jerk_max_mps3 if self.dmpc is not None else self.jerk_max_mps3
         return LIVE.setpoint_lead_s if jerk is None else 0.0
 
+    @property
+    def autopilot(self):  # noqa: ANN201
+        """The loaded ``autopilot_model`` (core.autopilot.AutopilotModel), or None."""
+        return self.__dict__.get("_autopilot")
+
     def __post_init__(self) -> None:
+        if self.autopilot_model is not None:
+            from gcs.catalog import load_autopilot_model
+
+            object.__setattr__(self, "_autopilot", load_autopilot_model(self.autopilot_model))
         if not 0 < self.speedup <= 100:
             raise ConfigError(f"--speedup must be in (0, 100], got {self.speedup}")
         if not 0.0 <= self.loss_p < 1.0:
@@ -311,11 +324,8 @@ def preflight(cfg: TransformConfig) -> Plan:
     end = cfg.end or (mission.end if cfg.land else "hold")
     n = mission.n
     base = cfg.dmpc if cfg.dmpc is not None else DmpcConfig(jerk_max_mps3=cfg.jerk_max_mps3)
-    if cfg.autopilot_model is not None:
-        from gcs.catalog import load_autopilot_model
-
-        base = dataclasses.replace(base, autopilot=load_autopilot_model(cfg.autopilot_model),
-                                   autopilot_accel_ff=cfg.setpoint_accel_ff)
+    if cfg.autopilot is not None:
+        base = dataclasses.replace(base, autopilot=cfg.autopilot, autopilot_accel_ff=cfg.setpoint_accel_ff)
     r_min_m = base.r_min_m
     spot_m = spot_spacing_m(r_min_m)
     if cfg.kill_vehicle is not None and not 0 <= cfg.kill_vehicle < n:

@@ -8,7 +8,7 @@ while every telemetry update (LOCAL_POSITION_NED, as the agents get it) is recor
 every process is stopped, and :func:`core.autopilot.fit_model` fits the model. The run folder
 gets the model (``autopilot-model.json``: the model, the prior, the per-maneuver errors) and the
 data (``responses.csv``). ``in_process`` flies the embedded copter in this process instead
-(:func:`sitl.builtin.model.record_maneuvers`: no MAVLink, no clock, no telemetry delay).
+(:func:`sitl.builtin.model.record_maneuvers`: no MAVLink, no clock, no link delay).
 """
 
 from __future__ import annotations
