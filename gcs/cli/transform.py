@@ -187,7 +187,8 @@ def transform_cmd(
                                                   "the autopilot's closed loop: a `gcs sitl identify` "
                                                   "autopilot-model.json, or 'prior' (ArduCopter's default "
                                                   "parameters); neighbours then avoid where each vehicle "
-                                                  "will fly, not its setpoints"),
+                                                  "will fly, not its setpoints. Experimental: not yet safe "
+                                                  "when agents stall (docs/architecture.md)"),
     as_json: bool = typer.Option(False, "--json", help="print the summary as JSON on stdout"),
     quiet: bool = typer.Option(False, "--quiet", help="no live table"),
     live: bool = live_option(),
@@ -210,6 +211,11 @@ def transform_cmd(
                           exchange=exchange, clock_sync=clock_sync, governor=governor,
                           setpoint_accel_ff=accel_ff, jerk_max_mps3=_jerk(jerk_limit), autopilot_model=autopilot_model,
                           fault_clock_offset=None if fcv is None else (fcv, fcms))
+    if autopilot_model is not None:
+        err_console.print(f"[yellow]warning:[/] --autopilot-model is experimental: its setpoints lead the vehicles, "
+                          "and the neighbours' models of a stalled agent do not know it yet (20 agents of one "
+                          "process stopped 3 s at full speed: two came to 0.22 m); not for real vehicles",
+                          highlight=False)
     run_live(cfg, quiet=quiet, as_json=as_json)
 
 
