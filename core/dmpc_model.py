@@ -39,20 +39,28 @@ def build_prediction(h_s: float, horizon_k: int) -> PredictionMatrices:
     b_step = np.vstack([(h_s**2 / 2.0) * eye3, h_s * eye3])
     psi = np.hstack([eye3, np.zeros((3, 3))])  # Ψ = [I 0] picks the position
     phi = np.hstack([np.zeros((3, 3)), eye3])  # picks the velocity
-    a_pows = [np.eye(6)]
+    a0, lam, b0, lam_v = _horizon(a_step, b_step, psi, phi, k_n)
+    gamma = np.eye(3 * k_n) - np.eye(3 * k_n, k=-3)
+    return PredictionMatrices(h_s, k_n, a_step, b_step, a0, lam, b0, lam_v, gamma)
+
+
+def _horizon(a_step: np.ndarray, b_step: np.ndarray, pick_p: np.ndarray, pick_v: np.ndarray,
+             k_n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A0, Λ (what ``pick_p`` picks after each of K steps of z⁺ = A z + B u: from z0 and from
+    U) and B0, Λv (``pick_v``), eq. (27)."""
+    a_pows = [np.eye(a_step.shape[0])]
     for _ in range(k_n):
         a_pows.append(a_step @ a_pows[-1])
-    a0 = np.vstack([psi @ a_pows[k + 1] for k in range(k_n)])
-    b0 = np.vstack([phi @ a_pows[k + 1] for k in range(k_n)])
+    a0 = np.vstack([pick_p @ a_pows[k + 1] for k in range(k_n)])
+    b0 = np.vstack([pick_v @ a_pows[k + 1] for k in range(k_n)])
     lam = np.zeros((3 * k_n, 3 * k_n))
     lam_v = np.zeros((3 * k_n, 3 * k_n))
     for row in range(k_n):
         for col in range(row + 1):
             blk = a_pows[row - col] @ b_step  # A^{row-col} B
-            lam[3 * row : 3 * row + 3, 3 * col : 3 * col + 3] = psi @ blk
-            lam_v[3 * row : 3 * row + 3, 3 * col : 3 * col + 3] = phi @ blk
-    gamma = np.eye(3 * k_n) - np.eye(3 * k_n, k=-3)
-    return PredictionMatrices(h_s, k_n, a_step, b_step, a0, lam, b0, lam_v, gamma)
+            lam[3 * row : 3 * row + 3, 3 * col : 3 * col + 3] = pick_p @ blk
+            lam_v[3 * row : 3 * row + 3, 3 * col : 3 * col + 3] = pick_v @ blk
+    return a0, lam, b0, lam_v
 
 
 def rollout(
@@ -142,18 +150,7 @@ def build_closed_loop_prediction(h_s: float, horizon_k: int, model, accel_ff: bo
     pick_p[:, Z_POS] = np.eye(3)
     pick_v = np.zeros((3, Z_SIZE))
     pick_v[:, Z_VEL] = np.eye(3)
-    a_pows = [np.eye(Z_SIZE)]
-    for _ in range(k_n):
-        a_pows.append(ad @ a_pows[-1])
-    a0 = np.vstack([pick_p @ a_pows[k + 1] for k in range(k_n)])
-    b0 = np.vstack([pick_v @ a_pows[k + 1] for k in range(k_n)])
-    lam = np.zeros((3 * k_n, 3 * k_n))
-    lam_v = np.zeros((3 * k_n, 3 * k_n))
-    for row in range(k_n):
-        for col in range(row + 1):
-            blk = a_pows[row - col] @ bd
-            lam[3 * row : 3 * row + 3, 3 * col : 3 * col + 3] = pick_p @ blk
-            lam_v[3 * row : 3 * row + 3, 3 * col : 3 * col + 3] = pick_v @ blk
+    a0, lam, b0, lam_v = _horizon(ad, bd, pick_p, pick_v, k_n)
     gamma = np.eye(3 * k_n) - np.eye(3 * k_n, k=-3)
     return PredictionMatrices(h_s, k_n, ad, bd, a0, lam, b0, lam_v, gamma)
 
