@@ -85,6 +85,18 @@ async def _fly(link, refs: Sequence[Reference], start_enu_m: np.ndarray, *, acce
     return out
 
 
+async def _descend(link, to_enu_m: np.ndarray, timeout_s: float) -> None:  # noqa: ANN001
+    """Fly down to ``to_enu_m`` [m, fleet ENU] with a GUIDED position target (ArduCopter shapes
+    it at WPNAV_SPEED_DN): LAND descends at LAND_SPEED (0.5 m/s) below 10 m, three times slower."""
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout_s:
+        await link.set_position_velocity_enu(to_enu_m, (0.0, 0.0, 0.0))
+        tel = link.telemetry()
+        if np.linalg.norm(np.asarray(tel.pos_enu_m, float) - to_enu_m) < 0.3 and np.linalg.norm(tel.vel_enu_mps) < 0.3:
+            return
+        await asyncio.sleep(0.1)
+
+
 async def _identify_live(backend: VehicleBackend, plan, run_dir: Path, refs: Sequence[Reference], *, alt_m: float,
                          accel_ff: bool, settle_s: float, telemetry_hz: float, progress: Progress) -> list[Recording]:
     install_sigterm(asyncio.current_task())  # type: ignore[arg-type]
@@ -111,7 +123,10 @@ async def _identify_live(backend: VehicleBackend, plan, run_dir: Path, refs: Seq
         home = np.asarray(plan.frame.enu_from_geodetic(specs[0].home), float)
         start = np.array([home[0], home[1], home[2] + alt_m])
         recs = await _fly(fleet.links[0], refs, start, accel_ff=accel_ff, settle_s=settle_s, progress=progress)
-        progress("landing")
+        here = np.asarray(fleet.links[0].telemetry().pos_enu_m, float)
+        low = np.array([here[0], here[1], home[2] + 2.0])
+        progress("down to 2 m, then landing")
+        await _descend(fleet.links[0], low, abs(here[2] - low[2]) / 1.0 + 10.0)
         await fleet.land(120.0)
         return recs
     except FleetError as exc:
