@@ -123,7 +123,7 @@ import numpy as np
 
 from core.config import LIMITS, SAFETY, TIMING, LimitsConfig, RunConfig, SafetyConfig, TimingConfig
 from core.autopilot import AutopilotModel
-from core.dmpc_model import PredictionMatrices, build_closed_loop_prediction, build_prediction
+from core.dmpc_model import Z_POS, PredictionMatrices, build_closed_loop_prediction, build_prediction
 from core.errors import ConfigError
 
 #: a neighbour's contingency rows carry the id ``CONTINGENCY_ID_BASE + its id`` (beyond
@@ -667,7 +667,6 @@ class DmpcPlanner:
         self._last: MpcStep | None = None
         self._u_last = np.zeros(3)
         self._u_before = np.zeros(3)  # the input applied before the last step's (rebrake)
-        self._ap_state: np.ndarray | None = None  # the last step's autopilot state (rebrake)
         #: with an autopilot model: the closed-loop state (21,) the last plan starts from
         self.closed_loop_z0: np.ndarray | None = None
         self.fallback_count = 0
@@ -738,7 +737,7 @@ class DmpcPlanner:
         x0 = np.concatenate([p0, v0])
         if cfg.autopilot is not None:
             x0 = self._closed_loop_x0(p0, v0, autopilot_state)
-            p_veh = x0[12:15]
+            p_veh = x0[Z_POS]
         else:
             p_veh = p0
         times = t_s + cfg.h_s * np.arange(1, kn + 1)
@@ -1138,7 +1137,8 @@ class DmpcPlanner:
         extra: dict[str, Any] = {}
         if self.config.autopilot is not None:
             # the plan restarts at the vehicle; the autopilot's shaper and the airframe go on
-            x0 = self._closed_loop_x0(x0[:3], x0[3:], self._ap_state)
+            last = self.closed_loop_z0
+            x0 = self._closed_loop_x0(x0[:3], x0[3:], None if last is None else last[6:])
             pp = self._pm_plan
             extra = {"plan_pos_enu_m": (pp.a0 @ x0[:6] + pp.lam @ u).reshape(kn, 3),
                      "plan_vel_enu_mps": (pp.b0 @ x0[:6] + pp.lam_v @ u).reshape(kn, 3)}
@@ -1151,14 +1151,13 @@ class DmpcPlanner:
 
     def _closed_loop_x0(self, p0: np.ndarray, v0: np.ndarray, state: np.ndarray | None) -> np.ndarray:
         """z0 (21,) of the closed loop: the plan from (p0, v0), the autopilot's state (15,)
-        (None: at rest on the plan's start). Remembered for :meth:`rebrake`."""
+        (None: at rest on the plan's start), kept as ``closed_loop_z0`` (:meth:`rebrake`)."""
         if state is None:
             st = np.concatenate([p0, v0, p0, v0, np.zeros(3)])
         else:
             st = np.asarray(state, float).reshape(15)
             if not np.all(np.isfinite(st)):
                 raise ConfigError(f"vehicle {self.vehicle_id}: non-finite autopilot state")
-        self._ap_state = st
         self.closed_loop_z0 = np.concatenate([p0, v0, st])
         return self.closed_loop_z0
 
@@ -1332,7 +1331,7 @@ class _QpTemplate:
         takes off about u²/2j + u·h/2 more) ends at rest: |u| ≤ j·(√(h²/4 + 2|v|/j) − h/2),
         the discrete form of AC_PosControl's sqrt_controller shape. (3K,) [m/s², ENU]."""
         cfg = self.cfg
-        h, a = cfg.h_s, (cfg.accel_max_mps2 if cfg.autopilot is None else cfg.accel_axes_mps2())
+        h, a = cfg.h_s, (cfg.accel_max_mps2 if cfg.autopilot is None else self.accel_u[:3])
         acc = np.zeros((cfg.horizon_k, 3))
         v = np.asarray(v0, float).copy()
         u = np.zeros(3) if u_prev is None else np.clip(np.asarray(u_prev, float), -a, a)
@@ -1431,7 +1430,7 @@ class _QpTemplate:
             lo = -hi
             # an input applied last beyond ±a (a fleet just slowed: a × s²) counts as at ±a, so
             # that the rows stay feasible with the box
-            a_ax = cfg.accel_axes_mps2()
+            a_ax = self.accel_u[:3]
             up0 = np.zeros(3) if u_prev is None else np.clip(np.asarray(u_prev, float), -a_ax, a_ax)
             lo[:3] += up0
             hi[:3] += up0

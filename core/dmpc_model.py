@@ -12,6 +12,7 @@ Built once per configuration (:func:`build_prediction`); pure numpy, no solver.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -140,12 +141,21 @@ def discretise(a_c: np.ndarray, b_c: np.ndarray, tau_s: float) -> tuple[np.ndarr
     return e[:n, :n], e[:n, n:]
 
 
+@lru_cache(maxsize=64)
+def _step_matrices(model, accel_ff: bool, h_s: float) -> tuple[np.ndarray, np.ndarray]:  # noqa: ANN001
+    """Ad, Bd of one step ``h_s`` [s] of the closed loop (built once per model, shared read-only)."""
+    ad, bd = discretise(*closed_loop_system(model, accel_ff), h_s)
+    ad.setflags(write=False)
+    bd.setflags(write=False)
+    return ad, bd
+
+
 def build_closed_loop_prediction(h_s: float, horizon_k: int, model, accel_ff: bool) -> PredictionMatrices:  # noqa: ANN001
     """The horizon matrices of the vehicle flying the plan: ``D = A0 z0 + Λ U`` are the
     *vehicle's* positions after each input (3K), ``V = B0 z0 + Λv U`` its velocities, z0 the
     closed-loop state (21,); Γ as for the double integrator. ``a_step``, ``b_step``: one step."""
     k_n = int(horizon_k)
-    ad, bd = discretise(*closed_loop_system(model, accel_ff), h_s)
+    ad, bd = _step_matrices(model, bool(accel_ff), float(h_s))
     pick_p = np.zeros((3, Z_SIZE))
     pick_p[:, Z_POS] = np.eye(3)
     pick_v = np.zeros((3, Z_SIZE))
@@ -159,16 +169,15 @@ def closed_loop_run(model, accel_ff: bool, z0: np.ndarray, accel_enu_mps2: np.nd
                     tau_s: float) -> np.ndarray:
     """The closed-loop state (21,) ``tau_s`` [s] after ``z0``, the plan's inputs ``(K, 3)``
     [m/s²] piecewise constant over steps of ``h_s`` (past the last: the last)."""
-    a_c, b_c = closed_loop_system(model, accel_ff)
     z = np.asarray(z0, float).copy()
     acc = np.asarray(accel_enu_mps2, float).reshape(-1, 3)
     whole = int(max(0.0, tau_s) // h_s)
     rest = max(0.0, tau_s) - whole * h_s
     if whole:
-        ad, bd = discretise(a_c, b_c, h_s)
+        ad, bd = _step_matrices(model, bool(accel_ff), float(h_s))
         for k in range(whole):
             z = ad @ z + bd @ acc[min(k, len(acc) - 1)]
     if rest > 1e-9:
-        ad, bd = discretise(a_c, b_c, rest)
+        ad, bd = discretise(*closed_loop_system(model, accel_ff), rest)
         z = ad @ z + bd @ acc[min(whole, len(acc) - 1)]
     return z
