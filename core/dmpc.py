@@ -121,7 +121,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from core.config import LIMITS, SAFETY, TIMING, LimitsConfig, RunConfig, SafetyConfig, TimingConfig
+from core.config import DEGRADE, LIMITS, SAFETY, TIMING, LimitsConfig, RunConfig, SafetyConfig, TimingConfig
 from core.autopilot import AutopilotModel
 from core.dmpc_model import Z_POS, PredictionMatrices, build_closed_loop_prediction, build_prediction
 from core.errors import ConfigError
@@ -195,6 +195,11 @@ class DmpcConfig:
     #: Without it, 20 agents of one process stopped 3 s at full speed: two of them, both
     #: stalled, came to 1.09 / 0.72 m. None: off
     co_freeze_s: float | None = 1.6
+    #: a frozen computer's vehicle closes on its target, which runs on from the setpoint, with
+    #: this time constant [s] (``DegradeConfig.silent_time_constant_s``): the contingency and
+    #: co-freeze runs of a neighbour that publishes its setpoint, and with an autopilot model
+    #: this vehicle's own co-freeze run (its prediction lags its setpoints)
+    frozen_time_constant_s: float = DEGRADE.silent_time_constant_s
     vel_max_xy_mps: float = LIMITS.vel_max_xy_mps  #: horizontal speed bound [m/s]
     vel_max_up_mps: float = LIMITS.vel_max_up_mps  #: climb rate bound [m/s]
     vel_max_down_mps: float = LIMITS.vel_max_down_mps  #: descent rate bound [m/s]
@@ -260,6 +265,7 @@ class DmpcConfig:
         need(self.unfixable_steps >= 0, "unfixable_steps must be >= 0")
         need(self.contingency_s is None or self.contingency_s > 0, "contingency_s must be > 0 (or None)")
         need(self.contingency_margin_m >= 0, "contingency_margin_m must be >= 0 m")
+        need(self.frozen_time_constant_s > 0, "frozen_time_constant_s must be > 0 s")
         need(self.co_freeze_s is None or self.co_freeze_s > 0, "co_freeze_s must be > 0 (or None)")
         need(self.jerk_release_slack_m is None or self.jerk_release_slack_m >= 0,
              "jerk_release_slack_m must be >= 0 (or None)")
@@ -366,6 +372,23 @@ class NeighbourPrediction:
     #: computers: neither would turn away, both targets run on straight. Kept apart along both
     #: straight runs too (``DmpcConfig.co_freeze_s``)
     co_frozen: bool = False
+    #: the setpoint its autopilot tracked at ``t0_s`` (position [m], velocity [m/s], ENU), when
+    #: its samples are the vehicle's predicted flight (it plans with an autopilot model): a
+    #: frozen computer's target runs on from there, and the vehicle closes on it
+    #: (``DmpcConfig.frozen_time_constant_s``); None: on from sample 0 at its velocity
+    setpoint: tuple[np.ndarray, np.ndarray] | None = None
+
+    def frozen_line(self, times_s: np.ndarray, time_constant_s: float) -> np.ndarray:
+        """(T, 3) [m, ENU]: where it is at ``times_s`` [s] if its computer froze at ``t0_s`` and its
+        target ran on straight: on from sample 0 at its velocity, or with a :attr:`setpoint` the
+        setpoint's run, the vehicle closing on it with ``time_constant_s`` [s]."""
+        dt = (np.asarray(times_s, float) - self.t0_s)[:, None]
+        p0 = self.pos_enu_m[0]
+        if self.setpoint is None:
+            v0 = np.zeros(3) if self.vel_enu_mps is None else np.asarray(self.vel_enu_mps, float)[0]
+            return p0 + v0 * dt
+        sp, sv = self.setpoint
+        return sp + sv * dt + (p0 - sp) * np.exp(-np.maximum(dt, 0.0) / time_constant_s)
 
     def __post_init__(self) -> None:
         pos = np.asarray(self.pos_enu_m, dtype=float)
@@ -824,11 +847,10 @@ class DmpcPlanner:
             n_real = len(nb_ids)
             cont = [j for j, m in enumerate(nb_first) if m.contingency and m.vel_enu_mps is not None]
             if cfg.contingency_s is not None and cont:
-                # contingencies: each on from its sample 0 at its velocity, over contingency_s only
-                p_c = np.stack([nb_first[j].pos_enu_m[0] for j in cont])
-                v_c = np.stack([nb_first[j].vel_enu_mps[0] for j in cont])  # type: ignore[index]
-                dt_c = times[None, :] - np.array([nb_first[j].t0_s for j in cont])[:, None]
-                line = p_c[:, None, :] + v_c[:, None, :] * dt_c[:, :, None]  # (C, K, 3)
+                # contingencies: each on from its sample 0 at its velocity (or after its setpoint's
+                # run, NeighbourPrediction.frozen_line), over contingency_s only
+                tc = cfg.frozen_time_constant_s
+                line = np.stack([nb_first[j].frozen_line(times, tc) for j in cont])  # (C, K, 3)
                 th_c = scaled_norm(own_prev[None, :, :] - line, scale, cfg.norm_n)
                 th_c[:, max(1, min(kn, int(math.ceil(cfg.contingency_s / cfg.h_s - 1e-9)))):] = np.inf
                 nbp = np.concatenate([nbp, line])
@@ -920,13 +942,27 @@ class DmpcPlanner:
                 # both computers stall now: own target on from step 1 at its velocity, the
                 # neighbour's from its sample there at its velocity; a row at the closer of the
                 # run's half and end (the lines may cross in between)
+                # (with an autopilot model the vehicle runs on after its plan's target, closing
+                # on it; a neighbour that publishes its setpoint likewise: frozen_line)
                 mj = np.asarray(mutual)
+                taus = np.array([0.5, 1.0]) * cfg.co_freeze_s
+                tc = cfg.frozen_time_constant_s
+                decay = np.exp(-taus / tc)  # (2,)
+                t_run = times[0] + taus
+                own_t = own_prev[0]
                 v_own = (own_prev[1] - own_prev[0]) / cfg.h_s
+                if (cfg.autopilot is not None and prev is not None and prev.plan_pos_enu_m is not None
+                        and abs(prev.t0_s + cfg.h_s - times[0]) < 1e-9 and prev.h_s == cfg.h_s and kn >= 2):
+                    own_t, v_own = prev.plan_pos_enu_m[1], prev.plan_vel_enu_mps[1]  # type: ignore[index]
+                own_run = (own_t[None, :] + taus[:, None] * v_own[None, :]
+                           + decay[:, None] * (own_prev[0] - own_t)[None, :])  # (2, 3)
                 q0 = nbp_all[mj, 0]
                 w0 = (nbp_all[mj, 1] - nbp_all[mj, 0]) / cfg.h_s
-                taus = np.array([0.5, 1.0]) * cfg.co_freeze_s
-                rel_t = (own_prev[0][None, None, :] + taus[None, :, None] * v_own[None, None, :]
-                         - (q0[:, None, :] + taus[None, :, None] * w0[:, None, :]))  # (M, 2, 3)
+                nb_run = q0[:, None, :] + taus[None, :, None] * w0[:, None, :]  # (M, 2, 3)
+                for m, j in enumerate(mj):
+                    if nb_first[j].setpoint is not None:
+                        nb_run[m] = nb_first[j].frozen_line(t_run, tc)
+                rel_t = own_run[None, :, :] - nb_run  # (M, 2, 3)
                 th_t = scaled_norm(rel_t, scale, cfg.norm_n)  # (M, 2)
                 pick = np.argmin(th_t, axis=1)
                 th_m = th_t[np.arange(len(mj)), pick]
@@ -940,15 +976,23 @@ class DmpcPlanner:
                 if hit.size:
                     hit = hit[np.argsort(th_m[hit], kind="stable")][: cfg.max_neighbour_slots - len(rows_g)]
                     tau_h = taus[pick[hit]]
+                    e_h = decay[pick[hit]][:, None, None]
                     rel = rel_t[hit, pick[hit]]
                     for c in np.nonzero(th_m[hit] <= 1e-6)[0]:
                         ang = 2.399963 * (self.vehicle_id + 1)
                         rel[c] = np.array([math.cos(ang), math.sin(ang), 0.0])
                     g = constraint_normals(rel, scale, cfg.norm_n, cfg.right_hand_rad)  # (C, 3)
                     # step 1's position and velocity rows: x = Λ U + A0 x0, v = Λv U + B0 x0
-                    lam_c = pm.lam[None, :3] + tau_h[:, None, None] * pm.lam_v[None, :3]  # (C, 3, 3K)
-                    free_c = (pm.a0[:3] @ x0)[None] + tau_h[:, None] * (pm.b0[:3] @ x0)[None]  # (C, 3)
-                    d_c = q0[hit] + tau_h[:, None] * w0[hit]
+                    if cfg.autopilot is None:
+                        lam_c = pm.lam[None, :3] + tau_h[:, None, None] * pm.lam_v[None, :3]  # (C, 3, 3K)
+                        free_c = (pm.a0[:3] @ x0)[None] + tau_h[:, None] * (pm.b0[:3] @ x0)[None]  # (C, 3)
+                    else:  # the plan's target run on from step 1, the vehicle (pm) closing on it
+                        pp = self._pm_plan
+                        lam_c = ((1.0 - e_h) * pp.lam[None, :3] + tau_h[:, None, None] * pp.lam_v[None, :3]
+                                 + e_h * pm.lam[None, :3])
+                        free_c = ((1.0 - e_h[:, :, 0]) * (pp.a0[:3] @ x0[:6])[None]
+                                  + tau_h[:, None] * (pp.b0[:3] @ x0[:6])[None] + e_h[:, :, 0] * (pm.a0[:3] @ x0)[None])
+                    d_c = nb_run[hit, pick[hit]]
                     rows_g = list(rows_g) + list(np.einsum("cd,cdn->cn", g, lam_c))
                     rows_lo = list(rows_lo) + list(r_c[hit] + np.einsum("cd,cd->c", g, d_c - free_c))
                     act_ids = act_ids + [CO_FREEZE_ID_BASE + int(nb_ids[mj[h]]) for h in hit]

@@ -18,6 +18,14 @@ streams them, and hands each tick the measured state (so the tick re-plans from 
 measurement, as live). Separation is then checked on the vehicles' true positions at every
 physics step of the model.
 
+A **stall** (``OfflineConfig.stall``, :class:`StallFault`) stops the computers of a group of
+vehicles, as a stopped or starved agent process stops all the agents it carries: from ``t_s``
+for ``duration_s`` their ticks do not step and publish nothing (their neighbours see them go
+late, then stale), and their vehicles get no setpoint (the ArduCopter model runs the last
+GUIDED target on until GUID_TIMEOUT; the double integrator flies the last plan on, braking
+after its end). The group's ticks know each other as co-frozen (one process), as live. Ticks
+of a group run in lock-step, so offline this is the live case with every clock exact.
+
 The run ends when every vehicle has been arrived (:class:`core.config.ArrivalConfig`: within
 ``tol_m`` and slower than ``speed_mps``) for ``hold_s``, as the live run does; ``arrival_time_s``
 is the first instant all had arrived.
@@ -37,7 +45,8 @@ from core.dmpc import DmpcConfig, MpcStep
 from core.errors import ConfigError
 from core.scenarios import Scenario
 from core.separation import SeparationVerdict, pairwise_distances, verdict_from_minima
-from core.tick import ControlTick, HeardPrediction, Plan, TickConfig, near_pairs, neighbour_views, prefilter_radius_m
+from core.tick import (STATIC_ID_BASE, ControlTick, HeardPrediction, Plan, TickConfig, near_pairs, neighbour_views,
+                       prefilter_radius_m)
 
 #: Progress callback: (sim time [s], time limit [s], vehicles within tolerance of their goal).
 ProgressFn = Callable[[float, float, int], None]
@@ -68,9 +77,33 @@ class VehicleModel(Protocol):
         velocities [m/s] (N, 3)."""
         ...
 
-    def fly(self, t_s: float, h_s: float, plans: Sequence[Plan]) -> ModelFlight:
-        """Fly [t_s, t_s + h_s) [s] following one plan per vehicle."""
+    def fly(self, t_s: float, h_s: float, plans: Sequence[Plan], frozen: Sequence[bool] | None = None) -> ModelFlight:
+        """Fly [t_s, t_s + h_s) [s] following one plan per vehicle; a ``frozen`` vehicle gets no
+        setpoint (its computer is stopped)."""
         ...
+
+
+@dataclass(frozen=True)
+class StallFault:
+    """The computers of ``vehicle_ids`` (one agent process) stop at ``t_s`` [s] for
+    ``duration_s`` [s] (module docstring)."""
+
+    vehicle_ids: tuple[int, ...]  #: sorted, distinct
+    t_s: float
+    duration_s: float
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "vehicle_ids", tuple(sorted({int(i) for i in self.vehicle_ids})))
+        if not self.vehicle_ids or min(self.vehicle_ids) < 0:
+            raise ConfigError("a stall needs one or more vehicle ids >= 0")
+        if not (math.isfinite(self.t_s) and self.t_s > 0):
+            raise ConfigError(f"a stall starts after t = 0 s, got {self.t_s}")
+        if not (math.isfinite(self.duration_s) and self.duration_s > 0):
+            raise ConfigError(f"a stall lasts > 0 s, got {self.duration_s}")
+
+    def active(self, t_s: float) -> bool:
+        """Whether the group's computers are stopped at ``t_s`` [s]."""
+        return self.t_s - 1e-9 <= t_s < self.t_s + self.duration_s - 1e-9
 
 
 @dataclass(frozen=True)
@@ -83,6 +116,7 @@ class OfflineConfig:
     check_dt_s: float = 0.01  #: sampling of the continuous separation check [s]
     #: hand each tick only the neighbours it could constrain (core.tick.near_pairs; no plan changes)
     filter_neighbours: bool = True
+    stall: StallFault | None = None  #: a group of computers stopped for a while (module docstring)
 
     def __post_init__(self) -> None:
         if self.hold_s is not None and not (self.hold_s >= 0 and math.isfinite(self.hold_s)):
@@ -319,18 +353,44 @@ def simulate(
     held_since: float | None = None
     step = 0
     t = 0.0
+    stall = sim.stall
+    group = frozenset() if stall is None else frozenset(i for i in stall.vehicle_ids if i < n)
+    if stall is not None and not group:
+        raise ConfigError(f"the stalled vehicles {sorted(stall.vehicle_ids)} are not in this {n}-vehicle fleet")
+    outs: list = []
     for step in range(max_steps):
         t = step * h
+        stopped = group if stall is not None and stall.active(t) else frozenset()
         # every vehicle hears every other's last prediction at once (synchronous DMPC)
         views = neighbour_views(heard, t, horizon_k=kn, h_s=h, stale_after_s=cfg.stale_after_s)
-        # speed-up only (core.tick.near_pairs): hand each tick the neighbours it could constrain
+        # one process's ticks know each other as co-frozen (views by position: ids are 0..n-1)
+        views_g = (neighbour_views(heard, t, horizon_k=kn, h_s=h, stale_after_s=cfg.stale_after_s,
+                                   co_frozen_ids=group) if group else views)
+        near = None
         if n > 1 and sim.filter_neighbours:
             near = near_pairs(np.stack([hp.pos_enu_m for hp in heard]), scale, filt_r)
-            outs = [tick.step(t, pos[i], vel[i], goal[i], [views[j] for j in np.flatnonzero(near[i])])
-                    for i, tick in enumerate(ticks)]
-        else:
-            outs = [tick.step(t, pos[i], vel[i], goal[i], views) for i, tick in enumerate(ticks)]
-        results: list[MpcStep] = [o.step for o in outs]
+            # the test needs predictions on one time grid: one published before a stall is not,
+            # so it is near to all (and a stale one is several views: matched by its vehicle)
+            old = np.array([abs(hp.t0_s - (t - h)) > 1e-9 for hp in heard]) if step else np.zeros(n, bool)
+            near[old, :] = True
+            near[:, old] = True
+            np.fill_diagonal(near, False)
+        base_v = [v.vehicle_id % STATIC_ID_BASE for v in views]
+        base_g = base_v if views_g is views else [v.vehicle_id % STATIC_ID_BASE for v in views_g]
+
+        def tick_views(i: int) -> list:
+            vs, base = (views_g, base_g) if i in group else (views, base_v)
+            # speed-up only (core.tick.near_pairs): hand each tick the neighbours it could constrain;
+            # never its own views (live, nobody hears itself: a stalled vehicle's own stale
+            # obstacles would be in its way)
+            if near is None:
+                return [v for v, b in zip(vs, base) if b != i]
+            return [v for v, b in zip(vs, base) if b < n and near[i, b]]
+
+        # a stopped computer's tick does not step: its last plan (and output) stand
+        outs = [outs[i] if i in stopped else tick.step(t, pos[i], vel[i], goal[i], tick_views(i))
+                for i, tick in enumerate(ticks)]
+        results: list[MpcStep] = [o.step for i, o in enumerate(outs) if i not in stopped]
         for r in results:
             solve_ms.append(r.total_ms)
             iters.append(r.iterations)
@@ -341,12 +401,15 @@ def simulate(
                 slack_steps += 1
             releases += int(r.jerk_released)
         if on_step is not None:
-            on_step(t, pos, vel, results)
-        acc = np.stack([o.plan.accel_enu_mps2[0] for o in outs])
-        max_track = max(max_track, max(o.tracking_error_m for o in outs))
+            on_step(t, pos, vel, [o.step for o in outs])
+        # a stopped computer's vehicle flies its last plan on (the double integrator; its input
+        # over [t, t + h), read at the midpoint: at t itself rounding may give the step before)
+        acc = np.stack([o.plan.sample_pva(t + 0.5 * h)[2] if i in stopped else o.plan.accel_enu_mps2[0]
+                        for i, o in enumerate(outs)])
+        max_track = max(max_track, max((o.tracking_error_m for i, o in enumerate(outs) if i not in stopped), default=0.0))
         if model is not None:
             # the model flies [t, t + h); separation on its true positions at every physics step
-            flight = model.fly(t, h, [o.plan for o in outs])
+            flight = model.fly(t, h, [o.plan for o in outs], [i in stopped for i in range(n)] if stopped else None)
             if n > 1:
                 ms, me, pair_s, k, pair_e, ke = _sample_check(flight.pos_enu_m, scale)
                 dense_t.append(flight.times_s)
@@ -371,8 +434,10 @@ def simulate(
         if model is None:
             pos = pos + h * vel + 0.5 * h * h * acc
             vel = vel + h * acc
-        heard = [HeardPrediction(o.vehicle_id, o.t_s, o.h_s, o.published_pos_enu_m, o.published_vel_enu_mps, t + h, o.tube_m)
-                 for o in outs]
+        heard = [heard[i] if i in stopped else
+                 HeardPrediction(o.vehicle_id, o.t_s, o.h_s, o.published_pos_enu_m, o.published_vel_enu_mps, t + h, o.tube_m,
+                                 setpoint_pos_enu_m=o.setpoint_pos_enu_m, setpoint_vel_enu_mps=o.setpoint_vel_enu_mps)
+                 for i, o in enumerate(outs)]
         times.append(t + h)
         pos_hist.append(pos.copy())
         vel_hist.append(vel.copy())

@@ -177,6 +177,18 @@ class HeardPrediction:
     tube_m: float = 0.0  #: the sender's tracking-error tube [m, scaled metric]
     #: the sender said it may stay quiet this much longer [s] (a far receiver, core.reach)
     quiet_s: float = 0.0
+    #: the setpoint its autopilot tracked at ``t0_s`` (position [m], velocity [m/s], (3,) each,
+    #: ENU), when the sender says (it plans with an autopilot model: its samples are the
+    #: vehicle's predicted flight, which lags the setpoint); None: sample 1 stands for it
+    setpoint_pos_enu_m: np.ndarray | None = None
+    setpoint_vel_enu_mps: np.ndarray | None = None
+
+    @property
+    def setpoint(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """``(position, velocity)`` of the setpoint at ``t0_s``, or None."""
+        if self.setpoint_pos_enu_m is None or self.setpoint_vel_enu_mps is None:
+            return None
+        return np.asarray(self.setpoint_pos_enu_m, float), np.asarray(self.setpoint_vel_enu_mps, float)
 
 
 @dataclass(frozen=True)
@@ -337,7 +349,8 @@ def neighbour_views(
         if not is_stale(nb, t_s, stale_after_s):
             out.append(NeighbourView(NeighbourPrediction(nb.vehicle_id, nb.t0_s, nb.pos_enu_m, nb.vel_enu_mps, nb.h_s,
                                                          nb.tube_m, quiet_m=quiet, contingency=quiet == 0.0,
-                                                         co_frozen=quiet == 0.0 and nb.vehicle_id in co_frozen_ids),
+                                                         co_frozen=quiet == 0.0 and nb.vehicle_id in co_frozen_ids,
+                                                         setpoint=nb.setpoint),
                                      False, age_s))
             if quiet > 0.0:
                 # late: its computer may have frozen when it last sent, its target running on
@@ -387,9 +400,15 @@ def silent_prediction(heard: HeardPrediction, times_s: np.ndarray, degrade: Degr
     approached with time constant ``silent_time_constant_s`` (a copter holding a
     position+velocity target, P = 1/time constant). Returns positions (T, 3)
     [m; ENU], velocities (T, 3) [m/s] and the tube [m]: its own, plus ``silent_reach_min_m``,
-    plus a tenth of the segment (the model's error)."""
+    plus a tenth of the segment (the model's error). A prediction that carries its setpoint
+    (:attr:`HeardPrediction.setpoint`) settles from that setpoint, at its velocity: the vehicle
+    lags it, and it is what is re-sent."""
     p0, v0 = heard.pos_enu_m[0], heard.vel_enu_mps[0]
-    seg = _settle_offset_m(v0, heard_accel_enu_mps2(heard) if accel_ff else np.zeros(3), degrade)
+    sp = heard.setpoint
+    seg = _settle_offset_m(v0 if sp is None else sp[1], heard_accel_enu_mps2(heard) if accel_ff else np.zeros(3),
+                           degrade)
+    if sp is not None:
+        seg = seg + (sp[0] - p0)
     tc = degrade.silent_time_constant_s
     tau = np.maximum(np.asarray(times_s, float) - heard.t0_s, 0.0)[:, None]
     decay = np.exp(-tau / tc)
@@ -412,8 +431,8 @@ def frozen_prediction(heard: HeardPrediction, times_s: np.ndarray, degrade: Degr
     run's length (the model's error)."""
     p0, v0 = heard.pos_enu_m[0], heard.vel_enu_mps[0]
     a0 = heard_accel_enu_mps2(heard) if accel_ff else np.zeros(3)
-    target = None
-    if heard.vel_enu_mps is not None and len(heard.pos_enu_m) >= 2 and heard.h_s > 0:
+    target = heard.setpoint  # carried: the autopilot's target itself (the vehicle lags it)
+    if target is None and heard.vel_enu_mps is not None and len(heard.pos_enu_m) >= 2 and heard.h_s > 0:
         # the target runs on from the setpoint its agent was streaming, its plan one step on
         # (sample 1), not from the measurement: a vehicle lagging a plan that braked and
         # climbed flew 4.6 m off its measured velocity's run in 2.4 s, and a neighbour that
@@ -603,6 +622,10 @@ class TickOutput:
     neighbours: int
     stale_neighbours: tuple[int, ...]
     stalled: bool = False  #: this tick came after a stall of the tick (:meth:`ControlTick.stalled`)
+    #: with an autopilot model: the setpoint at ``t_s`` (the plan's start: position [m],
+    #: velocity [m/s], ENU), published with the prediction (which is the vehicle's, lagging it)
+    setpoint_pos_enu_m: np.ndarray | None = None
+    setpoint_vel_enu_mps: np.ndarray | None = None
 
 
 class ControlTick:
@@ -781,4 +804,6 @@ class ControlTick:
             neighbours=len(neighbours),
             stale_neighbours=tuple(v.vehicle_id for v in neighbours if v.stale),
             stalled=stalled,
+            setpoint_pos_enu_m=None if model is None else plan.knots_pos_enu_m[0].copy(),
+            setpoint_vel_enu_mps=None if model is None else plan.knots_vel_enu_mps[0].copy(),
         )

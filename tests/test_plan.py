@@ -104,6 +104,9 @@ def test_plan_refuses_an_impossible_spacing_up_front() -> None:
         (("--scenario", "swap4", "--max-time", "-3"), "max-time"),
         (("--scenario", "swap4", "--solver", "osqp"), "solver"),
         (("--scenario", "swap4", "--vehicle-model", "quadrotor"), "vehicle-model"),
+        (("--scenario", "swap4", "--stall", "0-1@2"), "IDS@T+S"),
+        (("--scenario", "swap4", "--stall", "0-7@2+1"), "0..3"),
+        (("--scenario", "swap4", "--stall", "1@0+1"), "> 0 s"),
     ],
 )
 def test_plan_bad_input_exits_2_with_one_line(args: tuple[str, ...], needle: str) -> None:
@@ -188,3 +191,34 @@ def test_the_arducopter_model_takes_off_to_the_start_and_flies_a_plan() -> None:
         speed = max(speed, float(np.linalg.norm(vel, axis=1).max()))
     np.testing.assert_allclose(pos, goal, atol=0.3)
     assert 0.02 < lag < 1.5 and speed <= 5.0 * 1.1
+
+
+def test_a_stalled_group_flies_its_last_plans_on_and_is_avoided_offline() -> None:
+    """``OfflineConfig.stall`` (``gcs plan --stall``): the stopped computers' ticks do not step
+    and publish nothing, so their neighbours see them late, then stale; their vehicles fly their
+    last plans on (the double integrator exactly); the others keep clear, and the stopped ones
+    re-plan from their measurement when they come back."""
+    from core.dmpc import DmpcConfig
+    from core.offline import OfflineConfig, StallFault, simulate
+    from core.scenarios import get_scenario
+    from core.tick import Plan
+    from gcs.catalog import library
+
+    sc = get_scenario("swap4", library=library())
+    cfg = DmpcConfig()
+    seen: dict[int, list] = {}
+    res = simulate(sc, cfg, OfflineConfig(stall=StallFault((1, 0), 1.0, 2.0)),
+                   on_step=lambda t, pos, vel, steps: seen.setdefault(int(round(t / cfg.h_s)), list(steps)))
+    assert res.collision_free and res.all_arrived
+    k0, k1 = int(round(1.0 / cfg.h_s)), int(round(3.0 / cfg.h_s))
+    # stopped from t = 1.0 to 3.0 s: vehicles 0 and 1 kept the plan of t = 0.8 s, 2 and 3 planned on
+    assert [s.t_s for s in seen[k0 + 2]] == pytest.approx([0.8, 0.8, 1.4, 1.4])
+    assert [s.t_s for s in seen[k1]] == pytest.approx([3.0] * 4)
+    assert res.vehicle_steps == 4 * res.steps - 2 * (k1 - k0)
+    # ... and their vehicles flew that plan on, exactly
+    for i in (0, 1):
+        plan = Plan.from_step(seen[k0 - 1][i], res.pos_enu_m[k0 - 1, i], res.vel_enu_mps[k0 - 1, i])
+        for k in range(k0, k1 + 1):
+            np.testing.assert_allclose(res.pos_enu_m[k, i], plan.sample(k * cfg.h_s)[0], atol=1e-6)
+    # back, each knew it had stalled and planned from its measurement (the exact model has no other reset)
+    assert res.resets == 2 and simulate(sc, cfg).resets == 0

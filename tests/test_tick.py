@@ -309,13 +309,19 @@ def test_the_frozen_run_lasts_what_guid_timeout_lets_a_frozen_computers_vehicle_
     assert float(dict((r[0], r[1]) for r in rows)["GUID_TIMEOUT"]) == LIVE.guid_timeout_s
 
 
-def test_the_offline_neighbour_prefilter_changes_no_plan():
-    """core.tick.near_pairs is a speed-up only: with and without it the flown paths agree."""
+@pytest.mark.parametrize("stall", [None, (0, 1, 2, 3, 4, 5)])
+def test_the_offline_neighbour_prefilter_changes_no_plan(stall):
+    """core.tick.near_pairs is a speed-up only: with and without it the flown paths agree, also
+    while a group is stalled (its stale neighbours are several views each, and its last
+    predictions lie on an older time grid: a first version handed ticks the wrong views, and two
+    vehicles of 40 that never saw each other met at 0.50 m)."""
+    from core.offline import StallFault
     from core.scenarios import random_transition
 
     sc = random_transition(13, 3)
-    a = simulate(sc, sim=OfflineConfig(filter_neighbours=True, max_time_s=8.0))
-    b = simulate(sc, sim=OfflineConfig(filter_neighbours=False, max_time_s=8.0))
+    fault = None if stall is None else StallFault(stall, 1.0, 2.0)
+    a = simulate(sc, sim=OfflineConfig(filter_neighbours=True, max_time_s=8.0, stall=fault))
+    b = simulate(sc, sim=OfflineConfig(filter_neighbours=False, max_time_s=8.0, stall=fault))
     np.testing.assert_allclose(a.pos_enu_m, b.pos_enu_m, atol=1e-9)
     assert a.min_scaled_separation_m == pytest.approx(b.min_scaled_separation_m, abs=1e-9)
 
@@ -707,3 +713,67 @@ def test_the_live_planner_has_a_floor_below_every_goal():
     ground = [np.array([[0.0, 0.0, 0.0], [5.0, 0.0, 0.0]])]  # homes (RTL)
     assert live_dmpc_config(base, ground).workspace_min_enu_m[2] == base.workspace_min_enu_m[2]
     assert live_dmpc_config(base, high).workspace_min_enu_m[:2] == base.workspace_min_enu_m[:2]
+
+
+@pytest.mark.parametrize("ticks", [5, 12])
+def test_a_frozen_neighbour_planning_with_the_autopilot_model_runs_on_after_its_setpoint(ticks):
+    """With an autopilot model a vehicle publishes its own predicted flight, which lags the
+    setpoints its agent streams (0.6–1.0 m while it speeds up). When its computer freezes, its
+    target runs on from the setpoint (GUIDED, until GUID_TIMEOUT), not from where the vehicle
+    is: the prediction carries that setpoint, and the frozen run starts from it. An embedded
+    copter frozen 0.11 s after its tick (mid-acceleration and at cruise): over the next 1.2 s it
+    stays within 0.4 m of the frozen run, which had been 0.5–0.9 m off without the setpoint (40
+    vehicles, an agent process stopped 3 s: 0.22 m)."""
+    from core.autopilot import prior_model
+    from core.tick import ControlTick, TickConfig, frozen_prediction
+    from sitl.builtin.model import ArduCopterModel
+
+    model = prior_model()
+    copter = ArduCopterModel(params={"GUID_TIMEOUT": 1.0})
+    pos, vel = copter.reset(np.array([[0.0, 0.0, 10.0]]))
+    tick = ControlTick(0, TickConfig(dmpc=DmpcConfig(autopilot=model)))
+    goal = np.array([25.0, 4.0, 13.0])
+    t = 0.0
+    for k in range(ticks + 1):
+        out = tick.step(t, pos[0], vel[0], goal)
+        flight = copter.fly(t, out.h_s if k < ticks else 0.11, [out.plan])  # the last: frozen 0.11 s on
+        pos, vel = flight.end_pos_enu_m, flight.end_vel_enu_mps
+        t += out.h_s
+    np.testing.assert_allclose(out.setpoint_pos_enu_m, out.plan.knots_pos_enu_m[0])
+    np.testing.assert_allclose(out.setpoint_vel_enu_mps, out.plan.knots_vel_enu_mps[0])
+    assert np.linalg.norm(out.setpoint_pos_enu_m - out.published_pos_enu_m[0]) > 0.4  # the lag
+    truth = [copter.truth()[0].copy()]
+    for _ in range(120):  # no setpoint any more
+        copter.vehicles[0].step()
+        truth.append(copter.truth()[0].copy())
+    times = out.t_s + 0.11 + 0.01 * np.arange(121)
+    heard = HeardPrediction(0, out.t_s, out.h_s, out.published_pos_enu_m, out.published_vel_enu_mps, out.t_s, out.tube_m,
+                            setpoint_pos_enu_m=out.setpoint_pos_enu_m, setpoint_vel_enu_mps=out.setpoint_vel_enu_mps)
+    err = np.linalg.norm(frozen_prediction(heard, times)[0] - np.array(truth), axis=1).max()
+    blind = dataclasses.replace(heard, setpoint_pos_enu_m=None, setpoint_vel_enu_mps=None)
+    err_blind = np.linalg.norm(frozen_prediction(blind, times)[0] - np.array(truth), axis=1).max()
+    assert err < 0.4 and err < 0.5 * err_blind, (err, err_blind)
+    # without a model nothing more is published
+    plain = ControlTick(1).step(0.0, np.array([0, 0, 10.0]), np.zeros(3), goal)
+    assert plain.setpoint_pos_enu_m is None and plain.setpoint_vel_enu_mps is None
+
+
+def test_a_silent_neighbour_that_published_its_setpoint_settles_from_it():
+    from core.tick import silent_prediction
+
+    p = np.array([[0.0, 0, 10], [0.6, 0, 10], [1.4, 0, 10]])
+    v = np.array([[2.0, 0, 0], [3.0, 0, 0], [3.5, 0, 0]])
+    heard = HeardPrediction(3, 1.0, 0.2, p, v, 1.0, setpoint_pos_enu_m=np.array([0.8, 0.0, 10.0]),
+                            setpoint_vel_enu_mps=np.array([3.0, 0.0, 0.0]))
+    far = silent_prediction(heard, np.array([1.0, 100.0]))[0][1]
+    np.testing.assert_allclose(far, [0.8 + 3.0 * DEGRADE.silent_settle_s, 0.0, 10.0], atol=1e-6)
+    near = silent_prediction(dataclasses.replace(heard, setpoint_pos_enu_m=None, setpoint_vel_enu_mps=None),
+                             np.array([1.0, 100.0]))[0][1]
+    np.testing.assert_allclose(near, [2.0 * DEGRADE.silent_settle_s, 0.0, 10.0], atol=1e-6)
+    # a contingency (heard on time) and a co-frozen run take the setpoint's line too
+    from core.tick import neighbour_views
+
+    (view,) = neighbour_views([heard], 1.0, horizon_k=2, h_s=0.2, stale_after_s=0.6)
+    line = view.pred.frozen_line(np.array([1.0, 1.5]), 1.0)
+    np.testing.assert_allclose(line[0], p[0])
+    np.testing.assert_allclose(line[1], [0.8 + 1.5 + (0.0 - 0.8) * np.exp(-0.5), 0, 10])

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import random
 import time
 
@@ -116,6 +118,15 @@ def test_exchange_counts_every_drop_reason_and_keeps_latest():
     ea = PredictionExchange(0, KEY, ta, clock)
     ea.publish(_pred(0, 10, 5.0))
     assert eb.pump() == 1 and eb.latest(0).step == 10
+    # the setpoint (a sender planning with an autopilot model) reaches the tick's view of it
+    assert eb.heard()[0].setpoint is None
+    ea.publish(dataclasses.replace(_pred(0, 11, 5.2), setpoint_pos_enu_m=np.array([1.0, 2.0, 10.0]),
+                                   setpoint_vel_enu_mps=np.array([0.5, 0.0, 0.0])))
+    assert eb.pump() == 1
+    sp_pos, sp_vel = eb.heard()[0].setpoint
+    np.testing.assert_allclose(sp_pos, [1.0, 2.0, 10.0])
+    np.testing.assert_allclose(sp_vel, [0.5, 0.0, 0.0])
+    assert eb.views(5.2, 4, 0.2)[0].pred.setpoint is not None
 
 
 def test_lossy_transport_is_seeded_and_injects_loss_dup_delay():

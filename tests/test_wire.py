@@ -10,6 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from core.errors import TransportError
 from gcs.live import wire
 
 KEY = b"k" * 32
@@ -49,7 +50,8 @@ def test_layout_matches_docstring():
         (lambda d: d[:40] + bytes([d[40] ^ 1]) + d[41:], "bad-mac"),
         (lambda d: d[:-1] + bytes([d[-1] ^ 0x80]), "bad-mac"),
         (lambda d: d[:28] + struct.pack("<H", 0) + d[30:], "malformed"),
-        (lambda d: d[:5] + b"\x02" + d[6:], "malformed"),  # a reserved flag bit
+        (lambda d: d[:5] + b"\x04" + d[6:], "malformed"),  # a reserved flag bit
+        (lambda d: d[:5] + b"\x02" + d[6:], "truncated"),  # the setpoint flag without its block
         (lambda d: b"", "truncated"),
     ],
 )
@@ -58,6 +60,26 @@ def test_rejections_name_their_reason(mutate, reason):
     with pytest.raises(wire.WireError) as exc:
         wire.decode(mutate(data), KEY)
     assert exc.value.reason == reason
+
+
+def test_setpoint_round_trips_and_is_authenticated():
+    p = dataclasses.replace(_pred(k=3), setpoint_pos_enu_m=np.array([1.5, -2.0, 10.25]),
+                            setpoint_vel_enu_mps=np.array([3.0, 0.5, -1.0]))
+    data = wire.encode(p, KEY)
+    assert len(data) == wire.encoded_length(3, setpoint=True) == len(wire.encode(_pred(k=3), KEY)) + 24
+    assert data[5] & wire.FLAG_SETPOINT
+    q = wire.decode(data, KEY)
+    np.testing.assert_array_equal(q.setpoint_pos_enu_m, [1.5, -2.0, 10.25])
+    np.testing.assert_array_equal(q.setpoint_vel_enu_mps, [3.0, 0.5, -1.0])
+    np.testing.assert_array_equal(q.vel_enu_mps, p.vel_enu_mps.astype(np.float32))
+    assert wire.decode(wire.encode(_pred(k=3), KEY), KEY).setpoint_pos_enu_m is None
+    # the block is under the tag: a flipped setpoint byte is refused
+    i = wire.HEADER_LEN + 24 * 3 + 2
+    with pytest.raises(wire.WireError) as exc:
+        wire.decode(data[:i] + bytes([data[i] ^ 1]) + data[i + 1:], KEY)
+    assert exc.value.reason == "bad-mac"
+    with pytest.raises(TransportError):
+        wire.encode(dataclasses.replace(p, setpoint_vel_enu_mps=None), KEY)
 
 
 def test_wrong_key_is_bad_mac():

@@ -14,7 +14,7 @@ from rich.table import Table
 
 from core.dmpc import CONFLICT_STEP_MODES, DmpcConfig
 from core.errors import InputError
-from core.offline import OfflineConfig
+from core.offline import OfflineConfig, StallFault
 from gcs.cli.common import console, err_console, handle_errors, print_json
 
 
@@ -56,6 +56,32 @@ def _check_log_path(log: Path) -> None:
         raise InputError(f"--log: {str(parent)!r} is not a directory")
 
 
+def parse_stall(text: str, n: int) -> StallFault:
+    """``IDS@T+S`` (IDS: ``A-B`` ranges and ids, comma-separated) as a stall of an ``n``-vehicle
+    fleet; InputError naming what is wrong."""
+    what = f"--stall {text!r}: expected IDS@T+S, e.g. 0-19@3+3"
+    ids_s, sep, when = text.partition("@")
+    t_s, sep2, dur_s = when.partition("+")
+    if not (sep and sep2 and ids_s.strip()):
+        raise InputError(what)
+    ids: set[int] = set()
+    try:
+        for part in ids_s.split(","):
+            a, dash, b = part.strip().partition("-")
+            lo, hi = int(a), int(b) if dash else int(a)
+            if hi < lo:
+                raise ValueError
+            ids.update(range(lo, hi + 1))
+        t, d = float(t_s), float(dur_s)
+    except ValueError:
+        raise InputError(what) from None
+    if min(ids) < 0 or max(ids) >= n:
+        raise InputError(f"--stall {text!r}: vehicle ids must be in 0..{n - 1}")
+    if not (math.isfinite(t) and t > 0 and math.isfinite(d) and d > 0):
+        raise InputError(f"--stall {text!r}: the start and the duration must be > 0 s")
+    return StallFault(tuple(ids), t, d)
+
+
 @handle_errors
 def plan_cmd(
     scenario: Optional[str] = typer.Option(None, "--scenario", "-s", help="Named scenario: swap4, n-to-a, m-to-a."),
@@ -83,6 +109,10 @@ def plan_cmd(
     autopilot_model: Optional[str] = typer.Option(
         None, "--autopilot-model", help="Plan with this model of the autopilot's closed loop (a `gcs sitl "
         "identify` autopilot-model.json, or 'prior'); use with --vehicle-model arducopter."),
+    stall: Optional[str] = typer.Option(
+        None, "--stall", help="IDS@T+S: stop the computers of vehicles IDS (e.g. 0-19 or 0,3,5: one agent "
+        "process) at T s for S s; they publish nothing and send no setpoint, their vehicles run their "
+        "last target on (as `gcs transform` when that process is stopped)."),
 ) -> None:
     """Plan a formation transition offline with the DMPC (paper §3–4) and print the figures of merit."""
     from gcs.plan.run import VEHICLE_MODELS, build_scenario, run_plan
@@ -102,7 +132,7 @@ def plan_cmd(
     if plots is not None and plots.exists() and not plots.is_dir():
         raise InputError(f"--plots {str(plots)!r} exists and is not a directory")
     sc = build_scenario(scenario, from_spec, to_spec, n, k_tight=k_tight, seed=seed, dmpc=cfg)
-    sim = OfflineConfig(max_time_s=max_time)
+    sim = OfflineConfig(max_time_s=max_time, stall=None if stall is None else parse_stall(stall, sc.n))
     with _progress() as prog:
         cb = None
         if prog is not None:
@@ -115,6 +145,9 @@ def plan_cmd(
     summary = dict(out.summary)
     summary["separation_metric"] = f"||diag(1,1,{cfg.scale_z_c:g})^-1 d||_2 >= r_min"
     summary["conflict_steps"] = cfg.conflict_steps
+    if sim.stall is not None:
+        summary["stall"] = {"vehicles": sorted(sim.stall.vehicle_ids), "t_s": sim.stall.t_s,
+                            "duration_s": sim.stall.duration_s}
     if out.log_path is not None:
         summary["log"] = str(out.log_path)
     if out.plot_paths:

@@ -213,8 +213,8 @@ def transform_cmd(
                           fault_clock_offset=None if fcv is None else (fcv, fcms))
     if autopilot_model is not None:
         err_console.print(f"[yellow]warning:[/] --autopilot-model is experimental: its setpoints lead the vehicles, "
-                          "and the neighbours' models of a stalled agent do not know it yet (20 agents of one "
-                          "process stopped 3 s at full speed: two came to 0.22 m); not for real vehicles",
+                          "and under stalls the fleet comes closer than with the default planner (offline, 40 vehicles, "
+                          "20 stopped 3 s: 1.45 m, the default 2.34 m or more); not for real vehicles",
                           highlight=False)
     run_live(cfg, quiet=quiet, as_json=as_json)
 

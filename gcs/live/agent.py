@@ -251,7 +251,9 @@ class Agent:
             step = out.step
             self.plan = out.plan
             self.exchange.publish(wire.WirePrediction(self.vid, self.step_index, t, out.h_s, out.published_pos_enu_m,
-                                                      out.published_vel_enu_mps, out.tube_m))
+                                                      out.published_vel_enu_mps, out.tube_m,
+                                                      setpoint_pos_enu_m=out.setpoint_pos_enu_m,
+                                                      setpoint_vel_enu_mps=out.setpoint_vel_enu_mps))
             finished = time.monotonic()
             late = (finished - t_next) > period_wall
             self.late_steps += int(late)

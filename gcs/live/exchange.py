@@ -451,7 +451,8 @@ class PredictionExchange:
         """The newest prediction of every neighbour heard from, with its arrival time."""
         return [HeardPrediction(vid, nb.pred.t0_s, nb.pred.h_s, nb.pred.pos_enu_m, nb.pred.vel_enu_mps, nb.recv_s,
                                 nb.pred.tube_m, quiet_allowance_s(nb.pred.far, self.reach)
-                                + dilation_allowance_s(nb.pred.h_s, self.stale_after_s))
+                                + dilation_allowance_s(nb.pred.h_s, self.stale_after_s),
+                                nb.pred.setpoint_pos_enu_m, nb.pred.setpoint_vel_enu_mps)
                 for vid, nb in sorted(self._latest.items())]
 
     def views(self, t_s: float, horizon_k: int, h_s: float) -> list[NeighbourView]:

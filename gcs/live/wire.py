@@ -8,8 +8,9 @@ little-endian; the layout of version 3 is::
     4       1        version          3 (2 had no flags; 1 a reserved u16 where ``tube_mm`` is)
     5       1        flags            bit 0 ``FLAG_FAR``: the sender judged this receiver far
                                       (:mod:`core.reach`) and may stay quiet towards it for
-                                      ``far_period_s``; other bits reserved (a receiver rejects
-                                      them as malformed)
+                                      ``far_period_s``; bit 1 ``FLAG_SETPOINT``: the setpoint
+                                      block follows the velocities; other bits reserved (a
+                                      receiver rejects them as malformed)
     6       2        vehicle_id       u16, the sender's fleet index (0-based)
     8       4        step             u32, the sender's DMPC step index (0, 1, 2, ... per run)
     12      8        t0_s             f64, time of the first sample in [s] on the run's shared
@@ -21,9 +22,16 @@ little-endian; the layout of version 3 is::
     32      12·K     pos_enu_m        K×3 f32, positions in the fleet ENU frame [m], sample k at
                                       t0_s + k·h_s, row-major (x0 y0 z0 x1 ...)
     32+12K  12·K     vel_enu_mps      K×3 f32, velocities in the fleet ENU frame [m/s]
+    32+24K  24       setpoint         only with ``FLAG_SETPOINT``: 3 f32 position [m] and 3 f32
+                                      velocity [m/s], fleet ENU, of the setpoint the sender's
+                                      autopilot is tracking at t0_s (a sender planning with an
+                                      autopilot model publishes the vehicle's predicted flight,
+                                      which lags its setpoints: if its computer freezes, the
+                                      vehicle runs on after the setpoint, not after sample 0)
     32+24K  32       tag              HMAC-SHA256 under the run key over bytes [0, 32+24K)
+     (+24)
 
-Total length is ``32 + 24·K + 32`` bytes (424 B for K = 15). Positions are float32: 1 mm
+Total length is ``32 + 24·K + 32`` bytes (424 B for K = 15), 24 more with the setpoint. Positions are float32: 1 mm
 resolution out to ~16 km from the fleet origin, plenty for collision checks. The key is a random per-run secret
 that the orchestrator hands to each agent at start; a datagram from another run, a forged one or a
 corrupted one fails the tag check (``bad-mac``).
@@ -50,6 +58,9 @@ MAGIC = b"GCSP"
 VERSION = 3
 #: flags bit 0: sent to a receiver the sender judged far (core.reach)
 FLAG_FAR = 0x01
+#: flags bit 1: the setpoint block (6 f32) follows the velocities
+FLAG_SETPOINT = 0x02
+SETPOINT_LEN = 24
 MAX_K = 256
 #: Header: magic, version, flags, vehicle_id, step, t0_s, h_s, k, tube_mm.
 _HEADER = struct.Struct("<4sBBHIddHH")
@@ -86,6 +97,10 @@ class WirePrediction:
     vel_enu_mps: np.ndarray
     tube_m: float = 0.0  #: tracking-error tube [m, scaled metric], carried in mm
     far: bool = False  #: the far mark (``FLAG_FAR``): the sender may stay quiet for a while
+    #: the setpoint the sender's autopilot tracks at ``t0_s`` (``FLAG_SETPOINT``): position [m]
+    #: and velocity [m/s], (3,) each, fleet ENU; None when not carried
+    setpoint_pos_enu_m: np.ndarray | None = None
+    setpoint_vel_enu_mps: np.ndarray | None = None
 
     @property
     def k(self) -> int:
@@ -93,9 +108,9 @@ class WirePrediction:
         return int(self.pos_enu_m.shape[0])
 
 
-def encoded_length(k: int) -> int:
-    """Datagram length in bytes for K samples."""
-    return HEADER_LEN + 24 * k + TAG_LEN
+def encoded_length(k: int, setpoint: bool = False) -> int:
+    """Datagram length in bytes for K samples (and the setpoint block)."""
+    return HEADER_LEN + 24 * k + (SETPOINT_LEN if setpoint else 0) + TAG_LEN
 
 
 def encode(pred: WirePrediction, key: bytes) -> bytes:
@@ -117,8 +132,19 @@ def encode(pred: WirePrediction, key: bytes) -> bytes:
     if not (math.isfinite(pred.tube_m) and pred.tube_m >= 0):
         raise TransportError(f"bad tube {pred.tube_m}")
     tube_mm = min(int(math.ceil(pred.tube_m * 1000.0)), 0xFFFF)  # rounded up: never smaller
-    header = _HEADER.pack(MAGIC, VERSION, FLAG_FAR if pred.far else 0, pred.vehicle_id, pred.step, float(pred.t0_s), float(pred.h_s), pos.shape[0], tube_mm)
-    body = header + pos.tobytes() + vel.tobytes()
+    flags = FLAG_FAR if pred.far else 0
+    tail = b""
+    if (pred.setpoint_pos_enu_m is None) != (pred.setpoint_vel_enu_mps is None):
+        raise TransportError("a setpoint needs both its position and its velocity")
+    if pred.setpoint_pos_enu_m is not None:
+        sp = np.concatenate([np.asarray(pred.setpoint_pos_enu_m, float).reshape(-1),
+                             np.asarray(pred.setpoint_vel_enu_mps, float).reshape(-1)]).astype("<f4")
+        if sp.shape != (6,) or not np.isfinite(sp).all():
+            raise TransportError("the setpoint must be a finite position (3,) and velocity (3,)")
+        flags |= FLAG_SETPOINT
+        tail = sp.tobytes()
+    header = _HEADER.pack(MAGIC, VERSION, flags, pred.vehicle_id, pred.step, float(pred.t0_s), float(pred.h_s), pos.shape[0], tube_mm)
+    body = header + pos.tobytes() + vel.tobytes() + tail
     return body + hmac.new(key, body, hashlib.sha256).digest()
 
 
@@ -141,9 +167,10 @@ def decode(data: bytes, key: bytes) -> WirePrediction:
     if len(data) < MIN_LEN:
         raise WireError("truncated", f"{len(data)} bytes < {MIN_LEN}")
     _magic, _ver, flags, vehicle_id, step, t0_s, h_s, k, tube_mm = _HEADER.unpack_from(data)
-    if flags & ~FLAG_FAR or not 1 <= k <= MAX_K:
+    if flags & ~(FLAG_FAR | FLAG_SETPOINT) or not 1 <= k <= MAX_K:
         raise WireError("malformed", f"flags={flags} k={k}")
-    need = encoded_length(k)
+    has_sp = bool(flags & FLAG_SETPOINT)
+    need = encoded_length(k, has_sp)
     if len(data) < need:
         raise WireError("truncated", f"{len(data)} bytes < {need} for K={k}")
     if len(data) > need:
@@ -157,9 +184,11 @@ def decode(data: bytes, key: bytes) -> WirePrediction:
         raise WireError("malformed", "non-finite values")
     arr.setflags(write=False)  # a decoded prediction may be shared (DecodeCache): read-only
     pos = arr[: 3 * k].reshape(k, 3)
-    vel = arr[3 * k :].reshape(k, 3)
+    vel = arr[3 * k : 6 * k].reshape(k, 3)
+    sp_pos = arr[6 * k : 6 * k + 3] if has_sp else None
+    sp_vel = arr[6 * k + 3 : 6 * k + 6] if has_sp else None
     return WirePrediction(int(vehicle_id), int(step), float(t0_s), float(h_s), pos, vel, tube_mm / 1000.0,
-                          bool(flags & FLAG_FAR))
+                          bool(flags & FLAG_FAR), sp_pos, sp_vel)
 
 
 class DecodeCache:

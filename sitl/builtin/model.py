@@ -126,10 +126,11 @@ class ArduCopterModel:
         """True positions [m], fleet ENU (N, 3)."""
         return np.array([(v.pe, v.pn, -v.pd) for v in self.vehicles])
 
-    def fly(self, t_s: float, h_s: float, plans: Sequence[Plan]) -> ModelFlight:
+    def fly(self, t_s: float, h_s: float, plans: Sequence[Plan], frozen: Sequence[bool] | None = None) -> ModelFlight:
         """Fly mission time [t_s, t_s + h_s) following ``plans`` (one per vehicle): setpoints
-        every setpoint period, the vehicles stepped every ``dt_s``. Returns the true positions at
-        every physics step and the measured state at ``t_s + h_s``."""
+        every setpoint period, the vehicles stepped every ``dt_s``; a ``frozen`` vehicle gets
+        none (its computer is stopped: its GUIDED target runs on until GUID_TIMEOUT). Returns
+        the true positions at every physics step and the measured state at ``t_s + h_s``."""
         if len(plans) != len(self.vehicles):
             raise ConfigError(f"{len(plans)} plans for {len(self.vehicles)} vehicles")
         n_sub = max(1, int(round(h_s / self.dt_s)))
@@ -138,7 +139,9 @@ class ArduCopterModel:
         mask = _MASK_PVA if self.accel_ff else _MASK_PV
         for j, tau in enumerate(times):
             if tau >= self._next_sp_s - 1e-9:
-                for v, plan in zip(self.vehicles, plans):
+                for i, (v, plan) in enumerate(zip(self.vehicles, plans)):
+                    if frozen is not None and frozen[i]:
+                        continue
                     p, vel, a = plan.sample_pva(float(tau) + self.lead_s)
                     v.set_guided_target(mask, _ned(p), _ned(vel), _ned(a) if self.accel_ff else None, None, None)
                 self._next_sp_s = max(self._next_sp_s + self.setpoint_period_s, float(tau) + 1e-9)
