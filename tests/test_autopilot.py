@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from core.autopilot import AutopilotModel, fit_model, maneuvers, prior_model, simulate
+from core.autopilot import AutopilotModel, evaluate, fit_model, maneuvers, prior_model, simulate
 from core.errors import InputError
 from gcs.cli.main import app
 from sitl.builtin.model import record_maneuvers
@@ -32,9 +32,16 @@ def embedded_pv():
     return record_maneuvers(maneuvers("train")), record_maneuvers(maneuvers("test"), seed=7)
 
 
-def test_the_identified_model_reproduces_held_out_responses_of_the_embedded_simulator(embedded_pv):
+@pytest.fixture(scope="module")
+def fitted(embedded_pv):
+    """The model fitted to the training responses, scored on all (one fit, ~10 s, for the tests
+    that need it: the held-out set plays no part in the fit)."""
     train, test = embedded_pv
-    fit = fit_model(train, test)
+    return fit_model(train, test)
+
+
+def test_the_identified_model_reproduces_held_out_responses_of_the_embedded_simulator(fitted):
+    fit = fitted
     held = [m for m in fit.maneuvers if m.held_out]
     assert len(held) == 4
     for m in held:
@@ -54,20 +61,21 @@ def test_a_fit_from_a_wrong_prior_finds_the_vehicle(embedded_pv):
     good = prior_model()
     wrong = AutopilotModel(dataclasses.replace(good.horizontal, lag_s=0.4, vel_gain_per_s=0.8, accel_max_mps2=1.2),
                            dataclasses.replace(good.vertical, shape_vel_gain_per_s=1.5, lag_s=0.3), "wrong")
-    before = fit_model(train[:1], test, prior=wrong)  # one step only: the vertical stays the prior
-    assert any("vertical" in n for n in before.notes)
-    after = fit_model(train, test, prior=wrong)
-    worst_before = max(m.model_rms_m for m in before.maneuvers if m.held_out)
+    before = evaluate(wrong, test, [True] * len(test), False)
+    # three maneuvers (steps on x and z, a ramp on x) are enough to find it
+    after = fit_model(train[:3], test, prior=wrong)
+    assert [r.ref.name for r in train[:3]] == ["step x 2 m", "step z 1 m", "ramp x 2 m/s"]
+    worst_before = max(m.model_rms_m for m in before)
     worst_after = max(m.model_rms_m for m in after.maneuvers if m.held_out)
     assert worst_before > 0.2
     assert worst_after < 0.08  # from about 0.3 m
 
 
-def test_the_model_predicts_the_lag_the_planner_ignores(embedded_pv):
+def test_the_model_predicts_the_lag_the_planner_ignores(embedded_pv, fitted):
     """A 10 m plan-like move: the vehicle lags its setpoint by about a metre mid-move, which the
     model predicts to a few centimetres (at the recorded times)."""
-    train, test = embedded_pv
-    fit = fit_model(train, [])
+    _, test = embedded_pv
+    fit = fitted
     rec = next(r for r in test if r.ref.name.startswith("min-jerk y 10 m"))
     pred = simulate(fit.model, rec.ref, start_pos_enu_m=rec.pos_enu_m[0], t_s=rec.t_s)
     mid = (rec.t_s > 2.0) & (rec.t_s < 4.0)
@@ -77,7 +85,7 @@ def test_the_model_predicts_the_lag_the_planner_ignores(embedded_pv):
 
 
 def test_with_the_acceleration_sent_the_model_still_fits():
-    train = record_maneuvers(maneuvers("train"), accel_ff=True)
+    train = record_maneuvers(maneuvers("train")[:3], accel_ff=True)  # steps on x and z, a ramp
     test = record_maneuvers(maneuvers("test"), accel_ff=True, seed=3)
     fit = fit_model(train, test, accel_ff=True)
     for m in fit.maneuvers:
@@ -202,9 +210,8 @@ def test_a_planner_with_the_model_publishes_where_the_vehicle_will_fly():
     assert plain.plan_pos_enu_m is None
 
 
-def test_offline_the_embedded_copters_fly_what_a_planner_with_the_model_publishes(embedded_pv):
-    train, _ = embedded_pv
-    model = fit_model(train).model
+def test_offline_the_embedded_copters_fly_what_a_planner_with_the_model_publishes(fitted):
+    model = fitted.model
     sc = get_scenario("m-to-a", library=library())
     base = live_dmpc_config(DmpcConfig(), [sc.goal_enu_m])
     plain = simulate_fleet(sc, base, model=ArduCopterModel())

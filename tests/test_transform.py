@@ -267,7 +267,8 @@ def test_four_agents_swap_safely_while_their_computer_stalls():
             time.sleep(d)
             next_wall[0] = time.monotonic() + rng.uniform(0.02, 0.08)
 
-    asyncio.run(_fly(clock, agents, queues, starts, goals, on_tick=on_tick))
+    # (mission time: a machine half as fast as the reference one needed more than 60 s to arrive)
+    asyncio.run(_fly(clock, agents, queues, starts, goals, timeout_s=150.0, on_tick=on_tick))
     assert len(stalls) >= 8 and sum(stalls) > 0.6, stalls  # it did stall: > 3.6 s of mission time
     assert seps[0] >= SAFETY.r_min_m and seps[1] >= SAFETY.r_min_m, seps
     for a, g in zip(agents, goals):
