@@ -434,6 +434,8 @@ def simulate(
         if model is None:
             pos = pos + h * vel + 0.5 * h * h * acc
             vel = vel + h * acc
+            for i in stopped:  # exactly on its last plan (its brake to rest ends inside a step)
+                pos[i], vel[i] = outs[i].plan.sample(t + h)
         heard = [heard[i] if i in stopped else
                  HeardPrediction(o.vehicle_id, o.t_s, o.h_s, o.published_pos_enu_m, o.published_vel_enu_mps, t + h, o.tube_m,
                                  setpoint_pos_enu_m=o.setpoint_pos_enu_m, setpoint_vel_enu_mps=o.setpoint_vel_enu_mps)

@@ -71,12 +71,12 @@ def parse_stall(text: str, n: int) -> StallFault:
             lo, hi = int(a), int(b) if dash else int(a)
             if hi < lo:
                 raise ValueError
+            if lo < 0 or hi >= n:
+                raise InputError(f"--stall {text!r}: vehicle ids must be in 0..{n - 1}")
             ids.update(range(lo, hi + 1))
         t, d = float(t_s), float(dur_s)
     except ValueError:
         raise InputError(what) from None
-    if min(ids) < 0 or max(ids) >= n:
-        raise InputError(f"--stall {text!r}: vehicle ids must be in 0..{n - 1}")
     if not (math.isfinite(t) and t > 0 and math.isfinite(d) and d > 0):
         raise InputError(f"--stall {text!r}: the start and the duration must be > 0 s")
     return StallFault(tuple(ids), t, d)
