@@ -341,6 +341,15 @@ class DmpcConfig:
         return 2.0 * v * self.horizon_s + self.r_plan_m + self.detect_margin_m
 
 
+def closing_run_enu_m(pos_enu_m: np.ndarray, target_enu_m: np.ndarray, target_vel_enu_mps: np.ndarray,
+                      dt_s: np.ndarray, time_constant_s: float) -> np.ndarray:
+    """(T, 3) [m, ENU]: a vehicle at ``pos_enu_m`` whose frozen computer's target runs on
+    straight from ``target_enu_m`` at ``target_vel_enu_mps``, ``dt_s`` (T,) [s] on; it closes on
+    the target with ``time_constant_s`` [s] (a position loop with velocity feed-forward)."""
+    dt = np.asarray(dt_s, float)[:, None]
+    return target_enu_m + target_vel_enu_mps * dt + (pos_enu_m - target_enu_m) * np.exp(-np.maximum(dt, 0.0) / time_constant_s)
+
+
 @dataclass(frozen=True)
 class NeighbourPrediction:
     """Another vehicle's predicted trajectory.
@@ -382,13 +391,12 @@ class NeighbourPrediction:
         """(T, 3) [m, ENU]: where it is at ``times_s`` [s] if its computer froze at ``t0_s`` and its
         target ran on straight: on from sample 0 at its velocity, or with a :attr:`setpoint` the
         setpoint's run, the vehicle closing on it with ``time_constant_s`` [s]."""
-        dt = (np.asarray(times_s, float) - self.t0_s)[:, None]
+        dt = np.asarray(times_s, float) - self.t0_s
         p0 = self.pos_enu_m[0]
         if self.setpoint is None:
             v0 = np.zeros(3) if self.vel_enu_mps is None else np.asarray(self.vel_enu_mps, float)[0]
-            return p0 + v0 * dt
-        sp, sv = self.setpoint
-        return sp + sv * dt + (p0 - sp) * np.exp(-np.maximum(dt, 0.0) / time_constant_s)
+            return p0 + v0 * dt[:, None]
+        return closing_run_enu_m(p0, *self.setpoint, dt, time_constant_s)
 
     def __post_init__(self) -> None:
         pos = np.asarray(self.pos_enu_m, dtype=float)
@@ -954,8 +962,7 @@ class DmpcPlanner:
                 if (cfg.autopilot is not None and prev is not None and prev.plan_pos_enu_m is not None
                         and abs(prev.t0_s + cfg.h_s - times[0]) < 1e-9 and prev.h_s == cfg.h_s and kn >= 2):
                     own_t, v_own = prev.plan_pos_enu_m[1], prev.plan_vel_enu_mps[1]  # type: ignore[index]
-                own_run = (own_t[None, :] + taus[:, None] * v_own[None, :]
-                           + decay[:, None] * (own_prev[0] - own_t)[None, :])  # (2, 3)
+                own_run = closing_run_enu_m(own_prev[0], own_t, v_own, taus, tc)  # (2, 3)
                 q0 = nbp_all[mj, 0]
                 w0 = (nbp_all[mj, 1] - nbp_all[mj, 0]) / cfg.h_s
                 nb_run = q0[:, None, :] + taus[None, :, None] * w0[:, None, :]  # (M, 2, 3)
