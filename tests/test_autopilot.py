@@ -132,7 +132,7 @@ def _identify_over_mavlink(backend_args, tmp_path, first):
     env = {**os.environ, "GCS_SITL_DIR": str(tmp_path / "sitl")}
     out = tmp_path / "id"
     p = subprocess.run([sys.executable, "-m", "gcs", "sitl", "identify", *backend_args, "--maneuvers", "quick",
-                        "--settle", "1", "--alt", "5", "--first-instance", str(first), "--out", str(out), "--json"],
+                        "--settle", "0.5", "--alt", "2", "--first-instance", str(first), "--out", str(out), "--json"],
                        cwd=ROOT, env=env, capture_output=True, text=True, timeout=280)
     assert p.returncode == 0, p.stderr[-2000:]
     doc = json.loads(p.stdout)

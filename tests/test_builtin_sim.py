@@ -567,10 +567,14 @@ def test_mavlink_session_like_arducopter(packed: bool) -> None:
         link.target_local(9, 0x9F8, pos=(5, 0, 0), yaw=0.0)             # BODY_OFFSET: 5 m ahead
         assert link.near(10 + 5 * math.cos(yaw), 5 * math.sin(yaw), -10, 0.15, 6) is not None
         link.target_local(1, 0x9C0, pos=(15, 0, -10), vel=(0, 0, 0))    # pos+vel
-        for _ in range(10):                                             # velocity only, 5 s sim
-            link.target_local(1, 0xDC7, vel=(0, 2, 0))
-            time.sleep(0.05)
+        # Velocity only, streamed for 3 s of simulated time. Counted on the vehicle's clock, not
+        # the wall's: a loaded machine slows the simulator (it drops lag beyond 0.25 s wall).
         last = link.local()
+        first_ms = last.time_boot_ms
+        while last.time_boot_ms < first_ms + 3000:
+            link.target_local(1, 0xDC7, vel=(0, 2, 0))
+            last = link.recv("LOCAL_POSITION_NED")
+            assert last is not None
         assert last.vy == pytest.approx(2.0, abs=0.1)
         later = link.wait("LOCAL_POSITION_NED", lambda p: p.time_boot_ms > last.time_boot_ms + 1500)
         assert later.vy > 1.8                                           # still going: timeout 2 s
@@ -592,11 +596,10 @@ def test_mavlink_session_like_arducopter(packed: bool) -> None:
 
         # Targets outside GUIDED are ignored silently.
         assert link.cmd(176, 1, vh.BRAKE) == mavlink.MAV_RESULT_ACCEPTED
-        time.sleep(0.4)
-        held = link.local()
+        braked = link.local()
+        held = link.wait("LOCAL_POSITION_NED", lambda p: p.time_boot_ms > braked.time_boot_ms + 3000)
         link.target_local(1, 0xDF8, pos=(0, 0, -10))
-        time.sleep(0.4)
-        now = link.local()
+        now = link.wait("LOCAL_POSITION_NED", lambda p: p.time_boot_ms > held.time_boot_ms + 3000)
         assert math.dist((held.x, held.y, held.z), (now.x, now.y, now.z)) < 0.05
 
         # LAND: descends, disarms on touchdown; then BRAKE is not armable.
