@@ -776,9 +776,14 @@ class ControlTick:
         if step.safety == "brake" and source == "plan":
             # brake from where the vehicle is, not from where its plan is: a copter lagging its
             # plan kept accelerating towards brake setpoints that started ahead of it (3.0 →
-            # 3.8 m/s over five braking steps, and a neighbour closed to 1.36 m)
-            step = self.planner.rebrake(step, pos, vel)
-            x_pos, x_vel, source = pos, vel, "measured"
+            # 3.8 m/s over five braking steps, and a neighbour closed to 1.36 m). At the plan's
+            # velocity, though, not the vehicle's: a copter lags its brake too, and a brake
+            # re-made from its velocity at every tick started its deceleration over each time:
+            # the copter held 4.5 m/s through 14 brakes, and two healthy vehicles of 40, with
+            # half the fleet's agents stopped, came to 1.03 m. From the plan's velocity the
+            # brake goes on where the last one was (docs/architecture.md, "Degrading safely")
+            step = self.planner.rebrake(step, pos, x_vel)
+            x_pos, source = pos, "measured"
         plan = dataclasses.replace(Plan.from_step(step, x_pos, x_vel), brake_mps2=cfg.dmpc.accel_max_mps2)
         self.plan = plan
         if model is not None and self.planner.closed_loop_z0 is not None:

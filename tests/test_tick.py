@@ -500,16 +500,48 @@ def test_a_safety_brake_brakes_from_where_the_vehicle_is_not_where_its_plan_is(m
     monkeypatch.setattr(tick.planner, "step", lambda *a, **k: dataclasses.replace(real(*a, **k), safety="brake"))
     out = tick.step(0.2, lag_pos, lag_vel, np.array([60.0, 0, 10]))
     assert out.step.safety == "brake" and out.x0_source == "measured"
-    np.testing.assert_allclose(out.plan.knots_pos_enu_m[0], lag_pos)
-    np.testing.assert_allclose(out.plan.knots_vel_enu_mps[0], lag_vel)
+    np.testing.assert_allclose(out.plan.knots_pos_enu_m[0], lag_pos)  # at the vehicle ...
+    np.testing.assert_allclose(out.plan.knots_vel_enu_mps[0], v_ref)  # ... at the plan's velocity
     speeds = np.linalg.norm(out.plan.knots_vel_enu_mps, axis=1)
-    assert np.all(np.diff(speeds) <= 1e-9) and speeds[-1] < 1e-6  # braking to rest, from the measurement
+    assert np.all(np.diff(speeds) <= 1e-9) and speeds[-1] < 1e-6  # braking to rest
+    np.testing.assert_allclose(out.published_vel_enu_mps[0], lag_vel)  # sample 0: the measurement
     np.testing.assert_allclose(out.published_pos_enu_m[1:], out.plan.knots_pos_enu_m[1:])  # what it publishes
     # without a lag (the plan's own state), nothing is re-made: the planner's brake stands
     tick2 = ControlTick(0)
     tick2.step(0.0, np.array([0.0, 0, 10]), np.array([4.0, 0, 0]), np.array([60.0, 0, 10]))
     out2 = tick2.step(0.2, lag_pos, lag_vel + np.array([5.0, 0, 0]), np.array([60.0, 0, 10]))
     assert out2.x0_source == "measured" and out2.step.safety == ""
+
+
+def test_a_copter_braked_at_every_tick_slows_down(monkeypatch):
+    """The embedded copter lags its brake: re-made from the copter's own velocity at every tick,
+    the brake started its deceleration over each time and the copter held 4.5 m/s through 14
+    brakes (two healthy vehicles of 40 came to 1.03 m that way). Re-made at the plan's velocity,
+    the setpoints keep slowing and so does the copter."""
+    from sitl.builtin.model import ArduCopterModel
+
+    model = ArduCopterModel()  # the jerk-limited plan's setpoints are sent at once (run_plan)
+    start = np.array([[0.0, 0.0, 10.0]])
+    pos, vel = model.reset(start)
+    tick = ControlTick(0)
+    goal = np.array([200.0, 0.0, 10.0])
+    t = 0.0
+    while float(np.linalg.norm(vel[0])) < 4.0:  # up to speed, east
+        out = tick.step(t, pos[0], vel[0], goal)
+        flight = model.fly(t, 0.2, [out.plan])
+        pos, vel, t = flight.end_pos_enu_m, flight.end_vel_enu_mps, t + 0.2
+        assert t < 20.0
+    real = tick.planner.step
+    monkeypatch.setattr(tick.planner, "step", lambda *a, **k: dataclasses.replace(real(*a, **k), safety="brake"))
+    speeds = []
+    for _ in range(14):  # 2.8 s of safety brakes from 4.5 m/s (it held 4.6 m/s through them)
+        out = tick.step(t, pos[0], vel[0], goal)
+        assert out.step.safety == "brake"
+        flight = model.fly(t, 0.2, [out.plan])
+        pos, vel, t = flight.end_pos_enu_m, flight.end_vel_enu_mps, t + 0.2
+        speeds.append(float(np.linalg.norm(vel[0])))
+    # its own lag and the jerk bound first (about 0.5 s), then about 2.3 m/s²
+    assert speeds[9] < 3.0 and min(speeds) < 1.0, np.round(speeds, 2)
 
 
 def test_a_plan_gives_the_acceleration_it_applies_and_its_brake_after_the_end():
