@@ -1,0 +1,122 @@
+"""Minimum separation of the offline fleet over a set of agent-process stalls (`gcs plan --stall`).
+
+One stall proves nothing: which pair comes closest, and how close, changes with every detail of
+how the stall ends, so a change to the planner is judged over many. This flies each case of a
+set (``--set``) offline with the embedded simulator's copters (``--vehicle-model arducopter``),
+both cores at once, and prints per case the minimum separation in both metrics, the pair, when,
+and the arrival time; then the worst case and how many came inside r_min. It is deterministic:
+the same code prints the same table on any machine.
+
+    python bench/stall_sweep.py                    # the 15 stalls of 40 vehicles, grid -> O
+    python bench/stall_sweep.py --set 100 -n 100   # 50 of 100 stopped: contiguous and interleaved
+    python bench/stall_sweep.py --autopilot-model logs/.../autopilot-model.json --json
+
+Cases (``IDS@T+S``: the agents of vehicles IDS stop at T s for S s, as one agent process):
+contiguous blocks (``lo``, ``mid``, ``hi``: a half of the fleet, a spatial block of the grid;
+``q``: a quarter), and every other vehicle (``even``, ``odd``: stalled vehicles among healthy
+ones).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+
+def _ids(spec: str, n: int) -> str:
+    """The stalled ids of a case: ``even``/``odd`` (every other vehicle), ``lo``/``hi`` (the
+    first/second half), ``mid`` (the middle half), ``q`` (the first quarter), else as given."""
+    half, quarter = n // 2, max(n // 4, 1)
+    named = {"even": ",".join(str(i) for i in range(0, n, 2)), "odd": ",".join(str(i) for i in range(1, n, 2)),
+             "lo": f"0-{half - 1}", "hi": f"{half}-{n - 1}", "mid": f"{quarter}-{quarter + half - 1}",
+             "q": f"0-{quarter - 1}"}
+    return named.get(spec, spec)
+
+
+SETS = {
+    "40": [("even", t) for t in ("2+3", "3+3", "4+3", "3+2", "5+3")] + [("odd", "3+3"), ("odd", "2+2")]
+    + [("lo", t) for t in ("2+3", "3+3", "4+3", "3+2", "5+3")] + [("mid", "3+3"), ("q", "3+3"), ("hi", "4+2")],
+    "100": [("lo", "3+3"), ("even", "3+3"), ("mid", "3+3"), ("odd", "4+2")],
+    "quick": [("even", "2+3"), ("lo", "3+3"), ("mid", "3+3")],
+}
+
+
+def _one(args: tuple[str, str, int, str, str, str | None]) -> dict:
+    ids, when, n, start, goal, model_path = args
+    from core.dmpc import DmpcConfig
+    from core.offline import OfflineConfig
+    from gcs.cli.plan import parse_stall
+    from gcs.plan.run import build_scenario, run_plan
+
+    cfg = DmpcConfig()
+    if model_path is not None:
+        import dataclasses
+
+        from gcs.catalog import load_autopilot_model
+
+        cfg = dataclasses.replace(cfg, autopilot=load_autopilot_model(model_path))
+    sc = build_scenario(None, start, goal, n, k_tight=10.0, seed=0, dmpc=cfg)
+    stall = parse_stall(f"{_ids(ids, n)}@{when}", n)
+    t0 = time.perf_counter()
+    out = run_plan(sc, cfg, OfflineConfig(stall=stall), vehicle_model="arducopter")
+    s = out.summary
+    label = ids if ids in ("even", "odd") else _ids(ids, n)
+    return {"case": f"{label}@{when}", "min_separation_m": s["min_separation_m"],
+            "min_scaled_separation_m": s["min_scaled_separation_m"], "min_pair": s.get("min_pair"),
+            "min_pair_time_s": s.get("min_pair_time_s"), "arrival_time_s": s["arrival_time_s"],
+            "all_arrived": s["all_arrived"], "r_min_m": s.get("r_min_m", cfg.r_min_m),
+            "wall_s": round(time.perf_counter() - t0, 1)}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--set", default="40", choices=sorted(SETS), help="which stalls (default: 40)")
+    ap.add_argument("-n", type=int, default=None, help="vehicles (default: the set's name, 40 for quick)")
+    ap.add_argument("--from", dest="start", default="grid")
+    ap.add_argument("--to", dest="goal", default="O")
+    ap.add_argument("--autopilot-model", default=None, help="plan with this model (gcs sitl identify)")
+    ap.add_argument("--jobs", type=int, default=2, help="cases flown at once (default 2: both cores)")
+    ap.add_argument("--json", action="store_true")
+    a = ap.parse_args()
+    n = a.n if a.n is not None else (int(a.set) if a.set.isdigit() else 40)
+    if n < 2 or a.jobs < 1:
+        print(f"error: need -n >= 2 and --jobs >= 1, got {n}, {a.jobs}", file=sys.stderr)
+        return 2
+    cases = [(ids, when, n, a.start, a.goal, a.autopilot_model) for ids, when in SETS[a.set]]
+    t0 = time.perf_counter()
+    try:
+        with ProcessPoolExecutor(max_workers=a.jobs) as pool:
+            rows = []
+            for r in pool.map(_one, cases):
+                rows.append(r)
+                if not a.json:
+                    print(f"{r['case'][:28]:<28} {r['min_separation_m']:7.3f} {r['min_scaled_separation_m']:7.3f} "
+                          f"pair {str(tuple(r['min_pair'] or ())):<9} at {r['min_pair_time_s'] or 0:6.2f} s  "
+                          f"arrived {r['arrival_time_s'] if r['all_arrived'] else 'NOT ALL'}", flush=True)
+    except Exception as exc:  # noqa: BLE001 - one line, never a traceback
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    r_min = rows[0]["r_min_m"] if rows else 1.5
+    worst = min(rows, key=lambda r: r["min_scaled_separation_m"])
+    inside = sum(1 for r in rows if min(r["min_scaled_separation_m"], r["min_separation_m"]) < r_min)
+    summary = {"n": n, "from": a.start, "to": a.goal, "set": a.set, "cases": rows,
+               "worst_case": worst["case"], "worst_scaled_separation_m": worst["min_scaled_separation_m"],
+               "inside_r_min": inside, "not_arrived": sum(1 for r in rows if not r["all_arrived"]),
+               "wall_s": round(time.perf_counter() - t0, 1)}
+    if a.json:
+        print(json.dumps(summary, indent=1))
+    else:
+        print(f"{len(rows)} stalls of {n} vehicles {a.start} -> {a.goal}: worst {worst['min_scaled_separation_m']:.3f} m "
+              f"(ellipsoid, {worst['case'][:28]}); {inside} inside r_min {r_min:g} m; "
+              f"{summary['not_arrived']} not all arrived; {summary['wall_s']:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
