@@ -5,7 +5,7 @@ how the stall ends, so a change to the planner is judged over many. This flies e
 set (``--set``) offline with the embedded simulator's copters (``--vehicle-model arducopter``),
 both cores at once, and prints per case the minimum separation in both metrics, the pair, when,
 and the arrival time; then the worst case and how many came inside r_min. It is deterministic:
-the same code prints the same table on any machine.
+no clock or machine load enters the runs (the solver's floating point aside).
 
     python bench/stall_sweep.py                    # the 15 stalls of 40 vehicles, grid -> O
     python bench/stall_sweep.py --set 100 -n 100   # 50 of 100 stopped: contiguous and interleaved
@@ -101,7 +101,7 @@ def main() -> int:
                           f"arrived {r['arrival_time_s'] if r['all_arrived'] else 'NOT ALL'}", flush=True)
     except Exception as exc:  # noqa: BLE001 - one line, never a traceback
         print(f"error: {exc}", file=sys.stderr)
-        return 1
+        return int(getattr(exc, "exit_code", 1))
     r_min = rows[0]["r_min_m"] if rows else 1.5
     worst = min(rows, key=lambda r: r["min_scaled_separation_m"])
     inside = sum(1 for r in rows if min(r["min_scaled_separation_m"], r["min_separation_m"]) < r_min)

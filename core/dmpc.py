@@ -1177,9 +1177,9 @@ class DmpcPlanner:
 
     def rebrake(self, step: MpcStep, pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray) -> MpcStep:
         """``step`` (a safety brake, the planner's last) re-made to brake from ``pos_enu_m``
-        [m], ``vel_enu_mps`` [m/s] (fleet ENU): the measured state, when the brake was planned
-        from the plan's. With a jerk bound it ramps from the input applied before ``step``, as
-        the brake it replaces did."""
+        [m], ``vel_enu_mps`` [m/s] (fleet ENU): where the vehicle is (the tick passes the
+        plan's velocity, core.tick), when the brake was planned from the plan's state. With a
+        jerk bound it ramps from the input applied before ``step``, as the brake it replaces did."""
         pm = self._pm
         kn = self.config.horizon_k
         x0 = np.concatenate([np.asarray(pos_enu_m, float).reshape(3), np.asarray(vel_enu_mps, float).reshape(3)])

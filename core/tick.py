@@ -612,7 +612,7 @@ class TickOutput:
     plan: Plan
     published_pos_enu_m: np.ndarray
     published_vel_enu_mps: np.ndarray
-    x0_source: str  #: "plan" or "measured"
+    x0_source: str  #: "plan" or "measured" (a re-made brake: the measured position, the plan's velocity)
     tracking_error_m: float  #: |measured − previous plan at t_s| [m] (0 before the first plan)
     tube_m: float  #: published tube: largest scaled tracking error over the tube window [m]
     goal_dist_m: float
@@ -779,7 +779,7 @@ class ControlTick:
             # 3.8 m/s over five braking steps, and a neighbour closed to 1.36 m). At the plan's
             # velocity, though, not the vehicle's: a copter lags its brake too, and a brake
             # re-made from its velocity at every tick started its deceleration over each time:
-            # the copter held 4.5 m/s through 14 brakes, and two healthy vehicles of 40, with
+            # the copter held 4.4-4.8 m/s through 14 brakes, and two healthy vehicles of 40, with
             # half the fleet's agents stopped, came to 1.03 m. From the plan's velocity the
             # brake goes on where the last one was (docs/architecture.md, "Degrading safely")
             step = self.planner.rebrake(step, pos, x_vel)

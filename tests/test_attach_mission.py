@@ -132,24 +132,35 @@ def test_mission_flies_every_leg_marks_it_and_analyze_reports_each(tmp_path):
     assert max(speeds[0], speeds[2]) > 2.5, speeds
 
 
-def test_vertical_start_formation_takes_off_from_distinct_homes(tmp_path):
-    """Slots above each other (a column): homes on a ground layout, a vertical climb, then the
-    DMPC into the start formation; no two vehicles ever closer than r_min, the first pose on."""
+def test_vertical_formations_take_off_from_and_land_at_distinct_spots(tmp_path):
+    """Slots above each other (columns), at the start and at the end: homes on a ground layout,
+    a vertical climb, the DMPC into the start formation; at the end the vehicles slide level to
+    distinct landing spots and land there. No two vehicles ever closer than r_min, the first
+    pose to the last (one run: both ends of a flight)."""
     col = tmp_path / "col.json"
     col.write_text(json.dumps({"points_enu_m": [[0, 0, 4], [0, 0, 10], [0, 0, 16], [5, 0, 4]]}))
+    col2 = tmp_path / "col2.json"
+    col2.write_text(json.dumps({"points_enu_m": [[8, 0, 4], [8, 0, 10], [8, 0, 16], [13, 0, 4]]}))
     with lease(4) as first:
-        r = _gcs(["transform", "--from", str(col), "--to", "line", "-n", "4", "--backend", "fake", "--speedup", "4",
+        r = _gcs(["transform", "--from", str(col), "--to", str(col2), "-n", "4", "--backend", "fake", "--speedup", "4",
                   "--instance", str(first), "--json", "--quiet", "--log", "run.mcap", *FLY], cwd=tmp_path)
     assert r.returncode == 0, r.stderr[-2000:]
     s = _summary(r)
     assert s["ok"] and s["collision_free"]
     assert s["min_separation_m"] >= s["r_min_m"] and s["min_scaled_separation_m"] >= s["r_min_m"]
-    assert [leg["name"] for leg in s["legs"]][-1] == "line" and len(s["legs"]) == 2
+    assert [leg["name"] for leg in s["legs"]] == [str(col), str(col2), "landing spots"], s["legs"]
+    assert s["max_final_error_m"] <= 0.5  # the last column's, not the return's
+    from gcs.analysis.analyze import load_run
     from gcs.runlog.reader import read_log
 
     homes = np.asarray(read_log(tmp_path / "run.mcap").meta("mission")["homes_enu_m"], float)
     d = np.linalg.norm(homes[:, None, :2] - homes[None, :, :2], axis=2) + np.eye(4) * 1e9
     assert d.min() >= s["r_min_m"]
+    run = load_run(tmp_path / "run.mcap")
+    last = np.stack([run.pose[i].v[-1] for i in run.vehicle_ids])
+    assert np.all(last[:, 2] < 0.5), last
+    d = np.linalg.norm(last[:, None, :2] - last[None, :, :2], axis=2) + np.eye(4) * 1e9
+    assert d.min() >= s["r_min_m"], d.min()
 
 
 # -- attach -------------------------------------------------------------------------------------------
@@ -245,29 +256,6 @@ def test_attach_to_hand_started_simulators_airborne_and_duplicate_sysid(tmp_path
                 except ProcessLookupError:
                     pass
                 p.wait(timeout=10)
-
-
-def test_vertical_last_formation_lands_at_distinct_spots(tmp_path):
-    """A last formation whose slots stand above each other would land them on one spot: they
-    slide level to distinct landing spots first and land there, r_min apart, the first pose to
-    the last."""
-    col = tmp_path / "col.json"
-    col.write_text(json.dumps({"points_enu_m": [[0, 0, 4], [0, 0, 10], [0, 0, 16], [5, 0, 4]]}))
-    with lease(4) as first:
-        r = _gcs(["transform", "--from", "line", "--to", str(col), "-n", "4", "--backend", "fake", "--speedup", "4",
-                  "--instance", str(first), "--json", "--quiet", "--log", "run.mcap", *FLY], cwd=tmp_path)
-    assert r.returncode == 0, r.stderr[-2000:]
-    s = _summary(r)
-    assert s["ok"] and s["min_separation_m"] >= s["r_min_m"] and s["min_scaled_separation_m"] >= s["r_min_m"]
-    assert [leg["name"] for leg in s["legs"]] == [str(col), "landing spots"], s["legs"]
-    assert s["max_final_error_m"] <= 0.5  # the column's, not the return's
-    from gcs.analysis.analyze import load_run
-
-    run = load_run(tmp_path / "run.mcap")
-    last = np.stack([run.pose[i].v[-1] for i in run.vehicle_ids])
-    assert np.all(last[:, 2] < 0.5), last
-    d = np.linalg.norm(last[:, None, :2] - last[None, :, :2], axis=2) + np.eye(4) * 1e9
-    assert d.min() >= s["r_min_m"], d.min()
 
 
 def test_transform_refuses_a_formation_it_cannot_fly_before_anything_starts(tmp_path):

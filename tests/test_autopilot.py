@@ -120,6 +120,7 @@ def test_identify_in_process_writes_the_model_and_the_data(tmp_path):
     (["--in-process", "--alt", "0"], "--alt must be in"),
     (["--in-process", "--maneuvers", "some"], "--maneuvers must be"),
     (["--in-process", "--backend", "ardupilot"], "--in-process flies the embedded simulator only"),
+    (["--speedup", "0.5"], "--speedup must be in [1, 10]"),
 ])
 def test_identify_bad_input_is_one_line(args, msg, tmp_path):
     r = runner.invoke(app, ["sitl", "identify", *args, "--out", str(tmp_path / "x")])
@@ -132,7 +133,7 @@ def _identify_over_mavlink(backend_args, tmp_path, first):
     env = {**os.environ, "GCS_SITL_DIR": str(tmp_path / "sitl")}
     out = tmp_path / "id"
     p = subprocess.run([sys.executable, "-m", "gcs", "sitl", "identify", *backend_args, "--maneuvers", "quick",
-                        "--settle", "0.5", "--alt", "2", "--first-instance", str(first), "--out", str(out), "--json"],
+                        "--settle", "0.5", "--alt", "2", "--speedup", "2", "--first-instance", str(first), "--out", str(out), "--json"],
                        cwd=ROOT, env=env, capture_output=True, text=True, timeout=280)
     assert p.returncode == 0, p.stderr[-2000:]
     doc = json.loads(p.stdout)
@@ -143,10 +144,12 @@ def test_identify_over_mavlink_on_the_embedded_simulator(tmp_path):
     with lease(1) as first:
         doc, out = _identify_over_mavlink(["--backend", "builtin"], tmp_path, first)
     held = [m for m in doc["maneuvers"] if m["held_out"]]
-    # two fitted maneuvers only (the full set: 3 cm RMS held out, by hand)
-    assert held and all(m["model_rms_m"] < 0.15 and m["model_rms_m"] * 3 < m["plan_rms_m"] for m in held), held
+    # two fitted maneuvers only, at speedup 2 (0.13-0.14 m RMS held out, the plan's assumption
+    # 0.52-0.55 m; at speedup 1 0.05-0.09 m, and with the full set 3 cm, by hand)
+    assert held and all(m["model_rms_m"] < 0.2 and m["model_rms_m"] * 2.5 < m["plan_rms_m"] for m in held), held
     # the telemetry the agents get is about a stream period old; the fit says how old
     assert 0.0 <= doc["model"]["horizontal"]["delay_s"] < 0.2
+    assert json.loads((out / "autopilot-model.json").read_text())["speedup"] == 2.0
     assert (out / "responses.csv").exists()
 
 

@@ -225,7 +225,7 @@ def test_a_stalled_group_flies_its_last_plans_on_and_is_avoided_offline() -> Non
 
 
 def test_the_stall_sweep_flies_each_case_and_names_the_worst(tmp_path) -> None:
-    """bench/stall_sweep.py: the set's cases flown offline (here 8 vehicles, one case each way),
+    """bench/stall_sweep.py: the set's cases flown offline (here 5 vehicles, one case each way),
     one row per case in both metrics, the worst named; a bad size is one line, exit 2."""
     import json
     import subprocess
@@ -233,11 +233,11 @@ def test_the_stall_sweep_flies_each_case_and_names_the_worst(tmp_path) -> None:
 
     root = Path(__file__).resolve().parent.parent
     script = root / "bench" / "stall_sweep.py"
-    r = subprocess.run([sys.executable, str(script), "--set", "quick", "-n", "8", "--to", "line", "--jobs", "2",
+    r = subprocess.run([sys.executable, str(script), "--set", "quick", "-n", "5", "--to", "line", "--jobs", "2",
                         "--json"], capture_output=True, text=True, timeout=240, cwd=tmp_path)
     assert r.returncode == 0, r.stderr[-2000:]
     doc = json.loads(r.stdout)
-    assert [c["case"] for c in doc["cases"]] == ["even@2+3", "0-3@3+3", "2-5@3+3"]
+    assert [c["case"] for c in doc["cases"]] == ["even@2+3", "0-1@3+3", "1-2@3+3"]
     seps = [c["min_scaled_separation_m"] for c in doc["cases"]]
     assert doc["worst_scaled_separation_m"] == min(seps) and all(0.0 < x < 100.0 for x in seps)
     assert all(c["min_separation_m"] >= c["min_scaled_separation_m"] - 1e-9 for c in doc["cases"])

@@ -488,9 +488,9 @@ def test_a_neighbours_tube_widens_the_berth_beyond_the_budget():
 
 
 def test_a_safety_brake_brakes_from_where_the_vehicle_is_not_where_its_plan_is(monkeypatch):
-    """A copter that lags its plan: the brake that the safety check chooses is re-made from the
-    measured state, so its first setpoints are at the vehicle, not ahead of it (ahead, the copter
-    kept accelerating towards them). The safety check's choice is forced here (a squeeze that
+    """A copter that lags its plan: the brake that the safety check chooses is re-made at the
+    vehicle's position (at the plan's velocity), so its first setpoints are at the vehicle, not
+    ahead of it (ahead, the copter kept accelerating towards them). The safety check's choice is forced here (a squeeze that
     triggers it is a matter of many neighbours); the re-made brake is the code under test."""
     tick = ControlTick(0)
     out = tick.step(0.0, np.array([0.0, 0, 10]), np.array([4.0, 0, 0]), np.array([60.0, 0, 10]))
@@ -515,9 +515,9 @@ def test_a_safety_brake_brakes_from_where_the_vehicle_is_not_where_its_plan_is(m
 
 def test_a_copter_braked_at_every_tick_slows_down(monkeypatch):
     """The embedded copter lags its brake: re-made from the copter's own velocity at every tick,
-    the brake started its deceleration over each time and the copter held 4.5 m/s through 14
-    brakes (two healthy vehicles of 40 came to 1.03 m that way). Re-made at the plan's velocity,
-    the setpoints keep slowing and so does the copter."""
+    the brake started its deceleration over each time and the copter held 4.4-4.8 m/s through
+    14 brakes (two healthy vehicles of 40 came to 1.03 m that way). Re-made at the plan's
+    velocity, the setpoints keep slowing and so does the copter."""
     from sitl.builtin.model import ArduCopterModel
 
     model = ArduCopterModel()  # the jerk-limited plan's setpoints are sent at once (run_plan)
@@ -534,12 +534,14 @@ def test_a_copter_braked_at_every_tick_slows_down(monkeypatch):
     real = tick.planner.step
     monkeypatch.setattr(tick.planner, "step", lambda *a, **k: dataclasses.replace(real(*a, **k), safety="brake"))
     speeds = []
+    resets = tick.resets
     for _ in range(14):  # 2.8 s of safety brakes from 4.5 m/s (it held 4.6 m/s through them)
         out = tick.step(t, pos[0], vel[0], goal)
         assert out.step.safety == "brake"
         flight = model.fly(t, 0.2, [out.plan])
         pos, vel, t = flight.end_pos_enu_m, flight.end_vel_enu_mps, t + 0.2
         speeds.append(float(np.linalg.norm(vel[0])))
+    assert tick.resets == resets  # every tick re-made the brake (none planned from the measurement)
     # its own lag and the jerk bound first (about 0.5 s), then about 2.3 m/s²
     assert speeds[9] < 3.0 and min(speeds) < 1.0, np.round(speeds, 2)
 

@@ -180,6 +180,8 @@ def sitl_identify(
     alt: float = typer.Option(10.0, "--alt", help="Height of the maneuvers above home [m]."),
     settle: float = typer.Option(2.0, "--settle", help="Hover before each maneuver [s]."),
     first_instance: int = typer.Option(0, "--first-instance", help="SITL instance of the vehicle (ports 5760+10*I)."),
+    speedup: float = typer.Option(1.0, "--speedup", help="Simulated time / wall time, 1 to 10 (a quicker flight; the "
+                                  "link's latency counts that much more in the fitted delay: fit at 1 to plan with)."),
     json_out: bool = typer.Option(False, "--json", help="Print the fit as JSON."),
 ) -> None:
     """Fly one vehicle through step, ramp, plan-like and sweep references and fit ArduCopter's
@@ -189,7 +191,7 @@ def sitl_identify(
     try:
         res = run_identify(backend=backend, ardupilot_path=ardupilot, out=out, accel_ff=accel_ff, in_process=in_process,
                            alt_m=alt, settle_s=settle, which=maneuvers, first_instance=first_instance,
-                           progress=_progress)
+                           speedup=speedup, progress=_progress)
     except KeyboardInterrupt:
         raise fail("interrupted: every vehicle process stopped", 130) from None
     fit = res.fit

@@ -16,6 +16,7 @@ from __future__ import annotations
 import asyncio
 import csv
 import json
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,23 +48,23 @@ class IdentifyResult:
 
 
 async def _fly(link, refs: Sequence[Reference], start_enu_m: np.ndarray, *, accel_ff: bool, settle_s: float,
-               progress: Progress) -> list[Recording]:
-    """Hold, then stream each reference and record every telemetry update (wall clock = mission
-    clock: speedup 1)."""
+               progress: Progress, speedup: float = 1.0) -> list[Recording]:
+    """Hold, then stream each reference and record every telemetry update, on the vehicle's
+    clock: wall time × ``speedup`` (the simulator's)."""
     out: list[Recording] = []
     start = np.asarray(start_enu_m, float).copy()
     for i, ref in enumerate(refs):
         progress(f"maneuver {i + 1}/{len(refs)}: {ref.name}")
         t_hold = time.monotonic()
-        while time.monotonic() - t_hold < settle_s:
+        while (time.monotonic() - t_hold) * speedup < settle_s:
             await link.set_position_velocity_enu(start, (0.0, 0.0, 0.0))
-            await asyncio.sleep(0.1)
+            await asyncio.sleep(0.1 / speedup)
         ts, ps, vs = [], [], []
         t0 = time.monotonic()
         last_t = link.telemetry().t_s
         k = 0
         while True:
-            now = time.monotonic() - t0
+            now = (time.monotonic() - t0) * speedup
             if now > ref.duration_s:
                 break
             while k < ref.t_s.size and now >= ref.t_s[k]:
@@ -73,10 +74,10 @@ async def _fly(link, refs: Sequence[Reference], start_enu_m: np.ndarray, *, acce
             tel = link.telemetry()
             if tel.t_s != last_t and tel.t_s >= t0:
                 last_t = tel.t_s
-                ts.append(tel.t_s - t0)
+                ts.append((tel.t_s - t0) * speedup)
                 ps.append(np.asarray(tel.pos_enu_m, float) - start)
                 vs.append(np.asarray(tel.vel_enu_mps, float))
-            await asyncio.sleep(0.004)
+            await asyncio.sleep(0.004 / speedup)
         if not ts or not np.all(np.isfinite(ps)):
             raise SitlError(f"identify: no telemetry during maneuver {ref.name!r}")
         out.append(Recording(ref, np.array(ts), np.array(ps), np.array(vs)))
@@ -85,7 +86,7 @@ async def _fly(link, refs: Sequence[Reference], start_enu_m: np.ndarray, *, acce
     return out
 
 
-async def _descend(link, to_enu_m: np.ndarray, timeout_s: float) -> None:  # noqa: ANN001
+async def _descend(link, to_enu_m: np.ndarray, timeout_s: float, speedup: float = 1.0) -> None:  # noqa: ANN001
     """Fly down to ``to_enu_m`` [m, fleet ENU] with a GUIDED position target (ArduCopter shapes
     it at WPNAV_SPEED_DN): LAND descends at LAND_SPEED (0.5 m/s) below 10 m, three times slower."""
     t0 = time.monotonic()
@@ -94,11 +95,12 @@ async def _descend(link, to_enu_m: np.ndarray, timeout_s: float) -> None:  # noq
         tel = link.telemetry()
         if np.linalg.norm(np.asarray(tel.pos_enu_m, float) - to_enu_m) < 0.3 and np.linalg.norm(tel.vel_enu_mps) < 0.3:
             return
-        await asyncio.sleep(0.1)
+        await asyncio.sleep(0.1 / speedup)
 
 
 async def _identify_live(backend: VehicleBackend, plan, run_dir: Path, refs: Sequence[Reference], *, alt_m: float,
-                         accel_ff: bool, settle_s: float, telemetry_hz: float, progress: Progress) -> list[Recording]:
+                         accel_ff: bool, settle_s: float, telemetry_hz: float, progress: Progress,
+                         speedup: float = 1.0) -> list[Recording]:
     install_sigterm(asyncio.current_task())  # type: ignore[arg-type]
     specs = plan.specs
     fleet: Fleet | None = None
@@ -122,11 +124,12 @@ async def _identify_live(backend: VehicleBackend, plan, run_dir: Path, refs: Seq
         await fleet.takeoff(alt_m, alt_m / 1.0 + 30.0)
         home = np.asarray(plan.frame.enu_from_geodetic(specs[0].home), float)
         start = np.array([home[0], home[1], home[2] + alt_m])
-        recs = await _fly(fleet.links[0], refs, start, accel_ff=accel_ff, settle_s=settle_s, progress=progress)
+        recs = await _fly(fleet.links[0], refs, start, accel_ff=accel_ff, settle_s=settle_s, progress=progress,
+                          speedup=speedup)
         here = np.asarray(fleet.links[0].telemetry().pos_enu_m, float)
         low = np.array([here[0], here[1], home[2] + 2.0])
         progress("down to 2 m, then landing")
-        await _descend(fleet.links[0], low, abs(here[2] - low[2]) / 1.0 + 10.0)
+        await _descend(fleet.links[0], low, abs(here[2] - low[2]) / 1.0 + 10.0, speedup)
         await fleet.land(120.0)
         return recs
     except FleetError as exc:
@@ -153,8 +156,13 @@ def write_data(path: Path, recs: Sequence[Recording], held_out: Sequence[bool]) 
 
 def run_identify(*, backend: str = "auto", ardupilot_path: str | None = None, out: Path | None = None,
                  accel_ff: bool = False, in_process: bool = False, alt_m: float = 10.0, settle_s: float = 2.0,
-                 telemetry_hz: float = 10.0, which: str = "all", first_instance: int = 0, progress: Progress = lambda s: None) -> IdentifyResult:
-    """Record the responses, fit, write the model and the data (module docstring)."""
+                 telemetry_hz: float = 10.0, which: str = "all", first_instance: int = 0, speedup: float = 1.0,
+                 progress: Progress = lambda s: None) -> IdentifyResult:
+    """Record the responses, fit, write the model and the data (module docstring). ``speedup``:
+    the simulator's (the flight takes that much less wall time; the link's latency then counts
+    that much more in the fitted delay, so plan with a model fitted at 1)."""
+    if not (math.isfinite(speedup) and 1.0 <= speedup <= 10.0):
+        raise ConfigError(f"--speedup must be in [1, 10], got {speedup:g}")
     if not (2.0 <= alt_m <= 100.0):
         raise ConfigError(f"--alt must be in [2, 100] m, got {alt_m:g}")
     if not (0.5 <= settle_s <= 30.0):
@@ -177,7 +185,7 @@ def run_identify(*, backend: str = "auto", ardupilot_path: str | None = None, ou
         recs = record_maneuvers(train + test, accel_ff=accel_ff, settle_s=settle_s, alt_m=alt_m,
                                 telemetry_hz=telemetry_hz)
     else:
-        plan, be, message = plan_fleet(1, backend=backend, speedup=1.0, ardupilot_path=ardupilot_path,
+        plan, be, message = plan_fleet(1, backend=backend, speedup=speedup, ardupilot_path=ardupilot_path,
                                        first_instance=first_instance)
         progress(message)
         be.preflight(plan.specs)
@@ -186,7 +194,8 @@ def run_identify(*, backend: str = "auto", ardupilot_path: str | None = None, ou
         run_dir.mkdir(parents=True, exist_ok=True)
         try:
             recs = asyncio.run(_identify_live(be, plan, run_dir, train + test, alt_m=alt_m, accel_ff=accel_ff,
-                                              settle_s=settle_s, telemetry_hz=telemetry_hz, progress=progress))
+                                              settle_s=settle_s, telemetry_hz=telemetry_hz, progress=progress,
+                                              speedup=speedup))
         except (KeyboardInterrupt, asyncio.CancelledError):
             raise KeyboardInterrupt from None
         finally:
@@ -198,6 +207,7 @@ def run_identify(*, backend: str = "auto", ardupilot_path: str | None = None, ou
     progress(f"fitting the model to {len(train)} maneuvers ({len(test)} held out)")
     fit = fit_model(recs[: len(train)], recs[len(train):], prior=prior_model(), accel_ff=accel_ff, source=f"fit: {kind}")
     model_path = run_dir / MODEL_FILE
-    doc = {"backend": kind, "accel_ff": accel_ff, "telemetry_hz": telemetry_hz, "data": DATA_FILE, **fit.to_dict()}
+    doc = {"backend": kind, "accel_ff": accel_ff, "telemetry_hz": telemetry_hz,
+           "speedup": 1.0 if in_process else speedup, "data": DATA_FILE, **fit.to_dict()}
     model_path.write_text(json.dumps(doc, indent=2) + "\n")
     return IdentifyResult(kind, str(run_dir), str(model_path), str(data_path), fit, flight_s)
