@@ -479,3 +479,82 @@ def fit_model(train: Sequence[Recording], held_out: Sequence[Recording] = (), *,
                            f"{source}: {len(train)} maneuvers{', acceleration sent' if accel_ff else ''}")
     scores = evaluate(model, list(train) + list(held_out), [False] * len(train) + [True] * len(held_out), accel_ff, dt_s)
     return FitResult(model, prior, scores, accel_ff, evals, tuple(notes))
+
+
+# -- a target that stops -------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class StopResponse:
+    """How one axis group flies when its GUIDED target, run on at a constant speed, stops dead
+    (GUID_TIMEOUT zeroes its velocity): the shaper brakes the desired trajectory at its
+    acceleration bound, past the stopped target, and brings it back. ``pos_m`` (S, T) [m] and
+    ``vel_mps`` (S, T) [m/s]: along the run, from the point where the target stopped, for each
+    speed ``speeds_mps`` (S,) at ``taus_s`` (T,) [s] after it stopped (the vehicle on the target
+    until then). Beyond the last tau it has settled."""
+
+    speeds_mps: np.ndarray
+    taus_s: np.ndarray
+    pos_m: np.ndarray
+    vel_mps: np.ndarray
+
+    def sample(self, speed_mps: np.ndarray, tau_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Bilinear look-up at speeds (N,) ≥ 0 [m/s] (clamped to the table) and times (N, T)
+        [s] ≥ 0: offsets along the run [m] and speeds along it [m/s], both (N, T)."""
+        s = np.clip(np.asarray(speed_mps, float), self.speeds_mps[0], self.speeds_mps[-1])
+        tau = np.clip(np.asarray(tau_s, float), self.taus_s[0], self.taus_s[-1])
+        ds, dt = float(self.speeds_mps[1] - self.speeds_mps[0]), float(self.taus_s[1] - self.taus_s[0])
+        fs = (s - self.speeds_mps[0]) / ds
+        i = np.minimum(fs.astype(int), len(self.speeds_mps) - 2)
+        ws = (fs - i)[:, None]
+        ft = (tau - self.taus_s[0]) / dt
+        j = np.minimum(ft.astype(int), len(self.taus_s) - 2)
+        wt = ft - j
+        ii = i[:, None]
+
+        def look(tab: np.ndarray) -> np.ndarray:
+            lo = tab[ii, j] * (1.0 - wt) + tab[ii, j + 1] * wt
+            hi = tab[ii + 1, j] * (1.0 - wt) + tab[ii + 1, j + 1] * wt
+            return lo * (1.0 - ws) + hi * ws
+
+        return look(self.pos_m), look(self.vel_mps)
+
+
+def stop_response(group: AxisGroupModel, *, speed_max_mps: float = 10.0, speed_step_mps: float = 0.25,
+                  tau_max_s: float = 9.0, tau_step_s: float = 0.05, dt_s: float = 0.01) -> StopResponse:
+    """:class:`StopResponse` of ``group`` (the module's chain, one axis, no delay: the stop is
+    the autopilot's own), for speeds 0..``speed_max_mps`` and times 0..``tau_max_s``."""
+    if not (speed_step_mps > 0 and speed_max_mps > speed_step_mps and tau_step_s > 0 and tau_max_s > tau_step_s
+            and 0 < dt_s <= tau_step_s):
+        raise ConfigError("stop_response: speeds and times must be positive ranges, dt_s within (0, tau_step_s]")
+    every = int(round(tau_step_s / dt_s))
+    if abs(every * dt_s - tau_step_s) > 1e-9:
+        raise ConfigError(f"stop_response: dt_s {dt_s} must divide tau_step_s {tau_step_s}")
+    speeds = np.arange(0.0, speed_max_mps + 0.5 * speed_step_mps, speed_step_mps)
+    taus = np.arange(0.0, tau_max_s + 0.5 * tau_step_s, tau_step_s)
+    kpa, kpv, kp, kv, lag, amax = (float(x) for x in group.vector()[:6])
+    jerk = kpa * amax
+
+    def sqrt_ctl(err: np.ndarray, gain: float, lim: float) -> np.ndarray:  # _sqrt_ctl on one axis
+        mag = np.abs(err)
+        lin = lim / (gain * gain)
+        rate = np.where(mag > lin, np.sqrt(2.0 * lim * np.maximum(mag - 0.5 * lin, 0.0)), mag * gain)
+        return np.sign(err) * np.minimum(rate, mag / dt_s)
+
+    n = len(speeds)
+    p, v, a = np.zeros(n), speeds.copy(), np.zeros(n)
+    dp, dv, da = np.zeros(n), speeds.copy(), np.zeros(n)
+    k_lag = min(1.0, dt_s / lag)
+    pos, vel = np.empty((n, len(taus))), np.empty((n, len(taus)))
+    pos[:, 0], vel[:, 0] = 0.0, speeds
+    for k in range(1, (len(taus) - 1) * every + 1):
+        want = np.clip(sqrt_ctl(sqrt_ctl(-dp, kpv, 0.5 * amax) - dv, kpa, jerk), -amax, amax)
+        da += np.clip(want - da, -jerk * dt_s, jerk * dt_s)
+        dp += dv * dt_s + 0.5 * da * dt_s * dt_s
+        dv += da * dt_s
+        a += (da + kv * (dv + kp * (dp - p) - v) - a) * k_lag
+        v += a * dt_s
+        p += v * dt_s
+        if k % every == 0:
+            pos[:, k // every], vel[:, k // every] = p, v
+    return StopResponse(speeds, taus, pos, vel)

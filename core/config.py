@@ -98,14 +98,27 @@ class DegradeConfig:
     silent_spacing_m: float = 1.0
     #: A neighbour whose whole computer froze (agent and MAVSDK: no setpoint is re-sent) flies
     #: on: ArduCopter's position+velocity target moves with its velocity until GUID_TIMEOUT
-    #: (LiveConfig.guid_timeout_s, 1 s; ArduCopter's default is 3 s), then stops, and the
-    #: copter settles 1/P past it. So its target runs on for this long [s]: a step h since p0
+    #: (LiveConfig.guid_timeout_s, 1 s; ArduCopter's default is 3 s), then stops. The lost
+    #: vehicle's pins, the co-freeze rows and the stall test take its straight run on for this
+    #: long [s] (a lost vehicle's pin adds 1/P past it): a step h since p0
     #: was published, the setpoint lead, GUID_TIMEOUT, 0.2 s of lag (a frozen agent's copter flew
     #: on 24 m at 4.7 m/s with GUID_TIMEOUT 3 s, and a neighbour passed 1.28 m from it in the
     #: ellipsoid metric, when only the settling case was avoided; 20 vehicles of a stopped agent
     #: process flew on 3 s at up to 5 m/s, and one came to 0.99–1.09 m of a neighbour hemmed in
     #: by four of their runs)
     frozen_run_s: float = 1.6
+    #: ... Flown by the shaper of its autopilot (core.autopilot.stop_response), its target stops
+    #: this long [s] after the prediction's time: its last setpoint went out up to a tick later,
+    #: sampled the plan ``setpoint_lead_s`` ahead, and ran on GUID_TIMEOUT (0.1 + 0.2 + 1.0);
+    #: the copter then brakes past the stopped target by about v²/(2·WPNAV_ACCEL) and flies back
+    #: to it (an embedded copter frozen at 4.4 m/s: 5.0 m past, then back to 0.03 m of it; the
+    #: settling run above parked it 7.5 m beyond where it came to rest) ...
+    frozen_stop_s: float = 1.05
+    #: ... give or take this [s] (when in its tick it froze): the tube grows by the speed times it
+    frozen_stop_spread_s: float = 0.15
+    #: ... and the target then is this far [s] along the plan (LiveConfig.setpoint_lead_s), or
+    #: the setpoint the prediction carries
+    frozen_lead_s: float = 0.2
     #: With acceleration feed-forward, the last setpoint also carries the plan's acceleration
     #: a0: a frozen computer's target runs on as p0 + v0·t + ½·a0·t² (it may turn back, or
     #: speed up past the speed bound) until GUID_TIMEOUT zeroes both, and a re-sent one settles

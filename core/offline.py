@@ -362,10 +362,11 @@ def simulate(
         t = step * h
         stopped = group if stall is not None and stall.active(t) else frozenset()
         # every vehicle hears every other's last prediction at once (synchronous DMPC)
-        views = neighbour_views(heard, t, horizon_k=kn, h_s=h, stale_after_s=cfg.stale_after_s)
+        views = neighbour_views(heard, t, horizon_k=kn, h_s=h, stale_after_s=cfg.stale_after_s,
+                                autopilot=cfg.autopilot)
         # one process's ticks know each other as co-frozen (views by position: ids are 0..n-1)
         views_g = (neighbour_views(heard, t, horizon_k=kn, h_s=h, stale_after_s=cfg.stale_after_s,
-                                   co_frozen_ids=group) if group else views)
+                                   co_frozen_ids=group, autopilot=cfg.autopilot) if group else views)
         near = None
         if n > 1 and sim.filter_neighbours:
             near = near_pairs(np.stack([hp.pos_enu_m for hp in heard]), scale, filt_r)

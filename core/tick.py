@@ -69,6 +69,7 @@ Stale-neighbour rule (:func:`neighbour_views`)
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Mapping, Sequence
@@ -77,6 +78,7 @@ import numpy as np
 
 from collections import deque
 
+from core.autopilot import AutopilotModel, StopResponse, prior_model, stop_response
 from core.config import ARRIVAL, DEGRADE, LIMITS, LIVE, TIMING, ArrivalConfig, DegradeConfig
 from core.dmpc import DmpcConfig, DmpcPlanner, MpcStep, NeighbourPrediction, scaled_norm
 from core.dmpc_model import Z_ACC, Z_DES_POS, Z_DES_VEL, Z_POS, Z_VEL, closed_loop_run
@@ -320,6 +322,7 @@ def neighbour_views(
     pinned_tube_m: Mapping[int, float] | None = None,
     accel_ff: bool = False,
     co_frozen_ids: frozenset[int] = frozenset(),
+    autopilot: AutopilotModel | None = None,
 ) -> list[NeighbourView]:
     """Apply the stale-neighbour rule (module docstring) at time ``t_s`` [s].
 
@@ -335,6 +338,8 @@ def neighbour_views(
     whose agents run in this process (an agent host; empty offline and for an agent alone in
     its process): one stall stops them together, so each heard on time is also kept apart
     along both straight runs (``NeighbourPrediction.co_frozen``, ``DmpcConfig.co_freeze_s``).
+    ``autopilot``: the fleet's autopilot model, which flies a frozen neighbour's stopped target
+    (:func:`frozen_prediction`; None: ArduCopter's defaults).
     """
     out: list[NeighbourView] = []
     tubes = pinned_tube_m or {}
@@ -355,7 +360,7 @@ def neighbour_views(
             if quiet > 0.0:
                 # late: its computer may have frozen when it last sent, its target running on
                 # (frozen_prediction); kept clear of from now, not from stale
-                out.append(_frozen_view(nb, grid, h_s, degrade, accel_ff, False, age_s))
+                out.append(_frozen_view(nb, grid, h_s, degrade, accel_ff, False, age_s, autopilot))
         else:
             # still flying its last plan (held, its tube grown by the quiet time), or flying its
             # last setpoint (silent_prediction); a pinned vehicle is the pin only (skipped above)
@@ -373,7 +378,7 @@ def neighbour_views(
                                      True, age_s))
             # ... or its whole computer froze and its target runs on (from its plan) until
             # GUID_TIMEOUT (frozen_prediction)
-            out.append(_frozen_view(nb, grid, h_s, degrade, accel_ff, True, age_s))
+            out.append(_frozen_view(nb, grid, h_s, degrade, accel_ff, True, age_s, autopilot))
     for vid, (pts, tube) in sorted(static.items()):
         for k, p in enumerate(pts):
             pos = np.tile(p, (horizon_k + 1, 1))
@@ -383,10 +388,10 @@ def neighbour_views(
 
 
 def _frozen_view(nb: HeardPrediction, grid: np.ndarray, h_s: float, degrade: DegradeConfig, accel_ff: bool,
-                 stale: bool, age_s: float) -> NeighbourView:
+                 stale: bool, age_s: float, autopilot: AutopilotModel | None = None) -> NeighbourView:
     """Neighbour ``nb``'s frozen run (:func:`frozen_prediction`) on the tick's ``grid`` [s] as an
     obstacle of its own (id ``3·STATIC_ID_BASE + vehicle_id``), constrained at every step."""
-    fpos, fvel, ftube = frozen_prediction(nb, grid, degrade, accel_ff)
+    fpos, fvel, ftube = frozen_prediction(nb, grid, degrade, accel_ff, autopilot)
     return NeighbourView(NeighbourPrediction(3 * STATIC_ID_BASE + nb.vehicle_id, float(grid[0]), fpos, fvel, h_s,
                                              ftube, every_step=True), stale, age_s)
 
@@ -418,17 +423,20 @@ def silent_prediction(heard: HeardPrediction, times_s: np.ndarray, degrade: Degr
 
 
 def frozen_prediction(heard: HeardPrediction, times_s: np.ndarray, degrade: DegradeConfig = DEGRADE,
-                      accel_ff: bool = False) -> tuple[np.ndarray, np.ndarray, float]:
+                      accel_ff: bool = False, autopilot: AutopilotModel | None = None,
+                      ) -> tuple[np.ndarray, np.ndarray, float]:
     """Where a neighbour silent since ``heard`` is at ``times_s`` [s] if its whole computer froze
     (no setpoint re-sent): its last target runs on from where its plan was then (sample 1 less
-    one step of its velocity) at the plan's velocity there (and, with ``accel_ff``, its plan's
-    acceleration a0, :func:`heard_accel_enu_mps2`) for ``frozen_run_s`` (ArduCopter's GUIDED
-    target moves with both until GUID_TIMEOUT), then settles with time constant
-    ``silent_time_constant_s``, its velocity then times that past; the vehicle, measured at p0,
-    closes on that target with the same time constant (a prediction of one sample: on from p0
-    at its measured velocity v0). Positions (T, 3) [m; ENU],
-    velocities (T, 3) [m/s], the tube [m]: its own, ``silent_reach_min_m`` and a tenth of the
-    run's length (the model's error)."""
+    one step of its velocity; the setpoint itself when the prediction carries it) at the plan's
+    velocity there (and, with ``accel_ff``, its plan's acceleration a0,
+    :func:`heard_accel_enu_mps2`), until it stops ``frozen_stop_s`` after ``t0_s`` (ArduCopter's
+    GUIDED target moves with both until GUID_TIMEOUT, then its velocity is zeroed). From there
+    the autopilot's shaper (``autopilot``, default :func:`core.autopilot.prior_model`) brakes
+    past the stopped target and flies back to it (:func:`core.autopilot.stop_response`, per axis
+    group along the target's velocity then); the vehicle, measured at p0, closes on its target
+    with time constant ``silent_time_constant_s``. Positions (T, 3) [m; ENU], velocities (T, 3)
+    [m/s], and the tube [m]: its own, ``silent_reach_min_m``, and the stop's spread
+    (``frozen_stop_spread_s``) times the target's speed."""
     p0, v0 = heard.pos_enu_m[0], heard.vel_enu_mps[0]
     a0 = heard_accel_enu_mps2(heard) if accel_ff else np.zeros(3)
     target = heard.setpoint  # carried: the autopilot's target itself (the vehicle lags it)
@@ -438,7 +446,48 @@ def frozen_prediction(heard: HeardPrediction, times_s: np.ndarray, degrade: Degr
         # climbed flew 4.6 m off its measured velocity's run in 2.4 s, and a neighbour that
         # avoided that run came to 0.99 m of it (ellipsoid)
         target = (heard.pos_enu_m[1] - heard.vel_enu_mps[1] * heard.h_s, heard.vel_enu_mps[1])
-    return frozen_run(p0, v0, a0, np.asarray(times_s, float) - heard.t0_s, heard.tube_m, degrade, target)
+    pt, vt = (np.asarray(p0, float), np.asarray(v0, float)) if target is None else (
+        np.asarray(target[0], float).reshape(3), np.asarray(target[1], float).reshape(3))
+    if heard.setpoint is None and target is not None:
+        # the setpoints sampled the plan setpoint_lead_s ahead: the target was that far on
+        lead = degrade.frozen_lead_s
+        pt, vt = pt + vt * lead + 0.5 * a0 * lead * lead, vt + a0 * lead
+    tau = np.maximum(np.asarray(times_s, float) - heard.t0_s, 0.0)
+    t_stop = degrade.frozen_stop_s
+    run = np.minimum(tau, t_stop)[:, None]
+    pos = pt + vt * run + 0.5 * a0 * run * run
+    vel = np.where(tau[:, None] < t_stop, vt + a0 * run, 0.0)
+    v_stop = vt + a0 * t_stop
+    after = np.maximum(tau - t_stop, 0.0)[None]
+    xy_tab, z_tab = _stop_tables(autopilot or _PRIOR_AUTOPILOT)
+    s_xy = float(np.hypot(v_stop[0], v_stop[1]))
+    if s_xy > 1e-9:
+        off, spd = xy_tab.sample(np.array([s_xy]), after)
+        d = np.array([v_stop[0], v_stop[1], 0.0]) / s_xy
+        pos = pos + off[0][:, None] * d
+        vel = vel + np.where(after[0] > 0, spd[0], 0.0)[:, None] * d
+    s_z = abs(float(v_stop[2]))
+    if s_z > 1e-9:
+        off, spd = z_tab.sample(np.array([s_z]), after)
+        sgn = math.copysign(1.0, float(v_stop[2]))
+        pos[:, 2] += sgn * off[0]
+        vel[:, 2] += sgn * np.where(after[0] > 0, spd[0], 0.0)
+    tc = degrade.silent_time_constant_s
+    close = np.exp(-tau / tc)[:, None]
+    pos = pos + (p0 - pt) * close
+    vel = vel - (p0 - pt) * close / tc
+    speed = max(float(np.linalg.norm(vt)), float(np.linalg.norm(v_stop)))
+    return pos, vel, heard.tube_m + degrade.silent_reach_min_m + degrade.frozen_stop_spread_s * speed
+
+
+_PRIOR_AUTOPILOT = prior_model()
+
+
+@functools.lru_cache(maxsize=8)
+def _stop_tables(model: AutopilotModel) -> tuple[StopResponse, StopResponse]:
+    """:func:`core.autopilot.stop_response` of both axis groups of ``model`` (once per model)."""
+    # settled within the table's 9 s up to these speeds (8 m/s: 14.7 m past, back at 0.1 m)
+    return stop_response(model.horizontal, speed_max_mps=8.0), stop_response(model.vertical, speed_max_mps=3.5)
 
 
 def _settle_offset_m(v0: np.ndarray, a0: np.ndarray, degrade: DegradeConfig) -> np.ndarray:
@@ -488,12 +537,15 @@ def silent_ends_enu_m(pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray,
                       degrade: DegradeConfig = DEGRADE,
                       accel_enu_mps2: np.ndarray | None = None,
                       target: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, float]:
-    """Where a vehicle silent long enough to have stopped (lost) may be [m; ENU] (3, 3), or
-    (4, 3) with ``target``: where it was last seen (``pos_enu_m``), where flying its last
+    """Where a vehicle silent long enough to have stopped (lost) may be [m; ENU] (4, 3), or
+    (6, 3) with ``target``: where it was last seen (``pos_enu_m``), where flying its last
     setpoint settles it, where a frozen computer's run along ``vel_enu_mps`` [m/s] (and its last
     setpoint's ``accel_enu_mps2`` [m/s²]) ends, and where that run ends when it runs on from its
-    last setpoint ``target`` (position then [m], velocity [m/s]; :func:`frozen_run`); and the
-    tube of each [m] (a tenth of the longest run plus ``silent_reach_min_m``)."""
+    last setpoint ``target`` (position then [m], velocity [m/s]; :func:`frozen_run`: past the
+    point where GUIDED stopped the target, as far as its shaper overshoots), then the points
+    where the frozen computer's copter comes back to rest (the stopped target,
+    :func:`frozen_prediction`: from its velocity, and with ``target`` from that); and the tube
+    of each [m] (a tenth of the longest run plus ``silent_reach_min_m``)."""
     p0 = np.asarray(pos_enu_m, float).reshape(3)
     v0 = np.asarray(vel_enu_mps, float).reshape(3)
     a0 = np.zeros(3) if accel_enu_mps2 is None else np.asarray(accel_enu_mps2, float).reshape(3)
@@ -503,6 +555,13 @@ def silent_ends_enu_m(pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray,
         pos_t, _, tube_t = frozen_run(p0, v0, a0, np.array([1e6]), 0.0, degrade, target)
         ends.append(pos_t[0])
         tube = max(tube, tube_t)
+    # ... and it flew back to where its target stopped (a neighbour passing between the points
+    # above, 5.5 m from each at 4.4 m/s, went through where it came to rest)
+    stop = degrade.frozen_lead_s + degrade.frozen_stop_s
+    ends.append(p0 + v0 * stop + 0.5 * a0 * stop * stop)
+    if target is not None:
+        pt, vt = (np.asarray(x, float).reshape(3) for x in target)
+        ends.append(pt + vt * degrade.frozen_stop_s + 0.5 * a0 * degrade.frozen_stop_s ** 2)
     return np.stack(ends), tube
 
 
@@ -646,6 +705,8 @@ class ControlTick:
         self._errors: deque[tuple[float, float]] = deque()  # (t_s, scaled tracking error [m])
         #: with an autopilot model: (t_s, closed-loop state, inputs (K, 3), step [s]) of the last plan
         self._loop: tuple[float, np.ndarray, np.ndarray, float] | None = None
+        # once per process and model (0.1 s), before a neighbour falls silent
+        _stop_tables(self.config.dmpc.autopilot or _PRIOR_AUTOPILOT)
 
     def predicted_loop_state(self, t_s: float) -> np.ndarray | None:
         """With an autopilot model: the closed-loop state (21,) the last plan predicts for

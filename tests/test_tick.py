@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import core.tick as tick_mod
-from core.config import ARRIVAL, DEGRADE, SAFETY, TIMING, RunConfig, SafetyConfig
+from core.config import ARRIVAL, DEGRADE, LIVE, SAFETY, TIMING, RunConfig, SafetyConfig
 from core.dmpc import DmpcConfig
 from core.errors import ConfigError
 from core.offline import OfflineConfig, simulate
@@ -112,33 +112,45 @@ def test_stale_rule_silent_neighbour_is_its_last_plan_held_plus_its_last_positio
     # the moving ones are constrained at every step they conflict at (they may run fast)
     assert along.pred.every_step and ghost.pred.every_step and frozen.pred.every_step
     assert not stopped.pred.every_step
-    # ... on at 5 m/s until GUID_TIMEOUT (frozen_run_s), then settling past where it stopped
-    run, tc = DEGRADE.frozen_run_s, DEGRADE.silent_time_constant_s
-    tt = 2.0 + 0.2 * np.arange(4)
-    after = np.maximum(tt - run, 0.0)
-    np.testing.assert_allclose(frozen.pos_enu_m[:, 0], 5.0 * np.minimum(tt, run) + 5.0 * tc * (1 - np.exp(-after / tc)))
-    np.testing.assert_allclose(frozen.vel_enu_mps[:, 0], np.where(tt < run, 5.0, 5.0 * np.exp(-after / tc)))
+    # ... on at 5 m/s until GUID_TIMEOUT stops its target, then braking past it (frozen_prediction)
+    fpos, fvel, ftube = tick_mod.frozen_prediction(heard, 2.0 + 0.2 * np.arange(4))
+    np.testing.assert_allclose(frozen.pos_enu_m, fpos) and np.testing.assert_allclose(frozen.vel_enu_mps, fvel)
+    assert frozen.pred.tube_m == pytest.approx(ftube)
+    stop_m = 5.0 * (DEGRADE.frozen_lead_s + DEGRADE.frozen_stop_s)
+    assert np.all(frozen.pos_enu_m[:, 0] > stop_m + 2.0) and np.all(np.diff(frozen.vel_enu_mps[:, 0]) < 0)
 
 
-def test_a_frozen_neighbour_runs_on_until_guided_times_out_then_settles():
-    """Agent and MAVSDK frozen together: ArduCopter's position+velocity target moves on with v0
-    until GUID_TIMEOUT, then stops; the copter settles 1/P past it. A lost vehicle's pin: where
-    it was seen and where either case ends."""
+def test_a_frozen_neighbour_runs_on_until_guided_times_out_overshoots_and_flies_back():
+    """Agent and MAVSDK frozen together: ArduCopter's position+velocity target moves on with its
+    velocity until GUID_TIMEOUT, then stops; the shaper brakes past it, at WPNAV_ACCEL, and flies
+    the copter back to it. A lost vehicle's pin: where it was seen, where either case ends, and
+    where the frozen one comes back to rest."""
+    from core.autopilot import prior_model
     from core.tick import frozen_prediction, silent_ends_enu_m
 
-    run, tc, r0 = DEGRADE.frozen_run_s, DEGRADE.silent_time_constant_s, DEGRADE.silent_reach_min_m
+    lead, stop, r0 = DEGRADE.frozen_lead_s, DEGRADE.frozen_stop_s, DEGRADE.silent_reach_min_m
+    # no setpoint carried: its target was its plan (sample 1 one step back), lead_s along it
     heard = HeardPrediction(4, 1.0, 0.2, np.array([[0.0, 0, 10], [0.8, 0, 10]]), np.tile([4.0, 0, 0], (2, 1)),
                             1.0, tube_m=0.2)
-    t = 1.0 + np.array([0.0, 1.0, run, run + tc, run + 20 * tc])
+    t = 1.0 + np.arange(0.0, 9.0, 0.05)
     pos, vel, tube = frozen_prediction(heard, t)
-    np.testing.assert_allclose(pos[:3, 0], [0.0, 4.0, 4.0 * run])  # on at 4 m/s until the timeout
-    np.testing.assert_allclose(pos[3, 0], 4.0 * (run + tc * (1 - np.exp(-1))))
-    np.testing.assert_allclose(pos[4, 0], 4.0 * (run + tc), atol=1e-6)  # settled v0·(run + 1/P) on
-    np.testing.assert_allclose(vel[:2, 0], 4.0) and np.testing.assert_allclose(vel[4], 0.0, atol=1e-6)
-    assert tube == pytest.approx(0.2 + r0 + 0.1 * 4.0 * (run + tc))
+    x, tau = pos[:, 0], t - 1.0
+    stop_x = 4.0 * (lead + stop)
+    run = tau <= stop
+    np.testing.assert_allclose(x[run], 4.0 * (lead + tau[run]) - 4.0 * lead * np.exp(-tau[run]), atol=1e-9)
+    np.testing.assert_allclose(vel[run, 0], 4.0 + 4.0 * lead * np.exp(-tau[run]), atol=1e-9)
+    # past the stopped target by the shaper's braking distance, v²/(2·a) and its jerk ramp ...
+    a = prior_model().horizontal.accel_max_mps2
+    over = x.max() - stop_x
+    assert 4.0 ** 2 / (2 * a) < over < 4.0 ** 2 / (2 * a) + 4.0 * 0.6, over
+    # ... and back to rest where the target stopped
+    assert abs(x[-1] - stop_x) < 0.1 and abs(vel[-1, 0]) < 0.05
+    assert tau[np.argmax(x)] > stop + 4.0 / a and np.all(np.abs(pos[:, 1:] - [0.0, 10.0]) < 1e-9)
+    assert tube == pytest.approx(0.2 + r0 + DEGRADE.frozen_stop_spread_s * 4.0)
+    run_s, tc = DEGRADE.frozen_run_s, DEGRADE.silent_time_constant_s
     ends, etube = silent_ends_enu_m([0, 0, 10], [4.0, 0, 0])
-    np.testing.assert_allclose(ends[:, 0], [0.0, 4.0 * DEGRADE.silent_settle_s, 4.0 * (run + tc)])
-    assert etube == pytest.approx(r0 + 0.1 * 4.0 * (run + tc))
+    np.testing.assert_allclose(ends[:, 0], [0.0, 4.0 * DEGRADE.silent_settle_s, 4.0 * (run_s + tc), stop_x])
+    assert etube == pytest.approx(r0 + 0.1 * 4.0 * (run_s + tc))
 
 
 def test_a_frozen_neighbour_lagging_its_plan_runs_on_with_its_plans_target_not_its_velocity():
@@ -154,12 +166,14 @@ def test_a_frozen_neighbour_lagging_its_plan_runs_on_with_its_plans_target_not_i
     p = np.array([[1.0, 28.0, 4.8], [0.9, 28.6, 5.4], [0.8, 29.0, 5.9]])
     v = np.array([[-0.4, 4.3, 1.1], [-0.5, 2.0, 2.5], [-0.5, 2.0, 2.5]])  # sample 0 measured, then the plan
     heard = HeardPrediction(15, 26.9, h, p, v, 26.9)
-    pos, vel, tube = frozen_prediction(heard, np.array([26.9, 26.9 + 1.2]))  # within GUID_TIMEOUT
+    lead = DEGRADE.frozen_lead_s
+    pos, vel, tube = frozen_prediction(heard, np.array([26.9, 26.9 + 1.0]))  # before GUID_TIMEOUT stops it
     np.testing.assert_allclose(pos[0], p[0], atol=1e-9)
-    target = p[1] - v[1] * h + v[1] * 1.2
-    np.testing.assert_allclose(pos[1], target + (p[0] - (p[1] - v[1] * h)) * np.exp(-1.2 / tc), atol=1e-9)
-    assert np.linalg.norm(pos[1] - target) < 0.1  # closed on the target, ...
-    assert np.linalg.norm(pos[1] - (p[0] + v[0] * 1.2)) > 2 * tube  # ... far beyond the old run's tube
+    at_freeze = p[1] - v[1] * h + v[1] * lead  # the setpoints sampled the plan lead_s ahead
+    target = at_freeze + v[1] * 1.0
+    np.testing.assert_allclose(pos[1], target + (p[0] - at_freeze) * np.exp(-1.0 / tc), atol=1e-9)
+    assert np.linalg.norm(pos[1] - target) < 0.4  # closed on the target, ...
+    assert np.linalg.norm(pos[1] - (p[0] + v[0] * 1.0)) > 2 * tube  # ... far beyond the old run's tube
 
 
 def test_stale_rule_pinned_position_replaces_the_last_datagram():
@@ -304,6 +318,10 @@ def test_the_frozen_run_lasts_what_guid_timeout_lets_a_frozen_computers_vehicle_
     from core.config import LIVE
 
     assert DEGRADE.frozen_run_s == pytest.approx(TIMING.h_s + LIVE.setpoint_lead_s + LIVE.guid_timeout_s + 0.2)
+    # its target stops GUID_TIMEOUT after its last setpoint, sent up to 0.1 s before the tick it
+    # published or 0.2 s after; the setpoints sampled the plan lead_s ahead
+    assert DEGRADE.frozen_stop_s == pytest.approx(LIVE.guid_timeout_s + 0.05)
+    assert DEGRADE.frozen_stop_spread_s == pytest.approx(0.15) and DEGRADE.frozen_lead_s == LIVE.setpoint_lead_s
     parm = Path(__file__).resolve().parent.parent / "sitl" / "params" / "copter-gcs.parm"
     rows = [ln.split() for ln in parm.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
     assert float(dict((r[0], r[1]) for r in rows)["GUID_TIMEOUT"]) == LIVE.guid_timeout_s
@@ -609,29 +627,30 @@ def test_a_frozen_neighbour_with_an_acceleration_feed_forward_runs_on_with_it():
     from core.tick import frozen_prediction, heard_accel_enu_mps2, silent_ends_enu_m, silent_prediction
 
     run, tc = DEGRADE.frozen_run_s, DEGRADE.silent_time_constant_s
+    lead, stop = DEGRADE.frozen_lead_s, DEGRADE.frozen_stop_s
     h, a = 0.2, np.array([-2.5, 0.0, 0.0])
     v = np.array([[6.3, 0, 0], [5.9, 0, 0], [5.9 - 2.5 * h, 0, 0], [5.9 - 5.0 * h, 0, 0]])  # sample 0 measured
     p = np.array([[0.0, 0, 10], [1.2, 0, 10], [2.3, 0, 10], [3.3, 0, 10]])
     braking = HeardPrediction(7, 1.0, h, p, v, 1.0)
     np.testing.assert_allclose(heard_accel_enu_mps2(braking), a)
-    t = 1.0 + np.array([0.0, 1.0, run, run + 30 * tc])
+    t = 1.0 + np.array([0.0, 1.0, 30.0])
     pos, vel, tube = frozen_prediction(braking, t, accel_ff=True)
-    v0, vt = v[0, 0], v[1, 0]
-    pt = p[1, 0] - vt * h
+    v0 = v[0, 0]
+    pt = p[1, 0] - v[1, 0] * h + v[1, 0] * lead - 1.25 * lead ** 2  # its target then, lead_s along the plan
+    vt = v[1, 0] - 2.5 * lead
     np.testing.assert_allclose(pos[0, 0], 0.0, atol=1e-9)  # where it was measured
     np.testing.assert_allclose(pos[1, 0], pt + vt * 1.0 - 1.25 * 1.0 - pt * np.exp(-1.0 / tc))
-    far = pt + vt * run - 1.25 * run ** 2
-    np.testing.assert_allclose(pos[2, 0], far - pt * np.exp(-run / tc))  # braked to 1.9 m/s by the timeout
-    np.testing.assert_allclose(vel[2, 0], vt - 2.5 * run + pt * np.exp(-run / tc) / tc)
-    np.testing.assert_allclose(pos[3, 0], far + (vt - 2.5 * run) * tc, atol=1e-6)
-    # without the acceleration, the run would have been 5.9·1.6 = 9.4 m on: 3 m past where it is
-    assert abs(pos[2, 0] - vt * run) > 3.0
+    np.testing.assert_allclose(vel[1, 0], vt - 2.5 * 1.0 + pt * np.exp(-1.0 / tc) / tc)
+    rest = pt + vt * stop - 1.25 * stop ** 2  # braked to 2.8 m/s when GUIDED stopped the target
+    assert abs(pos[2, 0] - rest) < 0.1 and abs(vel[2, 0]) < 0.05  # and back there at rest
     # setpoints without the feed-forward: the target runs at the plan's velocity whatever it did next
-    np.testing.assert_allclose(frozen_prediction(braking, t)[0][2, 0], pt + vt * run - pt * np.exp(-run / tc))
+    plain, _, _ = frozen_prediction(braking, t)
+    assert abs(plain[2, 0] - (p[1, 0] + v[1, 0] * (lead + stop - h))) < 0.1
+    assert plain[2, 0] - pos[2, 0] == pytest.approx(1.25 * (lead + stop) ** 2, abs=0.1)  # ½·a·t² of it
     still = HeardPrediction(7, 1.0, h, p, np.tile([5.9, 0, 0], (4, 1)), 1.0)
     assert tube > DEGRADE.silent_reach_min_m
-    pt_still = p[1, 0] - 5.9 * h
-    assert frozen_prediction(still, t, accel_ff=True)[0][2, 0] == pytest.approx(pt_still + 5.9 * run - pt_still * np.exp(-run / tc))
+    pt_still = p[1, 0] - 5.9 * h + 5.9 * lead
+    assert frozen_prediction(still, t, accel_ff=True)[0][1, 0] == pytest.approx(pt_still + 5.9 - pt_still * np.exp(-1.0 / tc))
     gp, _, _ = silent_prediction(braking, np.array([1.0 + 100.0]), accel_ff=True)
     np.testing.assert_allclose(gp[0, 0], v0 * DEGRADE.silent_settle_s - 2.5 * DEGRADE.silent_accel_s2, atol=1e-6)
     # a lost vehicle's pin: the end of the run from its measurement, and of the run from its
@@ -639,8 +658,9 @@ def test_a_frozen_neighbour_with_an_acceleration_feed_forward_runs_on_with_it():
     ends, _ = silent_ends_enu_m([0, 0, 10], [v0, 0, 0], accel_enu_mps2=a)
     np.testing.assert_allclose(ends[2, 0], v0 * run - 1.25 * run ** 2 + (v0 - 2.5 * run) * tc, atol=1e-6)
     ends, _ = silent_ends_enu_m([0, 0, 10], [v0, 0, 0], accel_enu_mps2=a, target=(p[1] - v[1] * h, v[1]))
-    assert ends.shape == (4, 3)
-    np.testing.assert_allclose(ends[3], pos[3], atol=1e-6)
+    assert ends.shape == (6, 3)
+    np.testing.assert_allclose(ends[4, 0], v0 * (lead + stop) - 1.25 * (lead + stop) ** 2)  # back to rest ...
+    np.testing.assert_allclose(ends[5, 0], p[1, 0] - v[1, 0] * h + v[1, 0] * stop - 1.25 * stop ** 2)  # ... from its target
 
 
 def test_a_crashing_setpoint_loop_fails_the_agent_loudly():
@@ -790,6 +810,57 @@ def test_a_frozen_neighbour_planning_with_the_autopilot_model_runs_on_after_its_
     # without a model nothing more is published
     plain = ControlTick(1).step(0.0, np.array([0, 0, 10.0]), np.zeros(3), goal)
     assert plain.setpoint_pos_enu_m is None and plain.setpoint_vel_enu_mps is None
+
+
+@pytest.mark.parametrize("speed_mps, freeze_after_s, turn_mps, climb_mps", [
+    (4.4, 0.1, 0.0, 0.0), (2.5, 0.0, 1.25, 0.0), (5.0, 0.19, 0.0, 1.5)])
+def test_a_frozen_neighbours_predicted_flight_is_what_an_embedded_copter_flies(speed_mps, freeze_after_s, turn_mps,
+                                                                                climb_mps):
+    """An embedded copter flies a plan (setpoints lead_s ahead, 10 Hz), its agent publishing at
+    each 0.2 s tick; its computer freezes ``freeze_after_s`` after a tick. Over the next 8 s it
+    runs on, brakes past where GUIDED stopped its target and flies back there; the frozen
+    prediction from the last published prediction stays within its tube all the way (the
+    settling model it replaces parked it 7.5 m beyond where it came to rest)."""
+    from core.tick import Plan, frozen_prediction
+    from sitl.builtin.model import ArduCopterModel
+
+    copter = ArduCopterModel(lead_s=LIVE.setpoint_lead_s, params={"GUID_TIMEOUT": LIVE.guid_timeout_s})
+    copter.reset(np.array([[0.0, 0.0, 5.0]]))
+    h, n = 0.2, 60
+    t = h * np.arange(n + 1)
+    ramp = np.minimum(t / (speed_mps / 2.0), 1.0)  # up to speed at 2 m/s²
+    vel = np.stack([speed_mps * ramp, turn_mps * ramp, climb_mps * ramp], axis=1)
+    acc = np.diff(vel, axis=0) / h
+    knots = np.empty((n + 1, 3))
+    knots[0] = [0.0, 0.0, 5.0]
+    for k in range(n):
+        knots[k + 1] = knots[k] + vel[k] * h + 0.5 * acc[k] * h * h
+    plan = Plan(0.0, h, knots[0], vel[0], acc, knots, vel)
+    t_s = 0.0
+    while t_s < 4.0 - 1e-9:
+        flight = copter.fly(t_s, h, [plan])
+        t_s += h
+    p0, v0 = flight.end_pos_enu_m[0], flight.end_vel_enu_mps[0]
+    pub_p = np.array([plan.sample(t_s + k * h)[0] for k in range(16)])
+    pub_v = np.array([plan.sample(t_s + k * h)[1] for k in range(16)])
+    pub_p[0], pub_v[0] = p0, v0  # sample 0 measured, then the plan
+    heard = HeardPrediction(0, t_s, h, pub_p, pub_v, t_s)
+    if freeze_after_s > 0:
+        copter.fly(t_s, freeze_after_s, [plan])
+    times, truth = [], []
+    t_f = t_s + freeze_after_s
+    for k in range(800):  # frozen: no setpoint any more
+        copter.vehicles[0].step()
+        times.append(t_f + 0.01 * (k + 1))
+        truth.append(copter.truth()[0].copy())
+    truth = np.array(truth)
+    pos, _, tube = frozen_prediction(heard, np.array(times))
+    err = np.linalg.norm(pos - truth, axis=1)
+    assert err.max() <= tube, (err.max(), tube)
+    along = (truth - truth[0]) @ (vel[-1] / np.linalg.norm(vel[-1]))
+    back = along.max() - along[-1]
+    assert back > 0.5 * speed_mps ** 2 / 2.5  # it flew back ...
+    assert err[-1] < DEGRADE.frozen_stop_spread_s * float(np.linalg.norm(vel[-1])) + 0.1  # ... to where it was predicted to rest
 
 
 def test_a_silent_neighbour_that_published_its_setpoint_settles_from_it():

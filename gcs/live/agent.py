@@ -482,6 +482,7 @@ def build_exchange(cfg: AgentConfig, clock: MissionClock, decoder=None):
     if tcfg.select == "near":
         ex.select_near(cfg.dmpc.neighbour_range_m(), cfg.dmpc.scale_m)
     ex.accel_ff = cfg.setpoint_accel_ff
+    ex.autopilot = cfg.dmpc.autopilot
     return ex
 
 

@@ -30,6 +30,7 @@ from typing import Callable, Iterable, Protocol, Sequence
 
 import numpy as np
 
+from core.autopilot import AutopilotModel
 from core.config import PORTS, TIMING
 from core.errors import ConfigError, TransportError
 from core.reach import ReachConfig, dilation_allowance_s, near_mask, quiet_allowance_s
@@ -346,6 +347,9 @@ class PredictionExchange:
         self.accel_ff = False
         #: the vehicles whose agents share this agent's process (core.tick.neighbour_views)
         self.co_frozen_ids: frozenset[int] = frozenset()
+        #: the fleet's autopilot model: how a frozen neighbour's copter flies its stopped target
+        #: (core.tick.frozen_prediction; None: ArduCopter's defaults)
+        self.autopilot: AutopilotModel | None = None
 
     def select_near(self, range_m: float, scale: np.ndarray) -> None:
         """From now on send each prediction every step only to near receivers, the far ones every
@@ -461,7 +465,7 @@ class PredictionExchange:
         return neighbour_views(self.heard(), t_s, horizon_k=horizon_k, h_s=h_s,
                                stale_after_s=self.stale_after_s, pinned_enu_m=self._static,
                                pinned_tube_m=self._static_tube, accel_ff=self.accel_ff,
-                               co_frozen_ids=self.co_frozen_ids)
+                               co_frozen_ids=self.co_frozen_ids, autopilot=self.autopilot)
 
     def stale_ids(self, t_s: float) -> tuple[int, ...]:
         """Neighbours stale at mission time ``t_s`` (the tick's rule, :func:`core.tick.is_stale`)."""
