@@ -264,3 +264,26 @@ def test_a_transform_with_the_model_sends_its_setpoints_ahead_by_the_model_delay
     assert TransformConfig(start="M", goal="A").autopilot is None
     with pytest.raises(InputError, match="not found"):
         TransformConfig(start="M", goal="A", autopilot_model=str(tmp_path / "none.json"))
+
+
+def test_a_stopped_target_is_overshot_by_the_braking_distance_and_flown_back_to():
+    """:func:`core.autopilot.stop_response`: a copter on a target that stops dead at speed v
+    brakes past it by v²/(2a) and the jerk ramp, comes back, and rests there; the overshoot
+    grows with the speed; the table's look-up interpolates it; bad ranges are refused."""
+    from core.autopilot import prior_model, stop_response
+    from core.errors import ConfigError
+
+    g = prior_model().horizontal
+    tab = stop_response(g, speed_max_mps=6.0)
+    over = tab.pos_m.max(axis=1)
+    assert np.all(np.diff(over) > 0) and over[0] == 0.0
+    for v in (2.0, 4.0, 6.0):
+        i = int(np.argmin(np.abs(tab.speeds_mps - v)))
+        assert v * v / (2 * g.accel_max_mps2) < over[i] < v * v / (2 * g.accel_max_mps2) + 0.5 * v, (v, over[i])
+        assert abs(tab.pos_m[i, -1]) < 0.05 and abs(tab.vel_mps[i, -1]) < 0.05  # back, at rest
+        assert tab.vel_mps[i].min() < -0.3 * v  # on its way back
+    p, vv = tab.sample(np.array([3.0, 3.1]), np.array([[0.0, 1.0, 100.0], [0.0, 1.0, 100.0]]))
+    assert p[0, 0] == 0.0 and vv[0, 0] == pytest.approx(3.0) and 0 < p[0, 1] < p[1, 1]
+    assert abs(p[0, 2]) < 0.05  # beyond the table: settled
+    with pytest.raises(ConfigError):
+        stop_response(g, tau_step_s=0.05, dt_s=0.02)
