@@ -30,6 +30,7 @@ maneuver starts from; times are seconds since the maneuver started.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Any, Mapping, Sequence
@@ -558,3 +559,39 @@ def stop_response(group: AxisGroupModel, *, speed_max_mps: float = 10.0, speed_s
         if k % every == 0:
             pos[:, k // every], vel[:, k // every] = p, v
     return StopResponse(speeds, taus, pos, vel)
+
+
+_PRIOR = prior_model()
+
+
+@functools.lru_cache(maxsize=8)
+def stop_tables(model: AutopilotModel | None = None) -> tuple[StopResponse, StopResponse]:
+    """:func:`stop_response` of both axis groups of ``model`` (None: :func:`prior_model`),
+    computed once per model and process (0.1 s): horizontal, vertical."""
+    m = model or _PRIOR
+    # settled within the table's 9 s up to these speeds (8 m/s: 14.7 m past, back at 0.1 m)
+    return stop_response(m.horizontal, speed_max_mps=8.0), stop_response(m.vertical, speed_max_mps=3.5)
+
+
+def stop_offsets_enu_m(model: AutopilotModel | None, vel_enu_mps: np.ndarray,
+                       after_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Where vehicles whose GUIDED targets stopped dead at velocities ``vel_enu_mps`` (N, 3)
+    [m/s, ENU] are, ``after_s`` (T,) [s] ≥ 0 after it, from the stopped target (the horizontal
+    group along its horizontal velocity, the vertical one on its own; :func:`stop_tables`):
+    offsets (N, T, 3) [m] and velocities (N, T, 3) [m/s] (zero at ``after_s`` = 0, where the
+    target stops: its velocity then is the caller's)."""
+    xy_tab, z_tab = stop_tables(model)
+    v = np.asarray(vel_enu_mps, float).reshape(-1, 3)
+    after = np.broadcast_to(np.maximum(np.asarray(after_s, float), 0.0)[None], (len(v), np.size(after_s)))
+    moving = after > 0
+    off, vel = np.zeros(after.shape + (3,)), np.zeros(after.shape + (3,))
+    s_xy = np.hypot(v[:, 0], v[:, 1])
+    o, w = xy_tab.sample(s_xy, after)
+    d = np.where(s_xy[:, None] > 1e-9, v[:, :2] / np.maximum(s_xy, 1e-9)[:, None], 0.0)
+    off[..., :2] = o[..., None] * d[:, None, :]
+    vel[..., :2] = np.where(moving, w, 0.0)[..., None] * d[:, None, :]
+    o, w = z_tab.sample(np.abs(v[:, 2]), after)
+    sgn = np.sign(v[:, 2])[:, None]
+    off[..., 2] = sgn * o
+    vel[..., 2] = sgn * np.where(moving, w, 0.0)
+    return off, vel

@@ -69,7 +69,6 @@ Stale-neighbour rule (:func:`neighbour_views`)
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 from dataclasses import dataclass, field
 from typing import Mapping, Sequence
@@ -78,7 +77,7 @@ import numpy as np
 
 from collections import deque
 
-from core.autopilot import AutopilotModel, StopResponse, prior_model, stop_response
+from core.autopilot import AutopilotModel, stop_offsets_enu_m, stop_tables
 from core.config import ARRIVAL, DEGRADE, LIMITS, LIVE, TIMING, ArrivalConfig, DegradeConfig
 from core.dmpc import DmpcConfig, DmpcPlanner, MpcStep, NeighbourPrediction, scaled_norm
 from core.dmpc_model import Z_ACC, Z_DES_POS, Z_DES_VEL, Z_POS, Z_VEL, closed_loop_run
@@ -458,20 +457,9 @@ def frozen_prediction(heard: HeardPrediction, times_s: np.ndarray, degrade: Degr
     pos = pt + vt * run + 0.5 * a0 * run * run
     vel = np.where(tau[:, None] < t_stop, vt + a0 * run, 0.0)
     v_stop = vt + a0 * t_stop
-    after = np.maximum(tau - t_stop, 0.0)[None]
-    xy_tab, z_tab = _stop_tables(autopilot or _PRIOR_AUTOPILOT)
-    s_xy = float(np.hypot(v_stop[0], v_stop[1]))
-    if s_xy > 1e-9:
-        off, spd = xy_tab.sample(np.array([s_xy]), after)
-        d = np.array([v_stop[0], v_stop[1], 0.0]) / s_xy
-        pos = pos + off[0][:, None] * d
-        vel = vel + np.where(after[0] > 0, spd[0], 0.0)[:, None] * d
-    s_z = abs(float(v_stop[2]))
-    if s_z > 1e-9:
-        off, spd = z_tab.sample(np.array([s_z]), after)
-        sgn = math.copysign(1.0, float(v_stop[2]))
-        pos[:, 2] += sgn * off[0]
-        vel[:, 2] += sgn * np.where(after[0] > 0, spd[0], 0.0)
+    off, vel_off = stop_offsets_enu_m(autopilot, v_stop[None], tau - t_stop)
+    pos = pos + off[0]
+    vel = vel + vel_off[0]
     tc = degrade.silent_time_constant_s
     close = np.exp(-tau / tc)[:, None]
     pos = pos + (p0 - pt) * close
@@ -479,15 +467,6 @@ def frozen_prediction(heard: HeardPrediction, times_s: np.ndarray, degrade: Degr
     speed = max(float(np.linalg.norm(vt)), float(np.linalg.norm(v_stop)))
     return pos, vel, heard.tube_m + degrade.silent_reach_min_m + degrade.frozen_stop_spread_s * speed
 
-
-_PRIOR_AUTOPILOT = prior_model()
-
-
-@functools.lru_cache(maxsize=8)
-def _stop_tables(model: AutopilotModel) -> tuple[StopResponse, StopResponse]:
-    """:func:`core.autopilot.stop_response` of both axis groups of ``model`` (once per model)."""
-    # settled within the table's 9 s up to these speeds (8 m/s: 14.7 m past, back at 0.1 m)
-    return stop_response(model.horizontal, speed_max_mps=8.0), stop_response(model.vertical, speed_max_mps=3.5)
 
 
 def _settle_offset_m(v0: np.ndarray, a0: np.ndarray, degrade: DegradeConfig) -> np.ndarray:
@@ -706,7 +685,7 @@ class ControlTick:
         #: with an autopilot model: (t_s, closed-loop state, inputs (K, 3), step [s]) of the last plan
         self._loop: tuple[float, np.ndarray, np.ndarray, float] | None = None
         # once per process and model (0.1 s), before a neighbour falls silent
-        _stop_tables(self.config.dmpc.autopilot or _PRIOR_AUTOPILOT)
+        stop_tables(self.config.dmpc.autopilot)
 
     def predicted_loop_state(self, t_s: float) -> np.ndarray | None:
         """With an autopilot model: the closed-loop state (21,) the last plan predicts for
