@@ -534,8 +534,8 @@ def silent_ends_enu_m(pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray,
         pos_t, _, tube_t = frozen_run(p0, v0, a0, np.array([1e6]), 0.0, degrade, target)
         ends.append(pos_t[0])
         tube = max(tube, tube_t)
-    # ... and it flew back to where its target stopped (a neighbour passing between the points
-    # above, 5.5 m from each at 4.4 m/s, went through where it came to rest)
+    # ... and it flew back to where its target stopped, where it rests (at 4.4 m/s 5.5 m on:
+    # the settling end above is 1.5 m past it, just inside its tube; the ends of the runs 6 m)
     stop = degrade.frozen_lead_s + degrade.frozen_stop_s
     ends.append(p0 + v0 * stop + 0.5 * a0 * stop * stop)
     if target is not None:

@@ -38,7 +38,7 @@ def summary(tmp_path_factory):
     from gcs.live.orchestrator import TransformConfig, run_transform
 
     log = tmp_path_factory.mktemp("bench-live") / "t3.mcap"
-    cfg = TransformConfig(start="line", goal="circle", n=3, backend="fake", speedup=4.0, first_instance=INSTANCE,
+    cfg = TransformConfig(start="line", goal="circle", n=3, backend="fake", speedup=8.0, first_instance=INSTANCE,
                           force=True, log_path=str(log))
     s = asyncio.run(run_transform(cfg))
     assert s["exit_code"] == 0, s.get("error")
@@ -52,7 +52,7 @@ def test_row_says_what_the_summary_says(summary):
     s = summary
     r = row_from_summary(s)
     cpu, n, dur = s["cpu_s"], s["n"], s["duration_wall_s"]
-    assert (r.n, r.backend, r.speedup, r.ok, r.exit_code, r.completed) == (3, "fake", 4.0, True, 0, True)
+    assert (r.n, r.backend, r.speedup, r.ok, r.exit_code, r.completed) == (3, "fake", 8.0, True, 0, True)
     assert r.status == "PASS" and r.error is None and r.arrived and r.transform_s == s["transform_s"]
     # prediction datagrams of the fleet over the run's wall duration
     assert r.datagrams_sent_per_s == pytest.approx(s["udp"]["datagrams_sent"] / dur)
@@ -175,7 +175,7 @@ def test_a_signal_stops_the_bench_with_what_it_has(monkeypatch, summary, tmp_pat
 
 @pytest.mark.timeout(120)
 def test_cli_fake_backend_prints_two_rows(tmp_path):
-    r = _gcs(["bench", "live", "-n", "2,3", "--backend", "fake", "--speedup", "4", "--instance", str(INSTANCE),
+    r = _gcs(["bench", "live", "-n", "2,3", "--backend", "fake", "--speedup", "8", "--instance", str(INSTANCE),
               "--log-dir", str(tmp_path)])
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
     rows = [line for line in r.stdout.splitlines() if re.match(r"^\s*[23]\s+PASS\b", line)]
