@@ -10,6 +10,7 @@ no clock or machine load enters the runs (the solver's floating point aside).
     python bench/stall_sweep.py                    # the 15 stalls of 40 vehicles, grid -> O
     python bench/stall_sweep.py --set 100 -n 100   # 50 of 100 stopped: contiguous and interleaved
     python bench/stall_sweep.py --autopilot-model logs/.../autopilot-model.json --json
+    python bench/stall_sweep.py --across grid:O,grid:S,circle:grid   # the set in each (45 cases)
 
 Cases (``IDS@T+S``: the agents of vehicles IDS stop at T s for S s, as one agent process):
 contiguous blocks (``lo``, ``mid``, ``hi``: a half of the fleet, a spatial block of the grid;
@@ -67,7 +68,7 @@ def _one(args: tuple[str, str, int, str, str, str | None]) -> dict:
     out = run_plan(sc, cfg, OfflineConfig(stall=stall), vehicle_model="arducopter")
     s = out.summary
     label = ids if ids in ("even", "odd") else _ids(ids, n)
-    return {"case": f"{label}@{when}", "min_separation_m": s["min_separation_m"],
+    return {"case": f"{label}@{when}", "scenario": f"{start}->{goal}", "min_separation_m": s["min_separation_m"],
             "min_scaled_separation_m": s["min_scaled_separation_m"], "min_pair": s.get("min_pair"),
             "min_pair_time_s": s.get("min_pair_time_s"), "arrival_time_s": s["arrival_time_s"],
             "all_arrived": s["all_arrived"], "r_min_m": s.get("r_min_m", cfg.r_min_m),
@@ -80,6 +81,8 @@ def main() -> int:
     ap.add_argument("-n", type=int, default=None, help="vehicles (default: the set's name, 40 for quick)")
     ap.add_argument("--from", dest="start", default="grid")
     ap.add_argument("--to", dest="goal", default="O")
+    ap.add_argument("--across", default=None, help="fly the set in each of these START:GOAL pairs, comma-separated "
+                    "(instead of --from/--to): 15 cases a set are too few to rank small changes")
     ap.add_argument("--autopilot-model", default=None, help="plan with this model (gcs sitl identify)")
     ap.add_argument("--jobs", type=int, default=2, help="cases flown at once (default 2: both cores)")
     ap.add_argument("--json", action="store_true")
@@ -88,7 +91,14 @@ def main() -> int:
     if n < 2 or a.jobs < 1:
         print(f"error: need -n >= 2 and --jobs >= 1, got {n}, {a.jobs}", file=sys.stderr)
         return 2
-    cases = [(ids, when, n, a.start, a.goal, a.autopilot_model) for ids, when in SETS[a.set]]
+    pairs = [(a.start, a.goal)]
+    if a.across is not None:
+        pairs = [tuple(p.split(":")) for p in a.across.split(",")]
+        if not pairs or any(len(p) != 2 or not all(p) for p in pairs):
+            print(f"error: --across wants START:GOAL pairs separated by commas, got {a.across!r}", file=sys.stderr)
+            return 2
+    cases = [(ids, when, n, start, goal, a.autopilot_model) for start, goal in pairs for ids, when in SETS[a.set]]
+    many = len(pairs) > 1
     t0 = time.perf_counter()
     try:
         with ProcessPoolExecutor(max_workers=a.jobs) as pool:
@@ -96,7 +106,8 @@ def main() -> int:
             for r in pool.map(_one, cases):
                 rows.append(r)
                 if not a.json:
-                    print(f"{r['case'][:28]:<28} {r['min_separation_m']:7.3f} {r['min_scaled_separation_m']:7.3f} "
+                    where = f"{r['scenario'][:16]:<17}" if many else ""
+                    print(f"{where}{r['case'][:28]:<28} {r['min_separation_m']:7.3f} {r['min_scaled_separation_m']:7.3f} "
                           f"pair {str(tuple(r['min_pair'] or ())):<9} at {r['min_pair_time_s'] or 0:6.2f} s  "
                           f"arrived {r['arrival_time_s'] if r['all_arrived'] else 'NOT ALL'}", flush=True)
     except Exception as exc:  # noqa: BLE001 - one line, never a traceback
@@ -105,15 +116,21 @@ def main() -> int:
     r_min = rows[0]["r_min_m"] if rows else 1.5
     worst = min(rows, key=lambda r: r["min_scaled_separation_m"])
     inside = sum(1 for r in rows if min(r["min_scaled_separation_m"], r["min_separation_m"]) < r_min)
-    summary = {"n": n, "from": a.start, "to": a.goal, "set": a.set, "cases": rows,
+    per = {f"{st}->{go}": sum(1 for r in rows if r["scenario"] == f"{st}->{go}"
+                              and min(r["min_scaled_separation_m"], r["min_separation_m"]) < r_min)
+           for st, go in pairs}
+    summary = {"n": n, "from": pairs[0][0], "to": pairs[0][1], "scenarios": [f"{st}->{go}" for st, go in pairs],
+               "inside_r_min_by_scenario": per, "set": a.set, "cases": rows,
                "worst_case": worst["case"], "worst_scaled_separation_m": worst["min_scaled_separation_m"],
                "inside_r_min": inside, "not_arrived": sum(1 for r in rows if not r["all_arrived"]),
                "wall_s": round(time.perf_counter() - t0, 1)}
     if a.json:
         print(json.dumps(summary, indent=1))
     else:
-        print(f"{len(rows)} stalls of {n} vehicles {a.start} -> {a.goal}: worst {worst['min_scaled_separation_m']:.3f} m "
-              f"(ellipsoid, {worst['case'][:28]}); {inside} inside r_min {r_min:g} m; "
+        where = ", ".join(f"{k} {v}" for k, v in per.items()) if many else ""
+        print(f"{len(rows)} stalls of {n} vehicles {' + '.join(summary['scenarios'])}: worst "
+              f"{worst['min_scaled_separation_m']:.3f} m (ellipsoid, {(worst['scenario'] + ' ') if many else ''}"
+              f"{worst['case'][:28]}); {inside} inside r_min {r_min:g} m{f' ({where})' if many else ''}; "
               f"{summary['not_arrived']} not all arrived; {summary['wall_s']:.0f} s")
     return 0
 

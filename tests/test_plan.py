@@ -244,3 +244,13 @@ def test_the_stall_sweep_flies_each_case_and_names_the_worst(tmp_path) -> None:
     assert doc["inside_r_min"] == sum(1 for c in doc["cases"] if c["min_scaled_separation_m"] < 1.5)
     bad = subprocess.run([sys.executable, str(script), "-n", "1"], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and bad.stderr.startswith("error:")
+    # the set across two scenarios: each case in each, counted per scenario
+    r = subprocess.run([sys.executable, str(script), "--set", "quick", "-n", "5", "--across", "grid:line,line:grid",
+                        "--json"], capture_output=True, text=True, timeout=240, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-2000:]
+    both = json.loads(r.stdout)
+    assert [c["scenario"] for c in both["cases"]] == ["grid->line"] * 3 + ["line->grid"] * 3
+    assert both["cases"][:3] == [dict(c, wall_s=b["wall_s"]) for c, b in zip(doc["cases"], both["cases"][:3])]
+    assert sum(both["inside_r_min_by_scenario"].values()) == both["inside_r_min"]
+    bad = subprocess.run([sys.executable, str(script), "--across", "grid"], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "--across" in bad.stderr
