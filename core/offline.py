@@ -112,7 +112,7 @@ class OfflineConfig:
 
     arrival: ArrivalConfig = ARRIVAL  #: when a vehicle has arrived (shared with the live run)
     hold_s: float | None = None  #: end after all held arrival this long [s]; None: arrival.hold_s
-    max_time_s: float | None = None  #: time limit [s]; None: estimated from the distances
+    max_time_s: float | None = None  #: time limit [s]; None: estimated from the distances (:func:`run_time_limit_s`)
     check_dt_s: float = 0.01  #: sampling of the continuous separation check [s]
     #: hand each tick only the neighbours it could constrain (core.tick.near_pairs; no plan changes)
     filter_neighbours: bool = True
@@ -291,6 +291,17 @@ def estimate_time_limit_s(scenario: Scenario, cfg: DmpcConfig) -> float:
     return float(1.5 * np.max(np.maximum(t_xy, t_z)) + 30.0)
 
 
+def run_time_limit_s(scenario: Scenario, cfg: DmpcConfig, sim: OfflineConfig) -> float:
+    """The run's time limit [s]: ``sim.max_time_s``, else :func:`estimate_time_limit_s` plus,
+    with a stall, twice the time until it ends (it holds its vehicles back until then, and the
+    fleet re-forms around them: 40 vehicles circle -> grid arrive in 27.6 s, but in 46.8 s with
+    0-19 stopped at 3 s for 2 s, past the 42 s estimate, and the run read "not all arrived")."""
+    if sim.max_time_s is not None:
+        return sim.max_time_s
+    extra = 0.0 if sim.stall is None else 2.0 * (sim.stall.t_s + sim.stall.duration_s)
+    return estimate_time_limit_s(scenario, cfg) + extra
+
+
 def simulate(
     scenario: Scenario,
     config: DmpcConfig | None = None,
@@ -317,7 +328,7 @@ def simulate(
     kn = cfg.horizon_k
     scale = cfg.scale_m
     goal = scenario.goal_enu_m
-    t_limit = sim.max_time_s if sim.max_time_s is not None else estimate_time_limit_s(scenario, cfg)
+    t_limit = run_time_limit_s(scenario, cfg, sim)
     max_steps = int(math.ceil(t_limit / h))
     ticks = [ControlTick(i, tcfg) for i in range(n)]
     pos = scenario.start_enu_m.copy()

@@ -254,3 +254,19 @@ def test_the_stall_sweep_flies_each_case_and_names_the_worst(tmp_path) -> None:
     assert sum(both["inside_r_min_by_scenario"].values()) == both["inside_r_min"]
     bad = subprocess.run([sys.executable, str(script), "--across", "grid"], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "--across" in bad.stderr
+
+
+def test_a_stalled_run_gets_the_time_its_stall_holds_the_fleet_back() -> None:
+    """Offline, the estimated time limit grows by twice the time until a stall ends (a stalled
+    40-vehicle circle -> grid took 46.8 s against a 42 s estimate); a given limit stands."""
+    from core.dmpc import DmpcConfig
+    from core.offline import OfflineConfig, StallFault, estimate_time_limit_s, run_time_limit_s
+    from core.scenarios import get_scenario
+    from gcs.catalog import library
+
+    sc, cfg = get_scenario("swap4", library=library()), DmpcConfig()
+    base = estimate_time_limit_s(sc, cfg)
+    assert run_time_limit_s(sc, cfg, OfflineConfig()) == base
+    stall = StallFault((0, 1), 3.0, 2.0)
+    assert run_time_limit_s(sc, cfg, OfflineConfig(stall=stall)) == pytest.approx(base + 10.0)
+    assert run_time_limit_s(sc, cfg, OfflineConfig(stall=stall, max_time_s=12.0)) == 12.0
