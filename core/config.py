@@ -108,11 +108,11 @@ class DegradeConfig:
     #: by four of their runs)
     frozen_run_s: float = 1.6
     #: ... Flown by the shaper of its autopilot (core.autopilot.stop_response), its target stops
-    #: this long [s] after the prediction's time: its last setpoint went out up to a tick later,
-    #: sampled the plan ``setpoint_lead_s`` ahead, and ran on GUID_TIMEOUT (0.1 + 0.2 + 1.0);
-    #: the copter then brakes past the stopped target by about v²/(2·WPNAV_ACCEL) and flies back
-    #: to it (an embedded copter frozen at 4.4 m/s: 5.0 m past, then back to 0.03 m of it; the
-    #: settling run above parked it 7.5 m beyond where it came to rest) ...
+    #: this long [s] after the prediction's time: its last setpoint went out between 0.1 s
+    #: before that tick and 0.2 s after it, and ran on GUID_TIMEOUT, so 0.9–1.2 s (core.tick.
+    #: frozen_prediction); the copter then brakes past the stopped target by about
+    #: v²/(2·WPNAV_ACCEL) and flies back to it (an embedded copter frozen at 4.4 m/s: 5.0 m past,
+    #: then back at rest there; the settling run above parked it 7.5 m beyond) ...
     frozen_stop_s: float = 1.05
     #: ... give or take this [s] (when in its tick it froze): the tube grows by the speed times it
     frozen_stop_spread_s: float = 0.15
