@@ -468,7 +468,6 @@ def frozen_prediction(heard: HeardPrediction, times_s: np.ndarray, degrade: Degr
     return pos, vel, heard.tube_m + degrade.silent_reach_min_m + degrade.frozen_stop_spread_s * speed
 
 
-
 def _settle_offset_m(v0: np.ndarray, a0: np.ndarray, degrade: DegradeConfig) -> np.ndarray:
     """How far past where it was measured a copter holding its last (re-sent) target with
     velocity ``v0`` [m/s] and acceleration feed-forward ``a0`` [m/s²] settles [m, ENU]."""
@@ -486,30 +485,22 @@ def heard_accel_enu_mps2(heard: HeardPrediction) -> np.ndarray:
     return (np.asarray(v[2], float) - np.asarray(v[1], float)) / float(heard.h_s)
 
 
-def frozen_run(p0: np.ndarray, v0: np.ndarray, a0: np.ndarray, tau_s: np.ndarray, tube_m: float = 0.0,
-               degrade: DegradeConfig = DEGRADE,
-               target: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray, float]:
-    """A frozen computer's last target, run on with acceleration ``a0`` [m/s²] (ENU) for
-    ``frozen_run_s``, then settled, at ``tau_s`` [s] after the vehicle was measured at ``p0``
-    [m] with ``v0`` [m/s]: positions (T, 3), velocities (T, 3), tube [m] (see
-    :func:`frozen_prediction`). ``target``: where the target was at that instant [m] and its
-    velocity [m/s]; the vehicle closes on it with the copter's time constant (a position loop
-    with velocity feed-forward: the offset decays as exp(−τ/tc)). None: from ``p0`` at ``v0``."""
+def _frozen_run_end_enu_m(p0: np.ndarray, v0: np.ndarray, a0: np.ndarray, degrade: DegradeConfig = DEGRADE,
+                          target: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, float]:
+    """Where a frozen computer's vehicle, measured at ``p0`` [m] with ``v0`` [m/s] (ENU), ends
+    when its last target (``target``: position [m] and velocity [m/s] then; None: ``p0``, ``v0``)
+    runs on with acceleration ``a0`` [m/s²] for ``frozen_run_s`` and then settles 1/P on (a lost
+    vehicle's pin: about as far as the shaper overshoots the stopped target), and the tube [m]:
+    ``silent_reach_min_m`` and a tenth of the run's length (it may turn back)."""
     p0, v0, a0 = (np.asarray(x, float).reshape(3) for x in (p0, v0, a0))
     pt, vt = (p0, v0) if target is None else (np.asarray(target[0], float).reshape(3), np.asarray(target[1], float).reshape(3))
     t_run, tc = degrade.frozen_run_s, degrade.silent_time_constant_s
-    dt = np.maximum(np.asarray(tau_s, float), 0.0)[:, None]
-    run = np.minimum(dt, t_run)
     v_end = vt + a0 * t_run
-    decay = np.exp(-np.maximum(dt - t_run, 0.0) / tc)
-    close = np.exp(-dt / tc)
-    pos = pt + vt * run + 0.5 * a0 * run * run + v_end * tc * (1.0 - decay) + (p0 - pt) * close
-    vel = np.where(dt < t_run, vt + a0 * run, v_end * decay) - (p0 - pt) * close / tc
-    # the target's run's length, sampled (it may turn back)
+    end = pt + vt * t_run + 0.5 * a0 * t_run * t_run + v_end * tc
     ts = np.linspace(0.0, t_run, 9)[:, None]
     knots = vt * ts + 0.5 * a0 * ts * ts
     length = float(np.linalg.norm(np.diff(knots, axis=0), axis=1).sum()) + float(np.linalg.norm(v_end)) * tc
-    return pos, vel, tube_m + degrade.silent_reach_min_m + 0.1 * length
+    return end, degrade.silent_reach_min_m + 0.1 * length
 
 
 def silent_ends_enu_m(pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray,
@@ -520,7 +511,7 @@ def silent_ends_enu_m(pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray,
     (6, 3) with ``target``: where it was last seen (``pos_enu_m``), where flying its last
     setpoint settles it, where a frozen computer's run along ``vel_enu_mps`` [m/s] (and its last
     setpoint's ``accel_enu_mps2`` [m/s²]) ends, and where that run ends when it runs on from its
-    last setpoint ``target`` (position then [m], velocity [m/s]; :func:`frozen_run`: past the
+    last setpoint ``target`` (position then [m], velocity [m/s]; :func:`_frozen_run_end_enu_m`: past the
     point where GUIDED stopped the target, as far as its shaper overshoots), then the points
     where the frozen computer's copter comes back to rest (the stopped target,
     :func:`frozen_prediction`: from its velocity, and with ``target`` from that); and the tube
@@ -528,11 +519,11 @@ def silent_ends_enu_m(pos_enu_m: np.ndarray, vel_enu_mps: np.ndarray,
     p0 = np.asarray(pos_enu_m, float).reshape(3)
     v0 = np.asarray(vel_enu_mps, float).reshape(3)
     a0 = np.zeros(3) if accel_enu_mps2 is None else np.asarray(accel_enu_mps2, float).reshape(3)
-    pos, _, tube = frozen_run(p0, v0, a0, np.array([1e6]), 0.0, degrade)
-    ends = [p0, p0 + _settle_offset_m(v0, a0, degrade), pos[0]]
+    end, tube = _frozen_run_end_enu_m(p0, v0, a0, degrade)
+    ends = [p0, p0 + _settle_offset_m(v0, a0, degrade), end]
     if target is not None:
-        pos_t, _, tube_t = frozen_run(p0, v0, a0, np.array([1e6]), 0.0, degrade, target)
-        ends.append(pos_t[0])
+        end_t, tube_t = _frozen_run_end_enu_m(p0, v0, a0, degrade, target)
+        ends.append(end_t)
         tube = max(tube, tube_t)
     # ... and it flew back to where its target stopped, where it rests (at 4.4 m/s 5.5 m on:
     # the settling end above is 1.5 m past it, just inside its tube; the ends of the runs 6 m)
