@@ -763,9 +763,9 @@ class DmpcPlanner:
         p0 = np.asarray(pos_enu_m, dtype=float).reshape(3)
         v0 = np.asarray(vel_enu_mps, dtype=float).reshape(3)
         goal = np.asarray(goal_enu_m, dtype=float).reshape(3)
-        if not (np.all(np.isfinite(p0)) and np.all(np.isfinite(v0)) and np.all(np.isfinite(goal))):
-            raise ConfigError(f"vehicle {self.vehicle_id}: non-finite state or goal")
         x0 = np.concatenate([p0, v0])
+        if not (np.isfinite(x0).all() and np.isfinite(goal).all()):
+            raise ConfigError(f"vehicle {self.vehicle_id}: non-finite state or goal")
         if cfg.autopilot is not None:
             x0 = self._closed_loop_x0(p0, v0, autopilot_state)
             p_veh = x0[Z_POS]
@@ -1292,6 +1292,7 @@ class _QpTemplate:
         self.jerk_step = (None if cfg.jerk_max_mps3 is None else
                           cfg.jerk_max_mps3 * cfg.h_s * np.array([math.sqrt(0.5), math.sqrt(0.5), 1.0]))  # [m/s²] per step
         self.g_jerk = np.eye(n_u) - np.eye(n_u, k=-3) if self.jerk_step is not None else np.zeros((0, n_u))
+        self._jerk_tile = None if self.jerk_step is None else np.tile(self.jerk_step, kn)  # (3K,) [m/s²]
         self._layouts: dict[tuple[tuple[bool, bool, bool], int], _Layout] = {}
 
     @classmethod
@@ -1381,21 +1382,38 @@ class _QpTemplate:
         last), and easing off early enough that ramping the deceleration u back to 0 (which
         takes off about u²/2j + u·h/2 more) ends at rest: |u| ≤ j·(√(h²/4 + 2|v|/j) − h/2),
         the discrete form of AC_PosControl's sqrt_controller shape. (3K,) [m/s², ENU]."""
+        # per axis in Python floats: 15 steps of 3-vector numpy calls cost ~0.3 ms a step, the
+        # scalar loop a tenth of that (IEEE-identical operations in the same order)
         cfg = self.cfg
-        h, a = cfg.h_s, (cfg.accel_max_mps2 if cfg.autopilot is None else self.accel_u[:3])
-        acc = np.zeros((cfg.horizon_k, 3))
-        v = np.asarray(v0, float).copy()
-        u = np.zeros(3) if u_prev is None else np.clip(np.asarray(u_prev, float), -a, a)
-        for k in range(cfg.horizon_k):
+        h, kn = cfg.h_s, cfg.horizon_k
+        a_ax = ([float(cfg.accel_max_mps2)] * 3 if cfg.autopilot is None
+                else [float(x) for x in self.accel_u[:3]])
+        v_ax = [float(x) for x in np.asarray(v0, float).reshape(3)]
+        up = [0.0, 0.0, 0.0] if u_prev is None else [float(x) for x in np.asarray(u_prev, float).reshape(3)]
+        acc = np.empty((kn, 3))
+        sqrt = math.sqrt
+        for ax in range(3):
+            a, v = a_ax[ax], v_ax[ax]
+            u = min(max(up[ax], -a), a)
+            col = [0.0] * kn
             if self.jerk_step is None:
-                u = np.clip(-v / h, -a, a)
+                for k in range(kn):
+                    u = min(max(-v / h, -a), a)
+                    col[k] = u
+                    v = v + h * u
             else:
-                j = self.jerk_step / h  # [m/s³] per axis
-                ease = j * (np.sqrt(0.25 * h * h + 2.0 * np.abs(v) / j) - 0.5 * h)
-                want = -np.sign(v) * np.minimum(np.minimum(a, ease), np.abs(v) / h)
-                u = u + np.clip(want - u, -self.jerk_step, self.jerk_step)
-            acc[k] = u
-            v = v + h * u
+                js = float(self.jerk_step[ax])
+                j = js / h  # [m/s³]
+                hh = 0.25 * h * h
+                hf = 0.5 * h
+                for k in range(kn):
+                    av = abs(v)
+                    ease = j * (sqrt(hh + 2.0 * av / j) - hf)
+                    want = -float((v > 0.0) - (v < 0.0)) * min(min(a, ease), av / h)
+                    u = u + min(max(want - u, -js), js)
+                    col[k] = u
+                    v = v + h * u
+            acc[:, ax] = col
         return acc.reshape(-1)
 
     def bounds(self, pm: PredictionMatrices, x0: np.ndarray,
@@ -1475,9 +1493,8 @@ class _QpTemplate:
 
     def _jerk_bounds(self, parts_l: list[np.ndarray], parts_u: list[np.ndarray], u_prev: np.ndarray | None,
                      box_axes: tuple[bool, bool, bool]) -> tuple[np.ndarray, np.ndarray, tuple[bool, bool, bool]]:
-        cfg = self.cfg
         if self.jerk_step is not None:
-            hi = np.tile(self.jerk_step, cfg.horizon_k)
+            hi = self._jerk_tile.copy()  # type: ignore[union-attr]
             lo = -hi
             # an input applied last beyond ±a (a fleet just slowed: a × s²) counts as at ±a, so
             # that the rows stay feasible with the box

@@ -104,8 +104,10 @@ class Plan:
     brake_mps2: float = LIMITS.accel_max_mps2
 
     @classmethod
-    def from_step(cls, step: MpcStep, pos0_enu_m: np.ndarray, vel0_enu_mps: np.ndarray) -> "Plan":
-        """The plan of a planner step that started from ``(pos0, vel0)`` at ``step.t_s``."""
+    def from_step(cls, step: MpcStep, pos0_enu_m: np.ndarray, vel0_enu_mps: np.ndarray,
+                  brake_mps2: float = LIMITS.accel_max_mps2) -> "Plan":
+        """The plan of a planner step that started from ``(pos0, vel0)`` at ``step.t_s``, braking
+        at ``brake_mps2`` [m/s²] after its last knot."""
         pos0 = np.asarray(pos0_enu_m, float)
         vel0 = np.asarray(vel0_enu_mps, float)
         if getattr(step, "plan_pos_enu_m", None) is not None:  # planned with an autopilot model: pred_* is the vehicle
@@ -114,7 +116,7 @@ class Plan:
         else:
             kp = np.vstack([pos0, step.pred_pos_enu_m])
             kv = np.vstack([vel0, step.pred_vel_enu_mps])
-        return cls(step.t_s, step.h_s, pos0, vel0, np.asarray(step.accel_enu_mps2, float), kp, kv)
+        return cls(step.t_s, step.h_s, pos0, vel0, np.asarray(step.accel_enu_mps2, float), kp, kv, brake_mps2)
 
     @classmethod
     def hold(cls, t_s: float, pos_enu_m: np.ndarray, h_s: float = TIMING.h_s) -> "Plan":
@@ -815,7 +817,7 @@ class ControlTick:
             # brake goes on where the last one was (docs/architecture.md, "Degrading safely")
             step = self.planner.rebrake(step, pos, x_vel)
             x_pos, source = pos, "measured"
-        plan = dataclasses.replace(Plan.from_step(step, x_pos, x_vel), brake_mps2=cfg.dmpc.accel_max_mps2)
+        plan = Plan.from_step(step, x_pos, x_vel, brake_mps2=cfg.dmpc.accel_max_mps2)
         self.plan = plan
         if model is not None and self.planner.closed_loop_z0 is not None:
             self._loop = (float(t_s), self.planner.closed_loop_z0.copy(), np.asarray(step.accel_enu_mps2, float), step.h_s)
