@@ -28,6 +28,7 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import gcs  # noqa: E402,F401  (one BLAS thread in this process and its workers: gcs/__init__.py)
 
 
 def _ids(spec: str, n: int) -> str:

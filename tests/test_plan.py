@@ -270,3 +270,20 @@ def test_a_stalled_run_gets_the_time_its_stall_holds_the_fleet_back() -> None:
     stall = StallFault((0, 1), 3.0, 2.0)
     assert run_time_limit_s(sc, cfg, OfflineConfig(stall=stall)) == pytest.approx(base + 10.0)
     assert run_time_limit_s(sc, cfg, OfflineConfig(stall=stall, max_time_s=12.0)) == 12.0
+
+
+def test_our_processes_run_one_blas_thread_unless_the_user_says_otherwise():
+    """gcs sets one BLAS thread before numpy loads (a 24x24 matrix exponential took 7.9 ms on two
+    threads and 0.14 ms on one); a user's own setting is kept."""
+    import os
+    import subprocess
+    import sys
+
+    code = "import gcs, numpy, os; print(os.environ['OPENBLAS_NUM_THREADS'], os.environ['OMP_NUM_THREADS'])"
+    env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+    root = str(Path(__file__).resolve().parent.parent)
+    out = subprocess.run([sys.executable, "-c", code], env=env, cwd=root, capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["1", "1"]
+    out = subprocess.run([sys.executable, "-c", code], env={**env, "OPENBLAS_NUM_THREADS": "3"}, cwd=root,
+                         capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["3", "1"]
