@@ -134,15 +134,20 @@ def test_bench_dmpc_small_json() -> None:
     (speed,) = out["speed"]
     assert speed["solver"] == "dense" and speed["qp_mode"] == "update" and speed["vehicle_steps"] > 300
     assert 0 < speed["total_ms_p50"] <= speed["total_ms_p99"] <= speed["total_ms_max"]
-    (scale,) = out["scale"]
-    assert scale["n"] == 6 and scale["trials"] == 2 and 0 <= scale["success"] <= 2
-    assert scale["mean_cpu_s"] > 0 and np.isfinite(scale["min_scaled_separation_m"])
+    one, two = out["scale"]  # --jobs 1,2 (the default): the single-core path, then both cores
+    assert (one["jobs"], two["jobs"]) == (1, 2)
+    for scale in (one, two):
+        assert scale["n"] == 6 and scale["trials"] == 2 and 0 <= scale["success"] <= 2
+        assert scale["mean_cpu_s"] > 0 and np.isfinite(scale["min_scaled_separation_m"]) and scale["batch_wall_s"] > 0
+    # trials flown at once are the same transitions, to the bit
+    same = ("success", "collision_free", "arrived", "mean_transition_s", "min_scaled_separation_m", "fallback_steps")
+    assert {k: one[k] for k in same} == {k: two[k] for k in same}
 
 
 @pytest.mark.parametrize(
     "args",
     [("--trials", "0"), ("--sizes", "a,b"), ("--sizes", "1"), ("--time-limit", "0"), ("--speed-scenarios", "zz"),
-     ("--speed-scenarios", "n-to-a@x")],
+     ("--speed-scenarios", "n-to-a@x"), ("--jobs", "0"), ("--jobs", "1,x")],
 )
 def test_bench_dmpc_bad_input(args: tuple[str, ...]) -> None:
     res = _run("bench", "dmpc", *args)

@@ -8,11 +8,17 @@
   all arrived within the time limit), mean transition time, computation time of the whole
   transition (all vehicles' steps run one after another in one thread: CPU time of the process,
   plus wall time). Targets: 100 % at 13 and 25, ≥ 95 % at 100, 100 vehicles < 7.7 s.
+  ``jobs`` > 1 flies that many trials at once, one process each (both cores): the same
+  transitions to the bit, so a row's results equal the single-core row's; what changes is the
+  wall time of the size's whole batch (``batch_wall_s``). A transition's own compute is still
+  one core's (``mean_cpu_s``).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from typing import Callable, Sequence
 
@@ -62,6 +68,8 @@ class ScaleRow:
     fallback_steps: int
     solve_ms_p50: float
     solve_ms_p99: float
+    jobs: int = 1  #: trials flown at once, one process each
+    batch_wall_s: float = 0.0  #: wall time of all ``trials`` of this size [s]
 
 
 def bench_speed(
@@ -114,6 +122,18 @@ def bench_speed(
     return rows
 
 
+def _scale_trial(args: tuple[int, int, DmpcConfig, float]) -> dict:
+    """One random transition (n, seed) of :func:`bench_scale`; a plain dict (crosses processes)."""
+    n, seed, cfg, time_limit_s = args
+    sc = random_transition(n, seed, r_min_m=cfg.r_min_m, scale_z_c=cfg.scale_z_c)
+    res = simulate(sc, cfg, OfflineConfig(max_time_s=time_limit_s))
+    arrived = bool(res.all_arrived and res.arrival_time_s is not None)
+    return {"collision_free": bool(res.collision_free), "arrived": arrived,
+            "arrival_time_s": res.arrival_time_s, "cpu_s": res.cpu_s, "wall_s": res.wall_s,
+            "min_scaled_separation_m": res.min_scaled_separation_m, "infeasible_steps": res.infeasible_steps,
+            "solve_ms": res.solve_ms}
+
+
 def bench_scale(
     sizes: Sequence[int] = (13, 25, 50, 100),
     trials: int = 20,
@@ -122,43 +142,53 @@ def bench_scale(
     seed0: int = 0,
     time_limit_s: float = 60.0,
     progress: BenchProgress | None = None,
+    jobs: Sequence[int] = (1,),
 ) -> list[ScaleRow]:
-    """Random transitions: ``trials`` seeds (``seed0 + t``) per size; see the module docstring."""
+    """Random transitions: ``trials`` seeds (``seed0 + t``) per size, flown with each of ``jobs``
+    (trials at once; a row per size and jobs value, in that order); see the module docstring."""
     cfg = config or DmpcConfig()
-    sim = OfflineConfig(max_time_s=time_limit_s)
     rows = []
-    total = len(sizes) * trials
+    total = len(sizes) * trials * len(jobs)
     done = 0
-    for n in sizes:
-        ok = cf = arr = fb = 0
-        t_tr: list[float] = []
-        cpu: list[float] = []
-        wall: list[float] = []
-        min_sep = float("inf")
-        ms: list[np.ndarray] = []
-        for t in range(trials):
-            sc = random_transition(n, seed0 + t, r_min_m=cfg.r_min_m, scale_z_c=cfg.scale_z_c)
-            res = simulate(sc, cfg, sim)
-            cf += res.collision_free
-            arr += res.all_arrived and res.arrival_time_s is not None
-            success = res.collision_free and res.all_arrived and res.arrival_time_s is not None
-            ok += success
-            if success:
-                t_tr.append(float(res.arrival_time_s))  # type: ignore[arg-type]
-            cpu.append(res.cpu_s)
-            wall.append(res.wall_s)
-            min_sep = min(min_sep, res.min_scaled_separation_m)
-            fb += res.infeasible_steps
-            ms.append(res.solve_ms)
-            done += 1
-            if progress:
-                progress(f"scale n={n} trial {t + 1}/{trials}", done, total)
-        all_ms = np.concatenate(ms)
-        rows.append(
-            ScaleRow(
-                n, trials, cube_side_m(n, cfg.r_min_m), ok, ok / trials, cf, arr,
-                float(np.mean(t_tr)) if t_tr else None, float(np.mean(cpu)), float(np.max(cpu)), float(np.mean(wall)),
-                min_sep, fb, float(np.percentile(all_ms, 50)), float(np.percentile(all_ms, 99)),
-            )
-        )
+    pools: dict[int, ProcessPoolExecutor] = {}
+    try:
+        for n in sizes:
+            for n_jobs in jobs:
+                args = [(n, seed0 + t, cfg, time_limit_s) for t in range(trials)]
+                results: list[dict] = []
+                t0 = time.perf_counter()
+                if n_jobs <= 1:
+                    it = map(_scale_trial, args)
+                else:
+                    if n_jobs not in pools:
+                        import multiprocessing
+
+                        # spawn, not fork: a progress display's thread may hold a lock
+                        pools[n_jobs] = ProcessPoolExecutor(n_jobs, mp_context=multiprocessing.get_context("spawn"))
+                    it = pools[n_jobs].map(_scale_trial, args)
+                for t, r in enumerate(it):
+                    results.append(r)
+                    done += 1
+                    if progress:
+                        progress(f"scale n={n} jobs={n_jobs} trial {t + 1}/{trials}", done, total)
+                batch_wall = time.perf_counter() - t0
+                rows.append(_scale_row(n, trials, cfg, results, max(1, n_jobs), batch_wall))
+    finally:
+        for pool in pools.values():
+            pool.shutdown(cancel_futures=True)
     return rows
+
+
+def _scale_row(n: int, trials: int, cfg: DmpcConfig, results: list[dict], jobs: int, batch_wall_s: float) -> ScaleRow:
+    cf = sum(r["collision_free"] for r in results)
+    arr = sum(r["arrived"] for r in results)
+    won = [r for r in results if r["collision_free"] and r["arrived"]]
+    cpu = [r["cpu_s"] for r in results]
+    all_ms = np.concatenate([r["solve_ms"] for r in results])
+    return ScaleRow(
+        n, trials, cube_side_m(n, cfg.r_min_m), len(won), len(won) / trials, cf, arr,
+        float(np.mean([r["arrival_time_s"] for r in won])) if won else None, float(np.mean(cpu)), float(np.max(cpu)),
+        float(np.mean([r["wall_s"] for r in results])), min(r["min_scaled_separation_m"] for r in results),
+        sum(r["infeasible_steps"] for r in results), float(np.percentile(all_ms, 50)), float(np.percentile(all_ms, 99)),
+        jobs, batch_wall_s,
+    )

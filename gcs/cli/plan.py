@@ -196,6 +196,10 @@ def bench_dmpc_cmd(
     ),
     time_limit: float = typer.Option(60.0, "--time-limit", help="Transition time limit of a random trial, seconds."),
     conflict_steps: str = typer.Option(DmpcConfig.conflict_steps, "--conflict-steps", help="|".join(CONFLICT_STEP_MODES)),
+    jobs: str = typer.Option(
+        "1,2", "--jobs", help="Trials flown at once in the scale bench, one process each; a row per value "
+        "(1,2: the single-core path and both cores, side by side)."
+    ),
     json_out: bool = typer.Option(False, "--json", help="Print the figures as JSON."),
 ) -> None:
     """Per-vehicle QP speed (p50/p99 build+solve) and Luis & Schoellig-style scale figures."""
@@ -206,6 +210,12 @@ def bench_dmpc_cmd(
     if not (math.isfinite(time_limit) and time_limit > 0):
         raise InputError(f"--time-limit must be a positive number of seconds, got {time_limit}")
     size_list = _parse_sizes(sizes)
+    try:
+        job_list = [int(p) for p in jobs.split(",") if p.strip()]
+    except ValueError:
+        raise InputError(f"--jobs must be comma-separated integers, got {jobs!r}") from None
+    if not job_list or any(j < 1 or j > 64 for j in job_list):
+        raise InputError(f"--jobs must be integers from 1 to 64, got {jobs!r}")
     from core.scenarios import SCENARIO_NAMES
 
     speed_list = [p.strip() for p in speed_scenarios.split(",") if p.strip()]
@@ -238,7 +248,8 @@ def bench_dmpc_cmd(
             out["speed"] = [dataclasses.asdict(r) for r in bench_speed(cfg, speed_list, variants=variants, progress=cb)]
         if scale:
             out["scale"] = [
-                dataclasses.asdict(r) for r in bench_scale(size_list, trials, cfg, seed0=seed, time_limit_s=time_limit, progress=cb)
+                dataclasses.asdict(r) for r in bench_scale(size_list, trials, cfg, seed0=seed, time_limit_s=time_limit, progress=cb,
+                                                         jobs=job_list)
             ]
     if json_out:
         print_json(out)
@@ -255,17 +266,20 @@ def bench_dmpc_cmd(
             )
         console.print(t)
     if scale:
-        t = Table(title="random transitions, constant density (target 100 % at 13/25, ≥ 95 % at 100; 100 in < 7.7 s)")
-        for col in ("n", "cube m", "success", "no coll.", "arrived", "transit s", "cpu s mean/max",
-                    "wall s", "min sep m", "fb", "step ms p50/p99"):
+        t = Table(title="random transitions, constant density (target 100 % at 13/25, ≥ 95 % at 100; 100 in < 7.7 s); "
+                  "jobs: trials at once (a transition's cpu is one core's either way; batch s: all its trials)")
+        for col in ("n", "jobs", "cube m", "success", "apart/arrived", "transit s", "cpu s mean/max",
+                    "batch s", "s/trial", "min sep m", "fb", "step ms p50/p99"):
             t.add_column(col)
         for r in out["scale"]:
             mt = "-" if r["mean_transition_s"] is None else f"{r['mean_transition_s']:.1f}"
             t.add_row(
-                str(r["n"]), f"{r['cube_side_m']:.1f}", f"{r['success']}/{r['trials']} ({100 * r['success_rate']:.0f} %)",
-                str(r["collision_free"]), str(r["arrived"]), mt, f"{r['mean_cpu_s']:.2f} / {r['max_cpu_s']:.2f}",
-                f"{r['mean_wall_s']:.2f}", f"{r['min_scaled_separation_m']:.3f}", str(r["fallback_steps"]),
-                f"{r['solve_ms_p50']:.2f} / {r['solve_ms_p99']:.2f}",
+                str(r["n"]), str(r["jobs"]), f"{r['cube_side_m']:.1f}",
+                f"{r['success']}/{r['trials']} ({100 * r['success_rate']:.0f} %)",
+                f"{r['collision_free']}/{r['arrived']}", mt, f"{r['mean_cpu_s']:.2f}/{r['max_cpu_s']:.2f}",
+                f"{r['batch_wall_s']:.1f}", f"{r['batch_wall_s'] / r['trials']:.2f}",
+                f"{r['min_scaled_separation_m']:.3f}", str(r["fallback_steps"]),
+                f"{r['solve_ms_p50']:.2f}/{r['solve_ms_p99']:.2f}",
             )
         console.print(t)
 
