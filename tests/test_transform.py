@@ -32,6 +32,7 @@ from gcs.live.clock import MissionClock
 from gcs.live.vehicle_link import FakeAgentLink
 from gcs.cli.main import app
 from core.config import SAFETY
+from core.errors import ConfigError
 from core.separation import verdict_from_tracks
 from gcs.live.exchange import LossConfig, LossyTransport, MemoryNetwork, PredictionExchange
 
@@ -477,6 +478,13 @@ def test_fake_backend_run_logs_everything_and_validates(tmp_path):
     step = decode("/vehicle/0/dmpc")[-1][1]
     for key in ("status", "solve_ms", "build_ms", "iterations", "active_constraints", "slack", "lateness_ms"):
         assert key in step
+    # one agent a process: the orchestrator spreads their steps over the period (vehicle i at
+    # i/5 of it, on the mission clock; AgentConfig.step_phase), so they do not all run at once
+    h = log.meta("config")["dmpc"]["h_s"]
+    for i in range(5):
+        frac = np.array([(m["t_s"] / h) % 1.0 for _, m in decode(f"/vehicle/{i}/dmpc")])
+        off = np.angle(np.mean(np.exp(2j * np.pi * (frac - i / 5)))) / (2 * np.pi)  # circular mean
+        assert abs(off) < 0.1, (i, off)
     udp = decode("/vehicle/0/udp")[-1][1]
     assert udp["received"] > 0 and set(udp["dropped"]) >= {"bad-mac", "replayed", "malformed"}
     assert any(udp_m["age_ms"] for _, udp_m in decode("/vehicle/0/udp"))
@@ -917,3 +925,17 @@ def test_orchestrator_reads_only_the_newest_of_a_backlog_of_telemetry():
         return [m async for m in read_json_batches(r, shed=is_heavy)]
 
     assert [m["type"] for m in asyncio.run(read_stopping())] == ["phase"]
+
+
+def test_step_phases_spread_the_fleet_over_the_period():
+    from gcs.live.orchestrator import step_phases
+
+    singles = step_phases([[i] for i in range(4)])
+    assert singles == {0: 0.0, 1: 0.25, 2: 0.5, 3: 0.75}
+    packed = step_phases([[0, 1, 2], [3, 4, 5]])
+    assert [round(packed[i], 6) for i in range(6)] == [0.0, round(1 / 3, 6), round(2 / 3, 6), round(1 / 6, 6), 0.5,
+                                                       round(5 / 6, 6)]
+    assert len(set(packed.values())) == 6 and all(0.0 <= p < 1.0 for p in packed.values())
+    clock = MissionClock(time.time(), 1.0)
+    with pytest.raises(ConfigError, match="step_phase"):
+        AgentConfig(0, (0,), "fake://0,0", (0.0, 0.0, 0.0), "00" * 32, clock.epoch_wall_s, 1.0, step_phase=1.0)

@@ -109,6 +109,7 @@ class Agent:
         self._fault_rng = random.Random(cfg.seed * 7919 + cfg.vehicle_id)
         #: this agent's share of the step period when several share a process (k of count): its
         #: steps are staggered by k/count of a period so that they do not queue on one loop
+        #: (unless the orchestrator gave it a phase, AgentConfig.step_phase)
         self.step_slot: tuple[int, int] = (0, 1)
 
     # reporting
@@ -205,7 +206,14 @@ class Agent:
         h = self.tick.h_s
         period_wall = self.clock.wall_period(h)
         k, count = self.step_slot
-        t_next = time.monotonic() + period_wall * k / max(count, 1)
+        phase = self.cfg.step_phase if self.cfg.step_phase is not None else k / max(count, 1)
+        # the first step at the next mission time that is ``phase`` of a period past a whole
+        # period: the fleet's agents, in any process or on any host, step at their own phases
+        # of one clock, not all at once (13 single-agent processes on 2 cores that all stepped
+        # together took 11.7 ms of wall time a step, p50, for ~1.5 ms of work each)
+        now_t = self.clock()
+        t_first = (math.floor(now_t / h - phase) + 1.0 + phase) * h
+        t_next = time.monotonic() + self.clock.wall_period(max(0.0, t_first - now_t))
         while not self._stop.is_set():
             # the step, dilated while the fleet is slowed (ControlTick.set_speed_bound)
             h = self.tick.h_s

@@ -57,6 +57,10 @@ class AgentConfig:
     #: probability delay_step_p (a busy companion computer)
     delay_step_p: float = 0.0
     delay_step_ms: float = 150.0
+    #: where in the step period this agent's steps fall, a fraction in [0, 1) of the period on
+    #: the mission clock (the orchestrator spreads the fleet's steps over it; None: by the
+    #: agent's place among its process's agents)
+    step_phase: float | None = None
 
     def __post_init__(self) -> None:
         if self.vehicle_id not in self.vehicle_ids:
@@ -65,6 +69,8 @@ class AgentConfig:
             raise ConfigError(f"speedup must be > 0, got {self.speedup}")
         if self.setpoint_hz < 10:
             raise ConfigError(f"setpoint_hz must be >= 10 Hz, got {self.setpoint_hz}")
+        if self.step_phase is not None and not 0.0 <= self.step_phase < 1.0:
+            raise ConfigError(f"step_phase must be in [0, 1), got {self.step_phase}")
 
     def tick_config(self) -> TickConfig:
         """The control tick's configuration (the same rules as the offline simulator's)."""

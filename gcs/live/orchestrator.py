@@ -89,6 +89,20 @@ def python_child_env() -> dict[str, str]:
     return env
 
 
+def step_phases(groups: list[list[int]]) -> dict[int, float]:
+    """Each vehicle's step phase (a fraction of the period, AgentConfig.step_phase) for agent
+    processes of ``groups`` (vehicle ids per process): the j-th of a process of m agents at
+    (j + g/G)/m, g the process's index among G. One agent a process: i/G, the fleet spread
+    evenly; several a process: each process's agents apart by 1/m, and the processes' slots
+    interleaved (never two processes' agents at one instant while there are fewer than m·G)."""
+    n_groups = max(len(groups), 1)
+    out: dict[int, float] = {}
+    for g, ids in enumerate(groups):
+        for j, vid in enumerate(ids):
+            out[vid] = ((j + g / n_groups) / len(ids)) % 1.0
+    return out
+
+
 class Interrupted(GcsError):
     """The run was interrupted by a signal."""
 
@@ -618,6 +632,8 @@ class Orchestrator:
         #: logical agents per agent process on this machine (told, or auto_agents_per_process)
         self.agents_per_process = cfg.agents_per_process or auto_agents_per_process(
             n_local, int(cfg.cores) if cfg.cores else cores_available(), plan.backend.kind)
+        #: each vehicle's step phase (step_phases of the agent processes, set when they start)
+        self.step_phases: dict[int, float] = {}
         self.progress = progress
         self.echo = echo or (lambda s: None)
         self.key = secrets.token_bytes(32)
@@ -903,7 +919,7 @@ class Orchestrator:
             loss=loss, seed=self.cfg.seed, arrive_tol_m=self.cfg.arrive_tol_m,
             healthy_timeout_wall_s=self.cfg.ready_timeout_wall_s, setpoint_lead_s=self.cfg.lead_s,
             setpoint_accel_ff=self.cfg.setpoint_accel_ff, link_lost_wall_s=self.cfg.lost_after_wall_s, delay_step_p=self.cfg.delay_step_p,
-            delay_step_ms=self.cfg.delay_step_ms,
+            delay_step_ms=self.cfg.delay_step_ms, step_phase=self.step_phases.get(vid),
         )
 
     def _exchange_addresses(self) -> tuple:
@@ -1395,6 +1411,7 @@ class Orchestrator:
         local = [i for i in range(self.n) if not self.plan.agent_host(i)]
         groups = [local[i:i + k] for i in range(0, len(local), k)]
         groups += [[i] for i in range(self.n) if self.plan.agent_host(i)]
+        self.step_phases = step_phases(groups)
         control = f"{self.plan.control[0]}:{ctl_port}"
         for ids in groups:
             if self.stopping:  # a stop signal while they start: start no more
