@@ -125,11 +125,17 @@ def test_plan_log_into_a_directory_is_refused(tmp_path: Path) -> None:
 
 
 def test_bench_dmpc_small_json() -> None:
-    res = _run(
-        "bench", "dmpc", "--trials", "2", "--sizes", "6", "--no-variants", "--speed-scenarios", "swap4",
-        "--json", "--time-limit", "40",
+    # in its own process: the two-job row's spawned workers leave multiprocessing's resource
+    # tracker running beside the process that started them (tests elsewhere count our children)
+    import subprocess
+    import sys
+
+    res = subprocess.run(
+        [sys.executable, "-m", "gcs", "bench", "dmpc", "--trials", "2", "--sizes", "6", "--no-variants",
+         "--speed-scenarios", "swap4", "--json", "--time-limit", "40"],
+        cwd=Path(__file__).resolve().parent.parent, capture_output=True, text=True, timeout=300,
     )
-    assert res.exit_code == 0, res.output
+    assert res.returncode == 0, res.stderr[-2000:]
     out = json.loads(res.stdout)
     (speed,) = out["speed"]
     assert speed["solver"] == "dense" and speed["qp_mode"] == "update" and speed["vehicle_steps"] > 300

@@ -936,6 +936,11 @@ def test_step_phases_spread_the_fleet_over_the_period():
     assert [round(packed[i], 6) for i in range(6)] == [0.0, round(1 / 3, 6), round(2 / 3, 6), round(1 / 6, 6), 0.5,
                                                        round(5 / 6, 6)]
     assert len(set(packed.values())) == 6 and all(0.0 <= p < 1.0 for p in packed.values())
+    # a smaller last process: still no two agents of the host at one phase
+    for k in (2, 3, 4, 5):
+        groups = [list(range(i, min(i + k, 13))) for i in range(0, 13, k)]
+        phases = step_phases(groups)
+        assert len(phases) == 13 and len(set(round(p, 9) for p in phases.values())) == 13, (k, phases)
     clock = MissionClock(time.time(), 1.0)
     with pytest.raises(ConfigError, match="step_phase"):
         AgentConfig(0, (0,), "fake://0,0", (0.0, 0.0, 0.0), "00" * 32, clock.epoch_wall_s, 1.0, step_phase=1.0)

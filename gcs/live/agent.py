@@ -202,18 +202,23 @@ class Agent:
                     self.event("warning", f"vehicle {self.vid}: setpoint refused: {exc}")
             await self._sleep_wall(period)
 
+    def _on_phase(self, h_s: float, after_mono_s: float) -> float:
+        """The first monotonic instant [s] after ``after_mono_s`` at which the mission clock is on
+        this agent's phase of a step period ``h_s`` [s] (AgentConfig.step_phase, else its place
+        in its process): the fleet's agents, in any process or on any host, step at their own
+        phases of one clock, not all at once (13 single-agent processes on 2 cores that all
+        stepped together took 11.7 ms of wall time a step, p50, for ~1.5 ms of work each)."""
+        k, count = self.step_slot
+        phase = self.cfg.step_phase if self.cfg.step_phase is not None else k / max(count, 1)
+        now_mono, now_t = time.monotonic(), self.clock()
+        t_after = now_t + (after_mono_s - now_mono) * self.clock.speedup
+        t_step = (math.floor(t_after / h_s - phase) + 1.0 + phase) * h_s
+        return now_mono + self.clock.wall_period(t_step - now_t)
+
     async def _dmpc_loop(self) -> None:
         h = self.tick.h_s
         period_wall = self.clock.wall_period(h)
-        k, count = self.step_slot
-        phase = self.cfg.step_phase if self.cfg.step_phase is not None else k / max(count, 1)
-        # the first step at the next mission time that is ``phase`` of a period past a whole
-        # period: the fleet's agents, in any process or on any host, step at their own phases
-        # of one clock, not all at once (13 single-agent processes on 2 cores that all stepped
-        # together took 11.7 ms of wall time a step, p50, for ~1.5 ms of work each)
-        now_t = self.clock()
-        t_first = (math.floor(now_t / h - phase) + 1.0 + phase) * h
-        t_next = time.monotonic() + self.clock.wall_period(max(0.0, t_first - now_t))
+        t_next = self._on_phase(h, time.monotonic())
         while not self._stop.is_set():
             # the step, dilated while the fleet is slowed (ControlTick.set_speed_bound)
             h = self.tick.h_s
@@ -285,7 +290,9 @@ class Agent:
                      stale_neighbours=list(out.stale_neighbours))
             self.send(d)
             self.step_index += 1
-            t_next += period_wall
+            # the next step on this agent's phase of the (maybe dilated) period: after a stall's
+            # catch-up step or a change of step the steps come back to their phase
+            t_next = self._on_phase(self.tick.h_s, t_next + 0.5 * period_wall)
 
 
     # commands

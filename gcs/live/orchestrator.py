@@ -90,16 +90,17 @@ def python_child_env() -> dict[str, str]:
 
 
 def step_phases(groups: list[list[int]]) -> dict[int, float]:
-    """Each vehicle's step phase (a fraction of the period, AgentConfig.step_phase) for agent
-    processes of ``groups`` (vehicle ids per process): the j-th of a process of m agents at
-    (j + g/G)/m, g the process's index among G. One agent a process: i/G, the fleet spread
-    evenly; several a process: each process's agents apart by 1/m, and the processes' slots
-    interleaved (never two processes' agents at one instant while there are fewer than m·G)."""
+    """Each vehicle's step phase (a fraction of the period, AgentConfig.step_phase) for the agent
+    processes of one host, ``groups`` (vehicle ids per process): the j-th agent of process g (of
+    G, the largest carrying m) at (j + g/G)/m. One agent a process: i/G, the host's fleet spread
+    evenly; several: a process's agents 1/m apart, the processes' slots interleaved, and no two
+    agents of the host at one phase (j·G + g differs), a smaller last process included."""
     n_groups = max(len(groups), 1)
+    m_max = max((len(ids) for ids in groups), default=1)
     out: dict[int, float] = {}
     for g, ids in enumerate(groups):
         for j, vid in enumerate(ids):
-            out[vid] = ((j + g / n_groups) / len(ids)) % 1.0
+            out[vid] = ((j + g / n_groups) / m_max) % 1.0
     return out
 
 
@@ -1411,7 +1412,11 @@ class Orchestrator:
         local = [i for i in range(self.n) if not self.plan.agent_host(i)]
         groups = [local[i:i + k] for i in range(0, len(local), k)]
         groups += [[i] for i in range(self.n) if self.plan.agent_host(i)]
-        self.step_phases = step_phases(groups)
+        # per host: steps contend for the cores of the host they run on
+        by_host: dict[str, list[list[int]]] = {}
+        for ids in groups:
+            by_host.setdefault(self.plan.agent_host(ids[0]) or "", []).append(ids)
+        self.step_phases = {vid: ph for host_groups in by_host.values() for vid, ph in step_phases(host_groups).items()}
         control = f"{self.plan.control[0]}:{ctl_port}"
         for ids in groups:
             if self.stopping:  # a stop signal while they start: start no more
