@@ -228,15 +228,21 @@ def maneuvers(which: str = "train", setpoint_hz: float = 10.0) -> list[Reference
 def _sqrt_ctl(err: np.ndarray, p: np.ndarray, lim: np.ndarray, dt: float) -> np.ndarray:
     """ArduPilot's sqrt_controller on the norm of ``err`` (..., A): linear near zero, √(2·lim·e)
     beyond lim/p², never past the error in one step."""
-    n = np.linalg.norm(err, axis=-1, keepdims=True)
+    n = _norm(err)
     lin = lim / (p * p)
     rate = np.where(n > lin, np.sqrt(2.0 * lim * np.maximum(n - 0.5 * lin, 0.0)), n * p)
     rate = np.minimum(rate, n / dt)
     return np.where(n > 1e-12, err * (rate / np.maximum(n, 1e-12)), 0.0)
 
 
+def _norm(x: np.ndarray) -> np.ndarray:
+    """``np.linalg.norm(x, axis=-1, keepdims=True)`` for real ``x``, the same sums without its
+    per-call overhead (a quarter of a fit's time: the identification simulates ~130,000 steps)."""
+    return np.sqrt(np.add.reduce(x * x, axis=-1, keepdims=True))
+
+
 def _limit(v: np.ndarray, lim: np.ndarray) -> np.ndarray:
-    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    n = _norm(v)
     return np.where(n > lim, v * (lim / np.maximum(n, 1e-12)), v)
 
 
