@@ -116,10 +116,10 @@ def main() -> int:
         return int(getattr(exc, "exit_code", 1))
     r_min = rows[0]["r_min_m"] if rows else 1.5
     worst = min(rows, key=lambda r: r["min_scaled_separation_m"])
-    inside = sum(1 for r in rows if min(r["min_scaled_separation_m"], r["min_separation_m"]) < r_min)
     per = {f"{st}->{go}": sum(1 for r in rows if r["scenario"] == f"{st}->{go}"
                               and min(r["min_scaled_separation_m"], r["min_separation_m"]) < r_min)
            for st, go in pairs}
+    inside = sum(per.values())  # every row is of one of the pairs
     summary = {"n": n, "from": pairs[0][0], "to": pairs[0][1], "scenarios": [f"{st}->{go}" for st, go in pairs],
                "inside_r_min_by_scenario": per, "set": a.set, "cases": rows,
                "worst_case": worst["case"], "worst_scaled_separation_m": worst["min_scaled_separation_m"],

@@ -100,7 +100,7 @@ def step_phases(groups: list[list[int]]) -> dict[int, float]:
     out: dict[int, float] = {}
     for g, ids in enumerate(groups):
         for j, vid in enumerate(ids):
-            out[vid] = ((j + g / n_groups) / m_max) % 1.0
+            out[vid] = (j + g / n_groups) / m_max  # < 1: j ≤ m − 1 and g/G < 1
     return out
 
 
