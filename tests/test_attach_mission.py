@@ -22,7 +22,9 @@ from sitl_instances import lease
 
 ROOT = Path(__file__).resolve().parent.parent
 GCS = [sys.executable, "-m", "gcs"]
-FLY = ("--force",)  # these runs test other things than the capacity check
+# these runs test other things than the capacity check, and low (a take-off to 4 m and a
+# landing from it take ~15 s less of mission time than from the default 10 m)
+FLY = ("--force", "--altitude", "4")
 
 
 def _gcs(args, cwd, timeout=240, env=None):
@@ -215,6 +217,7 @@ def test_attach_to_hand_started_simulators_airborne_and_duplicate_sysid(tmp_path
     """Simulators started by hand, with homes 3 m higher than the fleet origin's: a first run
     leaves them holding in the air, a second takes them over airborne (no take-off) and lands
     them. A duplicate sysid is refused with one line naming both vehicles, nothing armed."""
+    HIGH = ("--force", "--altitude", "6")  # the formations 6 m above the origin: 3 m above the homes
     with lease(4) as first:
         homes = [f"-35.363261,{149.165230 + 4e-5 * k:.6f},587,0" for k in range(3)]
         sims = [_sim(first + k, 11 + k, homes[k], tmp_path / f"v{k}") for k in range(3)]
@@ -225,7 +228,7 @@ def test_attach_to_hand_started_simulators_airborne_and_duplicate_sysid(tmp_path
             urls = [f"tcpout://127.0.0.1:{serial0_port(first + k)}" for k in range(4)]
             (tmp_path / "dup.toml").write_text("".join(f'[[vehicle]]\nurl = "{u}"\n' for u in urls[1:]))
             r = _gcs(["transform", "--fleet", "dup.toml", "--from", "line", "--to", "circle", "-n", "3",
-                      "--speedup", "4", "--instance", str(first), "--quiet", *FLY], cwd=tmp_path, timeout=120)
+                      "--speedup", "4", "--instance", str(first), "--quiet", *HIGH], cwd=tmp_path, timeout=120)
             assert r.returncode != 0 and "duplicate sysid 12" in r.stderr and "Traceback" not in r.stderr, r.stderr
             assert r.stderr.strip().count("\n") == 0
             assert not probe_vehicle(3, urls[3]).armed and not probe_vehicle(1, urls[1]).armed
@@ -233,16 +236,16 @@ def test_attach_to_hand_started_simulators_airborne_and_duplicate_sysid(tmp_path
             (tmp_path / "fleet.toml").write_text("origin = [-35.363261, 149.165230, 584.0]\n" + "".join(
                 f'[[vehicle]]\nurl = "{u}"\n' for u in urls[:3]))
             r = _gcs(["transform", "--fleet", "fleet.toml", "--from", "line", "--to", "circle", "-n", "3",
-                      "--speedup", "4", "--instance", str(first), "--no-land", "--json", "--quiet", *FLY],
+                      "--speedup", "4", "--instance", str(first), "--no-land", "--json", "--quiet", *HIGH],
                      cwd=tmp_path)
             assert r.returncode == 0, r.stderr[-2000:]
             s = _summary(r)
             assert s["ok"] and s["end"] == "hold"
             held = [probe_vehicle(k, urls[k]) for k in range(3)]
-            # the line's slots are 10 m above the origin, 7 m above these homes
-            assert all(p.armed and abs(p.rel_alt_m - 7.0) < 0.6 for p in held), [(p.armed, p.rel_alt_m) for p in held]
+            # the line's slots are 6 m above the origin, 3 m above these homes
+            assert all(p.armed and abs(p.rel_alt_m - 3.0) < 0.6 for p in held), [(p.armed, p.rel_alt_m) for p in held]
             r = _gcs(["transform", "--fleet", "fleet.toml", "--from", "circle", "--to", "line", "-n", "3",
-                      "--speedup", "4", "--instance", str(first), "--json", "--quiet", *FLY], cwd=tmp_path)
+                      "--speedup", "4", "--instance", str(first), "--json", "--quiet", *HIGH], cwd=tmp_path)
             assert r.returncode == 0, r.stderr[-2000:]
             s2 = _summary(r)
             assert s2["ok"] and "3 already airborne" in s2["takeoff"], s2["takeoff"]

@@ -263,7 +263,7 @@ def test_a_taken_or_invalid_live_port_is_one_line_and_starts_nothing(tmp_path):
     busy.bind(("127.0.0.1", 0))
     busy.listen()
     port = busy.getsockname()[1]
-    base = ["transform", "--force", "--backend", "fake", "-n", "3", "--from", "line", "--to", "V", "--quiet",
+    base = ["transform", "--force", "--backend", "fake", "-n", "3", "--from", "line", "--to", "V", "--altitude", "4", "--quiet",
             "--instance", str(BASE_INSTANCE + 46)]
     try:
         taken = _gcs([*base, "--log", str(tmp_path / "taken.mcap"), "--live-port", str(port)])

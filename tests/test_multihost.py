@@ -114,7 +114,7 @@ def test_agents_on_their_own_hosts_fly_refuse_a_stranger_and_detect_a_host_clock
     orch, fleet, addrs = hosts
     gcs = subprocess.Popen(
         ["ip", "netns", "exec", orch, str(Path(sys.executable).with_name("gcs")), "transform", "--fleet", str(fleet),
-         "--from", "line", "--to", "circle", "-n", str(N), "--speedup", "4", "--json", "--quiet", "--force",
+         "--from", "line", "--to", "circle", "-n", str(N), "--altitude", "4", "--speedup", "4", "--json", "--quiet", "--force",
          "--fault-clock-offset", "1@50", "--log", str(tmp_path / "run.mcap")],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
     try:

@@ -65,6 +65,14 @@ def test_plan_from_to_uses_the_ga_assignment() -> None:
     assert out["n"] == 13 and out["collision_free"] and out["all_arrived"]
 
 
+def test_plan_flies_generated_formations_at_the_altitude_given() -> None:
+    from gcs.plan.run import build_scenario
+
+    sc = build_scenario(None, "line", "V", 5, altitude_m=4.0)
+    assert np.allclose(sc.start_enu_m[:, 2], 4.0) and np.allclose(sc.goal_enu_m[:, 2], 4.0)
+    assert np.allclose(build_scenario(None, "line", "V", 5).goal_enu_m[:, 2], 10.0)
+
+
 def test_plan_human_output() -> None:
     res = _run("plan", "--from", "line", "--to", "circle", "-n", "5")
     assert res.exit_code == 0, res.output
@@ -107,6 +115,8 @@ def test_plan_refuses_an_impossible_spacing_up_front() -> None:
         (("--scenario", "swap4", "--stall", "0-1@2"), "IDS@T+S"),
         (("--scenario", "swap4", "--stall", "0-7@2+1"), "0..3"),
         (("--scenario", "swap4", "--stall", "1@0+1"), "> 0 s"),
+        (("--from", "line", "--to", "V", "-n", "5", "--altitude", "1"), "--altitude"),
+        (("--scenario", "swap4", "--altitude", "5"), "--altitude"),
     ],
 )
 def test_plan_bad_input_exits_2_with_one_line(args: tuple[str, ...], needle: str) -> None:

@@ -42,8 +42,9 @@ GCS = [sys.executable, "-m", "gcs"]
 SCHEMAS = Path(os.environ.get("FOXGLOVE_SCHEMAS", ROOT.parent / "shared" / "foxglove-schemas"))
 runner = CliRunner()
 #: These runs test other things than the preflight capacity check (tests/test_capacity.py does):
-#: fly them whatever this machine's measured speed, which varies with the host's load.
-FLY = ("--force",)
+#: fly them whatever this machine's measured speed, which varies with the host's load; generated
+#: formations at 4 m (a take-off to 4 m and a landing from it take ~15 s less of mission time)
+FLY = ("--force", "--altitude", "4")
 
 
 # -- units -------------------------------------------------------------------------------------
@@ -387,7 +388,29 @@ def test_bad_input_is_one_line_before_anything_starts(tmp_path):
     r = runner.invoke(app, [*base, "--jerk-limit", "0", "--accel-ff"])
     assert r.exit_code == 2
     _one_line_error(r, "--accel-ff", "jerk")
+    for alt in ("1.5", "nan"):
+        r = runner.invoke(app, [*base, "--altitude", alt])
+        assert r.exit_code == 2
+        _one_line_error(r, "--altitude", alt)
     assert not log.exists(), "nothing may start (no log) on bad input"
+
+
+def test_altitude_places_generated_formations_and_keeps_the_paper_sets_and_files(tmp_path):
+    """--altitude [m] is the height of generated letters and shapes (a vertical one's lowest
+    slot), in a transform and in a mission's legs; the paper's sets and formation files keep
+    theirs."""
+    from gcs.live.orchestrator import TransformConfig, preflight
+
+    def plan(**kw):
+        return preflight(TransformConfig(backend="fake", force=True, log_path=str(tmp_path / "x.mcap"), **kw))
+
+    p = plan(start="line", goal="V", n=5, altitude_m=4.0)
+    assert np.allclose(p.start_enu_m[:, 2], 4.0) and np.allclose(p.legs[0].goal_enu_m[:, 2], 4.0)
+    assert np.allclose(plan(start="line", goal="V", n=5).legs[0].goal_enu_m[:, 2], 10.0)  # the default
+    m = plan(start="M", goal="A", altitude_m=4.0)
+    assert np.allclose(m.start_enu_m, plan(start="M", goal="A").start_enu_m)
+    mission = plan(mission_file="demo", n=6, altitude_m=6.0)
+    assert all(np.min(leg.goal_enu_m[:, 2]) == pytest.approx(6.0) for leg in mission.legs)
 
 
 def test_second_run_on_the_same_ports_is_refused(tmp_path):

@@ -84,7 +84,7 @@ def test_installed_wheel_flies_a_short_transform_from_another_folder(installed):
     venv, elsewhere = installed
     with lease(4) as first:
         r = _run([str(venv / "bin" / "gcs"), "transform", "--force", "-n", "2", "--from", "line", "--to", "V",
-                  "--backend", "builtin", "--speedup", "6", "--instance", str(first), "--quiet"], elsewhere, 240)
+                  "--altitude", "4", "--backend", "builtin", "--speedup", "6", "--instance", str(first), "--quiet"], elsewhere, 240)
     assert r.returncode == 0, (r.stdout + r.stderr)[-3000:]
     assert "PASS" in r.stdout, r.stdout[-2000:]
     assert list((elsewhere / "logs").rglob("*.mcap")), "no run log written under the working folder"

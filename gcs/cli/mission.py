@@ -26,6 +26,9 @@ def run_cmd(
     end: Optional[str] = typer.Option(None, "--end", help="override the mission's end: land, rtl or hold"),
     takeoff_alt: Optional[float] = typer.Option(None, "--takeoff-alt", help="climb altitude of vehicles that "
                                                 "climb before the first formation (m)"),
+    altitude: Optional[float] = typer.Option(None, "--altitude", help="altitude of the mission's generated "
+                                             "formations, letters and shapes (m above the fleet origin; default "
+                                             "10; at least 2)"),
     agents_per_process: Optional[int] = typer.Option(None, "--agents-per-process", help="logical DMPC agents per OS process "
                                            "on this machine (1: each its own process, as on companion computers; "
                                            "default: 1 up to 16 vehicles, else one process per core)"),
@@ -48,7 +51,7 @@ def run_cmd(
 
     cfg = TransformConfig(mission_file=file, n=n, fleet_file=fleet, backend=backend, ardupilot_path=ardupilot,
                           speedup=speedup, log_path=log or str(default_log_path("mission")), land=land,
-                          end=end if land else "hold", takeoff_alt_m=takeoff_alt, seed=seed,
+                          end=end if land else "hold", takeoff_alt_m=takeoff_alt, altitude_m=altitude, seed=seed,
                           first_instance=first_instance, lost_after_wall_s=lost_after, force=force, cores=cores,
                           live_port=live_port(live, live_port_), agents_per_process=agents_per_process)
     run_live(cfg, quiet=quiet, as_json=as_json)

@@ -89,6 +89,8 @@ def plan_cmd(
     to_spec: Optional[str] = typer.Option(None, "--to", help="Target formation (name or JSON/TOML file)."),
     n: Optional[int] = typer.Option(None, "-n", "--count", help="Vehicle count for --from/--to."),
     k_tight: float = typer.Option(10.0, "--k-tight", help="Compactness factor of paper-N / paper-A (n-to-a)."),
+    altitude: Optional[float] = typer.Option(None, "--altitude", help="Altitude of generated formations, letters "
+                                             "and shapes (m; default 10; at least 2), as gcs transform's."),
     seed: int = typer.Option(0, "--seed", help="Seed of the improved-GA assignment."),
     json_out: bool = typer.Option(False, "--json", help="Print the summary as JSON on stdout."),
     log: Optional[Path] = typer.Option(None, "--log", help="Write the run to this MCAP file (e.g. logs/plan.mcap)."),
@@ -131,7 +133,7 @@ def plan_cmd(
         _check_log_path(log)
     if plots is not None and plots.exists() and not plots.is_dir():
         raise InputError(f"--plots {str(plots)!r} exists and is not a directory")
-    sc = build_scenario(scenario, from_spec, to_spec, n, k_tight=k_tight, seed=seed, dmpc=cfg)
+    sc = build_scenario(scenario, from_spec, to_spec, n, k_tight=k_tight, seed=seed, dmpc=cfg, altitude_m=altitude)
     sim = OfflineConfig(max_time_s=max_time, stall=None if stall is None else parse_stall(stall, sc.n))
     with _progress() as prog:
         cb = None

@@ -161,6 +161,9 @@ def transform_cmd(
                                       "or hold; --no-land is --end hold"),
     takeoff_alt: Optional[float] = typer.Option(None, "--takeoff-alt", help="altitude vehicles that climb before "
                                                 "the first formation climb to (m; default its lowest slot)"),
+    altitude: Optional[float] = typer.Option(None, "--altitude", help="altitude of generated formations, letters "
+                                             "and shapes (m above the fleet origin; the lowest slot of a vertical "
+                                             "one; default 10; at least 2); the paper's sets and files keep theirs"),
     agents_per_process: Optional[int] = typer.Option(None, "--agents-per-process", help="logical DMPC agents per OS process "
                                            "on this machine (1: each its own process, as on companion computers; "
                                            "default: 1 up to 16 vehicles, else one process per core)"),
@@ -207,7 +210,7 @@ def transform_cmd(
                           log_path=log, land=land, seed=seed, assign_method=assign_method, loss_p=loss, first_instance=first_instance,
                           kill_vehicle=kv, kill_after_s=ka, lost_after_wall_s=lost_after, delay_step_p=dp,
                           delay_step_ms=dms, force=force, cores=cores, fleet_file=fleet, live_port=live_port(live, live_port_),
-                          end=end if land else "hold", takeoff_alt_m=takeoff_alt, k_tight=k_tight, agents_per_process=agents_per_process,
+                          end=end if land else "hold", takeoff_alt_m=takeoff_alt, altitude_m=altitude, k_tight=k_tight, agents_per_process=agents_per_process,
                           exchange=exchange, clock_sync=clock_sync, governor=governor,
                           setpoint_accel_ff=accel_ff, jerk_max_mps3=_jerk(jerk_limit), autopilot_model=autopilot_model,
                           fault_clock_offset=None if fcv is None else (fcv, fcms))

@@ -75,9 +75,11 @@ def _leg_error(where: str, text: str) -> InputError:
     return InputError(f"{where}: {text}")
 
 
-def load_mission(path: str | Path, n: int | None = None, *, known_methods: tuple[str, ...] = ()) -> Mission:
-    """Read and check mission file ``path``; ``n`` overrides its ``vehicles``. Every formation is
-    resolved here, so that a bad leg is reported before anything starts."""
+def load_mission(path: str | Path, n: int | None = None, *, known_methods: tuple[str, ...] = (),
+                 altitude_m: float | None = None) -> Mission:
+    """Read and check mission file ``path``; ``n`` overrides its ``vehicles``, ``altitude_m`` [m]
+    the altitude of its generated formations. Every formation is resolved here, so that a bad
+    leg is reported before anything starts."""
     p = Path(path)
     if not p.is_file() and p.suffix == "" and "/" not in str(path):
         from gcs.catalog import missions_dir
@@ -88,12 +90,13 @@ def load_mission(path: str | Path, n: int | None = None, *, known_methods: tuple
     from gcs.link.fleetfile import read_toml
 
     data = read_toml(p, "mission file", " (a TOML file, or a shipped mission: demo)")
-    return mission_from_dict(data, n, source=str(p), known_methods=known_methods)
+    return mission_from_dict(data, n, source=str(p), known_methods=known_methods, altitude_m=altitude_m)
 
 
 def mission_from_dict(data: dict, n: int | None = None, *, source: str = "mission",
-                      known_methods: tuple[str, ...] = ()) -> Mission:
-    """Check a parsed mission (see module docstring) and resolve its formations."""
+                      known_methods: tuple[str, ...] = (), altitude_m: float | None = None) -> Mission:
+    """Check a parsed mission (see module docstring) and resolve its formations (generated ones
+    at ``altitude_m`` [m]; None: the default)."""
     from gcs.catalog import resolve_formation
 
     unknown = set(data) - _MISSION_KEYS
@@ -139,7 +142,7 @@ def mission_from_dict(data: dict, n: int | None = None, *, source: str = "missio
         if method is not None and (not isinstance(method, str) or (methods and method not in methods)):
             raise _leg_error(where, f"field 'assign' {method!r} is not a known method ({', '.join(methods)})")
         try:
-            f = resolve_formation(form, count)
+            f = resolve_formation(form, count, altitude_m=altitude_m)
         except InputError as exc:
             raise _leg_error(where, f"field 'formation': {exc}") from None
         if count is None:
@@ -152,7 +155,7 @@ def mission_from_dict(data: dict, n: int | None = None, *, source: str = "missio
         legs.append(Leg(str(raw.get("name") or f.name), f.points_enu_m.copy(), float(hold),
                         None if speed is None else float(speed), method))
     try:
-        start = resolve_formation(start_name, count)
+        start = resolve_formation(start_name, count, altitude_m=altitude_m)
     except InputError as exc:
         raise InputError(f"{source}: field 'start': {exc}") from None
     if start.n != count:

@@ -181,6 +181,9 @@ class TransformConfig:
     #: take-off altitude of vehicles that climb before the first leg [m, fleet ENU z]; None: the
     #: first formation's lowest slot
     takeoff_alt_m: float | None = None
+    #: altitude of generated formations (letters, shapes) [m, fleet ENU z; the lowest slot of a
+    #: vertical one]; None: core.formation.DEFAULT_ALTITUDE_M. The paper's sets and files keep theirs
+    altitude_m: float | None = None
     probe_timeout_wall_s: float = 30.0  #: attach: wait this long for a vehicle's home [s wall]
     k_tight: float = 10.0  #: the paper's compactness factor: paper-N and paper-A are scaled by it
     #: logical agents per OS process on this machine (1: each its own, as on companion computers;
@@ -246,6 +249,8 @@ class TransformConfig:
             raise ConfigError(f"--end must be land, rtl or hold, got {self.end!r}")
         if self.takeoff_alt_m is not None and not 2.0 <= self.takeoff_alt_m <= 500.0:
             raise ConfigError(f"--takeoff-alt must be in [2, 500] m, got {self.takeoff_alt_m}")
+        if self.altitude_m is not None and not (math.isfinite(self.altitude_m) and 2.0 <= self.altitude_m <= 500.0):
+            raise ConfigError(f"--altitude must be in [2, 500] m, got {self.altitude_m}")
         if not (0.0 <= self.delay_step_p <= 1.0 and self.delay_step_ms >= 0):
             raise ConfigError(f"--fault-delay wants P@MS with P in [0, 1] and MS >= 0, got "
                               f"{self.delay_step_p}@{self.delay_step_ms}")
@@ -324,10 +329,10 @@ def preflight(cfg: TransformConfig) -> Plan:
     if cfg.assign_method not in (*METHODS, "fixed"):
         raise ConfigError(f"unknown assignment method {cfg.assign_method!r}; known: {', '.join((*METHODS, 'fixed'))}")
     if cfg.mission_file is not None:
-        mission = load_mission(cfg.mission_file, cfg.n, known_methods=tuple(METHODS))
+        mission = load_mission(cfg.mission_file, cfg.n, known_methods=tuple(METHODS), altitude_m=cfg.altitude_m)
     else:
-        start = resolve_formation(cfg.start, cfg.n, k_tight=cfg.k_tight)
-        goal = resolve_formation(cfg.goal, cfg.n, k_tight=cfg.k_tight)
+        start = resolve_formation(cfg.start, cfg.n, k_tight=cfg.k_tight, altitude_m=cfg.altitude_m)
+        goal = resolve_formation(cfg.goal, cfg.n, k_tight=cfg.k_tight, altitude_m=cfg.altitude_m)
         if start.n != goal.n:
             raise InputError(f"count mismatch: start formation {cfg.start!r} has {start.n} slots, "
                              f"goal {cfg.goal!r} has {goal.n} (pass -n to resample generated letters)")

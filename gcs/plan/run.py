@@ -40,16 +40,22 @@ def build_scenario(
     k_tight: float = 10.0,
     seed: int = 0,
     dmpc: DmpcConfig | None = None,
+    altitude_m: float | None = None,
 ) -> Scenario:
     """The scenario named ``scenario``, or the transition ``from_spec`` → ``to_spec`` (improved-GA
-    assignment). Raises InputError on a bad combination or value."""
+    assignment; generated formations at ``altitude_m`` [m], None: the default 10 m). Raises
+    InputError on a bad combination or value."""
     if not (math.isfinite(k_tight) and k_tight > 0):
         raise InputError(f"--k-tight must be a positive number, got {k_tight}")
+    if altitude_m is not None and not (math.isfinite(altitude_m) and 2.0 <= altitude_m <= 500.0):
+        raise InputError(f"--altitude must be in [2, 500] m, got {altitude_m}")
     if scenario is not None:
         if from_spec is not None or to_spec is not None:
             raise InputError("give either --scenario or --from/--to, not both")
         if n is not None:
             raise InputError("-n applies to --from/--to only (named scenarios have a fixed size)")
+        if altitude_m is not None:
+            raise InputError("--altitude applies to --from/--to only (named scenarios have their own)")
         if scenario not in SCENARIO_NAMES:
             raise InputError(f"unknown scenario {scenario!r}; known: {', '.join(SCENARIO_NAMES)}")
         return _checked(get_scenario(scenario, library=library(), k_tight=k_tight, seed=seed),
@@ -58,8 +64,8 @@ def build_scenario(
         raise InputError("give --scenario NAME, or both --from X and --to Y")
     if n is not None and n < 1:
         raise InputError(f"-n must be >= 1, got {n}")
-    start = resolve_formation(from_spec, n, k_tight=k_tight)
-    goal = resolve_formation(to_spec, n if n is not None else start.n, k_tight=k_tight)
+    start = resolve_formation(from_spec, n, k_tight=k_tight, altitude_m=altitude_m)
+    goal = resolve_formation(to_spec, n if n is not None else start.n, k_tight=k_tight, altitude_m=altitude_m)
     scaled = k_tight if any(f.startswith("paper-") for f in (from_spec, to_spec)) else None
     return _checked(from_formations(start, goal, k_tight=k_tight, seed=seed), scaled, dmpc)
 
