@@ -267,16 +267,17 @@ def live_collision_margin_m(goal_enu_m: np.ndarray, base: DmpcConfig) -> float:
     return float(np.clip(d.min() - base.r_min_m - 0.1, base.collision_margin_m, want))
 
 
-def live_dmpc_config(base: DmpcConfig, goal_sets_enu_m: Sequence[np.ndarray]) -> DmpcConfig:
+def live_dmpc_config(base: DmpcConfig, goal_sets_enu_m: Sequence[np.ndarray], ground_z_m: float = 0.0) -> DmpcConfig:
     """The planner a live fleet flies to the formations ``goal_sets_enu_m`` with: ``base`` with
     the live margin (:func:`live_collision_margin_m`, the tightest over the formations), of
     which the part beyond ``base``'s own margin (the chord's share) budgets nominal tracking
     error; tubes beyond it widen the separation (degradation rule). Its floor is
-    ``LIVE.floor_m``, never above 0.5 m below the lowest goal, never below ``base``'s."""
+    ``LIVE.floor_m`` above the ground ``ground_z_m`` [m, fleet ENU z: the highest home of the
+    fleet], never above 0.5 m below the lowest goal, never below ``base``'s."""
     margin = min((live_collision_margin_m(g, base) for g in goal_sets_enu_m), default=LIVE.collision_margin_m)
     lowest = min((float(np.asarray(g, float)[:, 2].min()) for g in goal_sets_enu_m if len(g)), default=math.inf)
     lo = base.workspace_min_enu_m
-    floor = max(lo[2], min(LIVE.floor_m, lowest - 0.5))
+    floor = max(lo[2], min(ground_z_m + LIVE.floor_m, lowest - 0.5))
     return dataclasses.replace(base, collision_margin_m=margin, tube_budget_m=max(0.0, margin - base.collision_margin_m),
                                workspace_min_enu_m=(lo[0], lo[1], floor))
 

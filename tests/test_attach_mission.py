@@ -232,9 +232,17 @@ def test_attach_to_hand_started_simulators_airborne_and_duplicate_sysid(tmp_path
             assert r.returncode != 0 and "duplicate sysid 12" in r.stderr and "Traceback" not in r.stderr, r.stderr
             assert r.stderr.strip().count("\n") == 0
             assert not probe_vehicle(3, urls[3]).armed and not probe_vehicle(1, urls[1]).armed
-            # the fleet origin 3 m below the homes: take-off altitudes are above each home
+            # the fleet origin 3 m below the homes: a formation 4 m above the origin is 1 m above
+            # the homes, refused in one line before anything is armed
             (tmp_path / "fleet.toml").write_text("origin = [-35.363261, 149.165230, 584.0]\n" + "".join(
                 f'[[vehicle]]\nurl = "{u}"\n' for u in urls[:3]))
+            r = _gcs(["transform", "--fleet", "fleet.toml", "--from", "line", "--to", "circle", "-n", "3",
+                      "--instance", str(first), "--quiet", *FLY], cwd=tmp_path, timeout=120)
+            err = r.stderr.strip()
+            assert r.returncode == 2 and err.count("\n") == 0 and "Traceback" not in err, err
+            assert "1.0 m above vehicle" in err and "2 m above every vehicle's home" in err, err
+            assert not any(probe_vehicle(k, urls[k]).armed for k in range(3))
+            # the fleet origin 3 m below the homes: take-off altitudes are above each home
             r = _gcs(["transform", "--fleet", "fleet.toml", "--from", "line", "--to", "circle", "-n", "3",
                       "--speedup", "4", "--instance", str(first), "--no-land", "--json", "--quiet", *HIGH],
                      cwd=tmp_path)

@@ -413,6 +413,26 @@ def test_altitude_places_generated_formations_and_keeps_the_paper_sets_and_files
     assert all(np.min(leg.goal_enu_m[:, 2]) == pytest.approx(6.0) for leg in mission.legs)
 
 
+def test_the_live_planners_floor_stays_above_the_ground_also_on_the_way_back_home(tmp_path):
+    """The live planner never plans below 2 m above the ground (the highest home), nor above
+    0.5 m below the lowest goal. Flying back over the homes (--end rtl) once took the floor down
+    to the homes themselves, on the ground."""
+    from core.dmpc import DmpcConfig
+    from core.tick import live_dmpc_config
+    from gcs.live.orchestrator import TransformConfig, preflight
+
+    goal = np.array([[0.0, 0, 10], [6.0, 0, 10]])
+    assert live_dmpc_config(DmpcConfig(), [goal]).workspace_min_enu_m[2] == pytest.approx(2.0)
+    assert live_dmpc_config(DmpcConfig(), [goal], ground_z_m=3.0).workspace_min_enu_m[2] == pytest.approx(5.0)
+    assert live_dmpc_config(DmpcConfig(), [goal - [0, 0, 6.0]]).workspace_min_enu_m[2] == pytest.approx(2.0)
+    assert live_dmpc_config(DmpcConfig(), [goal - [0, 0, 5.0]], ground_z_m=3.0).workspace_min_enu_m[2] == \
+        pytest.approx(4.5)  # 0.5 m below the lowest goal
+    for end in ("land", "rtl"):
+        p = preflight(TransformConfig(start="line", goal="V", n=5, backend="fake", force=True, end=end,
+                                      log_path=str(tmp_path / "x.mcap")))
+        assert p.dmpc_cfg.workspace_min_enu_m[2] == pytest.approx(2.0), end
+
+
 def test_second_run_on_the_same_ports_is_refused(tmp_path):
     """A fleet (here: a listener on vehicle 2's MAVLink port, or on a prediction UDP port)
     already uses the ports: one line naming the port, nothing started."""

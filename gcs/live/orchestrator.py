@@ -441,20 +441,35 @@ def preflight(cfg: TransformConfig) -> Plan:
         return cfg.k_tight if name.startswith("paper-") else None
 
     kw = dict(r_min_m=r_min_m, scale_m=tuple(base.scale_m), norm_n=base.norm_n)
+    # the ground is the highest home: any vehicle may be given any slot, and an attached fleet's
+    # homes need not be level with its origin (a field's slope, GPS altitudes). Every slot 2 m
+    # above it (the planner's floor is set from it too), or a slot 2 m above the origin could be
+    # a metre above, or below, a vehicle's own ground
+    ground_i = int(np.argmax(homes[:, 2]))
+    ground_z = float(homes[ground_i, 2])
+    for k, leg in enumerate(legs):
+        low = float(np.min(leg.goal_enu_m[:, 2]))
+        if low < ground_z + 2.0 - 1e-9:
+            raise InputError(f"leg {k + 1} formation {leg.name!r} comes down to {low:.1f} m, {low - ground_z:.1f} m "
+                             f"above vehicle {ground_i}'s home ({ground_z:.1f} m above the fleet origin): every slot "
+                             "must be at least 2 m above every vehicle's home (a higher --altitude, or the fleet "
+                             "file's origin)")
     if not start_by_dmpc:
         check_flyable(Formation(mission.start, mission.start_enu_m), need_m=r_min_m, k_tight=scaled(mission.start),
                       label=f"the start formation {mission.start!r}", **kw)
     for k, leg in enumerate(legs):
         check_flyable(Formation(leg.name, leg.goal_enu_m), need_m=r_min_m + base.collision_margin_m,
                       k_tight=scaled(leg.name), label=f"leg {k + 1} formation {leg.name!r}", **kw)
+    back = np.column_stack([homes[:, :2], np.maximum(takeoff[:, 2], homes[:, 2] + 2.0)])  # rtl: over the homes
     # the DMPC's margin: from the formations it flies to (not the one the take-off forms)
     if cfg.dmpc is not None:
         dmpc_cfg = base
     else:
-        # the formations it flies to, and the homes when it flies back to them as they are
-        dmpc_cfg = live_dmpc_config(base, [leg.goal_enu_m for leg in legs] + ([homes] if end == "rtl" else []))
+        # the formations it flies to, and the points over the homes when it flies back to them
+        # (not the homes themselves: on the ground, they took the floor down to it)
+        dmpc_cfg = live_dmpc_config(base, [leg.goal_enu_m for leg in legs] + ([back] if end == "rtl" else []),
+                                    ground_z_m=ground_z)
     if end == "rtl":
-        back = np.column_stack([homes[:, :2], np.maximum(takeoff[:, 2], homes[:, 2] + 2.0)])
         legs.append(Leg("return", back, 0.0, None, "fixed", fixed=True))
     # else, when the last formation's ground projection would put two vehicles on one spot, a
     # landing leg is added at the end of the run, from each vehicle's slot (landing_leg)
