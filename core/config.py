@@ -212,6 +212,27 @@ class LiveConfig:
     #: the lowest goal (core.tick.live_dmpc_config). At z = 0 a vehicle descending at 0.9 m/s on
     #: a shifted plan (fallback) came down to the ground and sat there for the rest of the run
     floor_m: float = 2.0
+    #: ArduCopter's LAND (its defaults; sitl/builtin/params.py): WPNAV_SPEED_DN (LAND_SPEED_HIGH
+    #: 0) down to LAND_ALT_LOW above home, LAND_SPEED below [m/s, m]
+    land_speed_high_mps: float = 1.5
+    land_alt_low_m: float = 10.0
+    land_speed_mps: float = 0.5
+    #: waiting for a landing: at least this long [s, mission], else 1.5 x the descent + 10 s (the
+    #: land detector and disarm, slower LAND_SPEED parameters)
+    land_wait_min_s: float = 60.0
+
+    def land_time_s(self, height_m: float) -> float:
+        """How long ArduCopter's LAND takes to come down ``height_m`` [m above home] [s,
+        mission], at the LAND speeds above (no touch-down detection)."""
+        h = max(0.0, float(height_m))
+        high = max(0.0, h - self.land_alt_low_m)
+        return high / self.land_speed_high_mps + (h - high) / self.land_speed_mps
+
+    def land_wait_s(self, height_m: float) -> float:
+        """How long to wait for a vehicle ``height_m`` [m] above home to land and disarm [s,
+        mission]: 1.5 x its descent + 10 s, at least ``land_wait_min_s`` (from 90 m: 84 s; a
+        fixed 60 s gave up on paper-A at k_tight 3, 60-90 m up, while it came down)."""
+        return max(self.land_wait_min_s, 1.5 * self.land_time_s(height_m) + 10.0)
 
 
 #: The defaults, as instances (read these; do not repeat their numbers elsewhere).

@@ -413,6 +413,21 @@ def test_altitude_places_generated_formations_and_keeps_the_paper_sets_and_files
     assert all(np.min(leg.goal_enu_m[:, 2]) == pytest.approx(6.0) for leg in mission.legs)
 
 
+def test_the_landing_is_waited_for_as_long_as_arducopters_land_takes_from_that_height():
+    """LAND comes down at WPNAV_SPEED_DN (1.5 m/s) to LAND_ALT_LOW (10 m), then at LAND_SPEED
+    (0.5 m/s): the orchestrator and each agent wait 1.5 x that + 10 s, at least 60 s (a fixed
+    60 s gave up on paper-A at k_tight 3, 60-90 m up, while it came down)."""
+    from core.config import LIVE
+
+    assert LIVE.land_time_s(4.0) == pytest.approx(8.0)
+    assert LIVE.land_time_s(10.0) == pytest.approx(20.0)
+    assert LIVE.land_time_s(90.0) == pytest.approx(80.0 / 1.5 + 20.0)
+    assert LIVE.land_time_s(-1.0) == 0.0
+    assert LIVE.land_wait_s(10.0) == pytest.approx(60.0)
+    assert LIVE.land_wait_s(90.0) == pytest.approx(1.5 * (80.0 / 1.5 + 20.0) + 10.0)
+    assert LIVE.land_wait_s(90.0) > 60.0 + 1.5 * 10.0  # past the old fixed wait with room to spare
+
+
 def test_the_live_planners_floor_stays_above_the_ground_also_on_the_way_back_home(tmp_path):
     """The live planner never plans below 2 m above the ground (the highest home), nor above
     0.5 m below the lowest goal. Flying back over the homes (--end rtl) once took the floor down

@@ -140,7 +140,8 @@ class TransformConfig:
     form_timeout_s: float = 90.0
     transform_timeout_s: float = 150.0
     ready_timeout_wall_s: float = LIVE.healthy_timeout_wall_s
-    land_timeout_s: float = 60.0
+    #: wait this long for the landing [s, mission]; None: LIVE.land_wait_s of the highest vehicle
+    land_timeout_s: float | None = None
     kill_vehicle: int | None = None  #: fault injection: SIGKILL this vehicle's simulator ...
     kill_after_s: float = 5.0  #: ... this long after the goals were sent [s]
     #: the planner; None: the defaults with the live planning margin (core.tick.live_dmpc_config)
@@ -1412,7 +1413,10 @@ class Orchestrator:
                            for v in self.alive())
 
             try:
-                await self.wait_for(landed, self.clock.wall_period(self.cfg.land_timeout_s), "landing")
+                heights = [float(v.pos_enu_m[2] - homes_z[v.vid]) for v in self.alive() if v.pos_enu_m is not None]
+                wait_s = (self.cfg.land_timeout_s if self.cfg.land_timeout_s is not None
+                          else LIVE.land_wait_s(max(heights, default=0.0)))
+                await self.wait_for(landed, self.clock.wall_period(wait_s), "landing")
                 self.event("info", "landed")
             except VehicleError as exc:
                 self.event("warning", str(exc))
