@@ -230,8 +230,9 @@ class LiveConfig:
 
     def land_wait_s(self, height_m: float) -> float:
         """How long to wait for a vehicle ``height_m`` [m] above home to land and disarm [s,
-        mission]: 1.5 x its descent + 10 s, at least ``land_wait_min_s`` (from 90 m: 84 s; a
-        fixed 60 s gave up on paper-A at k_tight 3, 60-90 m up, while it came down)."""
+        mission]: 1.5 x its descent + 10 s, at least ``land_wait_min_s`` (from 90 m: 73 s of
+        descent, a 120 s wait; from 50 m, the paper's A: 80 s; a fixed 60 s gave up on paper-A at
+        k_tight 3, 60-90 m up, while it came down)."""
         return max(self.land_wait_min_s, 1.5 * self.land_time_s(height_m) + 10.0)
 
 

@@ -145,7 +145,7 @@ def test_vertical_formations_take_off_from_and_land_at_distinct_spots(tmp_path):
     col2.write_text(json.dumps({"points_enu_m": [[8, 0, 4], [8, 0, 10], [8, 0, 16], [13, 0, 4]]}))
     with lease(4) as first:
         r = _gcs(["transform", "--from", str(col), "--to", str(col2), "-n", "4", "--backend", "fake", "--speedup", "4",
-                  "--instance", str(first), "--json", "--quiet", "--log", "run.mcap", *FLY], cwd=tmp_path)
+                  "--instance", str(first), "--json", "--quiet", "--log", "run.mcap", "--force"], cwd=tmp_path)  # files: their own heights
     assert r.returncode == 0, r.stderr[-2000:]
     s = _summary(r)
     assert s["ok"] and s["collision_free"]
@@ -240,7 +240,7 @@ def test_attach_to_hand_started_simulators_airborne_and_duplicate_sysid(tmp_path
                       "--instance", str(first), "--quiet", *FLY], cwd=tmp_path, timeout=120)
             err = r.stderr.strip()
             assert r.returncode == 2 and err.count("\n") == 0 and "Traceback" not in err, err
-            assert "1.0 m above vehicle" in err and "2 m above every vehicle's home" in err, err
+            assert "1.00 m above vehicle 0" in err and "2 m above every vehicle's home" in err, err
             assert not any(probe_vehicle(k, urls[k]).armed for k in range(3))
             # the fleet origin 3 m below the homes: take-off altitudes are above each home
             r = _gcs(["transform", "--fleet", "fleet.toml", "--from", "line", "--to", "circle", "-n", "3",
@@ -270,7 +270,7 @@ def test_attach_to_hand_started_simulators_airborne_and_duplicate_sysid(tmp_path
 
 
 def test_transform_refuses_a_formation_it_cannot_fly_before_anything_starts(tmp_path):
-    r = _gcs(["transform", "--from", "paper-N", "--to", "paper-A", "--k-tight", "1", "--backend", "builtin", *FLY],
+    r = _gcs(["transform", "--from", "paper-N", "--to", "paper-A", "--k-tight", "1", "--backend", "builtin", "--force"],
              cwd=tmp_path, timeout=60)
     assert r.returncode == 2, r.stderr
     err = r.stderr.strip()

@@ -117,6 +117,7 @@ def test_plan_refuses_an_impossible_spacing_up_front() -> None:
         (("--scenario", "swap4", "--stall", "1@0+1"), "> 0 s"),
         (("--from", "line", "--to", "V", "-n", "5", "--altitude", "1"), "--altitude"),
         (("--scenario", "swap4", "--altitude", "5"), "--altitude"),
+        (("--from", "M", "--to", "A", "--altitude", "30"), "--altitude applies to generated"),
     ],
 )
 def test_plan_bad_input_exits_2_with_one_line(args: tuple[str, ...], needle: str) -> None:

@@ -32,7 +32,7 @@ from gcs.live.clock import MissionClock
 from gcs.live.vehicle_link import FakeAgentLink
 from gcs.cli.main import app
 from core.config import SAFETY
-from core.errors import ConfigError
+from core.errors import ConfigError, InputError
 from core.separation import verdict_from_tracks
 from gcs.live.exchange import LossConfig, LossyTransport, MemoryNetwork, PredictionExchange
 
@@ -42,9 +42,11 @@ GCS = [sys.executable, "-m", "gcs"]
 SCHEMAS = Path(os.environ.get("FOXGLOVE_SCHEMAS", ROOT.parent / "shared" / "foxglove-schemas"))
 runner = CliRunner()
 #: These runs test other things than the preflight capacity check (tests/test_capacity.py does):
-#: fly them whatever this machine's measured speed, which varies with the host's load; generated
-#: formations at 4 m (a take-off to 4 m and a landing from it take ~15 s less of mission time)
-FLY = ("--force", "--altitude", "4")
+#: fly them whatever this machine's measured speed, which varies with the host's load
+FLY = ("--force",)
+#: ... and generated formations at 4 m (a take-off to 4 m and a landing from it take ~15 s less
+#: of mission time than at the default 10 m)
+LOW = (*FLY, "--altitude", "4")
 
 
 # -- units -------------------------------------------------------------------------------------
@@ -407,10 +409,15 @@ def test_altitude_places_generated_formations_and_keeps_the_paper_sets_and_files
     p = plan(start="line", goal="V", n=5, altitude_m=4.0)
     assert np.allclose(p.start_enu_m[:, 2], 4.0) and np.allclose(p.legs[0].goal_enu_m[:, 2], 4.0)
     assert np.allclose(plan(start="line", goal="V", n=5).legs[0].goal_enu_m[:, 2], 10.0)  # the default
-    m = plan(start="M", goal="A", altitude_m=4.0)
-    assert np.allclose(m.start_enu_m, plan(start="M", goal="A").start_enu_m)
+    f = tmp_path / "f.json"
+    f.write_text(json.dumps({"points_enu_m": [[0, 0, 12], [6, 0, 12], [12, 0, 12], [18, 0, 12], [24, 0, 12]]}))
+    p = plan(start=str(f), goal="V", n=5, altitude_m=4.0)  # the file keeps its 12 m, the letter goes to 4
+    assert np.allclose(p.start_enu_m[:, 2], 12.0) and np.allclose(p.legs[0].goal_enu_m[:, 2], 4.0)
     mission = plan(mission_file="demo", n=6, altitude_m=6.0)
     assert all(np.min(leg.goal_enu_m[:, 2]) == pytest.approx(6.0) for leg in mission.legs)
+    # where it applies to no formation (the paper's M and A at 13), it is refused, not ignored
+    with pytest.raises(InputError, match="--altitude applies to generated"):
+        plan(start="M", goal="A", altitude_m=30.0)
 
 
 def test_the_landing_is_waited_for_as_long_as_arducopters_land_takes_from_that_height():
@@ -425,7 +432,11 @@ def test_the_landing_is_waited_for_as_long_as_arducopters_land_takes_from_that_h
     assert LIVE.land_time_s(-1.0) == 0.0
     assert LIVE.land_wait_s(10.0) == pytest.approx(60.0)
     assert LIVE.land_wait_s(90.0) == pytest.approx(1.5 * (80.0 / 1.5 + 20.0) + 10.0)
-    assert LIVE.land_wait_s(90.0) > 60.0 + 1.5 * 10.0  # past the old fixed wait with room to spare
+    from gcs.live.orchestrator import landing_wait_s
+
+    assert landing_wait_s([4.0, 90.0, 30.0]) == pytest.approx(LIVE.land_wait_s(90.0))  # the highest
+    assert landing_wait_s([90.0], 45.0) == 45.0  # TransformConfig.land_timeout_s, when given
+    assert landing_wait_s([]) == landing_wait_s([float("nan")]) == pytest.approx(60.0)  # none known: from the ground
 
 
 def test_the_live_planners_floor_stays_above_the_ground_also_on_the_way_back_home(tmp_path):
@@ -521,7 +532,7 @@ def _poses(decode, n):
 def test_fake_backend_run_logs_everything_and_validates(tmp_path):
     """Orchestrator + 5 agent processes + UDP + MCAP, vehicles simulated inside the agents."""
     log_path = tmp_path / "fake.mcap"
-    r = _run(["transform", *FLY, "--from", "line", "--to", "V", "-n", "5", "--backend", "fake", "--speedup", "6",
+    r = _run(["transform", *LOW, "--from", "line", "--to", "V", "-n", "5", "--backend", "fake", "--speedup", "6",
               "--log", str(log_path), "--no-land", "--json", "--instance", str(BASE_INSTANCE + 40)])
     assert r.returncode == 0, r.stderr[-2000:]
     s = json.loads(r.stdout)
@@ -586,7 +597,7 @@ def test_letter_transform_with_20pct_loss_lands(tmp_path):
     """Six vehicles, letter I → letter V with 20 % of prediction datagrams dropped, then land
     (speedup 4: at 6 the capacity preflight refuses six vehicles on two cores)."""
     log_path = tmp_path / "letters.mcap"
-    r = _run(["transform", *FLY, "--from", "I", "--to", "V", "-n", "6", "--backend", "builtin", "--speedup", "4",
+    r = _run(["transform", *LOW, "--from", "I", "--to", "V", "-n", "6", "--backend", "builtin", "--speedup", "4",
               "--instance", str(BASE_INSTANCE + 5), "--log", str(log_path), "--loss", "0.2", "--json", "--seed", "3"],
              timeout=140)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
@@ -754,7 +765,7 @@ def test_signal_stops_everything_within_5s_and_log_is_complete(tmp_path, sig, wa
     log_path = tmp_path / "sig.mcap"
     inst = BASE_INSTANCE + (15 if sig == signal.SIGINT else 30)
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    p = subprocess.Popen([*GCS, "transform", *FLY, "--from", "I", "--to", "V", "-n", "4", "--backend", "builtin",
+    p = subprocess.Popen([*GCS, "transform", *LOW, "--from", "I", "--to", "V", "-n", "4", "--backend", "builtin",
                           "--speedup", "8", "--force", "--instance", str(inst), "--log", str(log_path), "--quiet"],
                          cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     from gcs.runlog.reader import decode, read_log
@@ -799,7 +810,7 @@ def test_signal_stops_everything_within_5s_and_log_is_complete(tmp_path, sig, wa
 def test_kill9_of_gcs_leaves_readable_log_and_no_orphans(tmp_path):
     log_path = tmp_path / "k9.mcap"
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    p = subprocess.Popen([*GCS, "transform", *FLY, "--from", "I", "--to", "V", "-n", "3", "--backend", "builtin",
+    p = subprocess.Popen([*GCS, "transform", *LOW, "--from", "I", "--to", "V", "-n", "3", "--backend", "builtin",
                           "--speedup", "8", "--force", "--instance", str(BASE_INSTANCE + 45), "--log", str(log_path), "--quiet"],
                          cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=open(tmp_path / "stderr.txt", "w"))
     from gcs.runlog.reader import decode, read_log

@@ -28,7 +28,7 @@ def run_cmd(
                                                 "climb before the first formation (m)"),
     altitude: Optional[float] = typer.Option(None, "--altitude", help="altitude of the mission's generated "
                                              "formations, letters and shapes (m above the fleet origin; default "
-                                             "10; at least 2)"),
+                                             "10; 2 to 500)"),
     agents_per_process: Optional[int] = typer.Option(None, "--agents-per-process", help="logical DMPC agents per OS process "
                                            "on this machine (1: each its own process, as on companion computers; "
                                            "default: 1 up to 16 vehicles, else one process per core)"),

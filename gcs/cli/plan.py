@@ -90,7 +90,7 @@ def plan_cmd(
     n: Optional[int] = typer.Option(None, "-n", "--count", help="Vehicle count for --from/--to."),
     k_tight: float = typer.Option(10.0, "--k-tight", help="Compactness factor of paper-N / paper-A (n-to-a)."),
     altitude: Optional[float] = typer.Option(None, "--altitude", help="Altitude of generated formations, letters "
-                                             "and shapes (m; default 10; at least 2), as gcs transform's."),
+                                             "and shapes (m; default 10; 2 to 500), as gcs transform's."),
     seed: int = typer.Option(0, "--seed", help="Seed of the improved-GA assignment."),
     json_out: bool = typer.Option(False, "--json", help="Print the summary as JSON on stdout."),
     log: Optional[Path] = typer.Option(None, "--log", help="Write the run to this MCAP file (e.g. logs/plan.mcap)."),

@@ -162,8 +162,8 @@ def transform_cmd(
     takeoff_alt: Optional[float] = typer.Option(None, "--takeoff-alt", help="altitude vehicles that climb before "
                                                 "the first formation climb to (m; default its lowest slot)"),
     altitude: Optional[float] = typer.Option(None, "--altitude", help="altitude of generated formations, letters "
-                                             "and shapes (m above the fleet origin; the lowest slot of a vertical "
-                                             "one; default 10; at least 2); the paper's sets and files keep theirs"),
+                                             "and shapes (m above the fleet origin; default 10; 2 to 500); the "
+                                             "paper's sets and files keep theirs"),
     agents_per_process: Optional[int] = typer.Option(None, "--agents-per-process", help="logical DMPC agents per OS process "
                                            "on this machine (1: each its own process, as on companion computers; "
                                            "default: 1 up to 16 vehicles, else one process per core)"),

@@ -331,9 +331,21 @@ def preflight(cfg: TransformConfig) -> Plan:
         raise ConfigError(f"unknown assignment method {cfg.assign_method!r}; known: {', '.join((*METHODS, 'fixed'))}")
     if cfg.mission_file is not None:
         mission = load_mission(cfg.mission_file, cfg.n, known_methods=tuple(METHODS), altitude_m=cfg.altitude_m)
+        if cfg.altitude_m is not None:
+            other = load_mission(cfg.mission_file, cfg.n, known_methods=tuple(METHODS), altitude_m=cfg.altitude_m + 1.0)
+            if np.array_equal(other.start_enu_m, mission.start_enu_m) and all(
+                    np.array_equal(a.goal_enu_m, b.goal_enu_m) for a, b in zip(other.legs, mission.legs)):
+                raise InputError(f"--altitude applies to generated letters and shapes; every formation of "
+                                 f"{cfg.mission_file} keeps its own heights (the paper's sets, files)")
     else:
         start = resolve_formation(cfg.start, cfg.n, k_tight=cfg.k_tight, altitude_m=cfg.altitude_m)
         goal = resolve_formation(cfg.goal, cfg.n, k_tight=cfg.k_tight, altitude_m=cfg.altitude_m)
+        if cfg.altitude_m is not None and all(
+                np.array_equal(f.points_enu_m, resolve_formation(spec, cfg.n, k_tight=cfg.k_tight,
+                                                                 altitude_m=cfg.altitude_m + 1.0).points_enu_m)
+                for f, spec in ((start, cfg.start), (goal, cfg.goal))):
+            raise InputError(f"--altitude applies to generated letters and shapes; {cfg.start!r} and {cfg.goal!r} "
+                             "keep their own heights (the paper's sets, files)")
         if start.n != goal.n:
             raise InputError(f"count mismatch: start formation {cfg.start!r} has {start.n} slots, "
                              f"goal {cfg.goal!r} has {goal.n} (pass -n to resample generated letters)")
@@ -448,13 +460,17 @@ def preflight(cfg: TransformConfig) -> Plan:
     # a metre above, or below, a vehicle's own ground
     ground_i = int(np.argmax(homes[:, 2]))
     ground_z = float(homes[ground_i, 2])
-    for k, leg in enumerate(legs):
-        low = float(np.min(leg.goal_enu_m[:, 2]))
+    # (the start formation too where the take-off climbs straight into it)
+    formed = ([] if start_by_dmpc or cfg.fleet_file is not None
+              else [(f"the start formation {mission.start!r}", mission.start_enu_m)])
+    for what, pts in formed + [(f"leg {k + 1} formation {leg.name!r}", leg.goal_enu_m) for k, leg in enumerate(legs)]:
+        low = float(np.min(pts[:, 2]))
         if low < ground_z + 2.0 - 1e-9:
-            raise InputError(f"leg {k + 1} formation {leg.name!r} comes down to {low:.1f} m, {low - ground_z:.1f} m "
-                             f"above vehicle {ground_i}'s home ({ground_z:.1f} m above the fleet origin): every slot "
-                             "must be at least 2 m above every vehicle's home (a higher --altitude, or the fleet "
-                             "file's origin)")
+            where = (f"vehicle {ground_i}'s home ({ground_z:+.2f} m from the fleet origin)" if cfg.fleet_file is not None
+                     else "the ground")
+            hint = ("--altitude for generated formations" + (", or the fleet file's origin" if cfg.fleet_file else ""))
+            raise InputError(f"{what} comes down to {low:.2f} m, {low - ground_z:.2f} m above {where}: every slot "
+                             f"must be at least 2 m above every vehicle's home ({hint})")
     if not start_by_dmpc:
         check_flyable(Formation(mission.start, mission.start_enu_m), need_m=r_min_m, k_tight=scaled(mission.start),
                       label=f"the start formation {mission.start!r}", **kw)
@@ -510,6 +526,16 @@ def preflight(cfg: TransformConfig) -> Plan:
                 homes_enu_m=homes, end="land" if end == "rtl" else end, mission_name=mission.name,
                 link_urls=link_urls, airborne=airborne, probes=probes, origin=origin_pt.as_tuple(),
                 takeoff_note=takeoff_note, agent_hosts=agent_hosts, agent_launch=agent_launch, control=control)
+
+
+def landing_wait_s(heights_m: list[float], fixed_s: float | None = None) -> float:
+    """How long to wait for a fleet to land [s, mission]: ``fixed_s`` if given, else as long as
+    ArduCopter's LAND takes from the highest of ``heights_m`` [m above each home]
+    (``LiveConfig.land_wait_s``; NaN heights and an empty fleet count as on the ground)."""
+    if fixed_s is not None:
+        return float(fixed_s)
+    finite = [h for h in heights_m if math.isfinite(h)]
+    return LIVE.land_wait_s(max(finite, default=0.0))
 
 
 def spot_spacing_m(r_min_m: float) -> float:
@@ -1414,9 +1440,8 @@ class Orchestrator:
 
             try:
                 heights = [float(v.pos_enu_m[2] - homes_z[v.vid]) for v in self.alive() if v.pos_enu_m is not None]
-                wait_s = (self.cfg.land_timeout_s if self.cfg.land_timeout_s is not None
-                          else LIVE.land_wait_s(max(heights, default=0.0)))
-                await self.wait_for(landed, self.clock.wall_period(wait_s), "landing")
+                await self.wait_for(landed, self.clock.wall_period(landing_wait_s(heights, self.cfg.land_timeout_s)),
+                                    "landing")
                 self.event("info", "landed")
             except VehicleError as exc:
                 self.event("warning", str(exc))
