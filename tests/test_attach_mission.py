@@ -249,6 +249,12 @@ def test_attach_to_hand_started_simulators_airborne_and_duplicate_sysid(tmp_path
             assert r.returncode == 0, r.stderr[-2000:]
             s = _summary(r)
             assert s["ok"] and s["end"] == "hold"
+            # ... and the planner's floor is 2 m above the homes (the ground), not above the origin
+            from gcs.runlog.reader import read_log
+
+            floor = read_log(Path(s["log"]) if Path(s["log"]).is_absolute() else tmp_path / s["log"]).meta(
+                "config")["dmpc"]["workspace_min_enu_m"][2]
+            assert floor == pytest.approx(3.0 + 2.0, abs=0.05), floor
             held = [probe_vehicle(k, urls[k]) for k in range(3)]
             # the line's slots are 6 m above the origin, 3 m above these homes
             assert all(p.armed and abs(p.rel_alt_m - 3.0) < 0.6 for p in held), [(p.armed, p.rel_alt_m) for p in held]
