@@ -223,8 +223,9 @@ class LiveConfig:
 
     def land_time_s(self, height_m: float) -> float:
         """How long ArduCopter's LAND takes to come down ``height_m`` [m above home] [s,
-        mission], at the LAND speeds above (no touch-down detection)."""
-        h = max(0.0, float(height_m))
+        mission], at the LAND speeds above (no touch-down detection; an unknown height, NaN, as on
+        the ground)."""
+        h = max(0.0, float(height_m)) if math.isfinite(height_m) else 0.0
         high = max(0.0, h - self.land_alt_low_m)
         return high / self.land_speed_high_mps + (h - high) / self.land_speed_mps
 

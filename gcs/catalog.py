@@ -19,8 +19,10 @@ from importlib.resources.abc import Traversable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from core import formation as _core
-from core.errors import FormationError
+from core.errors import FormationError, InputError
 from core.formation import (
     Formation,
     FormationInfo,
@@ -76,6 +78,22 @@ def resolve_formation(spec: str, n: int | None = None, **options: Any) -> Format
     return _core.resolve_formation(spec, n, library=lib,
                                    file_data=read_formation_file(spec) if _is_file_spec(spec, lib) else None,
                                    **options)
+
+
+def check_altitude_applies(specs: list[str], n: int, altitude_m: float | None, where: str, **options: Any) -> None:
+    """Refuse (InputError) an ``altitude_m`` [m] that moves none of the formations ``specs`` of
+    ``n`` slots: the paper's sets and files keep their heights, so it would be ignored. None:
+    nothing asked, nothing to check; ``options`` as :func:`resolve_formation`'s."""
+    if altitude_m is None:
+        return
+    lib = library()
+    for spec in specs:
+        if not _is_file_spec(spec, lib) and not np.array_equal(
+                resolve_formation(spec, n, altitude_m=altitude_m, **options).points_enu_m,
+                resolve_formation(spec, n, altitude_m=altitude_m + 1.0, **options).points_enu_m):
+            return
+    raise InputError(f"--altitude applies to generated letters and shapes; {where} keep their own heights "
+                     "(the paper's sets, files)")
 
 
 def list_formations() -> list[FormationInfo]:

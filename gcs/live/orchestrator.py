@@ -320,7 +320,7 @@ class Plan:
 
 def preflight(cfg: TransformConfig) -> Plan:
     """Check everything before anything starts; raise InputError/SitlError with one line."""
-    from gcs.catalog import resolve_formation
+    from gcs.catalog import check_altitude_applies, resolve_formation
     from gcs.live.mission import Leg, Mission, closest_ground_pair, ground_spacing_m, load_mission
     from core.assign import METHODS
     from core.formation import ground_homes_enu_m
@@ -331,21 +331,13 @@ def preflight(cfg: TransformConfig) -> Plan:
         raise ConfigError(f"unknown assignment method {cfg.assign_method!r}; known: {', '.join((*METHODS, 'fixed'))}")
     if cfg.mission_file is not None:
         mission = load_mission(cfg.mission_file, cfg.n, known_methods=tuple(METHODS), altitude_m=cfg.altitude_m)
-        if cfg.altitude_m is not None:
-            other = load_mission(cfg.mission_file, cfg.n, known_methods=tuple(METHODS), altitude_m=cfg.altitude_m + 1.0)
-            if np.array_equal(other.start_enu_m, mission.start_enu_m) and all(
-                    np.array_equal(a.goal_enu_m, b.goal_enu_m) for a, b in zip(other.legs, mission.legs)):
-                raise InputError(f"--altitude applies to generated letters and shapes; every formation of "
-                                 f"{cfg.mission_file} keeps its own heights (the paper's sets, files)")
+        check_altitude_applies([mission.start, *mission.legs_spec], mission.n, cfg.altitude_m,
+                               f"the formations of {cfg.mission_file}")
     else:
         start = resolve_formation(cfg.start, cfg.n, k_tight=cfg.k_tight, altitude_m=cfg.altitude_m)
         goal = resolve_formation(cfg.goal, cfg.n, k_tight=cfg.k_tight, altitude_m=cfg.altitude_m)
-        if cfg.altitude_m is not None and all(
-                np.array_equal(f.points_enu_m, resolve_formation(spec, cfg.n, k_tight=cfg.k_tight,
-                                                                 altitude_m=cfg.altitude_m + 1.0).points_enu_m)
-                for f, spec in ((start, cfg.start), (goal, cfg.goal))):
-            raise InputError(f"--altitude applies to generated letters and shapes; {cfg.start!r} and {cfg.goal!r} "
-                             "keep their own heights (the paper's sets, files)")
+        check_altitude_applies([cfg.start, cfg.goal], start.n, cfg.altitude_m, f"{cfg.start!r} and {cfg.goal!r}",
+                               k_tight=cfg.k_tight)
         if start.n != goal.n:
             raise InputError(f"count mismatch: start formation {cfg.start!r} has {start.n} slots, "
                              f"goal {cfg.goal!r} has {goal.n} (pass -n to resample generated letters)")
@@ -534,8 +526,7 @@ def landing_wait_s(heights_m: list[float], fixed_s: float | None = None) -> floa
     (``LiveConfig.land_wait_s``; NaN heights and an empty fleet count as on the ground)."""
     if fixed_s is not None:
         return float(fixed_s)
-    finite = [h for h in heights_m if math.isfinite(h)]
-    return LIVE.land_wait_s(max(finite, default=0.0))
+    return max((LIVE.land_wait_s(h) for h in heights_m), default=LIVE.land_wait_s(0.0))
 
 
 def spot_spacing_m(r_min_m: float) -> float:

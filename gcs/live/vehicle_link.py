@@ -271,8 +271,7 @@ class MavsdkAgentLink:
 
     async def land(self) -> None:
         # as long as ArduCopter's LAND takes from this height (two minutes at least)
-        height = self.link.telemetry().rel_alt_m
-        wait_s = max(120.0, LIVE.land_wait_s(height if math.isfinite(height) else 0.0))
+        wait_s = max(120.0, LIVE.land_wait_s(self.link.telemetry().rel_alt_m))
         await self.link.land(timeout_s=self.clock.wall_period(wait_s) + 5.0)
 
     async def close(self) -> None:

@@ -23,7 +23,7 @@ from core.errors import InputError, LogError
 from core.offline import OfflineConfig, OfflineResult, simulate
 from core.scenarios import SCENARIO_NAMES, Scenario, from_formations, get_scenario
 from core.tick import live_dmpc_config
-from gcs.catalog import library, resolve_formation
+from gcs.catalog import check_altitude_applies, library, resolve_formation
 
 #: Progress callback (sim time [s], time limit [s], vehicles arrived).
 ProgressFn = Callable[[float, float, int], None]
@@ -66,11 +66,7 @@ def build_scenario(
         raise InputError(f"-n must be >= 1, got {n}")
     start = resolve_formation(from_spec, n, k_tight=k_tight, altitude_m=altitude_m)
     goal = resolve_formation(to_spec, n if n is not None else start.n, k_tight=k_tight, altitude_m=altitude_m)
-    if altitude_m is not None and all(
-            np.array_equal(f.points_enu_m, resolve_formation(spec, m, k_tight=k_tight, altitude_m=altitude_m + 1.0).points_enu_m)
-            for f, spec, m in ((start, from_spec, n), (goal, to_spec, n if n is not None else start.n))):
-        raise InputError(f"--altitude applies to generated letters and shapes; {from_spec!r} and {to_spec!r} keep "
-                         "their own heights (the paper's sets, files)")
+    check_altitude_applies([from_spec, to_spec], start.n, altitude_m, f"{from_spec!r} and {to_spec!r}", k_tight=k_tight)
     scaled = k_tight if any(f.startswith("paper-") for f in (from_spec, to_spec)) else None
     return _checked(from_formations(start, goal, k_tight=k_tight, seed=seed), scaled, dmpc)
 
