@@ -11,6 +11,7 @@ no clock or machine load enters the runs (the solver's floating point aside).
     python bench/stall_sweep.py --set 100 -n 100   # 50 of 100 stopped: contiguous and interleaved
     python bench/stall_sweep.py --autopilot-model logs/.../autopilot-model.json --json
     python bench/stall_sweep.py --across grid:O,grid:S,circle:grid   # the set in each (45 cases)
+    python bench/stall_sweep.py --no-hot-start     # PIQP every step (no active-set hot start)
 
 Cases (``IDS@T+S``: the agents of vehicles IDS stop at T s for S s, as one agent process):
 contiguous blocks (``lo``, ``mid``, ``hi``: a half of the fleet, a spatial block of the grid;
@@ -49,14 +50,14 @@ SETS = {
 }
 
 
-def _one(args: tuple[str, str, int, str, str, str | None]) -> dict:
-    ids, when, n, start, goal, model_path = args
+def _one(args: tuple[str, str, int, str, str, str | None, bool]) -> dict:
+    ids, when, n, start, goal, model_path, hot_start = args
     from core.dmpc import DmpcConfig
     from core.offline import OfflineConfig
     from gcs.cli.plan import parse_stall
     from gcs.plan.run import build_scenario, run_plan
 
-    cfg = DmpcConfig()
+    cfg = DmpcConfig(hot_start=hot_start)
     if model_path is not None:
         import dataclasses
 
@@ -85,6 +86,7 @@ def main() -> int:
     ap.add_argument("--across", default=None, help="fly the set in each of these START:GOAL pairs, comma-separated "
                     "(instead of --from/--to): 15 cases a set are too few to rank small changes")
     ap.add_argument("--autopilot-model", default=None, help="plan with this model (gcs sitl identify)")
+    ap.add_argument("--no-hot-start", action="store_true", help="PIQP every step (DmpcConfig.hot_start off)")
     ap.add_argument("--jobs", type=int, default=2, help="cases flown at once (default 2: both cores)")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args()
@@ -98,7 +100,7 @@ def main() -> int:
         if not pairs or any(len(p) != 2 or not all(p) for p in pairs):
             print(f"error: --across wants START:GOAL pairs separated by commas, got {a.across!r}", file=sys.stderr)
             return 2
-    cases = [(ids, when, n, start, goal, a.autopilot_model) for start, goal in pairs for ids, when in SETS[a.set]]
+    cases = [(ids, when, n, start, goal, a.autopilot_model, not a.no_hot_start) for start, goal in pairs for ids, when in SETS[a.set]]
     many = len(pairs) > 1
     t0 = time.perf_counter()
     try:

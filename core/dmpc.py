@@ -123,6 +123,7 @@ import numpy as np
 
 from core.config import DEGRADE, LIMITS, SAFETY, TIMING, LimitsConfig, RunConfig, SafetyConfig, TimingConfig
 from core.autopilot import AutopilotModel
+from core.active_set import prepare as prepare_active_set, solve_on_active_set
 from core.dmpc_model import Z_POS, PredictionMatrices, build_closed_loop_prediction, build_prediction
 from core.errors import ConfigError
 
@@ -137,6 +138,7 @@ _INF = 1e30  # PIQP treats |bound| >= 1e30 as infinite
 #: lower bound of an unused collision slot row (0·U − ε ≥ −1000: never binds). Finite on purpose:
 #: a row infinite on both sides makes PIQP print a warning on every update.
 _UNUSED_SLOT_LO = -1e3
+_DUAL_ACTIVE = 1e-7  # a PIQP multiplier above this marks its row active (the next step's guess)
 #: a third layout with this many collision slots serves the common case of a few conflicts
 _SMALL_SLOTS = 3
 
@@ -225,6 +227,10 @@ class DmpcConfig:
     solver: str = "dense"  #: PIQP backend: "dense" or "sparse"
     qp_mode: str = "update"  #: "update" (fixed slots, setup once) or "rebuild" (setup each step)
     max_iter: int = 60  #: PIQP iteration limit
+    #: first try the last step's active set of the same QP layout (core.active_set): when its
+    #: KKT conditions hold, that is the QP's optimum, exactly, without PIQP; else PIQP solves it
+    #: (``qp_mode="update"`` only). False: PIQP every step
+    hot_start: bool = True
     #: plan with this model of the autopilot's closed loop (core.autopilot; ``gcs sitl
     #: identify``): the rows, the cost and the published prediction are the *vehicle's*
     #: predicted positions and velocities, the plan only its setpoints. None: the vehicle is
@@ -723,6 +729,10 @@ class DmpcPlanner:
         self._qp_brake = (self._qp if (a_b, j_b) == (config.accel_max_mps2, config.jerk_max_mps3) else
                           _QpTemplate.get(dataclasses.replace(config, accel_max_mps2=a_b, jerk_max_mps3=j_b)))
         self._solvers: dict[Any, Any] = {}  # one PIQP instance per layout (update mode)
+        self._active: dict[Any, tuple[np.ndarray, np.ndarray]] = {}  # last active set per layout
+        if config.hot_start:
+            prepare_active_set()
+        self.hot_starts = 0  #: steps solved on the last active set, without PIQP
 
     @property
     def last_step(self) -> MpcStep | None:
@@ -1137,6 +1147,18 @@ class DmpcPlanner:
             c[n_u + n_c :] = 0.0
             x_u = layout.x_u_fixed.copy()
             x_u[n_u + n_c :] = _INF
+            guess = self._active.get(key) if cfg.hot_start else None
+            if guess is not None:
+                lo = np.concatenate([hl, layout.x_l_fixed])
+                hi = np.concatenate([hu, x_u])
+                hot = solve_on_active_set(qp.p_inverse(layout), c, qp.constraint_rows(layout, g_arg), lo, hi,
+                                          guess[0], guess[1])
+                if hot is not None:
+                    self._active[key] = (hot.at_lo, hot.at_hi)
+                    self.hot_starts += 1
+                    a_u = qp.accel_u
+                    return ("solved", np.clip(hot.x[:n_u], -a_u, a_u), np.minimum(hot.x[n_u : n_u + n_c], 0.0), 0,
+                            "hot-start", (time.perf_counter() - t0) * 1e3)
             solver = self._solvers.get(key)
             g0m = qp.as_solver_matrix(g_arg if g_arg is not None else layout.g_fixed, layout.g_pattern)
         else:
@@ -1166,9 +1188,14 @@ class DmpcPlanner:
         name = str(getattr(st, "name", st))
         ok = st == piqp.PIQP_SOLVED
         x = np.array(solver.result.x) if ok else None
-        solve_ms = (time.perf_counter() - t0) * 1e3
         if not ok or x is None or not np.all(np.isfinite(x)):
-            return "failed", np.zeros(n_u), np.zeros(0), iters, name, solve_ms
+            self._active.pop(key, None)
+            return "failed", np.zeros(n_u), np.zeros(0), iters, name, (time.perf_counter() - t0) * 1e3
+        if cfg.hot_start and cfg.qp_mode == "update":
+            r = solver.result
+            self._active[key] = (np.concatenate([np.asarray(r.z_l) > _DUAL_ACTIVE, np.asarray(r.z_bl) > _DUAL_ACTIVE]),
+                                 np.concatenate([np.asarray(r.z_u) > _DUAL_ACTIVE, np.asarray(r.z_bu) > _DUAL_ACTIVE]))
+        solve_ms = (time.perf_counter() - t0) * 1e3
         a_u = qp.accel_u
         u = np.clip(x[:n_u], -a_u, a_u)
         slack = np.minimum(x[n_u : n_u + n_c], 0.0)
@@ -1294,6 +1321,8 @@ class _QpTemplate:
         self.g_jerk = np.eye(n_u) - np.eye(n_u, k=-3) if self.jerk_step is not None else np.zeros((0, n_u))
         self._jerk_tile = None if self.jerk_step is None else np.tile(self.jerk_step, kn)  # (3K,) [m/s²]
         self._layouts: dict[tuple[tuple[bool, bool, bool], int], _Layout] = {}
+        self._p_inv: dict[tuple[tuple[bool, bool, bool], int], np.ndarray] = {}
+        self._rows: dict[tuple[tuple[bool, bool, bool], int], np.ndarray] = {}
 
     @classmethod
     def get(cls, cfg: DmpcConfig) -> "_QpTemplate":
@@ -1328,6 +1357,28 @@ class _QpTemplate:
         lay = _Layout(box_axes, m_base, g_base, self.as_solver_matrix(p_fixed), g_fixed, x_l, x_u, pattern)
         self._layouts[(box_axes, slots)] = lay
         return lay
+
+    def p_inverse(self, layout: _Layout) -> np.ndarray:
+        """P⁻¹ of ``layout`` (dense, cached): the active-set solve's (core.active_set)."""
+        key = (layout.box_axes, layout.g_fixed.shape[1] - self.n_u)
+        inv = self._p_inv.get(key)
+        if inv is None:
+            p = layout.p_fixed
+            inv = np.linalg.inv(p.toarray() if hasattr(p, "toarray") else np.asarray(p))
+            self._p_inv[key] = inv
+        return inv
+
+    def constraint_rows(self, layout: _Layout, g: np.ndarray | None) -> np.ndarray:
+        """C = [G; I] of the active-set solve: ``layout``'s rows with the collision rows of
+        ``g`` (None: the layout's own, cached), then one unit row per variable (its box)."""
+        if g is not None:
+            return np.vstack([g, np.eye(g.shape[1])])
+        key = (layout.box_axes, layout.g_fixed.shape[1] - self.n_u)
+        rows = self._rows.get(key)
+        if rows is None:
+            rows = np.vstack([layout.g_fixed, np.eye(layout.g_fixed.shape[1])])
+            self._rows[key] = rows
+        return rows
 
     def as_solver_matrix(self, m: np.ndarray, pattern: np.ndarray | None = None) -> Any:
         """Dense: Fortran-ordered array; sparse: CSC (PIQP's input formats).
@@ -1479,6 +1530,15 @@ class _QpTemplate:
             v_b = np.zeros((cfg.horizon_k, 3))
             v_b[:, 2] = np.sign(v0[2]) * np.maximum(abs(v0[2]) - dv_k, 0.0)
             lim = np.maximum(self.apothem_mps, np.abs(self.poly_n @ u_xy)[:, None] * along[None, :] + 1e-6)
+        elif self._brake_within_bounds(v0, u_prev):
+            # the brake's knots stay inside every face and the vertical bounds, so nothing is
+            # relaxed: the same rows as below, without running the brake (~0.1 ms)
+            kn = cfg.horizon_k
+            parts_l.append((-self.apothem_mps - proj[:, None]).repeat(kn, axis=1).ravel())
+            parts_u.append((self.apothem_mps - proj[:, None]).repeat(kn, axis=1).ravel())
+            parts_l.append(np.full(kn, -cfg.vel_max_down_mps - v0[2]))
+            parts_u.append(np.full(kn, cfg.vel_max_up_mps - v0[2]))
+            return self._jerk_bounds(parts_l, parts_u, u_prev, box_axes)
         else:
             u_b = self.brake_inputs(v0, u_prev).reshape(cfg.horizon_k, 3)
             v_b = v0 + cfg.h_s * np.cumsum(u_b, axis=0)  # (K, 3) velocities at the knots
@@ -1490,6 +1550,25 @@ class _QpTemplate:
         parts_l.append(-down - v0[2])
         parts_u.append(up - v0[2])
         return self._jerk_bounds(parts_l, parts_u, u_prev, box_axes)
+
+    def _brake_within_bounds(self, v0: np.ndarray, u_prev: np.ndarray | None) -> bool:
+        """True when the jerk-limited brake from ``v0`` [m/s] (``u_prev`` [m/s²] applied last)
+        provably keeps every knot's velocity inside the polygon's apothem and the vertical
+        bounds, by 0.01 m/s: then :meth:`bounds` relaxes nothing. Per axis the brake's speed
+        never exceeds |v0| + |u0|·h·(|u0|/(j·h) + 1), u0 the input applied last (clipped to ±a):
+        the input ramps to the braking side in at most ⌈|u0|/(j·h)⌉ steps, each adding at most
+        |u0|·h, and then brakes towards rest (also past a zero crossing it ramps back)."""
+        cfg = self.cfg
+        js = self.jerk_step
+        assert js is not None
+        h = cfg.h_s
+        a_ax = self.accel_u
+        ex = []
+        for ax in range(3):
+            u0 = 0.0 if u_prev is None else min(abs(float(u_prev[ax])), float(a_ax[ax]))
+            ex.append(abs(float(v0[ax])) + u0 * h * (u0 / float(js[ax]) + 1.0))
+        return (math.hypot(ex[0], ex[1]) + 0.01 <= self.apothem_mps
+                and ex[2] + 0.01 <= min(cfg.vel_max_up_mps, cfg.vel_max_down_mps))
 
     def _jerk_bounds(self, parts_l: list[np.ndarray], parts_u: list[np.ndarray], u_prev: np.ndarray | None,
                      box_axes: tuple[bool, bool, bool]) -> tuple[np.ndarray, np.ndarray, tuple[bool, bool, bool]]:

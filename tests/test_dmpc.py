@@ -580,3 +580,31 @@ def test_a_co_frozen_neighbour_is_kept_apart_along_both_straight_runs():
     assert apart_m < cfg.r_min_m and not rows
     apart_m, rows = straight_runs_min_m(True)
     assert apart_m >= cfg.r_min_m and rows == (CO_FREEZE_ID_BASE + 1,)
+
+
+def test_bounds_skip_the_brake_only_where_it_relaxes_nothing():
+    """_QpTemplate.bounds skips the jerk-limited brake when its knots provably stay inside the
+    velocity bounds (_brake_within_bounds): the rows must be those the brake would give, to the
+    bit, on random states and inputs applied last; for the default and a slowed fleet's bounds."""
+    import dataclasses
+
+    from core.dmpc import _QpTemplate, _cached_prediction
+
+    for cfg in (DmpcConfig(), dataclasses.replace(DmpcConfig(), vel_max_xy_mps=1.2, accel_max_mps2=0.4,
+                                                  jerk_max_mps3=0.3)):
+        qp = _QpTemplate(cfg)
+        pm = _cached_prediction(cfg)
+        rng = np.random.default_rng(5)
+        skipped = ran = 0
+        for _ in range(3000):
+            x0 = np.concatenate([rng.uniform(-50, 50, 3), rng.uniform(-6, 6, 3) * rng.choice([0.05, 0.3, 1.0])])
+            u_prev = rng.uniform(-3, 3, 3) * rng.choice([0.0, 0.3, 1.0])
+            fast = qp.bounds(pm, x0, u_prev)
+            skip = qp._brake_within_bounds(x0[3:], u_prev)
+            qp._brake_within_bounds = lambda v, u: False  # type: ignore[method-assign]
+            full = qp.bounds(pm, x0, u_prev)
+            del qp._brake_within_bounds
+            assert fast[2] == full[2] and np.array_equal(fast[0], full[0]) and np.array_equal(fast[1], full[1])
+            skipped += skip
+            ran += not skip
+        assert skipped > 300 and ran > 300  # both branches taken

@@ -148,9 +148,13 @@ def test_bench_dmpc_small_json() -> None:
     )
     assert res.returncode == 0, res.stderr[-2000:]
     out = json.loads(res.stdout)
-    (speed,) = out["speed"]
-    assert speed["solver"] == "dense" and speed["qp_mode"] == "update" and speed["vehicle_steps"] > 300
-    assert 0 < speed["total_ms_p50"] <= speed["total_ms_p99"] <= speed["total_ms_max"]
+    speed, piqp_only = out["speed"]  # --no-variants: the default, then PIQP every step, side by side
+    for row in (speed, piqp_only):
+        assert row["solver"] == "dense" and row["qp_mode"] == "update" and row["vehicle_steps"] > 300
+        assert 0 < row["total_ms_p50"] <= row["total_ms_p99"] <= row["total_ms_max"]
+    assert speed["hot_start"] and not piqp_only["hot_start"]
+    assert 0.3 < speed["hot_share"] <= 1 and piqp_only["hot_share"] == 0 and piqp_only["iterations_p50"] > 0
+    assert speed["vehicle_steps"] == piqp_only["vehicle_steps"]  # the same flight
     one, two = out["scale"]  # --jobs 1,2 (the default): the single-core path, then both cores
     assert (one["jobs"], two["jobs"]) == (1, 2)
     for scale in (one, two):

@@ -47,6 +47,8 @@ class SpeedRow:
     build_ms_p50: float
     iterations_p50: float
     fallbacks: int
+    hot_start: bool = True  #: the last step's active set tried first (core.active_set)
+    hot_share: float = 0.0  #: share of the steps solved that way, without PIQP
 
 
 @dataclass(frozen=True)
@@ -75,16 +77,21 @@ class ScaleRow:
 def bench_speed(
     config: DmpcConfig | None = None,
     scenarios: Sequence[str] = ("swap4", "m-to-a", "n-to-a@2"),
-    variants: Sequence[tuple[str, str]] = (("dense", "update"), ("dense", "rebuild"), ("sparse", "update"), ("sparse", "rebuild")),
+    variants: Sequence[tuple[str, str] | tuple[str, str, bool]] = (
+        ("dense", "update", True), ("dense", "update", False), ("dense", "rebuild"), ("sparse", "update", True),
+        ("sparse", "update", False), ("sparse", "rebuild")),
     progress: BenchProgress | None = None,
 ) -> list[SpeedRow]:
-    """Time every vehicle step of ``scenarios`` ("name" or "name@k_tight") per variant."""
+    """Time every vehicle step of ``scenarios`` ("name" or "name@k_tight") per variant:
+    (solver, qp_mode[, hot_start]); hot_start (update mode only) defaults to the config's."""
     base = config or DmpcConfig()
     rows = []
     total = len(variants) * len(scenarios)
     done = 0
-    for solver, mode in variants:
-        cfg = dataclasses.replace(base, solver=solver, qp_mode=mode)
+    for var in variants:
+        solver, mode = var[0], var[1]
+        hot = bool(var[2]) if len(var) > 2 else base.hot_start  # type: ignore[misc]
+        cfg = dataclasses.replace(base, solver=solver, qp_mode=mode, hot_start=hot and mode == "update")
         tot: list[np.ndarray] = []
         sol: list[float] = []
         bld: list[float] = []
@@ -116,7 +123,8 @@ def bench_speed(
             SpeedRow(
                 solver, mode, int(t_all.size), float(np.percentile(t_all, 50)), float(np.percentile(t_all, 99)),
                 float(t_all.max()), float(np.percentile(sol, 50)), float(np.percentile(bld, 50)),
-                float(np.percentile(np.concatenate(its), 50)), fb,
+                float(np.percentile(np.concatenate(its), 50)), fb, cfg.hot_start,
+                float(np.mean(np.concatenate(its) == 0)) if cfg.hot_start else 0.0,
             )
         )
     return rows

@@ -243,9 +243,11 @@ def bench_dmpc_cmd(
 
         if speed:
             variants = (
-                (("dense", "update"), ("dense", "rebuild"), ("sparse", "update"), ("sparse", "rebuild"))
+                (("dense", "update", True), ("dense", "update", False), ("dense", "rebuild"),
+                 ("sparse", "update", True), ("sparse", "update", False), ("sparse", "rebuild"))
                 if all_variants
-                else ((cfg.solver, cfg.qp_mode),)
+                # the default, and the same with PIQP every step (the path before the hot start)
+                else ((cfg.solver, cfg.qp_mode, True), (cfg.solver, cfg.qp_mode, False))
             )
             out["speed"] = [dataclasses.asdict(r) for r in bench_speed(cfg, speed_list, variants=variants, progress=cb)]
         if scale:
@@ -257,18 +259,20 @@ def bench_dmpc_cmd(
         print_json(out)
         return
     if speed:
-        t = Table(title="DMPC step per vehicle, K=15, build+solve [ms] (target p50 ≤ 1, p99 ≤ 5)")
-        for col in ("solver", "mode", "steps", "p50", "p99", "max", "solve50", "build50", "iter", "fb"):
+        t = Table(title="DMPC step per vehicle, K=15, build+solve [ms] (target p50 ≤ 0.3); hot: the last step's "
+                  "active set tried first, and the share of steps it solved without PIQP")
+        for col in ("solver", "mode", "hot", "steps", "p50", "p99", "max", "solve50", "build50", "iter", "fb"):
             t.add_column(col)
         for r in out["speed"]:
             t.add_row(
-                r["solver"], r["qp_mode"], str(r["vehicle_steps"]), f"{r['total_ms_p50']:.3f}", f"{r['total_ms_p99']:.3f}",
+                r["solver"], r["qp_mode"], f"{100 * r['hot_share']:.0f} %" if r["hot_start"] else "off",
+                str(r["vehicle_steps"]), f"{r['total_ms_p50']:.3f}", f"{r['total_ms_p99']:.3f}",
                 f"{r['total_ms_max']:.2f}", f"{r['solve_ms_p50']:.3f}", f"{r['build_ms_p50']:.3f}",
                 f"{r['iterations_p50']:.0f}", str(r["fallbacks"]),
             )
         console.print(t)
     if scale:
-        t = Table(title="random transitions, constant density (target 100 % at 13/25, ≥ 95 % at 100; 100 in < 7.7 s); "
+        t = Table(title="random transitions, constant density (target 100 % at 13/25, ≥ 95 % at 100; 100 in < 2.4 s of compute); "
                   "jobs: trials at once (a transition's cpu is one core's either way; batch s: all its trials)")
         for col in ("n", "jobs", "cube m", "success", "apart/arrived", "transit s", "cpu s mean/max",
                     "batch s", "s/trial", "min sep m", "fb", "step ms p50/p99"):

@@ -162,8 +162,9 @@ def machine_speed(model: CostModel = COSTS, repeats: int = 30) -> float:
 
     # the yardstick is the machine, not the planner: the reference figure was timed on the
     # paper's planner, and the jerk rows (the default since stop 20) cost ~40 % more per step,
-    # which would read as a machine 1.4-2x slower (13 vehicles on ArduPilot SITL were refused)
-    planner = DmpcPlanner(0, DmpcConfig(jerk_max_mps3=None))
+    # which would read as a machine 1.4-2x slower (13 vehicles on ArduPilot SITL were refused);
+    # likewise PIQP every step: the hot start (core.active_set) skips it on most steps
+    planner = DmpcPlanner(0, DmpcConfig(jerk_max_mps3=None, hot_start=False))
     k = planner.config.horizon_k
     nbs = [NeighbourPrediction(j, 0.0, np.tile([6.0, 2.0 * j - 3.0, 10.0], (k, 1)), None, 0.2) for j in range(4)]
     key = b"k" * 32
