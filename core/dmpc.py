@@ -77,6 +77,17 @@ dense/sparse × update/rebuild (quiet machine, 4764 vehicle steps, build + solve
 p50 0.64 / p99 1.37 ms, dense rebuild 0.64 / 1.11 ms (a tie: setup() is cheap at this size and
 an exact-size QP needs one iteration fewer), sparse update 0.87 / 1.35, sparse rebuild
 0.98 / 1.44. Dense update is the default: no per-step allocation, same median.
+
+Hot start (``hot_start``, default on; :mod:`core.active_set`). A step's QP differs little from
+the last one's, and so does the set of rows that hold with equality at its optimum. Given that
+set, the optimum is one linear solve, and the KKT conditions say whether it is the QP's optimum
+(P is positive definite, so the optimum is unique): the active rows at their bounds, every other
+row inside, each multiplier on its side. So each layout keeps the active set of its last solve
+(PIQP's multipliers above 1e-7, or the set the hot start certified); the next step first solves
+on it, with up to 3 fix-ups (violated rows in, wrong-signed rows out), and calls PIQP only when
+no set is certified. On ``gcs bench dmpc``'s steps 89 % are solved that way, and the step's p50
+falls from 1.44 to 0.75 ms (solve 0.83 to 0.16 ms). The plans are PIQP's to its tolerance
+(positions within 6e-6 m over whole flights; the certified point's cost is at least as low).
 Safety check (beyond the paper): the collision rows are soft and each neighbour is constrained
 at one step, so in a squeeze (or after a plan jumps into a neighbour it had no row for) the QP
 can return a plan that passes closer than r_min. Every plan's first ``safety_check_steps`` (1 s)
