@@ -98,10 +98,13 @@ def test_an_over_capacity_fleet_starts_slowed_as_far_as_its_dilated_agents_need(
         return start_scale(estimate(n, 1.0, "builtin", cores=2, speed_factor=1.0), 0.2)
 
     assert sc(13) == 1.0  # fits: full speed
-    mid = sc(40)
-    assert 0.2 < mid < 1.0
+    # 40: its CPU fits, but an agent process of 20 is past agent_process_max: over capacity,
+    # started just below full speed (and each leg at the governor's floor)
     assert not estimate(40, 1.0, "builtin", cores=2, speed_factor=1.0).fits
-    assert sc(45) < mid  # more vehicles, slower
+    assert 0.9 < sc(40) < 1.0
+    mid = sc(58)  # its CPU does not fit: slowed as far as its dilated agents need
+    assert 0.2 < mid < 0.9
+    assert sc(62) < mid  # more vehicles, slower
     assert sc(100) == 0.2  # nothing fits: the floor
 
 
@@ -136,13 +139,19 @@ def test_cpu_hogs_count_against_few_big_processes_not_many_small_ones():
     busy = estimate(32, 1.0, **ref, others=hogs)
     assert not busy.fits and busy.max_n < 32 and "2 busy tasks" in busy.line()
     assert 0.2 < start_scale(busy, 0.2) < 1.0  # --force starts it slowed, its agents fitting
-    assert forced_max_n(busy, 0.2) >= 32
-    assert forced_max_n(busy, 0.2) < forced_max_n(estimate(32, 1.0, **ref), 0.2)  # the hogs count at the floor too
+    # slowed, --force still flies a fleet past what fits at full speed, but fewer than when idle:
+    # the hogs count at the floor too (a packed process's steps come in a burst each period)
+    assert busy.max_n < forced_max_n(busy, 0.2) < forced_max_n(estimate(32, 1.0, **ref), 0.2)
     assert estimate(13, 1.0, **ref, others=hogs).fits  # 13 small processes get what they need
-    # light tasks (0.1 core each) take only what they use: 32 (1.37 cores) fits beside two of
-    # them, not beside three (1.67 of the 1.6 usable)
+    # beside one busy loop 20 vehicles in two processes fit (flown: 0 % late before a stall);
+    # 40 do not (flown at full speed: 41-48 % of the first windows' steps late)
+    one_hog = OtherLoad(1, 1.0, saturated=True)
+    assert estimate(20, 1.0, **ref, others=one_hog).fits
+    assert not estimate(40, 1.0, cores=2, speed_factor=0.88, others=one_hog).fits
+    # light tasks (0.1 core each) take only what they use: 32 (0.86 cores, its two agent
+    # processes' steps in bursts) fits beside two of them, not beside six
     assert estimate(32, 1.0, **ref, others=OtherLoad(2, 0.2)).fits
-    assert not estimate(32, 1.0, **ref, others=OtherLoad(3, 0.3)).fits
+    assert not estimate(32, 1.0, **ref, others=OtherLoad(6, 0.6)).fits
 
 
 def test_other_load_sees_busy_loops_and_an_idle_machine(monkeypatch):

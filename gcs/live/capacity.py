@@ -20,6 +20,14 @@ many small processes fit beside CPU hogs where a few big ones do not: with two b
 2 cores, 13 vehicles (27 small processes) flew with 0 late steps, while 40 (two agent processes
 of 20, which the estimate passed as 1.4–1.6 cores of 1.6 when it did not look at the load) ran
 6–14 % late, and 2 runs in 7 came to 1.14 and 1.38 m.
+
+A packed agent process (beyond 16 vehicles) runs its agents' steps one after another on one
+event loop, and at a leg's start all of them re-plan against every conflict at once. So at full
+speed no agent process may need more than :attr:`CostModel.agent_process_max` (40 vehicles in
+two processes of 20 ran a third of their first window's steps late while the machine had cores
+spare), and beside other work its steps count :attr:`CostModel.packed_burst_factor` times. Past
+either, the run is over capacity: refused, or with ``--force`` started slowed with each leg at
+the governor's floor.
 """
 
 from __future__ import annotations
@@ -58,8 +66,27 @@ class CostModel:
     builtin_per_x: float = 0.0075  #: ... plus this per unit of speedup
     ardupilot_fixed: float = 0.032  #: arducopter SITL (5.2 % of a core each at X = 1, 13 M→A) ...
     ardupilot_per_x: float = 0.020
-    orch_fixed: float = 0.03  #: the orchestrator's own cores ...
-    orch_per_vehicle_x: float = 0.006  #: ... plus this per vehicle and unit of speedup
+    #: the orchestrator's own cores ... (0.7 / 0.5 / 0.44 % of a core per vehicle at 13 / 25 / 50,
+    #: stop 27: 4.5 % + 0.4 % per vehicle, ×1.1 for the ×0.9 reading; was 3 % + 0.6 %)
+    orch_fixed: float = 0.045
+    orch_per_vehicle_x: float = 0.004  #: ... plus this per vehicle and unit of speedup
+    #: an agent process's most at full speed [cores]: its event loop runs its agents' steps one
+    #: after another, and at a leg's start all of them re-plan against every conflict at once.
+    #: Measured (stop 27, grid -> O, two agent processes, ×0.88–0.91): 25 vehicles (0.26 cores
+    #: each) 0 % late; 40 (0.40 each) 33 % of the first window's steps late, and 41–48 % of the
+    #: first windows' beside a busy loop (5.5 % in all; the governor slowed it to 44 %); 50 (0.52
+    #: each) 3.3 % late, lateness p99 182 ms, with 0.75 cores of the machine spare. Beyond this
+    #: the run is over capacity: refused, or with --force started slowed and each leg at the
+    #: governor's floor (50 so: 0 % late, 2.70 / 2.56 m)
+    agent_process_max: float = 0.3
+    #: beside other work a packed agent process needs this times its steps' average (the part
+    #: that slows down with the fleet): its agents' steps come in a burst each period, and a busy
+    #: loop takes what it is given.
+    #: Beside two busy loops 40 vehicles in two processes of 20 ran 6–14 % late (2 runs in 7
+    #: below r_min); beside one, 40 (0.40 cores each, measured) ran 41–48 % late in the first
+    #: windows. Fitted so that those do not fit and 20 beside one busy loop, or 32 beside two
+    #: light tasks of 0.1 core, do
+    packed_burst_factor: float = 1.8
     usable_share: float = 0.8  #: of the cores at X = 1; beyond it steps start to be late ...
     usable_drop_per_x: float = 0.025  #: ... less this per unit of speedup above 1 (shorter periods)
     #: packed agents (gcs.live.orchestrator.auto_agents_per_process: beyond 16 vehicles, one
@@ -68,12 +95,21 @@ class CostModel:
     #: 0.010 had a fleet forced to the governor's floor read as fitting that did not (90
     #: vehicles at 20 % used 1.52 % of a core per agent, 1.83 cores in all, 7.7 % late, 1.42 m);
     #: fitted to that run and to 40 at full speed (2.23 %/vehicle), machine ×0.61
-    agent_packed_fixed: float = 0.019
+    #:
+    #: Refitted at stop 27 (the hot-started QP, core.active_set), machine read ×0.89–0.92:
+    #: packed agents 1.7 % of a core per vehicle at 25 and 2.0 % at 50 (full speed), 1.52 % at
+    #: 90 slowed to 20 %. So most of a packed agent's cost does not slow down: fixed 1.45 %,
+    #: 0.55 % per unit of speedup, plus its datagrams (each 10 µs: half of 20, decoded once per
+    #: process). The fit before (1.9 % fixed + the solo agent's 1.7 % per unit) said 3.8 % at
+    #: 50, twice what was measured, and refused 50 vehicles even slowed to the floor.
+    agent_packed_fixed: float = 0.0145
+    agent_packed_per_x: float = 0.0055
     datagram_packed_share: float = 0.5  #: ... and each datagram decoded once per process
     #: the embedded simulator beyond one vehicle per core: one process for many (sitl.backend),
-    #: 0.7 / 0.6 / 0.4 % of a core per vehicle at 13 / 25 / 50 (gcs bench live), 0.31 at 90
+    #: 0.6 / 0.5 / 0.3 % of a core per vehicle at 13 / 25 / 50 (gcs bench live, stop 27), 0.31
+    #: at 90: 6.5 % + 0.275 % per vehicle (it was 6.5 % + 0.4 %, fitted to 0.7 / 0.6 / 0.4)
     builtin_packed_fixed: float = 0.065  #: cores of the packed process at any size ...
-    builtin_packed_per_vehicle_x: float = 0.0040  #: ... plus this per vehicle and unit of speedup
+    builtin_packed_per_vehicle_x: float = 0.00275  #: ... plus this per vehicle and unit of speedup
     ref_step_cpu_s: float = 1.2e-3  #: :func:`machine_speed`'s DMPC step, reference machine [CPU s]
     #: :func:`machine_speed`'s decode, reference machine [CPU s]: 14.5 µs since the wire format
     #: grew (tubes, the far flag); 10 µs before, which read this VM as ×1.4-1.5 while its DMPC
@@ -123,6 +159,8 @@ class CapacityEstimate:
     others: "OtherLoad | None" = None
     #: every process of the run gets what it needs beside ``others`` (:func:`fair_shares`)
     fits_beside_others: bool = True
+    #: no agent process needs more than :attr:`CostModel.agent_process_max`
+    fits_processes: bool = True
 
     @property
     def demand_cores(self) -> float:
@@ -130,7 +168,7 @@ class CapacityEstimate:
 
     @property
     def fits(self) -> bool:
-        return self.demand_cores <= self.usable_cores and self.fits_beside_others
+        return self.demand_cores <= self.usable_cores and self.fits_beside_others and self.fits_processes
 
     def line(self) -> str:
         """One line for the terminal."""
@@ -139,6 +177,8 @@ class CapacityEstimate:
                 f"{self.orchestrator_cores:.1f}) of {self.usable_cores:.1f} usable ({self.cores} cores × "
                 f"{self.usable_cores / self.cores:.0%}, machine speed ×{self.speed_factor:.2f})"
                 + (f", beside other work ({self.others.describe()})" if self.others is not None and self.others.busy else "")
+                + ("" if self.fits_processes else
+                   f", but an agent process would need more than {COSTS.agent_process_max:g} cores")
                 + f"; this machine fits up to {self.max_n}")
 
 
@@ -290,12 +330,16 @@ def fair_shares(demands: list[float], cores: float) -> list[float]:
 
 def _process_demands(n: int, speedup: float, backend: str, speed: float, model: CostModel,
                      cores: int, scale: float) -> list[float]:
-    """Each of the run's processes' demand [cores]: agent processes, simulator processes, the
-    orchestrator (as :func:`_demand`, split the way the run packs them)."""
+    """Each of the run's processes' demand [cores] beside other work: agent processes, simulator
+    processes, the orchestrator (as :func:`_demand`, split the way the run packs them; a packed
+    agent process's steps × :attr:`CostModel.packed_burst_factor`)."""
     from sitl.backend import pack
 
     a, s, o = _demand(n, speedup, backend, speed, model, cores, scale)
     app = auto_agents_per_process(n, max(1, int(cores)), backend)
+    if app > 1:  # the steps' part (what slows down) comes in bursts; the fixed part does not
+        fixed = n * model.agent_packed_fixed * speed
+        a = fixed + model.packed_burst_factor * (a - fixed)
     agents = [a * len(g) / n for g in pack(n, app)]
     if backend in ("fake", "attached"):
         sims: list[float] = []
@@ -323,10 +367,23 @@ def _fits_beside(n: int, speedup: float, backend: str, speed: float, model: Cost
 
 def _fits(n: int, speedup: float, backend: str, speed: float, model: CostModel, cores: int,
           usable: float, others: OtherLoad, scale: float = 1.0) -> bool:
-    """``n`` vehicles at speed ``scale`` fit: their demand is at most the usable cores, and
-    every agent and simulator process gets what it needs beside ``others``."""
+    """``n`` vehicles at speed ``scale`` fit: their demand is at most the usable cores, at full
+    speed no agent process needs more than ``model.agent_process_max`` (a leg's first steps; a
+    slowed run starts each leg at the governor's floor), and every agent and simulator process
+    gets what it needs beside ``others``."""
     return (sum(_demand(n, speedup, backend, speed, model, cores, scale)) <= usable
+            and (scale < 1.0 or _agent_processes_fit(n, speedup, backend, speed, model, cores))
             and _fits_beside(n, speedup, backend, speed, model, cores, usable, others, scale))
+
+
+def _agent_processes_fit(n: int, speedup: float, backend: str, speed: float, model: CostModel, cores: int,
+                         scale: float = 1.0) -> bool:
+    """No agent process of the run needs more than ``model.agent_process_max`` cores."""
+    per = auto_agents_per_process(n, max(1, int(cores)), backend)
+    if per <= 1:
+        return True
+    a = _demand(n, speedup, backend, speed, model, cores, scale)[0]
+    return a * min(per, n) / n <= model.agent_process_max
 
 
 def _demand(n: int, speedup: float, backend: str, speed: float, model: CostModel,
@@ -336,8 +393,9 @@ def _demand(n: int, speedup: float, backend: str, speed: float, model: CostModel
     x = speedup
     packed = auto_agents_per_process(n, max(1, int(cores)), backend) > 1
     fixed = model.agent_packed_fixed if packed else model.agent_fixed
+    per_x = model.agent_packed_per_x if packed else model.agent_per_x
     dgram = model.datagram_cpu_s * (model.datagram_packed_share if packed else 1.0)
-    agent = fixed + scale * (model.agent_per_x * x + 5.0 * x * max(n - 1, 0) * dgram)
+    agent = fixed + scale * (per_x * x + 5.0 * x * max(n - 1, 0) * dgram)
     if backend == "ardupilot":
         sims = n * (model.ardupilot_fixed + model.ardupilot_per_x * x)
     elif backend in ("fake", "attached"):  # point masses inside the agents; someone else's vehicles
@@ -374,8 +432,9 @@ def estimate(n: int, speedup: float, backend: str = "builtin", *, cores: int | N
 
     max_n = _largest_fitting(lambda m: _fits(m, speedup, backend, speed, model, cores, usable, others))
     beside = _fits_beside(n, speedup, backend, speed, model, cores, usable, others)
+    procs = _agent_processes_fit(n, speedup, backend, speed, model, cores)
     return CapacityEstimate(n, float(speedup), backend, cores, speed, a, s, o, usable, max_n,
-                            others if others.busy else None, beside)
+                            others if others.busy else None, beside, procs)
 
 
 def _largest_fitting(fits: Callable[[int], bool]) -> int:
