@@ -719,6 +719,7 @@ class DmpcPlanner:
         self.closed_loop_z0: np.ndarray | None = None
         self.fallback_count = 0
         self.safety_brakes = 0
+        self.hot_starts = 0  #: QPs solved on the last active set, without PIQP (core.active_set)
         self.steps = 0
 
     def reconfigure(self, config: DmpcConfig) -> None:
@@ -743,7 +744,6 @@ class DmpcPlanner:
         self._active: dict[Any, tuple[np.ndarray, np.ndarray]] = {}  # last active set per layout
         if config.hot_start:
             prepare_active_set()
-        self.hot_starts = 0  #: steps solved on the last active set, without PIQP
 
     @property
     def last_step(self) -> MpcStep | None:

@@ -98,14 +98,28 @@ def test_an_over_capacity_fleet_starts_slowed_as_far_as_its_dilated_agents_need(
         return start_scale(estimate(n, 1.0, "builtin", cores=2, speed_factor=1.0), 0.2)
 
     assert sc(13) == 1.0  # fits: full speed
-    # 40: its CPU fits, but an agent process of 20 is past agent_process_max: over capacity,
-    # started just below full speed (and each leg at the governor's floor)
-    assert not estimate(40, 1.0, "builtin", cores=2, speed_factor=1.0).fits
-    assert 0.9 < sc(40) < 1.0
-    mid = sc(58)  # its CPU does not fit: slowed as far as its dilated agents need
+    # 40: its CPU fits, but an agent process of 20 runs more steps than agent_process_steps_max:
+    # over capacity, started slowed until they fit (and each leg at the governor's floor)
+    forty = estimate(40, 1.0, "builtin", cores=2, speed_factor=1.0)
+    assert forty.demand_cores < forty.usable_cores and not forty.fits and not forty.fits_processes
+    assert "an agent process's steps would need" in forty.line()
+    mid = sc(40)
     assert 0.2 < mid < 0.9
-    assert sc(62) < mid  # more vehicles, slower
+    assert sc(50) < mid  # more vehicles, slower
     assert sc(100) == 0.2  # nothing fits: the floor
+
+
+def test_the_largest_fleet_that_fits_is_found_past_the_packing_regimes():
+    """Packed agents (past 16 vehicles) cost less than solo ones, so demand is not monotone in n:
+    max_n is the largest that fits in any regime, never below a fleet that fits."""
+    from gcs.live.capacity import OtherLoad
+
+    one_hog = OtherLoad(1, 1.0, saturated=True)
+    for kw in (dict(speed_factor=1.5, others=one_hog), dict(speed_factor=1.0), dict(speed_factor=1.3)):
+        fitting = [n for n in range(1, 120) if estimate(n, 1.0, cores=2, **kw).fits]
+        assert fitting and estimate(5, 1.0, cores=2, **kw).max_n == max(fitting)
+    real = [n for n in range(1, 30) if estimate(n, 1.0, "ardupilot", cores=1, speed_factor=1.0).fits]
+    assert estimate(3, 1.0, "ardupilot", cores=1, speed_factor=1.0).max_n == max(real)
 
 
 def test_agents_are_packed_earlier_beside_ardupilot_sitl():

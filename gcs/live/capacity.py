@@ -22,12 +22,12 @@ of 20, which the estimate passed as 1.4–1.6 cores of 1.6 when it did not look 
 6–14 % late, and 2 runs in 7 came to 1.14 and 1.38 m.
 
 A packed agent process (beyond 16 vehicles) runs its agents' steps one after another on one
-event loop, and at a leg's start all of them re-plan against every conflict at once. So at full
-speed no agent process may need more than :attr:`CostModel.agent_process_max` (40 vehicles in
-two processes of 20 ran a third of their first window's steps late while the machine had cores
+event loop, and at a leg's start all of them re-plan against every conflict at once. So no agent
+process's steps may need more than :attr:`CostModel.agent_process_steps_max` (40 vehicles in two
+processes of 20 ran a third of their first window's steps late while the machine had cores
 spare), and beside other work its steps count :attr:`CostModel.packed_burst_factor` times. Past
-either, the run is over capacity: refused, or with ``--force`` started slowed with each leg at
-the governor's floor.
+either, the run is over capacity: refused, or with ``--force`` started slowed (as far as its
+steps fit) with each leg at the governor's floor.
 """
 
 from __future__ import annotations
@@ -70,15 +70,16 @@ class CostModel:
     #: stop 27: 4.5 % + 0.4 % per vehicle, ×1.1 for the ×0.9 reading; was 3 % + 0.6 %)
     orch_fixed: float = 0.045
     orch_per_vehicle_x: float = 0.004  #: ... plus this per vehicle and unit of speedup
-    #: an agent process's most at full speed [cores]: its event loop runs its agents' steps one
-    #: after another, and at a leg's start all of them re-plan against every conflict at once.
-    #: Measured (stop 27, grid -> O, two agent processes, ×0.88–0.91): 25 vehicles (0.26 cores
-    #: each) 0 % late; 40 (0.40 each) 33 % of the first window's steps late, and 41–48 % of the
-    #: first windows' beside a busy loop (5.5 % in all; the governor slowed it to 44 %); 50 (0.52
-    #: each) 3.3 % late, lateness p99 182 ms, with 0.75 cores of the machine spare. Beyond this
-    #: the run is over capacity: refused, or with --force started slowed and each leg at the
-    #: governor's floor (50 so: 0 % late, 2.70 / 2.56 m)
-    agent_process_max: float = 0.3
+    #: an agent process's DMPC steps at most [cores] (the part of its agents' cost that slows
+    #: down with the fleet: per unit of speedup and datagrams): its event loop runs its agents'
+    #: steps one after another, and at a leg's start all of them re-plan against every conflict
+    #: at once. Measured (stop 27, grid -> O, two agent processes, machine ×0.88–0.91): 25
+    #: vehicles (~0.08 cores of steps each) 0 % late; 40 (0.14) 33 % of the first window's steps
+    #: late with cores to spare, and 41–48 % of the first windows' beside a busy loop; 50 (0.18)
+    #: 3.3 % late, lateness p99 182 ms. Beyond this the run is over capacity: refused, or with
+    #: --force started slowed (as far as the steps fit) and each leg at the governor's floor (50
+    #: so: 0 % late, 2.70 / 2.56 m)
+    agent_process_steps_max: float = 0.1
     #: beside other work a packed agent process needs this times its steps' average (the part
     #: that slows down with the fleet): its agents' steps come in a burst each period, and a busy
     #: loop takes what it is given.
@@ -159,8 +160,10 @@ class CapacityEstimate:
     others: "OtherLoad | None" = None
     #: every process of the run gets what it needs beside ``others`` (:func:`fair_shares`)
     fits_beside_others: bool = True
-    #: no agent process needs more than :attr:`CostModel.agent_process_max`
+    #: no agent process's steps need more than :attr:`CostModel.agent_process_steps_max`
     fits_processes: bool = True
+    process_steps_cores: float = 0.0  #: the largest agent process's steps [cores]
+    process_steps_max: float = 0.1  #: the model's limit on them [cores]
 
     @property
     def demand_cores(self) -> float:
@@ -178,7 +181,8 @@ class CapacityEstimate:
                 f"{self.usable_cores / self.cores:.0%}, machine speed ×{self.speed_factor:.2f})"
                 + (f", beside other work ({self.others.describe()})" if self.others is not None and self.others.busy else "")
                 + ("" if self.fits_processes else
-                   f", but an agent process would need more than {COSTS.agent_process_max:g} cores")
+                   f", but an agent process's steps would need ~{self.process_steps_cores:.2f} cores, more than "
+                   f"{self.process_steps_max:g} (a leg's first steps come at once)")
                 + f"; this machine fits up to {self.max_n}")
 
 
@@ -367,23 +371,29 @@ def _fits_beside(n: int, speedup: float, backend: str, speed: float, model: Cost
 
 def _fits(n: int, speedup: float, backend: str, speed: float, model: CostModel, cores: int,
           usable: float, others: OtherLoad, scale: float = 1.0) -> bool:
-    """``n`` vehicles at speed ``scale`` fit: their demand is at most the usable cores, at full
-    speed no agent process needs more than ``model.agent_process_max`` (a leg's first steps; a
-    slowed run starts each leg at the governor's floor), and every agent and simulator process
-    gets what it needs beside ``others``."""
+    """``n`` vehicles at speed ``scale`` fit: their demand is at most the usable cores, no agent
+    process's steps need more than ``model.agent_process_steps_max`` (a leg's first steps come
+    at once), and every agent and simulator process gets what it needs beside ``others``."""
     return (sum(_demand(n, speedup, backend, speed, model, cores, scale)) <= usable
-            and (scale < 1.0 or _agent_processes_fit(n, speedup, backend, speed, model, cores))
+            and _agent_processes_fit(n, speedup, backend, speed, model, cores, scale)
             and _fits_beside(n, speedup, backend, speed, model, cores, usable, others, scale))
+
+
+def process_steps_cores(n: int, speedup: float, backend: str, speed: float, model: CostModel, cores: int,
+                        scale: float = 1.0) -> float:
+    """The DMPC steps of the run's largest agent process [cores]: the part of its agents' cost
+    that slows down with the fleet (0 when each agent has its own process)."""
+    per = min(auto_agents_per_process(n, max(1, int(cores)), backend), n)
+    if per <= 1:
+        return 0.0
+    fixed = n * model.agent_packed_fixed * speed
+    return (_demand(n, speedup, backend, speed, model, cores, scale)[0] - fixed) * per / n
 
 
 def _agent_processes_fit(n: int, speedup: float, backend: str, speed: float, model: CostModel, cores: int,
                          scale: float = 1.0) -> bool:
-    """No agent process of the run needs more than ``model.agent_process_max`` cores."""
-    per = auto_agents_per_process(n, max(1, int(cores)), backend)
-    if per <= 1:
-        return True
-    a = _demand(n, speedup, backend, speed, model, cores, scale)[0]
-    return a * min(per, n) / n <= model.agent_process_max
+    """No agent process's steps need more than ``model.agent_process_steps_max`` cores."""
+    return process_steps_cores(n, speedup, backend, speed, model, cores, scale) <= model.agent_process_steps_max
 
 
 def _demand(n: int, speedup: float, backend: str, speed: float, model: CostModel,
@@ -430,23 +440,38 @@ def estimate(n: int, speedup: float, backend: str = "builtin", *, cores: int | N
     usable = model.usable(speedup) * cores
     a, s, o = _demand(n, speedup, backend, speed, model, cores)
 
-    max_n = _largest_fitting(lambda m: _fits(m, speedup, backend, speed, model, cores, usable, others))
+    max_n = _largest_fitting(lambda m: _fits(m, speedup, backend, speed, model, cores, usable, others),
+                             _regime_starts(cores))
     beside = _fits_beside(n, speedup, backend, speed, model, cores, usable, others)
-    procs = _agent_processes_fit(n, speedup, backend, speed, model, cores)
+    steps = process_steps_cores(n, speedup, backend, speed, model, cores)
     return CapacityEstimate(n, float(speedup), backend, cores, speed, a, s, o, usable, max_n,
-                            others if others.busy else None, beside, procs)
+                            others if others.busy else None, beside, steps <= model.agent_process_steps_max,
+                            steps, model.agent_process_steps_max)
 
 
-def _largest_fitting(fits: Callable[[int], bool]) -> int:
-    """The largest n ≥ 0 with ``fits(n)``: doubling, then bisection (demand grows with n;
-    packing can lower it past 16, so this is the largest that fits)."""
-    lo, hi = 0, 1
-    while fits(hi) and hi < 100000:
-        lo, hi = hi, hi * 2
-    while hi - lo > 1:
-        mid = (lo + hi) // 2
-        lo, hi = (mid, hi) if fits(mid) else (lo, mid)
-    return lo
+def _largest_fitting(fits: Callable[[int], bool], starts: tuple[int, ...] = (1,)) -> int:
+    """The largest n ≥ 0 with ``fits(n)``. Demand grows with n within a packing regime, but
+    packing can lower it where a regime starts (``starts``: packed agents past 16 vehicles, packed
+    simulators past one vehicle per core), so each regime is searched from its start, by
+    doubling then bisection, and the largest of them is taken."""
+    best = 0
+    for start in sorted(set(starts)):
+        if start < 1 or not fits(start):
+            continue
+        lo, hi = start, 2 * start
+        while fits(hi) and hi < 100000:
+            lo, hi = hi, hi * 2
+        while hi - lo > 1:
+            mid = (lo + hi) // 2
+            lo, hi = (mid, hi) if fits(mid) else (lo, mid)
+        best = max(best, lo)
+    return best
+
+
+def _regime_starts(cores: int) -> tuple[int, ...]:
+    """Where a packing regime starts (:func:`_largest_fitting`): 1, past one simulator per core,
+    past the solo agents (ArduPilot's and the embedded simulator's limits)."""
+    return (1, max(1, int(cores)) + 1, SOLO_AGENTS_MAX_ARDUPILOT + 1, SOLO_AGENTS_MAX + 1)
 
 
 def _demand_of(est: CapacityEstimate, scale: float, model: CostModel, n: int | None = None) -> float:
@@ -499,4 +524,4 @@ def forced_max_n(est: CapacityEstimate, scale_min: float, model: CostModel = COS
     Beyond it the agents starve even in slow motion: 100 vehicles on 2 cores, slowed to 20 %
     (2.6 cores needed of 1.6 usable), came to 1.19 m with 16 % of the steps late and five agents
     silent for 6 s."""
-    return _largest_fitting(lambda n: _fits_at(est, scale_min, model, n))
+    return _largest_fitting(lambda n: _fits_at(est, scale_min, model, n), _regime_starts(est.cores))

@@ -488,9 +488,12 @@ def preflight(cfg: TransformConfig) -> Plan:
     beside = (f" beside other work ({capacity.others.describe()}, their fair share of the cores)"
               if capacity.others is not None else "")
     if not capacity.fits and not cfg.force:
+        steps = ("" if capacity.fits_processes else
+                 f", and an agent process's DMPC steps ~{capacity.process_steps_cores:.2f} cores, more than "
+                 f"{capacity.process_steps_max:g} (a leg's first steps come at once)")
         raise InputError(f"{n} vehicles at speedup {cfg.speedup:g} do not fit this machine: they need "
-                         f"~{capacity.demand_cores:.1f} cores of {capacity.usable_cores:.1f} usable{beside}; it fits up "
-                         f"to {capacity.max_n} (fewer vehicles, a lower --speedup, or --force to try anyway)")
+                         f"~{capacity.demand_cores:.1f} cores of {capacity.usable_cores:.1f} usable{beside}{steps}; it "
+                         f"fits up to {capacity.max_n} (fewer vehicles, a lower --speedup, or --force to try anyway)")
     if not capacity.fits:
         from core.errors import BeyondCapacityError
         from core.governor import GOVERNOR
