@@ -1162,8 +1162,8 @@ class DmpcPlanner:
             if guess is not None:
                 lo = np.concatenate([hl, layout.x_l_fixed])
                 hi = np.concatenate([hu, x_u])
-                hot = solve_on_active_set(qp.p_inverse(layout), c, qp.constraint_rows(layout, g_arg), lo, hi,
-                                          guess[0], guess[1])
+                rows = layout.rows if g_arg is None else np.vstack([g_arg, layout.rows[g_arg.shape[0]:]])
+                hot = solve_on_active_set(layout.p_inv, c, rows, lo, hi, guess[0], guess[1])
                 if hot is not None:
                     self._active[key] = (hot.at_lo, hot.at_hi)
                     self.hot_starts += 1
@@ -1295,6 +1295,8 @@ class _Layout:
     x_l_fixed: np.ndarray
     x_u_fixed: np.ndarray
     g_pattern: np.ndarray  # structural non-zeros of G (sparse solver): base rows + full slot rows
+    p_inv: np.ndarray  # P⁻¹ (dense): the active-set solve's (core.active_set)
+    rows: np.ndarray  # C = [G; I] with the layout's own (inert) slot rows: the active-set solve's
 
 
 class _QpTemplate:
@@ -1332,8 +1334,6 @@ class _QpTemplate:
         self.g_jerk = np.eye(n_u) - np.eye(n_u, k=-3) if self.jerk_step is not None else np.zeros((0, n_u))
         self._jerk_tile = None if self.jerk_step is None else np.tile(self.jerk_step, kn)  # (3K,) [m/s²]
         self._layouts: dict[tuple[tuple[bool, bool, bool], int], _Layout] = {}
-        self._p_inv: dict[tuple[tuple[bool, bool, bool], int], np.ndarray] = {}
-        self._rows: dict[tuple[tuple[bool, bool, bool], int], np.ndarray] = {}
 
     @classmethod
     def get(cls, cfg: DmpcConfig) -> "_QpTemplate":
@@ -1365,31 +1365,10 @@ class _QpTemplate:
         x_u = np.concatenate([self.accel_u, np.zeros(slots)])
         pattern = g_fixed != 0
         pattern[m_base:, :n_u] = True
-        lay = _Layout(box_axes, m_base, g_base, self.as_solver_matrix(p_fixed), g_fixed, x_l, x_u, pattern)
+        lay = _Layout(box_axes, m_base, g_base, self.as_solver_matrix(p_fixed), g_fixed, x_l, x_u, pattern,
+                      np.linalg.inv(p_fixed), np.vstack([g_fixed, np.eye(n)]))
         self._layouts[(box_axes, slots)] = lay
         return lay
-
-    def p_inverse(self, layout: _Layout) -> np.ndarray:
-        """P⁻¹ of ``layout`` (dense, cached): the active-set solve's (core.active_set)."""
-        key = (layout.box_axes, layout.g_fixed.shape[1] - self.n_u)
-        inv = self._p_inv.get(key)
-        if inv is None:
-            p = layout.p_fixed
-            inv = np.linalg.inv(p.toarray() if hasattr(p, "toarray") else np.asarray(p))
-            self._p_inv[key] = inv
-        return inv
-
-    def constraint_rows(self, layout: _Layout, g: np.ndarray | None) -> np.ndarray:
-        """C = [G; I] of the active-set solve: ``layout``'s rows with the collision rows of
-        ``g`` (None: the layout's own, cached), then one unit row per variable (its box)."""
-        if g is not None:
-            return np.vstack([g, np.eye(g.shape[1])])
-        key = (layout.box_axes, layout.g_fixed.shape[1] - self.n_u)
-        rows = self._rows.get(key)
-        if rows is None:
-            rows = np.vstack([layout.g_fixed, np.eye(layout.g_fixed.shape[1])])
-            self._rows[key] = rows
-        return rows
 
     def as_solver_matrix(self, m: np.ndarray, pattern: np.ndarray | None = None) -> Any:
         """Dense: Fortran-ordered array; sparse: CSC (PIQP's input formats).
@@ -1543,13 +1522,9 @@ class _QpTemplate:
             lim = np.maximum(self.apothem_mps, np.abs(self.poly_n @ u_xy)[:, None] * along[None, :] + 1e-6)
         elif self._brake_within_bounds(v0, u_prev):
             # the brake's knots stay inside every face and the vertical bounds, so nothing is
-            # relaxed: the same rows as below, without running the brake (~0.1 ms)
-            kn = cfg.horizon_k
-            parts_l.append((-self.apothem_mps - proj[:, None]).repeat(kn, axis=1).ravel())
-            parts_u.append((self.apothem_mps - proj[:, None]).repeat(kn, axis=1).ravel())
-            parts_l.append(np.full(kn, -cfg.vel_max_down_mps - v0[2]))
-            parts_u.append(np.full(kn, cfg.vel_max_up_mps - v0[2]))
-            return self._jerk_bounds(parts_l, parts_u, u_prev, box_axes)
+            # relaxed: the rows the brake would give, without running it (~0.1 ms)
+            lim = np.full((len(self.poly_n), cfg.horizon_k), self.apothem_mps)
+            v_b = np.zeros((cfg.horizon_k, 3))  # (the vertical bounds below then keep their values)
         else:
             u_b = self.brake_inputs(v0, u_prev).reshape(cfg.horizon_k, 3)
             v_b = v0 + cfg.h_s * np.cumsum(u_b, axis=0)  # (K, 3) velocities at the knots

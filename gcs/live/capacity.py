@@ -160,18 +160,27 @@ class CapacityEstimate:
     others: "OtherLoad | None" = None
     #: every process of the run gets what it needs beside ``others`` (:func:`fair_shares`)
     fits_beside_others: bool = True
-    #: no agent process's steps need more than :attr:`CostModel.agent_process_steps_max`
-    fits_processes: bool = True
-    process_steps_cores: float = 0.0  #: the largest agent process's steps [cores]
-    process_steps_max: float = 0.1  #: the model's limit on them [cores]
+    process_steps_cores: float = 0.0  #: the largest agent process's DMPC steps [cores]
+    process_steps_max: float = COSTS.agent_process_steps_max  #: the model's limit on them [cores]
 
     @property
     def demand_cores(self) -> float:
         return self.agents_cores + self.simulators_cores + self.orchestrator_cores
 
     @property
+    def fits_processes(self) -> bool:
+        """No agent process's steps need more than :attr:`CostModel.agent_process_steps_max`."""
+        return self.process_steps_cores <= self.process_steps_max
+
+    @property
     def fits(self) -> bool:
         return self.demand_cores <= self.usable_cores and self.fits_beside_others and self.fits_processes
+
+    def steps_over(self) -> str:
+        """Why the agent processes do not fit ("" when they do), for a message."""
+        return ("" if self.fits_processes else
+                f"an agent process's steps would need ~{self.process_steps_cores:.2f} cores, more than "
+                f"{self.process_steps_max:g} (a leg's first steps come at once)")
 
     def line(self) -> str:
         """One line for the terminal."""
@@ -180,9 +189,7 @@ class CapacityEstimate:
                 f"{self.orchestrator_cores:.1f}) of {self.usable_cores:.1f} usable ({self.cores} cores × "
                 f"{self.usable_cores / self.cores:.0%}, machine speed ×{self.speed_factor:.2f})"
                 + (f", beside other work ({self.others.describe()})" if self.others is not None and self.others.busy else "")
-                + ("" if self.fits_processes else
-                   f", but an agent process's steps would need ~{self.process_steps_cores:.2f} cores, more than "
-                   f"{self.process_steps_max:g} (a leg's first steps come at once)")
+                + (f", but {self.steps_over()}" if self.steps_over() else "")
                 + f"; this machine fits up to {self.max_n}")
 
 
@@ -342,8 +349,8 @@ def _process_demands(n: int, speedup: float, backend: str, speed: float, model: 
     a, s, o = _demand(n, speedup, backend, speed, model, cores, scale)
     app = auto_agents_per_process(n, max(1, int(cores)), backend)
     if app > 1:  # the steps' part (what slows down) comes in bursts; the fixed part does not
-        fixed = n * model.agent_packed_fixed * speed
-        a = fixed + model.packed_burst_factor * (a - fixed)
+        steps = _packed_steps_cores(n, speedup, backend, speed, model, cores, scale)
+        a += (model.packed_burst_factor - 1.0) * steps
     agents = [a * len(g) / n for g in pack(n, app)]
     if backend in ("fake", "attached"):
         sims: list[float] = []
@@ -386,8 +393,13 @@ def process_steps_cores(n: int, speedup: float, backend: str, speed: float, mode
     per = min(auto_agents_per_process(n, max(1, int(cores)), backend), n)
     if per <= 1:
         return 0.0
-    fixed = n * model.agent_packed_fixed * speed
-    return (_demand(n, speedup, backend, speed, model, cores, scale)[0] - fixed) * per / n
+    return _packed_steps_cores(n, speedup, backend, speed, model, cores, scale) * per / n
+
+
+def _packed_steps_cores(n: int, speedup: float, backend: str, speed: float, model: CostModel, cores: int,
+                        scale: float) -> float:
+    """The packed agents' DMPC steps, all of them [cores]: their demand less the fixed part."""
+    return _demand(n, speedup, backend, speed, model, cores, scale)[0] - n * model.agent_packed_fixed * speed
 
 
 def _agent_processes_fit(n: int, speedup: float, backend: str, speed: float, model: CostModel, cores: int,
@@ -445,8 +457,7 @@ def estimate(n: int, speedup: float, backend: str = "builtin", *, cores: int | N
     beside = _fits_beside(n, speedup, backend, speed, model, cores, usable, others)
     steps = process_steps_cores(n, speedup, backend, speed, model, cores)
     return CapacityEstimate(n, float(speedup), backend, cores, speed, a, s, o, usable, max_n,
-                            others if others.busy else None, beside, steps <= model.agent_process_steps_max,
-                            steps, model.agent_process_steps_max)
+                            others if others.busy else None, beside, steps, model.agent_process_steps_max)
 
 
 def _largest_fitting(fits: Callable[[int], bool], starts: tuple[int, ...] = (1,)) -> int:

@@ -488,9 +488,7 @@ def preflight(cfg: TransformConfig) -> Plan:
     beside = (f" beside other work ({capacity.others.describe()}, their fair share of the cores)"
               if capacity.others is not None else "")
     if not capacity.fits and not cfg.force:
-        steps = ("" if capacity.fits_processes else
-                 f", and an agent process's DMPC steps ~{capacity.process_steps_cores:.2f} cores, more than "
-                 f"{capacity.process_steps_max:g} (a leg's first steps come at once)")
+        steps = f", and {capacity.steps_over()}" if capacity.steps_over() else ""
         raise InputError(f"{n} vehicles at speedup {cfg.speedup:g} do not fit this machine: they need "
                          f"~{capacity.demand_cores:.1f} cores of {capacity.usable_cores:.1f} usable{beside}{steps}; it "
                          f"fits up to {capacity.max_n} (fewer vehicles, a lower --speedup, or --force to try anyway)")
