@@ -616,6 +616,45 @@ def test_letter_transform_with_20pct_loss_lands(tmp_path):
     assert all(not st["armed"] for st in states), "every vehicle landed and disarmed"
 
 
+#: a compact formation as paper-N's columns at --k-tight 2: slots 4 m apart vertically, 2.0 m in
+#: the ellipsoid metric (c = 2), r_min + 0.5 m
+COMPACT_N = [[0, 0, 10], [0, 0, 14], [0, 0, 18], [0, 0, 22], [4, 0, 18], [8, 0, 14]]
+
+
+@pytest.mark.timeout(150)
+def test_compact_formations_fly_live_with_the_autopilot_model(tmp_path):
+    """The short live compact case (docs/architecture.md, 'Compact formations live'): six
+    vehicles form a column pair 2.0 m apart in the ellipsoid metric and fly it 16-24 m on, flown
+    by the embedded simulator at speedup 4 with --autopilot-model prior, the choice that forms
+    paper-N at --k-tight 2 (the default planner churns in such columns: it times out forming this
+    one). Collision-free in both metrics from the first pose to the last, take-off and landing
+    included, every leg arrived."""
+    goal = [[24, 0, 10], [24, 0, 14], [24, 0, 18], [24, 0, 22], [20, 0, 18], [16, 0, 14]]  # mirrored, 16-24 m on
+    for pts in (COMPACT_N, goal):
+        d = [np.linalg.norm((np.array(a) - np.array(b)) / [1, 1, 2]) for i, a in enumerate(pts) for b in pts[:i]]
+        assert min(d) == pytest.approx(2.0)  # compact: r_min + 0.5 m apart
+    (tmp_path / "s.json").write_text(json.dumps({"points_enu_m": COMPACT_N}))
+    (tmp_path / "g.json").write_text(json.dumps({"points_enu_m": goal}))
+    log_path = tmp_path / "compact.mcap"
+    r = _run(["transform", *FLY, "--from", str(tmp_path / "s.json"), "--to", str(tmp_path / "g.json"),
+              "--backend", "builtin", "--speedup", "4", "--autopilot-model", "prior",
+              "--instance", str(BASE_INSTANCE + 50), "--log", str(log_path), "--json"], timeout=140)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    s = json.loads(r.stdout)
+    assert s["ok"] and s["collision_free"] and s["max_final_error_m"] <= 0.5
+    assert [lg["name"] for lg in s["legs"]] == [str(tmp_path / "s.json"), str(tmp_path / "g.json"), "landing spots"]
+    assert all(lg["t_arrived_s"] is not None and lg["max_final_error_m"] <= 0.5 for lg in s["legs"]), s["legs"]
+    log, decode = _read(log_path)
+    assert log.complete
+    tt, pp = _poses(decode, 6)
+    v = verdict_from_tracks(SAFETY, tt, pp)  # recomputed from the log: both metrics, whole flight
+    assert v.collision_free and v.min_scaled_m >= s["r_min_m"], v
+    for i in range(6):
+        assert pp[i][0][2] < 0.5 and pp[i][-1][2] < 0.5  # from the ground and back to it
+    states = [decode(f"/vehicle/{i}/state")[-1][1] for i in range(6)]
+    assert all(not st["armed"] for st in states), "every vehicle landed and disarmed"
+
+
 @pytest.mark.timeout(120)
 def test_killed_simulator_is_named_and_avoided(tmp_path):
     log_path = tmp_path / "kill.mcap"
