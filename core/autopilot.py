@@ -94,12 +94,21 @@ class AutopilotModel:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "AutopilotModel":
-        try:
-            return cls(AxisGroupModel(**{f: float(d["horizontal"][f]) for f in GROUP_FIELDS}),
-                       AxisGroupModel(**{f: float(d["vertical"][f]) for f in GROUP_FIELDS}),
-                       str(d.get("source", "")))
-        except (KeyError, TypeError, ValueError) as exc:
-            raise InputError(f"autopilot model: missing or bad field ({exc})") from None
+        groups = []
+        for name in ("horizontal", "vertical"):
+            g = d.get(name) if isinstance(d, Mapping) else None
+            if not isinstance(g, Mapping):
+                raise InputError(f"autopilot model: '{name}' must be an object with the fields {', '.join(GROUP_FIELDS)}")
+            vals = {}
+            for f in GROUP_FIELDS:
+                try:
+                    vals[f] = float(g[f])
+                except KeyError:
+                    raise InputError(f"autopilot model: '{name}' has no field '{f}'") from None
+                except (TypeError, ValueError):
+                    raise InputError(f"autopilot model: '{name}.{f}' must be a number, got {g[f]!r}") from None
+            groups.append(AxisGroupModel(**vals))
+        return cls(groups[0], groups[1], str(d.get("source", "")))
 
 
 def prior_model(params: Mapping[str, float] | None = None) -> AutopilotModel:

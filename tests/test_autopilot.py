@@ -97,8 +97,12 @@ def test_model_file_round_trip_and_bad_files():
     assert m.horizontal.shape_vel_gain_per_s == pytest.approx(2.0)
     assert m.horizontal.accel_max_mps2 == pytest.approx(4.0)
     assert AutopilotModel.from_dict(json.loads(json.dumps(m.to_dict()))) == m
-    with pytest.raises(InputError, match="missing or bad field"):
+    with pytest.raises(InputError, match="'horizontal' has no field 'shape_vel_gain_per_s'"):
         AutopilotModel.from_dict({"horizontal": {"lag_s": 0.1}})
+    with pytest.raises(InputError, match="'vertical' must be an object"):
+        AutopilotModel.from_dict({"horizontal": m.to_dict()["horizontal"], "vertical": 3})
+    with pytest.raises(InputError, match=r"'horizontal\.delay_s' must be a number, got 'x'"):
+        AutopilotModel.from_dict({**m.to_dict(), "horizontal": {**m.to_dict()["horizontal"], "delay_s": "x"}})
     with pytest.raises(InputError, match="lag_s"):
         AutopilotModel.from_dict({**m.to_dict(), "vertical": {**m.to_dict()["vertical"], "lag_s": float("nan")}})
 
