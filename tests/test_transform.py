@@ -204,12 +204,14 @@ def test_two_far_apart_pairs_swap_safely_hearing_each_other_only_every_far_perio
     # A far sender is heard about every 2.4-2.6 s and called stale after 3.5 s (far allowance +
     # the stale rule). At speedup 6 the slack is about 150 ms of wall time, so a busy machine
     # may make a step late enough to open a real gap (CI did); a stale mark is then right, and
-    # must be explained by a late step.
+    # must be explained by a delay since the far neighbour was last due: a late step, or a
+    # process stall, which the agent counts as missed periods (the step after it re-bases its
+    # schedule and reports little lateness: CI once saw only that)
     marked = [m for m in steps if m["stale_neighbours"]]
     assert steps and len(marked) <= 0.05 * len(steps), (len(marked), len(steps))
     for m in marked:
-        assert any((o["lateness_s"] or 0.0) >= 0.2 and m["t_s"] - 2.0 <= o["t_s"] <= m["t_s"]
-                   for o in msgs if o["type"] == "step"), m
+        assert any(((o["lateness_s"] or 0.0) >= 0.2 or o["late"] or o["missed_steps"] > 0)
+                   and m["t_s"] - 3.6 <= o["t_s"] <= m["t_s"] for o in msgs if o["type"] == "step"), m
 
 
 def test_silent_neighbour_goes_stale_and_is_avoided_at_its_last_position():
