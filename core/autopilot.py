@@ -237,11 +237,26 @@ def maneuvers(which: str = "train", setpoint_hz: float = 10.0) -> list[Reference
 def _sqrt_ctl(err: np.ndarray, p: np.ndarray, lim: np.ndarray, dt: float) -> np.ndarray:
     """ArduPilot's sqrt_controller on the norm of ``err`` (..., A): linear near zero, √(2·lim·e)
     beyond lim/p², never past the error in one step."""
-    n = _norm(err)
-    lin = lim / (p * p)
-    rate = np.where(n > lin, np.sqrt(2.0 * lim * np.maximum(n - 0.5 * lin, 0.0)), n * p)
-    rate = np.minimum(rate, n / dt)
-    return np.where(n > 1e-12, err * (rate / np.maximum(n, 1e-12)), 0.0)
+    return _SqrtCtl(p, lim, dt)(err)
+
+
+class _SqrtCtl:
+    """:func:`_sqrt_ctl` with its gain ``p``, limit ``lim`` and step ``dt`` fixed: the constants
+    worked out once for a simulation's every step."""
+
+    __slots__ = ("p", "lin", "half_lin", "two_lim", "dt")
+
+    def __init__(self, p: np.ndarray, lim: np.ndarray, dt: float) -> None:
+        self.p, self.dt = p, dt
+        self.lin = lim / (p * p)
+        self.half_lin = 0.5 * self.lin
+        self.two_lim = 2.0 * lim
+
+    def __call__(self, err: np.ndarray) -> np.ndarray:
+        n = _norm(err)
+        rate = np.where(n > self.lin, np.sqrt(self.two_lim * np.maximum(n - self.half_lin, 0.0)), n * self.p)
+        np.minimum(rate, n / self.dt, out=rate)
+        return np.where(n > 1e-12, err * (rate / np.maximum(n, 1e-12)), 0.0)
 
 
 def _norm(x: np.ndarray) -> np.ndarray:
@@ -251,8 +266,9 @@ def _norm(x: np.ndarray) -> np.ndarray:
 
 
 def _limit(v: np.ndarray, lim: np.ndarray) -> np.ndarray:
+    """``v`` (..., A) scaled down to the norm ``lim`` where it is longer."""
     n = _norm(v)
-    return np.where(n > lim, v * (lim / np.maximum(n, 1e-12)), v)
+    return v * np.minimum(1.0, lim / np.maximum(n, 1e-12))
 
 
 def _simulate_group(theta: np.ndarray, refs: Sequence[Reference], axes: slice, start_pos: np.ndarray,
@@ -287,6 +303,12 @@ def _simulate_group(theta: np.ndarray, refs: Sequence[Reference], axes: slice, s
     out = np.empty((p_n, m_n, n_steps + 1, a_n))
     out[:, :, 0] = p
     k_lag = np.minimum(1.0, dt_s / lag)
+    # the sqrt controllers' and limits' constants, once (the loop is per-call overhead: ~50 tiny
+    # array operations a step, and a fit simulates ~50,000 steps)
+    pos_ctl = _SqrtCtl(kpv, 0.5 * amax, dt_s)
+    vel_ctl = _SqrtCtl(kpa, jerk, dt_s)
+    jerk_dt = jerk * dt_s
+    moving_accel = bool(np.any(sp_a))
     next_sp = 0
     for k in range(n_steps):
         t = k * dt_s
@@ -296,12 +318,18 @@ def _simulate_group(theta: np.ndarray, refs: Sequence[Reference], axes: slice, s
             ta[:] = sp_a[None, :, next_sp]
             next_sp += 1
         # the guided target runs on with its velocity (and acceleration) between setpoints
-        tp += tv * dt_s + 0.5 * ta * dt_s * dt_s
-        tv += ta * dt_s
+        if moving_accel:
+            tp += tv * dt_s + 0.5 * ta * dt_s * dt_s
+            tv += ta * dt_s
+        else:
+            tp += tv * dt_s
         # shaping (shape_pos_vel_accel): desired acceleration, bounded, jerk-limited
-        vt = tv + _sqrt_ctl(tp - dp, kpv, 0.5 * amax, dt_s)
-        want = _limit(_sqrt_ctl(vt - dv, kpa, jerk, dt_s), amax) + ta
-        da += _limit(want - da, jerk * dt_s)
+        vt = tv + pos_ctl(tp - dp)
+        want = _limit(vel_ctl(vt - dv), amax)
+        if moving_accel:
+            want += ta
+        want -= da
+        da += _limit(want, jerk_dt)
         dp += dv * dt_s + 0.5 * da * dt_s * dt_s
         dv += da * dt_s
         # tracking, then the airframe's lag
