@@ -19,6 +19,7 @@ from typer.testing import CliRunner
 from gcs.cli.main import app
 import sitl.builtin.__main__  # noqa: F401  (the simulator these tests run)
 from sitl.backend import BuiltinBackend, listening_tcp_ports, make_specs
+from sitl.builtin.vehicle import BOOT_S
 from core.frames import FleetFrame, GeoPoint, homes_for_formation
 from sitl.ardupilot import serial0_port
 from sitl_instances import lease
@@ -412,8 +413,8 @@ def test_bench_sitl_vehicle_killed_mid_window_fails_and_is_named(monkeypatch):
     dead, alive = res.vehicles_cpu[1], res.vehicles_cpu[0]
     assert 0.7 < dead.died_after_s < 1.6 and dead.cpu_s > 0.0  # its own accounting up to its death
     assert res.cpu_mean_pct == pytest.approx(alive.cpu_pct)
-    # ready is from each vehicle's launch: boot (5 simulated s = 1 s wall at speedup 5) included
-    assert all(t >= 1.0 for t in res.ready_to_arm_s)
+    # ready is from each vehicle's launch: boot (BOOT_S simulated, at speedup 5) included
+    assert all(t >= BOOT_S / 5 for t in res.ready_to_arm_s)
     assert time.monotonic() - t0 < 60.0
 
 
@@ -425,4 +426,4 @@ def test_bench_sitl_two_vehicles_pass_json():
     assert r.exit_code == 0, r.output
     d = json.loads(r.stdout[r.stdout.index("{"):])
     assert d["passed"] and d["vehicles_died"] == 0 and len(d["cpu_pct_per_vehicle"]) == 2
-    assert all(x > 0 for x in d["cpu_pct_per_vehicle"]) and d["ready_to_arm_max_s"] >= 1.0
+    assert all(x > 0 for x in d["cpu_pct_per_vehicle"]) and d["ready_to_arm_max_s"] >= BOOT_S / 5

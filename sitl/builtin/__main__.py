@@ -31,7 +31,7 @@ from sitl.builtin import READY_PREFIX
 from sitl.builtin.host import HostConfig, SimHost, ask_weight_of, make_physics
 from sitl.builtin.mavlink_server import ServerConfig, Simulator
 from sitl.builtin.params import ParamStore
-from sitl.builtin.vehicle import VehicleConfig
+from sitl.builtin.vehicle import BOOT_S, VehicleConfig
 
 PR_SET_PDEATHSIG = 1
 #: ArduPilot SITL's default home (CMAC, Canberra) when --home is not given.
@@ -83,7 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--gps-noise-m", type=float, default=0.0,
                     help="std dev of the position-estimate error [m]")
     ap.add_argument("--seed", type=int, default=None, help="random seed (default: sysid)")
-    ap.add_argument("--ready-s", type=float, default=5.0,
+    ap.add_argument("--ready-s", type=float, default=BOOT_S,
                     help="simulated seconds after first connection until pre-arm passes")
     ap.add_argument("--rate-hz", type=float, default=100.0, help="physics rate [Hz, sim]")
     ap.add_argument("--defaults", default=None, help="ArduPilot .parm file(s), comma separated")

@@ -97,6 +97,11 @@ def wrap_pi(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
+#: The simulator's boot when it is started as a process (``--ready-s``) [s, simulated]: the
+#: sequence real SITL goes through in ~42 s (vehicle.py's boot timeline), in 2 s
+BOOT_S = 2.0
+
+
 @dataclass(frozen=True)
 class VehicleConfig:
     """Static simulation settings of one vehicle.
