@@ -217,6 +217,10 @@ class LiveConfig:
     land_speed_high_mps: float = 1.5
     land_alt_low_m: float = 10.0
     land_speed_mps: float = 0.5
+    #: before LAND the DMPC flies every vehicle straight down to this height above its home
+    #: (at least 1 m above the planner's floor) [m]: ArduCopter's LAND comes down unsupervised,
+    #: at LAND_SPEED below LAND_ALT_LOW (from 10 m 20 s; from this height 6 s); 0: no descent
+    descend_to_m: float = 3.0
     #: waiting for a landing: at least this long [s, mission], else 1.5 x the descent + 10 s (the
     #: land detector and disarm, slower LAND_SPEED parameters)
     land_wait_min_s: float = 60.0

@@ -104,6 +104,7 @@ def test_mission_flies_every_leg_marks_it_and_analyze_reports_each(tmp_path):
                   "--json", "--quiet", "--log", "run.mcap", *FLY], cwd=tmp_path)
     assert r.returncode == 0, r.stderr[-2000:]
     s = _summary(r)
+    # (no descent before landing: at 4 m they are less than 2 m above LIVE.descend_to_m)
     assert s["ok"] and [leg["name"] for leg in s["legs"]] == ["grid", "circle", "line"]
     assert all(leg["max_final_error_m"] <= 0.5 for leg in s["legs"])
     starts = [leg["t_start_s"] for leg in s["legs"]]
@@ -150,7 +151,7 @@ def test_vertical_formations_take_off_from_and_land_at_distinct_spots(tmp_path):
     s = _summary(r)
     assert s["ok"] and s["collision_free"]
     assert s["min_separation_m"] >= s["r_min_m"] and s["min_scaled_separation_m"] >= s["r_min_m"]
-    assert [leg["name"] for leg in s["legs"]] == [str(col), str(col2), "landing spots"], s["legs"]
+    assert [leg["name"] for leg in s["legs"]] == [str(col), str(col2), "landing spots", "descent"], s["legs"]
     assert s["max_final_error_m"] <= 0.5  # the last column's, not the return's
     from gcs.analysis.analyze import load_run
     from gcs.runlog.reader import read_log
@@ -163,6 +164,12 @@ def test_vertical_formations_take_off_from_and_land_at_distinct_spots(tmp_path):
     assert np.all(last[:, 2] < 0.5), last
     d = np.linalg.norm(last[:, None, :2] - last[None, :, :2], axis=2) + np.eye(4) * 1e9
     assert d.min() >= s["r_min_m"], d.min()
+    # the DMPC brought them down from 4-16 m to 3 m over their homes; LAND only did the rest
+    from core.config import ARRIVAL, LIVE
+
+    t_land = next(e["t_s"] for e in run.events if e["message"] == "phase landing")
+    at_land = np.array([np.interp(t_land, run.pose[i].t_s, run.pose[i].v[:, 2]) for i in run.vehicle_ids])
+    assert np.all(np.abs(at_land - homes[:, 2] - LIVE.descend_to_m) <= ARRIVAL.tol_m), at_land
 
 
 # -- attach -------------------------------------------------------------------------------------------

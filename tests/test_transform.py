@@ -644,7 +644,8 @@ def test_compact_formations_fly_live_with_the_autopilot_model(tmp_path):
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     s = json.loads(r.stdout)
     assert s["ok"] and s["collision_free"] and s["max_final_error_m"] <= 0.5
-    assert [lg["name"] for lg in s["legs"]] == [str(tmp_path / "s.json"), str(tmp_path / "g.json"), "landing spots"]
+    assert [lg["name"] for lg in s["legs"]] == [str(tmp_path / "s.json"), str(tmp_path / "g.json"), "landing spots",
+                                                "descent"]
     assert all(lg["t_arrived_s"] is not None and lg["max_final_error_m"] <= 0.5 for lg in s["legs"]), s["legs"]
     log, decode = _read(log_path)
     assert log.complete

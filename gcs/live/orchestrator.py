@@ -52,6 +52,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -1167,6 +1168,7 @@ class Orchestrator:
                                 self.cfg.ready_timeout_wall_s, "every vehicle ready (healthy)")
             self._raise_if_lost_before_transform()
             self.set_phase("takeoff")
+            self._preload_solvers()
             self.event("info", f"take-off: {self.plan.takeoff_note}")
             airborne = self.plan.airborne or [False] * self.n
             for v in self.vehicles:
@@ -1179,6 +1181,7 @@ class Orchestrator:
                 await self.fly_leg(k, leg)
             self.event("info", "every leg flown")
             await self._return_if_stacked()
+            await self._descend_before_landing()
             await self.finish_flight(self.plan.end)
         except Interrupted as exc:
             error = exc
@@ -1301,6 +1304,14 @@ class Orchestrator:
             raise Interrupted(self.signame)
         return task.result()
 
+    def _preload_solvers(self) -> None:
+        """Import the assignment's solver libraries (scipy, ~0.7 s) in a thread while the fleet
+        takes off, so that the first fixed leg (the descent before landing, at least) does not
+        wait for it."""
+        from core.assign import load_solvers
+
+        threading.Thread(target=load_solvers, name="preload solvers", daemon=True).start()
+
     async def _return_if_stacked(self) -> None:
         """Before landing where they are: if two vehicles' slots or positions are closer than
         r_min over the ground (a vertical formation), fly to distinct landing spots first."""
@@ -1322,6 +1333,50 @@ class Orchestrator:
         leg = landing_leg(slots, spot_spacing_m(self.plan.dmpc_cfg.r_min_m))
         self.plan.legs = (*legs, leg)
         await self.fly_leg(len(legs), leg)
+
+    async def _descend_before_landing(self) -> None:
+        """Before LAND: the DMPC flies every vehicle straight down to ``LIVE.descend_to_m`` above
+        its home (1 m above the planner's floor at least), so that the fleet comes down avoiding
+        each other at the planner's speeds, and ArduCopter's LAND, which avoids nothing, only does
+        the last metres. Not when no vehicle would come down 2 m or more, nor when the vehicles
+        stand closer over the ground than the planner keeps them apart (they would not reach
+        their spots: LAND from where they are, as before). A descent that times out lands them
+        from where they are (a warning), the run goes on."""
+        from core.separation import pairwise_distances
+        from gcs.live.mission import Leg
+
+        if self.plan.end == "hold" or LIVE.descend_to_m <= 0:
+            return
+        alive = [v for v in self.alive() if v.pos_enu_m is not None]
+        if not alive:
+            return
+        homes_z = self.plan.homes_enu_m[:, 2] if self.plan.homes_enu_m is not None else np.zeros(self.n)
+        floor_z = float(self.plan.dmpc_cfg.workspace_min_enu_m[2])
+        goals = np.stack([v.pos_enu_m if v.goal_enu_m is None or v.lost else v.goal_enu_m for v in self.vehicles]).astype(float)
+        drop = 0.0
+        for v in alive:
+            low = max(float(homes_z[v.vid]) + LIVE.descend_to_m, floor_z + 1.0)
+            if goals[v.vid, 2] > low:
+                drop = max(drop, float(goals[v.vid, 2]) - low)
+                goals[v.vid, 2] = low
+        if drop < 2.0:  # LAND takes at most 4 s longer than the descent's own time and its leg
+            return
+        cfg = self.plan.dmpc_cfg
+        ids = [v.vid for v in alive]
+        # the low spots must be as far apart as the live margin keeps goals (live_collision_margin_m)
+        need_m = cfg.r_min_m + cfg.collision_margin_m + 0.1
+        spacing = float(pairwise_distances(goals[ids], cfg.scale_m, cfg.norm_n).min()) if len(ids) > 1 else math.inf
+        if spacing < need_m:
+            self.event("info", f"two vehicles would stand {spacing:.2f} m apart {LIVE.descend_to_m:g} m up (the "
+                       f"planner keeps {need_m:.2f} m): landing from where they are, no descent first")
+            return
+        k = len(self.plan.legs)
+        leg = Leg("descent", goals, 0.0, None, "fixed", fixed=True)
+        self.plan.legs = (*self.plan.legs, leg)
+        try:
+            await self.fly_leg(k, leg)
+        except VehicleError as exc:
+            self.event("warning", f"descent before landing: {exc}; landing from where they are")
 
     async def fly_leg(self, k: int, leg) -> None:
         """Leg ``k`` (:class:`gcs.live.mission.Leg`): assign on the live positions, send the goals,
@@ -1388,8 +1443,10 @@ class Orchestrator:
         live = np.stack([v.pos_enu_m for v in self.vehicles])
         goal = np.asarray(leg.goal_enu_m, float)
         method = leg.assign_method or self.cfg.assign_method
-        if method == "fixed":  # vehicle i → slot i (paper §4.2 swap; the return home)
-            res = _fixed_assignment(live, goal)
+        if method == "fixed":  # vehicle i → slot i (paper §4.2 swap; the return home, the descent)
+            # off the event loop: its scoring's first call imports scipy (0.7 s; preloaded in a
+            # thread while the fleet takes off, _preload_solvers)
+            res = await asyncio.to_thread(_fixed_assignment, live, goal)
         else:
             # in its own process (gcs.live.assign_worker), started before the fleet
             if self.assign_worker is None:
