@@ -43,8 +43,34 @@ def test_demand_grows_with_fleet_speedup_and_a_slower_machine():
 
 
 def test_machine_speed_is_measured_here():
-    f = machine_speed()
+    f = machine_speed(max_age_s=0)
     assert 0.25 <= f <= 20.0
+
+
+def test_machine_speed_is_reused_for_ten_minutes_on_this_host(tmp_path, monkeypatch):
+    import dataclasses
+
+    import gcs.live.capacity as capacity
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    readings = iter([0.9, 0.75, 2.0, 1.6, 1.2, 1.4])
+    monkeypatch.setattr(capacity, "_measure_machine_speed", lambda model, repeats: next(readings))
+    assert capacity.machine_speed() == 0.9 and (tmp_path / "formation-gcs" / "machine-speed.json").is_file()
+    assert capacity.machine_speed() == 0.9  # re-used: not measured again
+    assert capacity.machine_speed(max_age_s=0) == 0.75  # measured now, and kept
+    assert capacity.machine_speed() == 0.75
+    other = dataclasses.replace(COSTS, ref_step_cpu_s=2 * COSTS.ref_step_cpu_s)  # another yardstick
+    assert capacity.machine_speed(other) == 2.0
+    # slower than the reference: measured again, the faster kept (a disturbed reading is not re-used)
+    assert capacity.machine_speed(other) == 1.6
+    assert capacity.machine_speed(other) == 1.2
+    assert capacity.machine_speed(other) == 1.2
+    # an old reading is measured again
+    doc = json.loads((tmp_path / "formation-gcs" / "machine-speed.json").read_text())
+    doc["t_wall_s"] -= capacity.SPEED_CACHE_S + 1
+    (tmp_path / "formation-gcs" / "machine-speed.json").write_text(json.dumps(doc))
+    monkeypatch.setattr(capacity, "_measure_machine_speed", lambda model, repeats: 1.5)
+    assert capacity.machine_speed(other) == 1.5
 
 
 def test_a_fleet_that_does_not_fit_is_refused_in_one_line_and_force_flies_it(tmp_path, monkeypatch):

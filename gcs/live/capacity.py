@@ -5,8 +5,9 @@ process may use. A vehicle costs a fixed share of a core plus a share per unit o
 for its simulator, plus ``5·X·(N−1)`` received predictions a second for its agent; the
 orchestrator a fixed share plus a share per vehicle and unit of X (:class:`CostModel`, fitted to
 runs on the reference machine: a 2-core VM of the project's CI kind). :func:`machine_speed`
-times a DMPC step and a datagram decode here (CPU time, ~0.3 s) and scales every cost by the
-ratio to the reference machine's (trusted up to ×1.5, see :func:`estimate`). A fleet fits when its
+times a DMPC step and a datagram decode here (CPU time, ~0.6 s; a reading is re-used on this host
+for 10 minutes) and scales every cost by the ratio to the reference machine's (trusted up to
+×1.5, see :func:`estimate`). A fleet fits when its
 demand is at most the usable share of the cores (:meth:`CostModel.usable`): above that,
 measured on the reference machine, DMPC steps start to be late (13 vehicles at speedup 1: 1.0
 cores, 0 late steps; 25: 2.0 cores, 3–5 % late; 40: 3.2 cores, 28 % late and a collision).
@@ -205,9 +206,71 @@ def cores_available() -> int:
         return os.cpu_count() or 1
 
 
-def machine_speed(model: CostModel = COSTS, repeats: int = 30) -> float:
+#: a machine speed reading is re-used this long on the same host [s]: every `gcs transform`
+#: timed it (0.6 s of its 1.1 s preflight), and the suite's ~40 runs paid it each time
+SPEED_CACHE_S = 600.0
+
+
+def _speed_cache_path() -> str:
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "formation-gcs", "machine-speed.json")
+
+
+def _speed_cache_key(model: "CostModel", repeats: int) -> str:
+    import platform
+
+    import gcs
+
+    return (f"{platform.node()}|{os.cpu_count()}|{cores_available()}|{gcs.__version__}|"
+            f"{model.ref_step_cpu_s!r}|{model.ref_datagram_cpu_s!r}|{repeats}")
+
+
+def _cached_speed(key: str, max_age_s: float) -> float | None:
+    import json
+
+    try:
+        with open(_speed_cache_path()) as f:
+            doc = json.load(f)
+        if doc.get("key") == key and 0.0 <= time.time() - float(doc["t_wall_s"]) <= max_age_s:
+            return float(doc["speed"])
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    return None
+
+
+def _store_speed(key: str, speed: float) -> None:
+    import json
+
+    path = _speed_cache_path()
+    try:
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        tmp = f"{path}.{os.getpid()}.tmp"
+        with open(tmp, "w") as f:
+            json.dump({"key": key, "t_wall_s": time.time(), "speed": speed}, f)
+        os.replace(tmp, path)
+    except OSError:
+        pass  # a read-only home: measured again next time
+
+
+def machine_speed(model: CostModel = COSTS, repeats: int = 30, max_age_s: float = SPEED_CACHE_S) -> float:
     """This machine's cost per event relative to the reference machine (1.0 = as fast; 2.0 =
-    twice as slow): the DMPC step and the datagram decode, timed in CPU time, best of nine (~0.5 s)."""
+    twice as slow): the DMPC step and the datagram decode, timed in CPU time, best of nine (~0.6 s).
+    A reading of the last ``max_age_s`` on this host (``~/.cache/formation-gcs``) is re-used
+    (0: measure now) when it is no slower than the reference; a slower one is measured again
+    and the faster of the two kept (one disturbed reading read ×1.53 here between ×0.92–1.15:
+    re-used, it would have refused fleets for ten minutes)."""
+    key = _speed_cache_key(model, repeats)
+    cached = _cached_speed(key, max_age_s) if max_age_s > 0 else None
+    if cached is not None and cached <= 1.0:
+        return cached
+    speed = _measure_machine_speed(model, repeats)
+    if cached is not None:
+        speed = min(speed, cached)
+    _store_speed(key, speed)
+    return speed
+
+
+def _measure_machine_speed(model: CostModel, repeats: int) -> float:
     from core.dmpc import DmpcConfig, DmpcPlanner, NeighbourPrediction
     from gcs.live import wire
 
