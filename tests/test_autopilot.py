@@ -133,11 +133,11 @@ def test_identify_bad_input_is_one_line(args, msg, tmp_path):
     assert "Traceback" not in r.output
 
 
-def _identify_over_mavlink(backend_args, tmp_path, first):
+def _identify_over_mavlink(backend_args, tmp_path, first, speedup=2):
     env = {**os.environ, "GCS_SITL_DIR": str(tmp_path / "sitl")}
     out = tmp_path / "id"
     p = subprocess.run([sys.executable, "-m", "gcs", "sitl", "identify", *backend_args, "--maneuvers", "quick",
-                        "--settle", "0.5", "--alt", "2", "--speedup", "2", "--first-instance", str(first), "--out", str(out), "--json"],
+                        "--settle", "0.5", "--alt", "2", "--speedup", str(speedup), "--first-instance", str(first), "--out", str(out), "--json"],
                        cwd=ROOT, env=env, capture_output=True, text=True, timeout=280)
     assert p.returncode == 0, p.stderr[-2000:]
     doc = json.loads(p.stdout)
@@ -146,14 +146,15 @@ def _identify_over_mavlink(backend_args, tmp_path, first):
 
 def test_identify_over_mavlink_on_the_embedded_simulator(tmp_path):
     with lease(1) as first:
-        doc, out = _identify_over_mavlink(["--backend", "builtin"], tmp_path, first)
+        doc, out = _identify_over_mavlink(["--backend", "builtin"], tmp_path, first, speedup=3)
     held = [m for m in doc["maneuvers"] if m["held_out"]]
-    # two fitted maneuvers only, at speedup 2 (0.13-0.14 m RMS held out, the plan's assumption
-    # 0.52-0.55 m; at speedup 1 0.05-0.09 m, and with the full set 3 cm, by hand)
+    # two fitted maneuvers only, at speedup 3 (0.10-0.14 m RMS held out over three runs, the
+    # plan's assumption 0.52-0.54 m; at speedup 2 0.13-0.15 m, at 4 0.15 m, at speedup 1
+    # 0.05-0.09 m, and with the full set 3 cm, by hand)
     assert held and all(m["model_rms_m"] < 0.2 and m["model_rms_m"] * 2.5 < m["plan_rms_m"] for m in held), held
     # the telemetry the agents get is about a stream period old; the fit says how old
     assert 0.0 <= doc["model"]["horizontal"]["delay_s"] < 0.2
-    assert json.loads((out / "autopilot-model.json").read_text())["speedup"] == 2.0
+    assert json.loads((out / "autopilot-model.json").read_text())["speedup"] == 3.0
     assert (out / "responses.csv").exists()
 
 
