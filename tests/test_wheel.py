@@ -40,7 +40,8 @@ def installed(tmp_path_factory) -> tuple[Path, Path]:
     assert all(d in names for d in DATA), sorted(n for n in names if not n.endswith(".py"))
     venv = root / "venv"
     base_python = getattr(sys, "_base_executable", sys.executable)
-    r = _run([base_python, "-m", "venv", str(venv)], root, 120)
+    # without pip of its own (ensurepip took 5 s): this pip installs into it (pip --python)
+    r = _run([base_python, "-m", "venv", "--without-pip", str(venv)], root, 120)
     assert r.returncode == 0, r.stderr[-2000:]
     # the dependencies come from the venv running the tests (a .pth line: its modules, not its
     # .pth files, so not its editable install of this checkout); this wheel goes into the fresh
@@ -51,9 +52,10 @@ def installed(tmp_path_factory) -> tuple[Path, Path]:
     here = sorted({sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"]})
     site = next((venv / "lib").glob("python*/site-packages"))
     (site / "_outer_deps.pth").write_text("".join(f"{p}\n" for p in here))
-    r = _run([str(venv / "bin" / "pip"), "install", "-q", "--no-deps", str(wheel)], root, 600)
+    pip = [sys.executable, "-m", "pip", "--python", str(venv / "bin" / "python")]
+    r = _run([*pip, "install", "-q", "--no-deps", str(wheel)], root, 600)
     assert r.returncode == 0, r.stderr[-2000:]
-    r = _run([str(venv / "bin" / "pip"), "check"], root, 120)
+    r = _run([*pip, "check"], root, 120)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     elsewhere = root / "elsewhere"
     elsewhere.mkdir()
