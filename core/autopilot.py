@@ -234,15 +234,10 @@ def maneuvers(which: str = "train", setpoint_hz: float = 10.0) -> list[Reference
 # -- simulation ----------------------------------------------------------------------------------
 
 
-def _sqrt_ctl(err: np.ndarray, p: np.ndarray, lim: np.ndarray, dt: float) -> np.ndarray:
-    """ArduPilot's sqrt_controller on the norm of ``err`` (..., A): linear near zero, √(2·lim·e)
-    beyond lim/p², never past the error in one step."""
-    return _SqrtCtl(p, lim, dt)(err)
-
-
 class _SqrtCtl:
-    """:func:`_sqrt_ctl` with its gain ``p``, limit ``lim`` and step ``dt`` fixed: the constants
-    worked out once for a simulation's every step."""
+    """ArduPilot's sqrt_controller on the norm of ``err`` (..., A): linear near zero, √(2·lim·e)
+    beyond lim/p², never past the error in one step; its gain ``p``, limit ``lim`` and step
+    ``dt`` fixed, so the constants are worked out once for a simulation's every step."""
 
     __slots__ = ("p", "lin", "half_lin", "two_lim", "dt")
 
@@ -579,7 +574,7 @@ def stop_response(group: AxisGroupModel, *, speed_max_mps: float = 10.0, speed_s
     kpa, kpv, kp, kv, lag, amax = (float(x) for x in group.vector()[:6])
     jerk = kpa * amax
 
-    def sqrt_ctl(err: np.ndarray, gain: float, lim: float) -> np.ndarray:  # _sqrt_ctl on one axis
+    def sqrt_ctl(err: np.ndarray, gain: float, lim: float) -> np.ndarray:  # _SqrtCtl on one axis
         mag = np.abs(err)
         lin = lim / (gain * gain)
         rate = np.where(mag > lin, np.sqrt(2.0 * lim * np.maximum(mag - 0.5 * lin, 0.0)), mag * gain)

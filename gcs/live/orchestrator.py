@@ -1304,6 +1304,10 @@ class Orchestrator:
             raise Interrupted(self.signame)
         return task.result()
 
+    def _homes_z(self) -> np.ndarray:
+        """Each vehicle's home altitude (N,) [m, fleet ENU z]; 0 where the plan has no homes."""
+        return self.plan.homes_enu_m[:, 2] if self.plan.homes_enu_m is not None else np.zeros(self.n)
+
     def _preload_solvers(self) -> None:
         """Import the assignment's solver libraries (scipy, ~0.7 s) in a thread while the fleet
         takes off, so that the first fixed leg (the descent before landing, at least) does not
@@ -1342,7 +1346,7 @@ class Orchestrator:
         stand closer over the ground than the planner keeps them apart (they would not reach
         their spots: LAND from where they are, as before). A descent that times out lands them
         from where they are (a warning), the run goes on."""
-        from core.separation import pairwise_distances
+        from core.formation import tightest_pair
         from gcs.live.mission import Leg
 
         if self.plan.end == "hold" or LIVE.descend_to_m <= 0:
@@ -1350,7 +1354,7 @@ class Orchestrator:
         alive = [v for v in self.alive() if v.pos_enu_m is not None]
         if not alive:
             return
-        homes_z = self.plan.homes_enu_m[:, 2] if self.plan.homes_enu_m is not None else np.zeros(self.n)
+        homes_z = self._homes_z()
         floor_z = float(self.plan.dmpc_cfg.workspace_min_enu_m[2])
         goals = np.stack([v.pos_enu_m if v.goal_enu_m is None or v.lost else v.goal_enu_m for v in self.vehicles]).astype(float)
         drop = 0.0
@@ -1362,10 +1366,9 @@ class Orchestrator:
         if drop < 2.0:  # LAND takes at most 4 s longer than the descent's own time and its leg
             return
         cfg = self.plan.dmpc_cfg
-        ids = [v.vid for v in alive]
         # the low spots must be as far apart as the live margin keeps goals (live_collision_margin_m)
         need_m = cfg.r_min_m + cfg.collision_margin_m + 0.1
-        spacing = float(pairwise_distances(goals[ids], cfg.scale_m, cfg.norm_n).min()) if len(ids) > 1 else math.inf
+        spacing = tightest_pair(goals[[v.vid for v in alive]], cfg.scale_m, cfg.norm_n).scaled_m
         if spacing < need_m:
             self.event("info", f"two vehicles would stand {spacing:.2f} m apart {LIVE.descend_to_m:g} m up (the "
                        f"planner keeps {need_m:.2f} m): landing from where they are, no descent first")
@@ -1475,7 +1478,7 @@ class Orchestrator:
     async def finish_flight(self, end: str) -> None:
         """``end``: land (where they are) or hold."""
         alive_ids = [v.vid for v in self.alive()]
-        homes_z = self.plan.homes_enu_m[:, 2] if self.plan.homes_enu_m is not None else np.zeros(self.n)
+        homes_z = self._homes_z()
         if end != "hold":
             self.set_phase("landing")
             self.broadcast({"type": "land"}, only=alive_ids)
