@@ -22,7 +22,10 @@ that chain per axis group (horizontal x–y, vertical z), with ArduCopter's own 
 
 :func:`fit_model` identifies the seven numbers of each group from recorded responses to the
 test references of :func:`maneuvers` (steps, ramps, minimum-jerk moves like the planner's, a
-sweep), starting from ArduCopter's parameters (:func:`prior_model`). :func:`simulate` predicts a
+sweep), starting from ArduCopter's parameters (:func:`prior_model`) and held towards them where
+the responses do not tell (``prior_weight_m``: the tracking loops' gains, which a vehicle that
+follows its shaped trajectory closely hardly shows, but which a planner that leans on the model
+does). :func:`simulate` predicts a
 response. Frames: positions and velocities are fleet ENU [m, m/s], relative to the point each
 maneuver starts from; times are seconds since the maneuver started.
 """
@@ -45,6 +48,9 @@ GROUP_FIELDS = ("shape_vel_gain_per_s", "shape_pos_gain_per_s", "pos_gain_per_s"
 #: bounds of the fit, per field (low, high)
 _BOUNDS = {"shape_vel_gain_per_s": (0.2, 20.0), "shape_pos_gain_per_s": (0.1, 10.0), "pos_gain_per_s": (0.05, 10.0),
            "vel_gain_per_s": (0.1, 20.0), "lag_s": (0.005, 1.0), "accel_max_mps2": (0.2, 20.0), "delay_s": (0.0, 0.5)}
+#: how strongly a fit is held to its prior [m]: a number e times (or 1/e of) its prior value
+#: costs as much as this much more position error at every recorded sample (the delay is free)
+PRIOR_WEIGHT_M = 0.003
 
 
 @dataclass(frozen=True)
@@ -397,6 +403,8 @@ class FitResult:
     accel_ff: bool
     evaluations: int = 0
     notes: tuple[str, ...] = field(default_factory=tuple)
+    #: how strongly the fit was held to the prior [m] (_fit_group)
+    prior_weight_m: float = 0.0
 
     def summary(self, held_out: bool) -> tuple[float, float, float, float]:
         """(model RMS, model max, plan RMS, plan max) [m] over the train or held-out maneuvers."""
@@ -410,7 +418,7 @@ class FitResult:
 
     def to_dict(self) -> dict[str, Any]:
         return {"model": self.model.to_dict(), "prior": self.prior.to_dict(), "accel_ff": self.accel_ff,
-                "evaluations": self.evaluations, "notes": list(self.notes),
+                "evaluations": self.evaluations, "notes": list(self.notes), "prior_weight_m": self.prior_weight_m,
                 "maneuvers": [dataclasses.asdict(m) for m in self.maneuvers]}
 
 
@@ -444,7 +452,13 @@ def _residuals(theta: np.ndarray, recs: Sequence[Recording], axes: slice, dt_s: 
 
 
 def _fit_group(prior: AxisGroupModel, recs: Sequence[Recording], axes: slice, dt_s: float,
-               accel_ff: bool) -> tuple[AxisGroupModel, int]:
+               accel_ff: bool, prior_weight_m: float = PRIOR_WEIGHT_M) -> tuple[AxisGroupModel, int]:
+    """Least squares of the recorded positions from ``prior``, each gain, time and bound held
+    towards its prior value in log space by ``prior_weight_m`` [m] (:data:`PRIOR_WEIGHT_M`;
+    0: plain least squares). The position and velocity loops' gains trade off against each
+    other on responses that track their shaped trajectory closely: unheld, the embedded
+    copter's vertical PSC_POSZ_P / PSC_VELZ_P (1 / 5) fitted to 0.51 / 3.34, a model of a
+    sluggish vehicle that a planner leaning on it drove to 2.76 m/s up against 2.5."""
     from scipy.optimize import least_squares
 
     lo = np.array([_BOUNDS[f][0] for f in GROUP_FIELDS])
@@ -454,11 +468,17 @@ def _fit_group(prior: AxisGroupModel, recs: Sequence[Recording], axes: slice, dt
     scale = np.array([True] * 6 + [False])
     enc = lambda x: np.where(scale, np.log(np.maximum(x, 1e-12)), x)  # noqa: E731
     dec = lambda z: np.where(scale, np.exp(z), z)  # noqa: E731
+    z_prior = enc(x0)
+    n_res = sum(int(r.t_s.size) for r in recs) * (axes.stop - axes.start)
+    # (w·Δz)² = n_res·(prior_weight_m·Δz)²: every sample that much further off
+    w = np.where(scale, max(float(prior_weight_m), 0.0) * math.sqrt(n_res), 0.0)
+    held = bool(np.any(w > 0.0))
     evals = [0]
 
     def fun(z: np.ndarray) -> np.ndarray:
         evals[0] += 1
-        return _residuals(dec(z)[None], recs, axes, dt_s, accel_ff)[0]
+        r = _residuals(dec(z)[None], recs, axes, dt_s, accel_ff)[0]
+        return np.concatenate([r, w * (z - z_prior)]) if held else r
 
     def jac(z: np.ndarray) -> np.ndarray:
         # every column of the finite-difference Jacobian in one batched simulation
@@ -466,9 +486,10 @@ def _fit_group(prior: AxisGroupModel, recs: Sequence[Recording], axes: slice, dt
         zs = np.vstack([z] + [z + h * e for e in np.eye(z.size)])
         evals[0] += 1
         r = _residuals(dec(zs), recs, axes, dt_s, accel_ff)
-        return ((r[1:] - r[0]) / h[:, None]).T
+        j = ((r[1:] - r[0]) / h[:, None]).T
+        return np.vstack([j, np.diag(w)]) if held else j
 
-    res = least_squares(fun, enc(x0), jac=jac, bounds=(enc(lo), enc(hi)), x_scale=1.0, max_nfev=60,
+    res = least_squares(fun, z_prior, jac=jac, bounds=(enc(lo), enc(hi)), x_scale=1.0, max_nfev=60,
                         xtol=1e-4, ftol=1e-6)
     return AxisGroupModel.from_vector(dec(res.x)), evals[0]
 
@@ -497,9 +518,13 @@ def evaluate(model: AutopilotModel, recs: Sequence[Recording], held_out: Sequenc
 
 
 def fit_model(train: Sequence[Recording], held_out: Sequence[Recording] = (), *, prior: AutopilotModel | None = None,
-              accel_ff: bool = False, dt_s: float = 0.01, source: str = "fit") -> FitResult:
+              accel_ff: bool = False, dt_s: float = 0.01, source: str = "fit",
+              prior_weight_m: float = PRIOR_WEIGHT_M) -> FitResult:
     """Identify the model from ``train`` recordings (least squares on the measured positions,
-    each axis group from the maneuvers that move it) and score it on ``train`` and ``held_out``."""
+    each axis group from the maneuvers that move it, held towards ``prior`` by
+    ``prior_weight_m`` [m], :func:`_fit_group`) and score it on ``train`` and ``held_out``."""
+    if not (math.isfinite(prior_weight_m) and prior_weight_m >= 0.0):
+        raise ConfigError(f"the prior's weight must be a finite number >= 0 m, got {prior_weight_m}")
     if not train:
         raise InputError("fit_model: no recordings to fit")
     prior = prior or prior_model()
@@ -512,12 +537,12 @@ def fit_model(train: Sequence[Recording], held_out: Sequence[Recording] = (), *,
             groups[name] = g
             notes.append(f"no maneuver moves the {name} axes: the prior is kept")
             continue
-        groups[name], n_ev = _fit_group(g, recs, axes, dt_s, accel_ff)
+        groups[name], n_ev = _fit_group(g, recs, axes, dt_s, accel_ff, prior_weight_m)
         evals += n_ev
     model = AutopilotModel(groups["horizontal"], groups["vertical"],
                            f"{source}: {len(train)} maneuvers{', acceleration sent' if accel_ff else ''}")
     scores = evaluate(model, list(train) + list(held_out), [False] * len(train) + [True] * len(held_out), accel_ff, dt_s)
-    return FitResult(model, prior, scores, accel_ff, evals, tuple(notes))
+    return FitResult(model, prior, scores, accel_ff, evals, tuple(notes), prior_weight_m)
 
 
 # -- a target that stops -------------------------------------------------------------------------

@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from core.autopilot import AutopilotModel, evaluate, fit_model, maneuvers, prior_model, simulate
-from core.errors import InputError
+from core.autopilot import PRIOR_WEIGHT_M, AutopilotModel, evaluate, fit_model, maneuvers, prior_model, simulate
+from core.errors import ConfigError, InputError
 from gcs.cli.main import app
 from sitl.builtin.model import record_maneuvers
 from sitl_instances import lease
@@ -71,6 +71,28 @@ def test_a_fit_from_a_wrong_prior_finds_the_vehicle(embedded_pv):
     assert worst_after < 0.08  # from about 0.3 m
 
 
+def test_the_fit_holds_the_gains_the_responses_do_not_tell_to_the_vehicles_parameters(embedded_pv, fitted):
+    """A copter that follows its shaped trajectory closely hardly shows its tracking loops'
+    gains: on these responses PSC_POSZ_P and PSC_VELZ_P trade off against each other, and a
+    plain least-squares fit ends wherever the trade-off leaves it (over MAVLink: 0.51 / 3.34 for
+    the simulator's 1 / 5, a sluggish model that a planner leaning on it over-drove to 2.76 m/s
+    up against 2.5). Held to the parameters' prior, the fit keeps them, for almost nothing."""
+    train, _ = embedded_pv
+    assert fitted.prior_weight_m == PRIOR_WEIGHT_M > 0.0
+    v = fitted.model.vertical
+    assert v.pos_gain_per_s == pytest.approx(1.0, rel=0.25), v
+    assert v.vel_gain_per_s == pytest.approx(5.0, rel=0.25), v
+    free = fit_model(train, prior_weight_m=0.0)
+    assert free.prior_weight_m == 0.0
+    fv = free.model.vertical
+    # unheld the pair is far from the simulator's own (the reason for the prior) ...
+    assert abs(np.log(fv.pos_gain_per_s / 1.0)) + abs(np.log(fv.vel_gain_per_s / 5.0)) > 0.5, fv
+    # ... while the held fit's position error on the fitted responses is within 3 mm of it
+    assert fitted.summary(False)[0] <= free.summary(False)[0] + 0.003
+    with pytest.raises(ConfigError, match="prior's weight"):
+        fit_model(train[:1], prior_weight_m=-1.0)
+
+
 def test_the_model_predicts_the_lag_the_planner_ignores(embedded_pv, fitted):
     """A 10 m plan-like move: the vehicle lags its setpoint by about a metre mid-move, which the
     model predicts to a few centimetres (at the recorded times)."""
@@ -118,6 +140,25 @@ def test_identify_in_process_writes_the_model_and_the_data(tmp_path):
     assert rows[0].startswith("maneuver,held_out,t_s")
     assert len(rows) > 120
     assert [m["held_out"] for m in doc["maneuvers"]] == [False, False, True]
+    # the prior is the simulated copter's own parameters, recorded with the model
+    assert doc["prior_params"]["PSC_VELZ_P"] == 5.0 and doc["prior_weight_m"] == PRIOR_WEIGHT_M
+    # the recorded responses fit again without a flight: the same fit (the file keeps 0.1 mm),
+    # beside the first model
+    r = runner.invoke(app, ["sitl", "identify", "--data", str(out / "responses.csv"), "--json"])
+    assert r.exit_code == 0, r.output
+    again = json.loads((out / "autopilot-model.refit.json").read_text())
+    for group in ("horizontal", "vertical"):
+        for k, v in doc["model"][group].items():
+            assert again["model"][group][k] == pytest.approx(v, rel=1e-2, abs=1e-3), (group, k)
+    assert again["prior_params"] == doc["prior_params"]
+    assert json.loads((out / "autopilot-model.json").read_text()) == doc  # the first one is kept
+    # held less, the fit moves; the data file is named in the model
+    r = runner.invoke(app, ["sitl", "identify", "--data", str(out / "responses.csv"), "--prior-weight", "0",
+                            "--out", str(tmp_path / "free"), "--json"])
+    assert r.exit_code == 0, r.output
+    free = json.loads((tmp_path / "free" / "autopilot-model.json").read_text())
+    assert free["prior_weight_m"] == 0.0 and free["model"] != doc["model"]
+    assert free["data"] == str(out / "responses.csv")
 
 
 @pytest.mark.parametrize("args, msg", [
@@ -125,12 +166,29 @@ def test_identify_in_process_writes_the_model_and_the_data(tmp_path):
     (["--in-process", "--maneuvers", "some"], "--maneuvers must be"),
     (["--in-process", "--backend", "ardupilot"], "--in-process flies the embedded simulator only"),
     (["--speedup", "0.5"], "--speedup must be in [1, 10]"),
+    (["--prior-weight", "-0.1"], "--prior-weight must be in [0, 1] m"),
+    (["--data", "/nonexistent/responses.csv"], "cannot read /nonexistent/responses.csv"),
 ])
 def test_identify_bad_input_is_one_line(args, msg, tmp_path):
     r = runner.invoke(app, ["sitl", "identify", *args, "--out", str(tmp_path / "x")])
     assert r.exit_code != 0
     assert msg in r.output
     assert "Traceback" not in r.output
+
+
+def test_identify_from_bad_data_is_one_line(tmp_path):
+    bad = tmp_path / "responses.csv"
+    for text, msg in (("a,b\n1,2\n", "not a responses file of `gcs sitl identify` (no column maneuver)"),
+                      ("maneuver,held_out,t_s,x_m,y_m,z_m,vx_mps,vy_mps,vz_mps\nloop,0,0,0,0,0,0,0,0\n",
+                       "line 2: unknown maneuver 'loop'"),
+                      ("maneuver,held_out,t_s,x_m,y_m,z_m,vx_mps,vy_mps,vz_mps\nstep x 2 m,0,0,a,0,0,0,0,0\n",
+                       "line 2: a value is not a number"),
+                      ("maneuver,held_out,t_s,x_m,y_m,z_m,vx_mps,vy_mps,vz_mps\nstep x 2 m,1,0,0,0,0,0,0,0\n",
+                       "no fitted (held_out = 0) maneuver")):
+        bad.write_text(text)
+        r = runner.invoke(app, ["sitl", "identify", "--data", str(bad)])
+        assert r.exit_code != 0 and msg in r.output, r.output
+        assert "Traceback" not in r.output
 
 
 def _identify_over_mavlink(backend_args, tmp_path, first, speedup=2):
@@ -154,7 +212,12 @@ def test_identify_over_mavlink_on_the_embedded_simulator(tmp_path):
     assert held and all(m["model_rms_m"] < 0.2 and m["model_rms_m"] * 2.5 < m["plan_rms_m"] for m in held), held
     # the telemetry the agents get is about a stream period old; the fit says how old
     assert 0.0 <= doc["model"]["horizontal"]["delay_s"] < 0.2
-    assert json.loads((out / "autopilot-model.json").read_text())["speedup"] == 3.0
+    written = json.loads((out / "autopilot-model.json").read_text())
+    assert written["speedup"] == 3.0
+    # the prior's parameters were read from the vehicle over MAVLink (ArduCopter's defaults here)
+    assert written["prior_params"] == {"PSC_JERK_XY": 5.0, "PSC_JERK_Z": 5.0, "WPNAV_ACCEL": 250.0,
+                                       "WPNAV_ACCEL_Z": 100.0, "PSC_POSXY_P": 1.0, "PSC_VELXY_P": 2.0,
+                                       "PSC_POSZ_P": 1.0, "PSC_VELZ_P": 5.0}
     assert (out / "responses.csv").exists()
 
 

@@ -9,6 +9,7 @@ import typer
 from rich.markup import escape
 from rich.table import Table
 
+from core.autopilot import PRIOR_WEIGHT_M
 from core.errors import ConfigError
 from gcs.cli.common import console, err_console, fail, handle_errors, print_json
 from core.frames import GeoPoint
@@ -182,6 +183,11 @@ def sitl_identify(
     first_instance: int = typer.Option(0, "--first-instance", help="SITL instance of the vehicle (ports 5760+10*I)."),
     speedup: float = typer.Option(1.0, "--speedup", help="Simulated time / wall time, 1 to 10 (a quicker flight; the "
                                   "link's latency counts that much more in the fitted delay: fit at 1 to plan with)."),
+    prior_weight: float = typer.Option(PRIOR_WEIGHT_M, "--prior-weight", help="How strongly the fit is held to the "
+                                       "model the vehicle's parameters imply, in metres: a gain e times its parameter's value "
+                                       "costs this much position error at every sample (0: plain least squares)."),
+    data: Optional[Path] = typer.Option(None, "--data", help="Fit a recorded responses.csv again instead of flying "
+                                        "(the model goes beside it, or into --out)."),
     json_out: bool = typer.Option(False, "--json", help="Print the fit as JSON."),
 ) -> None:
     """Fly one vehicle through step, ramp, plan-like and sweep references and fit ArduCopter's
@@ -191,7 +197,7 @@ def sitl_identify(
     try:
         res = run_identify(backend=backend, ardupilot_path=ardupilot, out=out, accel_ff=accel_ff, in_process=in_process,
                            alt_m=alt, settle_s=settle, which=maneuvers, first_instance=first_instance,
-                           speedup=speedup, progress=_progress)
+                           speedup=speedup, prior_weight_m=prior_weight, data=data, progress=_progress)
     except KeyboardInterrupt:
         raise fail("interrupted: every vehicle process stopped", 130) from None
     fit = res.fit

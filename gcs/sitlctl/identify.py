@@ -5,10 +5,12 @@ and taken off; then, for every reference of :func:`core.autopilot.maneuvers` (th
 the held-out set), it holds the maneuver's start point for ``settle_s`` and is sent the
 reference's position+velocity setpoints at their own times (10 Hz, as the agents send them),
 while every telemetry update (LOCAL_POSITION_NED, as the agents get it) is recorded. It lands,
-every process is stopped, and :func:`core.autopilot.fit_model` fits the model. The run folder
-gets the model (``autopilot-model.json``: the model, the prior, the per-maneuver errors) and the
-data (``responses.csv``). ``in_process`` flies the embedded copter in this process instead
-(:func:`sitl.builtin.model.record_maneuvers`: no MAVLink, no clock, no link delay).
+every process is stopped, and :func:`core.autopilot.fit_model` fits the model, held towards the
+prior that the vehicle's own parameters imply (:data:`PRIOR_PARAMS`, read from it before it
+flies). The run folder gets the model (``autopilot-model.json``: the model, the prior, the
+parameters, the per-maneuver errors) and the data (``responses.csv``). ``in_process`` flies the
+embedded copter in this process instead (:func:`sitl.builtin.model.record_maneuvers`: no
+MAVLink, no clock, no link delay); ``data`` fits recorded responses again without flying.
 """
 
 from __future__ import annotations
@@ -24,8 +26,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from core.autopilot import FitResult, Recording, Reference, fit_model, maneuvers, prior_model
-from core.errors import ConfigError, SitlError
+from core.autopilot import PRIOR_WEIGHT_M, FitResult, Recording, Reference, fit_model, maneuvers, prior_model
+from core.errors import ConfigError, InputError, SitlError
 from gcs.link.base import LinkConfig
 from gcs.link.fleet import Fleet, FleetError
 from gcs.sitlctl.smoke import install_sigterm, new_run_dir
@@ -35,6 +37,9 @@ from sitl.backend import VehicleBackend, VehicleExit
 Progress = Callable[[str], None]
 MODEL_FILE = "autopilot-model.json"
 DATA_FILE = "responses.csv"
+#: the parameters the prior is made of (core.autopilot.prior_model), read from the vehicle
+PRIOR_PARAMS = ("PSC_JERK_XY", "PSC_JERK_Z", "WPNAV_ACCEL", "WPNAV_ACCEL_Z", "PSC_POSXY_P", "PSC_VELXY_P",
+                "PSC_POSZ_P", "PSC_VELZ_P")
 
 
 @dataclass(frozen=True)
@@ -98,9 +103,27 @@ async def _descend(link, to_enu_m: np.ndarray, timeout_s: float, speedup: float 
         await asyncio.sleep(0.1 / speedup)
 
 
+async def read_prior_params(link, progress: Progress) -> dict[str, float]:  # noqa: ANN001
+    """The vehicle's values of :data:`PRIOR_PARAMS` (those it answers; the others keep
+    ArduCopter's defaults, said through ``progress``)."""
+    got: dict[str, float] = {}
+    for name in PRIOR_PARAMS:
+        try:
+            got[name] = await link.get_param_float(name, 5.0)
+        except Exception:  # noqa: BLE001 - VehicleError, or a link without parameters
+            continue
+    missing = [n for n in PRIOR_PARAMS if n not in got]
+    if missing:
+        progress(f"the vehicle did not give {', '.join(missing)}: the prior takes ArduCopter's defaults for them")
+    return got
+
+
 async def _identify_live(backend: VehicleBackend, plan, run_dir: Path, refs: Sequence[Reference], *, alt_m: float,
                          accel_ff: bool, settle_s: float, telemetry_hz: float, progress: Progress,
-                         speedup: float = 1.0) -> list[Recording]:
+                         speedup: float = 1.0, params: dict[str, float] | None = None) -> list[Recording]:
+    """Fly ``refs`` on the backend's one vehicle and record them; the vehicle's prior
+    parameters go into ``params`` (read_prior_params)."""
+    params = params if params is not None else {}
     install_sigterm(asyncio.current_task())  # type: ignore[arg-type]
     specs = plan.specs
     fleet: Fleet | None = None
@@ -118,6 +141,7 @@ async def _identify_live(backend: VehicleBackend, plan, run_dir: Path, refs: Seq
         fleet = await Fleet.connect([s.port for s in specs], plan.frame, names=[s.name for s in specs], timeout_s=60.0,
                                     config=LinkConfig(rate_local_hz=telemetry_hz))
         await fleet.wait_healthy(120.0)
+        params.update(await read_prior_params(fleet.links[0], progress))
         await fleet.set_guided(10.0)
         await fleet.arm(60.0)
         progress(f"take-off to {alt_m:g} m")
@@ -154,13 +178,56 @@ def write_data(path: Path, recs: Sequence[Recording], held_out: Sequence[bool]) 
                             *(f"{x:.4f}" for x in rec.ref.pos_enu_m[i]), *(f"{x:.4f}" for x in rec.ref.vel_enu_mps[i])])
 
 
+def read_data(path: Path) -> tuple[list[Recording], list[bool]]:
+    """The responses :func:`write_data` wrote (``responses.csv``), in their order, with which
+    were held out. InputError in one line naming the file and what is wrong."""
+    refs = {r.name: r for r in maneuvers("train") + maneuvers("test")}
+    need = ("maneuver", "held_out", "t_s", "x_m", "y_m", "z_m", "vx_mps", "vy_mps", "vz_mps")
+    rows: dict[tuple[str, bool], list[list[float]]] = {}
+    try:
+        with open(path, newline="") as f:
+            reader = csv.DictReader(f)
+            missing = [c for c in need if c not in (reader.fieldnames or [])]
+            if missing:
+                raise InputError(f"{path}: not a responses file of `gcs sitl identify` (no column {missing[0]})")
+            for line, row in enumerate(reader, start=2):
+                name = row["maneuver"]
+                if name not in refs:
+                    raise InputError(f"{path}: line {line}: unknown maneuver {name!r}")
+                try:
+                    vals = [float(row[c]) for c in need[2:]]
+                except (TypeError, ValueError):
+                    raise InputError(f"{path}: line {line}: a value is not a number") from None
+                rows.setdefault((name, row["held_out"].strip() == "1"), []).append(vals)
+    except OSError as exc:
+        raise InputError(f"cannot read {path}: {exc.strerror or exc}") from None
+    except (UnicodeDecodeError, csv.Error) as exc:
+        raise InputError(f"{path}: not a CSV file ({exc})") from None
+    if not any(not ho for _, ho in rows):
+        raise InputError(f"{path}: no fitted (held_out = 0) maneuver in it")
+    recs, held = [], []
+    for (name, ho), vals in rows.items():
+        a = np.array(vals)
+        if not np.all(np.isfinite(a)):
+            raise InputError(f"{path}: maneuver {name!r} has a non-finite value")
+        recs.append(Recording(refs[name], a[:, 0], a[:, 1:4], a[:, 4:7]))  # InputError when too short
+        held.append(ho)
+    return recs, held
+
+
 def run_identify(*, backend: str = "auto", ardupilot_path: str | None = None, out: Path | None = None,
                  accel_ff: bool = False, in_process: bool = False, alt_m: float = 10.0, settle_s: float = 2.0,
                  telemetry_hz: float = 10.0, which: str = "all", first_instance: int = 0, speedup: float = 1.0,
+                 prior_weight_m: float = PRIOR_WEIGHT_M, data: Path | None = None,
                  progress: Progress = lambda s: None) -> IdentifyResult:
     """Record the responses, fit, write the model and the data (module docstring). ``speedup``:
     the simulator's (the flight takes that much less wall time; the link's latency then counts
-    that much more in the fitted delay, so plan with a model fitted at 1)."""
+    that much more in the fitted delay, so plan with a model fitted at 1). ``prior_weight_m``
+    [m]: how strongly the fit is held to the vehicle's parameters (core.autopilot._fit_group; 0:
+    not at all). ``data``: fit these recorded responses (a ``responses.csv``) instead of flying;
+    the prior's parameters then come from the ``autopilot-model.json`` beside it, if any."""
+    if not (math.isfinite(prior_weight_m) and 0.0 <= prior_weight_m <= 1.0):
+        raise ConfigError(f"--prior-weight must be in [0, 1] m, got {prior_weight_m:g}")
     if not (math.isfinite(speedup) and 1.0 <= speedup <= 10.0):
         raise ConfigError(f"--speedup must be in [1, 10], got {speedup:g}")
     if not (2.0 <= alt_m <= 100.0):
@@ -173,12 +240,19 @@ def run_identify(*, backend: str = "auto", ardupilot_path: str | None = None, ou
     if which == "quick":  # the plan-like moves only: a short run (tests)
         train, test = [train[3], train[4]], [test[2]]
     t0 = time.monotonic()
+    params: dict[str, float] = {}
+    if data is not None:
+        return _refit(Path(data), out, accel_ff=accel_ff, prior_weight_m=prior_weight_m, progress=progress)
     if in_process:
         if backend not in ("auto", "builtin"):
             raise ConfigError("--in-process flies the embedded simulator only (--backend builtin)")
-        from sitl.builtin.model import record_maneuvers
+        from sitl.builtin.model import GCS_PARAMS, record_maneuvers
+        from sitl.builtin.params import ParamStore
 
         kind = "builtin (in process)"
+        store = ParamStore()
+        store.load_defaults_file(GCS_PARAMS)  # the parameters record_maneuvers flies with
+        params.update({n: float(store.get(n)) for n in PRIOR_PARAMS if n in store})
         run_dir = Path(out) if out is not None else new_run_dir("identify")
         run_dir.mkdir(parents=True, exist_ok=True)
         progress(f"flying {len(train) + len(test)} maneuvers in process")
@@ -195,7 +269,7 @@ def run_identify(*, backend: str = "auto", ardupilot_path: str | None = None, ou
         try:
             recs = asyncio.run(_identify_live(be, plan, run_dir, train + test, alt_m=alt_m, accel_ff=accel_ff,
                                               settle_s=settle_s, telemetry_hz=telemetry_hz, progress=progress,
-                                              speedup=speedup))
+                                              speedup=speedup, params=params))
         except (KeyboardInterrupt, asyncio.CancelledError):
             raise KeyboardInterrupt from None
         finally:
@@ -204,10 +278,52 @@ def run_identify(*, backend: str = "auto", ardupilot_path: str | None = None, ou
     held = [False] * len(train) + [True] * len(test)
     data_path = run_dir / DATA_FILE
     write_data(data_path, recs, held)
+    return _fit_and_write(recs, held, run_dir, data_path, kind=kind, accel_ff=accel_ff, params=params,
+                          prior_weight_m=prior_weight_m, telemetry_hz=telemetry_hz,
+                          speedup=1.0 if in_process else speedup, flight_s=flight_s, progress=progress)
+
+
+def _fit_and_write(recs: Sequence[Recording], held: Sequence[bool], run_dir: Path, data_path: Path, *, kind: str,
+                   accel_ff: bool, params: dict[str, float], prior_weight_m: float, telemetry_hz: float,
+                   speedup: float, flight_s: float, progress: Progress,
+                   model_name: str = MODEL_FILE) -> IdentifyResult:
+    train = [r for r, h in zip(recs, held) if not h]
+    test = [r for r, h in zip(recs, held) if h]
     progress(f"fitting the model to {len(train)} maneuvers ({len(test)} held out)")
-    fit = fit_model(recs[: len(train)], recs[len(train):], prior=prior_model(), accel_ff=accel_ff, source=f"fit: {kind}")
-    model_path = run_dir / MODEL_FILE
-    doc = {"backend": kind, "accel_ff": accel_ff, "telemetry_hz": telemetry_hz,
-           "speedup": 1.0 if in_process else speedup, "data": DATA_FILE, **fit.to_dict()}
+    fit = fit_model(train, test, prior=prior_model(params), accel_ff=accel_ff, source=f"fit: {kind}",
+                    prior_weight_m=prior_weight_m)
+    model_path = run_dir / model_name
+    doc = {"backend": kind, "accel_ff": accel_ff, "telemetry_hz": telemetry_hz, "speedup": speedup,
+           "data": data_path.name if data_path.parent == run_dir else str(data_path),
+           "prior_params": {k: params[k] for k in PRIOR_PARAMS if k in params}, **fit.to_dict()}
     model_path.write_text(json.dumps(doc, indent=2) + "\n")
     return IdentifyResult(kind, str(run_dir), str(model_path), str(data_path), fit, flight_s)
+
+
+def _refit(data: Path, out: Path | None, *, accel_ff: bool, prior_weight_m: float, progress: Progress) -> IdentifyResult:
+    """Fit recorded responses again (run_identify's ``data``), into ``out`` (default: beside
+    them, as ``autopilot-model.refit.json`` when a model is there already)."""
+    recs, held = read_data(data)
+    beside = data.parent / MODEL_FILE
+    params: dict[str, float] = {}
+    kind, telemetry_hz, speedup, recorded_ff = "recorded responses", 10.0, 1.0, None
+    if beside.is_file():
+        try:
+            doc = json.loads(beside.read_text())
+            params = {k: float(v) for k, v in (doc.get("prior_params") or {}).items() if k in PRIOR_PARAMS}
+            kind = str(doc.get("backend", kind))
+            telemetry_hz, speedup = float(doc.get("telemetry_hz", 10.0)), float(doc.get("speedup", 1.0))
+            recorded_ff = bool(doc.get("accel_ff", False))
+        except (OSError, ValueError, TypeError, AttributeError):
+            progress(f"{beside} is not readable: the prior takes ArduCopter's defaults")
+    if recorded_ff is not None and recorded_ff != accel_ff:
+        raise InputError(f"{data}: recorded {'with' if recorded_ff else 'without'} the acceleration sent "
+                         f"({beside.name}); {'pass' if recorded_ff else 'leave out'} --accel-ff to match")
+    if not params:
+        progress("no recorded parameters: the prior takes ArduCopter's defaults")
+    run_dir = Path(out) if out is not None else data.parent
+    run_dir.mkdir(parents=True, exist_ok=True)
+    name = MODEL_FILE if not (run_dir / MODEL_FILE).exists() else MODEL_FILE.replace(".json", ".refit.json")
+    return _fit_and_write(recs, held, run_dir, data, kind=kind, accel_ff=accel_ff, params=params,
+                          prior_weight_m=prior_weight_m, telemetry_hz=telemetry_hz, speedup=speedup, flight_s=0.0,
+                          progress=progress, model_name=name)
