@@ -51,6 +51,10 @@ _BOUNDS = {"shape_vel_gain_per_s": (0.2, 20.0), "shape_pos_gain_per_s": (0.1, 10
 #: how strongly a fit is held to its prior [m]: a number e times (or 1/e of) its prior value
 #: costs as much as this much more position error at every recorded sample (the delay is free)
 PRIOR_WEIGHT_M = 0.003
+#: a fitted model should predict its held-out maneuvers to this RMS [m] (issue 10's bound on the
+#: live prediction error) and at least this many times better than the planner's assumption
+HELD_OUT_RMS_M = 0.15
+HELD_OUT_GAIN = 2.0
 
 
 @dataclass(frozen=True)
@@ -416,8 +420,24 @@ class FitResult:
         return (rms([m.model_rms_m for m in rows]), max(m.model_max_m for m in rows),
                 rms([m.plan_rms_m for m in rows]), max(m.plan_max_m for m in rows))
 
+    def held_out_problems(self) -> tuple[str, ...]:
+        """Why the model should not be planned with, judged on the held-out maneuvers (none
+        held out: nothing to judge): RMS above :data:`HELD_OUT_RMS_M`, or not
+        :data:`HELD_OUT_GAIN` times better than the planner's own assumption."""
+        rms, _mx, plan_rms, _pmx = self.summary(True)
+        if not math.isfinite(rms):
+            return ()
+        out = []
+        if rms > HELD_OUT_RMS_M:
+            out.append(f"it predicts the held-out maneuvers to {rms:.3f} m RMS, above {HELD_OUT_RMS_M:g} m")
+        if rms * HELD_OUT_GAIN > plan_rms:
+            out.append(f"it is not {HELD_OUT_GAIN:g} times better on them than the planner's own assumption "
+                       f"({rms:.3f} against {plan_rms:.3f} m RMS)")
+        return tuple(out)
+
     def to_dict(self) -> dict[str, Any]:
         return {"model": self.model.to_dict(), "prior": self.prior.to_dict(), "accel_ff": self.accel_ff,
+                "held_out_problems": list(self.held_out_problems()),
                 "evaluations": self.evaluations, "notes": list(self.notes), "prior_weight_m": self.prior_weight_m,
                 "maneuvers": [dataclasses.asdict(m) for m in self.maneuvers]}
 

@@ -159,6 +159,23 @@ def test_identify_in_process_writes_the_model_and_the_data(tmp_path):
     free = json.loads((tmp_path / "free" / "autopilot-model.json").read_text())
     assert free["prior_weight_m"] == 0.0 and free["model"] != doc["model"]
     assert free["data"] == str(out / "responses.csv")
+    assert doc["held_out_problems"] == [] and "warning" not in r.output
+    # a held-out maneuver the model cannot predict (its record moved 0.4 m east): said, not hidden
+    lines = (out / "responses.csv").read_text().splitlines()
+    head = lines[0].split(",")
+    moved = [lines[0]]
+    for line in lines[1:]:
+        f = line.split(",")
+        if f[head.index("held_out")] == "1":
+            f[head.index("x_m")] = f"{float(f[head.index('x_m')]) + 0.4:.4f}"
+        moved.append(",".join(f))
+    (tmp_path / "moved").mkdir()
+    (tmp_path / "moved" / "responses.csv").write_text("\n".join(moved) + "\n")
+    r = runner.invoke(app, ["sitl", "identify", "--data", str(tmp_path / "moved" / "responses.csv"), "--json"])
+    assert r.exit_code == 0, r.output
+    bad = json.loads((tmp_path / "moved" / "autopilot-model.json").read_text())
+    assert bad["held_out_problems"] and "above 0.15 m" in bad["held_out_problems"][0]
+    assert "warning: the model is poor: it predicts the held-out maneuvers to" in r.output
 
 
 @pytest.mark.parametrize("args, msg", [

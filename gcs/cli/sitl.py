@@ -201,6 +201,9 @@ def sitl_identify(
     except KeyboardInterrupt:
         raise fail("interrupted: every vehicle process stopped", 130) from None
     fit = res.fit
+    for problem in fit.held_out_problems():
+        err_console.print(f"[yellow]warning:[/] the model is poor: {problem}; fly the whole set (--maneuvers all) at "
+                          "--speedup 1, or look at the data before planning with it", highlight=False)
     if json_out:
         print_json({"backend": res.backend, "model_path": res.model_path, "data_path": res.data_path, **fit.to_dict()})
         return
