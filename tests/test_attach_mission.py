@@ -100,7 +100,7 @@ def test_mission_flies_every_leg_marks_it_and_analyze_reports_each(tmp_path):
                        '[[leg]]\nformation = "circle"\nhold_s = 1\nspeed_mps = 2.0\n'
                        '[[leg]]\nformation = "line"\nhold_s = 1\nassign = "hungarian"\n')
     with lease(4) as first:
-        r = _gcs(["mission", "run", str(mission), "--backend", "fake", "--speedup", "8", "--instance", str(first),
+        r = _gcs(["mission", "run", str(mission), "--backend", "fake", "--speedup", "4", "--instance", str(first),
                   "--json", "--quiet", "--log", "run.mcap", *FLY], cwd=tmp_path)
     assert r.returncode == 0, r.stderr[-2000:]
     s = _summary(r)
