@@ -473,9 +473,10 @@ def _residuals(theta: np.ndarray, recs: Sequence[Recording], axes: slice, dt_s: 
 
 def _fit_group(prior: AxisGroupModel, recs: Sequence[Recording], axes: slice, dt_s: float,
                accel_ff: bool, prior_weight_m: float = PRIOR_WEIGHT_M) -> tuple[AxisGroupModel, int]:
-    """Least squares of the recorded positions from ``prior``, each gain, time and bound held
-    towards its prior value in log space by ``prior_weight_m`` [m] (:data:`PRIOR_WEIGHT_M`;
-    0: plain least squares). The position and velocity loops' gains trade off against each
+    """Least squares of the recorded positions from ``prior``, each gain, the lag and the
+    acceleration bound held towards its prior value in log space by ``prior_weight_m`` [m]
+    (:data:`PRIOR_WEIGHT_M`; 0: plain least squares; the delay is free). The prior's gains and
+    bound come from the vehicle's parameters (:func:`prior_model`), its lag is a typical one. The position and velocity loops' gains trade off against each
     other on responses that track their shaped trajectory closely: unheld, the embedded
     copter's vertical PSC_POSZ_P / PSC_VELZ_P (1 / 5) fitted to 0.51 / 3.34, a model of a
     sluggish vehicle that a planner leaning on it drove to 2.76 m/s up against 2.5."""

@@ -133,6 +133,7 @@ def test_identify_in_process_writes_the_model_and_the_data(tmp_path):
     out = tmp_path / "id"
     r = runner.invoke(app, ["sitl", "identify", "--in-process", "--maneuvers", "quick", "--out", str(out), "--json"])
     assert r.exit_code == 0, r.output
+    assert "warning" not in r.output
     doc = json.loads((out / "autopilot-model.json").read_text())
     model = AutopilotModel.from_dict(doc["model"])
     assert model.source.startswith("fit: builtin")
@@ -159,7 +160,7 @@ def test_identify_in_process_writes_the_model_and_the_data(tmp_path):
     free = json.loads((tmp_path / "free" / "autopilot-model.json").read_text())
     assert free["prior_weight_m"] == 0.0 and free["model"] != doc["model"]
     assert free["data"] == str(out / "responses.csv")
-    assert doc["held_out_problems"] == [] and "warning" not in r.output
+    assert doc["held_out_problems"] == []
     # a held-out maneuver the model cannot predict (its record moved 0.4 m east): said, not hidden
     lines = (out / "responses.csv").read_text().splitlines()
     head = lines[0].split(",")
@@ -201,11 +202,23 @@ def test_identify_from_bad_data_is_one_line(tmp_path):
                       ("maneuver,held_out,t_s,x_m,y_m,z_m,vx_mps,vy_mps,vz_mps\nstep x 2 m,0,0,a,0,0,0,0,0\n",
                        "line 2: a value is not a number"),
                       ("maneuver,held_out,t_s,x_m,y_m,z_m,vx_mps,vy_mps,vz_mps\nstep x 2 m,1,0,0,0,0,0,0,0\n",
-                       "no fitted (held_out = 0) maneuver")):
+                       "no fitted (held_out = 0) maneuver"),
+                      ("maneuver,held_out,t_s,x_m,y_m,z_m,vx_mps,vy_mps,vz_mps\nstep x 2 m,yes,0,0,0,0,0,0,0\n",
+                       "line 2: held_out must be 0 or 1, got 'yes'"),
+                      ("maneuver,held_out,t_s,x_m,y_m,z_m,vx_mps,vy_mps,vz_mps\nstep x 2 m,0,0.2,0,0,0,0,0,0\n"
+                       "step x 2 m,0,0.1,0,0,0,0,0,0\n", "line 3: maneuver 'step x 2 m': t_s must start at 0 or later"),
+                      ("maneuver,held_out,t_s,x_m,y_m,z_m,vx_mps,vy_mps,vz_mps\nstep x 2 m,0,0.1,0,0,0,0,0,0\n",
+                       "responses.csv: recording of 'step x 2 m': 1 samples, too few to fit")):
         bad.write_text(text)
         r = runner.invoke(app, ["sitl", "identify", "--data", str(bad)])
         assert r.exit_code != 0 and msg in r.output, r.output
         assert "Traceback" not in r.output
+    # the rows of a file saved with a byte-order mark are read; flight options are refused
+    bad.write_text("\ufeffmaneuver,held_out,t_s,x_m,y_m,z_m,vx_mps,vy_mps,vz_mps\nloop,0,0,0,0,0,0,0,0\n", encoding="utf-8")
+    r = runner.invoke(app, ["sitl", "identify", "--data", str(bad)])
+    assert r.exit_code != 0 and "unknown maneuver 'loop'" in r.output, r.output
+    r = runner.invoke(app, ["sitl", "identify", "--data", str(bad), "--speedup", "3", "--in-process"])
+    assert r.exit_code != 0 and "--in-process, --speedup play no part" in r.output, r.output
 
 
 def _identify_over_mavlink(backend_args, tmp_path, first, speedup=2):

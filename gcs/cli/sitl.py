@@ -186,8 +186,9 @@ def sitl_identify(
     prior_weight: float = typer.Option(PRIOR_WEIGHT_M, "--prior-weight", help="How strongly the fit is held to the "
                                        "model the vehicle's parameters imply, in metres: a gain e times its parameter's value "
                                        "costs this much position error at every sample (0: plain least squares)."),
-    data: Optional[Path] = typer.Option(None, "--data", help="Fit a recorded responses.csv again instead of flying "
-                                        "(the model goes beside it, or into --out)."),
+    data: Optional[Path] = typer.Option(None, "--data", help="Fit a recorded responses.csv again instead of flying: "
+                                        "the model goes beside it (autopilot-model.refit.json where a model is "
+                                        "already, replacing an earlier refit) or into --out."),
     json_out: bool = typer.Option(False, "--json", help="Print the fit as JSON."),
 ) -> None:
     """Fly one vehicle through step, ramp, plan-like and sweep references and fit ArduCopter's
@@ -201,9 +202,10 @@ def sitl_identify(
     except KeyboardInterrupt:
         raise fail("interrupted: every vehicle process stopped", 130) from None
     fit = res.fit
+    advice = ("look at the recorded data before planning with it" if data is not None else
+              "fly the whole set (--maneuvers all) at --speedup 1, or look at the data before planning with it")
     for problem in fit.held_out_problems():
-        err_console.print(f"[yellow]warning:[/] the model is poor: {problem}; fly the whole set (--maneuvers all) at "
-                          "--speedup 1, or look at the data before planning with it", highlight=False)
+        err_console.print(f"[yellow]warning:[/] the model is poor: {problem}; {advice}", highlight=False)
     if json_out:
         print_json({"backend": res.backend, "model_path": res.model_path, "data_path": res.data_path, **fit.to_dict()})
         return

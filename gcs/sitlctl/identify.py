@@ -167,7 +167,7 @@ async def _identify_live(backend: VehicleBackend, plan, run_dir: Path, refs: Seq
 
 def write_data(path: Path, recs: Sequence[Recording], held_out: Sequence[bool]) -> None:
     """The recorded responses, one row per telemetry sample, with the guided target's setpoint."""
-    with open(path, "w", newline="") as f:
+    with open(path, "w", newline="", encoding="utf-8") as f:
         w = csv.writer(f)
         w.writerow(["maneuver", "held_out", "t_s", "x_m", "y_m", "z_m", "vx_mps", "vy_mps", "vz_mps",
                     "sp_x_m", "sp_y_m", "sp_z_m", "sp_vx_mps", "sp_vy_mps", "sp_vz_mps"])
@@ -185,7 +185,7 @@ def read_data(path: Path) -> tuple[list[Recording], list[bool]]:
     need = ("maneuver", "held_out", "t_s", "x_m", "y_m", "z_m", "vx_mps", "vy_mps", "vz_mps")
     rows: dict[tuple[str, bool], list[list[float]]] = {}
     try:
-        with open(path, newline="") as f:
+        with open(path, newline="", encoding="utf-8-sig") as f:  # utf-8-sig: a file saved with a BOM
             reader = csv.DictReader(f)
             missing = [c for c in need if c not in (reader.fieldnames or [])]
             if missing:
@@ -194,11 +194,18 @@ def read_data(path: Path) -> tuple[list[Recording], list[bool]]:
                 name = row["maneuver"]
                 if name not in refs:
                     raise InputError(f"{path}: line {line}: unknown maneuver {name!r}")
+                ho = (row["held_out"] or "").strip()
+                if ho not in ("0", "1"):
+                    raise InputError(f"{path}: line {line}: held_out must be 0 or 1, got {ho!r}")
                 try:
-                    vals = [float(row[c]) for c in need[2:]]
+                    vals = [float(row[c]) for c in need[2:]]  # type: ignore[arg-type]
                 except (TypeError, ValueError):
                     raise InputError(f"{path}: line {line}: a value is not a number") from None
-                rows.setdefault((name, row["held_out"].strip() == "1"), []).append(vals)
+                samples = rows.setdefault((name, ho == "1"), [])
+                if vals[0] < 0.0 or (samples and vals[0] <= samples[-1][0]):
+                    raise InputError(f"{path}: line {line}: maneuver {name!r}: t_s must start at 0 or later and "
+                                     f"increase, got {vals[0]:g} s")
+                samples.append(vals)
     except OSError as exc:
         raise InputError(f"cannot read {path}: {exc.strerror or exc}") from None
     except (UnicodeDecodeError, csv.Error) as exc:
@@ -207,10 +214,13 @@ def read_data(path: Path) -> tuple[list[Recording], list[bool]]:
         raise InputError(f"{path}: no fitted (held_out = 0) maneuver in it")
     recs, held = [], []
     for (name, ho), vals in rows.items():
-        a = np.array(vals)
-        if not np.all(np.isfinite(a)):
+        arr = np.array(vals)
+        if not np.all(np.isfinite(arr)):
             raise InputError(f"{path}: maneuver {name!r} has a non-finite value")
-        recs.append(Recording(refs[name], a[:, 0], a[:, 1:4], a[:, 4:7]))  # InputError when too short
+        try:
+            recs.append(Recording(refs[name], arr[:, 0], arr[:, 1:4], arr[:, 4:7]))
+        except InputError as exc:  # too few samples
+            raise InputError(f"{path}: {exc}") from None
         held.append(ho)
     return recs, held
 
@@ -228,6 +238,15 @@ def run_identify(*, backend: str = "auto", ardupilot_path: str | None = None, ou
     the prior's parameters then come from the ``autopilot-model.json`` beside it, if any."""
     if not (math.isfinite(prior_weight_m) and 0.0 <= prior_weight_m <= 1.0):
         raise ConfigError(f"--prior-weight must be in [0, 1] m, got {prior_weight_m:g}")
+    if data is not None:
+        flight = [name for name, given in (("--backend", backend != "auto"), ("--ardupilot", ardupilot_path is not None),
+                                           ("--in-process", in_process), ("--alt", alt_m != 10.0),
+                                           ("--settle", settle_s != 2.0), ("--maneuvers", which != "all"),
+                                           ("--first-instance", first_instance != 0), ("--speedup", speedup != 1.0))
+                  if given]
+        if flight:
+            raise ConfigError(f"--data fits recorded responses without flying: {', '.join(flight)} play no part")
+        return _refit(Path(data), out, accel_ff=accel_ff, prior_weight_m=prior_weight_m, progress=progress)
     if not (math.isfinite(speedup) and 1.0 <= speedup <= 10.0):
         raise ConfigError(f"--speedup must be in [1, 10], got {speedup:g}")
     if not (2.0 <= alt_m <= 100.0):
@@ -241,8 +260,6 @@ def run_identify(*, backend: str = "auto", ardupilot_path: str | None = None, ou
         train, test = [train[3], train[4]], [test[2]]
     t0 = time.monotonic()
     params: dict[str, float] = {}
-    if data is not None:
-        return _refit(Path(data), out, accel_ff=accel_ff, prior_weight_m=prior_weight_m, progress=progress)
     if in_process:
         if backend not in ("auto", "builtin"):
             raise ConfigError("--in-process flies the embedded simulator only (--backend builtin)")
@@ -293,10 +310,14 @@ def _fit_and_write(recs: Sequence[Recording], held: Sequence[bool], run_dir: Pat
     fit = fit_model(train, test, prior=prior_model(params), accel_ff=accel_ff, source=f"fit: {kind}",
                     prior_weight_m=prior_weight_m)
     model_path = run_dir / model_name
+    beside = data_path.resolve().parent == run_dir.resolve()
     doc = {"backend": kind, "accel_ff": accel_ff, "telemetry_hz": telemetry_hz, "speedup": speedup,
-           "data": data_path.name if data_path.parent == run_dir else str(data_path),
+           "data": data_path.name if beside else str(data_path.resolve()),
            "prior_params": {k: params[k] for k in PRIOR_PARAMS if k in params}, **fit.to_dict()}
-    model_path.write_text(json.dumps(doc, indent=2) + "\n")
+    try:
+        model_path.write_text(json.dumps(doc, indent=2) + "\n")
+    except OSError as exc:
+        raise InputError(f"cannot write {model_path}: {exc.strerror or exc}") from None
     return IdentifyResult(kind, str(run_dir), str(model_path), str(data_path), fit, flight_s)
 
 
@@ -310,10 +331,10 @@ def _refit(data: Path, out: Path | None, *, accel_ff: bool, prior_weight_m: floa
     if beside.is_file():
         try:
             doc = json.loads(beside.read_text())
-            params = {k: float(v) for k, v in (doc.get("prior_params") or {}).items() if k in PRIOR_PARAMS}
-            kind = str(doc.get("backend", kind))
-            telemetry_hz, speedup = float(doc.get("telemetry_hz", 10.0)), float(doc.get("speedup", 1.0))
-            recorded_ff = bool(doc.get("accel_ff", False))
+            got = ({k: float(v) for k, v in (doc.get("prior_params") or {}).items() if k in PRIOR_PARAMS},
+                   str(doc.get("backend", kind)), float(doc.get("telemetry_hz", 10.0)), float(doc.get("speedup", 1.0)),
+                   bool(doc.get("accel_ff", False)))
+            params, kind, telemetry_hz, speedup, recorded_ff = got  # all of it, or none
         except (OSError, ValueError, TypeError, AttributeError):
             progress(f"{beside} is not readable: the prior takes ArduCopter's defaults")
     if recorded_ff is not None and recorded_ff != accel_ff:
@@ -322,7 +343,10 @@ def _refit(data: Path, out: Path | None, *, accel_ff: bool, prior_weight_m: floa
     if not params:
         progress("no recorded parameters: the prior takes ArduCopter's defaults")
     run_dir = Path(out) if out is not None else data.parent
-    run_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"cannot make {run_dir}: {exc.strerror or exc}") from None
     name = MODEL_FILE if not (run_dir / MODEL_FILE).exists() else MODEL_FILE.replace(".json", ".refit.json")
     return _fit_and_write(recs, held, run_dir, data, kind=kind, accel_ff=accel_ff, params=params,
                           prior_weight_m=prior_weight_m, telemetry_hz=telemetry_hz, speedup=speedup, flight_s=0.0,
