@@ -153,13 +153,6 @@ def test_identify_in_process_writes_the_model_and_the_data(tmp_path):
             assert again["model"][group][k] == pytest.approx(v, rel=1e-2, abs=1e-3), (group, k)
     assert again["prior_params"] == doc["prior_params"]
     assert json.loads((out / "autopilot-model.json").read_text()) == doc  # the first one is kept
-    # held less, the fit moves; the data file is named in the model
-    r = runner.invoke(app, ["sitl", "identify", "--data", str(out / "responses.csv"), "--prior-weight", "0",
-                            "--out", str(tmp_path / "free"), "--json"])
-    assert r.exit_code == 0, r.output
-    free = json.loads((tmp_path / "free" / "autopilot-model.json").read_text())
-    assert free["prior_weight_m"] == 0.0 and free["model"] != doc["model"]
-    assert free["data"] == str(out / "responses.csv")
     assert doc["held_out_problems"] == []
     # a held-out maneuver the model cannot predict (its record moved 0.4 m east): said, not hidden
     lines = (out / "responses.csv").read_text().splitlines()
@@ -172,9 +165,13 @@ def test_identify_in_process_writes_the_model_and_the_data(tmp_path):
         moved.append(",".join(f))
     (tmp_path / "moved").mkdir()
     (tmp_path / "moved" / "responses.csv").write_text("\n".join(moved) + "\n")
-    r = runner.invoke(app, ["sitl", "identify", "--data", str(tmp_path / "moved" / "responses.csv"), "--json"])
+    # (fitted unheld, into a folder of its own: the weight and the data's path are recorded)
+    r = runner.invoke(app, ["sitl", "identify", "--data", str(tmp_path / "moved" / "responses.csv"),
+                            "--prior-weight", "0", "--out", str(tmp_path / "free"), "--json"])
     assert r.exit_code == 0, r.output
-    bad = json.loads((tmp_path / "moved" / "autopilot-model.json").read_text())
+    bad = json.loads((tmp_path / "free" / "autopilot-model.json").read_text())
+    assert bad["prior_weight_m"] == 0.0 and bad["model"] != doc["model"]
+    assert bad["data"] == str((tmp_path / "moved" / "responses.csv").resolve())
     assert bad["held_out_problems"] and "above 0.15 m" in bad["held_out_problems"][0]
     assert "warning: the model is poor: it predicts the held-out maneuvers to" in r.output
 
