@@ -153,6 +153,8 @@ def test_identify_in_process_writes_the_model_and_the_data(tmp_path):
             assert again["model"][group][k] == pytest.approx(v, rel=1e-2, abs=1e-3), (group, k)
     assert again["prior_params"] == doc["prior_params"]
     assert json.loads((out / "autopilot-model.json").read_text()) == doc  # the first one is kept
+    r = runner.invoke(app, ["sitl", "identify", "--data", str(out / "responses.csv"), "--accel-ff"])
+    assert r.exit_code != 0 and "recorded without the acceleration sent; leave out --accel-ff" in r.output, r.output
     assert doc["held_out_problems"] == []
     # a held-out maneuver the model cannot predict (its record moved 0.4 m east): said, not hidden
     lines = (out / "responses.csv").read_text().splitlines()
@@ -210,6 +212,15 @@ def test_identify_from_bad_data_is_one_line(tmp_path):
         r = runner.invoke(app, ["sitl", "identify", "--data", str(bad)])
         assert r.exit_code != 0 and msg in r.output, r.output
         assert "Traceback" not in r.output
+    head = "maneuver,held_out,t_s,x_m,y_m,z_m,vx_mps,vy_mps,vz_mps,sp_x_m,sp_y_m,sp_z_m,sp_vx_mps,sp_vy_mps,sp_vz_mps,accel_ff\n"
+    rows = "".join(f"step x 2 m,0,{0.1 * k:.1f},0,0,0,0,0,0,{{sp}},0,0,0,0,0,{{ff}}\n" for k in range(5))
+    for text, msg in ((head + rows.format(sp=5, ff=0), "maneuver 'step x 2 m': its recorded setpoints are 5.000 off "
+                                                        "this version's reference"),
+                      (head + rows.format(sp=0, ff=0) + "step x 2 m,1,0,0,0,0,0,0,0,0,0,0,0,0,0,1\n",
+                       "accel_ff must be one of 0 or 1 for the whole file")):
+        bad.write_text(text)
+        r = runner.invoke(app, ["sitl", "identify", "--data", str(bad)])
+        assert r.exit_code != 0 and msg in r.output, r.output
     # the rows of a file saved with a byte-order mark are read; flight options are refused
     bad.write_text("\ufeffmaneuver,held_out,t_s,x_m,y_m,z_m,vx_mps,vy_mps,vz_mps\nloop,0,0,0,0,0,0,0,0\n", encoding="utf-8")
     r = runner.invoke(app, ["sitl", "identify", "--data", str(bad)])

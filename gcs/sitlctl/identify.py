@@ -165,31 +165,46 @@ async def _identify_live(backend: VehicleBackend, plan, run_dir: Path, refs: Seq
             await fleet.close()
 
 
-def write_data(path: Path, recs: Sequence[Recording], held_out: Sequence[bool]) -> None:
-    """The recorded responses, one row per telemetry sample, with the guided target's setpoint."""
+SP_COLUMNS = ("sp_x_m", "sp_y_m", "sp_z_m", "sp_vx_mps", "sp_vy_mps", "sp_vz_mps")
+
+
+def _sample_index(ref: Reference, t_s: np.ndarray) -> np.ndarray:
+    """The index of the setpoint in force at each ``t_s`` [s] (the last one sent)."""
+    return np.clip(np.searchsorted(ref.t_s, t_s, side="right") - 1, 0, ref.t_s.size - 1)
+
+
+def write_data(path: Path, recs: Sequence[Recording], held_out: Sequence[bool], accel_ff: bool = False) -> None:
+    """The recorded responses, one row per telemetry sample, with the guided target's setpoint
+    and whether its acceleration was sent."""
     with open(path, "w", newline="", encoding="utf-8") as f:
         w = csv.writer(f)
-        w.writerow(["maneuver", "held_out", "t_s", "x_m", "y_m", "z_m", "vx_mps", "vy_mps", "vz_mps",
-                    "sp_x_m", "sp_y_m", "sp_z_m", "sp_vx_mps", "sp_vy_mps", "sp_vz_mps"])
+        w.writerow(["maneuver", "held_out", "t_s", "x_m", "y_m", "z_m", "vx_mps", "vy_mps", "vz_mps", *SP_COLUMNS,
+                    "accel_ff"])
         for rec, ho in zip(recs, held_out):
-            idx = np.clip(np.searchsorted(rec.ref.t_s, rec.t_s, side="right") - 1, 0, rec.ref.t_s.size - 1)
-            for t, p, v, i in zip(rec.t_s, rec.pos_enu_m, rec.vel_enu_mps, idx):
+            for t, p, v, i in zip(rec.t_s, rec.pos_enu_m, rec.vel_enu_mps, _sample_index(rec.ref, rec.t_s)):
                 w.writerow([rec.ref.name, int(ho), f"{t:.4f}", *(f"{x:.4f}" for x in p), *(f"{x:.4f}" for x in v),
-                            *(f"{x:.4f}" for x in rec.ref.pos_enu_m[i]), *(f"{x:.4f}" for x in rec.ref.vel_enu_mps[i])])
+                            *(f"{x:.4f}" for x in rec.ref.pos_enu_m[i]), *(f"{x:.4f}" for x in rec.ref.vel_enu_mps[i]),
+                            int(accel_ff)])
 
 
-def read_data(path: Path) -> tuple[list[Recording], list[bool]]:
+def read_data(path: Path) -> tuple[list[Recording], list[bool], bool | None]:
     """The responses :func:`write_data` wrote (``responses.csv``), in their order, with which
-    were held out. InputError in one line naming the file and what is wrong."""
+    were held out and whether the acceleration was sent (None: the file does not say). The
+    recorded setpoints, where the file has them, must be this version's references. InputError
+    in one line naming the file and what is wrong."""
     refs = {r.name: r for r in maneuvers("train") + maneuvers("test")}
     need = ("maneuver", "held_out", "t_s", "x_m", "y_m", "z_m", "vx_mps", "vy_mps", "vz_mps")
     rows: dict[tuple[str, bool], list[list[float]]] = {}
+    sps: dict[tuple[str, bool], list[list[float]]] = {}
+    ffs: set[str] = set()
     try:
         with open(path, newline="", encoding="utf-8-sig") as f:  # utf-8-sig: a file saved with a BOM
             reader = csv.DictReader(f)
             missing = [c for c in need if c not in (reader.fieldnames or [])]
             if missing:
                 raise InputError(f"{path}: not a responses file of `gcs sitl identify` (no column {missing[0]})")
+            has_sp = all(c in (reader.fieldnames or []) for c in SP_COLUMNS)
+            has_ff = "accel_ff" in (reader.fieldnames or [])
             for line, row in enumerate(reader, start=2):
                 name = row["maneuver"]
                 if name not in refs:
@@ -206,12 +221,22 @@ def read_data(path: Path) -> tuple[list[Recording], list[bool]]:
                     raise InputError(f"{path}: line {line}: maneuver {name!r}: t_s must start at 0 or later and "
                                      f"increase, got {vals[0]:g} s")
                 samples.append(vals)
+                if has_sp:
+                    try:
+                        sps.setdefault((name, ho == "1"), []).append([float(row[c]) for c in SP_COLUMNS])  # type: ignore[arg-type]
+                    except (TypeError, ValueError):
+                        raise InputError(f"{path}: line {line}: a setpoint value is not a number") from None
+                if has_ff:
+                    ffs.add((row["accel_ff"] or "").strip())
     except OSError as exc:
         raise InputError(f"cannot read {path}: {exc.strerror or exc}") from None
     except (UnicodeDecodeError, csv.Error) as exc:
         raise InputError(f"{path}: not a CSV file ({exc})") from None
     if not any(not ho for _, ho in rows):
         raise InputError(f"{path}: no fitted (held_out = 0) maneuver in it")
+    if len(ffs) > 1 or not ffs <= {"0", "1"}:
+        raise InputError(f"{path}: accel_ff must be one of 0 or 1 for the whole file, got {sorted(ffs)}")
+    recorded_ff = None if not ffs else ffs == {"1"}
     recs, held = [], []
     for (name, ho), vals in rows.items():
         arr = np.array(vals)
@@ -222,7 +247,17 @@ def read_data(path: Path) -> tuple[list[Recording], list[bool]]:
         except InputError as exc:  # too few samples
             raise InputError(f"{path}: {exc}") from None
         held.append(ho)
-    return recs, held
+        if (name, ho) in sps:
+            ref = refs[name]
+            got = np.array(sps[(name, ho)])
+            # the file keeps t_s to 0.1 ms: a sample on a setpoint's instant may fall either side
+            off = float(np.max(np.min([np.max(np.abs(got - np.hstack([ref.pos_enu_m[i], ref.vel_enu_mps[i]])), axis=1)
+                                       for i in (_sample_index(ref, arr[:, 0] - 2e-4),
+                                                 _sample_index(ref, arr[:, 0] + 2e-4))], axis=0)))
+            if not off <= 2e-3:  # the file keeps 0.1 mm
+                raise InputError(f"{path}: maneuver {name!r}: its recorded setpoints are {off:.3f} off this "
+                                 "version's reference (recorded by another version?)")
+    return recs, held, recorded_ff
 
 
 def run_identify(*, backend: str = "auto", ardupilot_path: str | None = None, out: Path | None = None,
@@ -294,7 +329,7 @@ def run_identify(*, backend: str = "auto", ardupilot_path: str | None = None, ou
     flight_s = time.monotonic() - t0
     held = [False] * len(train) + [True] * len(test)
     data_path = run_dir / DATA_FILE
-    write_data(data_path, recs, held)
+    write_data(data_path, recs, held, accel_ff)
     return _fit_and_write(recs, held, run_dir, data_path, kind=kind, accel_ff=accel_ff, params=params,
                           prior_weight_m=prior_weight_m, telemetry_hz=telemetry_hz,
                           speedup=1.0 if in_process else speedup, flight_s=flight_s, progress=progress)
@@ -324,22 +359,23 @@ def _fit_and_write(recs: Sequence[Recording], held: Sequence[bool], run_dir: Pat
 def _refit(data: Path, out: Path | None, *, accel_ff: bool, prior_weight_m: float, progress: Progress) -> IdentifyResult:
     """Fit recorded responses again (run_identify's ``data``), into ``out`` (default: beside
     them, as ``autopilot-model.refit.json`` when a model is there already)."""
-    recs, held = read_data(data)
+    recs, held, recorded_ff = read_data(data)
     beside = data.parent / MODEL_FILE
     params: dict[str, float] = {}
-    kind, telemetry_hz, speedup, recorded_ff = "recorded responses", 10.0, 1.0, None
+    kind, telemetry_hz, speedup = "recorded responses", 10.0, 1.0
     if beside.is_file():
         try:
             doc = json.loads(beside.read_text())
             got = ({k: float(v) for k, v in (doc.get("prior_params") or {}).items() if k in PRIOR_PARAMS},
                    str(doc.get("backend", kind)), float(doc.get("telemetry_hz", 10.0)), float(doc.get("speedup", 1.0)),
                    bool(doc.get("accel_ff", False)))
-            params, kind, telemetry_hz, speedup, recorded_ff = got  # all of it, or none
+            params, kind, telemetry_hz, speedup, model_ff = got  # all of it, or none
+            recorded_ff = model_ff if recorded_ff is None else recorded_ff  # a file of an earlier version
         except (OSError, ValueError, TypeError, AttributeError):
             progress(f"{beside} is not readable: the prior takes ArduCopter's defaults")
     if recorded_ff is not None and recorded_ff != accel_ff:
-        raise InputError(f"{data}: recorded {'with' if recorded_ff else 'without'} the acceleration sent "
-                         f"({beside.name}); {'pass' if recorded_ff else 'leave out'} --accel-ff to match")
+        raise InputError(f"{data}: recorded {'with' if recorded_ff else 'without'} the acceleration sent; "
+                         f"{'pass' if recorded_ff else 'leave out'} --accel-ff to match")
     if not params:
         progress("no recorded parameters: the prior takes ArduCopter's defaults")
     run_dir = Path(out) if out is not None else data.parent
