@@ -12,6 +12,7 @@ no clock or machine load enters the runs (the solver's floating point aside).
     python bench/stall_sweep.py --autopilot-model logs/.../autopilot-model.json --json
     python bench/stall_sweep.py --across grid:O,grid:S,circle:grid   # the set in each (45 cases)
     python bench/stall_sweep.py --no-hot-start     # PIQP every step (no active-set hot start)
+    python bench/stall_sweep.py --dmpc contingency_s=none --dmpc co_freeze_s=2.5   # a planner variant
 
 Cases (``IDS@T+S``: the agents of vehicles IDS stop at T s for S s, as one agent process):
 contiguous blocks (``lo``, ``mid``, ``hi``: a half of the fleet, a spatial block of the grid;
@@ -50,14 +51,52 @@ SETS = {
 }
 
 
-def _one(args: tuple[str, str, int, str, str, str | None, bool]) -> dict:
-    ids, when, n, start, goal, model_path, hot_start = args
+def _value(text: str):  # noqa: ANN202 - a DmpcConfig field's value
+    low = text.strip().lower()
+    if low in ("none", "null"):
+        return None
+    if low in ("true", "false"):
+        return low == "true"
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
+
+
+def parse_dmpc(items: list[str]) -> dict:
+    """``KEY=VALUE`` pairs (``--dmpc``) as DmpcConfig fields; ValueError in one line naming the
+    first that is not one, or that DmpcConfig refuses."""
+    import dataclasses
+
+    from core.dmpc import DmpcConfig
+    from core.errors import ConfigError
+
+    names = {f.name for f in dataclasses.fields(DmpcConfig)}
+    out = {}
+    for item in items:
+        key, eq, text = item.partition("=")
+        if not eq or key.strip() not in names:
+            raise ValueError(f"--dmpc wants FIELD=VALUE with a DmpcConfig field, got {item!r}")
+        out[key.strip()] = _value(text)
+    try:
+        dataclasses.replace(DmpcConfig(), **out)
+    except (ConfigError, TypeError) as exc:
+        raise ValueError(f"--dmpc: {exc}") from None
+    return out
+
+
+def _one(args: tuple[str, str, int, str, str, str | None, bool, dict]) -> dict:
+    ids, when, n, start, goal, model_path, hot_start, variant = args
+    import dataclasses
+
     from core.dmpc import DmpcConfig
     from core.offline import OfflineConfig
     from gcs.cli.plan import parse_stall
     from gcs.plan.run import build_scenario, run_plan
 
-    cfg = DmpcConfig(hot_start=hot_start)
+    cfg = dataclasses.replace(DmpcConfig(hot_start=hot_start), **variant)
     if model_path is not None:
         import dataclasses
 
@@ -87,6 +126,8 @@ def main() -> int:
                     "(instead of --from/--to): 15 cases a set are too few to rank small changes")
     ap.add_argument("--autopilot-model", default=None, help="plan with this model (gcs sitl identify)")
     ap.add_argument("--no-hot-start", action="store_true", help="PIQP every step (DmpcConfig.hot_start off)")
+    ap.add_argument("--dmpc", action="append", default=[], metavar="FIELD=VALUE",
+                    help="a planner variant: set this DmpcConfig field (none, true/false, numbers), repeatable")
     ap.add_argument("--jobs", type=int, default=2, help="cases flown at once (default 2: both cores)")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args()
@@ -100,7 +141,13 @@ def main() -> int:
         if not pairs or any(len(p) != 2 or not all(p) for p in pairs):
             print(f"error: --across wants START:GOAL pairs separated by commas, got {a.across!r}", file=sys.stderr)
             return 2
-    cases = [(ids, when, n, start, goal, a.autopilot_model, not a.no_hot_start) for start, goal in pairs for ids, when in SETS[a.set]]
+    try:
+        variant = parse_dmpc(a.dmpc)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    cases = [(ids, when, n, start, goal, a.autopilot_model, not a.no_hot_start, variant)
+             for start, goal in pairs for ids, when in SETS[a.set]]
     many = len(pairs) > 1
     t0 = time.perf_counter()
     try:
@@ -123,6 +170,7 @@ def main() -> int:
            for st, go in pairs}
     inside = sum(per.values())  # every row is of one of the pairs
     summary = {"n": n, "from": pairs[0][0], "to": pairs[0][1], "scenarios": [f"{st}->{go}" for st, go in pairs],
+               "dmpc": variant,
                "inside_r_min_by_scenario": per, "set": a.set, "cases": rows,
                "worst_case": worst["case"], "worst_scaled_separation_m": worst["min_scaled_separation_m"],
                "inside_r_min": inside, "not_arrived": sum(1 for r in rows if not r["all_arrived"]),

@@ -280,6 +280,17 @@ def test_the_stall_sweep_flies_each_case_and_names_the_worst(tmp_path) -> None:
     assert sum(both["inside_r_min_by_scenario"].values()) == both["inside_r_min"]
     bad = subprocess.run([sys.executable, str(script), "--across", "grid"], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "--across" in bad.stderr
+    # a planner variant reaches every case's planner, and is recorded; a bad one is one line
+    r = subprocess.run([sys.executable, str(script), "--set", "quick", "-n", "5", "--to", "line", "--dmpc", "r_min_m=2",
+                        "--json"], capture_output=True, text=True, timeout=240, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-2000:]
+    var = json.loads(r.stdout)
+    assert var["dmpc"] == {"r_min_m": 2} and doc["dmpc"] == {}
+    assert [c["r_min_m"] for c in var["cases"]] == [2.0] * 3 and [c["r_min_m"] for c in doc["cases"]] == [1.5] * 3
+    for arg, msg in (("nosuch=1", "with a DmpcConfig field, got 'nosuch=1'"),
+                     ("contingency_s=-1", "contingency_s must be > 0")):
+        bad = subprocess.run([sys.executable, str(script), "--dmpc", arg], capture_output=True, text=True, timeout=60)
+        assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and msg in bad.stderr, bad.stderr
 
 
 def test_a_stalled_run_gets_the_time_its_stall_holds_the_fleet_back() -> None:
