@@ -153,6 +153,11 @@ class Reference:
     def duration_s(self) -> float:
         return float(self.t_s[-1]) if self.t_s.size else 0.0
 
+    def index_at(self, t_s: np.ndarray) -> np.ndarray:
+        """The index of the setpoint in force at each ``t_s`` [s since the start]: the last one
+        sent (the first before it)."""
+        return np.clip(np.searchsorted(self.t_s, t_s, side="right") - 1, 0, self.t_s.size - 1)
+
 
 def _from_function(name: str, duration_s: float, setpoint_hz: float, fn) -> Reference:  # noqa: ANN001
     t = np.arange(0.0, duration_s + 1e-9, 1.0 / setpoint_hz)
@@ -444,7 +449,7 @@ class FitResult:
 
 def _target_track(ref: Reference, t_s: np.ndarray, accel_ff: bool) -> np.ndarray:
     """Where the guided target is at ``t_s`` (the last setpoint run on with its velocity)."""
-    idx = np.clip(np.searchsorted(ref.t_s, t_s, side="right") - 1, 0, ref.t_s.size - 1)
+    idx = ref.index_at(t_s)
     tau = (t_s - ref.t_s[idx])[:, None]
     pos = ref.pos_enu_m[idx] + ref.vel_enu_mps[idx] * tau
     if accel_ff:
@@ -476,8 +481,9 @@ def _fit_group(prior: AxisGroupModel, recs: Sequence[Recording], axes: slice, dt
     """Least squares of the recorded positions from ``prior``, each gain, the lag and the
     acceleration bound held towards its prior value in log space by ``prior_weight_m`` [m]
     (:data:`PRIOR_WEIGHT_M`; 0: plain least squares; the delay is free). The prior's gains and
-    bound come from the vehicle's parameters (:func:`prior_model`), its lag is a typical one. The position and velocity loops' gains trade off against each
-    other on responses that track their shaped trajectory closely: unheld, the embedded
+    bound come from the vehicle's parameters (:func:`prior_model`), its lag is a typical one.
+    The position and velocity loops' gains trade off against each other on responses that
+    track their shaped trajectory closely: unheld, the embedded
     copter's vertical PSC_POSZ_P / PSC_VELZ_P (1 / 5) fitted to 0.51 / 3.34, a model of a
     sluggish vehicle that a planner leaning on it drove to 2.76 m/s up against 2.5."""
     from scipy.optimize import least_squares
@@ -492,7 +498,7 @@ def _fit_group(prior: AxisGroupModel, recs: Sequence[Recording], axes: slice, dt
     z_prior = enc(x0)
     n_res = sum(int(r.t_s.size) for r in recs) * (axes.stop - axes.start)
     # (w·Δz)² = n_res·(prior_weight_m·Δz)²: every sample that much further off
-    w = np.where(scale, max(float(prior_weight_m), 0.0) * math.sqrt(n_res), 0.0)
+    w = np.where(scale, float(prior_weight_m) * math.sqrt(n_res), 0.0)  # fit_model checked it is >= 0
     held = bool(np.any(w > 0.0))
     evals = [0]
 

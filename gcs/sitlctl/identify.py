@@ -168,11 +168,6 @@ async def _identify_live(backend: VehicleBackend, plan, run_dir: Path, refs: Seq
 SP_COLUMNS = ("sp_x_m", "sp_y_m", "sp_z_m", "sp_vx_mps", "sp_vy_mps", "sp_vz_mps")
 
 
-def _sample_index(ref: Reference, t_s: np.ndarray) -> np.ndarray:
-    """The index of the setpoint in force at each ``t_s`` [s] (the last one sent)."""
-    return np.clip(np.searchsorted(ref.t_s, t_s, side="right") - 1, 0, ref.t_s.size - 1)
-
-
 def write_data(path: Path, recs: Sequence[Recording], held_out: Sequence[bool], accel_ff: bool = False) -> None:
     """The recorded responses, one row per telemetry sample, with the guided target's setpoint
     and whether its acceleration was sent."""
@@ -181,7 +176,7 @@ def write_data(path: Path, recs: Sequence[Recording], held_out: Sequence[bool], 
         w.writerow(["maneuver", "held_out", "t_s", "x_m", "y_m", "z_m", "vx_mps", "vy_mps", "vz_mps", *SP_COLUMNS,
                     "accel_ff"])
         for rec, ho in zip(recs, held_out):
-            for t, p, v, i in zip(rec.t_s, rec.pos_enu_m, rec.vel_enu_mps, _sample_index(rec.ref, rec.t_s)):
+            for t, p, v, i in zip(rec.t_s, rec.pos_enu_m, rec.vel_enu_mps, rec.ref.index_at(rec.t_s)):
                 w.writerow([rec.ref.name, int(ho), f"{t:.4f}", *(f"{x:.4f}" for x in p), *(f"{x:.4f}" for x in v),
                             *(f"{x:.4f}" for x in rec.ref.pos_enu_m[i]), *(f"{x:.4f}" for x in rec.ref.vel_enu_mps[i]),
                             int(accel_ff)])
@@ -252,8 +247,8 @@ def read_data(path: Path) -> tuple[list[Recording], list[bool], bool | None]:
             got = np.array(sps[(name, ho)])
             # the file keeps t_s to 0.1 ms: a sample on a setpoint's instant may fall either side
             off = float(np.max(np.min([np.max(np.abs(got - np.hstack([ref.pos_enu_m[i], ref.vel_enu_mps[i]])), axis=1)
-                                       for i in (_sample_index(ref, arr[:, 0] - 2e-4),
-                                                 _sample_index(ref, arr[:, 0] + 2e-4))], axis=0)))
+                                       for i in (ref.index_at(arr[:, 0] - 2e-4),
+                                                 ref.index_at(arr[:, 0] + 2e-4))], axis=0)))
             if not off <= 2e-3:  # the file keeps 0.1 mm
                 raise InputError(f"{path}: maneuver {name!r}: its recorded setpoints are {off:.3f} off this "
                                  "version's reference (recorded by another version?)")
