@@ -94,22 +94,25 @@ def solve_on_active_set(
         act = at_lo | at_hi
         ia = np.flatnonzero(act)
         if ia.size:
-            ca = rows[ia]
-            b = np.where(at_lo[ia], lo[ia], hi[ia])
+            ca = rows.take(ia, axis=0)  # (rows[ia]; take is a third of its cost)
+            side_lo = at_lo.take(ia)
+            b = np.where(side_lo, lo.take(ia), hi.take(ia))
             v = p_inv @ ca.T
             _, nu, info = dposv(ca @ v, ca @ x0 - b)  # S = Cₐ P⁻¹ Cₐᵀ: positive definite unless the rows are dependent
             if info != 0:
                 return None
             x = x0 - v @ nu
+            wrong = np.where(side_lo, -nu, nu) < -DUAL_TOL * (1.0 + float(np.abs(nu).max()))
         else:
             b = nu = np.zeros(0)
             x = x0
+            wrong = np.zeros(0, bool)
         cx = rows @ x
-        out_lo = (cx < tol_lo) & ~act
-        out_hi = (cx > tol_hi) & ~act
-        wrong = np.where(at_lo[ia], -nu, nu) < -DUAL_TOL * (1.0 + float(np.abs(nu).max(initial=0.0)))
+        free = ~act
+        out_lo = (cx < tol_lo) & free
+        out_hi = (cx > tol_hi) & free
         if not (out_lo.any() or out_hi.any() or wrong.any()):
-            if ia.size and float(np.abs(cx[ia] - b).max()) > RESID_TOL * (1.0 + float(np.abs(b).max())):
+            if ia.size and float(np.abs(cx.take(ia) - b).max()) > RESID_TOL * (1.0 + float(np.abs(b).max())):
                 return None
             if not np.isfinite(x).all():
                 return None

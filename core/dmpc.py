@@ -521,6 +521,29 @@ class MpcStep:
         return out
 
 
+def frozen_lines(preds: Sequence["NeighbourPrediction"], times_s: np.ndarray, time_constant_s: float) -> np.ndarray:
+    """:meth:`NeighbourPrediction.frozen_line` of each of ``preds`` at ``times_s`` (T,) [s] →
+    (C, T, 3) [m, ENU]; those without a setpoint in one pass (the same operations)."""
+    tt = np.asarray(times_s, float)
+    out = np.empty((len(preds), len(tt), 3))
+    plain = [c for c, p in enumerate(preds) if p.setpoint is None]
+    if len(plain) == len(preds):  # (no setpoints: one expression, no scatter)
+        p0 = np.array([p.pos_enu_m[0] for p in preds])
+        v0 = np.array([np.zeros(3) if p.vel_enu_mps is None else p.vel_enu_mps[0] for p in preds])
+        dt = tt[None, :] - np.array([p.t0_s for p in preds], float)[:, None]
+        return p0[:, None, :] + v0[:, None, :] * dt[:, :, None]
+    if plain:
+        ps = [preds[c] for c in plain]
+        p0 = np.array([p.pos_enu_m[0] for p in ps])  # (P, 3)
+        v0 = np.array([np.zeros(3) if p.vel_enu_mps is None else p.vel_enu_mps[0] for p in ps])
+        dt = tt[None, :] - np.array([p.t0_s for p in ps], float)[:, None]  # (P, T)
+        out[plain] = p0[:, None, :] + v0[:, None, :] * dt[:, :, None]
+    for c, p in enumerate(preds):
+        if p.setpoint is not None:
+            out[c] = p.frozen_line(tt, time_constant_s)
+    return out
+
+
 def resample_prediction(
     pred: NeighbourPrediction, times_s: np.ndarray, h_default_s: float, stale_after_s: float, now_s: float
 ) -> tuple[np.ndarray, bool]:
@@ -611,10 +634,27 @@ def resample_batch(
     if stale:
         tt = np.full_like(tt, now_s - stale_after_s)
     u = (tt - t0_s) / h_s
-    if len(u) and np.all(np.abs(u - np.round(u)) < 1e-9):
+    r = np.round(u)
+    if len(u) and (np.abs(u - r) < 1e-9).all():
         # fast path (the offline simulator, and any receiver on the sender's grid): whole-sample
         # shift, no interpolation
-        idx = np.round(u).astype(int)
+        idx = r.astype(int)
+        t_n = len(idx)
+        i0 = int(idx[0])
+        if int(idx[-1]) - i0 == t_n - 1 and (t_n < 2 or (idx[1:] - idx[:-1] == 1).all()):
+            # consecutive samples (a horizon's times): slices, the same values
+            nb = min(max(-i0, 0), t_n)  # before the first sample
+            na = min(max(i0 + t_n - n, 0), t_n - nb)  # after the last
+            if nb == 0 and na == 0:
+                return pos[:, i0 : i0 + t_n].copy(), bool(stale)
+            out = np.empty((pos.shape[0], t_n, 3))
+            if t_n - na > nb:
+                out[:, nb : t_n - na] = pos[:, i0 + nb : i0 + t_n - na]
+            if na:
+                out[:, t_n - na :] = pos[:, -1:] + ((idx[t_n - na :] - (n - 1)) * h_s)[None, :, None] * v_last[:, None, :]
+            if nb:
+                out[:, :nb] = pos[:, :1] + (idx[:nb] * h_s)[None, :, None] * v_first[:, None, :]
+            return out, bool(stale)
         inside = (idx >= 0) & (idx <= n - 1)
         out = np.empty((pos.shape[0], len(tt), 3))
         if inside.all():
@@ -644,11 +684,27 @@ def resample_batch(
     return out, bool(stale)
 
 
+def norm3(vec: np.ndarray) -> float:
+    """Euclidean length of a 1-D float vector: ``np.linalg.norm``'s own arithmetic (√(v·v)),
+    without its overhead (a third of its time on a 3-vector)."""
+    return math.sqrt(vec.dot(vec))
+
+
+def stack_rows(first: np.ndarray, rest: np.ndarray) -> np.ndarray:
+    """``np.vstack([first, rest])`` for a row ``first`` (D,) and rows ``rest`` (N, D) → (N+1, D)."""
+    out = np.empty((rest.shape[0] + 1, rest.shape[1]))
+    out[0] = first
+    out[1:] = rest
+    return out
+
+
 def scaled_norm(delta: np.ndarray, scale: np.ndarray, n: int) -> np.ndarray:
     """``||M⁻¹ Δ||_n`` over the last axis (eq. 34) [m, scaled metric]."""
+    if n == 2:  # |w|² = w²: no abs, squared in place (IEEE-identical to the general form)
+        w = delta / scale
+        w *= w
+        return np.sqrt(w.sum(axis=-1))
     w = np.abs(delta / scale)
-    if n == 2:
-        return np.sqrt(np.sum(w * w, axis=-1))
     return np.sum(w**n, axis=-1) ** (1.0 / n)
 
 
@@ -694,7 +750,12 @@ def constraint_normals(rel_enu_m: np.ndarray, scale: np.ndarray, n: int, right_h
         g = (f ** (1 - n)) * np.sign(w) * np.abs(w) ** (n - 1) / scale
     if right_hand_rad:
         c, s = math.cos(right_hand_rad), math.sin(right_hand_rad)
-        g = np.column_stack([c * g[:, 0] - s * g[:, 1], s * g[:, 0] + c * g[:, 1], g[:, 2]])
+        gx, gy = g[:, 0], g[:, 1]
+        out = np.empty_like(g)
+        out[:, 0] = c * gx - s * gy
+        out[:, 1] = s * gx + c * gy
+        out[:, 2] = g[:, 2]
+        g = out
     return g
 
 
@@ -726,6 +787,7 @@ class DmpcPlanner:
         """Plan with ``config`` from now on (e.g. a leg's speed bound); the last plan, input and
         counters are kept."""
         self.config = config
+        self._k_h = config.h_s * np.arange(1, config.horizon_k + 1)  # horizon times after now [s]
         self._pm: PredictionMatrices = _cached_prediction(config)
         #: the plan's own (double-integrator) matrices: the setpoints, with an autopilot model
         self._pm_plan: PredictionMatrices = _cached_prediction(config, plan=True)
@@ -792,7 +854,7 @@ class DmpcPlanner:
             p_veh = x0[Z_POS]
         else:
             p_veh = p0
-        times = t_s + cfg.h_s * np.arange(1, kn + 1)
+        times = t_s + self._k_h
 
         # own previous prediction on this grid (eq. (34) uses d_i[k | k_t - 1])
         prev = self._last
@@ -828,8 +890,8 @@ class DmpcPlanner:
             if len(members) == 1 and len(groups) > 1:
                 loose.setdefault((g_k, has_vel), []).append(members[0])
                 continue
-            pos_b = np.stack([m.pos_enu_m for m in members])
-            vel_b = np.stack([m.vel_enu_mps for m in members]) if has_vel else None  # type: ignore[misc]
+            pos_b = np.array([m.pos_enu_m for m in members])  # (np.stack's values, a third of its cost)
+            vel_b = np.array([m.vel_enu_mps for m in members]) if has_vel else None
             pj, stale = resample_batch(g_t0, g_h, pos_b, vel_b, times, cfg.stale_after_s, t_s)
             ids = [m.vehicle_id for m in members]
             nb_tube.extend(m.tube_m for m in members)
@@ -841,8 +903,8 @@ class DmpcPlanner:
             nb_ids.extend(ids)
             nb_pos.append(pj)
         for (_, has_vel), members in loose.items():
-            pos_b = np.stack([m.pos_enu_m for m in members])
-            vel_b = np.stack([m.vel_enu_mps for m in members]) if has_vel else None  # type: ignore[misc]
+            pos_b = np.array([m.pos_enu_m for m in members])
+            vel_b = np.array([m.vel_enu_mps for m in members]) if has_vel else None
             pj, stale_b = resample_many(np.array([m.t0_s for m in members]),
                                         np.array([float(m.h_s or cfg.h_s) for m in members]),
                                         pos_b, vel_b, times, cfg.stale_after_s, t_s)
@@ -879,7 +941,7 @@ class DmpcPlanner:
                 # contingencies: each on from its sample 0 at its velocity (or after its setpoint's
                 # run, NeighbourPrediction.frozen_line), over contingency_s only
                 tc = cfg.frozen_time_constant_s
-                line = np.stack([nb_first[j].frozen_line(times, tc) for j in cont])  # (C, K, 3)
+                line = frozen_lines([nb_first[j] for j in cont], times, tc)  # (C, K, 3)
                 th_c = scaled_norm(own_prev[None, :, :] - line, scale, cfg.norm_n)
                 th_c[:, max(1, min(kn, int(math.ceil(cfg.contingency_s / cfg.h_s - 1e-9)))):] = np.inf
                 nbp = np.concatenate([nbp, line])
@@ -1028,7 +1090,7 @@ class DmpcPlanner:
 
         # tracking goal, clipped for conditioning (the plan is speed-limited anyway)
         dgoal = goal - p0
-        dist = float(np.linalg.norm(dgoal))
+        dist = norm3(dgoal)
         goal_t = goal if dist <= cfg.track_clip_m else p0 + dgoal * (cfg.track_clip_m / dist)
 
         c_u = qp.linear_cost(pm, x0, goal_t, self._u_last)
@@ -1096,7 +1158,7 @@ class DmpcPlanner:
             build_ms=build_ms,
             iterations=iters,
             active_constraints=tuple(act_ids),
-            slack=tuple(float(s) for s in slack[: len(act_ids)]),
+            slack=tuple(slack[: len(act_ids)].tolist()),
             conflict_step=k_c,
             constraint_steps=tuple(act_steps),
             min_pred_sep_m=min_sep,
@@ -1144,32 +1206,45 @@ class DmpcPlanner:
             key: Any = (qp is self._qp, box_axes, slots)
             layout = qp.layout(box_axes, slots)
             m0 = layout.m_base
-            hl = np.concatenate([h_l, np.full(slots, _UNUSED_SLOT_LO)])
-            hu = np.concatenate([h_u, np.full(slots, _INF)])
-            g_arg = None
+            m_rows = m0 + slots
+            # the rows' bounds then the variables' ([G; I] of the active-set solve), in one
+            # array each; PIQP gets the rows' part and the variables' upper bounds as views
+            lo = np.empty(m_rows + n_u + slots)
+            hi = np.empty(m_rows + n_u + slots)
+            lo[:m0] = h_l
+            lo[m0:m_rows] = _UNUSED_SLOT_LO
+            lo[m_rows:] = layout.x_l_fixed
+            hi[:m0] = h_u
+            hi[m0:m_rows] = _INF
+            hi[m_rows:] = layout.x_u_fixed
+            hl, hu, x_u = lo[:m_rows], hi[:m_rows], hi[m_rows:]
             if n_c:
-                g_full = layout.g_fixed.copy(order="F")
-                g_full[m0 : m0 + n_c, :n_u] = np.asarray(rows_g)
+                rows_a = np.asarray(rows_g)
                 hl[m0 : m0 + n_c] = rows_lo
-                g_arg = g_full
-            c = np.concatenate([c_u, np.full(slots, -cfg.slack_lin_sigma)])
+            x_u[n_u + n_c :] = _INF
+            c = np.empty(n_u + slots)
+            c[:n_u] = c_u
+            c[n_u : n_u + n_c] = -cfg.slack_lin_sigma
             # an unused slot's slack is a free variable with cost τε² (optimum 0, no active
             # bound): pinning it at its bound ε ≤ 0 by the linear term cost ~5 iterations
             c[n_u + n_c :] = 0.0
-            x_u = layout.x_u_fixed.copy()
-            x_u[n_u + n_c :] = _INF
             guess = self._active.get(key) if cfg.hot_start else None
             if guess is not None:
-                lo = np.concatenate([hl, layout.x_l_fixed])
-                hi = np.concatenate([hu, x_u])
-                rows = layout.rows if g_arg is None else np.vstack([g_arg, layout.rows[g_arg.shape[0]:]])
+                rows = layout.rows
+                if n_c:
+                    rows = rows.copy()
+                    rows[m0 : m0 + n_c, :n_u] = rows_a
                 hot = solve_on_active_set(layout.p_inv, c, rows, lo, hi, guess[0], guess[1])
                 if hot is not None:
                     self._active[key] = (hot.at_lo, hot.at_hi)
                     self.hot_starts += 1
                     a_u = qp.accel_u
-                    return ("solved", np.clip(hot.x[:n_u], -a_u, a_u), np.minimum(hot.x[n_u : n_u + n_c], 0.0), 0,
+                    return ("solved", np.minimum(np.maximum(hot.x[:n_u], -a_u), a_u), np.minimum(hot.x[n_u : n_u + n_c], 0.0), 0,
                             "hot-start", (time.perf_counter() - t0) * 1e3)
+            g_arg = None
+            if n_c:
+                g_arg = layout.g_fixed.copy(order="F")
+                g_arg[m0 : m0 + n_c, :n_u] = rows_a
             solver = self._solvers.get(key)
             g0m = qp.as_solver_matrix(g_arg if g_arg is not None else layout.g_fixed, layout.g_pattern)
         else:
@@ -1208,7 +1283,7 @@ class DmpcPlanner:
                                  np.concatenate([np.asarray(r.z_u) > _DUAL_ACTIVE, np.asarray(r.z_bu) > _DUAL_ACTIVE]))
         solve_ms = (time.perf_counter() - t0) * 1e3
         a_u = qp.accel_u
-        u = np.clip(x[:n_u], -a_u, a_u)
+        u = np.minimum(np.maximum(x[:n_u], -a_u), a_u)  # np.clip's values, without its overhead
         slack = np.minimum(x[n_u : n_u + n_c], 0.0)
         return "solved", u, slack, iters, name, solve_ms
 
@@ -1448,10 +1523,20 @@ class _QpTemplate:
                 hh = 0.25 * h * h
                 hf = 0.5 * h
                 for k in range(kn):
-                    av = abs(v)
+                    # want = −sign(v)·min(a, ease, |v|/h); u moves towards it by at most js
+                    av = v if v >= 0.0 else -v
+                    m = av / h
                     ease = j * (sqrt(hh + 2.0 * av / j) - hf)
-                    want = -float((v > 0.0) - (v < 0.0)) * min(min(a, ease), av / h)
-                    u = u + min(max(want - u, -js), js)
+                    if ease < m:
+                        m = ease
+                    if a < m:
+                        m = a
+                    d = (-m if v > 0.0 else (m if v < 0.0 else 0.0)) - u
+                    if d > js:
+                        d = js
+                    elif d < -js:
+                        d = -js
+                    u = u + d
                     col[k] = u
                     v = v + h * u
             acc[:, ax] = col
@@ -1526,8 +1611,7 @@ class _QpTemplate:
             lim = np.full((len(self.poly_n), cfg.horizon_k), self.apothem_mps)
             v_b = np.zeros((cfg.horizon_k, 3))  # (the vertical bounds below then keep their values)
         else:
-            u_b = self.brake_inputs(v0, u_prev).reshape(cfg.horizon_k, 3)
-            v_b = v0 + cfg.h_s * np.cumsum(u_b, axis=0)  # (K, 3) velocities at the knots
+            v_b = self._brake_knot_velocities(v0, u_prev)  # (K, 3) velocities at the knots
             lim = np.maximum(self.apothem_mps, np.abs(self.poly_n @ v_b[:, :2].T) + 1e-6)  # (P/2, K)
         parts_l.append((-lim - proj[:, None]).ravel())
         parts_u.append((lim - proj[:, None]).ravel())
@@ -1536,6 +1620,57 @@ class _QpTemplate:
         parts_l.append(-down - v0[2])
         parts_u.append(up - v0[2])
         return self._jerk_bounds(parts_l, parts_u, u_prev, box_axes)
+
+    def _brake_knot_velocities(self, v0: np.ndarray, u_prev: np.ndarray | None) -> np.ndarray:
+        """The jerk-limited brake's velocities at the knots, ``v0 + h·cumsum(brake_inputs)``
+        (K, 3) [m/s], as far as :meth:`bounds` reads them: from the knot on where the rest of
+        the brake provably stays inside the polygon's apothem (x, y) or the vertical bounds (z),
+        by 0.01 m/s (:meth:`_brake_within_bounds`' bound, from that knot's state), that part is
+        0, which relaxes nothing, as its true values would not; the brake is not run there."""
+        cfg = self.cfg
+        h, kn = cfg.h_s, cfg.horizon_k
+        js_ax = self.jerk_step.tolist()  # type: ignore[union-attr]
+        a_ax = [float(cfg.accel_max_mps2)] * 3 if cfg.autopilot is None else self.accel_u[:3].tolist()
+        up = [0.0, 0.0, 0.0] if u_prev is None else np.asarray(u_prev, float).reshape(3).tolist()
+        v_init = np.asarray(v0, float).reshape(3).tolist()
+        v_b = np.zeros((kn, 3))
+        sqrt = math.sqrt
+        ap = self.apothem_mps - 0.01
+        vz_ok = min(cfg.vel_max_up_mps, cfg.vel_max_down_mps) - 0.01
+        # x and y run together (the polygon bounds them as a pair), z alone; the same
+        # operations per axis as brake_inputs, knot by knot, and v0 + h·Σu as np.cumsum adds
+        for group in ((0, 1), (2,)):
+            v = [v_init[ax] for ax in group]
+            u = [min(max(up[ax], -a_ax[ax]), a_ax[ax]) for ax in group]
+            s_u = [0.0] * len(group)
+            for k in range(kn):
+                ex = []
+                for g, ax in enumerate(group):
+                    js, a, vg, ug = js_ax[ax], a_ax[ax], v[g], u[g]
+                    j = js / h
+                    av = vg if vg >= 0.0 else -vg
+                    m = av / h
+                    ease = j * (sqrt(0.25 * h * h + 2.0 * av / j) - 0.5 * h)
+                    if ease < m:
+                        m = ease
+                    if a < m:
+                        m = a
+                    d = (-m if vg > 0.0 else (m if vg < 0.0 else 0.0)) - ug
+                    if d > js:
+                        d = js
+                    elif d < -js:
+                        d = -js
+                    ug = ug + d
+                    s = ug if k == 0 else s_u[g] + ug
+                    s_u[g] = s
+                    v_b[k, ax] = v_init[ax] + h * s
+                    vg = vg + h * ug
+                    v[g], u[g] = vg, ug
+                    au = min(abs(ug), a)
+                    ex.append(abs(vg) + au * h * (au / js + 1.0))
+                if (math.hypot(ex[0], ex[1]) <= ap) if len(group) == 2 else (ex[0] <= vz_ok):
+                    break
+        return v_b
 
     def _brake_within_bounds(self, v0: np.ndarray, u_prev: np.ndarray | None) -> bool:
         """True when the jerk-limited brake from ``v0`` [m/s] (``u_prev`` [m/s²] applied last)
@@ -1564,7 +1699,7 @@ class _QpTemplate:
             # an input applied last beyond ±a (a fleet just slowed: a × s²) counts as at ±a, so
             # that the rows stay feasible with the box
             a_ax = self.accel_u[:3]
-            up0 = np.zeros(3) if u_prev is None else np.clip(np.asarray(u_prev, float), -a_ax, a_ax)
+            up0 = np.zeros(3) if u_prev is None else np.minimum(np.maximum(np.asarray(u_prev, float), -a_ax), a_ax)
             lo[:3] += up0
             hi[:3] += up0
             parts_l.append(lo)

@@ -79,7 +79,7 @@ from collections import deque
 
 from core.autopilot import AutopilotModel, stop_offsets_enu_m, stop_tables
 from core.config import ARRIVAL, DEGRADE, LIMITS, LIVE, TIMING, ArrivalConfig, DegradeConfig
-from core.dmpc import DmpcConfig, DmpcPlanner, MpcStep, NeighbourPrediction, scaled_norm
+from core.dmpc import DmpcConfig, DmpcPlanner, MpcStep, NeighbourPrediction, norm3, scaled_norm, stack_rows
 from core.dmpc_model import Z_ACC, Z_DES_POS, Z_DES_VEL, Z_POS, Z_VEL, closed_loop_run
 from core.errors import ConfigError
 
@@ -111,11 +111,11 @@ class Plan:
         pos0 = np.asarray(pos0_enu_m, float)
         vel0 = np.asarray(vel0_enu_mps, float)
         if getattr(step, "plan_pos_enu_m", None) is not None:  # planned with an autopilot model: pred_* is the vehicle
-            kp = np.vstack([pos0, step.plan_pos_enu_m])
-            kv = np.vstack([vel0, step.plan_vel_enu_mps])
+            kp = stack_rows(pos0, step.plan_pos_enu_m)
+            kv = stack_rows(vel0, step.plan_vel_enu_mps)
         else:
-            kp = np.vstack([pos0, step.pred_pos_enu_m])
-            kv = np.vstack([vel0, step.pred_vel_enu_mps])
+            kp = stack_rows(pos0, step.pred_pos_enu_m)
+            kv = stack_rows(vel0, step.pred_vel_enu_mps)
         return cls(step.t_s, step.h_s, pos0, vel0, np.asarray(step.accel_enu_mps2, float), kp, kv, brake_mps2)
 
     @classmethod
@@ -779,7 +779,7 @@ class ControlTick:
             # how far the vehicle is from what was published: the plan, or with an autopilot
             # model the vehicle's predicted flight
             p_pub, v_pub = (p_ref, v_ref) if z_now is None else (z_now[Z_POS], z_now[Z_VEL])
-            track_err = float(np.linalg.norm(pos - p_pub))
+            track_err = norm3(pos - p_pub)
             scaled_err = float(scaled_norm(pos - p_pub, cfg.dmpc.scale_m, cfg.dmpc.norm_n))
             if stalled:
                 # this tick stalled (its process was starved or stopped): the vehicle flew its
@@ -796,7 +796,7 @@ class ControlTick:
                 self.planner.reset()
                 self.stalls += 1
                 self.resets += 1
-            elif track_err <= reset_m and float(np.linalg.norm(vel - v_pub)) <= reset_mps:
+            elif track_err <= reset_m and norm3(vel - v_pub) <= reset_mps:
                 x_pos, x_vel, source = p_ref, v_ref, "plan"
                 if z_now is not None:  # the plan goes on; the shaper as predicted, the vehicle as measured
                     loop_state = np.concatenate([z_now[Z_DES_POS], z_now[Z_DES_VEL], pos, vel, z_now[Z_ACC]])
@@ -804,7 +804,7 @@ class ControlTick:
                 self.resets += 1
         tube = self.tube_m(float(t_s), scaled_err)
         if self._speed[1] < 1.0 and self._speed[2]:
-            self._reconfigure(dilated_step_s(cfg.dmpc, self._speed[1], float(np.linalg.norm(x_vel))))
+            self._reconfigure(dilated_step_s(cfg.dmpc, self._speed[1], norm3(np.asarray(x_vel, float))))
         step = self.planner.step(t_s, x_pos, x_vel, goal, [v.pred for v in neighbours], own_tube_m=tube,
                                  autopilot_state=loop_state)
         if step.safety == "brake" and source == "plan":
@@ -823,16 +823,16 @@ class ControlTick:
         if model is not None and self.planner.closed_loop_z0 is not None:
             self._loop = (float(t_s), self.planner.closed_loop_z0.copy(), np.asarray(step.accel_enu_mps2, float), step.h_s)
         self.steps += 1
-        dist = float(np.linalg.norm(pos - goal))
-        speed = float(np.linalg.norm(vel))
+        dist = norm3(pos - goal)
+        speed = norm3(vel)
         return TickOutput(
             vehicle_id=self.vehicle_id,
             t_s=float(t_s),
             h_s=step.h_s,
             step=step,
             plan=plan,
-            published_pos_enu_m=np.vstack([pos, step.pred_pos_enu_m]),
-            published_vel_enu_mps=np.vstack([vel, step.pred_vel_enu_mps]),
+            published_pos_enu_m=stack_rows(pos, step.pred_pos_enu_m),
+            published_vel_enu_mps=stack_rows(vel, step.pred_vel_enu_mps),
             x0_source=source,
             tracking_error_m=track_err,
             tube_m=tube,

@@ -608,3 +608,34 @@ def test_bounds_skip_the_brake_only_where_it_relaxes_nothing():
             skipped += skip
             ran += not skip
         assert skipped > 300 and ran > 300  # both branches taken
+
+
+def test_the_brake_cut_short_gives_the_bounds_of_the_whole_brake():
+    """_QpTemplate.bounds runs the jerk-limited brake only as far as it can relax a bound
+    (_brake_knot_velocities): its velocity rows must be, to the bit, those of the whole brake
+    (brake_inputs, integrated), on random states and inputs applied last; and the brake must
+    indeed be cut short on most of them."""
+    import dataclasses
+
+    from core.dmpc import _QpTemplate
+
+    for cfg in (DmpcConfig(), dataclasses.replace(DmpcConfig(), vel_max_xy_mps=1.2, accel_max_mps2=0.4,
+                                                  jerk_max_mps3=0.3)):
+        qp = _QpTemplate(cfg)
+        rng = np.random.default_rng(11)
+        cut = 0
+        for _ in range(3000):
+            v0 = rng.uniform(-7, 7, 3) * rng.choice([0.05, 0.3, 1.0, 1.3])
+            u_prev = rng.uniform(-3, 3, 3) * rng.choice([0.0, 0.3, 1.0])
+            whole = v0 + cfg.h_s * np.cumsum(qp.brake_inputs(v0, u_prev).reshape(cfg.horizon_k, 3), axis=0)
+            short = qp._brake_knot_velocities(v0, u_prev)
+            for v_b in (whole, short):
+                assert np.isfinite(v_b).all()
+            lim_w = np.maximum(qp.apothem_mps, np.abs(qp.poly_n @ whole[:, :2].T) + 1e-6)
+            lim_s = np.maximum(qp.apothem_mps, np.abs(qp.poly_n @ short[:, :2].T) + 1e-6)
+            assert np.array_equal(lim_w, lim_s)
+            for v_max, sign in ((cfg.vel_max_up_mps, 1.0), (cfg.vel_max_down_mps, -1.0)):
+                assert np.array_equal(np.maximum(v_max, sign * whole[:, 2] + 1e-6),
+                                      np.maximum(v_max, sign * short[:, 2] + 1e-6))
+            cut += not np.array_equal(whole, short)
+        assert cut > 1500
