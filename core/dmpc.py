@@ -1500,45 +1500,21 @@ class _QpTemplate:
         the discrete form of AC_PosControl's sqrt_controller shape. (3K,) [m/s², ENU]."""
         # per axis in Python floats: 15 steps of 3-vector numpy calls cost ~0.3 ms a step, the
         # scalar loop a tenth of that (IEEE-identical operations in the same order)
+        if self.jerk_step is not None:
+            return self._brake_run(v0, u_prev, cut=False).reshape(-1)
         cfg = self.cfg
         h, kn = cfg.h_s, cfg.horizon_k
         a_ax = ([float(cfg.accel_max_mps2)] * 3 if cfg.autopilot is None
                 else [float(x) for x in self.accel_u[:3]])
         v_ax = [float(x) for x in np.asarray(v0, float).reshape(3)]
-        up = [0.0, 0.0, 0.0] if u_prev is None else [float(x) for x in np.asarray(u_prev, float).reshape(3)]
         acc = np.empty((kn, 3))
-        sqrt = math.sqrt
         for ax in range(3):
             a, v = a_ax[ax], v_ax[ax]
-            u = min(max(up[ax], -a), a)
             col = [0.0] * kn
-            if self.jerk_step is None:
-                for k in range(kn):
-                    u = min(max(-v / h, -a), a)
-                    col[k] = u
-                    v = v + h * u
-            else:
-                js = float(self.jerk_step[ax])
-                j = js / h  # [m/s³]
-                hh = 0.25 * h * h
-                hf = 0.5 * h
-                for k in range(kn):
-                    # want = −sign(v)·min(a, ease, |v|/h); u moves towards it by at most js
-                    av = v if v >= 0.0 else -v
-                    m = av / h
-                    ease = j * (sqrt(hh + 2.0 * av / j) - hf)
-                    if ease < m:
-                        m = ease
-                    if a < m:
-                        m = a
-                    d = (-m if v > 0.0 else (m if v < 0.0 else 0.0)) - u
-                    if d > js:
-                        d = js
-                    elif d < -js:
-                        d = -js
-                    u = u + d
-                    col[k] = u
-                    v = v + h * u
+            for k in range(kn):
+                u = min(max(-v / h, -a), a)
+                col[k] = u
+                v = v + h * u
             acc[:, ax] = col
         return acc.reshape(-1)
 
@@ -1627,30 +1603,40 @@ class _QpTemplate:
         the brake provably stays inside the polygon's apothem (x, y) or the vertical bounds (z),
         by 0.01 m/s (:meth:`_brake_within_bounds`' bound, from that knot's state), that part is
         0, which relaxes nothing, as its true values would not; the brake is not run there."""
+        return self._brake_run(v0, u_prev, cut=True)
+
+    def _brake_run(self, v0: np.ndarray, u_prev: np.ndarray | None, cut: bool) -> np.ndarray:
+        """The jerk-limited brake of :meth:`brake_inputs`, knot by knot, x and y together (the
+        polygon bounds them as a pair), z alone: its inputs (K, 3) [m/s²], or with ``cut`` its
+        knot velocities as :meth:`_brake_knot_velocities` says (v0 + h·Σu, added as np.cumsum
+        adds) [m/s]."""
         cfg = self.cfg
         h, kn = cfg.h_s, cfg.horizon_k
         js_ax = self.jerk_step.tolist()  # type: ignore[union-attr]
         a_ax = [float(cfg.accel_max_mps2)] * 3 if cfg.autopilot is None else self.accel_u[:3].tolist()
         up = [0.0, 0.0, 0.0] if u_prev is None else np.asarray(u_prev, float).reshape(3).tolist()
         v_init = np.asarray(v0, float).reshape(3).tolist()
-        v_b = np.zeros((kn, 3))
+        out = np.zeros((kn, 3))
         sqrt = math.sqrt
+        hh = 0.25 * h * h
+        hf = 0.5 * h
         ap = self.apothem_mps - 0.01
         vz_ok = min(cfg.vel_max_up_mps, cfg.vel_max_down_mps) - 0.01
-        # x and y run together (the polygon bounds them as a pair), z alone; the same
-        # operations per axis as brake_inputs, knot by knot, and v0 + h·Σu as np.cumsum adds
         for group in ((0, 1), (2,)):
             v = [v_init[ax] for ax in group]
             u = [min(max(up[ax], -a_ax[ax]), a_ax[ax]) for ax in group]
             s_u = [0.0] * len(group)
+            cols = [[0.0] * kn for _ in group]
+            n_run = kn
             for k in range(kn):
                 ex = []
                 for g, ax in enumerate(group):
                     js, a, vg, ug = js_ax[ax], a_ax[ax], v[g], u[g]
-                    j = js / h
+                    j = js / h  # [m/s³]
+                    # want = −sign(v)·min(a, ease, |v|/h); u moves towards it by at most js
                     av = vg if vg >= 0.0 else -vg
                     m = av / h
-                    ease = j * (sqrt(0.25 * h * h + 2.0 * av / j) - 0.5 * h)
+                    ease = j * (sqrt(hh + 2.0 * av / j) - hf)
                     if ease < m:
                         m = ease
                     if a < m:
@@ -1661,16 +1647,22 @@ class _QpTemplate:
                     elif d < -js:
                         d = -js
                     ug = ug + d
-                    s = ug if k == 0 else s_u[g] + ug
-                    s_u[g] = s
-                    v_b[k, ax] = v_init[ax] + h * s
                     vg = vg + h * ug
                     v[g], u[g] = vg, ug
-                    au = min(abs(ug), a)
-                    ex.append(abs(vg) + au * h * (au / js + 1.0))
-                if (math.hypot(ex[0], ex[1]) <= ap) if len(group) == 2 else (ex[0] <= vz_ok):
+                    if cut:
+                        sg = ug if k == 0 else s_u[g] + ug
+                        s_u[g] = sg
+                        cols[g][k] = v_init[ax] + h * sg
+                        au = min(abs(ug), a)
+                        ex.append(abs(vg) + au * h * (au / js + 1.0))
+                    else:
+                        cols[g][k] = ug
+                if cut and ((math.hypot(ex[0], ex[1]) <= ap) if len(group) == 2 else (ex[0] <= vz_ok)):
+                    n_run = k + 1
                     break
-        return v_b
+            for g, ax in enumerate(group):
+                out[:n_run, ax] = cols[g][:n_run]
+        return out
 
     def _brake_within_bounds(self, v0: np.ndarray, u_prev: np.ndarray | None) -> bool:
         """True when the jerk-limited brake from ``v0`` [m/s] (``u_prev`` [m/s²] applied last)
