@@ -324,3 +324,30 @@ def test_our_processes_run_one_blas_thread_unless_the_user_says_otherwise():
     out = subprocess.run([sys.executable, "-c", code], env={**env, "OPENBLAS_NUM_THREADS": "3"}, cwd=root,
                          capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["3", "1"]
+
+
+def test_the_plan_digest_is_the_same_for_the_same_plans_and_changes_with_them(tmp_path) -> None:
+    """bench/plan_digest.py: a case's digest is the same from two processes, changes when one
+    planner setting does; an unknown case is one line, exit 2."""
+    import dataclasses
+    import importlib.util
+    import json
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parent.parent
+    script = root / "bench" / "plan_digest.py"
+    runs = [subprocess.run([sys.executable, str(script), "swap4", "--json"], capture_output=True, text=True,
+                           timeout=120, cwd=tmp_path) for _ in range(2)]
+    assert all(r.returncode == 0 for r in runs), runs[0].stderr[-2000:]
+    docs = [json.loads(r.stdout) for r in runs]
+    assert list(docs[0]) == ["swap4"] and len(docs[0]["swap4"]["digest"]) == 16
+    assert docs[0]["swap4"]["digest"] == docs[1]["swap4"]["digest"]
+    spec = importlib.util.spec_from_file_location("plan_digest", script)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)  # type: ignore[union-attr]
+    sc, cfg, sim, model = mod._cases()["swap4"]()
+    assert mod.digest(sc, cfg, sim, model)["digest"] == docs[0]["swap4"]["digest"]
+    assert mod.digest(sc, dataclasses.replace(cfg, r_min_m=1.6), sim, model)["digest"] != docs[0]["swap4"]["digest"]
+    bad = subprocess.run([sys.executable, str(script), "nosuch"], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "unknown case 'nosuch'" in bad.stderr
