@@ -788,6 +788,7 @@ class DmpcPlanner:
         counters are kept."""
         self.config = config
         self._k_h = config.h_s * np.arange(1, config.horizon_k + 1)  # horizon times after now [s]
+        self._k_h_of = (config.h_s, config.horizon_k)
         self._pm: PredictionMatrices = _cached_prediction(config)
         #: the plan's own (double-integrator) matrices: the setpoints, with an autopilot model
         self._pm_plan: PredictionMatrices = _cached_prediction(config, plan=True)
@@ -854,6 +855,8 @@ class DmpcPlanner:
             p_veh = x0[Z_POS]
         else:
             p_veh = p0
+        if self._k_h_of != (cfg.h_s, kn):  # (a config set without reconfigure)
+            self._k_h, self._k_h_of = cfg.h_s * np.arange(1, kn + 1), (cfg.h_s, kn)
         times = t_s + self._k_h
 
         # own previous prediction on this grid (eq. (34) uses d_i[k | k_t - 1])
