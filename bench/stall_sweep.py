@@ -98,8 +98,6 @@ def _one(args: tuple[str, str, int, str, str, str | None, bool, dict]) -> dict:
 
     cfg = dataclasses.replace(DmpcConfig(hot_start=hot_start), **variant)
     if model_path is not None:
-        import dataclasses
-
         from gcs.catalog import load_autopilot_model
 
         cfg = dataclasses.replace(cfg, autopilot=load_autopilot_model(model_path))

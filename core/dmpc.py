@@ -527,17 +527,15 @@ def frozen_lines(preds: Sequence["NeighbourPrediction"], times_s: np.ndarray, ti
     tt = np.asarray(times_s, float)
     out = np.empty((len(preds), len(tt), 3))
     plain = [c for c, p in enumerate(preds) if p.setpoint is None]
-    if len(plain) == len(preds):  # (no setpoints: one expression, no scatter)
-        p0 = np.array([p.pos_enu_m[0] for p in preds])
-        v0 = np.array([np.zeros(3) if p.vel_enu_mps is None else p.vel_enu_mps[0] for p in preds])
-        dt = tt[None, :] - np.array([p.t0_s for p in preds], float)[:, None]
-        return p0[:, None, :] + v0[:, None, :] * dt[:, :, None]
     if plain:
         ps = [preds[c] for c in plain]
         p0 = np.array([p.pos_enu_m[0] for p in ps])  # (P, 3)
         v0 = np.array([np.zeros(3) if p.vel_enu_mps is None else p.vel_enu_mps[0] for p in ps])
         dt = tt[None, :] - np.array([p.t0_s for p in ps], float)[:, None]  # (P, T)
-        out[plain] = p0[:, None, :] + v0[:, None, :] * dt[:, :, None]
+        lines = p0[:, None, :] + v0[:, None, :] * dt[:, :, None]
+        if len(plain) == len(preds):  # no setpoints: no scatter
+            return lines
+        out[plain] = lines
     for c, p in enumerate(preds):
         if p.setpoint is not None:
             out[c] = p.frozen_line(tt, time_constant_s)
@@ -766,6 +764,9 @@ class DmpcPlanner:
     ``pred_pos_enu_m[0]``/``pred_vel_enu_mps[0]`` as setpoints) and share ``result.prediction()``.
     """
 
+    _k_h: np.ndarray
+    _k_h_of: tuple[float, int] | None = None  # (h_s, horizon_k) that _k_h was made for
+
     def __init__(self, vehicle_id: int, config: DmpcConfig | None = None) -> None:
         self.vehicle_id = int(vehicle_id)
         config = config or DmpcConfig()
@@ -787,8 +788,6 @@ class DmpcPlanner:
         """Plan with ``config`` from now on (e.g. a leg's speed bound); the last plan, input and
         counters are kept."""
         self.config = config
-        self._k_h = config.h_s * np.arange(1, config.horizon_k + 1)  # horizon times after now [s]
-        self._k_h_of = (config.h_s, config.horizon_k)
         self._pm: PredictionMatrices = _cached_prediction(config)
         #: the plan's own (double-integrator) matrices: the setpoints, with an autopilot model
         self._pm_plan: PredictionMatrices = _cached_prediction(config, plan=True)
@@ -855,7 +854,7 @@ class DmpcPlanner:
             p_veh = x0[Z_POS]
         else:
             p_veh = p0
-        if self._k_h_of != (cfg.h_s, kn):  # (a config set without reconfigure)
+        if self._k_h_of != (cfg.h_s, kn):  # the horizon's times after now [s], made once a config
             self._k_h, self._k_h_of = cfg.h_s * np.arange(1, kn + 1), (cfg.h_s, kn)
         times = t_s + self._k_h
 
@@ -1616,6 +1615,7 @@ class _QpTemplate:
         cfg = self.cfg
         h, kn = cfg.h_s, cfg.horizon_k
         js_ax = self.jerk_step.tolist()  # type: ignore[union-attr]
+        j_ax = [js / h for js in js_ax]  # [m/s³]
         a_ax = [float(cfg.accel_max_mps2)] * 3 if cfg.autopilot is None else self.accel_u[:3].tolist()
         up = [0.0, 0.0, 0.0] if u_prev is None else np.asarray(u_prev, float).reshape(3).tolist()
         v_init = np.asarray(v0, float).reshape(3).tolist()
@@ -1634,8 +1634,7 @@ class _QpTemplate:
             for k in range(kn):
                 ex = []
                 for g, ax in enumerate(group):
-                    js, a, vg, ug = js_ax[ax], a_ax[ax], v[g], u[g]
-                    j = js / h  # [m/s³]
+                    js, j, a, vg, ug = js_ax[ax], j_ax[ax], a_ax[ax], v[g], u[g]
                     # want = −sign(v)·min(a, ease, |v|/h); u moves towards it by at most js
                     av = vg if vg >= 0.0 else -vg
                     m = av / h
