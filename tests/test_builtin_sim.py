@@ -633,6 +633,36 @@ def test_intervals_persist_across_reconnect_and_sigterm_exits_cleanly(packed: bo
         assert _free(port)
 
 
+def test_streams_whose_intervals_divide_each_other_fall_due_together_at_their_rates() -> None:
+    """10, 5 and 2 Hz streams requested at different moments leave at the same simulated
+    instants (one send per link and tick, not one per message) and keep their rates."""
+    with simulator(42, speedup=5.0) as (proc, port):
+        link = Link(port)
+        link.interval(mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 10.0)
+        link.recv("LOCAL_POSITION_NED")
+        link.interval(mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 5.0)
+        link.recv("LOCAL_POSITION_NED")
+        link.interval(mavlink.MAVLINK_MSG_ID_ATTITUDE, 2.0)
+        stamps: dict[str, list[int]] = {"LOCAL_POSITION_NED": [], "GLOBAL_POSITION_INT": [], "ATTITUDE": []}
+        link.recv("ATTITUDE")  # the request's own first message, sent when it was accepted
+        while len(stamps["ATTITUDE"]) < 8:
+            msg = link.recv(list(stamps))
+            assert msg is not None
+            stamps[msg.get_type()].append(msg.time_boot_ms)
+        link.close()
+    local, glob, att = (np.array(stamps[k]) for k in ("LOCAL_POSITION_NED", "GLOBAL_POSITION_INT", "ATTITUDE"))
+    span_s = (att[-1] - att[0]) / 1000.0
+    assert np.median(np.diff(local)) == pytest.approx(100, abs=3)
+    assert np.median(np.diff(glob)) == pytest.approx(200, abs=3)
+    assert np.median(np.diff(att)) == pytest.approx(500, abs=3)
+    inside = (local >= att[0]) & (local <= att[-1])
+    assert inside.sum() == pytest.approx(10 * span_s + 1, abs=1)
+    # every slower message goes out at the same instant as one of the 10 Hz stream's
+    for slower in (glob[(glob >= local[0]) & (glob <= local[-1])], att):
+        gaps = np.min(np.abs(slower[:, None] - local[None, :]), axis=1)
+        assert gaps.max() <= 3, gaps
+
+
 def test_bad_options_and_busy_port_exit_2_with_one_line() -> None:
     def run(*args: str) -> subprocess.CompletedProcess:
         return subprocess.run([sys.executable, "-m", "sitl.builtin", *args], cwd=REPO,

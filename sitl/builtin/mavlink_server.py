@@ -252,6 +252,11 @@ class Simulator:
         self._epoch0_us = 0
         # coalesce sends due within 2 ms wall (at most 20 ms simulated)
         self._slack_s = min(0.002 * cfg.speedup, 0.02)
+        #: every stream falls due on the grid phase + k·interval [s, simulated], so that a
+        #: vehicle's 10, 5, 2 and 1 Hz messages go out together, in one TCP send instead of one
+        #: each (ArduPilot, too, writes what falls due in one loop at once), and the vehicles of
+        #: one process with them: one wake-up of the host's loop serves them all
+        self._stream_phase_s = 0.0
         self._builders: dict[int, Callable[[_Channel], object | None]] = {
             mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat,
             mavlink.MAVLINK_MSG_ID_SYS_STATUS: self._sys_status,
@@ -526,6 +531,7 @@ class Simulator:
         next_due = ch.next_timesync
         due = ch.next_due
         builders = self._builders
+        phase = self._stream_phase_s
         for msgid, iv in ch.streams:
             when = due.get(msgid)
             if when is None:
@@ -534,7 +540,9 @@ class Simulator:
                 msg = builders[msgid](ch)
                 if msg is not None:
                     self._send(ch, msg)
-                when = when + iv if when + iv > t else t + iv
+                # the next slot of this stream's grid (phase + k·iv) after now: streams whose
+                # intervals divide each other fall due together and leave in one send
+                when = phase + (math.floor((t + slack - phase) / iv) + 1.0) * iv
                 due[msgid] = when
             if when < next_due:
                 next_due = when
