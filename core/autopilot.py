@@ -501,18 +501,25 @@ def _fit_group(prior: AxisGroupModel, recs: Sequence[Recording], axes: slice, dt
     w = np.where(scale, float(prior_weight_m) * math.sqrt(n_res), 0.0)  # fit_model checked it is >= 0
     held = bool(np.any(w > 0.0))
     evals = [0]
+    h = np.where(scale, 1e-3, 2e-3)
+    last: list = [None, None]  # the point [z] last simulated, and its residuals with its neighbours'
+
+    def simulate_at(z: np.ndarray) -> np.ndarray:
+        # the point and every column of its finite-difference Jacobian in one batched simulation:
+        # the simulation's cost is its per-step overhead, the same for 8 rows as for one, and the
+        # solver asks for the Jacobian at every point it accepts, right after its residuals
+        if last[0] is None or not np.array_equal(last[0], z):
+            zs = np.vstack([z] + [z + h * e for e in np.eye(z.size)])
+            evals[0] += 1
+            last[0], last[1] = z.copy(), _residuals(dec(zs), recs, axes, dt_s, accel_ff)
+        return last[1]
 
     def fun(z: np.ndarray) -> np.ndarray:
-        evals[0] += 1
-        r = _residuals(dec(z)[None], recs, axes, dt_s, accel_ff)[0]
+        r = simulate_at(z)[0]
         return np.concatenate([r, w * (z - z_prior)]) if held else r
 
     def jac(z: np.ndarray) -> np.ndarray:
-        # every column of the finite-difference Jacobian in one batched simulation
-        h = np.where(scale, 1e-3, 2e-3)
-        zs = np.vstack([z] + [z + h * e for e in np.eye(z.size)])
-        evals[0] += 1
-        r = _residuals(dec(zs), recs, axes, dt_s, accel_ff)
+        r = simulate_at(z)
         j = ((r[1:] - r[0]) / h[:, None]).T
         return np.vstack([j, np.diag(w)]) if held else j
 
