@@ -670,6 +670,9 @@ class ControlTick:
         self.planner = DmpcPlanner(self.vehicle_id, self.config.dmpc)
         #: (leg's horizontal bound [m/s] or None, the fleet's speed scale, slow motion or not)
         self._speed: tuple[float | None, float, bool] = (None, 1.0, True)
+        #: what the planner's config was last made from (_reconfigure), and the config it was
+        self._reconfigured: tuple | None = None
+        self._reconfigured_to: DmpcConfig | None = None
         self.plan: Plan | None = None  #: the plan of the last tick (None before the first)
         self.resets = 0
         self.steps = 0
@@ -713,9 +716,16 @@ class ControlTick:
 
     def _reconfigure(self, h_s: float) -> None:
         xy, scale, dilate = self._speed
+        # a slowed fleet's tick asks at every step; the config is rebuilt (and compared field by
+        # field) only when what it is made from changed
+        key = (self.config.dmpc, xy, scale, dilate, h_s)
+        if self._reconfigured is not None and all(a is b or a == b for a, b in zip(key, self._reconfigured)) \
+                and self.planner.config is self._reconfigured_to:
+            return
         want = dilated_config(self.config.dmpc, xy, scale, dilate, step_s=h_s)
         if want != self.planner.config:
             self.planner.reconfigure(want)
+        self._reconfigured, self._reconfigured_to = key, self.planner.config
 
     @property
     def h_s(self) -> float:
