@@ -4,7 +4,9 @@ One stall proves nothing: which pair comes closest, and how close, changes with 
 how the stall ends, so a change to the planner is judged over many. This flies each case of a
 set (``--set``) offline with the embedded simulator's copters (``--vehicle-model arducopter``),
 both cores at once, and prints per case the minimum separation in both metrics, the pair, when,
-and the arrival time; then the worst case and how many came inside r_min. It is deterministic:
+the arrival time and the lowest height any vehicle came to; then the worst case, how many came
+inside r_min and how many came within 1 m of the ground (a vehicle that dodges into the ground
+keeps its separation). It is deterministic:
 no clock or machine load enters the runs (the solver's floating point aside).
 
     python bench/stall_sweep.py                    # the 15 stalls of 40 vehicles, grid -> O
@@ -42,6 +44,11 @@ def _ids(spec: str, n: int) -> str:
              "q": f"0-{quarter - 1}"}
     return named.get(spec, spec)
 
+
+#: A case whose lowest vehicle came below this height [m above the ground, z = 0] is counted as
+#: near the ground (half the live planner's 2 m floor): separation alone does not see a vehicle
+#: that dodged into the ground.
+NEAR_GROUND_M = 1.0
 
 SETS = {
     "40": [("even", t) for t in ("2+3", "3+3", "4+3", "3+2", "5+3")] + [("odd", "3+3"), ("odd", "2+2")]
@@ -110,7 +117,7 @@ def _one(args: tuple[str, str, int, str, str, str | None, bool, dict]) -> dict:
     return {"case": f"{label}@{when}", "scenario": f"{start}->{goal}", "min_separation_m": s["min_separation_m"],
             "min_scaled_separation_m": s["min_scaled_separation_m"], "min_pair": s.get("min_pair"),
             "min_pair_time_s": s.get("min_pair_time_s"), "arrival_time_s": s["arrival_time_s"],
-            "all_arrived": s["all_arrived"], "r_min_m": s.get("r_min_m", cfg.r_min_m),
+            "all_arrived": s["all_arrived"], "r_min_m": s.get("r_min_m", cfg.r_min_m), "min_z_enu_m": s.get("min_z_enu_m"),
             "wall_s": round(time.perf_counter() - t0, 1)}
 
 
@@ -157,7 +164,8 @@ def main() -> int:
                     where = f"{r['scenario'][:16]:<17}" if many else ""
                     print(f"{where}{r['case'][:28]:<28} {r['min_separation_m']:7.3f} {r['min_scaled_separation_m']:7.3f} "
                           f"pair {str(tuple(r['min_pair'] or ())):<9} at {r['min_pair_time_s'] or 0:6.2f} s  "
-                          f"arrived {r['arrival_time_s'] if r['all_arrived'] else 'NOT ALL'}", flush=True)
+                          f"arrived {r['arrival_time_s'] if r['all_arrived'] else 'NOT ALL'}  lowest {r['min_z_enu_m']:5.2f} m",
+                          flush=True)
     except Exception as exc:  # noqa: BLE001 - one line, never a traceback
         print(f"error: {exc}", file=sys.stderr)
         return int(getattr(exc, "exit_code", 1))
@@ -172,6 +180,9 @@ def main() -> int:
                "inside_r_min_by_scenario": per, "set": a.set, "cases": rows,
                "worst_case": worst["case"], "worst_scaled_separation_m": worst["min_scaled_separation_m"],
                "inside_r_min": inside, "not_arrived": sum(1 for r in rows if not r["all_arrived"]),
+               # the offline ground is z = 0, the live planner's floor 2 m above it
+               "near_ground": sum(1 for r in rows if r["min_z_enu_m"] < NEAR_GROUND_M),
+               "lowest_z_enu_m": min(r["min_z_enu_m"] for r in rows),
                "wall_s": round(time.perf_counter() - t0, 1)}
     if a.json:
         print(json.dumps(summary, indent=1))
@@ -180,7 +191,8 @@ def main() -> int:
         print(f"{len(rows)} stalls of {n} vehicles {' + '.join(summary['scenarios'])}: worst "
               f"{worst['min_scaled_separation_m']:.3f} m (ellipsoid, {(worst['scenario'] + ' ') if many else ''}"
               f"{worst['case'][:28]}); {inside} inside r_min {r_min:g} m{f' ({where})' if many else ''}; "
-              f"{summary['not_arrived']} not all arrived; {summary['wall_s']:.0f} s")
+              f"{summary['not_arrived']} not all arrived; {summary['near_ground']} came within {NEAR_GROUND_M:g} m of "
+              f"the ground (lowest {summary['lowest_z_enu_m']:.2f} m); {summary['wall_s']:.0f} s")
     return 0
 
 

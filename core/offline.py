@@ -181,6 +181,11 @@ class OfflineResult:
         return self.separation.min_scaled_m
 
     @property
+    def min_z_enu_m(self) -> float:
+        """The lowest height [m, fleet ENU z; the ground is z = 0] of any vehicle at any sample."""
+        return float(self.pos_enu_m[..., 2].min()) if self.pos_enu_m.size else math.inf
+
+    @property
     def min_pair(self) -> tuple[int, int]:
         """The pair of the ellipsoid minimum."""
         return self.separation.pair_scaled or (0, 1)
@@ -218,6 +223,7 @@ class OfflineResult:
             "min_pair_time_s": round(self.min_pair_time_s, 3),
             "start_min_scaled_separation_m": round(self.start_min_scaled_separation_m, 4),
             "goal_min_scaled_separation_m": round(self.goal_min_scaled_separation_m, 4),
+            "min_z_enu_m": round(self.min_z_enu_m, 3),
             "all_arrived": self.all_arrived,
             "arrival_time_s": None if self.arrival_time_s is None else round(self.arrival_time_s, 2),
             "max_final_error_m": round(self.max_final_error_m, 4),

@@ -268,6 +268,9 @@ def test_the_stall_sweep_flies_each_case_and_names_the_worst(tmp_path) -> None:
     assert doc["worst_scaled_separation_m"] == min(seps) and all(0.0 < x < 100.0 for x in seps)
     assert all(c["min_separation_m"] >= c["min_scaled_separation_m"] - 1e-9 for c in doc["cases"])
     assert doc["inside_r_min"] == sum(1 for c in doc["cases"] if c["min_scaled_separation_m"] < 1.5)
+    # how low any vehicle came: the formations fly at 10 m, the live floor is 2 m
+    assert all(1.0 < c["min_z_enu_m"] <= 10.0 for c in doc["cases"]), [c["min_z_enu_m"] for c in doc["cases"]]
+    assert doc["lowest_z_enu_m"] == min(c["min_z_enu_m"] for c in doc["cases"]) and doc["near_ground"] == 0
     bad = subprocess.run([sys.executable, str(script), "-n", "1"], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and bad.stderr.startswith("error:")
     # the set across two scenarios: each case in each, counted per scenario
