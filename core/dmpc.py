@@ -1526,9 +1526,10 @@ class _QpTemplate:
         applied last, for the jerk rows), and which axes get position-box rows.
 
         A box axis is included only when the box is within reach during the horizon (speed
-        bounded by the velocity limits, or the current speed if higher); an axis the vehicle is
-        already outside of is left out (live overshoot) rather than making the QP infeasible.
-        Rows that cannot bind cost solve time (measured: 45 box rows double it)."""
+        bounded by the velocity limits, or the current speed if higher). On an axis the vehicle
+        is already outside of (live overshoot) the box is relaxed, step by step, to where
+        braking at once puts it, so that the QP stays feasible and the plan goes no farther
+        out. Rows that cannot bind cost solve time (measured: 45 box rows double it)."""
         cfg = self.cfg
         p0, v0 = x0[:3], x0[3:6]
         t_h = cfg.horizon_s
@@ -1537,18 +1538,32 @@ class _QpTemplate:
         reach_lo = [max(cfg.vel_max_xy_mps, abs(v0[0])), max(cfg.vel_max_xy_mps, abs(v0[1])), max(cfg.vel_max_down_mps, -v0[2])]
         reach_hi = [reach_lo[0], reach_lo[1], max(cfg.vel_max_up_mps, v0[2])]
         axes = []
+        outside = False
         for ax in range(3):
             inside = lo_w[ax] <= p0[ax] <= hi_w[ax]
             near = p0[ax] - reach_lo[ax] * t_h - 0.5 <= lo_w[ax] or p0[ax] + reach_hi[ax] * t_h + 0.5 >= hi_w[ax]
-            axes.append(bool(inside and near))
+            outside = outside or not inside
+            axes.append(bool(near or not inside))
         box_axes = (axes[0], axes[1], axes[2])
         free_p = pm.a0 @ x0
+        # an axis the vehicle is already outside of (a copter that overshot the floor while it
+        # dodged downwards) keeps its rows, relaxed at each step to where braking at once puts
+        # it (the brake the velocity rows below leave feasible): the plan may not go farther out
+        # than that. Left out, as before, nothing held a vehicle 0.2 m below the 2 m floor: its
+        # plans dodged on down to the ground (offline, 40 vehicles circle -> grid, every other
+        # one stopped at 2 s for 3 s: a healthy one came down at 1.5 m/s to z = 0.03 m)
+        p_b = (free_p + pm.lam @ self.brake_inputs(v0, u_prev)) if outside else None
         parts_l: list[np.ndarray] = []
         parts_u: list[np.ndarray] = []
         for ax in range(3):
             if box_axes[ax]:
-                parts_l.append(lo_w[ax] - free_p[ax::3])
-                parts_u.append(hi_w[ax] - free_p[ax::3])
+                lo_k, hi_k = lo_w[ax], hi_w[ax]
+                if p_b is not None and p0[ax] < lo_k:
+                    lo_k = np.minimum(lo_k, p_b[ax::3] - 0.05)
+                if p_b is not None and p0[ax] > hi_k:
+                    hi_k = np.maximum(hi_k, p_b[ax::3] + 0.05)
+                parts_l.append(lo_k - free_p[ax::3])
+                parts_u.append(hi_k - free_p[ax::3])
         # velocity rows: when the vehicle is already beyond a bound (a fleet just slowed, an
         # overshoot), or heading out of it while its acceleration can only ramp down at the jerk
         # bound, each face and the vertical bounds are relaxed to what braking leaves of them

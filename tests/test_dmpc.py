@@ -639,3 +639,25 @@ def test_the_brake_cut_short_gives_the_bounds_of_the_whole_brake():
                                       np.maximum(v_max, sign * short[:, 2] + 1e-6))
             cut += not np.array_equal(whole, short)
         assert cut > 1500
+
+
+def test_a_vehicle_below_the_floor_is_planned_no_lower_than_braking_puts_it() -> None:
+    """A copter that overshot the floor (workspace_min z, 2 m) while descending, pressed on by a
+    neighbour sinking onto it from above: the box's rows on z stay, relaxed at each knot to where
+    braking at once puts it, so the plan climbs back instead of dodging on down (without them it
+    planned down to z = -2.65 m). One already back at rest below the floor keeps its height."""
+    cfg = DmpcConfig(workspace_min_enu_m=(-5000.0, -5000.0, 2.0))
+    k = np.arange(cfg.horizon_k + 1)[:, None]
+    for z0, vz in ((1.8, -1.2), (1.5, 0.0), (1.9, -0.4)):
+        nb = NeighbourPrediction(1, 0.0, np.array([0.0, 0.0, z0 + 2.6]) + k * cfg.h_s * np.array([0, 0, -1.5]),
+                                 np.tile([0, 0, -1.5], (cfg.horizon_k + 1, 1)), cfg.h_s)
+        r = DmpcPlanner(0, cfg).step(0.0, [0.0, 0, z0], [0.0, 0, vz], [30, 0, 2.5], [nb])
+        assert r.solved, r.status
+        # the brake, integrated from the state (no input applied before it)
+        u = DmpcPlanner(0, cfg)._qp.brake_inputs(np.array([0.0, 0.0, vz])).reshape(cfg.horizon_k, 3)[:, 2]
+        z_b, z, v = [], z0, vz
+        for a in u:
+            z, v = z + v * cfg.h_s + 0.5 * a * cfg.h_s ** 2, v + a * cfg.h_s
+            z_b.append(z)
+        assert np.all(r.pred_pos_enu_m[:, 2] >= np.array(z_b) - 0.05 - 1e-6), (r.pred_pos_enu_m[:, 2], z_b)
+        assert r.pred_pos_enu_m[:, 2].min() >= min(z_b) - 0.05 - 1e-6 > 1.0
