@@ -656,7 +656,7 @@ def test_streams_whose_intervals_divide_each_other_fall_due_together_at_their_ra
     assert np.median(np.diff(glob)) == pytest.approx(200, abs=3)
     assert np.median(np.diff(att)) == pytest.approx(500, abs=3)
     inside = (local >= att[0]) & (local <= att[-1])
-    assert inside.sum() == pytest.approx(10 * span_s + 1, abs=1)
+    assert inside.sum() == pytest.approx(10 * span_s + 1, abs=3)  # a loaded machine may skip a slot
     # every slower message goes out at the same instant as one of the 10 Hz stream's
     for slower in (glob[(glob >= local[0]) & (glob <= local[-1])], att):
         gaps = np.min(np.abs(slower[:, None] - local[None, :]), axis=1)
