@@ -118,6 +118,9 @@ def test_mission_flies_every_leg_marks_it_and_analyze_reports_each(tmp_path):
         assert leg["completed"] and leg["collision_free"]
         assert leg["min_separation_m"] >= s["r_min_m"] and leg["min_separation_ellipsoid_m"] >= s["r_min_m"]
         assert abs(leg["max_final_error_m"] - run_leg["max_final_error_m"]) < 0.25
+        # the lowest any vehicle came in the leg: formations at 4 m, the planner's floor at 2 m
+        assert leg["floor_z_enu_m"] == pytest.approx(2.0) and 2.0 - 0.5 < leg["min_z_enu_m"] <= 4.5, leg
+        assert leg["min_z_vehicle"] in range(4)
     # the speed bound held in its leg, and was not in force in the others (so it was applied)
     from gcs.analysis.analyze import load_run
 

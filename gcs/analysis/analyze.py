@@ -1039,6 +1039,17 @@ def analyze(run: RunData, cfg: AnalysisConfig | None = None) -> Analysis:
     return Analysis(summary=summary, series=series, run=run)
 
 
+def _logged_floor_z_m(run: RunData) -> float | None:
+    """The live planner's floor [m, fleet ENU z] from the run's logged DMPC config, else None."""
+    cfg = run.metadata.get("config")
+    dmpc = cfg.get("dmpc") if isinstance(cfg, dict) else None
+    lo = dmpc.get("workspace_min_enu_m") if isinstance(dmpc, dict) else None
+    try:
+        return float(lo[2])
+    except (TypeError, IndexError, ValueError):
+        return None
+
+
 def _logged_transform(run: RunData) -> dict[str, Any]:
     """The run's logged transform config (the orchestrator writes it for transforms and
     missions alike); empty if not logged."""
@@ -1066,10 +1077,13 @@ def _first_instance(run: RunData) -> int:
 
 def _leg_figures(run: RunData, sep_series: dict[str, Any], r_min: float, lost: set[int],
                  tol_m: float) -> list[dict[str, Any]]:
-    """Per mission leg: its window, the minimum separation in both metrics inside it, when every
-    vehicle had arrived, and the final error at its end (``lost`` vehicles left out)."""
+    """Per mission leg: its window, the minimum separation in both metrics inside it, the lowest
+    height any vehicle came to in it (fleet ENU z [m]; beside the planner's floor, when logged:
+    separation alone does not see a vehicle that dodges towards the ground), when every vehicle
+    had arrived, and the final error at its end (``lost`` vehicles left out)."""
     out = []
     grid = sep_series.get("t_s")
+    floor_z = _logged_floor_z_m(run)
     for k, leg in enumerate(run.legs):
         t0 = leg["t_start_s"]
         t1 = leg["t_end_s"] if leg["t_end_s"] is not None else (
@@ -1084,6 +1098,17 @@ def _leg_figures(run: RunData, sep_series: dict[str, Any], r_min: float, lost: s
                 row[name] = None if d.size == 0 or np.all(np.isnan(d)) else _r(float(np.nanmin(d)), 4)
             row["collision_free"] = (None if row["min_separation_m"] is None else
                                      bool(row["min_separation_m"] >= r_min and row["min_separation_ellipsoid_m"] >= r_min))
+        low: tuple[float, int] | None = None
+        for i in run.vehicle_ids:
+            tr = run.pose[i]
+            w = (tr.t_s >= t0) & (tr.t_s <= t1) if len(tr) else None
+            if w is not None and w.any():
+                z = float(tr.v[w][:, 2].min())
+                if low is None or z < low[0]:
+                    low = (z, i)
+        row["min_z_enu_m"] = None if low is None else _r(low[0], 3)
+        row["min_z_vehicle"] = None if low is None else low[1]
+        row["floor_z_enu_m"] = floor_z
         goals = leg["goals_enu_m"]
         if goals is not None:
             errs, arrivals = [], []

@@ -304,6 +304,7 @@ SUMMARY_ROWS: list[tuple[str, Any, str]] = [
     ("near misses", "near_misses", ""),
     ("unobserved (not judged)", lambda s: ", ".join(
         f"vehicle {k}: {sum(b - a for a, b in v):.1f} s" for k, v in (s.get("unobserved") or {}).items()) or "none", ""),
+    ("lowest in a leg (vehicle, leg) / planner's floor", lambda s: _lowest_line(s.get("legs") or []), "m"),
     ("max final error", "max_final_error_m", "m"),
     ("final formation error RMS", "formation_error_final_rms_m", "m"),
     ("arrival time (last vehicle)", "arrival_time_s", "s"),
@@ -329,6 +330,17 @@ SUMMARY_ROWS: list[tuple[str, Any, str]] = [
     ("targets met", lambda s: "yes" if s["ok"] else "NO: " + ", ".join(
         k for k, c in s["checks"].items() if c["ok"] is False), ""),
 ]
+
+
+def _lowest_line(legs: list[dict[str, Any]]) -> str | None:
+    """The lowest height any vehicle came to in any leg [m, fleet ENU z], which vehicle and leg,
+    and the planner's floor; None without legs."""
+    have = [lg for lg in legs if lg.get("min_z_enu_m") is not None]
+    if not have:
+        return None
+    lg = min(have, key=lambda x: x["min_z_enu_m"])
+    floor = lg.get("floor_z_enu_m")
+    return f"{_fmt(lg['min_z_enu_m'], 2)} (vehicle {lg['min_z_vehicle']}, {lg['name']}) / {_fmt(floor, 2)}"
 
 
 def _fmt(v: Any, nd: int = 3) -> str:
