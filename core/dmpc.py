@@ -1100,6 +1100,17 @@ class DmpcPlanner:
         build_ms = (time.perf_counter() - t_start) * 1e3
 
         status, u, slack, iters, solver_status, solve_ms = self._solve(qp, c_u, h_l, h_u, box_axes, rows_g, rows_lo)
+        if status != "solved" and any(box_axes):
+            # a vehicle that can no longer stop before the box (the floor) made the QP
+            # infeasible, and the fallback shifted its last plan on through it (real SITL, 13
+            # vehicles at 4 m: three shifted plans at 1.6-1.9 m/s down, the copter to 0.83 m
+            # above the ground): again with the box relaxed to braking at once where that brake
+            # crosses it
+            r_hl, r_hu, r_axes = qp.bounds(pm, x0, self._u_last, relax_box=True)
+            r = self._solve(qp, c_u, r_hl, r_hu, r_axes, rows_g, rows_lo)
+            solve_ms += r[5]
+            if r[0] == "solved":
+                status, u, slack, iters, solver_status = r[:5]
         released = False
         free = self._qp_free
         if free is not None and rows_g and (status != "solved" or float(slack.min(initial=0.0)) < -cfg.jerk_release_slack_m):
@@ -1520,8 +1531,8 @@ class _QpTemplate:
             acc[:, ax] = col
         return acc.reshape(-1)
 
-    def bounds(self, pm: PredictionMatrices, x0: np.ndarray,
-               u_prev: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, tuple[bool, bool, bool]]:
+    def bounds(self, pm: PredictionMatrices, x0: np.ndarray, u_prev: np.ndarray | None = None,
+               relax_box: bool = False) -> tuple[np.ndarray, np.ndarray, tuple[bool, bool, bool]]:
         """h_l, h_u of the base rows for initial state x0 (and ``u_prev`` [m/s²], the input
         applied last, for the jerk rows), and which axes get position-box rows.
 
@@ -1529,7 +1540,9 @@ class _QpTemplate:
         bounded by the velocity limits, or the current speed if higher). On an axis the vehicle
         is already outside of (live overshoot) the box is relaxed, step by step, to where
         braking at once puts it, so that the QP stays feasible and the plan goes no farther
-        out. Rows that cannot bind cost solve time (measured: 45 box rows double it)."""
+        out. ``relax_box``: relax every box axis so, wherever braking at once crosses the box
+        (the retry of a QP the box made infeasible: a vehicle that can no longer stop before
+        it). Rows that cannot bind cost solve time (measured: 45 box rows double it)."""
         cfg = self.cfg
         p0, v0 = x0[:3], x0[3:6]
         t_h = cfg.horizon_s
@@ -1552,15 +1565,16 @@ class _QpTemplate:
         # than that. Left out, as before, nothing held a vehicle 0.2 m below the 2 m floor: its
         # plans dodged on down to the ground (offline, 40 vehicles circle -> grid, every other
         # one stopped at 2 s for 3 s: a healthy one came down at 1.5 m/s to z = 0.03 m)
-        p_b = (free_p + pm.lam @ self.brake_inputs(v0, u_prev)) if outside else None
+        relax = relax_box and any(box_axes)
+        p_b = (free_p + pm.lam @ self.brake_inputs(v0, u_prev)) if outside or relax else None
         parts_l: list[np.ndarray] = []
         parts_u: list[np.ndarray] = []
         for ax in range(3):
             if box_axes[ax]:
                 lo_k, hi_k = lo_w[ax], hi_w[ax]
-                if p_b is not None and p0[ax] < lo_k:
+                if p_b is not None and (relax or p0[ax] < lo_k):
                     lo_k = np.minimum(lo_k, p_b[ax::3] - 0.05)
-                if p_b is not None and p0[ax] > hi_k:
+                if p_b is not None and (relax or p0[ax] > hi_k):
                     hi_k = np.maximum(hi_k, p_b[ax::3] + 0.05)
                 parts_l.append(lo_k - free_p[ax::3])
                 parts_u.append(hi_k - free_p[ax::3])

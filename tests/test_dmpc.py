@@ -117,29 +117,60 @@ def test_measured_velocity_beyond_limits_stays_feasible() -> None:
     assert r.pred_vel_enu_mps[-1, 0] <= 5.0 + 1e-6 and r.pred_vel_enu_mps[-1, 2] >= -1.5 - 1e-6
 
 
-def test_infeasible_qp_falls_back_and_is_reported() -> None:
-    # 0.5 m from the workspace wall at 5 m/s: cannot stop (needs 5 m at 2.5 m/s²) -> infeasible;
+def _failing_solver(monkeypatch, planner: DmpcPlanner) -> None:
+    """Every QP of ``planner`` fails as PIQP reports an infeasible one (the box alone no longer
+    makes a QP infeasible: on a failure its rows give way to the brake and it is solved again)."""
+    def failed(qp, c_u, *args, **kwargs):
+        return "failed", np.zeros(qp.n_u), np.zeros(0), 0, "PIQP_PRIMAL_INFEASIBLE", 0.1
+
+    monkeypatch.setattr(planner, "_solve", failed)
+
+
+def test_a_vehicle_that_cannot_stop_before_the_wall_is_planned_along_the_brake() -> None:
+    """0.5 m from the workspace wall at 5 m/s it cannot stop (5 m at 2.5 m/s²): the QP the box
+    makes infeasible is solved again with the box's rows given way, knot by knot, to braking at
+    once, and the plan goes no farther than the brake. (The fallback shifted the last plan on: on
+    real SITL three shifted plans took a copter 1.2 m through the 2 m floor.)"""
+    for jerk in (None, 5.0):
+        cfg = DmpcConfig(workspace_max_enu_m=(100.0, 100.0, 100.0), jerk_max_mps3=jerk)
+        p = DmpcPlanner(0, cfg)
+        r = p.step(0.0, [99.5, 0, 10], [5.0, 0, 0], [50, 0, 10], [])
+        assert r.solved and r.fallback_count == 0, r.status
+        u = p._qp.brake_inputs(np.array([5.0, 0.0, 0.0])).reshape(cfg.horizon_k, 3)[:, 0]
+        x, v, x_b = 99.5, 5.0, []
+        for a in u:
+            x, v = x + v * cfg.h_s + 0.5 * a * cfg.h_s ** 2, v + a * cfg.h_s
+            x_b.append(x)
+        assert np.all(r.pred_pos_enu_m[:, 0] <= np.array(x_b) + 0.05 + 1e-6), (r.pred_pos_enu_m[:, 0], x_b)
+        assert r.pred_vel_enu_mps[:, 0].min() <= 0.05  # it stopped (and turned back to its goal)
+
+
+def test_infeasible_qp_falls_back_and_is_reported(monkeypatch) -> None:
     # the paper's planner (no jerk bound: its brake is at full deceleration from the first input)
-    cfg = DmpcConfig(workspace_max_enu_m=(100.0, 100.0, 100.0), jerk_max_mps3=None)
+    cfg = DmpcConfig(jerk_max_mps3=None)
     p = DmpcPlanner(0, cfg)
-    r1 = p.step(0.0, [99.5, 0, 10], [5.0, 0, 0], [50, 0, 10], [])
+    _failing_solver(monkeypatch, p)
+    r1 = p.step(0.0, [50.0, 0, 10], [5.0, 0, 0], [90, 0, 10], [])
     assert r1.status == "fallback-brake" and "INFEASIBLE" in r1.solver_status and r1.fallback_count == 1
     np.testing.assert_allclose(r1.accel_enu_mps2[0], [-2.5, 0, 0])  # braking plan
-    r2 = p.step(0.2, [99.9, 0, 10], [4.5, 0, 0], [50, 0, 10], [])
+    r2 = p.step(0.2, [51.0, 0, 10], [4.5, 0, 0], [90, 0, 10], [])
     assert r2.status == "fallback-shift" and r2.fallback_count == 2
     np.testing.assert_allclose(r2.accel_enu_mps2[:-1], r1.accel_enu_mps2[1:])  # previous plan, shifted
     assert not r2.solved
-    # back inside a reachable situation, it solves again
-    r3 = p.step(0.4, [90.0, 0, 10], [0.0, 0, 0], [50, 0, 10], [])
+    # once the QP solves again, so does the planner
+    monkeypatch.undo()
+    r3 = p.step(0.4, [52.0, 0, 10], [4.0, 0, 0], [90, 0, 10], [])
     assert r3.solved
 
 
-def test_a_jerk_limited_planner_brakes_at_its_jerk_bound() -> None:
+def test_a_jerk_limited_planner_brakes_at_its_jerk_bound(monkeypatch) -> None:
     """With ``jerk_max_mps3`` the fallback's brake ramps its deceleration at the bound (x gets
     1/√2 of it: ArduCopter limits the horizontal jerk as a vector) up to 2.5 m/s², then eases off
     so that the vehicle comes to rest."""
-    cfg = DmpcConfig(workspace_max_enu_m=(100.0, 100.0, 100.0), jerk_max_mps3=5.0)
-    r1 = DmpcPlanner(0, cfg).step(0.0, [99.5, 0, 10], [5.0, 0, 0], [50, 0, 10], [])
+    cfg = DmpcConfig(jerk_max_mps3=5.0)
+    failing = DmpcPlanner(0, cfg)
+    _failing_solver(monkeypatch, failing)
+    r1 = failing.step(0.0, [50.0, 0, 10], [5.0, 0, 0], [90, 0, 10], [])
     assert r1.status == "fallback-brake"
     jx = cfg.jerk_max_mps3 * cfg.h_s * np.sqrt(0.5)
     np.testing.assert_allclose(r1.accel_enu_mps2[:3, 0], [-jx, -2 * jx, -3 * jx])
