@@ -534,15 +534,21 @@ class Simulator:
         phase = self._stream_phase_s
         for msgid, iv in ch.streams:
             when = due.get(msgid)
-            if when is None:
+            first = when is None
+            if first:
                 when = t
             if when <= t + slack:
                 msg = builders[msgid](ch)
                 if msg is not None:
                     self._send(ch, msg)
                 # the next slot of this stream's grid (phase + k·iv) after now: streams whose
-                # intervals divide each other fall due together and leave in one send
-                when = phase + (math.floor((t + slack - phase) / iv) + 1.0) * iv
+                # intervals divide each other fall due together and leave in one send. A new
+                # stream's first message goes at once, and its second at the first slot at least
+                # half an interval later (not a few ms after the first)
+                if first:
+                    when = phase + math.ceil((t + 0.5 * iv - phase) / iv) * iv
+                else:
+                    when = phase + (math.floor((t + slack - phase) / iv) + 1.0) * iv
                 due[msgid] = when
             if when < next_due:
                 next_due = when
