@@ -1107,10 +1107,10 @@ class DmpcPlanner:
             # above the ground): again with the box relaxed to braking at once where that brake
             # crosses it
             r_hl, r_hu, r_axes = qp.bounds(pm, x0, self._u_last, relax_box=True)
-            r = self._solve(qp, c_u, r_hl, r_hu, r_axes, rows_g, rows_lo)
-            solve_ms += r[5]
-            if r[0] == "solved":
-                status, u, slack, iters, solver_status = r[:5]
+            r_status, r_u, r_slack, r_iters, r_name, r_ms = self._solve(qp, c_u, r_hl, r_hu, r_axes, rows_g, rows_lo)
+            solve_ms += r_ms
+            if r_status == "solved":
+                status, u, slack, iters, solver_status = r_status, r_u, r_slack, r_iters, r_name
         released = False
         free = self._qp_free
         if free is not None and rows_g and (status != "solved" or float(slack.min(initial=0.0)) < -cfg.jerk_release_slack_m):

@@ -252,11 +252,6 @@ class Simulator:
         self._epoch0_us = 0
         # coalesce sends due within 2 ms wall (at most 20 ms simulated)
         self._slack_s = min(0.002 * cfg.speedup, 0.02)
-        #: every stream falls due on the grid phase + k·interval [s, simulated], so that a
-        #: vehicle's 10, 5, 2 and 1 Hz messages go out together, in one TCP send instead of one
-        #: each (ArduPilot, too, writes what falls due in one loop at once), and the vehicles of
-        #: one process with them: one wake-up of the host's loop serves them all
-        self._stream_phase_s = 0.0
         self._builders: dict[int, Callable[[_Channel], object | None]] = {
             mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat,
             mavlink.MAVLINK_MSG_ID_SYS_STATUS: self._sys_status,
@@ -531,7 +526,6 @@ class Simulator:
         next_due = ch.next_timesync
         due = ch.next_due
         builders = self._builders
-        phase = self._stream_phase_s
         for msgid, iv in ch.streams:
             when = due.get(msgid)
             first = when is None
@@ -541,14 +535,15 @@ class Simulator:
                 msg = builders[msgid](ch)
                 if msg is not None:
                     self._send(ch, msg)
-                # the next slot of this stream's grid (phase + k·iv) after now: streams whose
-                # intervals divide each other fall due together and leave in one send. A new
-                # stream's first message goes at once, and its second at the first slot at least
-                # half an interval later (not a few ms after the first)
+                # the next slot of this stream's grid (k·iv of simulated time) after now: a
+                # vehicle's 10, 5, 2 and 1 Hz messages, and the vehicles of one process, fall due
+                # together and leave in one TCP send (ArduPilot, too, writes what falls due in one
+                # loop at once). A new stream's first message goes at once, and its second at the
+                # first slot at least half an interval later (not a few ms after the first)
                 if first:
-                    when = phase + math.ceil((t + 0.5 * iv - phase) / iv) * iv
+                    when = math.ceil((t + 0.5 * iv) / iv) * iv
                 else:
-                    when = phase + (math.floor((t + slack - phase) / iv) + 1.0) * iv
+                    when = (math.floor((t + slack) / iv) + 1.0) * iv
                 due[msgid] = when
             if when < next_due:
                 next_due = when
