@@ -55,6 +55,15 @@ faces (default 8), so the speed never exceeds ``vel_max_xy_mps`` (at a face cent
 When the measured velocity is already beyond a bound (live vehicles overshoot), that bound is
 relaxed for the first steps by what the acceleration limit can remove, so the QP stays feasible.
 
+Vertical bounds for an autopilot that brakes more gently than the planner (the live planner,
+``core.tick.live_dmpc_config``): ``accel_max_z_mps2`` bounds |a_z| (ArduCopter's WPNAV_ACCEL_Z,
+where its shaper caps a GUIDED target), and ``floor_lead_s`` makes the vertical box rows bound
+``z + lead·v_z`` instead of z, so that a descent is braked where the autopilot, braking at its
+own rate, still stops above the floor (the chord of its stopping distance v²/2a over the descent
+rates, v_max/2a). A vehicle already beyond a box row (z + lead·v_z under the floor while it
+descends, or below the floor itself) has that row relaxed at each knot to where braking at once
+puts it.
+
 Symmetry breaker (right-hand rule): the constraint normal is rotated about the up axis by
 ``right_hand_rad`` (default 0.3 rad, counter-clockwise in the direction *from the neighbour to
 this vehicle*), which makes each of two head-on vehicles veer to its own right; four vehicles
@@ -176,6 +185,10 @@ class DmpcConfig:
     slack_quad_tau: float = 1e5  #: τ of H_ε, eq. (50)
     slack_lin_sigma: float = 1e4  #: ς of f_ε, eq. (50)
     accel_max_mps2: float = LIMITS.accel_max_mps2  #: |a| per axis, eq. (46) [m/s²]
+    #: |a_z| when lower than ``accel_max_mps2`` [m/s²]: ArduCopter's shaper caps a GUIDED
+    #: target's vertical acceleration at WPNAV_ACCEL_Z, so a steeper vertical plan is not flown;
+    #: None: ``accel_max_mps2``
+    accel_max_z_mps2: float | None = None
     #: |Δa| per axis and second between consecutive inputs, the first against the input applied
     #: last [m/s³] (ArduCopter's PSC_JERK_XY / PSC_JERK_Z: its position controller ramps the
     #: acceleration feed-forward at this rate, so a plan with steeper steps is not flown);
@@ -219,6 +232,11 @@ class DmpcConfig:
     vel_polygon_sides: int = 8  #: faces of the inscribed horizontal-velocity polygon (even)
     workspace_min_enu_m: tuple[float, float, float] = (-5000.0, -5000.0, 0.0)  #: eq. (46) [m]
     workspace_max_enu_m: tuple[float, float, float] = (5000.0, 5000.0, 1000.0)  #: eq. (46) [m]
+    #: the vertical box rows bound z + this · v_z at each knot, not z [s]: a plan descending at
+    #: v brakes that much higher, where an autopilot that brakes a descent more gently than the
+    #: planner (ArduCopter: WPNAV_ACCEL_Z) still stops above the floor. The chord of its
+    #: stopping distance v²/2a over the descent rates it flies: v_max/2a. 0: the paper's box
+    floor_lead_s: float = 0.0
     max_neighbour_slots: int = 10  #: fixed number of collision rows (closest conflicts kept)
     #: tracking-error tubes: neighbour j is kept at r_plan + max(0, e_i + e_j − this), e the two
     #: vehicles' published tube radii [m, scaled metric]; the part of collision_margin_m that
@@ -278,6 +296,8 @@ class DmpcConfig:
         need(self.scale_z_c > 0, "scale_z_c must be > 0")
         need(self.slack_quad_tau > 0 and self.slack_lin_sigma >= 0, "slack weights must be positive")
         need(self.accel_max_mps2 > 0, "accel_max_mps2 must be > 0")
+        need(self.accel_max_z_mps2 is None or (math.isfinite(self.accel_max_z_mps2) and self.accel_max_z_mps2 > 0),
+             "accel_max_z_mps2 must be > 0 (or None)")
         need(self.jerk_max_mps3 is None or self.jerk_max_mps3 > 0, "jerk_max_mps3 must be > 0 (or None)")
         need(self.unfixable_steps >= 0, "unfixable_steps must be >= 0")
         need(self.contingency_s is None or self.contingency_s > 0, "contingency_s must be > 0 (or None)")
@@ -293,6 +313,7 @@ class DmpcConfig:
             "vel_polygon_sides must be an even number >= 4",
         )
         need(len(self.workspace_min_enu_m) == 3 and len(self.workspace_max_enu_m) == 3, "workspace bounds are 3-vectors")
+        need(math.isfinite(self.floor_lead_s) and self.floor_lead_s >= 0.0, "floor_lead_s must be >= 0")
         need(
             all(lo < hi for lo, hi in zip(self.workspace_min_enu_m, self.workspace_max_enu_m)),
             "workspace_min_enu_m must be below workspace_max_enu_m on every axis",
@@ -341,10 +362,11 @@ class DmpcConfig:
         above what its shaper delivers vertically (WPNAV_ACCEL_Z: ArduCopter caps the vertical
         acceleration of a GUIDED target there, so a plan steeper than that is not flown)."""
         a = self.accel_max_mps2
+        a_z = a if self.accel_max_z_mps2 is None else min(a, self.accel_max_z_mps2)
         if self.autopilot is None:
-            return np.full(3, a)
+            return np.array([a, a, a_z])
         xy = min(a, self.autopilot.horizontal.accel_max_mps2 / math.sqrt(2.0))
-        return np.array([xy, xy, min(a, self.autopilot.vertical.accel_max_mps2)])
+        return np.array([xy, xy, min(a_z, self.autopilot.vertical.accel_max_mps2)])
 
     @property
     def horizon_s(self) -> float:
@@ -772,7 +794,8 @@ class DmpcPlanner:
         config = config or DmpcConfig()
         #: the vehicle's own acceleration and jerk bounds [m/s², m/s³]: its brakes use them
         #: whatever a slowed fleet plans with (:meth:`reconfigure`)
-        self.brake_limits: tuple[float, float | None] = (config.accel_max_mps2, config.jerk_max_mps3)
+        self.brake_limits: tuple[float, float | None, float | None] = (config.accel_max_mps2, config.jerk_max_mps3,
+                                                                       config.accel_max_z_mps2)
         self.reconfigure(config)
         self._last: MpcStep | None = None
         self._u_last = np.zeros(3)
@@ -799,9 +822,10 @@ class DmpcPlanner:
         # to s plans with a·s² and j·s³ (core.tick.dilated_config), 0.18 m/s² at s = 0.27, and a
         # vehicle still at 2 m/s then had no brake that could stop it short of a neighbour
         # 3.2 m ahead (40 vehicles --force with a hog: 1.55 m)
-        a_b, j_b = self.brake_limits
-        self._qp_brake = (self._qp if (a_b, j_b) == (config.accel_max_mps2, config.jerk_max_mps3) else
-                          _QpTemplate.get(dataclasses.replace(config, accel_max_mps2=a_b, jerk_max_mps3=j_b)))
+        a_b, j_b, az_b = self.brake_limits
+        self._qp_brake = (self._qp if (a_b, j_b, az_b) == (config.accel_max_mps2, config.jerk_max_mps3, config.accel_max_z_mps2)
+                          else _QpTemplate.get(dataclasses.replace(config, accel_max_mps2=a_b, jerk_max_mps3=j_b,
+                                                                   accel_max_z_mps2=az_b)))
         self._solvers: dict[Any, Any] = {}  # one PIQP instance per layout (update mode)
         self._active: dict[Any, tuple[np.ndarray, np.ndarray]] = {}  # last active set per layout
         if config.hot_start:
@@ -1412,6 +1436,8 @@ class _QpTemplate:
         self.apothem_mps = cfg.vel_max_xy_mps * math.cos(math.pi / cfg.vel_polygon_sides)
         self.dv_k = cfg.accel_max_mps2 * cfg.h_s * np.arange(1, kn + 1)  # speed shed braking at a [m/s]
         self.accel_u = np.tile(cfg.accel_axes_mps2(), kn)  #: |u| bound of every input (3K,) [m/s²]
+        self.dv_kz = float(self.accel_u[2]) * cfg.h_s * np.arange(1, kn + 1)  # the same, vertically [m/s]
+        self.relax_give_m = 0.05 * np.arange(1, kn + 1) / kn  # a relaxed box row beyond the brake [m] (bounds)
         self.goal_tile = np.tile(np.eye(3), (kn, 1))  # (3K, 3): D_goal = goal_tile @ goal
         self.g_vel = np.vstack([nx * vx + ny * vy for nx, ny in self.poly_n] + [vz])
         # jerk rows: u_k − u_{k−1} per axis (u_{−1}, the input applied last, goes in the bounds).
@@ -1439,7 +1465,9 @@ class _QpTemplate:
             return lay
         cfg, n_u = self.cfg, self.n_u
         pm = _cached_prediction(cfg)
-        rows = [pm.lam[ax::3] for ax in range(3) if box_axes[ax]]  # positions, eq. (46)
+        # positions, eq. (46); vertically z + lead · v_z (DmpcConfig.floor_lead_s)
+        lead = cfg.floor_lead_s
+        rows = [pm.lam[ax::3] + (lead * pm.lam_v[2::3] if ax == 2 and lead else 0.0) for ax in range(3) if box_axes[ax]]
         g_base = np.vstack(rows + [self.g_vel, self.g_jerk])
         m_base = g_base.shape[0]
         n = n_u + slots
@@ -1517,8 +1545,7 @@ class _QpTemplate:
             return self._brake_run(v0, u_prev, cut=False).reshape(-1)
         cfg = self.cfg
         h, kn = cfg.h_s, cfg.horizon_k
-        a_ax = ([float(cfg.accel_max_mps2)] * 3 if cfg.autopilot is None
-                else [float(x) for x in self.accel_u[:3]])
+        a_ax = [float(x) for x in self.accel_u[:3]]
         v_ax = [float(x) for x in np.asarray(v0, float).reshape(3)]
         acc = np.empty((kn, 3))
         for ax in range(3):
@@ -1550,15 +1577,20 @@ class _QpTemplate:
         hi_w = cfg.workspace_max_enu_m
         reach_lo = [max(cfg.vel_max_xy_mps, abs(v0[0])), max(cfg.vel_max_xy_mps, abs(v0[1])), max(cfg.vel_max_down_mps, -v0[2])]
         reach_hi = [reach_lo[0], reach_lo[1], max(cfg.vel_max_up_mps, v0[2])]
+        # the vertical rows bound z + lead·v_z (DmpcConfig.floor_lead_s): what is bounded, now
+        lead = cfg.floor_lead_s
+        q0 = (p0[0], p0[1], p0[2] + lead * v0[2])
+        t_ax = (t_h, t_h, t_h + lead)
         axes = []
         outside = False
         for ax in range(3):
-            inside = lo_w[ax] <= p0[ax] <= hi_w[ax]
-            near = p0[ax] - reach_lo[ax] * t_h - 0.5 <= lo_w[ax] or p0[ax] + reach_hi[ax] * t_h + 0.5 >= hi_w[ax]
+            inside = lo_w[ax] - 0.01 <= q0[ax] <= hi_w[ax] + 0.01  # (the solver's tolerance: at rest on the floor)
+            near = q0[ax] - reach_lo[ax] * t_ax[ax] - 0.5 <= lo_w[ax] or q0[ax] + reach_hi[ax] * t_ax[ax] + 0.5 >= hi_w[ax]
             outside = outside or not inside
             axes.append(bool(near or not inside))
         box_axes = (axes[0], axes[1], axes[2])
         free_p = pm.a0 @ x0
+        free_vz = (pm.b0 @ x0)[2::3] if lead and box_axes[2] else None  # (K,) [m/s]
         # an axis the vehicle is already outside of (a copter that overshot the floor while it
         # dodged downwards) keeps its rows, relaxed at each step to where braking at once puts
         # it (the brake the velocity rows below leave feasible): the plan may not go farther out
@@ -1566,18 +1598,29 @@ class _QpTemplate:
         # plans dodged on down to the ground (offline, 40 vehicles circle -> grid, every other
         # one stopped at 2 s for 3 s: a healthy one came down at 1.5 m/s to z = 0.03 m)
         relax = relax_box and any(box_axes)
-        p_b = (free_p + pm.lam @ self.brake_inputs(v0, u_prev)) if outside or relax else None
+        p_b = None
+        if outside or relax:
+            u_b = self.brake_inputs(v0, u_prev)
+            p_b = free_p + pm.lam @ u_b
+            if free_vz is not None:  # the brake's z + lead·v_z
+                p_b = p_b.copy()
+                p_b[2::3] += lead * (free_vz + pm.lam_v[2::3] @ u_b)
         parts_l: list[np.ndarray] = []
         parts_u: list[np.ndarray] = []
+        # beyond the brake by at most 5 mm at the first knot, 5 cm at the last (an interior for
+        # the solver; a fixed 5 cm let a vehicle pressed outwards creep out 5 cm a step: one
+        # descending onto the led floor sank 1.2 cm a step below it, as far as its plans went)
+        give = self.relax_give_m
         for ax in range(3):
             if box_axes[ax]:
                 lo_k, hi_k = lo_w[ax], hi_w[ax]
-                if p_b is not None and (relax or p0[ax] < lo_k):
-                    lo_k = np.minimum(lo_k, p_b[ax::3] - 0.05)
-                if p_b is not None and (relax or p0[ax] > hi_k):
-                    hi_k = np.maximum(hi_k, p_b[ax::3] + 0.05)
-                parts_l.append(lo_k - free_p[ax::3])
-                parts_u.append(hi_k - free_p[ax::3])
+                if p_b is not None and (relax or q0[ax] < lo_k - 0.01):
+                    lo_k = np.minimum(lo_k, p_b[ax::3] - give)
+                if p_b is not None and (relax or q0[ax] > hi_k + 0.01):
+                    hi_k = np.maximum(hi_k, p_b[ax::3] + give)
+                free_q = free_p[ax::3] if ax < 2 or free_vz is None else free_p[2::3] + lead * free_vz
+                parts_l.append(lo_k - free_q)
+                parts_u.append(hi_k - free_q)
         # velocity rows: when the vehicle is already beyond a bound (a fleet just slowed, an
         # overshoot), or heading out of it while its acceleration can only ramp down at the jerk
         # bound, each face and the vertical bounds are relaxed to what braking leaves of them
@@ -1610,7 +1653,7 @@ class _QpTemplate:
             u_xy = v0[:2] / max(speed, 1e-12)  # at rest: 0, and every face keeps the apothem
             along = np.maximum(speed - dv_k, 0.0)  # (K,) speed braking along −v0 at a
             v_b = np.zeros((cfg.horizon_k, 3))
-            v_b[:, 2] = np.sign(v0[2]) * np.maximum(abs(v0[2]) - dv_k, 0.0)
+            v_b[:, 2] = np.sign(v0[2]) * np.maximum(abs(v0[2]) - self.dv_kz, 0.0)
             lim = np.maximum(self.apothem_mps, np.abs(self.poly_n @ u_xy)[:, None] * along[None, :] + 1e-6)
         elif self._brake_within_bounds(v0, u_prev):
             # the brake's knots stay inside every face and the vertical bounds, so nothing is
@@ -1645,7 +1688,7 @@ class _QpTemplate:
         h, kn = cfg.h_s, cfg.horizon_k
         js_ax = self.jerk_step.tolist()  # type: ignore[union-attr]
         j_ax = [js / h for js in js_ax]  # [m/s³]
-        a_ax = [float(cfg.accel_max_mps2)] * 3 if cfg.autopilot is None else self.accel_u[:3].tolist()
+        a_ax = self.accel_u[:3].tolist()
         up = [0.0, 0.0, 0.0] if u_prev is None else np.asarray(u_prev, float).reshape(3).tolist()
         v_init = np.asarray(v0, float).reshape(3).tolist()
         out = np.zeros((kn, 3))

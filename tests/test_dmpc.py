@@ -672,6 +672,70 @@ def test_the_brake_cut_short_gives_the_bounds_of_the_whole_brake():
         assert cut > 1500
 
 
+def _fly_to_the_floor(cfg: DmpcConfig, z0: float, vz0: float, steps: int = 40) -> tuple[list, np.ndarray]:
+    """A vehicle that flies its plans exactly (the first input of each), from z0 descending at
+    vz0 towards a goal below the floor: every step's result, and the flown heights [m]."""
+    p = DmpcPlanner(0, cfg)
+    pos, vel = np.array([0.0, 0.0, z0]), np.array([0.0, 0.0, vz0])
+    out, zs = [], []
+    for k in range(steps):
+        r = p.step(k * cfg.h_s, pos, vel, [0.0, 0.0, 0.0], [])
+        a = r.accel_enu_mps2[0]
+        pos, vel = pos + vel * cfg.h_s + 0.5 * a * cfg.h_s ** 2, vel + a * cfg.h_s
+        out.append(r)
+        zs.append(pos[2])
+    return out, np.array(zs)
+
+
+def test_a_descent_is_braked_where_an_autopilot_that_brakes_gently_still_stops_above_the_floor() -> None:
+    """The live planner bounds z + lead·v_z by the floor (``floor_lead_s``) and plans the vertical
+    acceleration ArduCopter flies (``accel_max_z_mps2``, WPNAV_ACCEL_Z): a descent at 1.5 m/s
+    towards a goal under the 2 m floor is braked from 1.1 m above it, at 1 m/s², and still ends
+    on the floor. Pressed down by a neighbour, the paper's box brakes it at 2.5 m/s² just above
+    the floor, where a copter braking at 1 m/s² goes through it (offline, 13 embedded copters
+    grid -> O at 4 m: one to 0.34 m above the ground)."""
+    floor, lead = 2.0, 0.75
+    box = DmpcConfig(workspace_min_enu_m=(-5000.0, -5000.0, floor))
+    led = dataclasses.replace(box, floor_lead_s=lead, accel_max_z_mps2=1.0)
+    for cfg in (led, dataclasses.replace(led, jerk_max_mps3=None)):
+        steps, zs = _fly_to_the_floor(cfg, 6.0, -1.5)
+        assert all(r.solved for r in steps), [r.status for r in steps]
+        for r in steps:
+            q = r.pred_pos_enu_m[:, 2] + lead * r.pred_vel_enu_mps[:, 2]
+            assert q.min() >= floor - 2e-3, q  # (the solver's tolerance)
+            assert float(np.abs(r.accel_enu_mps2[:, 2]).max()) <= 1.0 + 1e-9
+            assert float(np.abs(r.accel_enu_mps2[:, :2]).max()) <= 1e-6
+        assert zs.min() >= floor - 2e-3 and abs(zs[-1] - floor) < 0.05, zs  # on the floor, not above it
+    # pressed down by a neighbour sinking onto it from above: the box alone brakes at 2.5 m/s²
+    # at the last moment, the led floor at 1 m/s² in time for a gentler autopilot
+    k = np.arange(box.horizon_k + 1)[:, None]
+    nb = NeighbourPrediction(1, 0.0, np.array([0.0, 0.0, 7.2]) + k * box.h_s * np.array([0, 0, -1.5]),
+                             np.tile([0, 0, -1.5], (box.horizon_k + 1, 1)), box.h_s)
+    for cfg, pressed in ((box, True), (led, False)):
+        r = DmpcPlanner(0, cfg).step(0.0, [0.0, 0, 4.0], [0.0, 0, -1.5], [30, 0, 2.5], [nb])
+        assert r.solved, r.status
+        q = r.pred_pos_enu_m[:, 2] + lead * r.pred_vel_enu_mps[:, 2]
+        assert r.pred_pos_enu_m[:, 2].min() >= floor - 2e-3
+        assert (q.min() < floor - 0.4 and r.accel_enu_mps2[:, 2].max() > 2.0) == pressed, (q, r.accel_enu_mps2[:, 2])
+
+
+def test_the_led_floor_gives_way_to_the_brake_of_a_vehicle_already_descending_too_fast() -> None:
+    """At 2.5 m above the floor descending at 1.5 m/s, z + 0.75 s·v_z is already under the
+    floor: the rows are relaxed knot by knot to where braking at once puts that sum, so the QP
+    stays feasible, and the plan comes no lower than that brake."""
+    cfg = DmpcConfig(workspace_min_enu_m=(-5000.0, -5000.0, 2.0), floor_lead_s=0.75, accel_max_z_mps2=1.0)
+    p = DmpcPlanner(0, cfg)
+    r = p.step(0.0, [0.0, 0, 2.5], [0.0, 0, -1.5], [0.0, 0, 0.0], [])
+    assert r.solved and r.fallback_count == 0, r.status
+    u = p._qp.brake_inputs(np.array([0.0, 0.0, -1.5])).reshape(cfg.horizon_k, 3)[:, 2]
+    z, v, z_b = 2.5, -1.5, []
+    for a in u:
+        z, v = z + v * cfg.h_s + 0.5 * a * cfg.h_s ** 2, v + a * cfg.h_s
+        z_b.append(z)
+    assert np.all(r.pred_pos_enu_m[:, 2] >= np.array(z_b) - 0.05 - 0.75 * 1.5), (r.pred_pos_enu_m[:, 2], z_b)
+    assert r.pred_pos_enu_m[:, 2].min() >= min(z_b) - 0.05 - 1e-6 > 1.2
+
+
 def test_a_vehicle_below_the_floor_is_planned_no_lower_than_braking_puts_it() -> None:
     """A copter that overshot the floor (workspace_min z, 2 m) while descending, pressed on by a
     neighbour sinking onto it from above: the box's rows on z stay, relaxed at each knot to where
