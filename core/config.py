@@ -212,6 +212,19 @@ class LiveConfig:
     #: the lowest goal (core.tick.live_dmpc_config). At z = 0 a vehicle descending at 0.9 m/s on
     #: a shifted plan (fallback) came down to the ground and sat there for the rest of the run
     floor_m: float = 2.0
+    #: the live floor bounds z + this · v_z [s] (DmpcConfig.floor_lead_s; not with an autopilot
+    #: model, whose plan brakes as the autopilot does): ArduCopter brakes a descent at
+    #: WPNAV_ACCEL_Z (1 m/s²), from WPNAV_SPEED_DN (1.5 m/s) in v²/2a = 1.1 m, of which the chord
+    #: v_max/2a is 0.75 s, and lags its plan vertically by about 0.45 s more (real SITL: still
+    #: down at 1.5 m/s while its setpoint's velocity was 0.9 m/s). Real SITL, 13 vehicles
+    #: grid -> O at 4 m, no stall, lowest copter: 0.82 m without a lead, 0.89 m at 0.75 s, 2.09 m
+    #: at 1.2 s
+    floor_lead_s: float = 1.2
+    #: the live planner's vertical acceleration bound (DmpcConfig.accel_max_z_mps2; not with an
+    #: autopilot model, which has its own) [m/s²]: ArduCopter's WPNAV_ACCEL_Z, where its shaper
+    #: caps a GUIDED target. Planned at 2.5 m/s², the copter lagged its plan and then overshot
+    #: it (offline, 13 embedded copters grid -> O at 4 m: one to 0.34 m above the ground)
+    accel_max_z_mps2: float = 1.0
     #: ArduCopter's LAND (its defaults; sitl/builtin/params.py): WPNAV_SPEED_DN (LAND_SPEED_HIGH
     #: 0) down to LAND_ALT_LOW above home, LAND_SPEED below [m/s, m]
     land_speed_high_mps: float = 1.5

@@ -273,11 +273,17 @@ def live_dmpc_config(base: DmpcConfig, goal_sets_enu_m: Sequence[np.ndarray], gr
     which the part beyond ``base``'s own margin (the chord's share) budgets nominal tracking
     error; tubes beyond it widen the separation (degradation rule). Its floor is
     ``LIVE.floor_m`` above the ground ``ground_z_m`` [m, fleet ENU z: the highest home of the
-    fleet], never above 0.5 m below the lowest goal, never below ``base``'s."""
+    fleet], never above 0.5 m below the lowest goal, never below ``base``'s. Without an
+    autopilot model it plans vertically as ArduCopter flies (``LIVE.accel_max_z_mps2``,
+    ``LIVE.floor_lead_s``), where ``base`` keeps the DmpcConfig defaults (the paper's planner)."""
     margin = min((live_collision_margin_m(g, base) for g in goal_sets_enu_m), default=LIVE.collision_margin_m)
     lowest = min((float(np.asarray(g, float)[:, 2].min()) for g in goal_sets_enu_m if len(g)), default=math.inf)
     lo = base.workspace_min_enu_m
     floor = max(lo[2], min(ground_z_m + LIVE.floor_m, lowest - 0.5))
+    if base.autopilot is None:  # an autopilot model's plan already brakes as the autopilot does
+        base = dataclasses.replace(
+            base, floor_lead_s=base.floor_lead_s or LIVE.floor_lead_s,
+            accel_max_z_mps2=LIVE.accel_max_z_mps2 if base.accel_max_z_mps2 is None else base.accel_max_z_mps2)
     return dataclasses.replace(base, collision_margin_m=margin, tube_budget_m=max(0.0, margin - base.collision_margin_m),
                                workspace_min_enu_m=(lo[0], lo[1], floor))
 
@@ -580,6 +586,8 @@ def dilated_config(base: DmpcConfig, vel_max_xy_mps: float | None, scale: float,
                                vel_max_down_mps=base.vel_max_down_mps * scale, h_s=base.h_s * stretch,
                                stale_after_s=base.stale_after_s * stretch,
                                accel_max_mps2=base.accel_max_mps2 * (scale * scale if dilate else 1.0),
+                               accel_max_z_mps2=(None if base.accel_max_z_mps2 is None else
+                                                 base.accel_max_z_mps2 * (scale * scale if dilate else 1.0)),
                                jerk_max_mps3=(None if base.jerk_max_mps3 is None else
                                               base.jerk_max_mps3 * (scale ** 3 if dilate else 1.0)))
 

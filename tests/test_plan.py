@@ -192,6 +192,19 @@ def test_plan_with_the_arducopter_model_flies_the_embedded_copters() -> None:
     assert out["arrival_time_s"] > ideal["arrival_time_s"] + 1.0
 
 
+def test_a_low_formation_of_embedded_copters_stays_above_the_ground() -> None:
+    """13 embedded copters grid -> O at 4 m (the live floor 2 m above the ground), no stall: the
+    vehicles dodge downwards, and before the planner braked as ArduCopter does (|a_z| at
+    WPNAV_ACCEL_Z, the floor led by the autopilot's braking) a copter lagged its plan and came to
+    0.34 m above the ground. The ground counts: ``min_z_enu_m`` is the lowest any copter came."""
+    res = _run("plan", "--from", "grid", "--to", "O", "-n", "13", "--altitude", "4", "--json",
+               "--vehicle-model", "arducopter")
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.stdout)
+    assert out["collision_free"] is True and out["all_arrived"] is True and out["max_final_error_m"] <= 0.3
+    assert out["min_z_enu_m"] >= 1.5, out["min_z_enu_m"]
+
+
 def test_the_arducopter_model_takes_off_to_the_start_and_flies_a_plan() -> None:
     """sitl.builtin.model: every copter hovers at its start slot after reset; fed a plan that
     flies 10 m east, it gets there, lagging the plan on the way (its controller shapes the

@@ -769,6 +769,27 @@ def test_the_live_planner_has_a_floor_below_every_goal():
     assert live_dmpc_config(base, high).workspace_min_enu_m[:2] == base.workspace_min_enu_m[:2]
 
 
+def test_the_live_planner_brakes_vertically_as_arducopter_does():
+    """Live, the vehicle-flies-its-plan planner bounds |a_z| by WPNAV_ACCEL_Z and leads its
+    floor by ``LIVE.floor_lead_s`` (real SITL at 4 m: a copter to 0.8 m above the ground
+    without them); an autopilot model's planner keeps its own; a base that sets them keeps its
+    values; a slowed fleet plans a_z·s² as it plans a·s²."""
+    from core.autopilot import prior_model
+    from core.config import LIVE
+    from core.tick import dilated_config, live_dmpc_config
+
+    goals = [np.array([[0.0, 0.0, 4.0], [5.0, 0.0, 4.0]])]
+    live = live_dmpc_config(DmpcConfig(), goals)
+    assert live.floor_lead_s == LIVE.floor_lead_s > 0 and live.accel_max_z_mps2 == LIVE.accel_max_z_mps2 == 1.0
+    assert live.accel_axes_mps2().tolist() == [DmpcConfig().accel_max_mps2] * 2 + [1.0]
+    model = live_dmpc_config(DmpcConfig(autopilot=prior_model()), goals)
+    assert model.floor_lead_s == 0.0 and model.accel_max_z_mps2 is None
+    own = live_dmpc_config(DmpcConfig(floor_lead_s=0.3, accel_max_z_mps2=2.0), goals)
+    assert (own.floor_lead_s, own.accel_max_z_mps2) == (0.3, 2.0)
+    slowed = dilated_config(live, None, 0.5)
+    assert slowed.accel_max_z_mps2 == pytest.approx(0.25) and slowed.accel_max_mps2 == pytest.approx(live.accel_max_mps2 / 4)
+
+
 @pytest.mark.parametrize("ticks", [5, 12])
 def test_a_frozen_neighbour_planning_with_the_autopilot_model_runs_on_after_its_setpoint(ticks):
     """With an autopilot model a vehicle publishes its own predicted flight, which lags the
