@@ -13,6 +13,7 @@ no clock or machine load enters the runs (the solver's floating point aside).
     python bench/stall_sweep.py --set 100 -n 100   # 50 of 100 stopped: contiguous and interleaved
     python bench/stall_sweep.py --autopilot-model logs/.../autopilot-model.json --json
     python bench/stall_sweep.py --across grid:O,grid:S,circle:grid   # the set in each (45 cases)
+    python bench/stall_sweep.py --set 40b --across grid:O,grid:S,circle:grid   # 45 more, other times
     python bench/stall_sweep.py --no-hot-start     # PIQP every step (no active-set hot start)
     python bench/stall_sweep.py --dmpc contingency_s=none --dmpc co_freeze_s=2.5   # a planner variant
 
@@ -55,6 +56,10 @@ SETS = {
     + [("lo", t) for t in ("2+3", "3+3", "4+3", "3+2", "5+3")] + [("mid", "3+3"), ("q", "3+3"), ("hi", "4+2")],
     "100": [("lo", "3+3"), ("even", "3+3"), ("mid", "3+3"), ("odd", "4+2")],
     "quick": [("even", "2+3"), ("lo", "3+3"), ("mid", "3+3")],
+    # 15 more of the same kinds at other times: the cases are chaotic, so a change is ranked on both
+    "40b": [("even", t) for t in ("2.5+3", "3.5+2.5", "4.5+3")] + [("odd", t) for t in ("2.5+3", "4+2", "5+2")]
+    + [("lo", t) for t in ("2.5+3", "3.5+3", "4.5+2")] + [("mid", "2.5+3"), ("mid", "4+2"), ("q", "2.5+3"), ("q", "4+3")]
+    + [("hi", "3+3"), ("hi", "5+2")],
 }
 
 
