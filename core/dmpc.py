@@ -1584,7 +1584,7 @@ class _QpTemplate:
         axes = []
         outside = False
         for ax in range(3):
-            inside = lo_w[ax] - 0.01 <= q0[ax] <= hi_w[ax] + 0.01  # (the solver's tolerance: at rest on the floor)
+            inside = lo_w[ax] - _BOX_TOL_M <= q0[ax] <= hi_w[ax] + _BOX_TOL_M
             near = q0[ax] - reach_lo[ax] * t_ax[ax] - 0.5 <= lo_w[ax] or q0[ax] + reach_hi[ax] * t_ax[ax] + 0.5 >= hi_w[ax]
             outside = outside or not inside
             axes.append(bool(near or not inside))
@@ -1601,9 +1601,8 @@ class _QpTemplate:
         p_b = None
         if outside or relax:
             u_b = self.brake_inputs(v0, u_prev)
-            p_b = free_p + pm.lam @ u_b
+            p_b = free_p + pm.lam @ u_b  # a new array: the vertical sum goes in place
             if free_vz is not None:  # the brake's z + lead·v_z
-                p_b = p_b.copy()
                 p_b[2::3] += lead * (free_vz + pm.lam_v[2::3] @ u_b)
         parts_l: list[np.ndarray] = []
         parts_u: list[np.ndarray] = []
@@ -1614,9 +1613,9 @@ class _QpTemplate:
         for ax in range(3):
             if box_axes[ax]:
                 lo_k, hi_k = lo_w[ax], hi_w[ax]
-                if p_b is not None and (relax or q0[ax] < lo_k - 0.01):
+                if p_b is not None and (relax or q0[ax] < lo_k - _BOX_TOL_M):
                     lo_k = np.minimum(lo_k, p_b[ax::3] - give)
-                if p_b is not None and (relax or q0[ax] > hi_k + 0.01):
+                if p_b is not None and (relax or q0[ax] > hi_k + _BOX_TOL_M):
                     hi_k = np.maximum(hi_k, p_b[ax::3] + give)
                 free_q = free_p[ax::3] if ax < 2 or free_vz is None else free_p[2::3] + lead * free_vz
                 parts_l.append(lo_k - free_q)
@@ -1772,5 +1771,9 @@ class _QpTemplate:
             parts_u.append(hi)
         return np.concatenate(parts_l), np.concatenate(parts_u), box_axes
 
+
+#: a vehicle this close outside the box [m] counts as inside it (the solver's tolerance: one at
+#: rest on the floor keeps the box's own rows, not rows relaxed to its brake)
+_BOX_TOL_M = 0.01
 
 _TEMPLATE_CACHE: dict[DmpcConfig, _QpTemplate] = {}

@@ -582,12 +582,12 @@ def dilated_config(base: DmpcConfig, vel_max_xy_mps: float | None, scale: float,
     stretch = 1.0 / scale if dilate else 1.0
     if dilate and step_s is not None:
         stretch = min(max(float(step_s) / base.h_s, 1.0), stretch)
+    acc = scale * scale if dilate else 1.0
     return dataclasses.replace(base, vel_max_xy_mps=xy * scale, vel_max_up_mps=base.vel_max_up_mps * scale,
                                vel_max_down_mps=base.vel_max_down_mps * scale, h_s=base.h_s * stretch,
                                stale_after_s=base.stale_after_s * stretch,
-                               accel_max_mps2=base.accel_max_mps2 * (scale * scale if dilate else 1.0),
-                               accel_max_z_mps2=(None if base.accel_max_z_mps2 is None else
-                                                 base.accel_max_z_mps2 * (scale * scale if dilate else 1.0)),
+                               accel_max_mps2=base.accel_max_mps2 * acc,
+                               accel_max_z_mps2=None if base.accel_max_z_mps2 is None else base.accel_max_z_mps2 * acc,
                                jerk_max_mps3=(None if base.jerk_max_mps3 is None else
                                               base.jerk_max_mps3 * (scale ** 3 if dilate else 1.0)))
 
