@@ -572,7 +572,11 @@ def dilated_config(base: DmpcConfig, vel_max_xy_mps: float | None, scale: float,
     full-speed fleet's motion in slow motion, p(t) = p_full(scale·t): a stall of T seconds then
     costs what a stall of scale·T costs at full speed (a vehicle that flies on its last
     setpoint for T strays ½·a·T² from its curving plan: with a × 0.2 instead of × 0.04 at
-    scale 0.2, a 4-vehicle swap with half of its steps blocked 1 s came to 1.43 m). The
+    scale 0.2, a 4-vehicle swap with half of its steps blocked 1 s came to 1.43 m). A vertical
+    bound (``accel_max_z_mps2``, an autopilot's own limit) is not scaled but capped at the
+    scaled a: slowed, the fleet dodges vertically as much as horizontally, which the autopilot
+    can fly (scaled too, at s = 0.33 a vehicle planned 0.11 m/s² and did not climb out of a
+    crowd: 70 vehicles, 0.72 m). The
     horizon K·h grows, K stays. ``step_s`` [s]: a shorter dilated step, kept within
     [h, h / scale] (:meth:`ControlTick.step` shortens it while the vehicle is faster than the
     scaled bound, :func:`dilated_step_s`); the stale limit stretches with it."""
@@ -583,11 +587,12 @@ def dilated_config(base: DmpcConfig, vel_max_xy_mps: float | None, scale: float,
     if dilate and step_s is not None:
         stretch = min(max(float(step_s) / base.h_s, 1.0), stretch)
     acc = scale * scale if dilate else 1.0
+    accel = base.accel_max_mps2 * acc
     return dataclasses.replace(base, vel_max_xy_mps=xy * scale, vel_max_up_mps=base.vel_max_up_mps * scale,
                                vel_max_down_mps=base.vel_max_down_mps * scale, h_s=base.h_s * stretch,
                                stale_after_s=base.stale_after_s * stretch,
-                               accel_max_mps2=base.accel_max_mps2 * acc,
-                               accel_max_z_mps2=None if base.accel_max_z_mps2 is None else base.accel_max_z_mps2 * acc,
+                               accel_max_mps2=accel,
+                               accel_max_z_mps2=None if base.accel_max_z_mps2 is None else min(base.accel_max_z_mps2, accel),
                                jerk_max_mps3=(None if base.jerk_max_mps3 is None else
                                               base.jerk_max_mps3 * (scale ** 3 if dilate else 1.0)))
 

@@ -773,7 +773,8 @@ def test_the_live_planner_brakes_vertically_as_arducopter_does():
     """Live, the vehicle-flies-its-plan planner bounds |a_z| by WPNAV_ACCEL_Z and leads its
     floor by ``LIVE.floor_lead_s`` (real SITL at 4 m: a copter to 0.8 m above the ground
     without them); an autopilot model's planner keeps its own; a base that sets them keeps its
-    values; a slowed fleet plans a_z·s² as it plans a·s²."""
+    values; a slowed fleet plans min(a_z, a·s²): in slow motion it dodges vertically as
+    horizontally, as far as the autopilot can fly."""
     from core.autopilot import prior_model
     from core.config import LIVE
     from core.tick import dilated_config, live_dmpc_config
@@ -786,8 +787,12 @@ def test_the_live_planner_brakes_vertically_as_arducopter_does():
     assert model.floor_lead_s == 0.0 and model.accel_max_z_mps2 is None
     own = live_dmpc_config(DmpcConfig(floor_lead_s=0.3, accel_max_z_mps2=2.0), goals)
     assert (own.floor_lead_s, own.accel_max_z_mps2) == (0.3, 2.0)
-    slowed = dilated_config(live, None, 0.5)
-    assert slowed.accel_max_z_mps2 == pytest.approx(0.25) and slowed.accel_max_mps2 == pytest.approx(live.accel_max_mps2 / 4)
+    slowed = dilated_config(live, None, 0.5)  # a·s² = 0.625: the vertical bound is a·s² too
+    assert slowed.accel_max_z_mps2 == pytest.approx(live.accel_max_mps2 / 4) == slowed.accel_max_mps2
+    assert slowed.accel_axes_mps2().tolist() == pytest.approx([live.accel_max_mps2 / 4] * 3)
+    gently = dilated_config(live, None, 0.8)  # a·s² = 1.6: WPNAV_ACCEL_Z still bounds it
+    assert gently.accel_max_z_mps2 == pytest.approx(1.0) and gently.accel_max_mps2 == pytest.approx(1.6)
+    assert dilated_config(live, None, 0.5, dilate=False).accel_max_z_mps2 == 1.0
 
 
 @pytest.mark.parametrize("ticks", [5, 12])
