@@ -100,14 +100,17 @@ class Plan:
     accel_enu_mps2: np.ndarray
     knots_pos_enu_m: np.ndarray  #: (K+1, 3) positions at t_s + k·h
     knots_vel_enu_mps: np.ndarray
-    #: after its last knot the plan brakes to rest along its velocity at this rate [m/s²]
+    #: after its last knot the plan brakes to rest along its velocity at this rate [m/s²] ...
     brake_mps2: float = LIMITS.accel_max_mps2
+    #: ... or slower, so that its vertical part is at most this [m/s²] (None: no such bound;
+    #: DmpcConfig.accel_max_z_mps2, ArduCopter's WPNAV_ACCEL_Z live)
+    brake_z_mps2: float | None = None
 
     @classmethod
     def from_step(cls, step: MpcStep, pos0_enu_m: np.ndarray, vel0_enu_mps: np.ndarray,
-                  brake_mps2: float = LIMITS.accel_max_mps2) -> "Plan":
+                  brake_mps2: float = LIMITS.accel_max_mps2, brake_z_mps2: float | None = None) -> "Plan":
         """The plan of a planner step that started from ``(pos0, vel0)`` at ``step.t_s``, braking
-        at ``brake_mps2`` [m/s²] after its last knot."""
+        at ``brake_mps2`` [m/s²] after its last knot, vertically at most ``brake_z_mps2``."""
         pos0 = np.asarray(pos0_enu_m, float)
         vel0 = np.asarray(vel0_enu_mps, float)
         if getattr(step, "plan_pos_enu_m", None) is not None:  # planned with an autopilot model: pred_* is the vehicle
@@ -116,7 +119,7 @@ class Plan:
         else:
             kp = stack_rows(pos0, step.pred_pos_enu_m)
             kv = stack_rows(vel0, step.pred_vel_enu_mps)
-        return cls(step.t_s, step.h_s, pos0, vel0, np.asarray(step.accel_enu_mps2, float), kp, kv, brake_mps2)
+        return cls(step.t_s, step.h_s, pos0, vel0, np.asarray(step.accel_enu_mps2, float), kp, kv, brake_mps2, brake_z_mps2)
 
     @classmethod
     def hold(cls, t_s: float, pos_enu_m: np.ndarray, h_s: float = TIMING.h_s) -> "Plan":
@@ -148,22 +151,34 @@ class Plan:
         if k >= k_n:
             p, v = self.brake_from_end(t_s - self.end_s)
             speed = float(np.linalg.norm(v))
-            return p, v, (-v / speed * self.brake_mps2 if speed > 1e-9 else np.zeros(3))
+            return p, v, (-v / speed * self.brake_rate_mps2() if speed > 1e-9 else np.zeros(3))
         dt = tau - k * self.h_s
         p, v, a = self.knots_pos_enu_m[k], self.knots_vel_enu_mps[k], self.accel_enu_mps2[k]
         return p + v * dt + 0.5 * a * dt * dt, v + a * dt, np.array(a, float)
 
+    def brake_rate_mps2(self) -> float:
+        """The rate [m/s²] the plan brakes at after its last knot, along its last velocity:
+        ``brake_mps2``, or less where its vertical part would exceed ``brake_z_mps2`` (a copter
+        descending at 1.5 m/s brakes at WPNAV_ACCEL_Z, 1 m/s², not at 2.5)."""
+        b = self.brake_mps2
+        v = self.knots_vel_enu_mps[-1]
+        speed = float(np.linalg.norm(v))
+        if self.brake_z_mps2 is not None and speed > 1e-9 and abs(float(v[2])) > 1e-9:
+            b = min(b, self.brake_z_mps2 * speed / abs(float(v[2])))
+        return b
+
     def brake_from_end(self, tau_s: float) -> tuple[np.ndarray, np.ndarray]:
-        """State ``tau_s`` [s] after the last knot, braking at ``brake_mps2`` along the last
-        velocity; at rest after ``|v| / brake_mps2``, ``|v|² / (2·brake_mps2)`` [m] further on."""
+        """State ``tau_s`` [s] after the last knot, braking at :meth:`brake_rate_mps2` (b) along
+        the last velocity; at rest after ``|v| / b``, ``|v|² / (2·b)`` [m] further on."""
         p, v = self.knots_pos_enu_m[-1], self.knots_vel_enu_mps[-1]
         speed = float(np.linalg.norm(v))
-        if speed < 1e-9 or self.brake_mps2 <= 0:
+        b = self.brake_rate_mps2()
+        if speed < 1e-9 or b <= 0:
             return p.copy(), np.zeros(3)
         u = v / speed
-        t_stop = speed / self.brake_mps2
+        t_stop = speed / b
         tau = min(max(tau_s, 0.0), t_stop)
-        return p + u * (speed * tau - 0.5 * self.brake_mps2 * tau * tau), u * (speed - self.brake_mps2 * tau)
+        return p + u * (speed * tau - 0.5 * b * tau * tau), u * (speed - b * tau)
 
 
 @dataclass(frozen=True)
@@ -841,7 +856,8 @@ class ControlTick:
             # brake goes on where the last one was (docs/architecture.md, "Degrading safely")
             step = self.planner.rebrake(step, pos, x_vel)
             x_pos, source = pos, "measured"
-        plan = Plan.from_step(step, x_pos, x_vel, brake_mps2=cfg.dmpc.accel_max_mps2)
+        plan = Plan.from_step(step, x_pos, x_vel, brake_mps2=cfg.dmpc.accel_max_mps2,
+                              brake_z_mps2=cfg.dmpc.accel_max_z_mps2)
         self.plan = plan
         if model is not None and self.planner.closed_loop_z0 is not None:
             self._loop = (float(t_s), self.planner.closed_loop_z0.copy(), np.asarray(step.accel_enu_mps2, float), step.h_s)

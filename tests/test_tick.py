@@ -587,6 +587,36 @@ def test_a_plan_gives_the_acceleration_it_applies_and_its_brake_after_the_end():
     assert np.allclose(v_rest, 0) and np.allclose(a_rest, 0)
 
 
+def test_after_its_last_knot_a_live_plan_brakes_vertically_as_arducopter_can():
+    """A plan that runs out (its agent stopped re-planning) brakes along its last velocity at
+    the planner's a, but no faster vertically than the vertical bound: a copter descending at
+    1.5 m/s stops 1.125 m lower at WPNAV_ACCEL_Z (1 m/s²), not 0.54 m lower at 2.5 m/s² along
+    its velocity as the plan had it (ArduCopter lags such a brake and sinks past it). The live
+    tick makes its plans so; the paper's planner has no vertical bound."""
+    from core.tick import live_dmpc_config
+
+    h = 0.2
+    p0, v0 = np.array([0.0, 0.0, 6.0]), np.array([1.0, 0.0, -1.5])
+    kp, kv = np.array([p0, p0 + v0 * h]), np.array([v0, v0])
+    plan = Plan(0.0, h, p0, v0, np.zeros((1, 3)), kp, kv, brake_mps2=2.5, brake_z_mps2=1.0)
+    _, _, a = plan.sample_pva(plan.end_s + 0.1)
+    assert a[2] == pytest.approx(1.0) and np.allclose(np.cross(a, v0), 0)
+    p_rest, v_rest = plan.sample(plan.end_s + 100.0)
+    assert np.allclose(v_rest, 0)
+    assert kp[-1][2] - p_rest[2] == pytest.approx(1.5**2 / 2.0)
+    free = dataclasses.replace(plan, brake_z_mps2=None)
+    assert free.brake_rate_mps2() == 2.5 and kp[-1][2] - free.sample(free.end_s + 100.0)[0][2] < 0.6
+    level = dataclasses.replace(plan, knots_vel_enu_mps=np.array([[2.0, 0, 0]] * 2))
+    assert level.brake_rate_mps2() == 2.5  # horizontally the planner's own a
+
+    goal = np.array([20.0, 0.0, 6.0])
+    live = ControlTick(0, TickConfig(dmpc=live_dmpc_config(DmpcConfig(), [goal[None, :]])))
+    paper = ControlTick(0, TickConfig())
+    for tick, bound in ((live, 1.0), (paper, None)):
+        out = tick.step(0.0, p0, np.zeros(3), goal)
+        assert out.plan.brake_z_mps2 == bound and out.plan.brake_mps2 == DmpcConfig().accel_max_mps2
+
+
 @pytest.mark.parametrize("accel_ff", [False, True])
 def test_setpoints_carry_the_plans_acceleration_only_when_asked(accel_ff):
     """With ``setpoint_accel_ff`` every setpoint goes out with the plan's acceleration at the
