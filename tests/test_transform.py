@@ -333,6 +333,10 @@ def test_a_silent_neighbour_that_comes_back_is_avoided_then_rejoins():
 
     def on_tick(t, agents, queues):
         e, c = _min_seps(agents)
+        if min(e, c) < min(state["seps"]):  # where and when, for the failure's message
+            pos = np.array([a.link.pos for a in agents])
+            d = np.linalg.norm(_scaled(pos[:, None] - pos[None]), axis=2) + np.eye(len(agents)) * 1e9
+            state["closest"] = (round(t, 2), tuple(int(k) for k in np.unravel_index(np.argmin(d), d.shape)))
         state["seps"] = [min(state["seps"][0], e), min(state["seps"][1], c)]
         if "muted" not in state and t >= 2.0:  # about to meet in the middle
             state["muted"] = t
