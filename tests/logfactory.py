@@ -206,3 +206,35 @@ def lost_vehicle(path: Path) -> Known:
         write_tracks(log, {2: lambda t: goals[2] + (0, 0, -4.0)}, 5.0)
         log.log_event("error", "vehicle 2 lost", T0_NS + 6 * NS)
     return Known(path, {"lost_vehicles": [2], "max_final_error_m": 0.3, "arrival_time_s": 0.0})
+
+
+def speeds_per_axis(path: Path, bounds: bool = True) -> Known:
+    """Two vehicles; the transform starts at t = 2 s (the assignment). Vehicle 0's state
+    velocity: (0, 0, 9) before it (a take-off: outside the window, not counted), then (3, 4, 0)
+    for t in [2, 4): 5 m/s horizontally; (0, 0, 2.6) for [4, 6): a 2.6 m/s climb; (0, 0, −1.8)
+    for [6, 8]: a 1.8 m/s descent. Vehicle 1: (1, 0, 0.5) throughout. With the logged bounds
+    (5, 2.5, 1.5 m/s) the fleet's ratios are 1.0, 1.04 and 1.2, all vehicle 0's."""
+    def vel0(t: float) -> tuple[float, float, float]:
+        if t < 2.0:
+            return (0.0, 0.0, 9.0)
+        if t < 4.0:
+            return (3.0, 4.0, 0.0)
+        if t < 6.0:
+            return (0.0, 0.0, 2.6)
+        return (0.0, 0.0, -1.8)
+
+    meta = _meta()
+    if bounds:
+        meta["config"]["dmpc"].update(vel_max_xy_mps=5.0, vel_max_up_mps=2.5, vel_max_down_mps=1.5)
+    start = np.array([[0.0, 0.0, 10.0], [0.0, 20.0, 10.0]])
+    with RunLogger(path, meta) as log:
+        write_tracks(log, {0: lambda t: np.array([0.0, 0.0, 10.0]), 1: lambda t: np.array([0.0, 20.0, 10.0])}, 8.0)
+        log.log_assignment(T0_NS + 2 * NS, {"method": "improved-ga", "assignment": [0, 1], "d_sum_m": 0.0,
+                                            "t_max_s": 0.0, "crossings": 0, "cost": 0.0},
+                           start_enu_m=start, goal_enu_m=start)
+        for k in range(81):
+            t = 0.1 * k
+            log.log_state(0, T0_NS + round(t * NS), vel0(t), "GUIDED", True)
+            log.log_state(1, T0_NS + round(t * NS), (1.0, 0.0, 0.5), "GUIDED", True)
+    return Known(path, {"xy": (5.0, 1.0), "up": (2.6, 0.5), "down": (1.8, 0.0),
+                        "ratio": {"xy": 1.0, "up": 1.04, "down": 1.2} if bounds else {"xy": None, "up": None, "down": None}})

@@ -91,6 +91,27 @@ def test_arrival_final_error_tracking_and_solver_stats(tmp_path):
     assert s["log"]["transform_start_s"] == pytest.approx(2.0)
 
 
+@pytest.mark.parametrize("bounds", [True, False])
+def test_speeds_are_reported_per_axis_against_the_planners_bounds(tmp_path, bounds):
+    """Issue 10 holds the flown speed to 1.05 × each of the planner's bounds: the analysis gives
+    every vehicle's fastest horizontal speed, climb and descent over the transform (a take-off
+    before it is not counted), and the fleet's with the logged bound and the ratio (none
+    without a logged bound); the summary table shows them."""
+    from gcs.analysis.report import summary_rows
+
+    k = logfactory.speeds_per_axis(tmp_path / "speeds.mcap", bounds=bounds)
+    s = analyze_file(k.path, AnalysisConfig(baselines=False)).summary
+    v0, v1 = s["vehicles"]
+    for axis, key in (("xy", "max_speed_xy_mps"), ("up", "max_climb_mps"), ("down", "max_descent_mps")):
+        assert (v0[key], v1[key]) == pytest.approx(k.answers[axis], abs=1e-6), axis
+        top = s["speed"][axis]
+        assert top["max_mps"] == pytest.approx(k.answers[axis][0]) and top["vehicle"] == 0
+        want = k.answers["ratio"][axis]
+        assert top["ratio"] == (None if want is None else pytest.approx(want, abs=1e-3))
+    row = dict(summary_rows([s]))["max speed xy / up / down (× bound) [m/s]"][0]
+    assert row == ("5.00 (1.00×) / 2.60 (1.04×) / 1.80 (1.20×)" if bounds else "5.00 / 2.60 / 1.80"), row
+
+
 def test_tracking_error_compares_plan_and_pose_at_the_plan_time(tmp_path):
     """Setpoints that lead the plan (the agent's setpoint lead) are judged at the plan time they
     sample, not at their stamps; a log without plan times is judged at the stamps."""

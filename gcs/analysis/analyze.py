@@ -715,6 +715,10 @@ def _vehicles(run: RunData, tol_m: float, t_start: float, t_end: float) -> list[
             tv, vv = np.zeros(0), np.zeros((0, 3))
         if len(tv):
             row["max_speed_mps"] = _r(float(np.linalg.norm(vv, axis=1).max()))
+            # per axis, as the planner bounds them (issue 10: at most 1.05 × each bound)
+            row["max_speed_xy_mps"] = _r(float(np.linalg.norm(vv[:, :2], axis=1).max()))
+            row["max_climb_mps"] = _r(max(float(vv[:, 2].max()), 0.0))
+            row["max_descent_mps"] = _r(max(float(-vv[:, 2].min()), 0.0))
             dt = np.diff(tv)
             ok = dt > 1e-3
             if ok.any():
@@ -724,6 +728,7 @@ def _vehicles(run: RunData, tol_m: float, t_start: float, t_end: float) -> list[
                 row["max_accel_mps2"] = None
         else:
             row["max_speed_mps"] = row["max_accel_mps2"] = None
+            row["max_speed_xy_mps"] = row["max_climb_mps"] = row["max_descent_mps"] = None
         out.append(row)
     return out
 
@@ -1005,6 +1010,7 @@ def analyze(run: RunData, cfg: AnalysisConfig | None = None) -> Analysis:
                    "dt_s": sep["grid_dt_s"], "arrive_tol_m": tol_m,
                    "near_miss_factor": cfg.near_miss_factor},
         "separation": sep,
+        "speed": _speed_summary(run, vehicles),
         "vehicles": vehicles,
         "formation": formation,
         "solver": solver,
@@ -1037,6 +1043,28 @@ def analyze(run: RunData, cfg: AnalysisConfig | None = None) -> Analysis:
               "t_end_s": t_end,
               "r_min_m": r_min}
     return Analysis(summary=summary, series=series, run=run)
+
+
+#: the per-vehicle speed figures and the logged DMPC bound each is held against
+_SPEED_AXES = (("xy", "max_speed_xy_mps", "vel_max_xy_mps"), ("up", "max_climb_mps", "vel_max_up_mps"),
+               ("down", "max_descent_mps", "vel_max_down_mps"))
+
+
+def _speed_summary(run: RunData, vehicles: list[dict[str, Any]]) -> dict[str, Any]:
+    """The fleet's fastest horizontal speed, climb and descent over the transform [m/s, ENU],
+    each with the planner's bound from the logged DMPC config and their ratio (None where the
+    log has no such figure or bound)."""
+    cfg = run.metadata.get("config")
+    dmpc = cfg.get("dmpc") if isinstance(cfg, dict) else None
+    out: dict[str, Any] = {}
+    for axis, key, bound_key in _SPEED_AXES:
+        vals = [(v[key], v["id"]) for v in vehicles if v.get(key) is not None]
+        top, who = max(vals) if vals else (None, None)
+        bound = _num(dmpc.get(bound_key)) if isinstance(dmpc, dict) else math.nan
+        bound_v = bound if math.isfinite(bound) and bound > 0 else None
+        out[axis] = {"max_mps": top, "vehicle": who, "bound_mps": bound_v,
+                     "ratio": _r(top / bound_v, 3) if top is not None and bound_v is not None else None}
+    return out
 
 
 def _logged_floor_z_m(run: RunData) -> float | None:

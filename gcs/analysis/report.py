@@ -289,6 +289,20 @@ def write_plots(a: Analysis, directory: str | Path,
 # --- HTML ----------------------------------------------------------------------------------
 
 #: rows of the summary table: (label, key in summary or a callable, unit)
+def _speed_line(speed: dict[str, Any] | None) -> str | None:
+    """'5.36 (1.07×) / 3.29 (1.32×) / 2.12 (1.41×)' from the summary's speed figures."""
+    if not speed or all(speed.get(a, {}).get("max_mps") is None for a in ("xy", "up", "down")):
+        return None
+    cells = []
+    for a in ("xy", "up", "down"):
+        f = speed.get(a) or {}
+        cell = "–" if f.get("max_mps") is None else f"{f['max_mps']:.2f}"
+        if f.get("ratio") is not None:
+            cell += f" ({f['ratio']:.2f}×)"
+        cells.append(cell)
+    return " / ".join(cells)
+
+
 SUMMARY_ROWS: list[tuple[str, Any, str]] = [
     ("vehicles", lambda s: s["log"]["n_vehicles"], ""),
     ("log duration", lambda s: s["log"]["duration_s"], "s"),
@@ -305,6 +319,7 @@ SUMMARY_ROWS: list[tuple[str, Any, str]] = [
     ("unobserved (not judged)", lambda s: ", ".join(
         f"vehicle {k}: {sum(b - a for a, b in v):.1f} s" for k, v in (s.get("unobserved") or {}).items()) or "none", ""),
     ("lowest in a leg (vehicle, leg) / planner's floor", lambda s: _lowest_line(s.get("legs") or []), "m"),
+    ("max speed xy / up / down (× bound)", lambda s: _speed_line(s.get("speed")), "m/s"),
     ("max final error", "max_final_error_m", "m"),
     ("final formation error RMS", "formation_error_final_rms_m", "m"),
     ("arrival time (last vehicle)", "arrival_time_s", "s"),
