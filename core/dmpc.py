@@ -161,6 +161,9 @@ _UNUSED_SLOT_LO = -1e3
 _DUAL_ACTIVE = 1e-7  # a PIQP multiplier above this marks its row active (the next step's guess)
 #: a third layout with this many collision slots serves the common case of a few conflicts
 _SMALL_SLOTS = 3
+#: a vehicle this close outside the box [m] counts as inside it (the solver's tolerance: one at
+#: rest on the floor keeps the box's own rows, not rows relaxed to its brake)
+_BOX_TOL_M = 0.01
 
 
 @dataclass(frozen=True)
@@ -1771,9 +1774,5 @@ class _QpTemplate:
             parts_u.append(hi)
         return np.concatenate(parts_l), np.concatenate(parts_u), box_axes
 
-
-#: a vehicle this close outside the box [m] counts as inside it (the solver's tolerance: one at
-#: rest on the floor keeps the box's own rows, not rows relaxed to its brake)
-_BOX_TOL_M = 0.01
 
 _TEMPLATE_CACHE: dict[DmpcConfig, _QpTemplate] = {}

@@ -288,7 +288,6 @@ def write_plots(a: Analysis, directory: str | Path,
 
 # --- HTML ----------------------------------------------------------------------------------
 
-#: rows of the summary table: (label, key in summary or a callable, unit)
 def _speed_line(speed: dict[str, Any] | None) -> str | None:
     """'5.36 (1.07×) / 3.29 (1.32×) / 2.12 (1.41×)' from the summary's speed figures."""
     if not speed or all(speed.get(a, {}).get("max_mps") is None for a in ("xy", "up", "down")):
@@ -303,6 +302,7 @@ def _speed_line(speed: dict[str, Any] | None) -> str | None:
     return " / ".join(cells)
 
 
+#: rows of the summary table: (label, key in summary or a callable, unit)
 SUMMARY_ROWS: list[tuple[str, Any, str]] = [
     ("vehicles", lambda s: s["log"]["n_vehicles"], ""),
     ("log duration", lambda s: s["log"]["duration_s"], "s"),
