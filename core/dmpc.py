@@ -241,6 +241,13 @@ class DmpcConfig:
     #: stopping distance v²/2a over the descent rates it flies: v_max/2a. 0: the paper's box
     floor_lead_s: float = 0.0
     max_neighbour_slots: int = 10  #: fixed number of collision rows (closest conflicts kept)
+    #: a collision row whose pair was closing at its step (in the previous plans, by
+    #: differences) bounds the led gap g·(Δp + this·Δv), not g·Δp [s]: a pair closing at c keeps
+    #: this·c more room there, room to brake in when one of the two does not fly its prediction
+    #: (a stall). 0 (default, live too): the paper's rows. A variant for the stall sweep
+    #: (``--dmpc closing_lead_s=0.5``), not kept live: over its 90 stalls 0.3–0.6 s came
+    #: inside r_min as often as without, and slowed the fleet (docs/architecture.md)
+    closing_lead_s: float = 0.0
     #: tracking-error tubes: neighbour j is kept at r_plan + max(0, e_i + e_j − this), e the two
     #: vehicles' published tube radii [m, scaled metric]; the part of collision_margin_m that
     #: already budgets for tracking error (live: the margin beyond the chord's 0.35 m)
@@ -322,6 +329,7 @@ class DmpcConfig:
             "workspace_min_enu_m must be below workspace_max_enu_m on every axis",
         )
         need(self.max_neighbour_slots >= 1, "max_neighbour_slots must be >= 1")
+        need(self.closing_lead_s >= 0.0, "closing_lead_s must be >= 0 s")
         need(self.safety_check_steps >= 1, "safety_check_steps must be >= 1")
         need(self.tube_budget_m >= 0, "tube_budget_m must be >= 0 m")
         need(self.stale_after_s > 0, "stale_after_s must be > 0 s")
@@ -1053,8 +1061,27 @@ class DmpcPlanner:
                 # g·(Λ_k U + A0_k x0 − d_j) − ε ≥ r_plan   (eq. (45), homogeneous form)
                 lam_k = pm.lam.reshape(kn, 3, -1)[kk]  # (C, 3, 3K)
                 free_k = (pm.a0 @ x0).reshape(kn, 3)[kk]  # (C, 3)
+                if cfg.closing_lead_s > 0.0 and kn >= 2:
+                    # closing at the row's step (previous plans, by differences): lead the gap
+                    lead = cfg.closing_lead_s
+                    k1 = np.minimum(kk + 1, kn - 1)
+                    k0 = np.maximum(k1 - 1, 0)
+                    v_own_k = (own_prev[k1] - own_prev[k0]) / cfg.h_s  # (C, 3)
+                    v_nb_k = (nbp[jj, k1] - nbp[jj, k0]) / cfg.h_s
+                    closing = np.einsum("cd,cd->c", g, v_own_k - v_nb_k) < 0.0
+                    if closing.any():
+                        lv_k = pm.lam_v.reshape(kn, 3, -1)[kk]
+                        fv_k = (pm.b0 @ x0).reshape(kn, 3)[kk]
+                        w = np.where(closing, lead, 0.0)
+                        lam_k = lam_k + w[:, None, None] * lv_k
+                        free_k = free_k + w[:, None] * fv_k
+                        d_nb = nbp[jj, kk] + w[:, None] * v_nb_k
+                    else:
+                        d_nb = nbp[jj, kk]
+                else:
+                    d_nb = nbp[jj, kk]
                 rows_g = list(np.einsum("cd,cdn->cn", g, lam_k))
-                rows_lo = list(r_j[jj] + np.einsum("cd,cd->c", g, nbp[jj, kk] - free_k))
+                rows_lo = list(r_j[jj] + np.einsum("cd,cd->c", g, d_nb - free_k))
                 act_ids = [int(nb_ids[j]) for j in jj]
                 act_steps = [int(k) for k in kk]
             mutual = [j for j in range(n_real) if nb_first[j].co_frozen]

@@ -405,6 +405,30 @@ def test_planned_position_satisfies_the_collision_constraint() -> None:
     assert r.pred_pos_enu_m[k, 1] > 0.3
 
 
+def test_a_vehicle_closing_on_a_neighbour_keeps_room_to_brake_at_the_row() -> None:
+    """With a closing lead L, the row of a pair closing at c keeps g·(Δp + L·Δv) at r_plan:
+    the plan reaches the row's step farther out, by L times its closing speed there, and
+    slower than the paper's row lets it (room to brake if the neighbour is not where it said)."""
+    nb_pos = np.array([8.0, 0.0, 10.0])
+    out = {}
+    for lead in (0.0, 0.6):
+        cfg = DmpcConfig(right_hand_rad=0.0, conflict_steps="first", safety_check=False, closing_lead_s=lead)
+        p = DmpcPlanner(0, cfg)
+        p.step(0.0, [0, 0.3, 10], [4.0, 0, 0], [40, 0.3, 10], [])
+        nb = NeighbourPrediction(7, 0.2, np.tile(nb_pos, (cfg.horizon_k, 1)), None, cfg.h_s)
+        r = p.step(0.2, [0.8, 0.3, 10], [4.0, 0, 0], [40, 0.3, 10], [nb])
+        assert r.solved and r.active_constraints == (7,) and all(s <= 1e-6 for s in r.slack)
+        k = r.constraint_steps[0]
+        rel = r.pred_pos_enu_m[k] - nb_pos
+        g = rel / np.linalg.norm(rel)  # c = 2 leaves a horizontal normal horizontal
+        closing = float(-g @ r.pred_vel_enu_mps[k])
+        out[lead] = (float(np.linalg.norm(rel)), closing, k)
+        assert float(g @ rel) - lead * closing >= cfg.r_plan_m - 0.05
+    (d0, c0, k0), (d1, c1, k1) = out[0.0], out[0.6]
+    assert k0 == k1 and c0 > 0.5  # the paper's plan still closes at the row, fast
+    assert d1 >= d0 + 0.3 and c1 < c0
+
+
 def test_head_on_pair_passes_no_closer_than_r_min() -> None:
     sc = Scenario("head-on", [[0, 0, 10], [30, 0, 10]], [[30, 0, 10], [0, 0, 10]])
     res = simulate(sc, DmpcConfig(), OfflineConfig(max_time_s=40.0))
@@ -476,6 +500,7 @@ def test_mpc_step_is_frozen_and_json_loggable() -> None:
     [
         {"h_s": 0.0}, {"horizon_k": 1}, {"kappa": 16}, {"r_min_m": -1.0}, {"vel_polygon_sides": 5},
         {"solver": "osqp"}, {"qp_mode": "warm"}, {"conflict_steps": "everywhere"}, {"accel_max_mps2": math.inf},
+        {"closing_lead_s": -0.5},
         {"workspace_min_enu_m": (0.0, 0.0, 10.0), "workspace_max_enu_m": (10.0, 10.0, 5.0)},
     ],
 )
