@@ -245,8 +245,8 @@ class DmpcConfig:
     #: differences) bounds the led gap g·(Δp + this·Δv), not g·Δp [s]: a pair closing at c keeps
     #: this·c more room there, room to brake in when one of the two does not fly its prediction
     #: (a stall). 0 (default, live too): the paper's rows. A variant for the stall sweep
-    #: (``--dmpc closing_lead_s=0.5``), not kept live: over its 90 stalls 0.3–0.6 s came
-    #: inside r_min as often as without, and slowed the fleet (docs/architecture.md)
+    #: (``--dmpc closing_lead_s=0.5``), not kept live: of its 90 stalls 0.4 / 0.5 / 0.6 s let
+    #: 14 / 8 / 19 inside r_min, against 18, and slowed the fleet (docs/architecture.md)
     closing_lead_s: float = 0.0
     #: tracking-error tubes: neighbour j is kept at r_plan + max(0, e_i + e_j − this), e the two
     #: vehicles' published tube radii [m, scaled metric]; the part of collision_margin_m that
