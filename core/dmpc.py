@@ -1061,25 +1061,18 @@ class DmpcPlanner:
                 # g·(Λ_k U + A0_k x0 − d_j) − ε ≥ r_plan   (eq. (45), homogeneous form)
                 lam_k = pm.lam.reshape(kn, 3, -1)[kk]  # (C, 3, 3K)
                 free_k = (pm.a0 @ x0).reshape(kn, 3)[kk]  # (C, 3)
+                d_nb = nbp[jj, kk]  # (C, 3) the neighbour at each row's step
                 if cfg.closing_lead_s > 0.0 and kn >= 2:
                     # closing at the row's step (previous plans, by differences): lead the gap
-                    lead = cfg.closing_lead_s
                     k1 = np.minimum(kk + 1, kn - 1)
-                    k0 = np.maximum(k1 - 1, 0)
-                    v_own_k = (own_prev[k1] - own_prev[k0]) / cfg.h_s  # (C, 3)
-                    v_nb_k = (nbp[jj, k1] - nbp[jj, k0]) / cfg.h_s
-                    closing = np.einsum("cd,cd->c", g, v_own_k - v_nb_k) < 0.0
+                    k0 = k1 - 1
+                    v_nb_k = (nbp[jj, k1] - nbp[jj, k0]) / cfg.h_s  # (C, 3)
+                    closing = np.einsum("cd,cd->c", g, (own_prev[k1] - own_prev[k0]) / cfg.h_s - v_nb_k) < 0.0
                     if closing.any():
-                        lv_k = pm.lam_v.reshape(kn, 3, -1)[kk]
-                        fv_k = (pm.b0 @ x0).reshape(kn, 3)[kk]
-                        w = np.where(closing, lead, 0.0)
-                        lam_k = lam_k + w[:, None, None] * lv_k
-                        free_k = free_k + w[:, None] * fv_k
-                        d_nb = nbp[jj, kk] + w[:, None] * v_nb_k
-                    else:
-                        d_nb = nbp[jj, kk]
-                else:
-                    d_nb = nbp[jj, kk]
+                        w = np.where(closing, cfg.closing_lead_s, 0.0)  # (C,) [s]
+                        lam_k = lam_k + w[:, None, None] * pm.lam_v.reshape(kn, 3, -1)[kk]
+                        free_k = free_k + w[:, None] * (pm.b0 @ x0).reshape(kn, 3)[kk]
+                        d_nb = d_nb + w[:, None] * v_nb_k
                 rows_g = list(np.einsum("cd,cdn->cn", g, lam_k))
                 rows_lo = list(r_j[jj] + np.einsum("cd,cd->c", g, d_nb - free_k))
                 act_ids = [int(nb_ids[j]) for j in jj]
