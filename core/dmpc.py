@@ -154,6 +154,11 @@ CONTINGENCY_ID_BASE = 1_000_000
 CO_FREEZE_ID_BASE = 2_000_000
 #: Where the collision constraints go, see DmpcConfig.conflict_steps.
 CONFLICT_STEP_MODES = ("first", "each", "closest", "urgent", "first+closest", "all")
+#: collision-row schemes (:func:`with_collision_rows`): "paper", its rows (the default);
+#: "planes", each vehicle keeps its half of the gap from the plane between its and an on-time
+#: neighbour's previous plans, at every conflicting step (``collision_share`` 0.5,
+#: ``rows_every_step``, 30 rows)
+COLLISION_ROWS = ("paper", "planes")
 _INF = 1e30  # PIQP treats |bound| >= 1e30 as infinite
 #: lower bound of an unused collision slot row (0·U − ε ≥ −1000: never binds). Finite on purpose:
 #: a row infinite on both sides makes PIQP print a warning on every update.
@@ -248,6 +253,18 @@ class DmpcConfig:
     #: (``--dmpc closing_lead_s=0.5``), not kept live: of its 90 stalls 0.4 / 0.5 / 0.6 s let
     #: 14 / 8 / 19 inside r_min, against 18, and slowed the fleet (docs/architecture.md)
     closing_lead_s: float = 0.0
+    #: the share of the gap this vehicle keeps from a neighbour heard on time (both plan): its
+    #: row bounds g·(p − m) ≥ share·r_plan with m the point that parts the two previous plans
+    #: at the row's step in the ratio (1 − share) : share (0.5: the plane halfway between
+    #: them, as buffered Voronoi cells; two vehicles that both keep their rows are then r_plan
+    #: apart there, where each keeping r_plan from the other's *previous* plan lets them close
+    #: to 2·r_plan − θ). 1 (default): the paper's rows. Late, stale and frozen neighbours,
+    #: which may not plan, always get the whole gap
+    collision_share: float = 1.0
+    #: a row at every conflicting step of each neighbour (after the ``conflict_steps`` rows,
+    #: closest first, within ``max_neighbour_slots``), not one or two: False (default), the
+    #: paper's rows
+    rows_every_step: bool = False
     #: tracking-error tubes: neighbour j is kept at r_plan + max(0, e_i + e_j − this), e the two
     #: vehicles' published tube radii [m, scaled metric]; the part of collision_margin_m that
     #: already budgets for tracking error (live: the margin beyond the chord's 0.35 m)
@@ -330,6 +347,7 @@ class DmpcConfig:
         )
         need(self.max_neighbour_slots >= 1, "max_neighbour_slots must be >= 1")
         need(self.closing_lead_s >= 0.0, "closing_lead_s must be >= 0 s")
+        need(0.0 < self.collision_share <= 1.0, f"collision_share must be in (0, 1], got {self.collision_share}")
         need(self.safety_check_steps >= 1, "safety_check_steps must be >= 1")
         need(self.tube_budget_m >= 0, "tube_budget_m must be >= 0 m")
         need(self.stale_after_s > 0, "stale_after_s must be > 0 s")
@@ -389,6 +407,17 @@ class DmpcConfig:
         (two vehicles closing at full speed plus the planning radius, z scaled by c)."""
         v = max(self.vel_max_xy_mps, self.vel_max_up_mps, self.vel_max_down_mps)
         return 2.0 * v * self.horizon_s + self.r_plan_m + self.detect_margin_m
+
+
+def with_collision_rows(cfg: "DmpcConfig", rows: str) -> "DmpcConfig":
+    """``cfg`` with the collision-row scheme ``rows`` (:data:`COLLISION_ROWS`); ConfigError in
+    one line for another name."""
+    if rows == "paper":
+        return dataclasses.replace(cfg, collision_share=1.0, rows_every_step=False)
+    if rows == "planes":
+        return dataclasses.replace(cfg, collision_share=0.5, rows_every_step=True,
+                                   max_neighbour_slots=max(cfg.max_neighbour_slots, 30))
+    raise ConfigError(f"collision rows must be one of {', '.join(COLLISION_ROWS)}, got {rows!r}")
 
 
 def closing_run_enu_m(pos_enu_m: np.ndarray, target_enu_m: np.ndarray, target_vel_enu_mps: np.ndarray,
@@ -1047,6 +1076,19 @@ class DmpcPlanner:
                     cands = np.concatenate([c1, c1[two]])
                     ks = np.concatenate([k1, k2[two]])
                     order = np.lexsort((theta[cands, ks], ks))
+                if cfg.rows_every_step and cfg.conflict_steps != "all":
+                    # every further conflicting step of each neighbour too, after the mode's
+                    # rows, closest first: the plan is kept clear of it along the horizon, not
+                    # at one step (with collision_share, the plane at each step)
+                    have = set(zip(cands.tolist(), ks.tolist()))
+                    xc, xk = np.nonzero(conflict)
+                    extra = np.array([(c, k) not in have for c, k in zip(xc.tolist(), xk.tolist())], bool)
+                    xc, xk = xc[extra], xk[extra]
+                    if xc.size:
+                        n1 = len(cands)
+                        cands = np.concatenate([cands, xc])
+                        ks = np.concatenate([ks, xk])
+                        order = np.concatenate([order, n1 + np.argsort(theta[xc, xk], kind="stable")])
                 if len(nb_ids) > n_real:  # contingency rows only after every other row
                     order = np.concatenate([order[cands[order] < n_real], order[cands[order] >= n_real]])
                 keep = order[: cfg.max_neighbour_slots]
@@ -1062,19 +1104,31 @@ class DmpcPlanner:
                 lam_k = pm.lam.reshape(kn, 3, -1)[kk]  # (C, 3, 3K)
                 free_k = (pm.a0 @ x0).reshape(kn, 3)[kk]  # (C, 3)
                 d_nb = nbp[jj, kk]  # (C, 3) the neighbour at each row's step
+                own_k = own_prev[kk]  # (C, 3) this vehicle's previous plan there
                 if cfg.closing_lead_s > 0.0 and kn >= 2:
                     # closing at the row's step (previous plans, by differences): lead the gap
                     k1 = np.minimum(kk + 1, kn - 1)
                     k0 = k1 - 1
                     v_nb_k = (nbp[jj, k1] - nbp[jj, k0]) / cfg.h_s  # (C, 3)
-                    closing = np.einsum("cd,cd->c", g, (own_prev[k1] - own_prev[k0]) / cfg.h_s - v_nb_k) < 0.0
+                    v_own_k = (own_prev[k1] - own_prev[k0]) / cfg.h_s
+                    closing = np.einsum("cd,cd->c", g, v_own_k - v_nb_k) < 0.0
                     if closing.any():
                         w = np.where(closing, cfg.closing_lead_s, 0.0)  # (C,) [s]
                         lam_k = lam_k + w[:, None, None] * pm.lam_v.reshape(kn, 3, -1)[kk]
                         free_k = free_k + w[:, None] * (pm.b0 @ x0).reshape(kn, 3)[kk]
                         d_nb = d_nb + w[:, None] * v_nb_k
+                        own_k = own_k + w[:, None] * v_own_k
+                r_row = r_j[jj]
+                if cfg.collision_share < 1.0:
+                    # a neighbour heard on time plans too: this vehicle keeps its share of the
+                    # gap, from the point that parts the previous plans (led as the row is)
+                    coop = np.array([j < n_real and not nb_first[j].every_step and nb_first[j].quiet_m == 0.0
+                                     for j in jj], bool)
+                    s_c = np.where(coop, cfg.collision_share, 1.0)  # (C,)
+                    d_nb = d_nb + (1.0 - s_c)[:, None] * (own_k - d_nb)
+                    r_row = s_c * r_row
                 rows_g = list(np.einsum("cd,cdn->cn", g, lam_k))
-                rows_lo = list(r_j[jj] + np.einsum("cd,cd->c", g, d_nb - free_k))
+                rows_lo = list(r_row + np.einsum("cd,cd->c", g, d_nb - free_k))
                 act_ids = [int(nb_ids[j]) for j in jj]
                 act_steps = [int(k) for k in kk]
             mutual = [j for j in range(n_real) if nb_first[j].co_frozen]

@@ -429,6 +429,62 @@ def test_a_vehicle_closing_on_a_neighbour_keeps_room_to_brake_at_the_row() -> No
     assert d1 >= d0 + 0.3 and c1 < c0
 
 
+def _plan_pair_in_lockstep(share: float, steps: int = 12) -> list[tuple[float, float]]:
+    """Two vehicles head-on at 4 m/s, 12 m apart (0.3 m off axis), each planning every step
+    from the other's previous plan (heard on time); per step from the second exchange on: the
+    smallest scaled distance between the two *new* plans [m], and the larger row slack [m]."""
+    cfg = DmpcConfig(collision_share=share, safety_check=False, contingency_s=None, co_freeze_s=None)
+    planners = (DmpcPlanner(0, cfg), DmpcPlanner(1, cfg))
+    state = [(np.array([0.0, 0.0, 10.0]), np.array([4.0, 0.0, 0.0])), (np.array([12.0, 0.3, 10.0]), np.array([-4.0, 0.0, 0.0]))]
+    goals = (state[1][0].copy(), state[0][0].copy())
+    last: list = [None, None]
+    out = []
+    for k in range(steps):
+        new = []
+        for i in (0, 1):
+            other = last[1 - i]
+            nbs = [] if other is None else [dataclasses.replace(other.prediction(), contingency=True)]
+            new.append(planners[i].step(k * cfg.h_s, *state[i], goals[i], nbs))
+        if k >= 2:
+            gap = float(scaled_norm(new[0].pred_pos_enu_m - new[1].pred_pos_enu_m, cfg.scale_m, 2).min())
+            out.append((gap, min(min(r.slack, default=0.0) for r in new)))
+        last = new
+        state = [(r.pred_pos_enu_m[0], r.pred_vel_enu_mps[0]) for r in new]
+    return out
+
+
+def test_shared_rows_keep_two_planning_vehicles_r_plan_apart() -> None:
+    """Paper rows keep r_plan from the other's *previous* plan, so two vehicles that re-plan
+    at once can close to 2·r_plan − θ: their new plans swing together and apart. With
+    ``collision_share`` 0.5 each keeps its half from the plane between the previous plans,
+    and the two new plans stay r_plan apart wherever the rows hold."""
+    r_plan = DmpcConfig().r_plan_m
+    paper = _plan_pair_in_lockstep(1.0)
+    shared = _plan_pair_in_lockstep(0.5)
+    assert min(g for g, _ in paper) < r_plan - 0.5  # the paper's plans swing inside each other
+    assert all(s >= -1e-6 for _, s in shared)
+    assert min(g for g, _ in shared) >= r_plan - 0.01
+
+
+def test_rows_at_every_conflicting_step_keep_a_crossing_neighbour_off_the_whole_plan() -> None:
+    """A neighbour crossing 6 m ahead at 4 m/s: the paper's one row (its first violating step)
+    leaves the plan free to meet it two steps later; ``rows_every_step`` constrains each
+    conflicting step and the plan keeps near r_plan along all of them."""
+    pos = np.array([[6.0, -4.0 + 0.8 * k, 10.0] for k in range(15)])
+    out = {}
+    for every in (False, True):
+        cfg = DmpcConfig(right_hand_rad=0.0, safety_check=False, rows_every_step=every, max_neighbour_slots=30,
+                         contingency_s=None, co_freeze_s=None)
+        p = DmpcPlanner(0, cfg)
+        p.step(0.0, [0, 0, 10], [4.0, 0, 0], [40, 0, 10], [])
+        nb = NeighbourPrediction(7, 0.2, pos, np.tile([0.0, 4.0, 0.0], (15, 1)), cfg.h_s)
+        r = p.step(0.2, [0.8, 0, 10], [4.0, 0, 0], [40, 0, 10], [nb])
+        assert r.solved and set(r.active_constraints) == {7}
+        out[every] = (len(r.constraint_steps), float(scaled_norm(r.pred_pos_enu_m - pos, cfg.scale_m, 2).min()))
+    assert out[False][0] == 1 and out[False][1] < 1.0
+    assert out[True][0] >= 3 and out[True][1] >= DmpcConfig().r_plan_m - 0.4
+
+
 def test_head_on_pair_passes_no_closer_than_r_min() -> None:
     sc = Scenario("head-on", [[0, 0, 10], [30, 0, 10]], [[30, 0, 10], [0, 0, 10]])
     res = simulate(sc, DmpcConfig(), OfflineConfig(max_time_s=40.0))
@@ -501,6 +557,8 @@ def test_mpc_step_is_frozen_and_json_loggable() -> None:
         {"h_s": 0.0}, {"horizon_k": 1}, {"kappa": 16}, {"r_min_m": -1.0}, {"vel_polygon_sides": 5},
         {"solver": "osqp"}, {"qp_mode": "warm"}, {"conflict_steps": "everywhere"}, {"accel_max_mps2": math.inf},
         {"closing_lead_s": -0.5},
+        {"collision_share": 0.0},
+        {"collision_share": 1.5},
         {"workspace_min_enu_m": (0.0, 0.0, 10.0), "workspace_max_enu_m": (10.0, 10.0, 5.0)},
     ],
 )
