@@ -23,6 +23,21 @@ def _run(*args: str):
     return runner.invoke(app, list(args))
 
 
+def test_plan_rows_planes_is_the_planner_that_flies_and_is_logged(tmp_path: Path) -> None:
+    """``--rows planes`` plans with half-gap rows at every conflicting step (as logged in the
+    run's config) and still flies swap4 collision-free; the default logs the paper's rows."""
+    from gcs.analysis.analyze import load_run
+
+    for rows, share, every in (("planes", 0.5, True), ("paper", 1.0, False)):
+        log = tmp_path / f"{rows}.mcap"
+        res = _run("plan", "--scenario", "swap4", "--rows", rows, "--json", "--log", str(log))
+        assert res.exit_code == 0, res.output
+        out = json.loads(res.stdout)
+        assert out["collision_free"] is True and out["all_arrived"] is True
+        dmpc = load_run(log).metadata["config"]["run"]["dmpc"]
+        assert dmpc["collision_share"] == share and dmpc["rows_every_step"] is every
+
+
 def test_plan_swap4_json_log_and_plots(tmp_path: Path) -> None:
     log = tmp_path / "logs" / "swap4.mcap"
     plots = tmp_path / "plots"
@@ -108,6 +123,7 @@ def test_plan_refuses_an_impossible_spacing_up_front() -> None:
         (("--scenario", "swap4", "--log", "run.txt"), ".mcap"),
         (("--from", "nosuchformation", "--to", "A"), "nosuchformation"),
         (("--scenario", "swap4", "--conflict-steps", "bogus"), "conflict-steps"),
+        (("--scenario", "swap4", "--rows", "bogus"), "--rows"),
         (("--scenario", "swap4", "--r-min", "0"), "r-min"),
         (("--scenario", "swap4", "--max-time", "-3"), "max-time"),
         (("--scenario", "swap4", "--solver", "osqp"), "solver"),

@@ -390,6 +390,9 @@ def test_bad_input_is_one_line_before_anything_starts(tmp_path):
     r = runner.invoke(app, [*base, "--assign", "magic"])
     assert r.exit_code == 2
     _one_line_error(r, "magic")
+    r = runner.invoke(app, [*base, "--rows", "bogus"])
+    assert r.exit_code == 2
+    _one_line_error(r, "--rows", "bogus")
     r = runner.invoke(app, [*base, "--jerk-limit", "-2"])
     assert r.exit_code == 2
     _one_line_error(r, "--jerk-limit", "-2")

@@ -12,7 +12,7 @@ import typer
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from core.dmpc import CONFLICT_STEP_MODES, DmpcConfig
+from core.dmpc import COLLISION_ROWS, CONFLICT_STEP_MODES, DmpcConfig, with_collision_rows
 from core.errors import InputError
 from core.offline import OfflineConfig, StallFault
 from gcs.cli.common import console, err_console, handle_errors, print_json
@@ -111,6 +111,10 @@ def plan_cmd(
     autopilot_model: Optional[str] = typer.Option(
         None, "--autopilot-model", help="Plan with this model of the autopilot's closed loop (a `gcs sitl "
         "identify` autopilot-model.json, or 'prior'); use with --vehicle-model arducopter."),
+    rows: str = typer.Option(
+        "paper", "--rows", help="Collision rows: paper (one or two per neighbour, each keeping r_plan from the "
+        "other's last plan) | planes (each keeps half the gap from the plane between the two last plans, at "
+        "every conflicting step; experimental: docs/architecture.md)."),
     stall: Optional[str] = typer.Option(
         None, "--stall", help="IDS@T+S: stop the computers of vehicles IDS (e.g. 0-19 or 0,3,5: one agent "
         "process) at T s for S s; they publish nothing and send no setpoint, their vehicles run their "
@@ -123,6 +127,9 @@ def plan_cmd(
         raise InputError(f"--vehicle-model must be one of {', '.join(VEHICLE_MODELS)}, got {vehicle_model!r}")
 
     cfg = _dmpc_config(r_min, scale_c, conflict_steps, right_hand, solver, qp_mode)
+    if rows not in COLLISION_ROWS:
+        raise InputError(f"--rows must be one of {', '.join(COLLISION_ROWS)}, got {rows!r}")
+    cfg = with_collision_rows(cfg, rows)
     if autopilot_model is not None:
         from gcs.catalog import load_autopilot_model
 

@@ -192,6 +192,9 @@ def transform_cmd(
                                                   "parameters); neighbours then avoid where each vehicle "
                                                   "will fly, not its setpoints. Experimental: not yet safe "
                                                   "when agents stall (docs/architecture.md)"),
+    rows: str = typer.Option("paper", "--rows", help="collision rows: paper (default) or planes (each vehicle "
+                             "keeps half the gap from the plane between its and a neighbour's last plans, at "
+                             "every conflicting step; experimental: docs/architecture.md)"),
     as_json: bool = typer.Option(False, "--json", help="print the summary as JSON on stdout"),
     quiet: bool = typer.Option(False, "--quiet", help="no live table"),
     live: bool = live_option(),
@@ -213,12 +216,16 @@ def transform_cmd(
                           end=end if land else "hold", takeoff_alt_m=takeoff_alt, altitude_m=altitude, k_tight=k_tight, agents_per_process=agents_per_process,
                           exchange=exchange, clock_sync=clock_sync, governor=governor,
                           setpoint_accel_ff=accel_ff, jerk_max_mps3=_jerk(jerk_limit), autopilot_model=autopilot_model,
-                          fault_clock_offset=None if fcv is None else (fcv, fcms))
+                          collision_rows=rows, fault_clock_offset=None if fcv is None else (fcv, fcms))
     if autopilot_model is not None:
         err_console.print(f"[yellow]warning:[/] --autopilot-model is experimental: its setpoints lead the vehicles, "
-                          "and under stalls the fleet comes closer than with the default planner (offline, 40 vehicles, "
-                          "20 stopped 3 s: 1.45 m, the default 2.34 m or more); not for real vehicles",
+                          "and it is not safe when agents stall (offline, 90 stalls of 40 vehicles: 14 inside r_min, "
+                          "worst 0.34 m, the default 18, 0.58 m; with --rows planes 8, 0.79 m); not for real vehicles",
                           highlight=False)
+    if rows == "planes" and autopilot_model is None:
+        err_console.print("[yellow]warning:[/] --rows planes without --autopilot-model plans rows the copters do not "
+                          "fly, and leans on their slack (offline circle -> grid, 40 vehicles, no stall: 0.61 m); "
+                          "use both", highlight=False)
     run_live(cfg, quiet=quiet, as_json=as_json)
 
 

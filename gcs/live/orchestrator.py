@@ -61,7 +61,7 @@ from typing import Any, Callable
 import numpy as np
 
 from core.config import ARRIVAL, LIMITS, LIVE, PORTS, TIMING, RunConfig
-from core.dmpc import DmpcConfig
+from core.dmpc import COLLISION_ROWS, DmpcConfig, with_collision_rows
 from core.errors import ConfigError, GcsError, InputError, SitlError, VehicleError
 from core.governor import SpeedGovernor
 from core.tick import live_dmpc_config
@@ -197,6 +197,8 @@ class TransformConfig:
     #: plan with this model of the autopilot (core.autopilot): a ``gcs sitl identify`` model file
     #: or "prior" (gcs.catalog.load_autopilot_model); None: the vehicles fly their plans exactly
     autopilot_model: str | None = None
+    #: the planner's collision rows (core.dmpc.COLLISION_ROWS): "paper" or "planes"
+    collision_rows: str = "paper"
 
     @property
     def lead_s(self) -> float:
@@ -243,6 +245,8 @@ class TransformConfig:
             v, ms = self.fault_clock_offset
             if not (isinstance(v, int) and v >= 0 and math.isfinite(float(ms))):
                 raise ConfigError(f"--fault-clock-offset wants I@MS, got {v}@{ms}")
+        if self.collision_rows not in COLLISION_ROWS:
+            raise ConfigError(f"--rows must be one of {', '.join(COLLISION_ROWS)}, got {self.collision_rows!r}")
         if self.exchange not in ("near", "all"):
             raise ConfigError(f"--exchange must be near or all, got {self.exchange!r}")
         if self.agents_per_process is not None and self.agents_per_process < 1:
@@ -352,6 +356,8 @@ def preflight(cfg: TransformConfig) -> Plan:
     base = cfg.dmpc if cfg.dmpc is not None else DmpcConfig(jerk_max_mps3=cfg.jerk_max_mps3)
     if cfg.autopilot is not None:
         base = dataclasses.replace(base, autopilot=cfg.autopilot, autopilot_accel_ff=cfg.setpoint_accel_ff)
+    if cfg.collision_rows != "paper":
+        base = with_collision_rows(base, cfg.collision_rows)
     r_min_m = base.r_min_m
     spot_m = spot_spacing_m(r_min_m)
     if cfg.kill_vehicle is not None and not 0 <= cfg.kill_vehicle < n:
