@@ -406,6 +406,21 @@ def test_bad_input_is_one_line_before_anything_starts(tmp_path):
     assert not log.exists(), "nothing may start (no log) on bad input"
 
 
+def test_rows_planes_reaches_the_agents_planner(tmp_path):
+    """--rows planes is the planner the agents get (the preflight's DMPC config, which the
+    agents' config message carries), with the live margin kept; the default is the paper's."""
+    from gcs.live.orchestrator import TransformConfig, preflight
+
+    def plan(**kw):
+        return preflight(TransformConfig(backend="fake", force=True, log_path=str(tmp_path / "x.mcap"), **kw))
+
+    planes = plan(start="M", goal="A", collision_rows="planes").dmpc_cfg
+    paper = plan(start="M", goal="A").dmpc_cfg
+    assert (planes.collision_share, planes.rows_every_step, planes.max_neighbour_slots) == (0.5, True, 30)
+    assert (paper.collision_share, paper.rows_every_step, paper.max_neighbour_slots) == (1.0, False, 10)
+    assert planes.collision_margin_m == paper.collision_margin_m > 0.35
+
+
 def test_altitude_places_generated_formations_and_keeps_the_paper_sets_and_files(tmp_path):
     """--altitude [m] is the height of generated letters and shapes (a vertical one's lowest
     slot), in a transform and in a mission's legs; the paper's sets and formation files keep
