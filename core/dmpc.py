@@ -1080,10 +1080,9 @@ class DmpcPlanner:
                     # every further conflicting step of each neighbour too, after the mode's
                     # rows, closest first: the plan is kept clear of it along the horizon, not
                     # at one step (with collision_share, the plane at each step)
-                    have = set(zip(cands.tolist(), ks.tolist()))
-                    xc, xk = np.nonzero(conflict)
-                    extra = np.array([(c, k) not in have for c, k in zip(xc.tolist(), xk.tolist())], bool)
-                    xc, xk = xc[extra], xk[extra]
+                    rest = conflict.copy()
+                    rest[cands, ks] = False
+                    xc, xk = np.nonzero(rest)
                     if xc.size:
                         n1 = len(cands)
                         cands = np.concatenate([cands, xc])
@@ -1122,8 +1121,8 @@ class DmpcPlanner:
                 if cfg.collision_share < 1.0:
                     # a neighbour heard on time plans too: this vehicle keeps its share of the
                     # gap, from the point that parts the previous plans (led as the row is)
-                    coop = np.array([j < n_real and not nb_first[j].every_step and nb_first[j].quiet_m == 0.0
-                                     for j in jj], bool)
+                    jr = np.minimum(jj, n_real - 1)  # contingency lines (jj >= n_real) never plan
+                    coop = (jj < n_real) & ~np.asarray(nb_every, bool)[jr] & (np.asarray(nb_quiet)[jr] == 0.0)
                     s_c = np.where(coop, cfg.collision_share, 1.0)  # (C,)
                     d_nb = d_nb + (1.0 - s_c)[:, None] * (own_k - d_nb)
                     r_row = s_c * r_row
