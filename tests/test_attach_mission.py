@@ -66,6 +66,35 @@ def test_bad_mission_file_is_one_line_and_nothing_starts(tmp_path):
     assert "Traceback" not in r.stderr and not (tmp_path / "logs").exists()
 
 
+def test_mission_run_takes_the_planner_options_of_transform(tmp_path, monkeypatch):
+    """`gcs mission run --rows planes --autopilot-model prior` flies the mission with that
+    planner (the preflight's DMPC config, which the agents get), warns as transform does, and a
+    bad --rows is one line, exit 2, before anything starts."""
+    from typer.testing import CliRunner
+
+    import gcs.cli.transform as tr
+    from gcs.cli.main import app
+    from gcs.live.orchestrator import preflight
+
+    p = tmp_path / "m.toml"
+    p.write_text('vehicles = 4\nstart = "line"\n[[leg]]\nformation = "grid"\n')
+    seen = []
+    monkeypatch.setattr(tr, "run_live", lambda cfg, **kw: seen.append(cfg))
+    runner = CliRunner()
+    base = ["mission", "run", str(p), "--backend", "fake", "--log", str(tmp_path / "x.mcap"), "--quiet", *FLY]
+    r = runner.invoke(app, [*base, "--rows", "planes", "--autopilot-model", "prior"])
+    assert r.exit_code == 0, r.output
+    assert "--autopilot-model is experimental" in " ".join(r.output.split())
+    dmpc = preflight(seen[-1]).dmpc_cfg
+    assert (dmpc.collision_share, dmpc.rows_every_step, dmpc.max_neighbour_slots) == (0.5, True, 30)
+    assert dmpc.autopilot is not None
+    monkeypatch.undo()
+    r = runner.invoke(app, [*base, "--rows", "bogus"])
+    lines = [ln for ln in r.output.strip().splitlines() if ln.strip()]
+    assert r.exit_code == 2 and lines[-1].startswith("error:") and "--rows" in r.output and "bogus" in r.output, r.output
+    assert "Traceback" not in r.output and not (tmp_path / "x.mcap").exists()
+
+
 def test_shipped_demo_mission_resolves_by_name_and_path():
     m = load_mission("demo", known_methods=("improved-ga",))
     assert m.n == 13 and [leg.name for leg in m.legs] == ["G", "C", "S"]

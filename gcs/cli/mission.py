@@ -8,7 +8,8 @@ import typer
 
 from core.config import LIVE
 from gcs.cli.common import handle_errors
-from gcs.cli.options import live_option, live_port, live_port_option
+from gcs.cli.options import (autopilot_model_option, live_option, live_port, live_port_option, rows_option,
+                              warn_experimental_planner)
 
 mission_app = typer.Typer(help="Missions: several formations flown one after another.", no_args_is_help=True)
 
@@ -38,6 +39,8 @@ def run_cmd(
                                      "(s, wall) is lost"),
     force: bool = typer.Option(False, "--force", help="fly a fleet the capacity estimate says does not fit"),
     cores: Optional[float] = typer.Option(None, "--cores", help="cores to plan the capacity for"),
+    autopilot_model: Optional[str] = autopilot_model_option(),
+    rows: str = rows_option(),
     as_json: bool = typer.Option(False, "--json", help="print the summary as JSON on stdout"),
     quiet: bool = typer.Option(False, "--quiet", help="no live table"),
     live: bool = live_option(),
@@ -53,7 +56,9 @@ def run_cmd(
                           speedup=speedup, log_path=log or str(default_log_path("mission")), land=land,
                           end=end if land else "hold", takeoff_alt_m=takeoff_alt, altitude_m=altitude, seed=seed,
                           first_instance=first_instance, lost_after_wall_s=lost_after, force=force, cores=cores,
-                          live_port=live_port(live, live_port_), agents_per_process=agents_per_process)
+                          live_port=live_port(live, live_port_), agents_per_process=agents_per_process,
+                          autopilot_model=autopilot_model, collision_rows=rows)
+    warn_experimental_planner(autopilot_model, rows)
     run_live(cfg, quiet=quiet, as_json=as_json)
 
 

@@ -13,7 +13,8 @@ from rich.table import Table
 
 from core.config import LIVE
 from gcs.cli.common import console, err_console, handle_errors, print_json
-from gcs.cli.options import live_option, live_port, live_port_option
+from gcs.cli.options import (autopilot_model_option, live_option, live_port, live_port_option, rows_option,
+                              warn_experimental_planner)
 
 
 def _table(orch) -> Table:
@@ -186,15 +187,8 @@ def transform_cmd(
                                  "vehicles that could come within reach soon; the others every second) or all"),
     k_tight: float = typer.Option(10.0, "--k-tight", help="compactness of paper-N / paper-A (the paper's k_tight: "
                                   "10 sparse, 2 compact)"),
-    autopilot_model: Optional[str] = typer.Option(None, "--autopilot-model", help="plan with this model of "
-                                                  "the autopilot's closed loop: a `gcs sitl identify` "
-                                                  "autopilot-model.json, or 'prior' (ArduCopter's default "
-                                                  "parameters); neighbours then avoid where each vehicle "
-                                                  "will fly, not its setpoints. Experimental: not yet safe "
-                                                  "when agents stall (docs/architecture.md)"),
-    rows: str = typer.Option("paper", "--rows", help="collision rows: paper (default) or planes (each vehicle "
-                             "keeps half the gap from the plane between its and a neighbour's last plans, at "
-                             "every conflicting step; experimental: docs/architecture.md)"),
+    autopilot_model: Optional[str] = autopilot_model_option(),
+    rows: str = rows_option(),
     as_json: bool = typer.Option(False, "--json", help="print the summary as JSON on stdout"),
     quiet: bool = typer.Option(False, "--quiet", help="no live table"),
     live: bool = live_option(),
@@ -217,15 +211,7 @@ def transform_cmd(
                           exchange=exchange, clock_sync=clock_sync, governor=governor,
                           setpoint_accel_ff=accel_ff, jerk_max_mps3=_jerk(jerk_limit), autopilot_model=autopilot_model,
                           collision_rows=rows, fault_clock_offset=None if fcv is None else (fcv, fcms))
-    if autopilot_model is not None:
-        err_console.print(f"[yellow]warning:[/] --autopilot-model is experimental: its setpoints lead the vehicles, "
-                          "and it is not safe when agents stall (offline, 90 stalls of 40 vehicles: 14 inside r_min, "
-                          "worst 0.34 m, the default 18, 0.58 m; with --rows planes 8, 0.79 m); not for real vehicles",
-                          highlight=False)
-    if rows == "planes" and autopilot_model is None:
-        err_console.print("[yellow]warning:[/] --rows planes without --autopilot-model plans rows the copters do not "
-                          "fly, and leans on their slack (offline circle -> grid, 40 vehicles, no stall: 0.61 m); "
-                          "use both", highlight=False)
+    warn_experimental_planner(autopilot_model, rows)
     run_live(cfg, quiet=quiet, as_json=as_json)
 
 
