@@ -26,15 +26,14 @@ from typer.testing import CliRunner
 
 from core.dmpc_model import rollout
 from core.tick import Plan
-from gcs.live.agent import Agent
 from gcs.live.agent_config import AgentConfig
 from gcs.live.clock import MissionClock
-from gcs.live.vehicle_link import FakeAgentLink
 from gcs.cli.main import app
 from core.config import SAFETY
 from core.errors import ConfigError, InputError
 from core.separation import verdict_from_tracks
-from gcs.live.exchange import LossConfig, LossyTransport, MemoryNetwork, PredictionExchange
+from gcs.live.exchange import LossConfig
+from gcs.live.inprocess import InProcessFleet, fake_fleet, fly, min_separations, run_and_form
 
 ROOT = Path(__file__).resolve().parent.parent
 BASE_INSTANCE = int(os.environ.get("GCS_TEST_INSTANCE", "70"))
@@ -112,53 +111,17 @@ def test_no_overlapping_poses_is_no_verdict():
 
 
 def _fleet(n_start, n_goal, speedup, loss=None, seed=0, select_near=False, far_period_s=1.0):
-    clock = MissionClock(time.time(), speedup)
-    net = MemoryNetwork()
-    eps = [net.endpoint(i) for i in range(len(n_start))]
-    agents, queues, msgs = [], [], []
-    ids = tuple(range(len(n_start)))
-    for i, s in enumerate(n_start):
-        cfg = AgentConfig(i, ids, f"fake://{s[0]},{s[1]}", (0.0, 0.0, 0.0), "00" * 32, clock.epoch_wall_s, speedup)
-        tr = eps[i] if loss is None else LossyTransport(eps[i], loss, random.Random(seed * 100 + i), time.monotonic)
-        ex = PredictionExchange(i, b"k" * 32, tr, clock, stale_after_s=1.0, far_period_s=far_period_s)
-        if select_near:
-            ex.select_near(cfg.dmpc.neighbour_range_m(), cfg.dmpc.scale_m)
-        link = FakeAgentLink(np.array([s[0], s[1], 0.0]), clock)
-        agents.append(Agent(cfg, link, ex, msgs.append, clock))
-        queues.append(asyncio.Queue())
-    return clock, agents, queues, msgs
+    f = fake_fleet(n_start, speedup, loss=loss, seed=seed, select_near=select_near, far_period_s=far_period_s)
+    return f.clock, f.agents, f.queues, f.msgs
 
 
 async def _run_and_form(agents, queues, starts) -> list:
     """Start the agents' tasks, take every vehicle off to its start slot; returns the tasks."""
-    tasks = [asyncio.create_task(a.run(q)) for a, q in zip(agents, queues)]
-    await asyncio.sleep(0.05)
-    for q, s in zip(queues, starts):
-        q.put_nowait({"type": "takeoff", "slot_enu_m": list(s)})
-    while not all(a.phase == "forming" for a in agents):
-        await asyncio.sleep(0.02)
-    return tasks
+    return await run_and_form(InProcessFleet(agents[0].clock, agents, queues), starts)
 
 
 async def _fly(clock, agents, queues, starts, goals, timeout_s=60.0, on_tick=None):
-    tasks = await _run_and_form(agents, queues, starts)
-    for q, g in zip(queues, goals):
-        q.put_nowait({"type": "goal", "goal_enu_m": list(g)})
-    t0, min_sep = clock(), np.inf
-    while clock() - t0 < timeout_s:
-        live = [a for a in agents if not a.link.dead]
-        pos = np.array([a.link.pos for a in live])
-        d = np.linalg.norm(pos[:, None] - pos[None], axis=2) + np.eye(len(live)) * 1e9
-        min_sep = min(min_sep, float(d.min()))
-        if on_tick:
-            on_tick(clock() - t0, agents, queues)
-        if all(a.phase == "arrived" for a in live):
-            break
-        await asyncio.sleep(0.005)
-    for q in queues:
-        q.put_nowait({"type": "stop"})
-    await asyncio.gather(*tasks)
-    return min_sep
+    return await fly(InProcessFleet(clock, agents, queues), starts, goals, timeout_s=timeout_s, on_tick=on_tick)
 
 
 def test_four_agents_swap_diagonals_collision_free_under_loss_delay_duplication():
@@ -244,13 +207,7 @@ def _scaled(d):
     return d / SAFETY.scale_m
 
 
-def _min_seps(agents):
-    """Smallest pairwise distance now, Euclidean and ellipsoid [m]."""
-    live = [a for a in agents if not a.link.dead]
-    pos = np.array([a.link.pos for a in live])
-    rel = pos[:, None] - pos[None]
-    big = np.eye(len(live)) * 1e9
-    return (float((np.linalg.norm(rel, axis=2) + big).min()), float((np.linalg.norm(_scaled(rel), axis=2) + big).min()))
+_min_seps = min_separations  # smallest pairwise distance now, Euclidean and ellipsoid [m]
 
 
 def test_four_agents_swap_safely_while_their_computer_stalls():
