@@ -242,16 +242,17 @@ def _identify_over_mavlink(backend_args, tmp_path, first, speedup=2):
 
 def test_identify_over_mavlink_on_the_embedded_simulator(tmp_path):
     with lease(1) as first:
-        doc, out = _identify_over_mavlink(["--backend", "builtin"], tmp_path, first, speedup=3)
+        doc, out = _identify_over_mavlink(["--backend", "builtin"], tmp_path, first, speedup=4)
     held = [m for m in doc["maneuvers"] if m["held_out"]]
-    # two fitted maneuvers only, at speedup 3 (0.10-0.14 m RMS held out over three runs, the
-    # plan's assumption 0.52-0.54 m; at speedup 2 0.13-0.15 m, at 4 0.15 m, at speedup 1
-    # 0.05-0.09 m, and with the full set 3 cm, by hand)
+    # two fitted maneuvers only, at speedup 4 (0.10-0.15 m RMS held out over four runs, the
+    # plan's assumption 0.55-0.58 m; ~12 s of wall time where speedup 3 took ~15.5 s, for
+    # 0.10-0.14 m; at speedup 2 0.13-0.15 m, at speedup 1 0.05-0.09 m, and with the full set
+    # 3 cm, by hand)
     assert held and all(m["model_rms_m"] < 0.2 and m["model_rms_m"] * 2.5 < m["plan_rms_m"] for m in held), held
     # the telemetry the agents get is about a stream period old; the fit says how old
     assert 0.0 <= doc["model"]["horizontal"]["delay_s"] < 0.2
     written = json.loads((out / "autopilot-model.json").read_text())
-    assert written["speedup"] == 3.0
+    assert written["speedup"] == 4.0
     # the prior's parameters were read from the vehicle over MAVLink (ArduCopter's defaults here)
     assert written["prior_params"] == {"PSC_JERK_XY": 5.0, "PSC_JERK_Z": 5.0, "WPNAV_ACCEL": 250.0,
                                        "WPNAV_ACCEL_Z": 100.0, "PSC_POSXY_P": 1.0, "PSC_VELXY_P": 2.0,

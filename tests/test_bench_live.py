@@ -7,7 +7,6 @@ No figure here is a timed assertion: a row must say what its summary says.
 
 from __future__ import annotations
 
-import asyncio
 import copy
 import os
 import re
@@ -33,14 +32,25 @@ def _gcs(args, timeout=120):
 
 
 @pytest.fixture(scope="module")
-def summary(tmp_path_factory):
-    """The summary of a real 3-vehicle line → circle transform on the fake backend (~7 s)."""
-    from gcs.live.orchestrator import TransformConfig, run_transform
+def bench_cli(tmp_path_factory):
+    """`gcs bench live -n 2,3` on the fake backend, line → circle at speedup 8: (its completed
+    process, its log folder). Its 3-vehicle run is the summary below: one flight for both (the
+    module flew a run of its own for the summary before, ~6 s more)."""
+    log_dir = tmp_path_factory.mktemp("bench-live")
+    r = _gcs(["bench", "live", "-n", "2,3", "--from", "line", "--to", "circle", "--backend", "fake", "--speedup", "8",
+              "--instance", str(INSTANCE), "--log-dir", str(log_dir)])
+    return r, log_dir
 
-    log = tmp_path_factory.mktemp("bench-live") / "t3.mcap"
-    cfg = TransformConfig(start="line", goal="circle", n=3, backend="fake", speedup=8.0, first_instance=INSTANCE,
-                          force=True, log_path=str(log))
-    s = asyncio.run(run_transform(cfg))
+
+@pytest.fixture(scope="module")
+def summary(bench_cli):
+    """The summary of a real 3-vehicle line → circle transform on the fake backend, as its log
+    keeps it (the summary the run returned, through its JSON copy)."""
+    from gcs.runlog.reader import read_log
+
+    r, log_dir = bench_cli
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    s = read_log(log_dir / "live-n3.mcap").meta("summary")
     assert s["exit_code"] == 0, s.get("error")
     return s
 
@@ -174,13 +184,12 @@ def test_a_signal_stops_the_bench_with_what_it_has(monkeypatch, summary, tmp_pat
 
 
 @pytest.mark.timeout(120)
-def test_cli_fake_backend_prints_two_rows(tmp_path):
-    r = _gcs(["bench", "live", "-n", "2,3", "--backend", "fake", "--speedup", "8", "--instance", str(INSTANCE),
-              "--log-dir", str(tmp_path)])
+def test_cli_fake_backend_prints_two_rows(bench_cli):
+    r, log_dir = bench_cli
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
     rows = [line for line in r.stdout.splitlines() if re.match(r"^\s*[23]\s+PASS\b", line)]
     assert len(rows) == 2, r.stdout
-    assert (tmp_path / "live-n2.mcap").is_file() and (tmp_path / "live-n3.mcap").is_file()
+    assert (log_dir / "live-n2.mcap").is_file() and (log_dir / "live-n3.mcap").is_file()
     assert "Traceback" not in r.stderr
 
 

@@ -79,8 +79,10 @@ def test_a_fleet_that_does_not_fit_is_refused_in_one_line_and_force_flies_it(tmp
     monkeypatch.setattr(capacity, "machine_speed", lambda *a, **k: 1.0)  # the reference machine's costs
     monkeypatch.setattr(capacity, "other_load", lambda *a, **k: capacity.NO_OTHER_LOAD)  # an idle machine
     log = tmp_path / "x.mcap"
+    # at 4 m (not the default 10 m): the forced run flies slowed, in slow motion, and the shorter
+    # take-off took it from 9.4 s of wall time to 8.5 s here
     base = ["transform", "--from", "line", "--to", "V", "-n", "4", "--backend", "fake", "--speedup", "4",
-            "--log", str(log), "--quiet", "--no-land", "--instance", "95"]
+            "--altitude", "4", "--log", str(log), "--quiet", "--no-land", "--instance", "95"]
     r = runner.invoke(app, [*base, "--cores", "0.6"])
     assert r.exit_code == 2, r.output
     lines = [ln for ln in r.output.strip().splitlines() if ln.strip()]

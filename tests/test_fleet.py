@@ -147,8 +147,9 @@ def _mavsdk_link(tmp_path, first):
 
     frame = FleetFrame(GeoPoint(47.397742, 8.545594, 488.0))
     pts = np.array([[0.0, 0.0, 10.0], [6.0, 3.0, 10.0]])
-    specs = make_specs(homes_for_formation(frame, pts), speedup=5.0, first_instance=first, first_sysid=31)
-    backend = BuiltinBackend(extra_args=["--ready-s", "15"])  # pre-arm passes 3 s (wall) after boot
+    # speedup 8 (7.1 s where speedup 5 took 9.4 s), the boot as long in wall time as at 5 with 15 s
+    specs = make_specs(homes_for_formation(frame, pts), speedup=8.0, first_instance=first, first_sysid=31)
+    backend = BuiltinBackend(extra_args=["--ready-s", "24"])  # pre-arm passes 3 s (wall) after boot
     backend.start(specs, tmp_path)
 
     async def go():
@@ -178,7 +179,7 @@ def _mavsdk_link(tmp_path, first):
             await fleet.arm(20)
             await fleet.takeoff(5.0, 30)
             targets = np.array([[2.0, -2.0, 6.0], [9.0, 3.0, 5.0]])
-            reports = await fleet.goto_enu(targets, speed_mps=2.0, time_scale=5.0, timeout_s=30)
+            reports = await fleet.goto_enu(targets, speed_mps=2.0, time_scale=8.0, timeout_s=30)
             assert all(r.arrived for r in reports)
             for t, target in zip(fleet.telemetry(), targets):
                 assert np.linalg.norm(t.pos_enu_m - target) < 0.5

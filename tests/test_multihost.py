@@ -23,6 +23,9 @@ import pytest
 
 N = 3
 HOME = (47.397742, 8.545594, 488.0)
+#: simulators and mission clock at speedup 6 (three vehicles: 3.01-3.04 m apart, 0 % of steps
+#: late, the offsets measured 50.0 / 0.0 ms, in three runs; 11-12.5 s where speedup 4 took 14.4 s)
+SPEEDUP = "6"
 
 
 def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
@@ -72,7 +75,7 @@ def hosts(tmp_path):
             sims.append(subprocess.Popen(
                 ["ip", "netns", "exec", ns, sys.executable, "-m", "sitl.builtin", "-I", "0", "--sysid", str(i + 1),
                  "--home", f"{HOME[0]},{lon:.8f},{HOME[2]},0", "--bind", addr, "--allow-remote",
-                 "--speedup", "4", "--ready-s", "3"],
+                 "--speedup", SPEEDUP, "--ready-s", "3"],
                 stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL))
             log.close()
         lines = ['control = "10.77.0.1"', f"origin = [{HOME[0]}, {HOME[1]}, {HOME[2]}]"]
@@ -114,7 +117,7 @@ def test_agents_on_their_own_hosts_fly_refuse_a_stranger_and_detect_a_host_clock
     orch, fleet, addrs = hosts
     gcs = subprocess.Popen(
         ["ip", "netns", "exec", orch, str(Path(sys.executable).with_name("gcs")), "transform", "--fleet", str(fleet),
-         "--from", "line", "--to", "circle", "-n", str(N), "--altitude", "4", "--speedup", "4", "--json", "--quiet", "--force",
+         "--from", "line", "--to", "circle", "-n", str(N), "--altitude", "4", "--speedup", SPEEDUP, "--json", "--quiet", "--force",
          "--fault-clock-offset", "1@50", "--log", str(tmp_path / "run.mcap")],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
     try:

@@ -203,15 +203,17 @@ def _run_gcs(args, env_extra, timeout=120):
 
 @pytest.mark.timeout(150)
 def test_transform_flies_on_one_packed_simulator_process(tmp_path: Path) -> None:
-    """Four vehicles swap corners of a 16 m square at speedup 4, all four served by one
-    simulator process (vectorised physics)."""
+    """Four vehicles swap corners of a 16 m square at speedup 5 (as the single-process swap in
+    tests/test_transform.py), all four served by one simulator process (vectorised physics)."""
     start = [[0, 0, 10], [16, 16, 10], [16, 0, 10], [0, 16, 10]]
     goal = [start[1], start[0], start[3], start[2]]
     (tmp_path / "s.json").write_text(json.dumps({"points_enu_m": start}))
     (tmp_path / "g.json").write_text(json.dumps({"points_enu_m": goal}))
     log = tmp_path / "packed.mcap"
+    # at speedup 5: 3.02-3.70 m apart in the ellipsoid metric, 0 % of steps late (three runs);
+    # 9.6-11.2 s of wall time where speedup 4 took 12.1 s
     r = _run_gcs(["transform", "--force", "--from", str(tmp_path / "s.json"), "--to", str(tmp_path / "g.json"),
-                  "--assign", "fixed", "--backend", "builtin", "--speedup", "4", "--instance", "412",
+                  "--assign", "fixed", "--backend", "builtin", "--speedup", "5", "--instance", "412",
                   "--log", str(log), "--json", "--no-land"], {"GCS_SIM_VEHICLES_PER_PROCESS": "4"}, timeout=140)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     s = json.loads(r.stdout)

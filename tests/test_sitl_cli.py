@@ -80,8 +80,9 @@ def wait_until(cond, timeout_s):
 
 @pytest.mark.timeout(120)
 def test_smoke_three_vehicles_passes():
+    # speedup 8: arrival errors 0.03-0.06 m as at 5 (0.04-0.05 m), the run 6.1 s where 5 took 9.3 s
     with lease(3) as first:
-        r = runner.invoke(app, ["sitl", "smoke", "-n", "3", "--speedup", "5", "--backend", "builtin",
+        r = runner.invoke(app, ["sitl", "smoke", "-n", "3", "--speedup", "8", "--backend", "builtin",
                                 "--first-instance", str(first), "--json"])
         assert r.exit_code == 0, r.output
         res = json.loads(r.stdout[r.stdout.index("{"):])

@@ -572,14 +572,16 @@ def test_fake_backend_run_logs_everything_and_validates(tmp_path):
 @pytest.mark.timeout(120)
 def test_swap4_style_exchange_on_embedded_simulator(tmp_path):
     """Four vehicles exchange diagonal corners of a 16 m square (fixed assignment, all meet in
-    the middle), flown by the embedded simulator at speedup 5."""
+    the middle), flown by the embedded simulator at speedup 6 (as the killed-simulator swap)."""
     start = [[0, 0, 10], [16, 16, 10], [16, 0, 10], [0, 16, 10]]
     goal = [start[1], start[0], start[3], start[2]]
     (tmp_path / "s.json").write_text(json.dumps({"points_enu_m": start}))
     (tmp_path / "g.json").write_text(json.dumps({"points_enu_m": goal}))
     log_path = tmp_path / "swap.mcap"
+    # at speedup 6: 3.37-4.18 m apart in the ellipsoid metric, 0 % of steps late (three runs; at 5
+    # 3.08 m), 9.0-9.3 s of wall time where speedup 5 took 10.9 s
     r = _run(["transform", *FLY, "--from", str(tmp_path / "s.json"), "--to", str(tmp_path / "g.json"), "--assign", "fixed",
-              "--backend", "builtin", "--speedup", "5", "--instance", str(BASE_INSTANCE), "--log", str(log_path),
+              "--backend", "builtin", "--speedup", "6", "--instance", str(BASE_INSTANCE), "--log", str(log_path),
               "--json", "--no-land"])
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     s = json.loads(r.stdout)
@@ -600,9 +602,11 @@ def test_swap4_style_exchange_on_embedded_simulator(tmp_path):
 @pytest.mark.timeout(150)
 def test_letter_transform_with_20pct_loss_lands(tmp_path):
     """Six vehicles, letter I → letter V with 20 % of prediction datagrams dropped, then land
-    (speedup 4: at 6 the capacity preflight refuses six vehicles on two cores)."""
+    (speedup 5: 2.78-2.93 m apart, at most 0.4 % of steps late in three runs, 10.2-10.8 s of wall
+    time where speedup 4 took 11.9 s; on two cores the capacity estimate fits up to 9 vehicles
+    at 5, 7 at 6)."""
     log_path = tmp_path / "letters.mcap"
-    r = _run(["transform", *LOW, "--from", "I", "--to", "V", "-n", "6", "--backend", "builtin", "--speedup", "4",
+    r = _run(["transform", *LOW, "--from", "I", "--to", "V", "-n", "6", "--backend", "builtin", "--speedup", "5",
               "--instance", str(BASE_INSTANCE + 5), "--log", str(log_path), "--loss", "0.2", "--json", "--seed", "3"],
              timeout=140)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
@@ -622,8 +626,10 @@ def test_letter_transform_with_20pct_loss_lands(tmp_path):
 
 
 #: a compact formation as paper-N's columns at --k-tight 2: slots 4 m apart vertically, 2.0 m in
-#: the ellipsoid metric (c = 2), r_min + 0.5 m
-COMPACT_N = [[0, 0, 10], [0, 0, 14], [0, 0, 18], [0, 0, 22], [4, 0, 18], [8, 0, 14]]
+#: the ellipsoid metric (c = 2), r_min + 0.5 m; the lowest slot at 4 m as LOW's formations (at
+#: 10-22 m instead, with the longer climb and descent, the test took 21-25 s here, at 4-16 m
+#: 20-22 s; 1.99-2.00 m in the ellipsoid metric either way)
+COMPACT_N = [[0, 0, 4], [0, 0, 8], [0, 0, 12], [0, 0, 16], [4, 0, 12], [8, 0, 8]]
 
 
 @pytest.mark.timeout(150)
@@ -634,7 +640,7 @@ def test_compact_formations_fly_live_with_the_autopilot_model(tmp_path):
     paper-N at --k-tight 2 (the default planner churns in such columns: it times out forming this
     one). Collision-free in both metrics from the first pose to the last, take-off and landing
     included, every leg arrived."""
-    goal = [[24, 0, 10], [24, 0, 14], [24, 0, 18], [24, 0, 22], [20, 0, 18], [16, 0, 14]]  # mirrored, 16-24 m on
+    goal = [[24, 0, 4], [24, 0, 8], [24, 0, 12], [24, 0, 16], [20, 0, 12], [16, 0, 8]]  # mirrored, 16-24 m on
     for pts in (COMPACT_N, goal):
         d = [np.linalg.norm((np.array(a) - np.array(b)) / [1, 1, 2]) for i, a in enumerate(pts) for b in pts[:i]]
         assert min(d) == pytest.approx(2.0)  # compact: r_min + 0.5 m apart
