@@ -34,19 +34,11 @@ import numpy as np  # noqa: E402
 from core.config import SAFETY  # noqa: E402
 from gcs.live.inprocess import fake_fleet, fly, min_separations  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from stall_sweep import parse_dmpc  # noqa: E402  (the same --dmpc FIELD=VALUE as the stall sweep)
+
 STARTS = [(0, 0, 10), (16, 16, 10), (16, 0, 10), (0, 16, 10)]
 GOALS = [STARTS[1], STARTS[0], STARTS[3], STARTS[2]]
-
-
-def _dmpc_overrides(items: list[str]) -> dict:
-    out = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep:
-            raise SystemExit(f"error: --dmpc wants FIELD=VALUE, got {item!r}")
-        out[key] = None if value.lower() == "none" else (value.lower() == "true" if value.lower() in ("true", "false")
-                                                         else float(value))
-    return out
 
 
 def run_once(seed: int, stall_ms: float, speedup: float = 3.0, mute_at_s: float = 2.0, mute_s: float = 2.0,
@@ -102,7 +94,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.runs < 1 or args.stall_ms < 0:
         print("error: --runs must be >= 1 and --stall-ms >= 0", file=sys.stderr)
         return 2
-    dmpc = _dmpc_overrides(args.dmpc)
+    try:
+        dmpc = parse_dmpc(args.dmpc)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     runs = []
     t0 = time.monotonic()
     for k in range(args.runs):
