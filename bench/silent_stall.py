@@ -20,66 +20,29 @@ worst separations, the runs closer than 2 m, the runs in which not everyone arri
 from __future__ import annotations
 
 import argparse
-import asyncio
 import dataclasses
 import json
-import random
 import sys
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-import numpy as np  # noqa: E402
-
 from core.config import SAFETY  # noqa: E402
-from gcs.live.inprocess import fake_fleet, fly, min_separations  # noqa: E402
+from gcs.live.inprocess import fly_with_a_silent_neighbour  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from stall_sweep import parse_dmpc  # noqa: E402  (the same --dmpc FIELD=VALUE as the stall sweep)
 
-STARTS = [(0, 0, 10), (16, 16, 10), (16, 0, 10), (0, 16, 10)]
-GOALS = [STARTS[1], STARTS[0], STARTS[3], STARTS[2]]
-
-
-def run_once(seed: int, stall_ms: float, speedup: float = 3.0, mute_at_s: float = 2.0, mute_s: float = 2.0,
-             dmpc: dict | None = None) -> dict:
-    """One run; returns its minimum separations [m], the closest pair and when [s], arrival."""
+def run_once(seed: int, stall_ms: float, dmpc: dict | None = None) -> dict:
+    """One run (stalls seeded by ``seed``); its minima [m], the closest pair and when [s]."""
     def configure(cfg):
         return dataclasses.replace(cfg, dmpc=dataclasses.replace(cfg.dmpc, **dmpc)) if dmpc else cfg
 
-    fleet = fake_fleet(STARTS, speedup, seed=2, configure=configure)
-    a1 = fleet.agents[1]
-    real_publish, real_setpoint = a1.exchange.publish, a1.link.setpoint
-    rng = random.Random(seed)
-    st: dict = {"e": np.inf, "c": np.inf, "stalled_wall_s": 0.0, "next_wall": 0.0}
-
-    async def no_setpoint(p, v, a=None):
-        return None
-
-    def on_tick(t, agents, queues):
-        e, c = min_separations(agents)
-        if c < st["c"]:
-            pos = np.array([a.link.pos for a in agents])
-            d = np.linalg.norm((pos[:, None] - pos[None]) / SAFETY.scale_m, axis=2) + np.eye(len(agents)) * 1e9
-            st["closest"] = [round(t, 2), [int(k) for k in np.unravel_index(np.argmin(d), d.shape)]]
-        st["e"], st["c"] = min(st["e"], e), min(st["c"], c)
-        if "muted" not in st and t >= mute_at_s:
-            st["muted"] = t
-            a1.exchange.publish = lambda pred: None
-            a1.link.setpoint = no_setpoint
-        if "muted" in st and "back" not in st and t >= st["muted"] + mute_s:
-            st["back"] = t
-            a1.exchange.publish, a1.link.setpoint = real_publish, real_setpoint
-        if stall_ms > 0 and mute_at_s - 0.2 <= t <= mute_at_s + 2.3 and time.monotonic() >= st["next_wall"]:
-            d = rng.uniform(0.02, max(0.02, stall_ms / 1e3))
-            st["stalled_wall_s"] += d
-            time.sleep(d)
-            st["next_wall"] = time.monotonic() + rng.uniform(0.02, 0.08)
-
-    asyncio.run(fly(fleet, STARTS, GOALS, on_tick=on_tick))
-    arrived = all(float(np.linalg.norm(a.link.pos - np.array(g))) < 0.5 for a, g in zip(fleet.agents, GOALS))
-    return {"seed": seed, "min_separation_m": round(st["e"], 3), "min_scaled_separation_m": round(st["c"], 3),
-            "closest": st.get("closest"), "all_arrived": arrived, "stalled_wall_s": round(st["stalled_wall_s"], 2)}
+    r = fly_with_a_silent_neighbour(2, stall_ms=stall_ms, stall_seed=seed, configure=configure)
+    return {"seed": seed, "min_separation_m": round(r.min_separation_m, 3),
+            "min_scaled_separation_m": round(r.min_scaled_separation_m, 3),
+            "closest": None if r.closest is None else [r.closest[0], list(r.closest[1])],
+            "all_arrived": r.all_arrived, "stalled_wall_s": round(r.injected_stall_wall_s, 2)}
 
 
 def main(argv: list[str] | None = None) -> int:

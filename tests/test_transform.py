@@ -33,7 +33,8 @@ from core.config import SAFETY
 from core.errors import ConfigError, InputError
 from core.separation import verdict_from_tracks
 from gcs.live.exchange import LossConfig
-from gcs.live.inprocess import InProcessFleet, fake_fleet, fly, min_separations, run_and_form
+from gcs.live.inprocess import (InProcessFleet, fake_fleet, fly, fly_with_a_silent_neighbour, min_separations,
+                               run_and_form)
 
 ROOT = Path(__file__).resolve().parent.parent
 BASE_INSTANCE = int(os.environ.get("GCS_TEST_INSTANCE", "70"))
@@ -203,13 +204,6 @@ def test_silent_neighbour_goes_stale_and_is_avoided_at_its_last_position():
     assert any(m["type"] == "phase" and m["vehicle"] == 1 and m["phase"] == "lost" for m in msgs)
 
 
-def _scaled(d):
-    return d / SAFETY.scale_m
-
-
-_min_seps = min_separations  # smallest pairwise distance now, Euclidean and ellipsoid [m]
-
-
 def test_four_agents_swap_safely_while_their_computer_stalls():
     """The diagonal swap while the whole process (agents and vehicles alike) stalls 20–150 ms
     every 20–80 ms of wall time (mission time runs 6× faster), with 20 % loss:
@@ -222,7 +216,7 @@ def test_four_agents_swap_safely_while_their_computer_stalls():
     next_wall = [time.monotonic()]
 
     def on_tick(t, agents, queues):
-        e, c = _min_seps(agents)
+        e, c = min_separations(agents)
         seps[0], seps[1] = min(seps[0], e), min(seps[1], c)
         if time.monotonic() >= next_wall[0]:  # a stall every 20–80 ms of wall time
             d = rng.uniform(0.02, 0.15)
@@ -274,45 +268,6 @@ def test_a_fleet_whose_steps_run_late_is_slowed_and_still_arrives_apart(tmp_path
     assert "fleet slowed to" in " ".join(r.stderr.split())
 
 
-def _fly_with_a_silent_neighbour(seed: int):
-    """The swap with vehicle 1's agent silent for 2 s (mission) from 2 s; returns the state
-    seen on the way (separations, closest pair, the longest stall of this process), the agents
-    and their messages."""
-    starts = [(0, 0, 10), (16, 16, 10), (16, 0, 10), (0, 16, 10)]
-    goals = [starts[1], starts[0], starts[3], starts[2]]
-    clock, agents, queues, msgs = _fleet(starts, goals, speedup=3.0, seed=seed)
-    a1 = agents[1]
-    real_publish, real_setpoint = a1.exchange.publish, a1.link.setpoint
-    state = {"seps": [np.inf, np.inf], "stale_seen": False, "stall_wall_s": 0.0, "last_wall": None}
-
-    async def no_setpoint(p, v, a=None):
-        return None
-
-    def on_tick(t, agents, queues):
-        now = time.monotonic()
-        if state["last_wall"] is not None and 1.5 <= t <= 5.5:  # this process's longest stall, near the silence
-            state["stall_wall_s"] = max(state["stall_wall_s"], now - state["last_wall"])
-        state["last_wall"] = now
-        e, c = _min_seps(agents)
-        if min(e, c) < min(state["seps"]):  # where and when, for the failure's message
-            pos = np.array([a.link.pos for a in agents])
-            d = np.linalg.norm(_scaled(pos[:, None] - pos[None]), axis=2) + np.eye(len(agents)) * 1e9
-            state["closest"] = (round(t, 2), tuple(int(k) for k in np.unravel_index(np.argmin(d), d.shape)))
-        state["seps"] = [min(state["seps"][0], e), min(state["seps"][1], c)]
-        if "muted" not in state and t >= 2.0:  # about to meet in the middle
-            state["muted"] = t
-            a1.exchange.publish = lambda pred: None
-            a1.link.setpoint = no_setpoint
-        if "muted" in state and "back" not in state:
-            state["stale_seen"] |= 1 in agents[0].exchange.stale_ids(clock())
-            if t >= state["muted"] + 2.0:
-                state["back"] = t
-                a1.exchange.publish, a1.link.setpoint = real_publish, real_setpoint
-
-    asyncio.run(_fly(clock, agents, queues, starts, goals, on_tick=on_tick))
-    return state, agents, goals, msgs
-
-
 def test_a_silent_neighbour_that_comes_back_is_avoided_then_rejoins():
     """Vehicle 1's agent goes silent for 2 s (mission) mid-swap: no predictions out, no new
     setpoints (its vehicle flies the last one), as a frozen companion computer. The others avoid
@@ -325,16 +280,15 @@ def test_a_silent_neighbour_that_comes_back_is_avoided_then_rejoins():
     neighbour while this computer starves"). A separation lost without such a stall fails."""
     tries = []
     for seed in (2, 3):
-        state, agents, goals, msgs = _fly_with_a_silent_neighbour(seed)
-        tries.append({k: state.get(k) for k in ("seps", "closest", "stall_wall_s")})
-        if min(state["seps"]) >= SAFETY.r_min_m or state["stall_wall_s"] <= 0.1:
+        run = fly_with_a_silent_neighbour(seed)
+        tries.append((run.min_separation_m, run.min_scaled_separation_m, run.closest, run.longest_stall_wall_s))
+        if min(run.min_separation_m, run.min_scaled_separation_m) >= SAFETY.r_min_m or run.longest_stall_wall_s <= 0.1:
             break
-    assert "back" in state and state["stale_seen"]
-    assert min(state["seps"]) >= SAFETY.r_min_m, tries
-    a1 = agents[1]
+    assert run.back_s is not None and run.stale_seen
+    assert min(run.min_separation_m, run.min_scaled_separation_m) >= SAFETY.r_min_m, tries
+    a1, msgs = run.fleet.agents[1], run.fleet.msgs
     assert a1.phase != "lost" and not any(m["type"] == "phase" and m["phase"] == "lost" for m in msgs)
-    for a, g in zip(agents, goals):
-        assert np.linalg.norm(a.link.pos - np.array(g)) < 0.5
+    assert run.all_arrived
     tubes = [m["stale_neighbours"] for m in msgs if m["type"] == "step" and m["vehicle"] != 1]
     assert any(1 in s for s in tubes)  # the others planned around it as a silent neighbour
 
