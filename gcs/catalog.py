@@ -106,13 +106,20 @@ def known_names() -> list[str]:
     return _core.known_names(library())
 
 
+#: ``--autopilot-model none``: plan as if the vehicles flew their plans exactly (the paper's planner)
+NO_AUTOPILOT_MODEL = "none"
+
+
 def load_autopilot_model(spec: str | Path):  # noqa: ANN201
     """An autopilot model (``core.autopilot.AutopilotModel``) for the planner: ``"prior"`` (the
     one ArduCopter's default parameters imply), or a JSON file: ``gcs sitl identify``'s
-    ``autopilot-model.json`` (its ``model``) or a bare model. Raises InputError in one line."""
+    ``autopilot-model.json`` (its ``model``) or a bare model; None for ``"none"``
+    (:data:`NO_AUTOPILOT_MODEL`). Raises InputError in one line."""
     from core.autopilot import AutopilotModel, prior_model
     from core.errors import InputError
 
+    if str(spec) == NO_AUTOPILOT_MODEL:
+        return None
     if str(spec) == "prior":
         return prior_model()
     path = Path(spec)

@@ -38,6 +38,23 @@ def test_plan_rows_planes_is_the_planner_that_flies_and_is_logged(tmp_path: Path
         assert dmpc["collision_share"] == share and dmpc["rows_every_step"] is every
 
 
+def test_plan_defaults_to_the_live_planner_when_copters_fly_it_and_the_paper_s_otherwise(tmp_path):
+    """With ``--vehicle-model arducopter`` gcs plan plans as gcs transform does by default (the
+    prior autopilot model, the paper's rows); with the double integrator, the paper's planner
+    (no model); ``--autopilot-model none`` opts the copters out of the model."""
+    from gcs.analysis.analyze import load_run
+
+    cases = ((("--vehicle-model", "arducopter"), True),
+             (("--vehicle-model", "arducopter", "--autopilot-model", "none"), False),
+             ((), False))
+    for k, (args, model) in enumerate(cases):
+        log = tmp_path / f"{k}.mcap"
+        res = _run("plan", "--scenario", "swap4", *args, "--max-time", "3", "--json", "--log", str(log))
+        assert res.exit_code == 0, res.output
+        dmpc = load_run(log).metadata["config"]["run"]["dmpc"]
+        assert (dmpc["autopilot"] is not None) is model and dmpc["collision_share"] == 1.0, (args, dmpc)
+
+
 def test_plan_swap4_json_log_and_plots(tmp_path: Path) -> None:
     log = tmp_path / "logs" / "swap4.mcap"
     plots = tmp_path / "plots"
@@ -193,13 +210,18 @@ def test_bench_dmpc_bad_input(args: tuple[str, ...]) -> None:
 
 def test_plan_with_the_arducopter_model_flies_the_embedded_copters() -> None:
     """``--vehicle-model arducopter``: the same ticks fly the embedded simulator's copters in
-    process, planned as a live fleet plans (its margin). The copters lag and shape their
-    acceleration, so the ticks see tracking errors (the double integrator has none) and the
-    fleet arrives later; it stays apart in both metrics and arrives."""
+    process, planned as a live fleet plans (its margin). Planned without the autopilot model,
+    the copters lag and shape their acceleration, so the ticks see tracking errors (the double
+    integrator has none) and the fleet arrives later; it stays apart in both metrics and
+    arrives. With the model (the default) the prediction is what they fly."""
     ideal = json.loads(_run("plan", "--scenario", "swap4", "--json").stdout)
-    res = _run("plan", "--scenario", "swap4", "--json", "--vehicle-model", "arducopter")
+    res = _run("plan", "--scenario", "swap4", "--json", "--vehicle-model", "arducopter", "--autopilot-model", "none")
     assert res.exit_code == 0, res.output
     out = json.loads(res.stdout)
+    modelled = json.loads(_run("plan", "--scenario", "swap4", "--json", "--vehicle-model", "arducopter").stdout)
+    # by default the planner models the copters' loop: it predicts what they fly
+    assert modelled["collision_free"] is True and modelled["all_arrived"] is True
+    assert modelled["max_tracking_error_m"] < 0.25 * out["max_tracking_error_m"], (modelled, out)
     assert out["vehicle_model"] == "arducopter" and ideal["vehicle_model"] == "double-integrator"
     assert out["collision_free"] is True and out["all_arrived"] is True and out["max_final_error_m"] <= 0.3
     assert out["min_scaled_separation_m"] >= 1.5 and out["separation"]["collision_free"] is True

@@ -341,19 +341,34 @@ def test_bad_input_is_one_line_before_anything_starts(tmp_path):
     assert not log.exists(), "nothing may start (no log) on bad input"
 
 
-def test_rows_planes_reaches_the_agents_planner(tmp_path):
-    """--rows planes is the planner the agents get (the preflight's DMPC config, which the
-    agents' config message carries), with the live margin kept; the default is the paper's."""
+def test_the_default_planner_is_the_autopilot_model_and_none_opts_out(tmp_path):
+    """The agents' planner (the preflight's DMPC config, which their config message carries):
+    by default ArduCopter's prior model with the paper's rows; --autopilot-model none gives the
+    paper's planner, --rows planes the planes' rows, with either; the live margin is kept in
+    every case, and each run says what it plans with when it is not the default."""
+    from core.autopilot import prior_model
     from gcs.live.orchestrator import TransformConfig, preflight
 
-    def plan(**kw):
-        return preflight(TransformConfig(backend="fake", force=True, log_path=str(tmp_path / "x.mcap"), **kw))
+    def cfg(**kw):
+        return TransformConfig(start="M", goal="A", backend="fake", force=True, log_path=str(tmp_path / "x.mcap"), **kw)
 
-    planes = plan(start="M", goal="A", collision_rows="planes").dmpc_cfg
-    paper = plan(start="M", goal="A").dmpc_cfg
-    assert (planes.collision_share, planes.rows_every_step, planes.max_neighbour_slots) == (0.5, True, 30)
-    assert (paper.collision_share, paper.rows_every_step, paper.max_neighbour_slots) == (1.0, False, 10)
-    assert planes.collision_margin_m == paper.collision_margin_m > 0.35
+    def plan(**kw):
+        return preflight(cfg(**kw)).dmpc_cfg
+
+    default, none, planes, planes_only = (plan(), plan(autopilot_model="none"), plan(collision_rows="planes"),
+                                          plan(autopilot_model="none", collision_rows="planes"))
+    for c in (planes, planes_only):
+        assert (c.collision_share, c.rows_every_step, c.max_neighbour_slots) == (0.5, True, 30)
+    for c in (default, none):
+        assert (c.collision_share, c.rows_every_step, c.max_neighbour_slots) == (1.0, False, 10)
+    assert default.autopilot == planes.autopilot == prior_model()
+    assert none.autopilot is None and planes_only.autopilot is None
+    assert len({c.collision_margin_m for c in (default, none, planes, planes_only)}) == 1
+    assert default.collision_margin_m > 0.35
+    assert cfg().planner_warnings() == []
+    assert ["--autopilot-model none" in w for w in cfg(autopilot_model="none").planner_warnings()] == [True]
+    assert ["experimental" in w for w in cfg(collision_rows="planes").planner_warnings()] == [True]
+    assert len(cfg(autopilot_model="none", collision_rows="planes").planner_warnings()) == 2
 
 
 def test_altitude_places_generated_formations_and_keeps_the_paper_sets_and_files(tmp_path):

@@ -66,6 +66,8 @@ class LiveBenchConfig:
     port_wait_wall_s: float = 20.0
     agents_per_process: int | None = None  #: logical agents per OS process (TransformConfig's)
     exchange: str = "near"  #: the exchange's neighbour selection (TransformConfig's)
+    autopilot_model: str | None = "prior"  #: the planner's autopilot model (TransformConfig's)
+    collision_rows: str = "paper"  #: the planner's collision rows (TransformConfig's)
 
     def __post_init__(self) -> None:
         if not self.sizes or any(int(s) < 1 for s in self.sizes):
@@ -84,7 +86,8 @@ class LiveBenchConfig:
         return TransformConfig(start=self.start, goal=self.goal, n=n, backend=self.backend,
                                ardupilot_path=self.ardupilot_path, speedup=self.speedup, log_path=log_path,
                                first_instance=self.first_instance, force=True,
-                               agents_per_process=self.agents_per_process, exchange=self.exchange, **extra)
+                               agents_per_process=self.agents_per_process, exchange=self.exchange,
+                               autopilot_model=self.autopilot_model, collision_rows=self.collision_rows, **extra)
 
 
 @dataclass(frozen=True)
@@ -504,5 +507,7 @@ def notes(result: LiveBenchResult) -> list[str]:
         flown = len(result.rows)
         out.append(f"interrupted: {flown} of {len(result.config.sizes)} sizes begun; the rest not flown")
     out.append(LEGEND)
+    tc = result.config.transform_config(result.config.sizes[0])
+    out.append(f"planner: autopilot model {tc.autopilot_model if tc.autopilot is not None else 'none'}, {tc.collision_rows} rows")
     out.append(f"logs: {result.log_dir}")
     return out

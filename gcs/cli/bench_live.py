@@ -10,6 +10,7 @@ from rich.console import Console
 from rich.markup import escape
 
 from gcs.cli.common import console, err_console, handle_errors, print_json
+from gcs.cli.options import autopilot_model_option, rows_option
 
 
 def bench_live_cmd(
@@ -31,6 +32,8 @@ def bench_live_cmd(
                                                      "process (default: one each up to 16 vehicles, else one "
                                                      "process per core)"),
     exchange: str = typer.Option("near", "--exchange", help="prediction exchange: near (core.reach) or all"),
+    autopilot_model: Optional[str] = autopilot_model_option(),
+    rows: str = rows_option(),
 ) -> None:
     """The live transform at each fleet size: CPU per vehicle, datagrams, timing, separation, PASS/FAIL.
 
@@ -45,8 +48,9 @@ def bench_live_cmd(
 
     cfg = LiveBenchConfig(sizes=parse_sizes(sizes), start=from_, goal=to, backend=backend, ardupilot_path=ardupilot,
                           speedup=speedup, first_instance=first_instance, transform_timeout_s=timeout_s,
-                          log_dir=log_dir, agents_per_process=agents_per_process, exchange=exchange)
-    cfg.transform_config(cfg.sizes[0])  # its checks (speedup, instance) before the slower preflight
+                          log_dir=log_dir, agents_per_process=agents_per_process, exchange=exchange,
+                          autopilot_model=autopilot_model, collision_rows=rows)
+    cfg.transform_config(cfg.sizes[0])  # its checks (speedup, instance, planner) before the slower preflight
     result = _run(cfg)
     if as_json:
         print_json({"config": dataclasses.asdict(cfg), "log_dir": result.log_dir, "interrupted": result.interrupted,

@@ -8,8 +8,7 @@ import typer
 
 from core.config import LIVE
 from gcs.cli.common import handle_errors
-from gcs.cli.options import (autopilot_model_option, live_option, live_port, live_port_option, rows_option,
-                              warn_experimental_planner)
+from gcs.cli.options import autopilot_model_option, live_option, live_port, live_port_option, rows_option
 
 mission_app = typer.Typer(help="Missions: several formations flown one after another.", no_args_is_help=True)
 
@@ -58,7 +57,6 @@ def run_cmd(
                           first_instance=first_instance, lost_after_wall_s=lost_after, force=force, cores=cores,
                           live_port=live_port(live, live_port_), agents_per_process=agents_per_process,
                           autopilot_model=autopilot_model, collision_rows=rows)
-    warn_experimental_planner(autopilot_model, rows)
     run_live(cfg, quiet=quiet, as_json=as_json)
 
 

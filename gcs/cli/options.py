@@ -43,30 +43,17 @@ def live_port(live: bool, port: Optional[int]) -> Optional[int]:
 
 
 def autopilot_model_option() -> Any:
-    """``--autopilot-model M``: plan with a model of the autopilot's closed loop (live runs)."""
-    return typer.Option(None, "--autopilot-model", help="plan with this model of the autopilot's closed loop: a "
-                        "`gcs sitl identify` autopilot-model.json, or 'prior' (ArduCopter's default parameters); "
-                        "neighbours then avoid where each vehicle will fly, not its setpoints. Experimental: not "
-                        "yet safe when agents stall (docs/architecture.md)")
+    """``--autopilot-model M``: the planner's model of the autopilot's closed loop (live runs)."""
+    return typer.Option("prior", "--autopilot-model", help="plan with this model of the autopilot's closed loop: "
+                        "'prior' (ArduCopter's default parameters; the default), a `gcs sitl identify` "
+                        "autopilot-model.json (for an airframe or parameters of your own), or 'none' (the plans "
+                        "flown exactly, the paper's planner); neighbours avoid where each vehicle will fly, not "
+                        "its setpoints (docs/architecture.md)")
 
 
 def rows_option() -> Any:
     """``--rows paper|planes``: the planner's collision rows (live runs)."""
-    return typer.Option("paper", "--rows", help="collision rows: paper (default) or planes (each vehicle keeps "
-                        "half the gap from the plane between its and a neighbour's last plans, at every "
-                        "conflicting step; experimental: docs/architecture.md)")
-
-
-def warn_experimental_planner(autopilot_model: Optional[str], rows: str) -> None:
-    """The warnings a live run with ``--autopilot-model`` or ``--rows planes`` prints first."""
-    from gcs.cli.common import err_console
-
-    if autopilot_model is not None:
-        err_console.print("[yellow]warning:[/] --autopilot-model is experimental: its setpoints lead the vehicles, "
-                          "and it is not safe when agents stall (offline, 90 stalls of 40 vehicles: 14 inside r_min, "
-                          "worst 0.34 m, the default 18, 0.58 m; with --rows planes 8, 0.79 m); not for real vehicles",
-                          highlight=False)
-    if rows == "planes" and autopilot_model is None:
-        err_console.print("[yellow]warning:[/] --rows planes without --autopilot-model plans rows the copters do not "
-                          "fly, and leans on their slack (offline circle -> grid, 40 vehicles, no stall: 0.61 m); "
-                          "use both", highlight=False)
+    return typer.Option("paper", "--rows", help="collision rows: paper (default: one or two rows per neighbour, "
+                        "keeping r_plan from its last plan) or planes (each vehicle keeps half the gap from the plane "
+                        "between its and a neighbour's last plans, at every conflicting step; experimental: "
+                        "docs/architecture.md, 'The live default')")

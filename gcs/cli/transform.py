@@ -13,8 +13,7 @@ from rich.table import Table
 
 from core.config import LIVE
 from gcs.cli.common import console, err_console, handle_errors, print_json
-from gcs.cli.options import (autopilot_model_option, live_option, live_port, live_port_option, rows_option,
-                              warn_experimental_planner)
+from gcs.cli.options import autopilot_model_option, live_option, live_port, live_port_option, rows_option
 
 
 def _table(orch) -> Table:
@@ -211,7 +210,6 @@ def transform_cmd(
                           exchange=exchange, clock_sync=clock_sync, governor=governor,
                           setpoint_accel_ff=accel_ff, jerk_max_mps3=_jerk(jerk_limit), autopilot_model=autopilot_model,
                           collision_rows=rows, fault_clock_offset=None if fcv is None else (fcv, fcms))
-    warn_experimental_planner(autopilot_model, rows)
     run_live(cfg, quiet=quiet, as_json=as_json)
 
 

@@ -36,6 +36,7 @@ from __future__ import annotations
 import math
 import os
 import time
+import dataclasses
 from dataclasses import dataclass
 from typing import Callable
 
@@ -117,9 +118,27 @@ class CostModel:
     #: grew (tubes, the far flag); 10 µs before, which read this VM as ×1.4-1.5 while its DMPC
     #: step read ×0.92-0.99, and refused 13 vehicles on ArduPilot SITL that flew on 1.24 cores
     ref_datagram_cpu_s: float = 14.5e-6
+    #: each DMPC step's CPU beyond the paper's planner [CPU s, reference machine]: 0, or
+    #: :data:`PLANES_STEP_EXTRA_CPU_S` with the planes' rows (:meth:`for_rows`)
+    step_extra_cpu_s: float = 0.0
+
+    def for_rows(self, rows: str) -> "CostModel":
+        """This model for a fleet planning with the collision rows ``rows`` (core.dmpc.COLLISION_ROWS)."""
+        return dataclasses.replace(self, step_extra_cpu_s=PLANES_STEP_EXTRA_CPU_S if rows == "planes" else 0.0)
 
 
 COSTS = CostModel()
+
+#: The planes' rows (``--rows planes``: a row at every conflicting step, up to 30 neighbours) cost this much more CPU per DMPC step than the paper's rows [CPU s, reference
+#: machine], counted in the demand. Measured side by side on the embedded simulator, machine
+#: ×0.91, grid -> O, the step's solve p50 (planes against paper): 13 vehicles 1.53 / 1.21 ms,
+#: 25 2.52 / 1.35, 30 2.32 / 2.15, 36 2.24 / 1.87 (0.51 ms more on average). The agents' CPU a
+#: step varied more between runs than between the planners: at 25 0.96 ms more, at 30 9.70 /
+#: 9.72 ms, at 36 8.62 / 8.98 (the planes' fleets arrive sooner). Not counted in an agent
+#: process's steps (:attr:`CostModel.agent_process_steps_max`, fitted to the paper's rows): at
+#: full speed (--no-governor) the planes' fleets of 30, 36 and 40 in two processes had 0 % late
+#: steps (lateness p99 7, 10, 120 ms)
+PLANES_STEP_EXTRA_CPU_S = 0.5e-3
 
 
 #: up to this many vehicles on one machine, each agent has its own process (as on companion
@@ -163,6 +182,7 @@ class CapacityEstimate:
     fits_beside_others: bool = True
     process_steps_cores: float = 0.0  #: the largest agent process's DMPC steps [cores]
     process_steps_max: float = COSTS.agent_process_steps_max  #: the model's limit on them [cores]
+    model: CostModel = COSTS  #: the costs it was estimated with (its planner's: CostModel.for_rows)
 
     @property
     def demand_cores(self) -> float:
@@ -461,8 +481,10 @@ def process_steps_cores(n: int, speedup: float, backend: str, speed: float, mode
 
 def _packed_steps_cores(n: int, speedup: float, backend: str, speed: float, model: CostModel, cores: int,
                         scale: float) -> float:
-    """The packed agents' DMPC steps, all of them [cores]: their demand less the fixed part."""
-    return _demand(n, speedup, backend, speed, model, cores, scale)[0] - n * model.agent_packed_fixed * speed
+    """The packed agents' DMPC steps, all of them [cores]: their demand less the fixed part, in
+    the paper's rows' costs (the limit on them was fitted so: :data:`PLANES_STEP_EXTRA_CPU_S`)."""
+    paper = dataclasses.replace(model, step_extra_cpu_s=0.0)
+    return _demand(n, speedup, backend, speed, paper, cores, scale)[0] - n * model.agent_packed_fixed * speed
 
 
 def _agent_processes_fit(n: int, speedup: float, backend: str, speed: float, model: CostModel, cores: int,
@@ -480,7 +502,7 @@ def _demand(n: int, speedup: float, backend: str, speed: float, model: CostModel
     fixed = model.agent_packed_fixed if packed else model.agent_fixed
     per_x = model.agent_packed_per_x if packed else model.agent_per_x
     dgram = model.datagram_cpu_s * (model.datagram_packed_share if packed else 1.0)
-    agent = fixed + scale * (per_x * x + 5.0 * x * max(n - 1, 0) * dgram)
+    agent = fixed + scale * (per_x * x + 5.0 * x * (max(n - 1, 0) * dgram + model.step_extra_cpu_s))
     if backend == "ardupilot":
         sims = n * (model.ardupilot_fixed + model.ardupilot_per_x * x)
     elif backend in ("fake", "attached"):  # point masses inside the agents; someone else's vehicles
@@ -520,7 +542,7 @@ def estimate(n: int, speedup: float, backend: str = "builtin", *, cores: int | N
     beside = _fits_beside(n, speedup, backend, speed, model, cores, usable, others)
     steps = process_steps_cores(n, speedup, backend, speed, model, cores)
     return CapacityEstimate(n, float(speedup), backend, cores, speed, a, s, o, usable, max_n,
-                            others if others.busy else None, beside, steps, model.agent_process_steps_max)
+                            others if others.busy else None, beside, steps, model.agent_process_steps_max, model)
 
 
 def _largest_fitting(fits: Callable[[int], bool], starts: tuple[int, ...] = (1,)) -> int:
@@ -548,20 +570,21 @@ def _regime_starts(cores: int) -> tuple[int, ...]:
     return (1, max(1, int(cores)) + 1, SOLO_AGENTS_MAX_ARDUPILOT + 1, SOLO_AGENTS_MAX + 1)
 
 
-def _demand_of(est: CapacityEstimate, scale: float, model: CostModel, n: int | None = None) -> float:
-    """Cores the run of ``est`` (or of ``n`` vehicles like it) needs at speed ``scale``."""
-    return sum(_demand(est.n if n is None else n, est.speedup, est.backend, est.speed_factor, model, est.cores,
-                       scale))
+def _demand_of(est: CapacityEstimate, scale: float, model: CostModel | None, n: int | None = None) -> float:
+    """Cores the run of ``est`` (or of ``n`` vehicles like it) needs at speed ``scale`` (costs:
+    ``model``, else the estimate's own)."""
+    return sum(_demand(est.n if n is None else n, est.speedup, est.backend, est.speed_factor, model or est.model,
+                       est.cores, scale))
 
 
-def _fits_at(est: CapacityEstimate, scale: float, model: CostModel, n: int | None = None) -> bool:
+def _fits_at(est: CapacityEstimate, scale: float, model: CostModel | None, n: int | None = None) -> bool:
     """The run of ``est`` (or of ``n`` vehicles like it) fits at speed ``scale``, beside the
-    machine's other work."""
-    return _fits(est.n if n is None else n, est.speedup, est.backend, est.speed_factor, model, est.cores,
-                 est.usable_cores, est.others or NO_OTHER_LOAD, scale)
+    machine's other work (costs: ``model``, else the estimate's own)."""
+    return _fits(est.n if n is None else n, est.speedup, est.backend, est.speed_factor, model or est.model,
+                 est.cores, est.usable_cores, est.others or NO_OTHER_LOAD, scale)
 
 
-def start_scale(est: CapacityEstimate, scale_min: float, model: CostModel = COSTS) -> float:
+def start_scale(est: CapacityEstimate, scale_min: float, model: CostModel | None = None) -> float:
     """The fleet's speed scale to start a run with (:mod:`core.governor`): 1 when ``est`` fits,
     else the largest scale in [``scale_min``, 1] at which the dilated agents fit (two decimals,
     rounded down), ``scale_min`` when none does. An over-capacity run (``--force``) then starts
@@ -582,17 +605,17 @@ def start_scale(est: CapacityEstimate, scale_min: float, model: CostModel = COST
     return max(scale_min, math.floor(lo * 100) / 100)
 
 
-def fits_slowest(est: CapacityEstimate, scale_min: float, model: CostModel = COSTS) -> bool:
+def fits_slowest(est: CapacityEstimate, scale_min: float, model: CostModel | None = None) -> bool:
     """Whether the run of ``est`` fits slowed to ``scale_min`` (the slowest the governor goes)."""
     return _fits_at(est, scale_min, model)
 
 
-def slowest_demand_cores(est: CapacityEstimate, scale_min: float, model: CostModel = COSTS) -> float:
+def slowest_demand_cores(est: CapacityEstimate, scale_min: float, model: CostModel | None = None) -> float:
     """Cores the run of ``est`` needs slowed to ``scale_min`` (the slowest the governor goes)."""
     return _demand_of(est, scale_min, model)
 
 
-def forced_max_n(est: CapacityEstimate, scale_min: float, model: CostModel = COSTS) -> int:
+def forced_max_n(est: CapacityEstimate, scale_min: float, model: CostModel | None = None) -> int:
     """The largest fleet ``--force`` may fly at ``est``'s speedup: slowed to ``scale_min`` it
     fits (its demand is at most the usable share of the cores, beside the machine's other work).
     Beyond it the agents starve even in slow motion: 100 vehicles on 2 cores, slowed to 20 %

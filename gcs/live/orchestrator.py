@@ -194,10 +194,11 @@ class TransformConfig:
     agents_per_process: int | None = None
     #: serve the run live to Foxglove on 127.0.0.1:live_port (gcs.runlog.live; 0: any free port)
     live_port: int | None = None
-    #: plan with this model of the autopilot (core.autopilot): a ``gcs sitl identify`` model file
-    #: or "prior" (gcs.catalog.load_autopilot_model); None: the vehicles fly their plans exactly
-    autopilot_model: str | None = None
-    #: the planner's collision rows (core.dmpc.COLLISION_ROWS): "paper" or "planes"
+    #: plan with this model of the autopilot (core.autopilot): "prior" (ArduCopter's default
+    #: parameters, the default), a ``gcs sitl identify`` model file
+    #: (gcs.catalog.load_autopilot_model); "none" or None: the vehicles fly their plans exactly
+    autopilot_model: str | None = "prior"
+    #: the planner's collision rows (core.dmpc.COLLISION_ROWS): "paper" or "planes" (experimental)
     collision_rows: str = "paper"
 
     @property
@@ -213,6 +214,26 @@ class TransformConfig:
             return self.autopilot.horizontal.delay_s
         jerk = self.dmpc.jerk_max_mps3 if self.dmpc is not None else self.jerk_max_mps3
         return LIVE.setpoint_lead_s if jerk is None else 0.0
+
+    def planner_warnings(self) -> list[str]:
+        """What a run says first about its planner (logged as warnings): when it is not the
+        default, or the default model may not be the vehicles' (a fleet file's vehicles)."""
+        out = []
+        if self.autopilot is None:
+            out.append("--autopilot-model none plans as if the copters flew their plans exactly: offline, with no "
+                       "fault, it came inside r_min at 60 vehicles (grid -> A: 1.06 m) and 100 (circle -> grid: "
+                       "0.44 m), where the default kept 2.0 m or more")
+        if self.collision_rows == "planes" and self.autopilot is None:
+            out.append("--rows planes without an autopilot model plans rows the copters do not fly, and leans on "
+                       "their slack (offline circle -> grid, 40 vehicles, no stall: 0.61 m); use both")
+        elif self.collision_rows == "planes":
+            out.append("--rows planes is experimental: offline, fewer fleets came inside r_min after a stall (8 of 90 "
+                       "against the default's 14), but 4 vehicles swapping with no fault came to 1.18 m when their "
+                       "setpoints were 45-50 ms off the model's timing (docs/architecture.md, \"The live default\")")
+        if self.autopilot_model == "prior" and self.fleet_file is not None:
+            out.append("planning with ArduCopter's default-parameter model ('prior'); for vehicles with other "
+                       "tuning or airframes, fit one (`gcs sitl identify`) and pass it as --autopilot-model FILE")
+        return out
 
     @property
     def autopilot(self):  # noqa: ANN201
@@ -489,9 +510,10 @@ def preflight(cfg: TransformConfig) -> Plan:
         legs.append(Leg("return", back, 0.0, None, "fixed", fixed=True))
     # else, when the last formation's ground projection would put two vehicles on one spot, a
     # landing leg is added at the end of the run, from each vehicle's slot (landing_leg)
-    from gcs.live.capacity import estimate
+    from gcs.live.capacity import COSTS, estimate
 
-    capacity = estimate(n, cfg.speedup, backend.kind, cores=cfg.cores)
+    # the planes' rows cost more CPU a step than the paper's (gcs.live.capacity.PLANES_STEP_EXTRA_CPU_S)
+    capacity = estimate(n, cfg.speedup, backend.kind, cores=cfg.cores, model=COSTS.for_rows(cfg.collision_rows))
     beside = (f" beside other work ({capacity.others.describe()}, their fair share of the cores)"
               if capacity.others is not None else "")
     if not capacity.fits and not cfg.force:
@@ -1154,6 +1176,8 @@ class Orchestrator:
             self.spawn_agents(ctl_port)
             self.echo(f"starting {self.n} vehicles ({self.plan.backend_note}), {len(self._agent_processes())} agent "
                       f"processes, log {self.log_path}")
+            for text in self.cfg.planner_warnings():
+                self.event("warning", text)
             cap = self.plan.capacity
             if cap is not None:
                 self.echo(cap.line() + ("" if cap.fits else " — over capacity, flying anyway (--force)"))
@@ -1737,6 +1761,9 @@ class Orchestrator:
             "completed": completed,
             "start": self.plan.start_name, "goal": self.plan.goal_name, "n": self.n,
             "backend": self.plan.backend.kind, "speedup": self.cfg.speedup,
+            # the planner: its model of the autopilot ("none": the plans flown exactly) and rows
+            "planner": {"autopilot_model": str(self.cfg.autopilot_model) if self.cfg.autopilot is not None else "none",
+                        "rows": self.cfg.collision_rows},
             "r_min_m": safety.r_min_m, "scale_z_c": safety.scale_z_c,
             "min_separation_m": sep.min_euclidean_m if sep.judged else None,
             "min_separation_pair": None if sep.pair_euclidean is None else list(sep.pair_euclidean),

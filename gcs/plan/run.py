@@ -155,6 +155,9 @@ def run_plan(
         from sitl.builtin.model import ArduCopterModel
 
         cfg = live_dmpc_config(cfg, [scenario.goal_enu_m])
+        # no lead with an autopilot model either: live, the setpoints lead by its delay to make up
+        # for the MAVLink link, which the copters in process do not have (led by it offline, 4
+        # vehicles swapping with the planes' rows came to 1.18 m: docs/architecture.md, "The live default")
         model = ArduCopterModel(lead_s=LIVE.setpoint_lead_s if cfg.jerk_max_mps3 is None else 0.0)
     logger = None
     on_step = None
