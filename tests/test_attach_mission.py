@@ -67,10 +67,9 @@ def test_bad_mission_file_is_one_line_and_nothing_starts(tmp_path):
 
 
 def test_mission_run_takes_the_planner_options_of_transform(tmp_path, monkeypatch):
-    """`gcs mission run` flies the mission with transform's planner (the preflight's DMPC config,
-    which the agents get): by default the prior model with the paper's rows, `--autopilot-model
-    none --rows planes` warns as transform does, and a bad --rows is one line, exit 2, before
-    anything starts."""
+    """`gcs mission run --rows planes --autopilot-model prior` flies the mission with that
+    planner (the preflight's DMPC config, which the agents get) and warns as transform does; by
+    default the paper's planner; a bad --rows is one line, exit 2, before anything starts."""
     from typer.testing import CliRunner
 
     import gcs.cli.transform as tr
@@ -83,18 +82,17 @@ def test_mission_run_takes_the_planner_options_of_transform(tmp_path, monkeypatc
     monkeypatch.setattr(tr, "run_live", lambda cfg, **kw: seen.append(cfg))
     runner = CliRunner()
     base = ["mission", "run", str(p), "--backend", "fake", "--log", str(tmp_path / "x.mcap"), "--quiet", *FLY]
+    r = runner.invoke(app, [*base, "--rows", "planes", "--autopilot-model", "prior"])
+    assert r.exit_code == 0, r.output
+    assert "--rows planes is experimental" in " ".join(seen[-1].planner_warnings(4))
+    dmpc = preflight(seen[-1]).dmpc_cfg
+    assert (dmpc.collision_share, dmpc.rows_every_step, dmpc.max_neighbour_slots) == (0.5, True, 30)
+    assert dmpc.autopilot is not None
     r = runner.invoke(app, base)
     assert r.exit_code == 0, r.output
-    assert seen[-1].planner_warnings() == []
+    assert seen[-1].planner_warnings(4) == []
     dmpc = preflight(seen[-1]).dmpc_cfg
-    assert (dmpc.collision_share, dmpc.rows_every_step, dmpc.max_neighbour_slots) == (1.0, False, 10)
-    assert dmpc.autopilot is not None
-    r = runner.invoke(app, [*base, "--rows", "planes", "--autopilot-model", "none"])
-    assert r.exit_code == 0, r.output
-    said = " ".join(seen[-1].planner_warnings())
-    assert "--autopilot-model none plans as if" in said and "--rows planes without an autopilot model" in said
-    dmpc = preflight(seen[-1]).dmpc_cfg
-    assert dmpc.autopilot is None and dmpc.rows_every_step
+    assert dmpc.autopilot is None and not dmpc.rows_every_step
     monkeypatch.undo()
     r = runner.invoke(app, [*base, "--rows", "bogus"])
     lines = [ln for ln in r.output.strip().splitlines() if ln.strip()]

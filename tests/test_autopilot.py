@@ -368,7 +368,7 @@ def test_a_transform_with_the_model_sends_its_setpoints_ahead_by_the_model_delay
     cfg = TransformConfig(start="M", goal="A", autopilot_model=str(f))
     assert cfg.autopilot == model and cfg.lead_s == pytest.approx(model.horizontal.delay_s)
     assert TransformConfig(start="M", goal="A", autopilot_model=str(f), setpoint_lead_s=0.0).lead_s == 0.0
-    assert TransformConfig(start="M", goal="A").autopilot == model  # the default: 'prior'
+    assert TransformConfig(start="M", goal="A").autopilot is None  # the default: the paper's planner
     none = TransformConfig(start="M", goal="A", autopilot_model="none")
     assert none.autopilot is None and none.lead_s == 0.0  # a jerk-limited plan at its own time
     with pytest.raises(InputError, match="not found"):

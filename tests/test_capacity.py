@@ -216,32 +216,33 @@ def test_other_load_sees_busy_loops_and_an_idle_machine(monkeypatch):
     assert busy.cores > idle.cores + 0.5
 
 
-def test_the_planes_rows_cost_more_and_the_estimate_keeps_the_costs_it_was_made_with(tmp_path):
-    """The planes' rows (``--rows planes``) add their CPU a step to every
-    agent's demand, not to the per-process step limit (fitted to the paper's rows); an estimate
-    carries its costs, so the --force scale and limit are the planner's too; a transform's
-    preflight counts the rows it flies."""
-    from gcs.live.capacity import PLANES_STEP_EXTRA_CPU_S, forced_max_n, start_scale
+def test_the_planner_s_cost_counts_and_the_estimate_keeps_the_costs_it_was_made_with(tmp_path):
+    """The autopilot model and the planes' rows add their CPU a step to every agent's demand,
+    not to the per-process step limit (fitted to the paper's planner); an estimate carries its
+    costs, so the --force scale and limit are the planner's too; a transform's preflight counts
+    the planner it flies."""
+    from gcs.live.capacity import MODEL_STEP_EXTRA_CPU_S, PLANES_STEP_EXTRA_CPU_S, forced_max_n, start_scale
     from gcs.live.orchestrator import TransformConfig, preflight
 
     ref = dict(cores=2, speed_factor=1.0)
-    planes = COSTS.for_rows("planes")
-    assert planes.step_extra_cpu_s == PLANES_STEP_EXTRA_CPU_S > 0 and COSTS.for_rows("paper") == COSTS
+    both = COSTS.for_planner(True, "planes")
+    assert both.step_extra_cpu_s == pytest.approx(MODEL_STEP_EXTRA_CPU_S + PLANES_STEP_EXTRA_CPU_S)
+    assert COSTS.for_planner(False, "paper") == COSTS and 0 < PLANES_STEP_EXTRA_CPU_S < MODEL_STEP_EXTRA_CPU_S
     for n in (13, 25, 40):
-        a, b = estimate(n, 1.0, **ref), estimate(n, 1.0, **ref, model=planes)
-        extra = n * 5.0 * PLANES_STEP_EXTRA_CPU_S
+        a, b = estimate(n, 1.0, **ref), estimate(n, 1.0, **ref, model=both)
+        extra = n * 5.0 * both.step_extra_cpu_s
         assert b.agents_cores == pytest.approx(a.agents_cores + extra)
         assert (b.simulators_cores, b.orchestrator_cores, b.process_steps_cores) == pytest.approx(
             (a.simulators_cores, a.orchestrator_cores, a.process_steps_cores))
-        assert b.model is planes and a.model is COSTS
-    many_a, many_b = estimate(68, 1.0, **ref), estimate(68, 1.0, **ref, model=planes)
+        assert b.model is both and a.model is COSTS
+    many_a, many_b = estimate(68, 1.0, **ref), estimate(68, 1.0, **ref, model=both)
     assert start_scale(many_b, 0.2) <= start_scale(many_a, 0.2)
     assert forced_max_n(many_b, 0.2) < forced_max_n(many_a, 0.2)
-    assert forced_max_n(many_b, 0.2) == forced_max_n(many_a, 0.2, planes)
+    assert forced_max_n(many_b, 0.2) == forced_max_n(many_a, 0.2, both)
 
     def extra(**kw):
         cfg = TransformConfig(start="grid", goal="O", n=13, backend="fake", log_path=str(tmp_path / "x.mcap"), **kw)
         return preflight(cfg).capacity.model.step_extra_cpu_s
 
-    assert extra() == 0.0 and extra(autopilot_model="none") == 0.0
-    assert extra(collision_rows="planes") == PLANES_STEP_EXTRA_CPU_S
+    assert extra(autopilot_model="prior") == MODEL_STEP_EXTRA_CPU_S and extra(autopilot_model="none") == 0.0
+    assert extra(autopilot_model="none", collision_rows="planes") == PLANES_STEP_EXTRA_CPU_S

@@ -38,23 +38,6 @@ def test_plan_rows_planes_is_the_planner_that_flies_and_is_logged(tmp_path: Path
         assert dmpc["collision_share"] == share and dmpc["rows_every_step"] is every
 
 
-def test_plan_defaults_to_the_live_planner_when_copters_fly_it_and_the_paper_s_otherwise(tmp_path):
-    """With ``--vehicle-model arducopter`` gcs plan plans as gcs transform does by default (the
-    prior autopilot model, the paper's rows); with the double integrator, the paper's planner
-    (no model); ``--autopilot-model none`` opts the copters out of the model."""
-    from gcs.analysis.analyze import load_run
-
-    cases = ((("--vehicle-model", "arducopter"), True),
-             (("--vehicle-model", "arducopter", "--autopilot-model", "none"), False),
-             ((), False))
-    for k, (args, model) in enumerate(cases):
-        log = tmp_path / f"{k}.mcap"
-        res = _run("plan", "--scenario", "swap4", *args, "--max-time", "3", "--json", "--log", str(log))
-        assert res.exit_code == 0, res.output
-        dmpc = load_run(log).metadata["config"]["run"]["dmpc"]
-        assert (dmpc["autopilot"] is not None) is model and dmpc["collision_share"] == 1.0, (args, dmpc)
-
-
 def test_plan_swap4_json_log_and_plots(tmp_path: Path) -> None:
     log = tmp_path / "logs" / "swap4.mcap"
     plots = tmp_path / "plots"
@@ -210,18 +193,22 @@ def test_bench_dmpc_bad_input(args: tuple[str, ...]) -> None:
 
 def test_plan_with_the_arducopter_model_flies_the_embedded_copters() -> None:
     """``--vehicle-model arducopter``: the same ticks fly the embedded simulator's copters in
-    process, planned as a live fleet plans (its margin). Planned without the autopilot model,
-    the copters lag and shape their acceleration, so the ticks see tracking errors (the double
-    integrator has none) and the fleet arrives later; it stays apart in both metrics and
-    arrives. With the model (the default) the prediction is what they fly."""
+    process, planned as a live fleet plans (its margin). Planned without the autopilot model
+    (the default), the copters lag and shape their acceleration, so the ticks see tracking
+    errors (the double integrator has none) and the fleet arrives later; it stays apart in both
+    metrics and arrives. With the model the prediction is what they fly."""
     ideal = json.loads(_run("plan", "--scenario", "swap4", "--json").stdout)
-    res = _run("plan", "--scenario", "swap4", "--json", "--vehicle-model", "arducopter", "--autopilot-model", "none")
+    res = _run("plan", "--scenario", "swap4", "--json", "--vehicle-model", "arducopter")
     assert res.exit_code == 0, res.output
     out = json.loads(res.stdout)
-    modelled = json.loads(_run("plan", "--scenario", "swap4", "--json", "--vehicle-model", "arducopter").stdout)
-    # by default the planner models the copters' loop: it predicts what they fly
+    modelled = json.loads(_run("plan", "--scenario", "swap4", "--json", "--vehicle-model", "arducopter",
+                               "--autopilot-model", "prior").stdout)
+    # planning with the copters' loop, the planner predicts what they fly ('none' is the default)
     assert modelled["collision_free"] is True and modelled["all_arrived"] is True
     assert modelled["max_tracking_error_m"] < 0.25 * out["max_tracking_error_m"], (modelled, out)
+    none = json.loads(_run("plan", "--scenario", "swap4", "--json", "--vehicle-model", "arducopter",
+                           "--autopilot-model", "none").stdout)
+    assert none["min_scaled_separation_m"] == out["min_scaled_separation_m"]
     assert out["vehicle_model"] == "arducopter" and ideal["vehicle_model"] == "double-integrator"
     assert out["collision_free"] is True and out["all_arrived"] is True and out["max_final_error_m"] <= 0.3
     assert out["min_scaled_separation_m"] >= 1.5 and out["separation"]["collision_free"] is True
@@ -299,6 +286,25 @@ def test_a_stalled_group_flies_its_last_plans_on_and_is_avoided_offline() -> Non
             np.testing.assert_allclose(res.pos_enu_m[k, i], plan.sample(k * cfg.h_s)[0], atol=1e-6)
     # back, each knew it had stalled and planned from its measurement (the exact model has no other reset)
     assert res.resets == 2 and simulate(sc, cfg).resets == 0
+
+
+def test_the_setpoint_timing_bench_flies_each_lead_and_rows(tmp_path) -> None:
+    """bench/setpoint_timing.py: the offline copters with their setpoints led by each lead, one
+    run per row scheme and lead, figures in both metrics; a lead changes the flight; a bad lead
+    is one line, exit 2."""
+    import subprocess
+    import sys
+
+    script = Path(__file__).resolve().parent.parent / "bench" / "setpoint_timing.py"
+    r = subprocess.run([sys.executable, str(script), "--from", "line", "--to", "grid", "-n", "4", "--leads", "0,100",
+                        "--rows", "paper", "--json"], capture_output=True, text=True, timeout=240, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-2000:]
+    runs = json.loads(r.stdout)
+    assert [(x["rows"], x["lead_ms"]) for x in runs] == [("paper", 0.0), ("paper", 100.0)]
+    assert all(x["min_separation_m"] >= x["min_scaled_separation_m"] > 0.0 and x["all_arrived"] for x in runs)
+    assert runs[0]["max_tracking_error_m"] != runs[1]["max_tracking_error_m"]
+    bad = subprocess.run([sys.executable, str(script), "--leads", "0,x"], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and bad.stderr.startswith("error: --leads")
 
 
 def test_the_stall_sweep_flies_each_case_and_names_the_worst(tmp_path) -> None:

@@ -341,13 +341,14 @@ def test_bad_input_is_one_line_before_anything_starts(tmp_path):
     assert not log.exists(), "nothing may start (no log) on bad input"
 
 
-def test_the_default_planner_is_the_autopilot_model_and_none_opts_out(tmp_path):
+def test_the_default_planner_is_the_paper_s_and_the_model_and_planes_are_opt_in_with_warnings(tmp_path):
     """The agents' planner (the preflight's DMPC config, which their config message carries):
-    by default ArduCopter's prior model with the paper's rows; --autopilot-model none gives the
-    paper's planner, --rows planes the planes' rows, with either; the live margin is kept in
-    every case, and each run says what it plans with when it is not the default."""
+    by default the paper's (no autopilot model, its rows; 'none' says the same);
+    --autopilot-model prior adds ArduCopter's prior model, --rows planes the planes' rows; the
+    live margin is kept in every case. Each run says first where its planner was measured
+    unsafe: the paper's beyond 40 vehicles, the model and the planes always."""
     from core.autopilot import prior_model
-    from gcs.live.orchestrator import TransformConfig, preflight
+    from gcs.live.orchestrator import PAPER_PLANNER_TESTED_N, TransformConfig, preflight
 
     def cfg(**kw):
         return TransformConfig(start="M", goal="A", backend="fake", force=True, log_path=str(tmp_path / "x.mcap"), **kw)
@@ -355,20 +356,22 @@ def test_the_default_planner_is_the_autopilot_model_and_none_opts_out(tmp_path):
     def plan(**kw):
         return preflight(cfg(**kw)).dmpc_cfg
 
-    default, none, planes, planes_only = (plan(), plan(autopilot_model="none"), plan(collision_rows="planes"),
-                                          plan(autopilot_model="none", collision_rows="planes"))
-    for c in (planes, planes_only):
-        assert (c.collision_share, c.rows_every_step, c.max_neighbour_slots) == (0.5, True, 30)
-    for c in (default, none):
+    default, none, model, planes = (plan(), plan(autopilot_model="none"), plan(autopilot_model="prior"),
+                                    plan(autopilot_model="prior", collision_rows="planes"))
+    assert (planes.collision_share, planes.rows_every_step, planes.max_neighbour_slots) == (0.5, True, 30)
+    for c in (default, none, model):
         assert (c.collision_share, c.rows_every_step, c.max_neighbour_slots) == (1.0, False, 10)
-    assert default.autopilot == planes.autopilot == prior_model()
-    assert none.autopilot is None and planes_only.autopilot is None
-    assert len({c.collision_margin_m for c in (default, none, planes, planes_only)}) == 1
+    assert default.autopilot is None and none.autopilot is None
+    assert model.autopilot == planes.autopilot == prior_model()
+    assert len({c.collision_margin_m for c in (default, none, model, planes)}) == 1
     assert default.collision_margin_m > 0.35
-    assert cfg().planner_warnings() == []
-    assert ["--autopilot-model none" in w for w in cfg(autopilot_model="none").planner_warnings()] == [True]
-    assert ["experimental" in w for w in cfg(collision_rows="planes").planner_warnings()] == [True]
-    assert len(cfg(autopilot_model="none", collision_rows="planes").planner_warnings()) == 2
+    big = PAPER_PLANNER_TESTED_N + 1
+    assert cfg().planner_warnings(PAPER_PLANNER_TESTED_N) == []
+    assert ["inside r_min at 60" in w for w in cfg().planner_warnings(big)] == [True]
+    assert ["--autopilot-model is experimental" in w for w in cfg(autopilot_model="prior").planner_warnings(big)] == [True]
+    assert ["--rows planes is experimental" in w
+            for w in cfg(autopilot_model="prior", collision_rows="planes").planner_warnings(13)] == [True]
+    assert len(cfg(collision_rows="planes").planner_warnings(13)) == 1  # planes without a model
 
 
 def test_altitude_places_generated_formations_and_keeps_the_paper_sets_and_files(tmp_path):

@@ -66,7 +66,7 @@ class LiveBenchConfig:
     port_wait_wall_s: float = 20.0
     agents_per_process: int | None = None  #: logical agents per OS process (TransformConfig's)
     exchange: str = "near"  #: the exchange's neighbour selection (TransformConfig's)
-    autopilot_model: str | None = "prior"  #: the planner's autopilot model (TransformConfig's)
+    autopilot_model: str | None = None  #: the planner's autopilot model (TransformConfig's)
     collision_rows: str = "paper"  #: the planner's collision rows (TransformConfig's)
 
     def __post_init__(self) -> None:

@@ -44,11 +44,11 @@ def live_port(live: bool, port: Optional[int]) -> Optional[int]:
 
 def autopilot_model_option() -> Any:
     """``--autopilot-model M``: the planner's model of the autopilot's closed loop (live runs)."""
-    return typer.Option("prior", "--autopilot-model", help="plan with this model of the autopilot's closed loop: "
-                        "'prior' (ArduCopter's default parameters; the default), a `gcs sitl identify` "
-                        "autopilot-model.json (for an airframe or parameters of your own), or 'none' (the plans "
-                        "flown exactly, the paper's planner); neighbours avoid where each vehicle will fly, not "
-                        "its setpoints (docs/architecture.md)")
+    return typer.Option(None, "--autopilot-model", show_default=False, help="plan with this model of the "
+                        "autopilot's closed loop: 'prior' (ArduCopter's default parameters) or a `gcs sitl identify` "
+                        "autopilot-model.json; 'none' (default): the paper's planner, the plans flown exactly. "
+                        "Experimental: safer than the default at scale without a fault, less safe after stalls and "
+                        "under overload (docs/architecture.md, 'The live default')")
 
 
 def rows_option() -> Any:

@@ -110,9 +110,8 @@ def plan_cmd(
         "planned and streamed as a live fleet is: the offline prediction of `gcs transform`)."),
     autopilot_model: Optional[str] = typer.Option(
         None, "--autopilot-model", show_default=False, help="Plan with this model of the autopilot's closed loop: "
-        "'prior' (ArduCopter's default parameters), a `gcs sitl identify` autopilot-model.json, or 'none'. "
-        "Default: prior with --vehicle-model arducopter (as `gcs transform` plans), none with the double "
-        "integrator (the paper's study)."),
+        "'prior' (ArduCopter's default parameters) or a `gcs sitl identify` autopilot-model.json; 'none' "
+        "(default): the paper's planner, as `gcs transform` by default."),
     rows: str = typer.Option(
         "paper", "--rows", help="Collision rows: paper (one or two per neighbour, each keeping r_plan from the "
         "other's last plan) | planes (each keeps half the gap from the plane between the two last plans, at "
@@ -132,11 +131,10 @@ def plan_cmd(
     if rows not in COLLISION_ROWS:
         raise InputError(f"--rows must be one of {', '.join(COLLISION_ROWS)}, got {rows!r}")
     cfg = with_collision_rows(cfg, rows)
-    from gcs.catalog import NO_AUTOPILOT_MODEL, load_autopilot_model
+    if autopilot_model is not None:
+        from gcs.catalog import load_autopilot_model
 
-    if autopilot_model is None:  # as the live fleet plans (gcs transform) when flown by copters
-        autopilot_model = "prior" if vehicle_model == "arducopter" else NO_AUTOPILOT_MODEL
-    cfg = dataclasses.replace(cfg, autopilot=load_autopilot_model(autopilot_model))
+        cfg = dataclasses.replace(cfg, autopilot=load_autopilot_model(autopilot_model))
     if max_time is not None and not (math.isfinite(max_time) and max_time > 0):
         raise InputError(f"--max-time must be a positive number of seconds, got {max_time}")
     if log is not None:

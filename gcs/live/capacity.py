@@ -118,27 +118,33 @@ class CostModel:
     #: grew (tubes, the far flag); 10 µs before, which read this VM as ×1.4-1.5 while its DMPC
     #: step read ×0.92-0.99, and refused 13 vehicles on ArduPilot SITL that flew on 1.24 cores
     ref_datagram_cpu_s: float = 14.5e-6
-    #: each DMPC step's CPU beyond the paper's planner [CPU s, reference machine]: 0, or
-    #: :data:`PLANES_STEP_EXTRA_CPU_S` with the planes' rows (:meth:`for_rows`)
+    #: each DMPC step's CPU beyond the paper's planner [CPU s, reference machine]
+    #: (:meth:`for_planner`: :data:`MODEL_STEP_EXTRA_CPU_S`, :data:`PLANES_STEP_EXTRA_CPU_S`)
     step_extra_cpu_s: float = 0.0
 
-    def for_rows(self, rows: str) -> "CostModel":
-        """This model for a fleet planning with the collision rows ``rows`` (core.dmpc.COLLISION_ROWS)."""
-        return dataclasses.replace(self, step_extra_cpu_s=PLANES_STEP_EXTRA_CPU_S if rows == "planes" else 0.0)
+    def for_planner(self, autopilot_model: bool, rows: str) -> "CostModel":
+        """This model for a fleet planning with an autopilot model or not, and with the collision
+        rows ``rows`` (core.dmpc.COLLISION_ROWS)."""
+        extra = (MODEL_STEP_EXTRA_CPU_S if autopilot_model else 0.0) + (PLANES_STEP_EXTRA_CPU_S if rows == "planes" else 0.0)
+        return dataclasses.replace(self, step_extra_cpu_s=extra)
 
 
 COSTS = CostModel()
 
-#: The planes' rows (``--rows planes``: a row at every conflicting step, up to 30 neighbours) cost this much more CPU per DMPC step than the paper's rows [CPU s, reference
-#: machine], counted in the demand. Measured side by side on the embedded simulator, machine
-#: ×0.91, grid -> O, the step's solve p50 (planes against paper): 13 vehicles 1.53 / 1.21 ms,
-#: 25 2.52 / 1.35, 30 2.32 / 2.15, 36 2.24 / 1.87 (0.51 ms more on average). The agents' CPU a
-#: step varied more between runs than between the planners: at 25 0.96 ms more, at 30 9.70 /
-#: 9.72 ms, at 36 8.62 / 8.98 (the planes' fleets arrive sooner). Not counted in an agent
-#: process's steps (:attr:`CostModel.agent_process_steps_max`, fitted to the paper's rows): at
-#: full speed (--no-governor) the planes' fleets of 30, 36 and 40 in two processes had 0 % late
-#: steps (lateness p99 7, 10, 120 ms)
-PLANES_STEP_EXTRA_CPU_S = 0.5e-3
+#: The planner's CPU a DMPC step beyond the paper's planner [CPU s, reference machine], counted
+#: in the demand: with an autopilot model (its 21-state closed-loop prediction) and with the
+#: planes' rows (a row at every conflicting step, up to 30 neighbours). Measured on the embedded
+#: simulator, grid -> O, machine ×0.91-0.92 (gcs bench live, packed agents at 25 vehicles,
+#: % of a core per vehicle / step solve p50): paper's planner 1.99 % / 1.35 ms, the model 2.33 % /
+#: 2.59 ms, the model and the planes 2.47 % / 2.52 ms; at 50 (slowed to the governor's floor) the
+#: model's step p50 3.34 against 2.38 ms. So 0.7 ms more CPU a step with the model, 0.3 ms more
+#: with the planes on top. Solo agents at 13 showed no difference in CPU (3.75-4.0 % either way,
+#: the model's fleets arrive sooner). Not counted in an agent process's steps
+#: (:attr:`CostModel.agent_process_steps_max`, fitted to the paper's planner): at full speed
+#: (--no-governor) fleets of 30, 36 and 40 with the model and the planes, in two processes, had
+#: 0 % late steps (lateness p99 7, 10, 120 ms)
+MODEL_STEP_EXTRA_CPU_S = 0.75e-3
+PLANES_STEP_EXTRA_CPU_S = 0.3e-3
 
 
 #: up to this many vehicles on one machine, each agent has its own process (as on companion
@@ -182,7 +188,7 @@ class CapacityEstimate:
     fits_beside_others: bool = True
     process_steps_cores: float = 0.0  #: the largest agent process's DMPC steps [cores]
     process_steps_max: float = COSTS.agent_process_steps_max  #: the model's limit on them [cores]
-    model: CostModel = COSTS  #: the costs it was estimated with (its planner's: CostModel.for_rows)
+    model: CostModel = COSTS  #: the costs it was estimated with (its planner's: CostModel.for_planner)
 
     @property
     def demand_cores(self) -> float:
@@ -482,7 +488,7 @@ def process_steps_cores(n: int, speedup: float, backend: str, speed: float, mode
 def _packed_steps_cores(n: int, speedup: float, backend: str, speed: float, model: CostModel, cores: int,
                         scale: float) -> float:
     """The packed agents' DMPC steps, all of them [cores]: their demand less the fixed part, in
-    the paper's rows' costs (the limit on them was fitted so: :data:`PLANES_STEP_EXTRA_CPU_S`)."""
+    the paper's planner's costs (the limit on them was fitted so: :data:`MODEL_STEP_EXTRA_CPU_S`)."""
     paper = dataclasses.replace(model, step_extra_cpu_s=0.0)
     return _demand(n, speedup, backend, speed, paper, cores, scale)[0] - n * model.agent_packed_fixed * speed
 

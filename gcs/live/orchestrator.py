@@ -114,6 +114,11 @@ class Interrupted(GcsError):
         super().__init__(f"interrupted by {signame}")
 
 
+#: the largest fleet the paper's planner (no autopilot model) was found safe at, offline with no
+#: fault (40; at 60 and 100 it came inside r_min): a larger one is warned about
+PAPER_PLANNER_TESTED_N = 40
+
+
 @dataclass(frozen=True)
 class TransformConfig:
     """A transform run. Distances [m], times mission [s] unless ``_wall_s``."""
@@ -195,9 +200,9 @@ class TransformConfig:
     #: serve the run live to Foxglove on 127.0.0.1:live_port (gcs.runlog.live; 0: any free port)
     live_port: int | None = None
     #: plan with this model of the autopilot (core.autopilot): "prior" (ArduCopter's default
-    #: parameters, the default), a ``gcs sitl identify`` model file
-    #: (gcs.catalog.load_autopilot_model); "none" or None: the vehicles fly their plans exactly
-    autopilot_model: str | None = "prior"
+    #: parameters) or a ``gcs sitl identify`` model file (gcs.catalog.load_autopilot_model);
+    #: "none" or None (default): the vehicles fly their plans exactly, the paper's planner
+    autopilot_model: str | None = None
     #: the planner's collision rows (core.dmpc.COLLISION_ROWS): "paper" or "planes" (experimental)
     collision_rows: str = "paper"
 
@@ -215,21 +220,26 @@ class TransformConfig:
         jerk = self.dmpc.jerk_max_mps3 if self.dmpc is not None else self.jerk_max_mps3
         return LIVE.setpoint_lead_s if jerk is None else 0.0
 
-    def planner_warnings(self) -> list[str]:
-        """What a run says first about its planner (logged as warnings): when it is not the
-        default, or the default model may not be the vehicles' (a fleet file's vehicles)."""
+    def planner_warnings(self, n: int | None = None) -> list[str]:
+        """What a run of ``n`` vehicles says first about its planner (logged as warnings): where
+        the one it flies was measured unsafe (docs/architecture.md, "The live default")."""
         out = []
-        if self.autopilot is None:
-            out.append("--autopilot-model none plans as if the copters flew their plans exactly: offline, with no "
-                       "fault, it came inside r_min at 60 vehicles (grid -> A: 1.06 m) and 100 (circle -> grid: "
-                       "0.44 m), where the default kept 2.0 m or more")
+        if self.autopilot is None and n is not None and n > PAPER_PLANNER_TESTED_N:
+            out.append(f"{n} vehicles: offline, with no fault, the paper's planner came inside r_min at 60 (grid -> A: "
+                       "1.06 m) and 100 (circle -> grid: 0.44 m) embedded copters, where --autopilot-model prior kept "
+                       "2.0 m or more (but came closer after stalls and under overload); slowed by the governor, 40 and "
+                       "50 flew apart")
         if self.collision_rows == "planes" and self.autopilot is None:
             out.append("--rows planes without an autopilot model plans rows the copters do not fly, and leans on "
                        "their slack (offline circle -> grid, 40 vehicles, no stall: 0.61 m); use both")
         elif self.collision_rows == "planes":
-            out.append("--rows planes is experimental: offline, fewer fleets came inside r_min after a stall (8 of 90 "
-                       "against the default's 14), but 4 vehicles swapping with no fault came to 1.18 m when their "
-                       "setpoints were 45-50 ms off the model's timing (docs/architecture.md, \"The live default\")")
+            out.append("--rows planes is experimental: offline, fewer fleets came inside r_min after a stall (8 of 90, "
+                       "the paper's planner 18), but 4 vehicles swapping with no fault came to 1.18 m when their "
+                       "setpoints were 45-50 ms off the model's timing")
+        elif self.autopilot is not None:
+            out.append("--autopilot-model is experimental: live, after a 3 s stall of an agent process with 20 % loss, "
+                       "2 of 3 runs came to 1.54 and 1.69 m (the paper's planner 2.05-2.72 m), and one of two overloaded "
+                       "real-SITL fleets of 21 to 0.95 m (the paper's planner 3.02 m)")
         if self.autopilot_model == "prior" and self.fleet_file is not None:
             out.append("planning with ArduCopter's default-parameter model ('prior'); for vehicles with other "
                        "tuning or airframes, fit one (`gcs sitl identify`) and pass it as --autopilot-model FILE")
@@ -512,8 +522,9 @@ def preflight(cfg: TransformConfig) -> Plan:
     # landing leg is added at the end of the run, from each vehicle's slot (landing_leg)
     from gcs.live.capacity import COSTS, estimate
 
-    # the planes' rows cost more CPU a step than the paper's (gcs.live.capacity.PLANES_STEP_EXTRA_CPU_S)
-    capacity = estimate(n, cfg.speedup, backend.kind, cores=cfg.cores, model=COSTS.for_rows(cfg.collision_rows))
+    # the model and the planes' rows cost more CPU a step than the paper's planner (gcs.live.capacity)
+    capacity = estimate(n, cfg.speedup, backend.kind, cores=cfg.cores,
+                        model=COSTS.for_planner(cfg.autopilot is not None, cfg.collision_rows))
     beside = (f" beside other work ({capacity.others.describe()}, their fair share of the cores)"
               if capacity.others is not None else "")
     if not capacity.fits and not cfg.force:
@@ -1176,7 +1187,7 @@ class Orchestrator:
             self.spawn_agents(ctl_port)
             self.echo(f"starting {self.n} vehicles ({self.plan.backend_note}), {len(self._agent_processes())} agent "
                       f"processes, log {self.log_path}")
-            for text in self.cfg.planner_warnings():
+            for text in self.cfg.planner_warnings(self.n):
                 self.event("warning", text)
             cap = self.plan.capacity
             if cap is not None:
