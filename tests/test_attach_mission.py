@@ -214,12 +214,13 @@ def test_vertical_formations_take_off_from_and_land_at_distinct_spots(tmp_path):
 # -- attach -------------------------------------------------------------------------------------------
 
 
-#: the attached fleets fly at speedup 8 (three vehicles: 0.4-0.5 % of steps late, 2.82-3.13 m
-#: apart, as at 6 0-0.5 %, 2.82-2.94 m; each flight ~1.2 s shorter on a loaded machine)
+#: the attached fleets fly at speedup 10 (three vehicles: 0 % of steps late, 2.92-3.13 m apart in
+#: two runs of both tests, as at 8 0.4-0.5 %, 2.82-3.13 m; the two tests 24.7-25.2 s together
+#: where at 8 they took 29-30 s; at 12 no faster here and up to 5.7 % late)
 def _sim(instance: int, sysid: int, home: str, workdir: Path) -> subprocess.Popen:
     workdir.mkdir(parents=True, exist_ok=True)
     return subprocess.Popen([sys.executable, "-m", "sitl.builtin", "-I", str(instance), "--sysid", str(sysid),
-                             "--home", home, "--speedup", "8"], cwd=workdir, stdout=subprocess.DEVNULL,
+                             "--home", home, "--speedup", "10"], cwd=workdir, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, env=dict(os.environ, PYTHONPATH=str(ROOT)),
                             start_new_session=True)
 
@@ -236,7 +237,7 @@ def _wait_port(port: int, timeout_s: float = 20.0) -> None:
 def test_attach_to_a_sitl_up_fleet_flies_it_and_leaves_it_running(tmp_path):
     env = {"GCS_SITL_DIR": str(tmp_path / "sitl")}
     with lease(3) as first:
-        up = _gcs(["sitl", "up", "-n", "3", "--backend", "builtin", "--speedup", "8", "--first-instance", str(first),
+        up = _gcs(["sitl", "up", "-n", "3", "--backend", "builtin", "--speedup", "10", "--first-instance", str(first),
                    "--formation", "line", "--json"], cwd=tmp_path, env=env, timeout=90)
         assert up.returncode == 0, up.stderr
         st = json.loads(up.stdout[up.stdout.index("{"):])
@@ -246,7 +247,7 @@ def test_attach_to_a_sitl_up_fleet_flies_it_and_leaves_it_running(tmp_path):
         try:
             status = _gcs(["sitl", "status"], cwd=tmp_path, env=env, timeout=60)
             assert f"fleet file: {fleet}" in status.stdout
-            r = _gcs(["transform", "--fleet", fleet, "--from", "line", "--to", "circle", "-n", "3", "--speedup", "8",
+            r = _gcs(["transform", "--fleet", fleet, "--from", "line", "--to", "circle", "-n", "3", "--speedup", "10",
                       "--instance", str(first), "--json", "--quiet", "--log", "run.mcap", *FLY], cwd=tmp_path, env=env)
             assert r.returncode == 0, r.stderr[-2000:]
             s = _summary(r)
@@ -276,7 +277,7 @@ def test_attach_to_hand_started_simulators_airborne_and_duplicate_sysid(tmp_path
             urls = [f"tcpout://127.0.0.1:{serial0_port(first + k)}" for k in range(4)]
             (tmp_path / "dup.toml").write_text("".join(f'[[vehicle]]\nurl = "{u}"\n' for u in urls[1:]))
             r = _gcs(["transform", "--fleet", "dup.toml", "--from", "line", "--to", "circle", "-n", "3",
-                      "--speedup", "8", "--instance", str(first), "--quiet", *HIGH], cwd=tmp_path, timeout=120)
+                      "--speedup", "10", "--instance", str(first), "--quiet", *HIGH], cwd=tmp_path, timeout=120)
             assert r.returncode != 0 and "duplicate sysid 12" in r.stderr and "Traceback" not in r.stderr, r.stderr
             assert r.stderr.strip().count("\n") == 0
             assert not probe_vehicle(3, urls[3]).armed and not probe_vehicle(1, urls[1]).armed
@@ -292,7 +293,7 @@ def test_attach_to_hand_started_simulators_airborne_and_duplicate_sysid(tmp_path
             assert not any(probe_vehicle(k, urls[k]).armed for k in range(3))
             # the fleet origin 3 m below the homes: take-off altitudes are above each home
             r = _gcs(["transform", "--fleet", "fleet.toml", "--from", "line", "--to", "circle", "-n", "3",
-                      "--speedup", "8", "--instance", str(first), "--no-land", "--json", "--quiet", *HIGH],
+                      "--speedup", "10", "--instance", str(first), "--no-land", "--json", "--quiet", *HIGH],
                      cwd=tmp_path)
             assert r.returncode == 0, r.stderr[-2000:]
             s = _summary(r)
@@ -307,7 +308,7 @@ def test_attach_to_hand_started_simulators_airborne_and_duplicate_sysid(tmp_path
             # the line's slots are 6 m above the origin, 3 m above these homes
             assert all(p.armed and abs(p.rel_alt_m - 3.0) < 0.6 for p in held), [(p.armed, p.rel_alt_m) for p in held]
             r = _gcs(["transform", "--fleet", "fleet.toml", "--from", "circle", "--to", "line", "-n", "3",
-                      "--speedup", "8", "--instance", str(first), "--json", "--quiet", *HIGH], cwd=tmp_path)
+                      "--speedup", "10", "--instance", str(first), "--json", "--quiet", *HIGH], cwd=tmp_path)
             assert r.returncode == 0, r.stderr[-2000:]
             s2 = _summary(r)
             assert s2["ok"] and "3 already airborne" in s2["takeoff"], s2["takeoff"]

@@ -465,7 +465,14 @@ class Link:
 # ============================================================== pymavlink against the process
 @PACKED
 def test_mavlink_session_like_arducopter(packed: bool) -> None:
-    with simulator(40, "--ready-s", "30", "--sysid", "7", packed=packed) as (proc, port):
+    # speedup 20 with a boot twice as long in simulated time (--ready-s 60): the boot's events
+    # at the same wall times as at speedup 10 with --ready-s 30 (the fresh link's quiet window
+    # and the pre-arm refusal come before the GPS fix, 0.38 x ready-s), the flight in half the
+    # wall time; the asserted figures are on the vehicle's clock and came out the same as at 10
+    # (GLOBAL_POSITION_INT gaps 190-210 ms, top speed 2.94 m/s, yaw 0.02-0.06 rad off, 3.8-3.9 s
+    # to stop after the last velocity setpoint, 5.2-5.4 m on, BRAKE drift 0.031 m; 6.2-6.4 s a
+    # run where speedup 10 took 9.2 s)
+    with simulator(40, "--ready-s", "60", "--sysid", "7", packed=packed, speedup=20.0) as (proc, port):
         link = Link(port)
         hb = link.hb
         assert (link.sysid, hb.get_srcComponent()) == (7, 1)
@@ -490,7 +497,7 @@ def test_mavlink_session_like_arducopter(packed: bool) -> None:
         assert link.wait("STATUSTEXT", lambda s: s.text.startswith("Arm: "), 2) is not None
         assert link.cmd(31000) == mavlink.MAV_RESULT_UNSUPPORTED
 
-        # Intervals are in simulated time (speedup 10: 5 Hz sim = 50 Hz wall).
+        # Intervals are in simulated time (speedup 20: 5 Hz sim = 100 Hz wall).
         link.interval(mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 5.0)
         stamps = [link.recv("GLOBAL_POSITION_INT").time_boot_ms for _ in range(11)]
         gaps = [b - a for a, b in zip(stamps, stamps[1:])]

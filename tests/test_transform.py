@@ -250,15 +250,18 @@ def _verdict(r: subprocess.CompletedProcess) -> str:
 
 
 def test_a_fleet_whose_steps_run_late_is_slowed_and_still_arrives_apart(tmp_path):
-    """A third of every agent's steps blocked 100 ms (2 periods at speedup 4): the governor
+    """A third of every agent's steps blocked 50 ms (2 periods at speedup 8): the governor
     (core.governor) slows the whole fleet, says so in the summary, and the swap stays
-    collision-free in both metrics and arrives."""
+    collision-free in both metrics and arrives. (At speedup 8 with 50 ms, the same fault in
+    periods as 100 ms at speedup 4: 33-34 % of steps late, slowed to 52-61 %, 2.94-3.48 m apart
+    in the ellipsoid metric, final error 0.03-0.15 m, in three runs; 6.6-7.0 s where speedup 4
+    took 11.2-15.7 s.)"""
     start = [[0, 0, 10], [16, 16, 10], [16, 0, 10], [0, 16, 10]]
     goal = [start[1], start[0], start[3], start[2]]
     (tmp_path / "s.json").write_text(json.dumps({"points_enu_m": start}))
     (tmp_path / "g.json").write_text(json.dumps({"points_enu_m": goal}))
     r = _run(["transform", *FLY, "--from", str(tmp_path / "s.json"), "--to", str(tmp_path / "g.json"),
-              "--assign", "fixed", "--backend", "fake", "--speedup", "4", "--fault-delay", "0.3@100",
+              "--assign", "fixed", "--backend", "fake", "--speedup", "8", "--fault-delay", "0.3@50",
               "--instance", str(BASE_INSTANCE + 24), "--log", str(tmp_path / "late.mcap"), "--json", "--quiet",
               "--no-land"], timeout=180)
     assert r.returncode == 0, _verdict(r)
@@ -608,10 +611,13 @@ COMPACT_N = [[0, 0, 4], [0, 0, 8], [0, 0, 12], [0, 0, 16], [4, 0, 12], [8, 0, 8]
 def test_compact_formations_fly_live_with_the_autopilot_model(tmp_path):
     """The short live compact case (docs/architecture.md, 'Compact formations live'): six
     vehicles form a column pair 2.0 m apart in the ellipsoid metric and fly it 16-24 m on, flown
-    by the embedded simulator at speedup 4 with --autopilot-model prior, the choice that forms
+    by the embedded simulator at speedup 5 with --autopilot-model prior, the choice that forms
     paper-N at --k-tight 2 (the default planner churns in such columns: it times out forming this
     one). Collision-free in both metrics from the first pose to the last, take-off and landing
-    included, every leg arrived."""
+    included, every leg arrived. (Speedup 5: 1.97-2.00 m in the ellipsoid metric from the log,
+    0-0.08 % of steps late, legs' final errors 0.02-0.28 m, in three runs, as at 4; 17.0-17.5 s
+    where speedup 4 took 20.1-20.5 s. At 6 one of three runs came to 1.82 m with 15 % of steps
+    late, no faster.)"""
     goal = [[24, 0, 4], [24, 0, 8], [24, 0, 12], [24, 0, 16], [20, 0, 12], [16, 0, 8]]  # mirrored, 16-24 m on
     for pts in (COMPACT_N, goal):
         d = [np.linalg.norm((np.array(a) - np.array(b)) / [1, 1, 2]) for i, a in enumerate(pts) for b in pts[:i]]
@@ -620,7 +626,7 @@ def test_compact_formations_fly_live_with_the_autopilot_model(tmp_path):
     (tmp_path / "g.json").write_text(json.dumps({"points_enu_m": goal}))
     log_path = tmp_path / "compact.mcap"
     r = _run(["transform", *FLY, "--from", str(tmp_path / "s.json"), "--to", str(tmp_path / "g.json"),
-              "--backend", "builtin", "--speedup", "4", "--autopilot-model", "prior",
+              "--backend", "builtin", "--speedup", "5", "--autopilot-model", "prior",
               "--instance", str(BASE_INSTANCE + 50), "--log", str(log_path), "--json"], timeout=140)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     s = json.loads(r.stdout)
@@ -880,9 +886,12 @@ def test_live_margin_never_puts_two_goal_slots_inside_each_others_planning_radiu
 
 @pytest.mark.timeout(150)
 def test_an_agent_frozen_mid_transform_rejoins_and_everyone_arrives(tmp_path):
-    """SIGSTOP of vehicle 1's agent process for 1.5 s of wall time (6 s of mission time at
-    speedup 4) while the four vehicles cross in the middle, then SIGCONT: its vehicle flies its
-    last setpoint meanwhile, the others avoid it, it is not lost, and all four arrive."""
+    """SIGSTOP of vehicle 1's agent process for 1.0 s of wall time (6 s of mission time at
+    speedup 6) while the four vehicles cross in the middle, then SIGCONT: its vehicle flies its
+    last setpoint meanwhile, the others avoid it, it is not lost, and all four arrive. (Speedup
+    6 with the sleeps in wall time scaled to keep their mission time: 29 missed steps, truth
+    3.10-4.09 m apart in the ellipsoid metric, the log 3.69-4.34 m, 6.9 % of steps late, in three
+    runs; 9.6-9.8 s where speedup 4 took 13.5-14.1 s.)"""
     start = [[0, 0, 10], [16, 16, 10], [16, 0, 10], [0, 16, 10]]
     goal = [start[1], start[0], start[3], start[2]]
     (tmp_path / "s.json").write_text(json.dumps({"points_enu_m": start}))
@@ -892,7 +901,7 @@ def test_an_agent_frozen_mid_transform_rejoins_and_everyone_arrives(tmp_path):
     truth.mkdir()
     proc = subprocess.Popen(
         [*GCS, "transform", *FLY, "--from", str(tmp_path / "s.json"), "--to", str(tmp_path / "g.json"), "--assign", "fixed",
-         "--backend", "builtin", "--speedup", "4", "--instance", str(BASE_INSTANCE + 20), "--log", str(log_path),
+         "--backend", "builtin", "--speedup", "6", "--instance", str(BASE_INSTANCE + 20), "--log", str(log_path),
          "--json", "--no-land", "--quiet"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         env={**os.environ, "GCS_SIM_TRUTH_DIR": str(truth)})
@@ -902,11 +911,11 @@ def test_an_agent_frozen_mid_transform_rejoins_and_everyone_arrives(tmp_path):
             stderr_lines.append(line)
             if line.startswith("phase transform"):
                 break
-        time.sleep(0.8)  # ~3 s of mission time in: the vehicles are closing on the middle
+        time.sleep(0.5)  # ~3 s of mission time in: the vehicles are closing on the middle
         agent = [p for p in _descendants(proc.pid) if "gcs.live.agent" in _cmdline(p) and " --vehicle 1 " in _cmdline(p) + " "]
         assert agent, "vehicle 1's agent process not found"
         os.kill(agent[0], signal.SIGSTOP)
-        time.sleep(1.5)
+        time.sleep(1.0)
         os.kill(agent[0], signal.SIGCONT)
         out, err = proc.communicate(timeout=120)
     finally:
