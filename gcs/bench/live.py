@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 from core.errors import BeyondCapacityError, ConfigError, GcsError
+from gcs.catalog import NO_AUTOPILOT_MODEL
 
 #: Fleet sizes flown by default.
 DEFAULT_SIZES = (13, 25, 50, 100)
@@ -507,7 +508,7 @@ def notes(result: LiveBenchResult) -> list[str]:
         flown = len(result.rows)
         out.append(f"interrupted: {flown} of {len(result.config.sizes)} sizes begun; the rest not flown")
     out.append(LEGEND)
-    tc = result.config.transform_config(result.config.sizes[0])
-    out.append(f"planner: autopilot model {tc.autopilot_model if tc.autopilot is not None else 'none'}, {tc.collision_rows} rows")
+    c = result.config
+    out.append(f"planner: autopilot model {c.autopilot_model or NO_AUTOPILOT_MODEL}, {c.collision_rows} rows")
     out.append(f"logs: {result.log_dir}")
     return out

@@ -65,6 +65,7 @@ from core.dmpc import COLLISION_ROWS, DmpcConfig, with_collision_rows
 from core.errors import ConfigError, GcsError, InputError, SitlError, VehicleError
 from core.governor import SpeedGovernor
 from core.tick import live_dmpc_config
+from gcs.catalog import NO_AUTOPILOT_MODEL
 from gcs.live.capacity import start_scale
 from gcs.live.assign_worker import AssignWorker
 
@@ -219,6 +220,11 @@ class TransformConfig:
             return self.autopilot.horizontal.delay_s
         jerk = self.dmpc.jerk_max_mps3 if self.dmpc is not None else self.jerk_max_mps3
         return LIVE.setpoint_lead_s if jerk is None else 0.0
+
+    @property
+    def autopilot_model_name(self) -> str:
+        """The autopilot model as given ("prior" or a file), "none" without one."""
+        return self.autopilot_model or NO_AUTOPILOT_MODEL
 
     def planner_warnings(self, n: int | None = None) -> list[str]:
         """What a run of ``n`` vehicles says first about its planner (logged as warnings): where
@@ -1773,8 +1779,7 @@ class Orchestrator:
             "start": self.plan.start_name, "goal": self.plan.goal_name, "n": self.n,
             "backend": self.plan.backend.kind, "speedup": self.cfg.speedup,
             # the planner: its model of the autopilot ("none": the plans flown exactly) and rows
-            "planner": {"autopilot_model": str(self.cfg.autopilot_model) if self.cfg.autopilot is not None else "none",
-                        "rows": self.cfg.collision_rows},
+            "planner": {"autopilot_model": self.cfg.autopilot_model_name, "rows": self.cfg.collision_rows},
             "r_min_m": safety.r_min_m, "scale_z_c": safety.scale_z_c,
             "min_separation_m": sep.min_euclidean_m if sep.judged else None,
             "min_separation_pair": None if sep.pair_euclidean is None else list(sep.pair_euclidean),
